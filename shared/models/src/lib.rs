@@ -1,0 +1,265 @@
+//! Stochastic models of sub-task dynamics: the `StochasticModel` trait that the planner
+//! speaks, the stochastic neural network with an error model (DESIGN §3.1) and the
+//! locally weighted regression baseline (DESIGN §3.2).
+//!
+//! Batches are column-major: a batch of `n` inputs of dimension `d` is a `d × n` matrix,
+//! one input per column, so that a layer is a single `W · X` product.
+//!
+//! Files: `special` (fast erfc/exp, ReLU moments), `gemm` (strided matrix products),
+//! `mlp` (the network: training step, moment propagation, VJP), `train` (optimisers,
+//! schedules, stopping rule), `nn` (the stochastic NN), `lwr` (the LWR baseline), `io`
+//! (the checked file format).
+//!
+//! ```
+//! use nalgebra::DMatrix;
+//! use tasklevel_models::{GaussianBatch, NnConfig, OnlineModel, StochasticModel, StochasticNn};
+//! let mut nn = StochasticNn::new(1, 1, NnConfig::fast(7)).unwrap();
+//! for i in 0..20 {
+//!     let x = i as f64 / 10.0;
+//!     nn.add_sample(&[x], &[2.0 * x]).unwrap();
+//! }
+//! nn.retrain().unwrap();
+//! let input = GaussianBatch::deterministic(DMatrix::from_element(1, 1, 0.5));
+//! let (pred, tape) = nn.predict_with_tape(&input).unwrap();
+//! let grad = nn.vjp_mean(&tape, &DMatrix::from_element(1, 1, 1.0)).unwrap();
+//! assert!((pred.mean[(0, 0)] - 1.0).abs() < 0.3 && grad[(0, 0)] > 0.0);
+//! let back = StochasticNn::from_bytes(&nn.to_bytes().unwrap()).unwrap();
+//! assert_eq!(back.predict(&input).unwrap(), nn.predict(&input).unwrap());
+//! ```
+
+use nalgebra::{DMatrix, DVector};
+use std::any::Any;
+
+pub mod gemm;
+pub mod io;
+pub mod lwr;
+pub mod mlp;
+pub mod nn;
+pub mod special;
+pub mod train;
+
+#[cfg(test)]
+mod tests;
+
+pub use io::{Header, ModelKind};
+pub use lwr::{Lwr, LwrConfig};
+pub use mlp::GradientMode;
+pub use nn::{NnConfig, StochasticNn};
+pub use special::SpecialFns;
+pub use train::{NetTrainStats, OptimizerConfig, TrainConfig};
+
+/// Covariance of a batch of Gaussian inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BatchCov {
+    /// Deterministic inputs.
+    Zero,
+    /// Diagonal covariances: a `d × n` matrix of variances, one column per input.
+    Diagonal(DMatrix<f64>),
+    /// Full covariances: `n` matrices of `d × d`.
+    Full(Vec<DMatrix<f64>>),
+}
+
+/// A batch of Gaussian inputs N(μ_i, Σ_i), i = 0..n.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GaussianBatch {
+    /// `d × n`, one mean per column.
+    pub mean: DMatrix<f64>,
+    /// Covariances matching `mean`.
+    pub cov: BatchCov,
+}
+
+impl GaussianBatch {
+    /// Deterministic inputs (zero covariance).
+    pub fn deterministic(mean: DMatrix<f64>) -> Self {
+        Self {
+            mean,
+            cov: BatchCov::Zero,
+        }
+    }
+
+    /// Number of inputs in the batch.
+    pub fn len(&self) -> usize {
+        self.mean.ncols()
+    }
+
+    /// True when the batch holds no input.
+    pub fn is_empty(&self) -> bool {
+        self.mean.ncols() == 0
+    }
+
+    /// Dimension of each input.
+    pub fn dim(&self) -> usize {
+        self.mean.nrows()
+    }
+}
+
+/// Predicted output distributions of a batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictionBatch {
+    /// `out × n`, E[y_i] per column.
+    pub mean: DMatrix<f64>,
+    /// `n` matrices of `out × out`, Cov[y_i].
+    pub cov: Vec<DMatrix<f64>>,
+}
+
+/// What a forward pass recorded so that a vector-Jacobian product can follow it.
+/// Opaque to callers; each model stores its own intermediate values here.
+pub struct ModelTape(pub Box<dyn Any + Send + Sync>);
+
+impl std::fmt::Debug for ModelTape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ModelTape(..)")
+    }
+}
+
+/// Errors of the model library.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// An input or gradient had the wrong shape.
+    #[error("dimension mismatch in {what}: expected {expected}, got {got}")]
+    Dimension {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    /// A computation produced NaN or infinity.
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+    /// The model cannot predict yet (no or too few samples).
+    #[error("model not trained: {0}")]
+    NotTrained(String),
+    /// A tape from another model kind or another forward pass was given.
+    #[error("the tape does not belong to this model")]
+    ForeignTape,
+    /// Invalid configuration or training data.
+    #[error("invalid {what}: {why}")]
+    Invalid { what: &'static str, why: String },
+    /// A serialized model could not be decoded or failed its checks.
+    #[error("bad model file: {0}")]
+    Corrupt(String),
+    /// Reading or writing a model file failed.
+    #[error("i/o error on {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// A model of one sub-process, x_{n+1} = F(x_n, a_n) + noise, that can push a Gaussian
+/// through itself. The planner uses nothing else.
+pub trait StochasticModel: Send + Sync {
+    /// Input dimension (state and action concatenated).
+    fn input_dim(&self) -> usize;
+
+    /// Output dimension.
+    fn output_dim(&self) -> usize;
+
+    /// Whether the model is trained enough to be used for planning.
+    fn is_predictable(&self) -> bool;
+
+    /// Predicts E[y] and Cov[y] for each input of the batch.
+    fn predict(&self, inputs: &GaussianBatch) -> Result<PredictionBatch, ModelError>;
+
+    /// Like [`predict`](Self::predict), and also records what
+    /// [`vjp_mean`](Self::vjp_mean) needs.
+    fn predict_with_tape(
+        &self,
+        inputs: &GaussianBatch,
+    ) -> Result<(PredictionBatch, ModelTape), ModelError>;
+
+    /// Vector-Jacobian product of the predicted mean with respect to the input mean:
+    /// for each column i, `g_iᵀ ∂E[y_i]/∂μ_i`. `out_grad` is `out × n`; the result is
+    /// `in × n`.
+    fn vjp_mean(&self, tape: &ModelTape, out_grad: &DMatrix<f64>)
+    -> Result<DMatrix<f64>, ModelError>;
+
+    /// Convenience for one input: E[y] and Cov[y] for N(mean, cov) (`cov`: `None` for a
+    /// deterministic input, else the full `d × d` covariance).
+    fn predict_one(
+        &self,
+        mean: &[f64],
+        cov: Option<&DMatrix<f64>>,
+    ) -> Result<(DVector<f64>, DMatrix<f64>), ModelError> {
+        let batch = GaussianBatch {
+            mean: DMatrix::from_column_slice(mean.len(), 1, mean),
+            cov: match cov {
+                None => BatchCov::Zero,
+                Some(c) => BatchCov::Full(vec![c.clone()]),
+            },
+        };
+        let mut p = self.predict(&batch)?;
+        let c = p
+            .cov
+            .pop()
+            .ok_or_else(|| ModelError::Numerical("empty prediction".into()))?;
+        Ok((p.mean.column(0).into_owned(), c))
+    }
+}
+
+/// What a retrain did.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct TrainReport {
+    /// Samples the model holds.
+    pub samples: usize,
+    /// False when there were too few samples to train.
+    pub trained: bool,
+    /// Mean net (NN only).
+    pub mean: NetTrainStats,
+    /// Error net (NN only).
+    pub error: NetTrainStats,
+}
+
+/// A model that learns online: add samples, retrain on all of them (warm started).
+pub trait OnlineModel: StochasticModel {
+    /// Stores one sample (raw units) without training.
+    fn add_sample(&mut self, x: &[f64], y: &[f64]) -> Result<(), ModelError>;
+
+    /// Retrains on all samples so far.
+    fn retrain(&mut self) -> Result<TrainReport, ModelError>;
+
+    /// Number of stored samples.
+    fn num_samples(&self) -> usize;
+
+    /// Serialises the model (with its samples) in the checked file format.
+    fn to_bytes(&self) -> Result<Vec<u8>, ModelError>;
+
+    /// The paper's protocol: add a sample, then retrain on everything.
+    fn update(&mut self, x: &[f64], y: &[f64]) -> Result<TrainReport, ModelError> {
+        self.add_sample(x, y)?;
+        self.retrain()
+    }
+}
+
+/// Either model, as decoded from a file of unknown kind.
+#[derive(Debug, Clone)]
+pub enum AnyModel {
+    Nn(StochasticNn),
+    Lwr(Lwr),
+}
+
+impl AnyModel {
+    /// Decodes a model file of either kind.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
+        match io::read_header(bytes)?.kind {
+            ModelKind::Nn => Ok(Self::Nn(StochasticNn::from_bytes(bytes)?)),
+            ModelKind::Lwr => Ok(Self::Lwr(Lwr::from_bytes(bytes)?)),
+        }
+    }
+
+    /// The model behind the planner's trait.
+    pub fn as_model(&self) -> &dyn StochasticModel {
+        match self {
+            Self::Nn(m) => m,
+            Self::Lwr(m) => m,
+        }
+    }
+
+    /// The model behind the online-learning trait.
+    pub fn as_online_mut(&mut self) -> &mut dyn OnlineModel {
+        match self {
+            Self::Nn(m) => m,
+            Self::Lwr(m) => m,
+        }
+    }
+}

@@ -1,0 +1,616 @@
+//! A ReLU multilayer perceptron (linear output) on column-major batches: deterministic
+//! forward, one training step (forward, dropout, backward, optimiser), a whole retrain
+//! with the original's stopping rule, Gaussian moment propagation (DESIGN §3.1) with a
+//! tape, and the vector-Jacobian product of the propagated mean.
+
+use crate::gemm::{Op, gemm, matmul};
+use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
+use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
+use crate::{BatchCov, ModelError};
+use nalgebra::DMatrix;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+/// Loss of a training step; both are averaged over all output elements of the batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Loss {
+    /// Σ (y − t)² / (n·out).
+    Squared,
+    /// (Σ max(0,d)² + β Σ min(0,d)²) / (n·out), d = t − y: under-prediction costs 1/β more.
+    Asymmetric { neg_weight: f64 },
+}
+
+/// Weights and biases of an MLP. `w[l]` is `sizes[l+1] × sizes[l]`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Mlp {
+    sizes: Vec<usize>,
+    w: Vec<DMatrix<f64>>,
+    b: Vec<Vec<f64>>,
+    /// W∘W per layer (variance propagation); rebuilt by [`Mlp::refresh`].
+    #[serde(skip)]
+    w2: Vec<DMatrix<f64>>,
+    /// Rows W_L[j,·]∘W_L[k,·] for j ≤ k (output covariance as one product).
+    #[serde(skip)]
+    out_pairs: DMatrix<f64>,
+}
+
+/// How the variance path enters the gradient.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum GradientMode {
+    /// Exact gradient of E[y] through the mean and variance paths.
+    #[default]
+    Exact,
+    /// The original code's gradient: mean path only, Wᵀ·diag(Φ)·…
+    MeanPathOnly,
+}
+
+/// What a propagation recorded for the VJP.
+#[derive(Debug, Clone)]
+pub struct PropTape {
+    /// Batch size.
+    pub n: usize,
+    /// Inputs were deterministic: the variance path is identically zero.
+    pub deterministic: bool,
+    pub mode: GradientMode,
+    /// Per hidden layer: [∂mean/∂m, ∂mean/∂v, ∂var/∂m, ∂var/∂v] (only the first when
+    /// the variance path is not needed).
+    layers: Vec<Vec<DMatrix<f64>>>,
+}
+
+/// Result of a moment propagation.
+#[derive(Debug, Clone)]
+pub struct Propagated {
+    /// E[y], `out × n`.
+    pub mean: DMatrix<f64>,
+    /// Variances of the last hidden layer, `h × n` (`None` for deterministic inputs).
+    pub last_var: Option<DMatrix<f64>>,
+    pub tape: Option<PropTape>,
+}
+
+/// Reusable buffers of a training step.
+#[derive(Debug, Default, Clone)]
+pub struct TrainScratch {
+    /// Activations per layer (`h[0]` = the input batch).
+    h: Vec<DMatrix<f64>>,
+    /// ReLU'·dropout-mask per hidden layer.
+    mask: Vec<DMatrix<f64>>,
+    /// Gradients flowing back per layer output.
+    d: Vec<DMatrix<f64>>,
+    gw: Vec<DMatrix<f64>>,
+    gb: Vec<Vec<f64>>,
+    xb: DMatrix<f64>,
+    tb: DMatrix<f64>,
+}
+
+fn resize(m: &mut DMatrix<f64>, r: usize, c: usize) {
+    if m.shape() != (r, c) {
+        *m = DMatrix::zeros(r, c);
+    }
+}
+
+impl Mlp {
+    /// Random initialisation: weights N(0, 1/fan_in), biases U[lo, hi].
+    pub fn new(sizes: &[usize], bias: (f64, f64), rng: &mut StdRng) -> Result<Self, ModelError> {
+        if sizes.len() < 3 || sizes.contains(&0) {
+            return Err(ModelError::Invalid {
+                what: "layer sizes",
+                why: format!("need input, ≥ 1 hidden and output layer, all > 0; got {sizes:?}"),
+            });
+        }
+        if !(bias.0 <= bias.1) {
+            return Err(ModelError::Invalid {
+                what: "bias init range",
+                why: format!("{bias:?}"),
+            });
+        }
+        let mut w = Vec::new();
+        let mut b = Vec::new();
+        for l in 0..sizes.len() - 1 {
+            let (fin, fout) = (sizes[l], sizes[l + 1]);
+            let normal = Normal::new(0.0, (1.0 / fin as f64).sqrt()).map_err(|e| ModelError::Invalid {
+                what: "weight init",
+                why: e.to_string(),
+            })?;
+            w.push(DMatrix::from_fn(fout, fin, |_, _| normal.sample(rng)));
+            b.push(
+                (0..fout)
+                    .map(|_| if bias.1 > bias.0 { rng.random_range(bias.0..bias.1) } else { bias.0 })
+                    .collect(),
+            );
+        }
+        let mut net = Self {
+            sizes: sizes.to_vec(),
+            w,
+            b,
+            w2: Vec::new(),
+            out_pairs: DMatrix::zeros(0, 0),
+        };
+        net.refresh();
+        Ok(net)
+    }
+
+    /// Layer sizes, input first.
+    pub fn sizes(&self) -> &[usize] {
+        &self.sizes
+    }
+
+    pub fn input_dim(&self) -> usize {
+        self.sizes[0]
+    }
+
+    pub fn output_dim(&self) -> usize {
+        self.sizes[self.sizes.len() - 1]
+    }
+
+    /// Number of weight layers.
+    pub fn num_layers(&self) -> usize {
+        self.w.len()
+    }
+
+    /// Weight matrix of layer `l`.
+    pub fn weight(&self, l: usize) -> &DMatrix<f64> {
+        &self.w[l]
+    }
+
+    /// Bias of layer `l`.
+    pub fn bias(&self, l: usize) -> &[f64] {
+        &self.b[l]
+    }
+
+    /// Mutable access to layer `l` (call [`refresh`](Self::refresh) afterwards).
+    pub fn layer_mut(&mut self, l: usize) -> (&mut DMatrix<f64>, &mut Vec<f64>) {
+        (&mut self.w[l], &mut self.b[l])
+    }
+
+    /// Lengths of the parameter tensors in optimiser order (w0, b0, w1, b1, …).
+    pub fn param_lens(&self) -> Vec<usize> {
+        self.w.iter().zip(&self.b).flat_map(|(w, b)| [w.len(), b.len()]).collect()
+    }
+
+    /// Rebuilds the derived caches after the weights changed or after decoding.
+    pub fn refresh(&mut self) {
+        self.w2 = self.w.iter().map(|w| w.map(|x| x * x)).collect();
+        let wl = &self.w[self.w.len() - 1];
+        let (out, h) = wl.shape();
+        let npairs = out * (out + 1) / 2;
+        let mut p = DMatrix::zeros(npairs, h);
+        let mut r = 0;
+        for j in 0..out {
+            for k in 0..=j {
+                for c in 0..h {
+                    p[(r, c)] = wl[(j, c)] * wl[(k, c)];
+                }
+                r += 1;
+            }
+        }
+        self.out_pairs = p;
+    }
+
+    /// Checks shapes and finiteness (used after decoding).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.sizes.len() < 3 || self.sizes.contains(&0) {
+            return Err(format!("bad layer sizes {:?}", self.sizes));
+        }
+        if self.w.len() != self.sizes.len() - 1 || self.b.len() != self.w.len() {
+            return Err("layer count does not match sizes".into());
+        }
+        for l in 0..self.w.len() {
+            if self.w[l].shape() != (self.sizes[l + 1], self.sizes[l]) || self.b[l].len() != self.sizes[l + 1] {
+                return Err(format!("layer {l} has the wrong shape"));
+            }
+            if self.w[l].iter().chain(&self.b[l]).any(|x| !x.is_finite()) {
+                return Err(format!("layer {l} holds a non-finite parameter"));
+            }
+        }
+        Ok(())
+    }
+
+    /// C = W_l·X + b_l (bias broadcast over columns).
+    fn affine_into(&self, l: usize, x: &DMatrix<f64>, out: &mut DMatrix<f64>) {
+        let n = x.ncols();
+        resize(out, self.sizes[l + 1], n);
+        for mut col in out.column_iter_mut() {
+            col.copy_from_slice(&self.b[l]);
+        }
+        gemm(1.0, &self.w[l], Op::N, x, Op::N, 1.0, out);
+    }
+
+    /// Deterministic forward pass of a batch (`in × n` → `out × n`).
+    pub fn forward(&self, x: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut h = x.clone();
+        let mut z = DMatrix::zeros(0, 0);
+        for l in 0..self.w.len() {
+            self.affine_into(l, &h, &mut z);
+            if l + 1 < self.w.len() {
+                z.apply(|v| *v = v.max(0.0));
+            }
+            std::mem::swap(&mut h, &mut z);
+        }
+        h
+    }
+
+    /// One mini-batch update. Returns the batch loss (before the update).
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_step(
+        &mut self,
+        x: &DMatrix<f64>,
+        t: &DMatrix<f64>,
+        loss: Loss,
+        dropout: f64,
+        opt: &mut OptimizerState,
+        s: &mut TrainScratch,
+        rng: &mut StdRng,
+    ) -> f64 {
+        let nl = self.w.len();
+        let n = x.ncols();
+        s.h.resize_with(nl + 1, || DMatrix::zeros(0, 0));
+        s.mask.resize_with(nl, || DMatrix::zeros(0, 0));
+        s.d.resize_with(nl + 1, || DMatrix::zeros(0, 0));
+        s.gw.resize_with(nl, || DMatrix::zeros(0, 0));
+        s.gb.resize_with(nl, Vec::new);
+        resize(&mut s.h[0], x.nrows(), n);
+        s.h[0].copy_from(x);
+        let keep_scale = 1.0 / (1.0 - dropout);
+        for l in 0..nl {
+            let (lo, hi) = s.h.split_at_mut(l + 1);
+            self.affine_into(l, &lo[l], &mut hi[0]);
+            if l + 1 < nl {
+                let z = &mut hi[0];
+                let mask = &mut s.mask[l];
+                resize(mask, z.nrows(), n);
+                let zs = z.as_mut_slice();
+                let ms = mask.as_mut_slice();
+                if dropout > 0.0 {
+                    for i in 0..zs.len() {
+                        let keep = rng.random::<f64>() >= dropout;
+                        let g = if zs[i] > 0.0 && keep { keep_scale } else { 0.0 };
+                        ms[i] = g;
+                        zs[i] *= g;
+                    }
+                } else {
+                    for i in 0..zs.len() {
+                        let g = if zs[i] > 0.0 { 1.0 } else { 0.0 };
+                        ms[i] = g;
+                        zs[i] *= g;
+                    }
+                }
+            }
+        }
+        // Loss and its gradient w.r.t. the output.
+        let y = &s.h[nl];
+        let out = y.nrows();
+        let cnt = (n * out).max(1) as f64;
+        resize(&mut s.d[nl], out, n);
+        let mut total = 0.0;
+        {
+            let ys = y.as_slice();
+            let ts = t.as_slice();
+            let ds = s.d[nl].as_mut_slice();
+            match loss {
+                Loss::Squared => {
+                    for i in 0..ys.len() {
+                        let e = ys[i] - ts[i];
+                        total += e * e;
+                        ds[i] = 2.0 * e / cnt;
+                    }
+                }
+                Loss::Asymmetric { neg_weight } => {
+                    for i in 0..ys.len() {
+                        let d = ts[i] - ys[i];
+                        let wgt = if d > 0.0 { 1.0 } else { neg_weight };
+                        total += wgt * d * d;
+                        ds[i] = -2.0 * wgt * d / cnt;
+                    }
+                }
+            }
+        }
+        // Backward.
+        for l in (0..nl).rev() {
+            let (wr, wc) = self.w[l].shape();
+            resize(&mut s.gw[l], wr, wc);
+            gemm(1.0, &s.d[l + 1], Op::N, &s.h[l], Op::T, 0.0, &mut s.gw[l]);
+            let gb = &mut s.gb[l];
+            gb.clear();
+            gb.resize(wr, 0.0);
+            for col in s.d[l + 1].column_iter() {
+                for (g, v) in gb.iter_mut().zip(col.iter()) {
+                    *g += v;
+                }
+            }
+            if l > 0 {
+                let (dlo, dhi) = s.d.split_at_mut(l + 1);
+                let dl = &mut dlo[l];
+                resize(dl, wc, n);
+                gemm(1.0, &self.w[l], Op::T, &dhi[0], Op::N, 0.0, dl);
+                for (d, m) in dl.as_mut_slice().iter_mut().zip(s.mask[l - 1].as_slice()) {
+                    *d *= m;
+                }
+            }
+        }
+        opt.begin_step();
+        for l in 0..nl {
+            opt.update(2 * l, self.w[l].as_mut_slice(), s.gw[l].as_slice());
+            opt.update(2 * l + 1, &mut self.b[l], &s.gb[l]);
+        }
+        total / cnt
+    }
+
+    /// Retrains on all data `x` (`in × N`), `t` (`out × N`) with the given schedule:
+    /// epochs of shuffled mini-batches until the stopping rule or `max_updates`.
+    /// Caches are refreshed at the end.
+    pub fn train(
+        &mut self,
+        x: &DMatrix<f64>,
+        t: &DMatrix<f64>,
+        cfg: &TrainConfig,
+        loss: Loss,
+        opt: &mut OptimizerState,
+        rng: &mut StdRng,
+    ) -> Result<NetTrainStats, ModelError> {
+        let n = x.ncols();
+        if n == 0 || t.ncols() != n {
+            return Err(ModelError::Invalid {
+                what: "training data",
+                why: format!("{} inputs and {} targets", n, t.ncols()),
+            });
+        }
+        if !opt.fits(&self.param_lens()) {
+            *opt = OptimizerState::new(opt.config, &self.param_lens());
+        }
+        let bs = cfg.batch_size.min(n).max(1);
+        let mut maf = LossMaf::new(cfg.maf_alpha, cfg.stop_stddev_init * cfg.stop_stddev);
+        let mut scratch = TrainScratch::default();
+        let mut perm: Vec<usize> = (0..n).collect();
+        let mut updates = 0usize;
+        let mut sum_loss = 0.0;
+        let mut converged = false;
+        'outer: while updates < cfg.max_updates {
+            perm.shuffle(rng);
+            for chunk in perm.chunks(bs) {
+                let m = chunk.len();
+                resize(&mut scratch.xb, x.nrows(), m);
+                resize(&mut scratch.tb, t.nrows(), m);
+                for (j, &i) in chunk.iter().enumerate() {
+                    scratch.xb.set_column(j, &x.column(i));
+                    scratch.tb.set_column(j, &t.column(i));
+                }
+                let (xb, tb) = (std::mem::take(&mut scratch.xb), std::mem::take(&mut scratch.tb));
+                let l = self.train_step(&xb, &tb, loss, cfg.dropout, opt, &mut scratch, rng);
+                scratch.xb = xb;
+                scratch.tb = tb;
+                if !l.is_finite() {
+                    self.refresh();
+                    return Err(ModelError::Numerical(format!("training loss became {l} after {updates} updates")));
+                }
+                updates += 1;
+                sum_loss += l;
+                if updates % cfg.check_every == 0 {
+                    maf.update(sum_loss / cfg.check_every as f64);
+                    sum_loss = 0.0;
+                    if maf.stddev() < cfg.stop_stddev {
+                        converged = true;
+                        break 'outer;
+                    }
+                }
+                if updates >= cfg.max_updates {
+                    break 'outer;
+                }
+            }
+        }
+        self.refresh();
+        if let Err(e) = self.validate() {
+            return Err(ModelError::Numerical(format!("after training: {e}")));
+        }
+        Ok(NetTrainStats {
+            updates,
+            loss: maf.mean(),
+            converged,
+        })
+    }
+
+    /// Propagates N(μ_i, Σ_i) through the net (diagonal approximation after the first
+    /// layer). `record`: what the tape must hold (`None`: no tape).
+    pub fn propagate(
+        &self,
+        mu: &DMatrix<f64>,
+        cov: &BatchCov,
+        fns: SpecialFns,
+        record: Option<GradientMode>,
+    ) -> Propagated {
+        let nl = self.w.len();
+        let n = mu.ncols();
+        let mut m = DMatrix::zeros(0, 0);
+        self.affine_into(0, mu, &mut m);
+        let mut v: Option<DMatrix<f64>> = match cov {
+            BatchCov::Zero => None,
+            BatchCov::Diagonal(vd) => Some(matmul(&self.w2[0], Op::N, vd, Op::N)),
+            BatchCov::Full(list) => {
+                let w = &self.w[0];
+                let mut v = DMatrix::zeros(w.nrows(), n);
+                let mut tmp = DMatrix::zeros(w.nrows(), w.ncols());
+                for (i, sig) in list.iter().enumerate() {
+                    gemm(1.0, w, Op::N, sig, Op::N, 0.0, &mut tmp);
+                    for r in 0..w.nrows() {
+                        let mut acc = 0.0;
+                        for c in 0..w.ncols() {
+                            acc += tmp[(r, c)] * w[(r, c)];
+                        }
+                        v[(r, i)] = acc.max(0.0);
+                    }
+                }
+                Some(v)
+            }
+        };
+        let deterministic = v.is_none();
+        let mut layers = Vec::new();
+        let mut last_var = None;
+        for l in 0..nl - 1 {
+            let h = m.nrows();
+            let mut a = DMatrix::zeros(h, n);
+            match v.take() {
+                None => {
+                    let mut phi = if record.is_some() { DMatrix::zeros(h, n) } else { DMatrix::zeros(0, 0) };
+                    for (i, (&z, o)) in m.as_slice().iter().zip(a.as_mut_slice()).enumerate() {
+                        *o = z.max(0.0);
+                        if record.is_some() {
+                            phi.as_mut_slice()[i] = if z > 0.0 {
+                                1.0
+                            } else if z < 0.0 {
+                                0.0
+                            } else {
+                                0.5
+                            };
+                        }
+                    }
+                    if record.is_some() {
+                        layers.push(vec![phi]);
+                    }
+                    last_var = None;
+                }
+                Some(vv) => {
+                    let mut u = DMatrix::zeros(h, n);
+                    let want = match record {
+                        None => 0,
+                        Some(GradientMode::MeanPathOnly) => 1,
+                        Some(GradientMode::Exact) => 4,
+                    };
+                    let mut d: Vec<DMatrix<f64>> = Vec::new();
+                    if want > 0 {
+                        let mut d4: Vec<DMatrix<f64>> = (0..4).map(|_| DMatrix::zeros(h, n)).collect();
+                        let [d0, d1, d2, d3] = &mut d4[..] else { unreachable!() };
+                        let mut out = MomentOut {
+                            mean: a.as_mut_slice(),
+                            var: u.as_mut_slice(),
+                            derivs: Some([d0.as_mut_slice(), d1.as_mut_slice(), d2.as_mut_slice(), d3.as_mut_slice()]),
+                        };
+                        relu_moments_slice(fns, m.as_slice(), vv.as_slice(), &mut out);
+                        d = d4;
+                    } else {
+                        let mut out = MomentOut {
+                            mean: a.as_mut_slice(),
+                            var: u.as_mut_slice(),
+                            derivs: None,
+                        };
+                        relu_moments_slice(fns, m.as_slice(), vv.as_slice(), &mut out);
+                    }
+                    if want > 0 {
+                        d.truncate(want);
+                        layers.push(d);
+                    }
+                    if l + 1 < nl - 1 {
+                        v = Some(matmul(&self.w2[l + 1], Op::N, &u, Op::N));
+                    } else {
+                        last_var = Some(u);
+                    }
+                }
+            }
+            self.affine_into(l + 1, &a, &mut m);
+        }
+        Propagated {
+            mean: m,
+            last_var,
+            tape: record.map(|mode| PropTape {
+                n,
+                deterministic,
+                mode,
+                layers,
+            }),
+        }
+    }
+
+    /// Output covariances W_L·diag(u_i)·W_Lᵀ for each column of the last hidden layer's
+    /// variances `u` (`h × n`).
+    pub fn output_covs(&self, u: &DMatrix<f64>) -> Vec<DMatrix<f64>> {
+        let out = self.output_dim();
+        let pairs = matmul(&self.out_pairs, Op::N, u, Op::N);
+        (0..u.ncols())
+            .map(|i| {
+                let mut c = DMatrix::zeros(out, out);
+                let mut r = 0;
+                for j in 0..out {
+                    for k in 0..=j {
+                        let x = pairs[(r, i)];
+                        c[(j, k)] = x;
+                        c[(k, j)] = x;
+                        r += 1;
+                    }
+                }
+                c
+            })
+            .collect()
+    }
+
+    /// gᵢᵀ ∂E[yᵢ]/∂μᵢ for each column, following a tape of [`propagate`](Self::propagate).
+    pub fn vjp(&self, tape: &PropTape, g: &DMatrix<f64>) -> DMatrix<f64> {
+        let nl = self.w.len();
+        let mut ga = matmul(&self.w[nl - 1], Op::T, g, Op::N);
+        let mut gu: Option<DMatrix<f64>> = None;
+        let use_var = tape.mode == GradientMode::Exact && !tape.deterministic;
+        for l in (0..nl - 1).rev() {
+            let d = &tape.layers[l];
+            let mut gm = ga.component_mul(&d[0]);
+            let mut gv = None;
+            if use_var {
+                let mut gvv = ga.component_mul(&d[1]);
+                if let Some(gu) = &gu {
+                    for i in 0..gm.len() {
+                        gm.as_mut_slice()[i] += d[2].as_slice()[i] * gu.as_slice()[i];
+                        gvv.as_mut_slice()[i] += d[3].as_slice()[i] * gu.as_slice()[i];
+                    }
+                }
+                gv = Some(gvv);
+            }
+            if l == 0 {
+                return matmul(&self.w[0], Op::T, &gm, Op::N);
+            }
+            ga = matmul(&self.w[l], Op::T, &gm, Op::N);
+            // The input layer's variance does not depend on μ: no adjoint needed there.
+            gu = gv.map(|gv| matmul(&self.w2[l], Op::T, &gv, Op::N));
+        }
+        // Unreachable for nets with ≥ 1 hidden layer (checked at construction).
+        DMatrix::zeros(self.input_dim(), g.ncols())
+    }
+
+    /// Reparameterises for a change of input/output standardisation so that the raw-unit
+    /// function stays the same: input x_n = (x − μ)/σ, output y = σ_y·y_n + μ_y.
+    /// `out_shift`: whether the output is shifted by its mean (false for the error net,
+    /// which only scales).
+    #[allow(clippy::too_many_arguments)]
+    pub fn restandardise(
+        &mut self,
+        old_in: (&[f64], &[f64]),
+        new_in: (&[f64], &[f64]),
+        old_out: (&[f64], &[f64]),
+        new_out: (&[f64], &[f64]),
+        out_shift: bool,
+    ) {
+        // First layer: W' = W·diag(σ_new/σ_old), b' = b + W·((μ_new − μ_old)/σ_old).
+        let (w, b) = (&mut self.w[0], &mut self.b[0]);
+        for c in 0..w.ncols() {
+            let shift = (new_in.0[c] - old_in.0[c]) / old_in.1[c];
+            let scale = new_in.1[c] / old_in.1[c];
+            for r in 0..w.nrows() {
+                b[r] += w[(r, c)] * shift;
+                w[(r, c)] *= scale;
+            }
+        }
+        // Last layer: y = σ_o(W h + b) + μ_o = σ_n(W' h + b') + μ_n.
+        let last = self.w.len() - 1;
+        let (w, b) = (&mut self.w[last], &mut self.b[last]);
+        for r in 0..w.nrows() {
+            let ratio = old_out.1[r] / new_out.1[r];
+            for c in 0..w.ncols() {
+                w[(r, c)] *= ratio;
+            }
+            b[r] = if out_shift {
+                (old_out.1[r] * b[r] + old_out.0[r] - new_out.0[r]) / new_out.1[r]
+            } else {
+                b[r] * ratio
+            };
+        }
+        self.refresh();
+    }
+}

@@ -1,0 +1,678 @@
+//! The stochastic neural network of DESIGN §3.1: a mean net F and an error net ΔF of the
+//! same shape, online training on all samples (warm started), optional standardisation
+//! kept inside the model so that the API speaks raw units, moment propagation, VJP and
+//! serialisation.
+
+use crate::io::{self, ModelKind};
+use crate::mlp::{GradientMode, Loss, Mlp, PropTape};
+use crate::special::SpecialFns;
+use crate::train::{NetTrainStats, OptimizerState, TrainConfig};
+use crate::{
+    BatchCov, GaussianBatch, ModelError, ModelTape, OnlineModel, PredictionBatch, StochasticModel, TrainReport,
+};
+use nalgebra::DMatrix;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+static NEXT_UID: AtomicU64 = AtomicU64::new(1);
+
+fn new_uid() -> u64 {
+    NEXT_UID.fetch_add(1, Ordering::Relaxed)
+}
+
+/// Configuration of a stochastic NN. Construct with a preset and adjust fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NnConfig {
+    /// Hidden layer sizes (paper: 200, 200, 200).
+    pub hidden: Vec<usize>,
+    /// Schedule of the mean net.
+    pub train_mean: TrainConfig,
+    /// Schedule of the error net.
+    pub train_err: TrainConfig,
+    /// β of the error net's asymmetric loss (paper 0.1).
+    pub error_neg_weight: f64,
+    /// Bias initialisation range of the mean net (paper U[−1, 1]).
+    pub bias_init_mean: (f64, f64),
+    /// Bias initialisation range of the error net (paper U[0, 0.5]).
+    pub bias_init_err: (f64, f64),
+    /// Standardise inputs and outputs from the data (inside the model).
+    pub standardize: bool,
+    /// Gradient of E[y]: exact or the original's mean path only.
+    pub gradient: GradientMode,
+    /// Fast (vectorised, erfc ~1e-7) or precise (libm) special functions.
+    pub special: SpecialFns,
+    /// The model is predictable once trained on at least this many samples.
+    pub min_samples: usize,
+    /// Seed of every random choice (initialisation, shuffling, dropout).
+    pub seed: u64,
+}
+
+impl NnConfig {
+    /// The paper: 3×200 ReLU, AdaDelta (ρ 0.9, ε 1e-6), batch 10, ≤ 5000 updates, the
+    /// loss-spread stopping rule (every 50, α 0.4, 1e-3), dropout 0.01, biases
+    /// U[−1,1] / U[0,0.5], β 0.1, no standardisation (as the original).
+    pub fn paper(seed: u64) -> Self {
+        Self {
+            hidden: vec![200, 200, 200],
+            train_mean: TrainConfig::paper(),
+            train_err: TrainConfig::paper(),
+            error_neg_weight: 0.1,
+            bias_init_mean: (-1.0, 1.0),
+            bias_init_err: (0.0, 0.5),
+            standardize: false,
+            gradient: GradientMode::Exact,
+            special: SpecialFns::Fast,
+            min_samples: 3,
+            seed,
+        }
+    }
+
+    /// The paper's architecture and losses with Adam (lr 1e-3) and standardisation.
+    pub fn adam(seed: u64) -> Self {
+        Self {
+            train_mean: TrainConfig::adam(),
+            train_err: TrainConfig::adam(),
+            standardize: true,
+            ..Self::paper(seed)
+        }
+    }
+
+    /// Small and fast for online runs in tests: 2×32, Adam lr 3e-3, ≤ 600 updates,
+    /// no dropout, standardised.
+    pub fn fast(seed: u64) -> Self {
+        Self {
+            hidden: vec![32, 32],
+            train_mean: TrainConfig::fast(),
+            train_err: TrainConfig::fast(),
+            standardize: true,
+            ..Self::paper(seed)
+        }
+    }
+
+    /// Checks the configuration.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |why: String| ModelError::Invalid { what: "NN config", why };
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return Err(bad(format!("hidden layers must be non-empty and > 0: {:?}", self.hidden)));
+        }
+        self.train_mean.validate().map_err(|e| bad(format!("train_mean: {e}")))?;
+        self.train_err.validate().map_err(|e| bad(format!("train_err: {e}")))?;
+        if !(self.error_neg_weight >= 0.0 && self.error_neg_weight.is_finite()) {
+            return Err(bad(format!("error_neg_weight {}", self.error_neg_weight)));
+        }
+        Ok(())
+    }
+}
+
+/// Affine standardisation x_n = (x − mean)/std per coordinate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Affine {
+    mean: Vec<f64>,
+    std: Vec<f64>,
+}
+
+impl Affine {
+    fn identity(d: usize) -> Self {
+        Self {
+            mean: vec![0.0; d],
+            std: vec![1.0; d],
+        }
+    }
+
+    /// From the rows of a `d × N` column-major data block.
+    fn from_data(data: &[f64], d: usize) -> Self {
+        let n = data.len() / d.max(1);
+        let mut mean = vec![0.0; d];
+        let mut std = vec![1.0; d];
+        if n == 0 {
+            return Self { mean, std };
+        }
+        for j in 0..d {
+            let m = (0..n).map(|i| data[i * d + j]).sum::<f64>() / n as f64;
+            let var = (0..n).map(|i| (data[i * d + j] - m).powi(2)).sum::<f64>() / n as f64;
+            let s = var.sqrt();
+            mean[j] = m;
+            std[j] = if s > 1e-12 * (1.0 + m.abs()) { s } else { 1.0 };
+        }
+        Self { mean, std }
+    }
+}
+
+/// Tape of a NN forward pass.
+#[derive(Debug)]
+struct NnTape {
+    uid: u64,
+    version: u64,
+    tape: PropTape,
+}
+
+/// The stochastic neural network (mean net + error net).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StochasticNn {
+    config: NnConfig,
+    in_dim: usize,
+    out_dim: usize,
+    mean_net: Mlp,
+    err_net: Mlp,
+    opt_mean: OptimizerState,
+    opt_err: OptimizerState,
+    /// Raw samples, column-major (`in × N` and `out × N`).
+    data_x: Vec<f64>,
+    data_y: Vec<f64>,
+    norm_x: Affine,
+    norm_y: Affine,
+    /// Number of retrains done; 0 = never trained.
+    num_train: u64,
+    /// Samples the last retrain used.
+    trained_on: usize,
+    #[serde(skip, default = "new_uid")]
+    uid: u64,
+}
+
+impl StochasticNn {
+    /// A fresh, untrained model.
+    pub fn new(in_dim: usize, out_dim: usize, config: NnConfig) -> Result<Self, ModelError> {
+        config.validate()?;
+        if in_dim == 0 || out_dim == 0 {
+            return Err(ModelError::Invalid {
+                what: "dimensions",
+                why: format!("{in_dim} → {out_dim}"),
+            });
+        }
+        let mut sizes = vec![in_dim];
+        sizes.extend(&config.hidden);
+        sizes.push(out_dim);
+        let mut rng = StdRng::seed_from_u64(config.seed);
+        let mean_net = Mlp::new(&sizes, config.bias_init_mean, &mut rng)?;
+        let err_net = Mlp::new(&sizes, config.bias_init_err, &mut rng)?;
+        let opt_mean = OptimizerState::new(config.train_mean.optimizer, &mean_net.param_lens());
+        let opt_err = OptimizerState::new(config.train_err.optimizer, &err_net.param_lens());
+        Ok(Self {
+            in_dim,
+            out_dim,
+            mean_net,
+            err_net,
+            opt_mean,
+            opt_err,
+            data_x: Vec::new(),
+            data_y: Vec::new(),
+            norm_x: Affine::identity(in_dim),
+            norm_y: Affine::identity(out_dim),
+            num_train: 0,
+            trained_on: 0,
+            uid: new_uid(),
+            config,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &NnConfig {
+        &self.config
+    }
+
+    /// Chooses the gradient mode used by later forward passes with tape.
+    pub fn set_gradient_mode(&mut self, mode: GradientMode) {
+        self.config.gradient = mode;
+    }
+
+    /// Chooses fast or precise special functions.
+    pub fn set_special_fns(&mut self, fns: SpecialFns) {
+        self.config.special = fns;
+    }
+
+    /// The mean net (normalised units when standardising).
+    pub fn mean_net(&self) -> &Mlp {
+        &self.mean_net
+    }
+
+    /// The error net (normalised units when standardising).
+    pub fn err_net(&self) -> &Mlp {
+        &self.err_net
+    }
+
+    /// Number of retrains done.
+    pub fn num_train(&self) -> u64 {
+        self.num_train
+    }
+
+    /// Adds many samples (columns of `x`: `in × N`, `y`: `out × N`) without training.
+    pub fn add_samples(&mut self, x: &DMatrix<f64>, y: &DMatrix<f64>) -> Result<(), ModelError> {
+        check_samples(self.in_dim, self.out_dim, x, y)?;
+        self.data_x.extend_from_slice(x.as_slice());
+        self.data_y.extend_from_slice(y.as_slice());
+        Ok(())
+    }
+
+    /// The stored samples as `(in × N, out × N)`.
+    pub fn samples(&self) -> (DMatrix<f64>, DMatrix<f64>) {
+        let n = self.num_samples();
+        (
+            DMatrix::from_column_slice(self.in_dim, n, &self.data_x),
+            DMatrix::from_column_slice(self.out_dim, n, &self.data_y),
+        )
+    }
+
+    /// Deterministic mean prediction F(x) for raw inputs (`in × n`).
+    pub fn predict_mean_deterministic(&self, x: &DMatrix<f64>) -> Result<DMatrix<f64>, ModelError> {
+        self.ensure_ready()?;
+        let g = GaussianBatch::deterministic(x.clone());
+        let (mu, _) = self.normalise_inputs(&g)?;
+        let y = self.mean_net.forward(&mu);
+        Ok(self.denormalise_mean(&y))
+    }
+
+    /// Serialises the model with its samples (for the learner's checkpoints).
+    pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
+        io::encode(ModelKind::Nn, self.in_dim, self.out_dim, self)
+    }
+
+    /// Serialises the model without its samples (what a planner needs); the decoded model
+    /// predicts identically but has no data to retrain on.
+    pub fn to_bytes_without_data(&self) -> Result<Vec<u8>, ModelError> {
+        let mut c = self.clone();
+        c.data_x.clear();
+        c.data_y.clear();
+        io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
+    }
+
+    /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
+        let (h, mut m): (io::Header, Self) = io::decode(bytes, ModelKind::Nn)?;
+        m.check_decoded(h)?;
+        m.mean_net.refresh();
+        m.err_net.refresh();
+        m.uid = new_uid();
+        Ok(m)
+    }
+
+    /// Writes [`to_bytes`](Self::to_bytes) to a file (atomically, via a temporary file).
+    pub fn save(&self, path: &std::path::Path) -> Result<(), ModelError> {
+        io::write_file(path, &self.to_bytes()?)
+    }
+
+    /// Reads a file written by [`save`](Self::save).
+    pub fn load(path: &std::path::Path) -> Result<Self, ModelError> {
+        Self::from_bytes(&io::read_file(path)?)
+    }
+
+    fn check_decoded(&self, h: io::Header) -> Result<(), ModelError> {
+        let c = |s: String| ModelError::Corrupt(s);
+        if (h.in_dim, h.out_dim) != (self.in_dim, self.out_dim) {
+            return Err(c(format!(
+                "dims in the header ({} → {}) differ from the model's ({} → {})",
+                h.in_dim, h.out_dim, self.in_dim, self.out_dim
+            )));
+        }
+        self.config.validate().map_err(|e| c(format!("config: {e}")))?;
+        for (name, net) in [("mean net", &self.mean_net), ("error net", &self.err_net)] {
+            net.validate().map_err(|e| c(format!("{name}: {e}")))?;
+            let mut want = vec![self.in_dim];
+            want.extend(&self.config.hidden);
+            want.push(self.out_dim);
+            if net.sizes() != want.as_slice() {
+                return Err(c(format!("{name} has sizes {:?}, config says {want:?}", net.sizes())));
+            }
+        }
+        if self.data_x.len() % self.in_dim != 0
+            || self.data_y.len() % self.out_dim != 0
+            || self.data_x.len() / self.in_dim != self.data_y.len() / self.out_dim
+        {
+            return Err(c("sample arrays have inconsistent lengths".into()));
+        }
+        if self.norm_x.mean.len() != self.in_dim
+            || self.norm_x.std.len() != self.in_dim
+            || self.norm_y.mean.len() != self.out_dim
+            || self.norm_y.std.len() != self.out_dim
+            || self.norm_x.std.iter().chain(&self.norm_y.std).any(|s| !(*s > 0.0 && s.is_finite()))
+        {
+            return Err(c("standardisation statistics are malformed".into()));
+        }
+        if !self.opt_mean.fits(&self.mean_net.param_lens()) || !self.opt_err.fits(&self.err_net.param_lens()) {
+            return Err(c("optimiser state does not fit the networks".into()));
+        }
+        Ok(())
+    }
+
+    fn ensure_ready(&self) -> Result<(), ModelError> {
+        if self.num_train == 0 {
+            return Err(ModelError::NotTrained(format!(
+                "NN has {} samples and was never trained (needs {})",
+                self.num_samples(),
+                self.config.min_samples
+            )));
+        }
+        Ok(())
+    }
+
+    /// Raw inputs → normalised mean and covariance.
+    fn normalise_inputs(&self, inputs: &GaussianBatch) -> Result<(DMatrix<f64>, BatchCov), ModelError> {
+        check_batch(self.in_dim, inputs)?;
+        let (xm, xs) = (&self.norm_x.mean, &self.norm_x.std);
+        let mut mu = inputs.mean.clone();
+        for mut col in mu.column_iter_mut() {
+            for j in 0..self.in_dim {
+                col[j] = (col[j] - xm[j]) / xs[j];
+            }
+        }
+        let cov = match &inputs.cov {
+            BatchCov::Zero => BatchCov::Zero,
+            BatchCov::Diagonal(v) => {
+                let mut v = v.clone();
+                for mut col in v.column_iter_mut() {
+                    for j in 0..self.in_dim {
+                        col[j] /= xs[j] * xs[j];
+                    }
+                }
+                BatchCov::Diagonal(v)
+            }
+            BatchCov::Full(list) => BatchCov::Full(
+                list.iter()
+                    .map(|s| DMatrix::from_fn(self.in_dim, self.in_dim, |r, c| s[(r, c)] / (xs[r] * xs[c])))
+                    .collect(),
+            ),
+        };
+        Ok((mu, cov))
+    }
+
+    fn denormalise_mean(&self, y: &DMatrix<f64>) -> DMatrix<f64> {
+        let (ym, ys) = (&self.norm_y.mean, &self.norm_y.std);
+        let mut y = y.clone();
+        for mut col in y.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] = col[j] * ys[j] + ym[j];
+            }
+        }
+        y
+    }
+
+    fn forward_impl(&self, inputs: &GaussianBatch, record: bool) -> Result<(PredictionBatch, Option<NnTape>), ModelError> {
+        self.ensure_ready()?;
+        let (mu, cov) = self.normalise_inputs(inputs)?;
+        let prop = self
+            .mean_net
+            .propagate(&mu, &cov, self.config.special, record.then_some(self.config.gradient));
+        let err = self.err_net.forward(&mu);
+        let mean = self.denormalise_mean(&prop.mean);
+        let ys = &self.norm_y.std;
+        let n = mu.ncols();
+        let mut covs = match &prop.last_var {
+            Some(u) => self.mean_net.output_covs(u),
+            None => vec![DMatrix::zeros(self.out_dim, self.out_dim); n],
+        };
+        for (i, c) in covs.iter_mut().enumerate() {
+            for j in 0..self.out_dim {
+                c[(j, j)] += err[(j, i)] * err[(j, i)];
+            }
+            for j in 0..self.out_dim {
+                for k in 0..self.out_dim {
+                    c[(j, k)] *= ys[j] * ys[k];
+                }
+            }
+        }
+        if mean.iter().any(|x| !x.is_finite()) || covs.iter().any(|c| c.iter().any(|x| !x.is_finite())) {
+            return Err(ModelError::Numerical("NN prediction is not finite".into()));
+        }
+        let tape = prop.tape.map(|tape| NnTape {
+            uid: self.uid,
+            version: self.num_train,
+            tape,
+        });
+        Ok((PredictionBatch { mean, cov: covs }, tape))
+    }
+
+    fn retrain_impl(&mut self) -> Result<TrainReport, ModelError> {
+        let n = self.num_samples();
+        if n < self.config.min_samples.max(1) {
+            return Ok(TrainReport {
+                samples: n,
+                trained: false,
+                ..TrainReport::default()
+            });
+        }
+        // Standardisation from all data; warm start keeps the raw-unit function intact.
+        if self.config.standardize {
+            let nx = Affine::from_data(&self.data_x, self.in_dim);
+            let ny = Affine::from_data(&self.data_y, self.out_dim);
+            if self.num_train > 0 {
+                let (ox, oy) = (&self.norm_x, &self.norm_y);
+                self.mean_net.restandardise(
+                    (&ox.mean, &ox.std),
+                    (&nx.mean, &nx.std),
+                    (&oy.mean, &oy.std),
+                    (&ny.mean, &ny.std),
+                    true,
+                );
+                self.err_net.restandardise(
+                    (&ox.mean, &ox.std),
+                    (&nx.mean, &nx.std),
+                    (&oy.mean, &oy.std),
+                    (&ny.mean, &ny.std),
+                    false,
+                );
+            }
+            self.norm_x = nx;
+            self.norm_y = ny;
+        }
+        let mut x = DMatrix::from_column_slice(self.in_dim, n, &self.data_x);
+        let mut y = DMatrix::from_column_slice(self.out_dim, n, &self.data_y);
+        for mut col in x.column_iter_mut() {
+            for j in 0..self.in_dim {
+                col[j] = (col[j] - self.norm_x.mean[j]) / self.norm_x.std[j];
+            }
+        }
+        for mut col in y.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] = (col[j] - self.norm_y.mean[j]) / self.norm_y.std[j];
+            }
+        }
+        let mut rng = StdRng::seed_from_u64(
+            self.config
+                .seed
+                .wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(self.num_train + 1)),
+        );
+        let mean_stats: NetTrainStats = self.mean_net.train(
+            &x,
+            &y,
+            &self.config.train_mean,
+            Loss::Squared,
+            &mut self.opt_mean,
+            &mut rng,
+        )?;
+        let fx = self.mean_net.forward(&x);
+        let target = (fx - &y).abs();
+        let err_stats = self.err_net.train(
+            &x,
+            &target,
+            &self.config.train_err,
+            Loss::Asymmetric {
+                neg_weight: self.config.error_neg_weight,
+            },
+            &mut self.opt_err,
+            &mut rng,
+        )?;
+        self.num_train += 1;
+        self.trained_on = n;
+        Ok(TrainReport {
+            samples: n,
+            trained: true,
+            mean: mean_stats,
+            error: err_stats,
+        })
+    }
+}
+
+pub(crate) fn check_samples(in_dim: usize, out_dim: usize, x: &DMatrix<f64>, y: &DMatrix<f64>) -> Result<(), ModelError> {
+    if x.nrows() != in_dim {
+        return Err(ModelError::Dimension {
+            what: "sample input",
+            expected: in_dim,
+            got: x.nrows(),
+        });
+    }
+    if y.nrows() != out_dim {
+        return Err(ModelError::Dimension {
+            what: "sample output",
+            expected: out_dim,
+            got: y.nrows(),
+        });
+    }
+    if x.ncols() != y.ncols() {
+        return Err(ModelError::Dimension {
+            what: "number of sample outputs",
+            expected: x.ncols(),
+            got: y.ncols(),
+        });
+    }
+    if x.iter().chain(y.iter()).any(|v| !v.is_finite()) {
+        return Err(ModelError::Invalid {
+            what: "sample",
+            why: "non-finite value".into(),
+        });
+    }
+    Ok(())
+}
+
+/// Checks a batch's shapes and values.
+pub(crate) fn check_batch(in_dim: usize, b: &GaussianBatch) -> Result<(), ModelError> {
+    if b.mean.nrows() != in_dim {
+        return Err(ModelError::Dimension {
+            what: "input mean",
+            expected: in_dim,
+            got: b.mean.nrows(),
+        });
+    }
+    if b.mean.iter().any(|v| !v.is_finite()) {
+        return Err(ModelError::Invalid {
+            what: "input mean",
+            why: "non-finite value".into(),
+        });
+    }
+    let n = b.mean.ncols();
+    match &b.cov {
+        BatchCov::Zero => {}
+        BatchCov::Diagonal(v) => {
+            if v.shape() != (in_dim, n) {
+                return Err(ModelError::Dimension {
+                    what: "diagonal input variances (rows × cols)",
+                    expected: in_dim * n,
+                    got: v.nrows() * v.ncols(),
+                });
+            }
+            if v.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+                return Err(ModelError::Invalid {
+                    what: "input variance",
+                    why: "negative or non-finite".into(),
+                });
+            }
+        }
+        BatchCov::Full(list) => {
+            if list.len() != n {
+                return Err(ModelError::Dimension {
+                    what: "number of input covariances",
+                    expected: n,
+                    got: list.len(),
+                });
+            }
+            for s in list {
+                if s.shape() != (in_dim, in_dim) {
+                    return Err(ModelError::Dimension {
+                        what: "input covariance size",
+                        expected: in_dim,
+                        got: s.nrows(),
+                    });
+                }
+                if s.iter().any(|x| !x.is_finite()) || (0..in_dim).any(|j| s[(j, j)] < 0.0) {
+                    return Err(ModelError::Invalid {
+                        what: "input covariance",
+                        why: "non-finite value or negative variance".into(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+impl StochasticModel for StochasticNn {
+    fn input_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    fn output_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    fn is_predictable(&self) -> bool {
+        self.num_train > 0
+    }
+
+    fn predict(&self, inputs: &GaussianBatch) -> Result<PredictionBatch, ModelError> {
+        Ok(self.forward_impl(inputs, false)?.0)
+    }
+
+    fn predict_with_tape(&self, inputs: &GaussianBatch) -> Result<(PredictionBatch, ModelTape), ModelError> {
+        let (p, t) = self.forward_impl(inputs, true)?;
+        let t = t.ok_or_else(|| ModelError::Numerical("no tape recorded".into()))?;
+        Ok((p, ModelTape(Box::new(t))))
+    }
+
+    fn vjp_mean(&self, tape: &ModelTape, out_grad: &DMatrix<f64>) -> Result<DMatrix<f64>, ModelError> {
+        let t = tape.0.downcast_ref::<NnTape>().ok_or(ModelError::ForeignTape)?;
+        if t.uid != self.uid || t.version != self.num_train {
+            return Err(ModelError::ForeignTape);
+        }
+        if out_grad.nrows() != self.out_dim {
+            return Err(ModelError::Dimension {
+                what: "output gradient rows",
+                expected: self.out_dim,
+                got: out_grad.nrows(),
+            });
+        }
+        if out_grad.ncols() != t.tape.n {
+            return Err(ModelError::Dimension {
+                what: "output gradient columns",
+                expected: t.tape.n,
+                got: out_grad.ncols(),
+            });
+        }
+        let mut g = out_grad.clone();
+        for mut col in g.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] *= self.norm_y.std[j];
+            }
+        }
+        let mut r = self.mean_net.vjp(&t.tape, &g);
+        for mut col in r.column_iter_mut() {
+            for j in 0..self.in_dim {
+                col[j] /= self.norm_x.std[j];
+            }
+        }
+        if r.iter().any(|x| !x.is_finite()) {
+            return Err(ModelError::Numerical("NN gradient is not finite".into()));
+        }
+        Ok(r)
+    }
+}
+
+impl OnlineModel for StochasticNn {
+    fn add_sample(&mut self, x: &[f64], y: &[f64]) -> Result<(), ModelError> {
+        self.add_samples(
+            &DMatrix::from_column_slice(x.len(), 1, x),
+            &DMatrix::from_column_slice(y.len(), 1, y),
+        )
+    }
+
+    fn retrain(&mut self) -> Result<TrainReport, ModelError> {
+        self.retrain_impl()
+    }
+
+    fn num_samples(&self) -> usize {
+        self.data_x.len() / self.in_dim
+    }
+
+    fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
+        StochasticNn::to_bytes(self)
+    }
+}

@@ -1,0 +1,292 @@
+//! Training schedule pieces: optimisers (AdaDelta, Adam), the training configuration with
+//! its presets, and the original's stopping rule (an exponential moving average of the
+//! loss whose spread is checked every `check_every` updates).
+
+use serde::{Deserialize, Serialize};
+
+/// Optimiser and its hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum OptimizerConfig {
+    /// AdaDelta (Zeiler 2012), as in the original: ρ 0.9, ε 1e-6.
+    AdaDelta { rho: f64, eps: f64 },
+    /// Adam (Kingma & Ba 2015) with bias correction.
+    Adam {
+        lr: f64,
+        beta1: f64,
+        beta2: f64,
+        eps: f64,
+    },
+}
+
+impl OptimizerConfig {
+    /// The paper's optimiser.
+    pub fn paper() -> Self {
+        Self::AdaDelta { rho: 0.9, eps: 1e-6 }
+    }
+
+    /// Adam with the usual defaults and the given learning rate.
+    pub fn adam(lr: f64) -> Self {
+        Self::Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+/// Per-parameter state of an optimiser; tensors are addressed by index in a fixed order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OptimizerState {
+    pub config: OptimizerConfig,
+    /// Number of steps taken (Adam's bias correction).
+    pub steps: u64,
+    s1: Vec<Vec<f64>>,
+    s2: Vec<Vec<f64>>,
+}
+
+impl OptimizerState {
+    /// Zero state for tensors of the given lengths.
+    pub fn new(config: OptimizerConfig, lens: &[usize]) -> Self {
+        Self {
+            config,
+            steps: 0,
+            s1: lens.iter().map(|&n| vec![0.0; n]).collect(),
+            s2: lens.iter().map(|&n| vec![0.0; n]).collect(),
+        }
+    }
+
+    /// Whether the state fits tensors of these lengths.
+    pub fn fits(&self, lens: &[usize]) -> bool {
+        self.s1.len() == lens.len()
+            && self.s2.len() == lens.len()
+            && self.s1.iter().zip(lens).all(|(s, &n)| s.len() == n)
+            && self.s2.iter().zip(lens).all(|(s, &n)| s.len() == n)
+    }
+
+    /// Starts a step (call once before the per-tensor updates).
+    pub fn begin_step(&mut self) {
+        self.steps += 1;
+    }
+
+    /// Updates tensor `idx` (`p -= step(g)`).
+    pub fn update(&mut self, idx: usize, p: &mut [f64], g: &[f64]) {
+        let (s1, s2) = (&mut self.s1[idx], &mut self.s2[idx]);
+        let n = p.len().min(g.len()).min(s1.len()).min(s2.len());
+        let (p, g, s1, s2) = (&mut p[..n], &g[..n], &mut s1[..n], &mut s2[..n]);
+        match self.config {
+            OptimizerConfig::AdaDelta { rho, eps } => {
+                // s1: running E[g²]; s2: running E[Δx²].
+                for i in 0..n {
+                    let gi = g[i];
+                    let msg = rho * s1[i] + (1.0 - rho) * gi * gi;
+                    s1[i] = msg;
+                    let dx = ((s2[i] + eps) / (msg + eps)).sqrt() * gi;
+                    s2[i] = rho * s2[i] + (1.0 - rho) * dx * dx;
+                    p[i] -= dx;
+                }
+            }
+            OptimizerConfig::Adam {
+                lr,
+                beta1,
+                beta2,
+                eps,
+            } => {
+                let t = self.steps.max(1) as i32;
+                let c1 = 1.0 - beta1.powi(t);
+                let c2 = 1.0 - beta2.powi(t);
+                let step = lr * c2.sqrt() / c1;
+                let eps_hat = eps * c2.sqrt();
+                for i in 0..n {
+                    let gi = g[i];
+                    s1[i] = beta1 * s1[i] + (1.0 - beta1) * gi;
+                    s2[i] = beta2 * s2[i] + (1.0 - beta2) * gi * gi;
+                    p[i] -= step * s1[i] / (s2[i].sqrt() + eps_hat);
+                }
+            }
+        }
+    }
+}
+
+/// How one network is trained on all data (a retrain).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub optimizer: OptimizerConfig,
+    /// Mini-batch size (clipped to the number of samples).
+    pub batch_size: usize,
+    /// Maximum number of mini-batch updates per retrain.
+    pub max_updates: usize,
+    /// The stopping rule is checked every this many updates, on their average loss.
+    pub check_every: usize,
+    /// Update ratio of the loss moving average.
+    pub maf_alpha: f64,
+    /// Stop when the moving-average standard deviation falls below this.
+    pub stop_stddev: f64,
+    /// Initial standard deviation of the moving average, in units of `stop_stddev`.
+    pub stop_stddev_init: f64,
+    /// Dropout ratio on hidden layers while training (0 disables).
+    pub dropout: f64,
+}
+
+impl TrainConfig {
+    /// The original schedule: AdaDelta, batch 10, ≤ 5000 updates, check every 50,
+    /// α 0.4, stop at 1e-3 (initial spread 2×), dropout 0.01.
+    pub fn paper() -> Self {
+        Self {
+            optimizer: OptimizerConfig::paper(),
+            batch_size: 10,
+            max_updates: 5000,
+            check_every: 50,
+            maf_alpha: 0.4,
+            stop_stddev: 1e-3,
+            stop_stddev_init: 2.0,
+            dropout: 0.01,
+        }
+    }
+
+    /// Adam (lr 1e-3) with the paper's batch, limits and stopping rule.
+    pub fn adam() -> Self {
+        Self {
+            optimizer: OptimizerConfig::adam(1e-3),
+            ..Self::paper()
+        }
+    }
+
+    /// A fast schedule for small nets and system tests: Adam lr 3e-3, ≤ 600 updates,
+    /// tighter stop, no dropout.
+    pub fn fast() -> Self {
+        Self {
+            optimizer: OptimizerConfig::adam(3e-3),
+            batch_size: 10,
+            max_updates: 600,
+            check_every: 50,
+            maf_alpha: 0.4,
+            stop_stddev: 1e-4,
+            stop_stddev_init: 2.0,
+            dropout: 0.0,
+        }
+    }
+
+    /// Checks the values are usable.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.batch_size == 0 {
+            return Err("batch_size must be > 0".into());
+        }
+        if self.check_every == 0 {
+            return Err("check_every must be > 0".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!("dropout {} not in [0, 1)", self.dropout));
+        }
+        if !(self.maf_alpha > 0.0 && self.maf_alpha <= 1.0) {
+            return Err(format!("maf_alpha {} not in (0, 1]", self.maf_alpha));
+        }
+        match self.optimizer {
+            OptimizerConfig::AdaDelta { rho, eps } => {
+                if !(0.0..1.0).contains(&rho) || eps.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+                    return Err("AdaDelta needs rho in [0,1) and eps > 0".into());
+                }
+            }
+            OptimizerConfig::Adam {
+                lr,
+                beta1,
+                beta2,
+                eps,
+            } => {
+                if lr.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                    || !(0.0..1.0).contains(&beta1)
+                    || !(0.0..1.0).contains(&beta2)
+                    || eps.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                {
+                    return Err("Adam needs lr > 0, betas in [0,1), eps > 0".into());
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The original's `TExpMovingAverage1`: moving mean and mean square of the loss.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LossMaf {
+    alpha: f64,
+    init_sd: f64,
+    mean: Option<f64>,
+    sq_mean: f64,
+}
+
+impl LossMaf {
+    pub fn new(alpha: f64, init_sd: f64) -> Self {
+        Self {
+            alpha,
+            init_sd,
+            mean: None,
+            sq_mean: 0.0,
+        }
+    }
+
+    pub fn update(&mut self, value: f64) {
+        match self.mean {
+            None => {
+                self.mean = Some(value);
+                self.sq_mean = self.init_sd * self.init_sd + value * value;
+            }
+            Some(m) => {
+                self.mean = Some(self.alpha * value + (1.0 - self.alpha) * m);
+                self.sq_mean = self.alpha * value * value + (1.0 - self.alpha) * self.sq_mean;
+            }
+        }
+    }
+
+    pub fn mean(&self) -> f64 {
+        self.mean.unwrap_or(f64::NAN)
+    }
+
+    pub fn stddev(&self) -> f64 {
+        match self.mean {
+            None => self.init_sd,
+            Some(m) => (self.sq_mean - m * m).max(0.0).sqrt(),
+        }
+    }
+}
+
+/// What one retrain of one network did.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct NetTrainStats {
+    /// Mini-batch updates performed.
+    pub updates: usize,
+    /// Moving-average loss at the end.
+    pub loss: f64,
+    /// Whether the stopping rule fired before `max_updates`.
+    pub converged: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn maf_matches_original_definition() {
+        let mut m = LossMaf::new(0.4, 2e-3);
+        assert_eq!(m.stddev(), 2e-3);
+        m.update(1.0);
+        assert!((m.stddev() - 2e-3).abs() < 1e-12);
+        m.update(1.0);
+        // mean stays 1, sq_mean = 0.4 + 0.6 (4e-6 + 1) → sd = sqrt(0.6·4e-6)
+        assert!((m.stddev() - (0.6f64 * 4e-6).sqrt()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn adam_and_adadelta_minimise_a_quadratic() {
+        for cfg in [OptimizerConfig::paper(), OptimizerConfig::adam(0.05)] {
+            let mut st = OptimizerState::new(cfg, &[2]);
+            let mut p = vec![3.0, -2.0];
+            for _ in 0..5000 {
+                let g = vec![2.0 * p[0], 2.0 * p[1]];
+                st.begin_step();
+                st.update(0, &mut p, &g);
+            }
+            assert!(p[0].abs() < 0.05 && p[1].abs() < 0.05, "{cfg:?}: {p:?}");
+        }
+    }
+}
