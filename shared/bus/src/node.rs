@@ -1,0 +1,252 @@
+//! The [`Bus`]: one iceoryx2 node under a run prefix, and the waits every port uses.
+
+use crate::{BusError, Svc};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use std::time::{Duration, Instant};
+
+/// Environment variable that carries the run's bus prefix to every process.
+pub const PREFIX_ENV: &str = "TASKLEVEL_BUS_PREFIX";
+
+/// How a receiver waits for data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WaitMode {
+    /// Sleep in a WaitSet until an event or the deadline (the default: no busy loops).
+    #[default]
+    Blocking,
+    /// Spin on the port (lowest latency, burns a core; opt-in).
+    BusyPoll,
+}
+
+/// Why a wait returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one of the listeners was notified.
+    Event,
+    /// The timeout passed first.
+    Timeout,
+}
+
+/// The prefix from [`PREFIX_ENV`].
+pub fn prefix_from_env() -> Result<String, BusError> {
+    std::env::var(PREFIX_ENV).map_err(|_| BusError::NoPrefix(PREFIX_ENV))
+}
+
+/// A prefix no other run on this machine uses: `tl_<pid>_<nanos>_`.
+pub fn unique_prefix(tag: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    let tag: String = tag
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric())
+        .take(16)
+        .collect();
+    format!(
+        "tl{tag}_{}_{:x}_",
+        std::process::id(),
+        nanos & 0xffff_ffff_ffff
+    )
+}
+
+fn check_prefix(prefix: &str) -> Result<(), BusError> {
+    let bad = |why: &str| BusError::Prefix {
+        prefix: prefix.to_string(),
+        why: why.to_string(),
+    };
+    if prefix.is_empty() {
+        return Err(bad("empty"));
+    }
+    if prefix.len() > 64 {
+        return Err(bad("longer than 64 bytes"));
+    }
+    if !prefix
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+    {
+        return Err(bad(
+            "only ASCII letters, digits, '_', '-' and '.' are allowed",
+        ));
+    }
+    Ok(())
+}
+
+/// The iceoryx2 configuration of a run: every file it creates starts with `prefix`.
+pub(crate) fn config_for(prefix: &str) -> Result<Config, BusError> {
+    check_prefix(prefix)?;
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| BusError::Prefix {
+        prefix: prefix.to_string(),
+        why: format!("{e:?}"),
+    })?;
+    Ok(config)
+}
+
+/// One process's (or thread's) view of a run's bus.
+pub struct Bus {
+    node: Node<Svc>,
+    config: Config,
+    prefix: String,
+    name: String,
+    waitset: WaitSet<Svc>,
+}
+
+impl std::fmt::Debug for Bus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bus")
+            .field("prefix", &self.prefix)
+            .field("name", &self.name)
+            .finish()
+    }
+}
+
+impl Bus {
+    /// Opens a node called `name` (the process's role, e.g. "learner") on the bus of
+    /// `prefix`. Cleans up what dead peers left behind first, so that a restarted process
+    /// is not refused a port a killed one still holds.
+    pub fn open(prefix: &str, name: &str) -> Result<Self, BusError> {
+        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+        let config = config_for(prefix)?;
+        let node_name = NodeName::new(name).map_err(|e| BusError::ipc("node name", name, e))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| BusError::ipc("node create", name, e))?;
+        node.try_cleanup_dead_nodes();
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| BusError::ipc("waitset create", name, e))?;
+        Ok(Self {
+            node,
+            config,
+            prefix: prefix.to_string(),
+            name: name.to_string(),
+            waitset,
+        })
+    }
+
+    /// Opens a node on the bus named by [`PREFIX_ENV`].
+    pub fn from_env(name: &str) -> Result<Self, BusError> {
+        Self::open(&prefix_from_env()?, name)
+    }
+
+    /// The run prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// This node's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub(crate) fn node(&self) -> &Node<Svc> {
+        &self.node
+    }
+
+    pub(crate) fn config(&self) -> &Config {
+        &self.config
+    }
+
+    pub(crate) fn service_name(name: &str) -> Result<ServiceName, BusError> {
+        ServiceName::new(name).map_err(|e| BusError::ipc("service name", name, e))
+    }
+
+    pub(crate) fn event_service(
+        &self,
+        name: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, BusError> {
+        self.node
+            .service_builder(&Self::service_name(name)?)
+            .event()
+            .max_nodes(tasklevel_msgs::MAX_PORTS)
+            .max_listeners(tasklevel_msgs::MAX_PORTS)
+            .max_notifiers(tasklevel_msgs::MAX_PORTS)
+            .open_or_create()
+            .map_err(|e| BusError::ipc("event open_or_create", name, e))
+    }
+
+    /// Sleeps in a WaitSet until one of `listeners` is notified or `timeout` passes.
+    /// Returns `Err(Terminated)` on SIGTERM/SIGINT. Does not drain the listeners: callers
+    /// drain theirs after every wake-up (notifications coalesce).
+    pub(crate) fn wait_on(
+        &self,
+        listeners: &[&Listener<Svc>],
+        timeout: Duration,
+    ) -> Result<Wake, BusError> {
+        let mut guards = Vec::with_capacity(listeners.len());
+        for l in listeners {
+            guards.push(
+                self.waitset
+                    .attach_notification(*l)
+                    .map_err(|e| BusError::ipc("waitset attach", &self.name, e))?,
+            );
+        }
+        let mut woke = false;
+        let result = if guards.is_empty() {
+            self.sleep(timeout)?;
+            WaitSetRunResult::AllEventsHandled
+        } else {
+            self.waitset
+                .wait_and_process_once_with_timeout(
+                    |_| {
+                        woke = true;
+                        CallbackProgression::Continue
+                    },
+                    timeout,
+                )
+                .map_err(|e| BusError::ipc("waitset wait", &self.name, e))?
+        };
+        drop(guards);
+        match result {
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
+                Err(BusError::Terminated)
+            }
+            _ if woke => Ok(Wake::Event),
+            _ => Ok(Wake::Timeout),
+        }
+    }
+
+    /// Sleeps for `d`, returning `Err(Terminated)` on SIGTERM/SIGINT.
+    pub fn sleep(&self, d: Duration) -> Result<(), BusError> {
+        self.node.wait(d).map_err(|_| BusError::Terminated)
+    }
+
+    /// Waits until `ready()` returns `Some`, checking after every wake of `listeners` and at
+    /// least every `poll` (for conditions no event announces), up to `timeout`.
+    pub(crate) fn wait_until<T>(
+        &self,
+        listeners: &[&Listener<Svc>],
+        timeout: Duration,
+        poll: Duration,
+        what: &str,
+        mut ready: impl FnMut() -> Result<Option<T>, BusError>,
+    ) -> Result<T, BusError> {
+        let start = Instant::now();
+        loop {
+            if let Some(v) = ready()? {
+                return Ok(v);
+            }
+            let left = timeout.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                return Err(BusError::Timeout(timeout, what.to_string()));
+            }
+            self.wait_on(listeners, left.min(poll))?;
+            for l in listeners {
+                drain(l);
+            }
+        }
+    }
+}
+
+/// Consumes every pending notification of `listener` (they coalesce; a stale one would
+/// make the next wait return at once).
+pub(crate) fn drain(listener: &Listener<Svc>) {
+    // An error here means the listener is broken; the next wait reports it.
+    let _ = listener.try_wait(|_| {});
+}

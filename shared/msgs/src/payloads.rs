@@ -1,0 +1,281 @@
+//! The payload structs.
+
+use crate::{
+    MAX_ACK_SOURCES, MAX_ACTION_DIM, MAX_REWARD_PARAMS, MAX_STAGES, MAX_STATE_DIM, PROTOCOL_VERSION,
+};
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Common header of every payload.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tasklevel::Header")]
+pub struct Header {
+    /// Must equal [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// Stage index the payload is about (0 when not stage-specific).
+    pub stage: u32,
+    /// Per-sender sequence number, strictly increasing; how loss and duplicates show.
+    pub seq: u64,
+    /// Episode index.
+    pub episode: u64,
+    /// Simulated (or robot) time in seconds since the episode started.
+    pub sim_time: f64,
+    /// Identifies the sending process instance among several of the same kind.
+    pub source: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+impl Header {
+    /// A header of the current protocol version.
+    pub fn new(source: u32, seq: u64, episode: u64, stage: u32, sim_time: f64) -> Self {
+        Self {
+            protocol: PROTOCOL_VERSION,
+            stage,
+            seq,
+            episode,
+            sim_time,
+            source,
+            reserved: 0,
+        }
+    }
+}
+
+impl Default for Header {
+    fn default() -> Self {
+        Self::new(0, 0, 0, 0, 0.0)
+    }
+}
+
+/// A vector of at most `N` floats with its length.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+pub struct FixedVec<const N: usize> {
+    /// Number of used entries.
+    pub len: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// Entries `0..len` are meaningful, the rest are zero.
+    pub data: [f64; N],
+}
+
+impl<const N: usize> Default for FixedVec<N> {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            reserved: 0,
+            data: [0.0; N],
+        }
+    }
+}
+
+impl<const N: usize> FixedVec<N> {
+    /// Copies `values` in; `None` when they do not fit.
+    pub fn from_slice(values: &[f64]) -> Option<Self> {
+        if values.len() > N {
+            return None;
+        }
+        let mut v = Self::default();
+        v.data[..values.len()].copy_from_slice(values);
+        v.len = values.len() as u32;
+        Some(v)
+    }
+
+    /// The used entries. Clamped to the capacity, so a bad length from a peer cannot
+    /// cause a panic here (validation reports it).
+    pub fn as_slice(&self) -> &[f64] {
+        &self.data[..(self.len as usize).min(N)]
+    }
+
+    /// Capacity.
+    pub const fn capacity() -> usize {
+        N
+    }
+}
+
+/// A state vector.
+pub type StateVec = FixedVec<MAX_STATE_DIM>;
+/// An action vector of one stage.
+pub type ActionVec = FixedVec<MAX_ACTION_DIM>;
+
+/// The observed state x_n at a stage boundary.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::StageState")]
+pub struct StageState {
+    pub header: Header,
+    pub state: StateVec,
+}
+
+/// One observed sub-process: (x_n, a_n) → x_{n+1}. `header.stage` is n.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::Transition")]
+pub struct Transition {
+    pub header: Header,
+    pub state: StateVec,
+    /// Empty for a stage without action.
+    pub action: ActionVec,
+    pub next_state: StateVec,
+}
+
+/// Lock-step: wait for models trained on the request's sample counts.
+pub const PLAN_FLAG_LOCK_STEP: u8 = 1;
+/// Force an exploratory (random in bounds) answer.
+pub const PLAN_FLAG_EXPLORE: u8 = 2;
+
+/// A request for the actions of stages `header.stage..` given the observed state there.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::PlanRequest")]
+pub struct PlanRequest {
+    pub header: Header,
+    /// Observed state of stage `header.stage`.
+    pub state: StateVec,
+    /// Number of stages of the chain (sub-processes), for a consistency check.
+    pub num_stages: u32,
+    /// Bit set of `PLAN_FLAG_*`.
+    pub flags: u8,
+    pub reserved: [u8; 3],
+    /// Per stage: how many transitions of that stage the requester has sent so far.
+    pub samples_sent: [u64; MAX_STAGES],
+    /// Reward parameters (for pouring: target amount), so a new target needs no relearning.
+    pub reward_params: FixedVec<MAX_REWARD_PARAMS>,
+    /// How long the requester will wait, in milliseconds (lock-step waits end earlier).
+    pub deadline_ms: u32,
+    /// Seed for the planner's random starts and exploration of this request.
+    pub seed: u32,
+}
+
+/// Planner statistics of one answer.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::PlannerStats")]
+pub struct PlannerStats {
+    pub starts: u32,
+    pub iterations: u32,
+    pub evaluations: u64,
+    /// Time spent optimising, microseconds.
+    pub plan_time_us: u64,
+    /// Time spent waiting for models (lock-step), microseconds.
+    pub wait_time_us: u64,
+}
+
+/// The response was exploratory for at least one stage (random in bounds).
+pub const PLAN_RESP_EXPLORATORY: u8 = 1;
+/// Lock-step waiting ran out of time: models older than requested were used.
+pub const PLAN_RESP_TIMED_OUT: u8 = 2;
+
+/// The planned actions of stages `first_stage..num_stages`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::PlanResponse")]
+pub struct PlanResponse {
+    /// `header.seq` echoes the request's seq.
+    pub header: Header,
+    pub first_stage: u32,
+    pub num_stages: u32,
+    /// Actions per stage (empty vectors for stages without action or before `first_stage`).
+    pub actions: [ActionVec; MAX_STAGES],
+    /// Predicted expected return and its spread (0 for an exploratory answer).
+    pub expected_return: f64,
+    pub return_std: f64,
+    /// Bit set of `PLAN_RESP_*`.
+    pub flags: u8,
+    /// Bit n set: stage n's action was exploratory.
+    pub exploratory_stages: u8,
+    pub reserved: [u8; 6],
+    /// Model version (samples included) used per stage, 0 when none.
+    pub model_versions: [u64; MAX_STAGES],
+    pub stats: PlannerStats,
+}
+
+/// Serialized model format carried after a [`ModelUpdate`] header.
+pub const MODEL_KIND_NN: u32 = 1;
+/// Locally weighted regression.
+pub const MODEL_KIND_LWR: u32 = 2;
+
+/// User header of a model update; the payload is the bincode-encoded model.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::ModelUpdate")]
+pub struct ModelUpdate {
+    /// `header.stage` is the stage the model is of.
+    pub header: Header,
+    /// Number of samples the model was trained on.
+    pub version: u64,
+    /// `MODEL_KIND_*`.
+    pub kind: u32,
+    pub input_dim: u32,
+    pub output_dim: u32,
+    /// CRC-32 (IEEE) of the payload bytes.
+    pub checksum: u32,
+    /// Number of payload bytes.
+    pub payload_len: u64,
+}
+
+/// Progress of one sender as an [`Ack`] reports it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::SourceAck")]
+pub struct SourceAck {
+    pub source: u32,
+    /// 1 when this entry is used.
+    pub used: u8,
+    pub reserved: [u8; 3],
+    /// Every transition of `source` with seq ≤ this is durably stored.
+    pub durable_seq: u64,
+    /// Number of transitions of `source` stored.
+    pub stored: u64,
+}
+
+/// The learner's acknowledgement of what it has durably stored.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::Ack")]
+pub struct Ack {
+    pub header: Header,
+    pub sources: [SourceAck; MAX_ACK_SOURCES],
+}
+
+impl Ack {
+    /// The entry of `source`, if any.
+    pub fn for_source(&self, source: u32) -> Option<&SourceAck> {
+        self.sources
+            .iter()
+            .find(|s| s.used == 1 && s.source == source)
+    }
+}
+
+/// End-of-episode report.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("tasklevel::EpisodeSummary")]
+pub struct EpisodeSummary {
+    pub header: Header,
+    /// Reward of the final state.
+    pub episode_return: f64,
+    /// Fraction of the material in the receiver.
+    pub poured: f64,
+    /// Fraction of the material spilled.
+    pub spilled: f64,
+    /// Simulated duration, seconds.
+    pub duration: f64,
+    /// Wall time of the episode, seconds.
+    pub wall_time: f64,
+    /// 1 when particle accounting held at every stage boundary.
+    pub particles_conserved: u8,
+    /// Bit n set: stage n's action was exploratory.
+    pub exploratory_stages: u8,
+    pub reserved: [u8; 6],
+    /// Actions executed per stage.
+    pub actions: [ActionVec; MAX_STAGES],
+    /// Planner's predicted return at the first decision stage.
+    pub predicted_return: f64,
+    /// Total planning time of the episode, microseconds.
+    pub plan_time_us: u64,
+    /// Model versions the first plan used, per stage.
+    pub model_versions: [u64; MAX_STAGES],
+    /// Reward parameters used (target amount first).
+    pub reward_params: FixedVec<MAX_REWARD_PARAMS>,
+}
