@@ -1,0 +1,41 @@
+//! The error type of the planner library.
+
+use tasklevel_models::ModelError;
+
+/// Errors of chain construction, evaluation and planning. Numerical failures are
+/// returned, never panicked.
+#[derive(Debug, thiserror::Error)]
+pub enum DdpError {
+    /// The chain description is inconsistent (dimensions, missing pieces).
+    #[error("invalid chain: {0}")]
+    InvalidChain(String),
+    /// A dimension did not match what the chain expects.
+    #[error("dimension mismatch in {what}: expected {expected}, got {got}")]
+    Dimension {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    /// An argument or configuration value is not usable.
+    #[error("invalid {what}: {why}")]
+    Invalid { what: &'static str, why: String },
+    /// The stage to plan from does not exist.
+    #[error("stage {stage} out of range: the chain has {n_stages} transitions")]
+    StageOutOfRange { stage: usize, n_stages: usize },
+    /// No model has been set for a stage that the plan needs.
+    #[error("stage {0} has no model")]
+    MissingModel(usize),
+    /// A stage's model reports that it cannot predict yet.
+    #[error("stage {0} model is not predictable yet")]
+    NotPredictable(usize),
+    /// A model failed.
+    #[error("model of stage {stage}: {source}")]
+    Model {
+        stage: usize,
+        #[source]
+        source: ModelError,
+    },
+    /// A computation produced NaN or infinity (or a non-positive-definite matrix).
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+}

@@ -1,0 +1,565 @@
+//! Evaluation of plans: the Gaussian forward pass through the chain from an observed
+//! state, the objective `J = Σ E[R_k] + κ Σ std R_k`, and the backward pass of
+//! vector-Jacobian products that gives `∂J/∂a` (DESIGN §3.4).
+//!
+//! A batch of plans is a `P × S` matrix: the `P` action parameters of stages
+//! `stage..N` stacked in stage order, one plan per column. The whole batch goes through
+//! each stage's model as one call.
+//!
+//! The gradient follows the design: `dJ/dx_k = ∇E[R_k] + (∂E[x_{k+1}]/∂x_k)ᵀ dJ/dx_{k+1}`
+//! and `dJ/da_k = (∂E[x_{k+1}]/∂a_k)ᵀ dJ/dx_{k+1}`. It treats the state covariances as
+//! constants (the model interface offers vector-Jacobian products of the mean only), so
+//! it is the exact gradient of [`Evaluator::evaluate_frozen`] at the reference point and
+//! an approximation of the gradient of the full `J` whose quality depends on how fast the
+//! predicted covariances change with the actions.
+
+use crate::chain::{Actions, Chain};
+use crate::error::DdpError;
+use crate::expectation::{ExpectationMethod, RewardMoments, reward_moments};
+use nalgebra::{DMatrix, DVector};
+use tasklevel_models::{BatchCov, GaussianBatch, ModelTape, PredictionBatch};
+
+/// What covariance is passed from one stage's output to the next stage's input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CovPropagation {
+    /// The diagonal of the predicted covariance (the design default).
+    #[default]
+    Diagonal,
+    /// The full predicted covariance (for models that accept full input covariances).
+    Full,
+}
+
+/// Settings of the objective, shared by all planners.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalConfig {
+    /// Weight κ of the summed reward standard deviations: > 0 optimistic, < 0
+    /// cautious. Default 0.
+    pub kappa: f64,
+    /// How the expected reward of a Gaussian state is computed. Default
+    /// [`ExpectationMethod::Auto`].
+    pub expectation: ExpectationMethod,
+    /// Covariance passed between stages. Default [`CovPropagation::Diagonal`].
+    pub covariance: CovPropagation,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            kappa: 0.0,
+            expectation: ExpectationMethod::Auto,
+            covariance: CovPropagation::Diagonal,
+        }
+    }
+}
+
+/// The distributions of one state over a batch of plans.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateBatch {
+    /// `d × S` means.
+    pub mean: DMatrix<f64>,
+    /// `S` covariances of `d × d` (the full covariance predicted by the model; the
+    /// observed state's own covariance at the first state).
+    pub cov: Vec<DMatrix<f64>>,
+    /// `E[R]` per plan (0 without reward or at the observed state).
+    pub reward_mean: Vec<f64>,
+    /// `std R` per plan (0 without reward or at the observed state).
+    pub reward_std: Vec<f64>,
+}
+
+/// The evaluation of a batch of plans.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchEvaluation {
+    /// `J` per plan; `-∞` for a plan whose prediction was not finite.
+    pub value: Vec<f64>,
+    /// `Σ_k E[R_k]` per plan.
+    pub expected_return: Vec<f64>,
+    /// `Σ_k std R_k` per plan (what κ weights).
+    pub spread: Vec<f64>,
+    /// States `x_stage … x_N` (`states[k − stage]`).
+    pub states: Vec<StateBatch>,
+}
+
+/// Where a stage's action sits in the flat parameter vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct ParamBlock {
+    pub stage: usize,
+    pub offset: usize,
+    pub dim: usize,
+}
+
+/// Evaluates plans from an observed state at a given stage.
+#[derive(Debug, Clone)]
+pub struct Evaluator<'a> {
+    chain: &'a Chain,
+    stage: usize,
+    x: DVector<f64>,
+    x_cov: DMatrix<f64>,
+    config: EvalConfig,
+    blocks: Vec<ParamBlock>,
+    n_params: usize,
+}
+
+impl<'a> Evaluator<'a> {
+    /// An evaluator of plans for stages `stage..N` from the observed `x_stage`. Every model
+    /// from `stage` on must be present and predictable.
+    pub fn new(
+        chain: &'a Chain,
+        stage: usize,
+        x: &[f64],
+        config: EvalConfig,
+    ) -> Result<Self, DdpError> {
+        chain.ready_from(stage)?;
+        let d = chain.state_dim(stage);
+        if x.len() != d {
+            return Err(DdpError::Dimension {
+                what: "observed state",
+                expected: d,
+                got: x.len(),
+            });
+        }
+        if !x.iter().all(|v| v.is_finite()) {
+            return Err(DdpError::Invalid {
+                what: "observed state",
+                why: "non-finite value".into(),
+            });
+        }
+        if !config.kappa.is_finite() {
+            return Err(DdpError::Invalid {
+                what: "kappa",
+                why: "non-finite".into(),
+            });
+        }
+        let mut blocks = Vec::new();
+        let mut offset = 0;
+        for n in stage..chain.n_stages() {
+            let dim = chain.action_dim(n);
+            if dim > 0 {
+                blocks.push(ParamBlock {
+                    stage: n,
+                    offset,
+                    dim,
+                });
+                offset += dim;
+            }
+        }
+        Ok(Self {
+            chain,
+            stage,
+            x: DVector::from_column_slice(x),
+            x_cov: DMatrix::zeros(d, d),
+            config,
+            blocks,
+            n_params: offset,
+        })
+    }
+
+    /// Treats the observed state as uncertain with covariance `cov` (default: exact).
+    pub fn with_state_cov(mut self, cov: DMatrix<f64>) -> Result<Self, DdpError> {
+        let d = self.x.len();
+        if cov.nrows() != d || cov.ncols() != d {
+            return Err(DdpError::Dimension {
+                what: "observed state covariance",
+                expected: d,
+                got: cov.nrows(),
+            });
+        }
+        if !cov.iter().all(|v| v.is_finite()) {
+            return Err(DdpError::Invalid {
+                what: "observed state covariance",
+                why: "non-finite value".into(),
+            });
+        }
+        self.x_cov = (&cov + cov.transpose()) * 0.5;
+        Ok(self)
+    }
+
+    /// The chain.
+    pub fn chain(&self) -> &Chain {
+        self.chain
+    }
+
+    /// The stage planned from.
+    pub fn stage(&self) -> usize {
+        self.stage
+    }
+
+    /// The objective settings.
+    pub fn config(&self) -> &EvalConfig {
+        &self.config
+    }
+
+    /// Number of action parameters `P` of a plan.
+    pub fn n_params(&self) -> usize {
+        self.n_params
+    }
+
+    pub(crate) fn blocks(&self) -> &[ParamBlock] {
+        &self.blocks
+    }
+
+    /// Lower and upper limits of the flat parameter vector.
+    pub fn param_bounds(&self) -> (DVector<f64>, DVector<f64>) {
+        let mut lo = DVector::zeros(self.n_params);
+        let mut hi = DVector::zeros(self.n_params);
+        for b in &self.blocks {
+            if let Some(bounds) = self.chain.action_bounds(b.stage) {
+                lo.rows_mut(b.offset, b.dim).copy_from(bounds.lower());
+                hi.rows_mut(b.offset, b.dim).copy_from(bounds.upper());
+            }
+        }
+        (lo, hi)
+    }
+
+    /// The flat parameter vector of `actions` (indexed by absolute stage; entries before
+    /// the stage planned from are ignored). Each planned action must be present with the
+    /// right dimension.
+    pub fn pack(&self, actions: &[Option<DVector<f64>>]) -> Result<DVector<f64>, DdpError> {
+        let mut p = DVector::zeros(self.n_params);
+        for b in &self.blocks {
+            let a = actions
+                .get(b.stage)
+                .and_then(Option::as_ref)
+                .ok_or_else(|| DdpError::Invalid {
+                    what: "actions",
+                    why: format!("no action for stage {}", b.stage),
+                })?;
+            if a.len() != b.dim {
+                return Err(DdpError::Dimension {
+                    what: "action",
+                    expected: b.dim,
+                    got: a.len(),
+                });
+            }
+            p.rows_mut(b.offset, b.dim).copy_from(a);
+        }
+        Ok(p)
+    }
+
+    /// Actions (indexed by absolute stage) from a flat parameter vector.
+    pub fn unpack(&self, params: &[f64]) -> Actions {
+        let mut actions: Actions = vec![None; self.chain.n_stages()];
+        for b in &self.blocks {
+            if let Some(slot) = actions.get_mut(b.stage) {
+                *slot = params
+                    .get(b.offset..b.offset + b.dim)
+                    .map(DVector::from_column_slice);
+            }
+        }
+        actions
+    }
+
+    /// Evaluates a `P × S` batch of plans.
+    pub fn evaluate(&self, params: &DMatrix<f64>) -> Result<BatchEvaluation, DdpError> {
+        Ok(self.forward(params, false, None)?.0)
+    }
+
+    /// Evaluates a batch and returns `∂J/∂params` (`P × S`) from the backward pass.
+    pub fn evaluate_with_gradient(
+        &self,
+        params: &DMatrix<f64>,
+    ) -> Result<(BatchEvaluation, DMatrix<f64>), DdpError> {
+        let (eval, tapes, grads) = self.forward(params, true, None)?;
+        let g = self.backward(params.ncols(), &eval, &tapes, &grads)?;
+        Ok((eval, g))
+    }
+
+    /// Evaluates a batch with every state covariance (model inputs and rewards) held at
+    /// the values in `reference` (an evaluation of a batch with the same number of
+    /// columns). The gradient of [`evaluate_with_gradient`](Self::evaluate_with_gradient)
+    /// is the exact gradient of this function at the reference plans.
+    pub fn evaluate_frozen(
+        &self,
+        params: &DMatrix<f64>,
+        reference: &BatchEvaluation,
+    ) -> Result<BatchEvaluation, DdpError> {
+        if reference.states.len() != self.chain.n_stages() - self.stage + 1
+            || reference.value.len() != params.ncols()
+        {
+            return Err(DdpError::Invalid {
+                what: "reference evaluation",
+                why: "it belongs to another stage or batch size".into(),
+            });
+        }
+        Ok(self.forward(params, false, Some(reference))?.0)
+    }
+
+    fn check_params(&self, params: &DMatrix<f64>) -> Result<(), DdpError> {
+        if params.nrows() != self.n_params {
+            return Err(DdpError::Dimension {
+                what: "plan parameters",
+                expected: self.n_params,
+                got: params.nrows(),
+            });
+        }
+        if params.ncols() == 0 {
+            return Err(DdpError::Invalid {
+                what: "plan batch",
+                why: "empty".into(),
+            });
+        }
+        if !params.iter().all(|v| v.is_finite()) {
+            return Err(DdpError::Invalid {
+                what: "plan parameters",
+                why: "non-finite value".into(),
+            });
+        }
+        Ok(())
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn forward(
+        &self,
+        params: &DMatrix<f64>,
+        with_tape: bool,
+        frozen: Option<&BatchEvaluation>,
+    ) -> Result<
+        (
+            BatchEvaluation,
+            Vec<ModelTape>,
+            Vec<Vec<Option<DVector<f64>>>>,
+        ),
+        DdpError,
+    > {
+        self.check_params(params)?;
+        let s = params.ncols();
+        let n_stages = self.chain.n_stages();
+        let kappa = self.config.kappa;
+        let mut valid = vec![true; s];
+        let mut value = vec![0.0; s];
+        let mut expected = vec![0.0; s];
+        let mut spread = vec![0.0; s];
+        let mut tapes = Vec::with_capacity(n_stages - self.stage);
+        // grads[k - stage - 1][col]: ∂(E[R_k] + κ std R_k)/∂μ_k, None without reward.
+        let mut reward_grads = Vec::with_capacity(n_stages - self.stage);
+
+        let d0 = self.x.len();
+        let mut mean = DMatrix::from_fn(d0, s, |i, _| self.x[i]);
+        let mut cov = vec![self.x_cov.clone(); s];
+        let mut states = vec![StateBatch {
+            mean: mean.clone(),
+            cov: cov.clone(),
+            reward_mean: vec![0.0; s],
+            reward_std: vec![0.0; s],
+        }];
+
+        for n in self.stage..n_stages {
+            let model = self.chain.model(n).ok_or(DdpError::MissingModel(n))?;
+            let dx = self.chain.state_dim(n);
+            let da = self.chain.action_dim(n);
+            let din = dx + da;
+            let offset = self.blocks.iter().find(|b| b.stage == n).map(|b| b.offset);
+            let mut input = DMatrix::zeros(din, s);
+            input.rows_mut(0, dx).copy_from(&mean);
+            if let Some(off) = offset {
+                input.rows_mut(dx, da).copy_from(&params.rows(off, da));
+            }
+            let in_cov: &[DMatrix<f64>] = match frozen {
+                Some(f) => &f.states[n - self.stage].cov,
+                None => &cov,
+            };
+            let batch_cov = if in_cov.iter().all(|c| c.iter().all(|v| *v == 0.0)) {
+                BatchCov::Zero
+            } else {
+                match self.config.covariance {
+                    CovPropagation::Diagonal => {
+                        let mut v = DMatrix::zeros(din, s);
+                        for (j, c) in in_cov.iter().enumerate() {
+                            for i in 0..dx {
+                                v[(i, j)] = c[(i, i)].max(0.0);
+                            }
+                        }
+                        BatchCov::Diagonal(v)
+                    }
+                    CovPropagation::Full => BatchCov::Full(
+                        in_cov
+                            .iter()
+                            .map(|c| {
+                                let mut m = DMatrix::zeros(din, din);
+                                m.view_mut((0, 0), (dx, dx)).copy_from(c);
+                                m
+                            })
+                            .collect(),
+                    ),
+                }
+            };
+            let batch = GaussianBatch {
+                mean: input,
+                cov: batch_cov,
+            };
+            let pred: PredictionBatch = if with_tape {
+                let (p, t) = model
+                    .predict_with_tape(&batch)
+                    .map_err(|source| DdpError::Model { stage: n, source })?;
+                tapes.push(t);
+                p
+            } else {
+                model
+                    .predict(&batch)
+                    .map_err(|source| DdpError::Model { stage: n, source })?
+            };
+            let dy = self.chain.state_dim(n + 1);
+            if pred.mean.nrows() != dy || pred.mean.ncols() != s || pred.cov.len() != s {
+                return Err(DdpError::Model {
+                    stage: n,
+                    source: tasklevel_models::ModelError::Dimension {
+                        what: "prediction",
+                        expected: dy,
+                        got: pred.mean.nrows(),
+                    },
+                });
+            }
+            if pred.cov.iter().any(|c| c.nrows() != dy || c.ncols() != dy) {
+                return Err(DdpError::Model {
+                    stage: n,
+                    source: tasklevel_models::ModelError::Dimension {
+                        what: "predicted covariance",
+                        expected: dy,
+                        got: 0,
+                    },
+                });
+            }
+            mean = pred.mean;
+            cov = pred.cov;
+            // Columns with non-finite predictions are invalid; sanitise them so that the
+            // rest of the batch can still flow through the next models.
+            for j in 0..s {
+                let finite = mean.column(j).iter().all(|v| v.is_finite())
+                    && cov[j].iter().all(|v| v.is_finite());
+                if !finite {
+                    valid[j] = false;
+                }
+                if !valid[j] {
+                    mean.column_mut(j).fill(0.0);
+                    cov[j].fill(0.0);
+                }
+            }
+            let k = n + 1;
+            let mut r_mean = vec![0.0; s];
+            let mut r_std = vec![0.0; s];
+            let mut grads = Vec::new();
+            if let Some(reward) = self.chain.reward(k) {
+                let r_cov: &[DMatrix<f64>] = match frozen {
+                    Some(f) => &f.states[k - self.stage].cov,
+                    None => &cov,
+                };
+                grads.reserve(s);
+                for j in 0..s {
+                    if !valid[j] {
+                        grads.push(None);
+                        continue;
+                    }
+                    let col: Vec<f64> = mean.column(j).iter().copied().collect();
+                    match reward_moments(reward.as_ref(), &col, &r_cov[j], self.config.expectation)
+                    {
+                        Ok(m) => {
+                            r_mean[j] = m.mean;
+                            r_std[j] = m.std();
+                            grads.push(Some(objective_grad(&m, kappa)));
+                        }
+                        Err(DdpError::Numerical(_)) => {
+                            valid[j] = false;
+                            grads.push(None);
+                        }
+                        Err(e) => return Err(e),
+                    }
+                }
+            }
+            for j in 0..s {
+                expected[j] += r_mean[j];
+                spread[j] += r_std[j];
+            }
+            reward_grads.push(grads);
+            states.push(StateBatch {
+                mean: mean.clone(),
+                cov: cov.clone(),
+                reward_mean: r_mean,
+                reward_std: r_std,
+            });
+        }
+        for j in 0..s {
+            value[j] = if valid[j] {
+                expected[j] + kappa * spread[j]
+            } else {
+                f64::NEG_INFINITY
+            };
+            if !value[j].is_finite() {
+                value[j] = f64::NEG_INFINITY;
+            }
+        }
+        Ok((
+            BatchEvaluation {
+                value,
+                expected_return: expected,
+                spread,
+                states,
+            },
+            tapes,
+            reward_grads,
+        ))
+    }
+
+    fn backward(
+        &self,
+        s: usize,
+        eval: &BatchEvaluation,
+        tapes: &[ModelTape],
+        reward_grads: &[Vec<Option<DVector<f64>>>],
+    ) -> Result<DMatrix<f64>, DdpError> {
+        let mut out = DMatrix::zeros(self.n_params, s);
+        let Some(first) = self.blocks.first().map(|b| b.stage) else {
+            return Ok(out);
+        };
+        let n_stages = self.chain.n_stages();
+        let mut g = DMatrix::zeros(self.chain.state_dim(n_stages), s);
+        for k in (first + 1..=n_stages).rev() {
+            let idx = k - self.stage - 1;
+            for (j, rg) in reward_grads[idx].iter().enumerate() {
+                if let Some(rg) = rg {
+                    let mut c = g.column_mut(j);
+                    c += rg;
+                }
+            }
+            for (j, v) in eval.value.iter().enumerate() {
+                if !v.is_finite() {
+                    g.column_mut(j).fill(0.0);
+                }
+            }
+            let n = k - 1;
+            let model = self.chain.model(n).ok_or(DdpError::MissingModel(n))?;
+            let v = model
+                .vjp_mean(&tapes[n - self.stage], &g)
+                .map_err(|source| DdpError::Model { stage: n, source })?;
+            let dx = self.chain.state_dim(n);
+            let da = self.chain.action_dim(n);
+            if v.nrows() != dx + da || v.ncols() != s {
+                return Err(DdpError::Model {
+                    stage: n,
+                    source: tasklevel_models::ModelError::Dimension {
+                        what: "vector-Jacobian product",
+                        expected: dx + da,
+                        got: v.nrows(),
+                    },
+                });
+            }
+            if let Some(b) = self.blocks.iter().find(|b| b.stage == n) {
+                out.rows_mut(b.offset, da).copy_from(&v.rows(dx, da));
+            }
+            g = v.rows(0, dx).into_owned();
+        }
+        for (j, v) in eval.value.iter().enumerate() {
+            let col = out.column(j);
+            if !v.is_finite() || !col.iter().all(|x| x.is_finite()) {
+                out.column_mut(j).fill(0.0);
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn objective_grad(m: &RewardMoments, kappa: f64) -> DVector<f64> {
+    if kappa == 0.0 {
+        m.grad_mean.clone()
+    } else {
+        &m.grad_mean + m.grad_std() * kappa
+    }
+}
