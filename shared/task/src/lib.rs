@@ -190,13 +190,15 @@ impl FromStr for FeatureSet {
 
 /// Box bounds of the actions of all decision stages.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ActionBounds {
-    /// Grasp height ratio `a0` on the source cup (0 = lowest grasp, 1 = highest).
+    /// Grasp height ratio `a0` on the source cup (0 = lowest grasp, 1 = highest);
+    /// default [0, 1].
     pub grasp: [f64; 2],
-    /// Lip x relative to the receiver centre, m (positive = away from the source).
+    /// Lip x relative to the receiver centre, m (positive = away from the source);
+    /// default [-0.15, 0.15].
     pub pour_x: [f64; 2],
-    /// Lip z above the receiver rim, m.
+    /// Lip z above the receiver rim, m; default [0.0, 0.16].
     pub pour_z: [f64; 2],
 }
 

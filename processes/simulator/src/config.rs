@@ -1,0 +1,335 @@
+//! Simulator configuration: a TOML file (serde, `deny_unknown_fields`) whose every key
+//! has a documented default; the CLI overrides single keys.
+//!
+//! `simulator print-config` writes the defaults as TOML; `simulator.example.toml` in the
+//! crate lists every key.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tasklevel_task::{ActionBounds, FeatureSet};
+
+/// Errors while loading or validating a configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// File path.
+        path: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for this schema.
+    #[error("parsing {path}: {source}")]
+    Parse {
+        /// File path.
+        path: String,
+        /// Underlying error.
+        source: Box<toml::de::Error>,
+    },
+    /// A value is out of its valid range.
+    #[error("invalid config: {0}")]
+    Invalid(String),
+}
+
+/// How the standalone action source chooses actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionMode {
+    /// Uniform random actions in bounds, seeded from the run seed.
+    #[default]
+    Random,
+    /// The fixed actions of `[actions]`.
+    Fixed,
+}
+
+/// Standalone actions (`[actions]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActionsConfig {
+    /// `"random"` (default) or `"fixed"`.
+    pub mode: ActionMode,
+    /// Fixed grasp height ratio a0 (default 0.5).
+    pub grasp: f64,
+    /// Fixed pouring point x relative to the receiver centre, m (default 0.0).
+    pub pour_x: f64,
+    /// Fixed pouring point z above the receiver rim, m (default 0.11).
+    pub pour_z: f64,
+}
+
+impl Default for ActionsConfig {
+    fn default() -> Self {
+        Self {
+            mode: ActionMode::Random,
+            grasp: 0.5,
+            pour_x: 0.0,
+            pour_z: 0.11,
+        }
+    }
+}
+
+/// Physical parameters of the scene (`[scene]`). Geometry is in `scene.rs`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SceneConfig {
+    /// Total mass of the material, kg (default 0.15), split evenly over the spheres.
+    pub material_mass: f64,
+    /// Mass of the receiver cup, kg (default 2.0): heavy, but a collision can push it.
+    pub receiver_mass: f64,
+    /// Mass of the source cup, kg (default 0.2).
+    pub source_mass: f64,
+    /// Angular stiffness of the grip about the tipping axis, N·m/rad (default 1.0):
+    /// the cup swings in the fingers.
+    pub grip_stiffness: f64,
+    /// Angular damping of the grip, N·m·s/rad (default 0.01).
+    pub grip_damping: f64,
+    /// Friction coefficient of the spheres (default 0.3).
+    pub particle_friction: f64,
+    /// Restitution of the spheres (default 0.1).
+    pub particle_restitution: f64,
+    /// Angular damping of the spheres, 1/s (default 5.0): rolling resistance, so
+    /// spilled grains come to rest on the table.
+    pub particle_angular_damping: f64,
+    /// Gripper travel speed, m/s (default 0.4).
+    pub move_speed: f64,
+    /// Tipping speed until flow starts, rad/s (default 1.5).
+    pub tip_speed: f64,
+    /// Tipping speed when the flow has stopped, rad/s (default 0.6).
+    pub tip_more_speed: f64,
+    /// Rotate-back speed, rad/s (default 4.0).
+    pub rotate_back_speed: f64,
+    /// Maximum tipping angle, degrees (default 150).
+    pub max_tilt_deg: f64,
+    /// Contact force between gripper/source and receiver that stops the descent, N
+    /// (default 30): a guarded move, as a robot's collision detection would.
+    pub guard_force: f64,
+}
+
+impl Default for SceneConfig {
+    fn default() -> Self {
+        Self {
+            material_mass: 0.15,
+            receiver_mass: 2.0,
+            source_mass: 0.2,
+            grip_stiffness: 1.0,
+            grip_damping: 0.01,
+            particle_friction: 0.3,
+            particle_restitution: 0.1,
+            particle_angular_damping: 5.0,
+            move_speed: 0.4,
+            tip_speed: 1.5,
+            tip_more_speed: 0.6,
+            rotate_back_speed: 4.0,
+            max_tilt_deg: 150.0,
+            guard_force: 30.0,
+        }
+    }
+}
+
+/// The whole simulator configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Number of spheres (default 250; 1000 works).
+    pub particles: usize,
+    /// Sphere radius, m (default: absent = automatic, 4 mm at 250 spheres, scaled by
+    /// (250/n)^(1/3) so the material keeps its volume).
+    pub radius: Option<f64>,
+    /// Time step, s (default 1/240).
+    pub dt: f64,
+    /// rapier `IntegrationParameters::length_unit` (default 0.03, cm-scale scene).
+    pub length_unit: f64,
+    /// Solver iterations per step (default 4).
+    pub solver_iterations: usize,
+    /// Target amount a_trg, fraction of the material (default 0.5).
+    pub target: f64,
+    /// Receiver centre x range relative to the source start, m (default [0.22, 0.30]).
+    pub receiver_x: [f64; 2],
+    /// Receiver centre y range, m (default [-0.05, 0.05]).
+    pub receiver_y: [f64; 2],
+    /// Flow control stops once this fraction is spilled (default 0.3).
+    pub spill_limit: f64,
+    /// Flow control timeout, simulated s (default 3.0).
+    pub flow_timeout: f64,
+    /// Settling time of the last sub-process, s (default 0.6).
+    pub settle_time: f64,
+    /// Run seed (default 1); episode k uses seed + k.
+    pub seed: u64,
+    /// Episodes to run (default 3; 0 = forever).
+    pub episodes: u64,
+    /// State features: "compact" (default) or "redundant".
+    pub feature_set: FeatureSet,
+    /// Record every k-th step when recording (default 4 = 60 frames/s).
+    pub record_every: usize,
+    /// Action bounds (`[bounds]`, defaults in `tasklevel_task::ActionBounds`).
+    pub bounds: ActionBounds,
+    /// Standalone actions (`[actions]`).
+    pub actions: ActionsConfig,
+    /// Scene physics (`[scene]`).
+    pub scene: SceneConfig,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            particles: 250,
+            radius: None,
+            dt: 1.0 / 240.0,
+            length_unit: 0.03,
+            solver_iterations: 4,
+            target: tasklevel_task::DEFAULT_TARGET,
+            receiver_x: [0.22, 0.30],
+            receiver_y: [-0.05, 0.05],
+            spill_limit: 0.3,
+            flow_timeout: 3.0,
+            settle_time: 0.6,
+            seed: 1,
+            episodes: 3,
+            feature_set: FeatureSet::Compact,
+            record_every: 4,
+            bounds: ActionBounds::default(),
+            actions: ActionsConfig::default(),
+            scene: SceneConfig::default(),
+        }
+    }
+}
+
+impl SimConfig {
+    /// Loads a TOML file (missing keys take their defaults).
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let p = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: p.clone(),
+            source,
+        })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            ConfigError::Parse { source, .. } => ConfigError::Parse { path: p, source },
+            other => other,
+        })
+    }
+
+    /// Parses TOML text and validates it.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let c: SimConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: "<text>".into(),
+            source: Box::new(e),
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The defaults as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialize: {e}\n"))
+    }
+
+    /// The sphere radius actually used.
+    pub fn particle_radius(&self) -> f64 {
+        self.radius
+            .unwrap_or_else(|| 0.004 * (250.0 / self.particles.max(1) as f64).cbrt())
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        if self.particles == 0 || self.particles > 20_000 {
+            return bad(format!("particles = {} (1..=20000)", self.particles));
+        }
+        let r = self.particle_radius();
+        if !(0.0005..=0.01).contains(&r) {
+            return bad(format!("radius = {r} m (0.0005..=0.01)"));
+        }
+        if !(self.dt > 0.0 && self.dt <= 1.0 / 60.0) {
+            return bad(format!("dt = {} (0 < dt <= 1/60)", self.dt));
+        }
+        if !(self.length_unit > 0.0 && self.length_unit.is_finite()) {
+            return bad(format!("length_unit = {}", self.length_unit));
+        }
+        if self.solver_iterations == 0 {
+            return bad("solver_iterations = 0".into());
+        }
+        if !(0.0..=1.0).contains(&self.target) {
+            return bad(format!("target = {} (0..=1)", self.target));
+        }
+        if !(0.0..=1.0).contains(&self.spill_limit) {
+            return bad(format!("spill_limit = {} (0..=1)", self.spill_limit));
+        }
+        for (name, r) in [
+            ("receiver_x", self.receiver_x),
+            ("receiver_y", self.receiver_y),
+        ] {
+            if !(r[0] <= r[1] && r[0].is_finite() && r[1].is_finite()) {
+                return bad(format!("{name} = {r:?}"));
+            }
+        }
+        if self.receiver_x[0] < 0.15 {
+            return bad("receiver_x must stay >= 0.15 m (the cups would overlap)".into());
+        }
+        if !(self.flow_timeout > 0.0 && self.settle_time >= 0.0) {
+            return bad("flow_timeout must be > 0 and settle_time >= 0".into());
+        }
+        if self.record_every == 0 {
+            return bad("record_every = 0".into());
+        }
+        let b = &self.bounds;
+        for (name, r) in [
+            ("grasp", b.grasp),
+            ("pour_x", b.pour_x),
+            ("pour_z", b.pour_z),
+        ] {
+            if !(r[0] < r[1] && r[0].is_finite() && r[1].is_finite()) {
+                return bad(format!("bounds.{name} = {r:?}"));
+            }
+        }
+        if b.grasp[0] < 0.0 || b.grasp[1] > 1.0 {
+            return bad("bounds.grasp must lie in [0, 1]".into());
+        }
+        let s = &self.scene;
+        for (name, v) in [
+            ("material_mass", s.material_mass),
+            ("receiver_mass", s.receiver_mass),
+            ("source_mass", s.source_mass),
+            ("grip_stiffness", s.grip_stiffness),
+            ("move_speed", s.move_speed),
+            ("tip_speed", s.tip_speed),
+            ("tip_more_speed", s.tip_more_speed),
+            ("rotate_back_speed", s.rotate_back_speed),
+            ("max_tilt_deg", s.max_tilt_deg),
+            ("guard_force", s.guard_force),
+            ("particle_angular_damping", s.particle_angular_damping),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(format!("scene.{name} = {v} (must be > 0)"));
+            }
+        }
+        if s.grip_damping < 0.0 || s.particle_friction < 0.0 || s.particle_restitution < 0.0 {
+            return bad("scene: damping, friction and restitution must be >= 0".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_unknown_keys_fail() {
+        let d = SimConfig::default();
+        let t = d.to_toml();
+        assert_eq!(SimConfig::from_toml(&t).unwrap(), d);
+        assert!(SimConfig::from_toml("partikles = 3").is_err());
+        assert!(SimConfig::from_toml("[scene]\nfoo = 1").is_err());
+        let c = SimConfig::from_toml("particles = 1000\nfeature_set = \"redundant\"").unwrap();
+        assert_eq!(c.particles, 1000);
+        assert!((c.particle_radius() - 0.0025198).abs() < 1e-6);
+        assert!(SimConfig::from_toml("target = 2.0").is_err());
+    }
+
+    #[test]
+    fn example_file_parses() {
+        let text = include_str!("../simulator.example.toml");
+        assert_eq!(SimConfig::from_toml(text).unwrap(), SimConfig::default());
+    }
+}

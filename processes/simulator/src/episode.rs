@@ -1,0 +1,681 @@
+//! One episode of the pouring behaviour (the paper's Fig. 1 state machine): grasp at
+//! height a0, move the lip to the pouring point a1 approaching from above, flow control,
+//! settle. Observations at the stage boundaries become the stage states through
+//! `tasklevel_task::features`.
+//!
+//! The episode talks to the outside only through [`ActionSource`] (actions at decision
+//! stages) and [`TransitionSink`] (each transition and the summary), so a bus client
+//! can be plugged in without touching the physics.
+
+use crate::config::SimConfig;
+use crate::record::Recorder;
+use crate::scene::{Counts, Scene, SceneError};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rapier3d::prelude::*;
+use serde::Serialize;
+use std::path::Path;
+use std::time::Instant;
+use tasklevel_task::{
+    ActionBounds, FlowStats, NUM_STATES, RawObservation, SubProcess, TaskError, features,
+    reward_from_amounts,
+};
+
+/// Boxed error from an action source or sink implementation (e.g. a bus error).
+pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Errors of an episode.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The scene could not be built.
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+    /// Feature computation or reward failed (non-finite observation).
+    #[error(transparent)]
+    Task(#[from] TaskError),
+    /// The action source failed.
+    #[error("action source: {0}")]
+    Action(BoxError),
+    /// The transition sink failed.
+    #[error("transition sink: {0}")]
+    Sink(BoxError),
+    /// Recording failed.
+    #[error("recording: {0}")]
+    Record(#[from] std::io::Error),
+}
+
+/// Chooses the actions of a decision stage.
+pub trait ActionSource {
+    /// Actions for sub-process `stage` (0 = grasp, 1 = move) of `episode`, given the
+    /// observed stage state `state` (= x_stage). Must return the stage's action
+    /// dimension; values are clamped into the bounds.
+    fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError>;
+}
+
+/// Receives what an episode produces.
+pub trait TransitionSink {
+    /// One transition `(x_n, a_n) → x_{n+1}`, sent right after sub-process `n` ends.
+    fn transition(&mut self, t: &Transition) -> Result<(), BoxError>;
+    /// The episode summary, sent at the end of the episode.
+    fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError>;
+}
+
+/// One transition of the chain.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Transition {
+    /// Episode index.
+    pub episode: u64,
+    /// Sub-process index n (0..4).
+    pub stage: usize,
+    /// x_n.
+    pub x: Vec<f64>,
+    /// a_n (empty for stages without an action).
+    pub a: Vec<f64>,
+    /// x_{n+1}.
+    pub y: Vec<f64>,
+    /// Simulated time at the end of the sub-process, s.
+    pub sim_time: f64,
+}
+
+/// What an episode produced.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeSummary {
+    /// Episode index.
+    pub episode: u64,
+    /// Seed of the episode.
+    pub seed: u64,
+    /// End reward R(x4).
+    pub ret: f64,
+    /// Fraction of the material in the receiver at the end.
+    pub poured: f64,
+    /// Fraction spilled at the end.
+    pub spilled: f64,
+    /// Target amount used.
+    pub target: f64,
+    /// Simulated duration, s.
+    pub duration: f64,
+    /// Wall time, s (not part of determinism).
+    pub wall_time: f64,
+    /// Whether source + flight + receiver + spilled = total at every boundary and no
+    /// sphere was lost.
+    pub particles_conserved: bool,
+    /// The stage states x0..x4.
+    pub states: Vec<Vec<f64>>,
+    /// The actions a0, a1.
+    pub actions: Vec<Vec<f64>>,
+    /// Particle counts at each boundary x0..x4.
+    pub counts: Vec<Counts>,
+    /// Raw observations at each boundary.
+    pub raw: Vec<RawObservation>,
+    /// Why flow control stopped.
+    pub stop_reason: StopReason,
+    /// Whether the guarded descent stopped on a collision.
+    pub guard_stopped: bool,
+}
+
+impl EpisodeSummary {
+    /// Everything deterministic (wall time excluded), for comparisons.
+    pub fn deterministic_eq(&self, o: &Self) -> bool {
+        let mut a = self.clone();
+        a.wall_time = o.wall_time;
+        a == *o
+    }
+}
+
+/// Why flow control ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+pub enum StopReason {
+    /// At least the target amount left the source.
+    #[default]
+    Target,
+    /// The spill limit was reached.
+    SpillLimit,
+    /// The flow timeout passed.
+    Timeout,
+    /// Tipped to the maximum angle and nothing flows any more.
+    Empty,
+}
+
+/// Uniform random actions in bounds, seeded.
+#[derive(Debug)]
+pub struct RandomActions {
+    rng: StdRng,
+    bounds: ActionBounds,
+}
+
+impl RandomActions {
+    /// A random action source.
+    pub fn new(seed: u64, bounds: ActionBounds) -> Self {
+        Self {
+            rng: StdRng::seed_from_u64(seed ^ 0xac71_0015),
+            bounds,
+        }
+    }
+}
+
+impl ActionSource for RandomActions {
+    fn actions(&mut self, _e: u64, stage: usize, _x: &[f64]) -> Result<Vec<f64>, BoxError> {
+        let sub = SubProcess::ALL
+            .get(stage)
+            .copied()
+            .ok_or_else(|| format!("no sub-process {stage}"))?;
+        let (lo, hi) = self.bounds.of(sub);
+        Ok(lo
+            .iter()
+            .zip(&hi)
+            .map(|(&l, &h)| self.rng.random_range(l..=h))
+            .collect())
+    }
+}
+
+/// The same actions every episode.
+#[derive(Debug, Clone)]
+pub struct FixedActions {
+    /// a0.
+    pub grasp: f64,
+    /// a1 = (x, z).
+    pub pour: [f64; 2],
+}
+
+impl ActionSource for FixedActions {
+    fn actions(&mut self, _e: u64, stage: usize, _x: &[f64]) -> Result<Vec<f64>, BoxError> {
+        match stage {
+            0 => Ok(vec![self.grasp]),
+            1 => Ok(self.pour.to_vec()),
+            _ => Err(format!("stage {stage} has no action").into()),
+        }
+    }
+}
+
+/// Keeps everything in memory (tests, tools).
+#[derive(Debug, Default)]
+pub struct CollectSink {
+    /// Transitions received.
+    pub transitions: Vec<Transition>,
+    /// Summaries received.
+    pub summaries: Vec<EpisodeSummary>,
+}
+
+impl TransitionSink for CollectSink {
+    fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
+        self.transitions.push(t.clone());
+        Ok(())
+    }
+    fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError> {
+        self.summaries.push(s.clone());
+        Ok(())
+    }
+}
+
+/// Options of one episode beyond the config.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeOptions<'a> {
+    /// Episode index (for messages and sinks).
+    pub index: u64,
+    /// Write per-frame positions into this directory.
+    pub record_dir: Option<&'a Path>,
+}
+
+/// Runs one episode with `seed` (episode index 0, no recording).
+pub fn run_episode(
+    cfg: &SimConfig,
+    seed: u64,
+    source: &mut dyn ActionSource,
+    sink: &mut dyn TransitionSink,
+) -> Result<EpisodeSummary, SimError> {
+    run_episode_with(cfg, seed, &EpisodeOptions::default(), source, sink)
+}
+
+/// Runs one episode with options.
+pub fn run_episode_with(
+    cfg: &SimConfig,
+    seed: u64,
+    opts: &EpisodeOptions<'_>,
+    source: &mut dyn ActionSource,
+    sink: &mut dyn TransitionSink,
+) -> Result<EpisodeSummary, SimError> {
+    let wall = Instant::now();
+    let mut rng = StdRng::seed_from_u64(seed);
+    let rx = sample(&mut rng, cfg.receiver_x);
+    let ry = sample(&mut rng, cfg.receiver_y);
+    let scene = Scene::new(cfg, rx, ry, seed)?;
+    let recorder = match opts.record_dir {
+        Some(dir) => Some(Recorder::create(dir, &scene, cfg)?),
+        None => None,
+    };
+    let mut ep = Runner::new(cfg, scene, recorder);
+    let result = ep.run(opts.index, source, sink);
+    if let Some(r) = ep.recorder.take() {
+        r.finish()?;
+    }
+    let (states, actions, counts, raw, stop_reason) = result?;
+    let x4 = &raw[NUM_STATES - 1];
+    let ret = reward_from_amounts(x4.poured, x4.spilled, cfg.target)?;
+    let total = ep.scene.particles.len();
+    let conserved = counts.iter().all(|c| c.lost == 0 && c.accounted() == total);
+    let summary = EpisodeSummary {
+        episode: opts.index,
+        seed,
+        ret,
+        poured: x4.poured,
+        spilled: x4.spilled,
+        target: cfg.target,
+        duration: ep.scene.time,
+        wall_time: wall.elapsed().as_secs_f64(),
+        particles_conserved: conserved,
+        states,
+        actions,
+        counts,
+        raw,
+        stop_reason,
+        guard_stopped: ep.guard_stopped,
+    };
+    sink.episode_end(&summary).map_err(SimError::Sink)?;
+    Ok(summary)
+}
+
+fn sample(rng: &mut StdRng, r: [f64; 2]) -> f64 {
+    if r[1] > r[0] {
+        rng.random_range(r[0]..r[1])
+    } else {
+        r[0]
+    }
+}
+
+type RunOutput = (
+    Vec<Vec<f64>>,
+    Vec<Vec<f64>>,
+    Vec<Counts>,
+    Vec<RawObservation>,
+    StopReason,
+);
+
+/// Stage labels in recordings.
+pub const STAGE_LABELS: [&str; 6] = ["fill", "grasp", "move", "flow", "settle", "done"];
+
+struct Runner<'c> {
+    cfg: &'c SimConfig,
+    scene: Scene,
+    recorder: Option<Recorder>,
+    stage_label: u8,
+    tilt: f64,
+    dt: f64,
+    steps: u64,
+    // Flow tracking.
+    track_flow: bool,
+    left: Vec<bool>,
+    crossing: Vec<Option<[f64; 2]>>,
+    left_count: usize,
+    // Collision tracking.
+    track_collision: bool,
+    collision: f64,
+    last_force: f64,
+    guard_stopped: bool,
+    src_start: Vec3,
+    rim_start: Vec3,
+    obs: RawObservation,
+}
+
+impl<'c> Runner<'c> {
+    fn new(cfg: &'c SimConfig, scene: Scene, recorder: Option<Recorder>) -> Self {
+        let n = scene.particles.len();
+        Self {
+            cfg,
+            dt: cfg.dt,
+            scene,
+            recorder,
+            stage_label: 0,
+            tilt: 0.0,
+            steps: 0,
+            track_flow: false,
+            left: vec![false; n],
+            crossing: vec![None; n],
+            left_count: 0,
+            track_collision: false,
+            collision: 0.0,
+            last_force: 0.0,
+            guard_stopped: false,
+            src_start: Vec3::ZERO,
+            rim_start: Vec3::ZERO,
+            obs: RawObservation::default(),
+        }
+    }
+
+    fn tick(&mut self) -> Result<(), SimError> {
+        self.scene.step();
+        self.steps += 1;
+        if self.track_collision {
+            let imp = self.scene.receiver_contact_impulse();
+            self.collision += imp;
+            self.last_force = imp / self.dt;
+        }
+        if self.track_flow {
+            self.update_flow();
+        }
+        if let Some(rec) = self.recorder.as_mut() {
+            if self.steps % self.cfg.record_every as u64 == 0 {
+                rec.frame(&self.scene, self.stage_label, self.tilt as f32)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn update_flow(&mut self) {
+        let src = self.scene.source_pose();
+        let rcv = self.scene.receiver_pose();
+        let rim = self.scene.receiver_rim_center();
+        let g = self.scene.geom;
+        let r = self.scene.radius as f32;
+        let inner = (g.src_half - g.wall) as f32;
+        for (i, h) in self.scene.particles.iter().enumerate() {
+            let Some(b) = self.scene.world.bodies.get(*h) else {
+                continue;
+            };
+            let p = b.translation();
+            if !self.left[i] {
+                let l = src.inverse_transform_point(p);
+                let inside =
+                    l.x.abs() <= inner && l.y.abs() <= inner && l.z <= g.src_height as f32 + r;
+                if !inside {
+                    self.left[i] = true;
+                    self.left_count += 1;
+                }
+            }
+            if self.left[i] && self.crossing[i].is_none() && p.z <= rim.z {
+                self.crossing[i] = Some([(p.x - rim.x) as f64, (p.y - rim.y) as f64]);
+            }
+        }
+        let _ = rcv;
+    }
+
+    fn hold(&mut self, seconds: f64) -> Result<(), SimError> {
+        let n = (seconds / self.dt).round() as usize;
+        for _ in 0..n {
+            self.tick()?;
+        }
+        Ok(())
+    }
+
+    /// Moves the wrist in a straight line with a smooth (cubic) profile whose peak speed
+    /// is `speed`. With `guard`, stops when the receiver contact force exceeds the
+    /// guard force; returns whether it stopped.
+    fn move_to(&mut self, target: Vec3, speed: f64, guard: bool) -> Result<bool, SimError> {
+        let p0 = self.scene.wrist_pose.translation;
+        let d = (target - p0).length() as f64;
+        let t = (1.5 * d / speed).max(0.05);
+        let n = (t / self.dt).ceil().max(1.0) as usize;
+        for k in 1..=n {
+            let u = k as f32 / n as f32;
+            let s = u * u * (3.0 - 2.0 * u);
+            self.scene.wrist_pose.translation = p0 + (target - p0) * s;
+            self.tick()?;
+            if guard && self.last_force > self.cfg.scene.guard_force {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    fn set_tilt(&mut self, theta: f64) {
+        self.tilt = theta;
+        self.scene.wrist_pose.rotation = Rotation::from_rotation_y(theta as f32);
+    }
+
+    fn observe_receiver(&mut self) {
+        let rim = self.scene.receiver_rim_center();
+        let rel = rim - self.src_start;
+        self.obs.receiver_center = [rel.x as f64, rel.y as f64, rel.z as f64];
+        let pose = self.scene.receiver_pose();
+        for (k, c) in self.scene.geom.rcv_corners_local().iter().enumerate() {
+            let w = pose.transform_point(*c) - self.src_start;
+            self.obs.receiver_corners[k] = [w.x as f64, w.y as f64, w.z as f64];
+        }
+        let d = rim - self.rim_start;
+        self.obs.receiver_displacement = [d.x as f64, d.y as f64];
+        let lip = self.scene.lip() - rim;
+        self.obs.lip = [lip.x as f64, lip.y as f64, lip.z as f64];
+    }
+
+    fn fractions(&self, c: &Counts) -> (f64, f64) {
+        let n = self.scene.particles.len().max(1) as f64;
+        (c.receiver as f64 / n, c.spilled as f64 / n)
+    }
+
+    fn run(
+        &mut self,
+        episode: u64,
+        source: &mut dyn ActionSource,
+        sink: &mut dyn TransitionSink,
+    ) -> Result<RunOutput, SimError> {
+        let cfg = self.cfg;
+        let set = cfg.feature_set;
+        let bounds = &cfg.bounds;
+        let mut states: Vec<Vec<f64>> = Vec::with_capacity(NUM_STATES);
+        let mut actions: Vec<Vec<f64>> = Vec::new();
+        let mut counts = Vec::with_capacity(NUM_STATES);
+        let mut raws = Vec::with_capacity(NUM_STATES);
+
+        // Fill: the material settles in the source, the receiver on the table.
+        self.stage_label = 0;
+        self.hold(0.35)?;
+        self.src_start = self.scene.source_pose().translation;
+        self.rim_start = self.scene.receiver_rim_center();
+        self.observe_receiver();
+        let x0 = features(set, 0, &self.obs)?;
+        counts.push(self.scene.counts());
+        raws.push(self.obs);
+        states.push(x0);
+
+        // Sub-process 0: grasp at height a0 and lift.
+        self.stage_label = 1;
+        let mut a0 = source
+            .actions(episode, 0, &states[0])
+            .map_err(SimError::Action)?;
+        if a0.len() != 1 {
+            return Err(TaskError::Dim {
+                what: "a0",
+                expected: 1,
+                got: a0.len(),
+            }
+            .into());
+        }
+        bounds.clamp(SubProcess::Grasp, &mut a0);
+        let g = self.scene.geom;
+        let zg = g.grasp_z(a0[0]);
+        let src0 = self.scene.source_pose().translation;
+        let grasp_point = src0 + Vec3::new(0.0, 0.0, zg as f32);
+        let above = Vec3::new(
+            grasp_point.x,
+            grasp_point.y,
+            self.scene.wrist_pose.translation.z,
+        );
+        self.move_to(above, 0.4, false)?;
+        self.move_to(grasp_point, 0.4, false)?;
+        let open0 = self.scene.finger_opening;
+        let n_close = (0.08 / self.dt).round().max(1.0) as usize;
+        for k in 1..=n_close {
+            self.scene.finger_opening = open0 * (1.0 - k as f64 / n_close as f64);
+            self.tick()?;
+        }
+        self.scene
+            .attach_grip(cfg.scene.grip_stiffness, cfg.scene.grip_damping);
+        let lift = grasp_point + Vec3::new(0.0, 0.0, 0.08);
+        self.move_to(lift, cfg.scene.move_speed, false)?;
+        self.hold(0.15)?;
+        let src = self.scene.source_pose();
+        let wrist_local = src.inverse_transform_point(self.scene.wrist_pose.translation);
+        self.obs.grasp_height = wrist_local.z as f64 / g.src_height;
+        self.observe_receiver();
+        let x1 = features(set, 1, &self.obs)?;
+        self.emit(sink, episode, 0, &states[0], &a0, &x1)?;
+        counts.push(self.scene.counts());
+        raws.push(self.obs);
+        states.push(x1);
+        actions.push(a0);
+
+        // Sub-process 1: move the lip to the pouring point a1, approaching from above.
+        self.stage_label = 2;
+        let mut a1 = source
+            .actions(episode, 1, &states[1])
+            .map_err(SimError::Action)?;
+        if a1.len() != 2 {
+            return Err(TaskError::Dim {
+                what: "a1",
+                expected: 2,
+                got: a1.len(),
+            }
+            .into());
+        }
+        bounds.clamp(SubProcess::MoveToPour, &mut a1);
+        let rim = self.scene.receiver_rim_center();
+        let lip_target = rim + Vec3::new(a1[0] as f32, 0.0, a1[1] as f32);
+        // Offset from the wrist to the lip in the upright cup.
+        let lip_off = g.lip_local() - wrist_local;
+        let wrist_target = lip_target - lip_off;
+        let safe_z = (rim.z + 0.04 + wrist_local.z).max(wrist_target.z + 0.03);
+        self.track_collision = true;
+        let cur = self.scene.wrist_pose.translation;
+        let speed = cfg.scene.move_speed;
+        self.move_to(Vec3::new(cur.x, cur.y, safe_z.max(cur.z)), speed, false)?;
+        self.move_to(
+            Vec3::new(wrist_target.x, wrist_target.y, safe_z.max(cur.z)),
+            speed,
+            false,
+        )?;
+        self.guard_stopped = self.move_to(wrist_target, 0.5 * speed, true)?;
+        if self.guard_stopped {
+            // Collision detected: back off upwards a little, as a robot would.
+            let up = self.scene.wrist_pose.translation + Vec3::new(0.0, 0.0, 0.01);
+            self.move_to(up, 0.1, false)?;
+        }
+        self.hold(0.25)?;
+        self.track_collision = false;
+        self.obs.collision = self.collision;
+        self.observe_receiver();
+        let x2 = features(set, 2, &self.obs)?;
+        self.emit(sink, episode, 1, &states[1], &a1, &x2)?;
+        counts.push(self.scene.counts());
+        raws.push(self.obs);
+        states.push(x2);
+        actions.push(a1);
+
+        // Sub-process 2: flow control.
+        self.stage_label = 3;
+        let stop = self.flow_control()?;
+        let rim = self.scene.receiver_rim_center();
+        let c = self.scene.counts();
+        let n = self.scene.particles.len().max(1) as f64;
+        let points: Vec<[f64; 2]> = self.crossing.iter().flatten().copied().collect();
+        let lip = self.scene.lip() - rim;
+        self.obs.flow = FlowStats::from_points(
+            1.0 - c.source as f64 / n,
+            &points,
+            [lip.x as f64, lip.y as f64],
+        );
+        self.observe_receiver();
+        let x3 = features(set, 3, &self.obs)?;
+        self.emit(sink, episode, 2, &states[2], &[], &x3)?;
+        counts.push(c);
+        raws.push(self.obs);
+        states.push(x3);
+
+        // Sub-process 3: flow to amounts (settle).
+        self.stage_label = 4;
+        self.hold(cfg.settle_time)?;
+        let c = self.scene.counts();
+        let (poured, spilled) = self.fractions(&c);
+        self.obs.poured = poured;
+        self.obs.spilled = spilled;
+        self.observe_receiver();
+        let x4 = features(set, 4, &self.obs)?;
+        self.emit(sink, episode, 3, &states[3], &[], &x4)?;
+        counts.push(c);
+        raws.push(self.obs);
+        states.push(x4);
+        self.stage_label = 5;
+        Ok((states, actions, counts, raws, stop))
+    }
+
+    fn emit(
+        &self,
+        sink: &mut dyn TransitionSink,
+        episode: u64,
+        stage: usize,
+        x: &[f64],
+        a: &[f64],
+        y: &[f64],
+    ) -> Result<(), SimError> {
+        let t = Transition {
+            episode,
+            stage,
+            x: x.to_vec(),
+            a: a.to_vec(),
+            y: y.to_vec(),
+            sim_time: self.scene.time,
+        };
+        sink.transition(&t).map_err(SimError::Sink)
+    }
+
+    /// Tip until flow starts, hold while it flows, tip further when it stops; stop on
+    /// target, spill limit, timeout or an empty cup; rotate back.
+    fn flow_control(&mut self) -> Result<StopReason, SimError> {
+        let cfg = self.cfg;
+        let sc = &cfg.scene;
+        self.track_flow = true;
+        let max_tilt = sc.max_tilt_deg.to_radians();
+        let window = (0.15 / self.dt).round().max(1.0) as usize;
+        let mut history: std::collections::VecDeque<usize> =
+            std::collections::VecDeque::with_capacity(window + 1);
+        let start = self.scene.time;
+        let mut flow_started = false;
+        let mut idle_at_max = 0.0;
+        let mut theta = 0.0f64;
+        let stop = loop {
+            let c = self.scene.counts();
+            let (_, spilled) = self.fractions(&c);
+            // The robot weighs what left the source (wrist force), as a scale would.
+            let left = 1.0 - c.source as f64 / self.scene.particles.len().max(1) as f64;
+            if left >= cfg.target {
+                break StopReason::Target;
+            }
+            if spilled >= cfg.spill_limit {
+                break StopReason::SpillLimit;
+            }
+            if self.scene.time - start >= cfg.flow_timeout {
+                break StopReason::Timeout;
+            }
+            history.push_back(self.left_count);
+            if history.len() > window {
+                history.pop_front();
+            }
+            let flowing = history.front().is_some_and(|&old| self.left_count > old);
+            if !flow_started {
+                theta += sc.tip_speed * self.dt;
+                flow_started = self.left_count > 0;
+            } else if !flowing {
+                theta += sc.tip_more_speed * self.dt;
+            }
+            if theta >= max_tilt {
+                theta = max_tilt;
+                if flowing {
+                    idle_at_max = 0.0;
+                } else {
+                    idle_at_max += self.dt;
+                }
+                if idle_at_max > 0.5 {
+                    break StopReason::Empty;
+                }
+            }
+            self.set_tilt(theta);
+            self.tick()?;
+        };
+        // Rotate back.
+        while theta > 0.0 {
+            theta = (theta - sc.rotate_back_speed * self.dt).max(0.0);
+            self.set_tilt(theta);
+            self.tick()?;
+        }
+        self.hold(0.1)?;
+        Ok(stop)
+    }
+}

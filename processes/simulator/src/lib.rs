@@ -1,0 +1,290 @@
+//! The simulator process: a rapier3d pouring scene (DESIGN §4) run episode by episode
+//! as the paper's state machine.
+//!
+//! - [`config`]: TOML + CLI configuration.
+//! - [`scene`]: the physics scene and particle accounting.
+//! - [`episode`]: the behaviour, [`ActionSource`] / [`TransitionSink`] and
+//!   [`run_episode`].
+//! - [`record`], [`render`]: per-frame recordings and PNG frames of them.
+//!
+//! Standalone mode (`simulator --standalone`) uses a built-in action source (random or
+//! fixed actions); bus mode (the default once wired) plugs a bus client into the same
+//! two traits.
+
+pub mod config;
+pub mod episode;
+pub mod record;
+pub mod render;
+pub mod scene;
+
+pub use config::{ActionMode, SimConfig};
+pub use episode::{
+    ActionSource, BoxError, CollectSink, EpisodeOptions, EpisodeSummary, FixedActions,
+    RandomActions, SimError, Transition, TransitionSink, run_episode, run_episode_with,
+};
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+use tasklevel_task::FeatureSet;
+
+/// Command line of the `simulator` binary.
+#[derive(Debug, Parser)]
+#[command(name = "simulator", about = "rapier3d pouring simulator (tasklevel)")]
+pub struct Cli {
+    /// Subcommand (default: run episodes).
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// Run options.
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Render frames of a recording to PNG (side and top views).
+    Render(RenderArgs),
+    /// Print the default configuration as TOML.
+    PrintConfig,
+}
+
+/// Options of the render command.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    /// Recording directory of one episode (contains scene.toml and frames.bin).
+    #[arg(long)]
+    pub record: PathBuf,
+    /// Output directory for the PNGs.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of frames to render, spread over the pour.
+    #[arg(long, default_value_t = 6)]
+    pub frames: usize,
+}
+
+/// Options of a run (episodes).
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Standalone mode: built-in action source, no bus.
+    #[arg(long)]
+    pub standalone: bool,
+    /// TOML config file (keys: see `simulator print-config`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Number of spheres.
+    #[arg(long)]
+    pub particles: Option<usize>,
+    /// Sphere radius, m.
+    #[arg(long)]
+    pub radius: Option<f64>,
+    /// Time step, s.
+    #[arg(long)]
+    pub dt: Option<f64>,
+    /// rapier length_unit.
+    #[arg(long)]
+    pub length_unit: Option<f64>,
+    /// Target amount (fraction).
+    #[arg(long)]
+    pub target: Option<f64>,
+    /// Receiver x range "lo,hi", m.
+    #[arg(long, value_parser = parse_range)]
+    pub receiver_x: Option<[f64; 2]>,
+    /// Receiver y range "lo,hi", m.
+    #[arg(long, value_parser = parse_range)]
+    pub receiver_y: Option<[f64; 2]>,
+    /// Spill limit (fraction).
+    #[arg(long)]
+    pub spill_limit: Option<f64>,
+    /// Flow control timeout, s.
+    #[arg(long)]
+    pub timeout: Option<f64>,
+    /// Run seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// State features: compact or redundant.
+    #[arg(long)]
+    pub feature_set: Option<FeatureSet>,
+    /// Episodes to run (0 = forever).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Fixed actions "a0,x,z" instead of random ones (standalone).
+    #[arg(long, value_parser = parse_actions)]
+    pub actions: Option<[f64; 3]>,
+    /// Record every episode into DIR/episode_NNNN/.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Only warnings and errors.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn parse_floats<const N: usize>(s: &str) -> Result<[f64; N], String> {
+    let v: Result<Vec<f64>, _> = s.split(',').map(|x| x.trim().parse::<f64>()).collect();
+    let v = v.map_err(|e| format!("{s:?}: {e}"))?;
+    v.try_into()
+        .map_err(|v: Vec<f64>| format!("expected {N} comma-separated numbers, got {}", v.len()))
+}
+
+fn parse_range(s: &str) -> Result<[f64; 2], String> {
+    parse_floats::<2>(s)
+}
+
+fn parse_actions(s: &str) -> Result<[f64; 3], String> {
+    parse_floats::<3>(s)
+}
+
+impl RunArgs {
+    /// The config file (or defaults) with the flags applied, validated.
+    pub fn config(&self) -> anyhow::Result<SimConfig> {
+        let mut c = match &self.config {
+            Some(p) => SimConfig::load(p)?,
+            None => SimConfig::default(),
+        };
+        macro_rules! set {
+            ($($f:ident => $k:ident),*) => {$(if let Some(v) = self.$f { c.$k = v; })*};
+        }
+        set!(particles => particles, dt => dt, length_unit => length_unit, target => target,
+             receiver_x => receiver_x, receiver_y => receiver_y, spill_limit => spill_limit,
+             timeout => flow_timeout, seed => seed, feature_set => feature_set,
+             episodes => episodes);
+        if let Some(r) = self.radius {
+            c.radius = Some(r);
+        }
+        if let Some([g, x, z]) = self.actions {
+            c.actions.mode = ActionMode::Fixed;
+            c.actions.grasp = g;
+            c.actions.pour_x = x;
+            c.actions.pour_z = z;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// Logs each transition at debug level.
+#[derive(Debug, Default)]
+pub struct LogSink;
+
+impl TransitionSink for LogSink {
+    fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
+        tracing::debug!(episode = t.episode, stage = t.stage, x = ?t.x, a = ?t.a, y = ?t.y, "transition");
+        Ok(())
+    }
+    fn episode_end(&mut self, _s: &EpisodeSummary) -> Result<(), BoxError> {
+        Ok(())
+    }
+}
+
+fn fmt_vec(v: &[f64]) -> String {
+    let parts: Vec<String> = v.iter().map(|x| format!("{x:.4}")).collect();
+    format!("[{}]", parts.join(", "))
+}
+
+/// Runs episodes in standalone mode with the built-in action source; prints each
+/// stage state and the summary unless `quiet`.
+pub fn run_standalone(
+    cfg: &SimConfig,
+    record: Option<&std::path::Path>,
+    quiet: bool,
+) -> anyhow::Result<Vec<EpisodeSummary>> {
+    let mut source: Box<dyn ActionSource> = match cfg.actions.mode {
+        ActionMode::Random => Box::new(RandomActions::new(cfg.seed, cfg.bounds.clone())),
+        ActionMode::Fixed => Box::new(FixedActions {
+            grasp: cfg.actions.grasp,
+            pour: [cfg.actions.pour_x, cfg.actions.pour_z],
+        }),
+    };
+    let mut sink = LogSink;
+    let mut out = Vec::new();
+    let mut k = 0u64;
+    while cfg.episodes == 0 || k < cfg.episodes {
+        let dir = record.map(|d| d.join(format!("episode_{k:04}")));
+        let opts = EpisodeOptions {
+            index: k,
+            record_dir: dir.as_deref(),
+        };
+        let s = run_episode_with(
+            cfg,
+            cfg.seed.wrapping_add(k),
+            &opts,
+            source.as_mut(),
+            &mut sink,
+        )
+        .with_context(|| format!("episode {k}"))?;
+        if !quiet {
+            for (n, x) in s.states.iter().enumerate() {
+                println!("episode {k} x{n} = {}", fmt_vec(x));
+            }
+            for (n, c) in s.counts.iter().enumerate() {
+                println!(
+                    "episode {k} counts{n}: source {} receiver {} flight {} spilled {} lost {}",
+                    c.source, c.receiver, c.flight, c.spilled, c.lost
+                );
+            }
+            for (n, a) in s.actions.iter().enumerate() {
+                println!("episode {k} a{n} = {}", fmt_vec(a));
+            }
+        }
+        tracing::info!(
+            episode = k,
+            ret = format!("{:.4}", s.ret),
+            poured = format!("{:.3}", s.poured),
+            spilled = format!("{:.3}", s.spilled),
+            duration = format!("{:.2}", s.duration),
+            wall = format!("{:.2}", s.wall_time),
+            conserved = s.particles_conserved,
+            stop = ?s.stop_reason,
+            "episode"
+        );
+        if !quiet {
+            println!(
+                "episode {k} summary: return {:.4} poured {:.3} spilled {:.3} duration {:.2} s wall {:.2} s conserved {} stop {:?}",
+                s.ret,
+                s.poured,
+                s.spilled,
+                s.duration,
+                s.wall_time,
+                s.particles_conserved,
+                s.stop_reason
+            );
+        }
+        out.push(s);
+        k += 1;
+    }
+    Ok(out)
+}
+
+/// Entry point of the binary.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    let level = if cli.run.quiet { "warn" } else { "info" };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+    match cli.command {
+        Some(Command::PrintConfig) => {
+            print!("{}", SimConfig::default().to_toml());
+            Ok(())
+        }
+        Some(Command::Render(a)) => {
+            let files = render::render_recording(&a.record, &a.out, a.frames)?;
+            for f in files {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
+        None => {
+            let cfg = cli.run.config()?;
+            if !cli.run.standalone {
+                anyhow::bail!(
+                    "bus mode is not yet wired (the IPC layer is being added); run with --standalone"
+                );
+            }
+            run_standalone(&cfg, cli.run.record.as_deref(), cli.run.quiet)?;
+            Ok(())
+        }
+    }
+}
