@@ -104,10 +104,10 @@ pub struct DdpConfig {
     /// A start stops when its projected gradient (normalised units, 2-norm) falls below
     /// this. Default 1e-12.
     pub gradient_tolerance: f64,
-    /// A start stops after `patience` consecutive iterations improving `J` by at most
-    /// `value_tolerance · (1 + |J|)`. Default 1e-12.
+    /// A start stops after `patience` consecutive trials changing `J` by at most
+    /// `value_tolerance · (1 + |J|)`. Default 1e-10.
     pub value_tolerance: f64,
-    /// See `value_tolerance`. Default 3.
+    /// See `value_tolerance`. Default 2.
     pub patience: usize,
     /// Seed of the random starts.
     pub seed: u64,
@@ -125,8 +125,8 @@ impl Default for DdpConfig {
             max_iterations: 100,
             step_tolerance: 1e-9,
             gradient_tolerance: 1e-12,
-            value_tolerance: 1e-12,
-            patience: 3,
+            value_tolerance: 1e-10,
+            patience: 2,
             seed: 0,
             max_time: None,
         }
@@ -698,7 +698,10 @@ fn qn_direction(st: &Start, pg: &DVector<f64>, initial: f64, max_step: f64) -> D
 
 fn update(st: &mut Start, cfg: &DdpConfig, u_new: DVector<f64>, j_new: f64, g_new: DVector<f64>) {
     let improvement = j_new - st.j;
+    // A trial that changes J by no more than the tolerance (accepted or not) counts
+    // towards stopping.
     let small = improvement.abs() <= cfg.value_tolerance * (1.0 + st.j.abs());
+    st.stall = if small { st.stall + 1 } else { 0 };
     match cfg.step {
         StepRule::Backtracking {
             grow,
@@ -707,7 +710,6 @@ fn update(st: &mut Start, cfg: &DdpConfig, u_new: DVector<f64>, j_new: f64, g_ne
             ..
         } => {
             if j_new.is_finite() && j_new > st.j {
-                st.stall = if small { st.stall + 1 } else { 0 };
                 st.u = u_new;
                 st.j = j_new;
                 st.g = g_new;
@@ -720,7 +722,6 @@ fn update(st: &mut Start, cfg: &DdpConfig, u_new: DVector<f64>, j_new: f64, g_ne
             let s = &u_new - &st.u;
             let armijo = j_new >= st.j + 1e-4 * st.g.dot(&s);
             if j_new.is_finite() && j_new > st.j && armijo {
-                st.stall = if small { st.stall + 1 } else { 0 };
                 // Minimisation of f = −J: y = ∇f(new) − ∇f(old) = −(g_new − g_old).
                 let y = &st.g - &g_new;
                 let sy = s.dot(&y);
@@ -748,7 +749,6 @@ fn update(st: &mut Start, cfg: &DdpConfig, u_new: DVector<f64>, j_new: f64, g_ne
             }
         }
         StepRule::Adam { .. } | StepRule::AdaDelta { .. } => {
-            st.stall = if small { st.stall + 1 } else { 0 };
             if j_new.is_finite() {
                 st.u = u_new;
                 st.j = j_new;
