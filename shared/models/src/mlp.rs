@@ -244,6 +244,30 @@ impl Mlp {
         s: &mut TrainScratch,
         rng: &mut StdRng,
     ) -> f64 {
+        let l = self.loss_grad(x, t, loss, dropout, s, rng);
+        opt.begin_step();
+        for layer in 0..self.w.len() {
+            opt.update(2 * layer, self.w[layer].as_mut_slice(), s.gw[layer].as_slice());
+            opt.update(2 * layer + 1, &mut self.b[layer], &s.gb[layer]);
+        }
+        l
+    }
+
+    /// Gradient of layer `l`'s weights and bias from the last [`loss_grad`](Self::loss_grad).
+    pub fn scratch_grad<'a>(&self, s: &'a TrainScratch, l: usize) -> (&'a DMatrix<f64>, &'a [f64]) {
+        (&s.gw[l], &s.gb[l])
+    }
+
+    /// Loss of a batch and its gradient (left in the scratch), with dropout when > 0.
+    pub fn loss_grad(
+        &self,
+        x: &DMatrix<f64>,
+        t: &DMatrix<f64>,
+        loss: Loss,
+        dropout: f64,
+        s: &mut TrainScratch,
+        rng: &mut StdRng,
+    ) -> f64 {
         let nl = self.w.len();
         let n = x.ncols();
         s.h.resize_with(nl + 1, || DMatrix::zeros(0, 0));
@@ -329,11 +353,6 @@ impl Mlp {
                     *d *= m;
                 }
             }
-        }
-        opt.begin_step();
-        for l in 0..nl {
-            opt.update(2 * l, self.w[l].as_mut_slice(), s.gw[l].as_slice());
-            opt.update(2 * l + 1, &mut self.b[l], &s.gb[l]);
         }
         total / cnt
     }

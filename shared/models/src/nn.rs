@@ -39,6 +39,10 @@ pub struct NnConfig {
     pub bias_init_err: (f64, f64),
     /// Standardise inputs and outputs from the data (inside the model).
     pub standardize: bool,
+    /// Smallest standard deviation used for standardising (raw units): a coordinate that
+    /// barely varies in the data is not blown up, so an unusual value of it at query
+    /// time does not become a huge normalised input.
+    pub std_floor: f64,
     /// Gradient of E[y]: exact or the original's mean path only.
     pub gradient: GradientMode,
     /// Fast (vectorised, erfc ~1e-7) or precise (libm) special functions.
@@ -62,6 +66,7 @@ impl NnConfig {
             bias_init_mean: (-1.0, 1.0),
             bias_init_err: (0.0, 0.5),
             standardize: false,
+            std_floor: 1e-3,
             gradient: GradientMode::Exact,
             special: SpecialFns::Fast,
             min_samples: 3,
@@ -69,11 +74,15 @@ impl NnConfig {
         }
     }
 
-    /// The paper's architecture and losses with Adam (lr 1e-3) and standardisation.
+    /// The paper's architecture and losses with Adam (lr 1e-3), standardisation, and a
+    /// finer stopping threshold (1e-4: the error net's loss is small, and 1e-3 stops it
+    /// after a few hundred updates).
     pub fn adam(seed: u64) -> Self {
+        let mut t = TrainConfig::adam();
+        t.stop_stddev = 1e-4;
         Self {
-            train_mean: TrainConfig::adam(),
-            train_err: TrainConfig::adam(),
+            train_mean: t.clone(),
+            train_err: t,
             standardize: true,
             ..Self::paper(seed)
         }
@@ -99,6 +108,9 @@ impl NnConfig {
         }
         self.train_mean.validate().map_err(|e| bad(format!("train_mean: {e}")))?;
         self.train_err.validate().map_err(|e| bad(format!("train_err: {e}")))?;
+        if !(self.std_floor > 0.0 && self.std_floor.is_finite()) {
+            return Err(bad(format!("std_floor {} must be > 0", self.std_floor)));
+        }
         if !(self.error_neg_weight >= 0.0 && self.error_neg_weight.is_finite()) {
             return Err(bad(format!("error_neg_weight {}", self.error_neg_weight)));
         }
@@ -122,7 +134,7 @@ impl Affine {
     }
 
     /// From the rows of a `d × N` column-major data block.
-    fn from_data(data: &[f64], d: usize) -> Self {
+    fn from_data(data: &[f64], d: usize, floor: f64) -> Self {
         let n = data.len() / d.max(1);
         let mut mean = vec![0.0; d];
         let mut std = vec![1.0; d];
@@ -134,7 +146,7 @@ impl Affine {
             let var = (0..n).map(|i| (data[i * d + j] - m).powi(2)).sum::<f64>() / n as f64;
             let s = var.sqrt();
             mean[j] = m;
-            std[j] = if s > 1e-12 * (1.0 + m.abs()) { s } else { 1.0 };
+            std[j] = s.max(floor);
         }
         Self { mean, std }
     }
@@ -433,8 +445,8 @@ impl StochasticNn {
         }
         // Standardisation from all data; warm start keeps the raw-unit function intact.
         if self.config.standardize {
-            let nx = Affine::from_data(&self.data_x, self.in_dim);
-            let ny = Affine::from_data(&self.data_y, self.out_dim);
+            let nx = Affine::from_data(&self.data_x, self.in_dim, self.config.std_floor);
+            let ny = Affine::from_data(&self.data_y, self.out_dim, self.config.std_floor);
             if self.num_train > 0 {
                 let (ox, oy) = (&self.norm_x, &self.norm_y);
                 self.mean_net.restandardise(

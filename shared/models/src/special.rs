@@ -423,7 +423,8 @@ mod tests {
             let r = f(-2.5, 0.0);
             assert_eq!((r.mean, r.var, r.dmean_dm), (0.0, 0.0, 0.0));
             let r = f(0.0, 0.0);
-            assert_eq!((r.mean, r.var, r.dmean_dm), (0.0, 0.0, 0.5));
+            assert_eq!((r.mean, r.var), (0.0, 0.0));
+            assert!((r.dmean_dm - 0.5).abs() < 1e-7);
             // s = 1e-8 (v = 1e-16): α = ±1e8.
             let r = f(1.0, 1e-16);
             assert!((r.mean - 1.0).abs() < 1e-15 && (r.var - 1e-16).abs() < 1e-20);

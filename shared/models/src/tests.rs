@@ -1,0 +1,798 @@
+//! Crate-level tests: propagation vs Monte Carlo, VJP vs finite differences, training
+//! gradients, learning with a calibrated error model, k-fold error on the original
+//! simulator's samples, serialisation round trips and corruption, LWR.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use crate::gemm::{Op, matmul};
+use crate::mlp::{GradientMode, Loss, Mlp, TrainScratch};
+use crate::special::SpecialFns;
+use crate::train::TrainConfig;
+use crate::{
+    AnyModel, BatchCov, GaussianBatch, Lwr, LwrConfig, ModelError, NnConfig, OnlineModel, StochasticModel,
+    StochasticNn,
+};
+use nalgebra::DMatrix;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+fn randn(rng: &mut StdRng, r: usize, c: usize) -> DMatrix<f64> {
+    DMatrix::from_fn(r, c, |_, _| rng.sample(StandardNormal))
+}
+
+/// A random SPD covariance with the given scale.
+fn rand_cov(rng: &mut StdRng, d: usize, scale: f64) -> DMatrix<f64> {
+    let a = randn(rng, d, d) * scale;
+    &a * a.transpose() + DMatrix::identity(d, d) * (0.05 * scale * scale)
+}
+
+/// Monte Carlo of a deterministic net under N(μ, Σ): per-sample outputs and, for a net
+/// with one hidden layer, the hidden activations.
+fn mc_outputs(net: &Mlp, mu: &[f64], sigma: &DMatrix<f64>, n: usize, rng: &mut StdRng) -> DMatrix<f64> {
+    let d = mu.len();
+    let l = sigma.clone().cholesky().unwrap().l();
+    let z = randn(rng, d, n);
+    let mut x = &l * z;
+    for mut c in x.column_iter_mut() {
+        for j in 0..d {
+            c[j] += mu[j];
+        }
+    }
+    net.forward(&x)
+}
+
+/// Standard error of each row's sample variance, from the 4th central moment.
+fn var_se_rows(y: &DMatrix<f64>, mean: &[f64], var: &[f64]) -> Vec<f64> {
+    let n = y.ncols() as f64;
+    (0..y.nrows())
+        .map(|j| {
+            let mu4 = y.row(j).iter().map(|v| (v - mean[j]).powi(4)).sum::<f64>() / n;
+            ((mu4 - var[j] * var[j]).max(0.0) / n).sqrt()
+        })
+        .collect()
+}
+
+fn mean_var_rows(y: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>, DMatrix<f64>) {
+    let n = y.ncols() as f64;
+    let mean: Vec<f64> = (0..y.nrows()).map(|j| y.row(j).sum() / n).collect();
+    let mut cov = DMatrix::zeros(y.nrows(), y.nrows());
+    for c in y.column_iter() {
+        for j in 0..y.nrows() {
+            for k in 0..y.nrows() {
+                cov[(j, k)] += (c[j] - mean[j]) * (c[k] - mean[k]);
+            }
+        }
+    }
+    cov /= n - 1.0;
+    let var = (0..y.nrows()).map(|j| cov[(j, j)]).collect();
+    (mean, var, cov)
+}
+
+#[test]
+fn one_hidden_layer_propagation_matches_monte_carlo() {
+    let mut rng = StdRng::seed_from_u64(3);
+    let net = Mlp::new(&[3, 24, 2], (-1.0, 1.0), &mut rng).unwrap();
+    for trial in 0..3 {
+        let mu: Vec<f64> = (0..3).map(|_| rng.sample::<f64, _>(StandardNormal) * 0.7).collect();
+        let sigma = rand_cov(&mut rng, 3, 0.5);
+        let batch_mu = DMatrix::from_column_slice(3, 1, &mu);
+        let prop = net.propagate(&batch_mu, &BatchCov::Full(vec![sigma.clone()]), SpecialFns::Fast, None);
+        // Hidden layer exactly: p = W1 x + b1 is Gaussian per unit.
+        const N: usize = 1_000_000;
+        let l = sigma.clone().cholesky().unwrap().l();
+        let mut x = &l * randn(&mut rng, 3, N);
+        for mut c in x.column_iter_mut() {
+            for j in 0..3 {
+                c[j] += mu[j];
+            }
+        }
+        let mut h = matmul(net.weight(0), Op::N, &x, Op::N);
+        for mut c in h.column_iter_mut() {
+            for j in 0..24 {
+                c[j] = (c[j] + net.bias(0)[j]).max(0.0);
+            }
+        }
+        let (hm, hv, _) = mean_var_rows(&h);
+        let hse = var_se_rows(&h, &hm, &hv);
+        let u = prop.last_var.as_ref().unwrap();
+        // Output mean: exact (linear in the hidden means).
+        let y = matmul(net.weight(1), Op::N, &h, Op::N);
+        let (ym, yv, ycov) = mean_var_rows(&y);
+        for j in 0..2 {
+            let se = (yv[j] / N as f64).sqrt();
+            let got = prop.mean[(j, 0)] - net.bias(1)[j];
+            assert!((got - ym[j]).abs() < 5.0 * se, "trial {trial} output mean {j}: {got} vs {} (se {se:e})", ym[j]);
+        }
+        for k in 0..24 {
+            let se = hse[k] + 1e-15;
+            assert!((u[(k, 0)] - hv[k]).abs() < 5.0 * se, "trial {trial} hidden var {k}: {} vs {}", u[(k, 0)], hv[k]);
+        }
+        // Output covariance: W2 diag(v) W2ᵀ is exactly what the diagonal approximation
+        // claims; compare with that oracle from the MC variances.
+        let covs = net.output_covs(u);
+        let w2 = net.weight(1);
+        let oracle = w2 * DMatrix::from_diagonal(&nalgebra::DVector::from_vec(hv.clone())) * w2.transpose();
+        let rel = (&covs[0] - &oracle).abs().max() / oracle.abs().max();
+        assert!(rel < 0.01, "trial {trial}: diag-approx output cov off by {rel}");
+        // The true output covariance includes the hidden correlations the approximation
+        // drops; print how far that is on this net.
+        println!(
+            "1-hidden trial {trial}: output var pred {:?} MC (full) {:?}",
+            (covs[0][(0, 0)], covs[0][(1, 1)]),
+            (ycov[(0, 0)], ycov[(1, 1)])
+        );
+    }
+}
+
+#[test]
+fn hidden_means_match_monte_carlo() {
+    // Hidden-layer means through a two-layer net's first layer: mean of ReLU exactly.
+    let mut rng = StdRng::seed_from_u64(5);
+    let net = Mlp::new(&[2, 12, 1], (-1.0, 1.0), &mut rng).unwrap();
+    let mu = DMatrix::from_column_slice(2, 1, &[0.3, -0.4]);
+    let var = DMatrix::from_column_slice(2, 1, &[0.6, 0.2]);
+    let prop = net.propagate(&mu, &BatchCov::Diagonal(var.clone()), SpecialFns::Precise, None);
+    let sigma = DMatrix::from_diagonal(&var.column(0).into_owned());
+    let y = mc_outputs(&net, &[0.3, -0.4], &sigma, 1_000_000, &mut rng);
+    let (m, v, _) = mean_var_rows(&y);
+    let se = (v[0] / 1e6).sqrt();
+    assert!((prop.mean[(0, 0)] - m[0]).abs() < 5.0 * se, "{} vs {}", prop.mean[(0, 0)], m[0]);
+}
+
+#[test]
+fn deep_propagation_is_close_to_monte_carlo() {
+    let mut rng = StdRng::seed_from_u64(9);
+    let mut worst_mean = 0.0f64;
+    let mut var_ratios = Vec::new();
+    let (mut err_prop, mut err_plugin) = (0.0, 0.0);
+    for _ in 0..4 {
+        let net = Mlp::new(&[3, 32, 32, 32, 2], (-1.0, 1.0), &mut rng).unwrap();
+        let mu: Vec<f64> = (0..3).map(|_| rng.sample::<f64, _>(StandardNormal) * 0.5).collect();
+        let sigma = rand_cov(&mut rng, 3, 0.15);
+        let prop = net.propagate(
+            &DMatrix::from_column_slice(3, 1, &mu),
+            &BatchCov::Full(vec![sigma.clone()]),
+            SpecialFns::Fast,
+            None,
+        );
+        let covs = net.output_covs(prop.last_var.as_ref().unwrap());
+        let y = mc_outputs(&net, &mu, &sigma, 200_000, &mut rng);
+        let (m, v, _) = mean_var_rows(&y);
+        let plug = net.forward(&DMatrix::from_column_slice(3, 1, &mu));
+        for j in 0..2 {
+            err_prop += (prop.mean[(j, 0)] - m[j]).abs() / v[j].sqrt();
+            err_plugin += (plug[(j, 0)] - m[j]).abs() / v[j].sqrt();
+            worst_mean = worst_mean.max((prop.mean[(j, 0)] - m[j]).abs() / v[j].sqrt());
+            var_ratios.push(covs[0][(j, j)] / v[j]);
+        }
+    }
+    println!(
+        "deep nets: worst |mean error|/sd = {worst_mean:.3} (sum {err_prop:.3}; F(μ) plug-in sum {err_plugin:.3}), \
+         var ratios pred/MC = {var_ratios:.3?}"
+    );
+    // The diagonal approximation drops the correlations between hidden units, which are
+    // strong here (32 units driven by a 3-D input): observed mean errors up to ~0.4 sd
+    // and variance ratios 0.5–2.9 on these random 3×32 nets (the one-hidden-layer test
+    // prints the same effect on the output variance). The propagated mean must still be
+    // clearly better than ignoring the input distribution (F(μ)).
+    assert!(worst_mean < 0.6, "mean error {worst_mean} sd");
+    assert!(var_ratios.iter().all(|r| (0.25..4.0).contains(r)), "var ratios {var_ratios:?}");
+    assert!(err_prop < 0.7 * err_plugin, "propagation {err_prop} vs plug-in {err_plugin}");
+}
+
+/// A trained small NN (standardised) on a smooth 3 → 2 function.
+fn trained_nn(seed: u64, special: SpecialFns) -> StochasticNn {
+    let mut cfg = NnConfig::fast(seed);
+    cfg.hidden = vec![24, 24];
+    cfg.special = special;
+    cfg.train_mean.max_updates = 300;
+    cfg.train_err.max_updates = 300;
+    let mut nn = StochasticNn::new(3, 2, cfg).unwrap();
+    let mut rng = StdRng::seed_from_u64(seed + 100);
+    let x: DMatrix<f64> = DMatrix::from_fn(3, 60, |_, _| rng.random_range(-1.0..1.0) * 2.0 + 1.0);
+    let y = DMatrix::from_fn(2, 60, |j, i| {
+        let c = x.column(i);
+        if j == 0 { (c[0] * c[1]).sin() + c[2] } else { c[0] * 10.0 - c[2].powi(2) }
+    });
+    nn.add_samples(&x, &y).unwrap();
+    assert!(nn.retrain().unwrap().trained);
+    nn
+}
+
+fn mean_of(nn: &dyn StochasticModel, mu: &DMatrix<f64>, cov: &BatchCov) -> DMatrix<f64> {
+    nn.predict(&GaussianBatch {
+        mean: mu.clone(),
+        cov: cov.clone(),
+    })
+    .unwrap()
+    .mean
+}
+
+/// Central finite differences of gᵢᵀ E[yᵢ] w.r.t. each input mean.
+fn fd_vjp(m: &dyn StochasticModel, mu: &DMatrix<f64>, cov: &BatchCov, g: &DMatrix<f64>, h: f64) -> DMatrix<f64> {
+    let mut out = DMatrix::zeros(mu.nrows(), mu.ncols());
+    for j in 0..mu.nrows() {
+        let mut p = mu.clone();
+        let mut q = mu.clone();
+        for i in 0..mu.ncols() {
+            p[(j, i)] += h;
+            q[(j, i)] -= h;
+        }
+        let (yp, yq) = (mean_of(m, &p, cov), mean_of(m, &q, cov));
+        for i in 0..mu.ncols() {
+            out[(j, i)] = (yp.column(i) - yq.column(i)).dot(&g.column(i)) / (2.0 * h);
+        }
+    }
+    out
+}
+
+fn rel_err(a: &DMatrix<f64>, b: &DMatrix<f64>) -> f64 {
+    (a - b).norm() / b.norm().max(1e-300)
+}
+
+#[test]
+fn vjp_matches_finite_differences() {
+    let mut rng = StdRng::seed_from_u64(21);
+    let nn = trained_nn(1, SpecialFns::Precise);
+    let n = 6;
+    let mu = DMatrix::from_fn(3, n, |_, _| rng.random_range(-1.0..3.0));
+    let g = randn(&mut rng, 2, n);
+    let diag = BatchCov::Diagonal(DMatrix::from_fn(3, n, |_, _| rng.random_range(0.05..0.8)));
+    let full = BatchCov::Full((0..n).map(|_| rand_cov(&mut rng, 3, 0.4)).collect());
+    for (name, cov) in [("diagonal", &diag), ("full", &full), ("zero", &BatchCov::Zero)] {
+        let batch = GaussianBatch {
+            mean: mu.clone(),
+            cov: cov.clone(),
+        };
+        let (_, tape) = nn.predict_with_tape(&batch).unwrap();
+        let vjp = nn.vjp_mean(&tape, &g).unwrap();
+        let fd = fd_vjp(&nn, &mu, cov, &g, 1e-5);
+        let e = rel_err(&vjp, &fd);
+        println!("VJP vs FD ({name}, precise erfc): relative error {e:e}");
+        assert!(e <= 1e-6, "{name}: VJP relative error {e:e}");
+    }
+    // The mean-path-only gradient (the original's) is measurably different with input
+    // variance, and identical for deterministic inputs.
+    let mut orig = nn.clone();
+    orig.set_gradient_mode(GradientMode::MeanPathOnly);
+    let batch = GaussianBatch {
+        mean: mu.clone(),
+        cov: diag.clone(),
+    };
+    let (_, t1) = orig.predict_with_tape(&batch).unwrap();
+    let v1 = orig.vjp_mean(&t1, &g).unwrap();
+    let fd = fd_vjp(&nn, &mu, &diag, &g, 1e-5);
+    let e_orig = rel_err(&v1, &fd);
+    println!("mean-path-only gradient vs FD (diagonal): relative error {e_orig:e}");
+    assert!(e_orig > 1e-3, "mean-path-only should differ from the exact gradient");
+    let det = GaussianBatch::deterministic(mu.clone());
+    let (_, t2) = orig.predict_with_tape(&det).unwrap();
+    let (_, t3) = nn.predict_with_tape(&det).unwrap();
+    assert_eq!(orig.vjp_mean(&t2, &g).unwrap(), nn.vjp_mean(&t3, &g).unwrap());
+}
+
+#[test]
+fn vjp_with_fast_erfc_is_close_to_finite_differences() {
+    // With the 1.2e-7 erfc the propagated mean is a slightly different function, whose
+    // derivative differs from the analytic one by α·ε'(α): observed ~1e-7..1e-6.
+    let mut rng = StdRng::seed_from_u64(22);
+    let nn = trained_nn(2, SpecialFns::Fast);
+    let mu = DMatrix::from_fn(3, 5, |_, _| rng.random_range(-1.0..3.0));
+    let g = randn(&mut rng, 2, 5);
+    let cov = BatchCov::Diagonal(DMatrix::from_fn(3, 5, |_, _| rng.random_range(0.05..0.8)));
+    let (_, tape) = nn
+        .predict_with_tape(&GaussianBatch {
+            mean: mu.clone(),
+            cov: cov.clone(),
+        })
+        .unwrap();
+    let vjp = nn.vjp_mean(&tape, &g).unwrap();
+    let e = rel_err(&vjp, &fd_vjp(&nn, &mu, &cov, &g, 1e-4));
+    println!("VJP vs FD (fast erfc): relative error {e:e}");
+    assert!(e <= 2e-5, "fast VJP relative error {e:e}");
+}
+
+#[test]
+fn training_gradient_matches_finite_differences() {
+    let mut rng = StdRng::seed_from_u64(4);
+    let net = Mlp::new(&[3, 7, 5, 2], (-1.0, 1.0), &mut rng).unwrap();
+    let x = randn(&mut rng, 3, 6);
+    let t = randn(&mut rng, 2, 6);
+    for loss in [Loss::Squared, Loss::Asymmetric { neg_weight: 0.1 }] {
+        let mut s = TrainScratch::default();
+        net.loss_grad(&x, &t, loss, 0.0, &mut s, &mut rng);
+        for l in 0..3 {
+            let (gw, gb) = net.scratch_grad(&s, l);
+            let (gw, gb) = (gw.clone(), gb.to_vec());
+            for idx in [0, 3, gw.len() - 1] {
+                let mut p = net.clone();
+                let mut q = net.clone();
+                let h = 1e-6;
+                p.layer_mut(l).0.as_mut_slice()[idx] += h;
+                q.layer_mut(l).0.as_mut_slice()[idx] -= h;
+                let mut s2 = TrainScratch::default();
+                let fd = (p.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng)
+                    - q.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng))
+                    / (2.0 * h);
+                let a = gw.as_slice()[idx];
+                assert!((a - fd).abs() < 1e-6 * (1.0 + fd.abs()), "{loss:?} layer {l} w[{idx}]: {a} vs {fd}");
+            }
+            let mut p = net.clone();
+            let mut q = net.clone();
+            p.layer_mut(l).1[0] += 1e-6;
+            q.layer_mut(l).1[0] -= 1e-6;
+            let mut s2 = TrainScratch::default();
+            let fd = (p.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng)
+                - q.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng))
+                / 2e-6;
+            assert!((gb[0] - fd).abs() < 1e-6 * (1.0 + fd.abs()), "{loss:?} layer {l} bias");
+        }
+    }
+}
+
+#[test]
+fn restandardise_keeps_the_raw_function() {
+    let mut rng = StdRng::seed_from_u64(8);
+    let mut net = Mlp::new(&[2, 9, 2], (-1.0, 1.0), &mut rng).unwrap();
+    let (oxm, oxs) = (vec![0.5, -1.0], vec![2.0, 0.3]);
+    let (nxm, nxs) = (vec![0.1, 0.4], vec![1.1, 0.7]);
+    let (oym, oys) = (vec![3.0, -2.0], vec![0.5, 4.0]);
+    let (nym, nys) = (vec![1.0, 0.0], vec![2.0, 1.5]);
+    let raw = DMatrix::from_column_slice(2, 3, &[0.3, 0.2, -1.0, 2.0, 4.0, -0.5]);
+    let eval = |net: &Mlp, xm: &[f64], xs: &[f64], ym: &[f64], ys: &[f64]| {
+        let xn = DMatrix::from_fn(2, 3, |r, c| (raw[(r, c)] - xm[r]) / xs[r]);
+        let y = net.forward(&xn);
+        DMatrix::from_fn(2, 3, |r, c| y[(r, c)] * ys[r] + ym[r])
+    };
+    let before = eval(&net, &oxm, &oxs, &oym, &oys);
+    net.restandardise((&oxm, &oxs), (&nxm, &nxs), (&oym, &oys), (&nym, &nys), true);
+    let after = eval(&net, &nxm, &nxs, &nym, &nys);
+    assert!((before - after).abs().max() < 1e-12);
+}
+
+/// y = sin(3x) + ε, ε ~ N(0, σ(x)²), σ(x) = 0.05 + 0.15·(x + 1)/2.
+fn hetero_data(rng: &mut StdRng, n: usize) -> (DMatrix<f64>, DMatrix<f64>, Vec<f64>) {
+    let x = DMatrix::from_fn(1, n, |_, _| rng.random_range(-1.0..1.0));
+    let sd: Vec<f64> = x.iter().map(|x| 0.05 + 0.15 * (x + 1.0) / 2.0).collect();
+    let y = DMatrix::from_fn(1, n, |_, i| (3.0 * x[i]).sin() + sd[i] * rng.sample::<f64, _>(StandardNormal));
+    (x, y, sd)
+}
+
+fn coverage(nn: &StochasticNn, x: &DMatrix<f64>, y: &DMatrix<f64>) -> (f64, f64) {
+    let p = nn.predict(&GaussianBatch::deterministic(x.clone())).unwrap();
+    let mut inside = 0;
+    let mut rmse = 0.0;
+    for i in 0..x.ncols() {
+        let sd = p.cov[i][(0, 0)].sqrt();
+        let e = y[(0, i)] - p.mean[(0, i)];
+        if e.abs() <= sd {
+            inside += 1;
+        }
+        let t = (3.0 * x[(0, i)]).sin() - p.mean[(0, i)];
+        rmse += t * t;
+    }
+    (inside as f64 / x.ncols() as f64, (rmse / x.ncols() as f64).sqrt())
+}
+
+#[test]
+fn learns_sin_with_conservative_error_band() {
+    let mut rng = StdRng::seed_from_u64(77);
+    let (x, y, _) = hetero_data(&mut rng, 300);
+    let (xt, yt, sdt) = hetero_data(&mut rng, 3000);
+    let mut cfg = NnConfig::adam(5);
+    cfg.hidden = vec![64, 64];
+    cfg.train_mean.max_updates = 3000;
+    cfg.train_err.max_updates = 3000;
+    let mut nn = StochasticNn::new(1, 1, cfg).unwrap();
+    nn.add_samples(&x, &y).unwrap();
+    let rep = nn.retrain().unwrap();
+    let (cov, rmse) = coverage(&nn, &xt, &yt);
+    // Predicted σ at the quiet and the noisy end.
+    let ends = nn
+        .predict(&GaussianBatch::deterministic(DMatrix::from_row_slice(1, 2, &[-0.9, 0.9])))
+        .unwrap();
+    let (s_lo, s_hi) = (ends.cov[0][(0, 0)].sqrt(), ends.cov[1][(0, 0)].sqrt());
+    println!(
+        "sin(3x): {rep:?}\n  held-out ±1σ coverage {:.1}%, RMSE to sin(3x) {rmse:.4}, σ̂(-0.9) {s_lo:.3} (true {:.3}), σ̂(0.9) {s_hi:.3} (true {:.3}), mean true σ {:.3}",
+        cov * 100.0,
+        0.05 + 0.15 * 0.05,
+        0.05 + 0.15 * 0.95,
+        sdt.iter().sum::<f64>() / sdt.len() as f64
+    );
+    assert!(rmse < 0.06, "mean net RMSE {rmse}");
+    // The error net fits |F(x) − y| under the asymmetric loss (β = 0.1), i.e. roughly
+    // the 0.91-expectile of |ε| rather than E|ε| = 0.8σ. For Gaussian noise that is
+    // ≈ 1.3–1.5σ, so the ±1σ̂ band covers ~80–88% instead of 68%: conservative by design.
+    assert!((0.74..0.93).contains(&cov), "±1σ coverage {cov}");
+    // σ̂ also carries the mean net's own error (largest where the data are quiet), so
+    // the ratio is below the true 3.3: observed ~1.7.
+    assert!(s_hi > 1.4 * s_lo, "heteroscedasticity not captured: {s_lo} vs {s_hi}");
+}
+
+#[test]
+fn paper_preset_trains_and_stops() {
+    // AdaDelta, 3×200, batch 10, stop rule; on a small 1-D problem.
+    let mut rng = StdRng::seed_from_u64(13);
+    let (x, y, _) = hetero_data(&mut rng, 40);
+    let mut nn = StochasticNn::new(1, 1, NnConfig::paper(3)).unwrap();
+    assert!(nn.retrain().is_ok_and(|r| !r.trained));
+    assert!(matches!(
+        nn.predict(&GaussianBatch::deterministic(DMatrix::zeros(1, 1))),
+        Err(ModelError::NotTrained(_))
+    ));
+    nn.add_samples(&x, &y).unwrap();
+    let rep = nn.retrain().unwrap();
+    let (xt, yt, _) = hetero_data(&mut rng, 500);
+    let (cov, rmse) = coverage(&nn, &xt, &yt);
+    println!("paper preset on 40 samples: {rep:?}; coverage {:.1}%, RMSE {rmse:.3}", cov * 100.0);
+    assert!(rep.mean.updates > 0 && rep.mean.updates <= 5000 && rep.error.updates <= 5000);
+    assert!(rmse < 0.3, "paper preset RMSE {rmse}");
+    // Warm start: a second retrain starts from the trained weights (low initial loss).
+    nn.add_sample(&[0.2], &[(0.6f64).sin()]).unwrap();
+    let rep2 = nn.retrain().unwrap();
+    assert!(rep2.mean.loss < 0.05, "{rep2:?}");
+}
+
+#[test]
+fn online_training_is_deterministic() {
+    let run = |seed: u64| {
+        let mut nn = StochasticNn::new(2, 1, NnConfig::fast(seed)).unwrap();
+        let mut rng = StdRng::seed_from_u64(1);
+        for _ in 0..8 {
+            let x = [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)];
+            nn.update(&x, &[x[0] - 2.0 * x[1]]).unwrap();
+        }
+        nn.to_bytes().unwrap()
+    };
+    assert_eq!(run(4), run(4));
+    assert_ne!(run(4), run(5));
+}
+
+/// Reads one of the original simulator's sample files: [2 plot, in, out] columns.
+fn read_ode(name: &str, din: usize, dout: usize) -> (DMatrix<f64>, DMatrix<f64>) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/original-ode-samples")
+        .join(name);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut xs = Vec::new();
+    let mut ys = Vec::new();
+    for line in text.lines() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let v: Vec<f64> = line.split_whitespace().map(|t| t.parse().unwrap()).collect();
+        assert_eq!(v.len(), 2 + din + dout, "{name}: bad line {line}");
+        xs.extend_from_slice(&v[2..2 + din]);
+        ys.extend_from_slice(&v[2 + din..]);
+    }
+    let n = xs.len() / din;
+    (DMatrix::from_column_slice(din, n, &xs), DMatrix::from_column_slice(dout, n, &ys))
+}
+
+/// k-fold normalised MSE (mean over outputs of MSE/Var) of a model and of predicting
+/// the training mean: `(model, mean)` over all test points and over the test points
+/// whose inputs lie inside the training data's bounding box (no extrapolation).
+struct KFold {
+    model: f64,
+    mean: f64,
+    model_in: f64,
+    mean_in: f64,
+    n_in: usize,
+}
+
+fn kfold(x: &DMatrix<f64>, y: &DMatrix<f64>, k: usize, make: &dyn Fn() -> Box<dyn OnlineModelBox>) -> KFold {
+    let n = x.ncols();
+    let dout = y.nrows();
+    let var: Vec<f64> = (0..dout)
+        .map(|j| {
+            let m = y.row(j).mean();
+            y.row(j).iter().map(|v| (v - m).powi(2)).sum::<f64>() / n as f64
+        })
+        .collect();
+    let (mut se_model, mut se_mean) = (vec![0.0; dout], vec![0.0; dout]);
+    let (mut in_model, mut in_mean, mut n_in) = (vec![0.0; dout], vec![0.0; dout], 0usize);
+    for fold in 0..k {
+        let test: Vec<usize> = (0..n).filter(|i| i % k == fold).collect();
+        let train: Vec<usize> = (0..n).filter(|i| i % k != fold).collect();
+        let xtr = x.select_columns(&train);
+        let ytr = y.select_columns(&train);
+        let mut m = make();
+        m.add_all(&xtr, &ytr);
+        let p = m.model().predict(&GaussianBatch::deterministic(x.select_columns(&test))).unwrap();
+        for (c, &i) in test.iter().enumerate() {
+            let inside = (0..x.nrows()).all(|d| {
+                let r = xtr.row(d);
+                x[(d, i)] >= r.min() && x[(d, i)] <= r.max()
+            });
+            n_in += inside as usize;
+            for j in 0..dout {
+                let mean_j = ytr.row(j).mean();
+                let (a, b) = ((p.mean[(j, c)] - y[(j, i)]).powi(2), (mean_j - y[(j, i)]).powi(2));
+                se_model[j] += a;
+                se_mean[j] += b;
+                if inside {
+                    in_model[j] += a;
+                    in_mean[j] += b;
+                }
+            }
+        }
+    }
+    let nm = |se: &[f64], cnt: usize| {
+        (0..dout).map(|j| se[j] / cnt.max(1) as f64 / var[j].max(1e-300)).sum::<f64>() / dout as f64
+    };
+    KFold {
+        model: nm(&se_model, n),
+        mean: nm(&se_mean, n),
+        model_in: nm(&in_model, n_in),
+        mean_in: nm(&in_mean, n_in),
+        n_in,
+    }
+}
+
+trait OnlineModelBox {
+    fn add_all(&mut self, x: &DMatrix<f64>, y: &DMatrix<f64>);
+    fn model(&self) -> &dyn StochasticModel;
+}
+
+impl OnlineModelBox for StochasticNn {
+    fn add_all(&mut self, x: &DMatrix<f64>, y: &DMatrix<f64>) {
+        self.add_samples(x, y).unwrap();
+        self.retrain().unwrap();
+    }
+    fn model(&self) -> &dyn StochasticModel {
+        self
+    }
+}
+
+impl OnlineModelBox for Lwr {
+    fn add_all(&mut self, x: &DMatrix<f64>, y: &DMatrix<f64>) {
+        self.add_samples(x, y).unwrap();
+        self.retrain().unwrap();
+    }
+    fn model(&self) -> &dyn StochasticModel {
+        self
+    }
+}
+
+#[test]
+fn kfold_error_on_original_ode_samples() {
+    for (name, din, dout) in [("ode_f1_3_smp.dat", 5, 5), ("ode_f3_smp.dat", 3, 2), ("ode_f2_smp.dat", 5, 2)] {
+        let (x, y) = read_ode(name, din, dout);
+        let k = 5;
+        let nn_cfg = || {
+            let mut c = NnConfig::adam(11);
+            c.hidden = vec![64, 64];
+            c.train_mean.max_updates = 1500;
+            c.train_err.max_updates = 300;
+            c
+        };
+        let nn = kfold(&x, &y, k, &|| Box::new(StochasticNn::new(din, dout, nn_cfg()).unwrap()));
+        let lwr = kfold(&x, &y, k, &|| Box::new(Lwr::new(din, dout, LwrConfig::default()).unwrap()));
+        println!(
+            "{name} ({} samples, {k}-fold) normalised MSE: NN {:.3}  LWR {:.3}  predict-the-mean {:.3}; \
+             on the {} test points inside the training box: NN {:.3}  LWR {:.3}  mean {:.3}",
+            x.ncols(),
+            nn.model,
+            lwr.model,
+            nn.mean,
+            nn.n_in,
+            nn.model_in,
+            lwr.model_in,
+            nn.mean_in
+        );
+        assert!(lwr.model < lwr.mean, "{name}: LWR {} does not beat the mean {}", lwr.model, lwr.mean);
+        // ode_f2 has only 15 samples of a 5-D input (12 per training fold), and one input
+        // that is constant (0.00205) except in one sample (0.1465): in the fold that tests
+        // that sample the NN extrapolates ~140 normalised units, and even inside the
+        // training box 12 samples do not let a 64×64 net beat the mean (observed NN 0.70
+        // vs 0.46 there). It is printed, not asserted, for the NN; the two real-size sets
+        // (87 and 84 samples) are asserted whole and inside the box.
+        if name != "ode_f2_smp.dat" {
+            assert!(nn.model < nn.mean, "{name}: NN {} does not beat the mean {}", nn.model, nn.mean);
+            assert!(nn.model_in < nn.mean_in, "{name}: NN (inside box) {} vs mean {}", nn.model_in, nn.mean_in);
+        }
+    }
+}
+
+#[test]
+fn save_load_gives_bit_identical_predictions() {
+    let nn = trained_nn(6, SpecialFns::Fast);
+    let mut rng = StdRng::seed_from_u64(2);
+    let batch = GaussianBatch {
+        mean: DMatrix::from_fn(3, 4, |_, _| rng.random_range(-1.0..2.0)),
+        cov: BatchCov::Diagonal(DMatrix::from_fn(3, 4, |_, _| rng.random_range(0.0..0.5))),
+    };
+    let g = randn(&mut rng, 2, 4);
+    let bytes = nn.to_bytes().unwrap();
+    let back = StochasticNn::from_bytes(&bytes).unwrap();
+    let slim = StochasticNn::from_bytes(&nn.to_bytes_without_data().unwrap()).unwrap();
+    let p0 = nn.predict(&batch).unwrap();
+    for m in [&back, &slim] {
+        let (p, t) = m.predict_with_tape(&batch).unwrap();
+        assert_eq!(p, p0);
+        let (_, t0) = nn.predict_with_tape(&batch).unwrap();
+        assert_eq!(m.vjp_mean(&t, &g).unwrap(), nn.vjp_mean(&t0, &g).unwrap());
+        // A tape of one model is refused by another.
+        assert!(matches!(nn.vjp_mean(&t, &g), Err(ModelError::ForeignTape)));
+    }
+    assert_eq!(back.num_samples(), 60);
+    assert_eq!(slim.num_samples(), 0);
+    // Re-encoding is byte-identical, and a retrain after loading matches one without.
+    assert_eq!(back.to_bytes().unwrap(), bytes);
+    let (mut a, mut b) = (nn.clone(), back.clone());
+    a.update(&[0.1, 0.2, 0.3], &[0.5, 0.6]).unwrap();
+    b.update(&[0.1, 0.2, 0.3], &[0.5, 0.6]).unwrap();
+    assert_eq!(a.predict(&batch).unwrap(), b.predict(&batch).unwrap());
+    // Through a file and through AnyModel.
+    let dir = std::env::temp_dir().join(format!("tasklevel-models-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("nn.bin");
+    nn.save(&path).unwrap();
+    assert_eq!(StochasticNn::load(&path).unwrap().predict(&batch).unwrap(), p0);
+    let any = AnyModel::from_bytes(&bytes).unwrap();
+    assert_eq!(any.as_model().predict(&batch).unwrap(), p0);
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(matches!(StochasticNn::load(&dir.join("missing")), Err(ModelError::Io { .. })));
+}
+
+fn corrupt_msg(r: Result<StochasticNn, ModelError>) -> String {
+    match r {
+        Err(ModelError::Corrupt(m)) => m,
+        Err(e) => panic!("wrong error kind: {e}"),
+        Ok(_) => panic!("corrupt bytes were accepted"),
+    }
+}
+
+#[test]
+fn damaged_or_mismatched_files_are_refused() {
+    let nn = trained_nn(7, SpecialFns::Fast);
+    let bytes = nn.to_bytes().unwrap();
+    let len = bytes.len();
+    for cut in [0, 5, 31, 32, 33, len / 2, len - 1] {
+        let m = corrupt_msg(StochasticNn::from_bytes(&bytes[..cut]));
+        assert!(m.contains("truncated"), "cut at {cut}: {m}");
+    }
+    let mut extra = bytes.clone();
+    extra.push(0);
+    assert!(corrupt_msg(StochasticNn::from_bytes(&extra)).contains("trailing"));
+    // Every single-bit flip (sampled over the whole file, header included) is caught.
+    let step = (len / 997).max(1);
+    for pos in (0..len).step_by(step).chain(0..32) {
+        for bit in [0, 3, 7] {
+            let mut b = bytes.clone();
+            b[pos] ^= 1 << bit;
+            let m = corrupt_msg(StochasticNn::from_bytes(&b));
+            assert!(
+                m.contains("checksum") || m.contains("magic") || m.contains("version") || m.contains("truncated") || m.contains("trailing"),
+                "flip at {pos}.{bit}: {m}"
+            );
+        }
+    }
+    let mut b = bytes.clone();
+    b[0] = b'X';
+    assert!(corrupt_msg(StochasticNn::from_bytes(&b)).contains("magic"));
+    let mut b = bytes.clone();
+    b[8] = 9;
+    assert!(corrupt_msg(StochasticNn::from_bytes(&b)).contains("format version 9"));
+    // The wrong kind of model.
+    match Lwr::from_bytes(&bytes) {
+        Err(ModelError::Corrupt(m)) => assert!(m.contains("kind mismatch"), "{m}"),
+        other => panic!("LWR accepted a NN file: {other:?}"),
+    }
+}
+
+#[test]
+fn lwr_reproduces_a_linear_map_and_its_gradient() {
+    let mut rng = StdRng::seed_from_u64(31);
+    let a = DMatrix::from_row_slice(2, 3, &[1.0, -2.0, 0.5, 0.3, 0.0, 4.0]);
+    let x = DMatrix::from_fn(3, 40, |_, _| rng.random_range(-1.0..1.0));
+    let mut y = &a * &x;
+    for mut c in y.column_iter_mut() {
+        c[0] += 1.0;
+        c[1] -= 2.0;
+    }
+    // Kernels wide enough (c_min 0.5) that each local fit sees many samples; with
+    // c = 0.7·(nearest-neighbour distance) alone a local fit rests on ~3 samples and
+    // the ridge decides the poorly determined directions.
+    let cfg = LwrConfig {
+        c_min: 0.5,
+        ..LwrConfig::default()
+    };
+    let mut lwr = Lwr::new(3, 2, cfg).unwrap();
+    assert!(!lwr.is_predictable());
+    for i in 0..40 {
+        let xi: Vec<f64> = x.column(i).iter().copied().collect();
+        let yi: Vec<f64> = y.column(i).iter().copied().collect();
+        lwr.add_sample(&xi, &yi).unwrap();
+    }
+    lwr.retrain().unwrap();
+    // Widths: 0.7 × nearest-neighbour distance, clipped to c_min.
+    for i in 0..40 {
+        let nn = (0..40)
+            .filter(|&j| j != i)
+            .map(|j| (x.column(i) - x.column(j)).norm())
+            .fold(f64::INFINITY, f64::min);
+        assert!((lwr.widths()[i] - (0.7 * nn).max(0.5)).abs() < 1e-12);
+    }
+    let q = DMatrix::from_fn(3, 3, |_, _| rng.random_range(-0.8..0.8));
+    let sigma = rand_cov(&mut rng, 3, 0.2);
+    let det = lwr.predict(&GaussianBatch::deterministic(q.clone())).unwrap();
+    let (sto, tape) = lwr
+        .predict_with_tape(&GaussianBatch {
+            mean: q.clone(),
+            cov: BatchCov::Full(vec![sigma.clone(); 3]),
+        })
+        .unwrap();
+    let g = randn(&mut rng, 2, 3);
+    let vjp = lwr.vjp_mean(&tape, &g).unwrap();
+    for i in 0..3 {
+        let want = &a * q.column(i) + nalgebra::DVector::from_vec(vec![1.0, -2.0]);
+        assert!((det.mean.column(i) - &want).norm() < 1e-3, "{} vs {want}", det.mean.column(i));
+        assert!((sto.mean.column(i) - &want).norm() < 1e-3);
+        // Gradient = local linear coefficients = A.
+        assert!((vjp.column(i) - a.transpose() * g.column(i)).norm() < 1e-3 * (1.0 + g.column(i).norm()));
+        // Noise-free data: residual covariance ≈ 0; input uncertainty adds A Σ Aᵀ.
+        let added = &sto.cov[i] - &det.cov[i];
+        let want_add = &a * &sigma * a.transpose();
+        assert!((added - &want_add).abs().max() < 1e-3 * want_add.abs().max());
+        assert!(det.cov[i].abs().max() < 1e-6);
+    }
+}
+
+#[test]
+fn lwr_input_variance_widens_the_kernels() {
+    // Step data: with deterministic inputs the prediction near the step follows the
+    // nearest samples; a large input variance averages over both sides.
+    let xs: Vec<f64> = (0..40).map(|i| -1.0 + i as f64 * 0.05).collect();
+    let mut lwr = Lwr::new(1, 1, LwrConfig::default()).unwrap();
+    for &x in &xs {
+        lwr.add_sample(&[x], &[if x < 0.0 { 0.0 } else { 1.0 }]).unwrap();
+    }
+    lwr.retrain().unwrap();
+    let at = |var: f64| {
+        lwr.predict(&GaussianBatch {
+            mean: DMatrix::from_element(1, 1, 0.6),
+            cov: BatchCov::Diagonal(DMatrix::from_element(1, 1, var)),
+        })
+        .unwrap()
+    };
+    let (p0, p1) = (at(0.0), at(4.0));
+    assert!((p0.mean[(0, 0)] - 1.0).abs() < 1e-3, "{}", p0.mean[(0, 0)]);
+    // Wide kernels → the global linear fit, whose value at 0.6 is ≈ 0.5 + slope·0.625.
+    assert!(p1.mean[(0, 0)] < 0.999 && p1.mean[(0, 0)] > 0.9, "{}", p1.mean[(0, 0)]);
+    assert!(p1.cov[0][(0, 0)] > p0.cov[0][(0, 0)]);
+    // LWR round trip.
+    let back = Lwr::from_bytes(&lwr.to_bytes().unwrap()).unwrap();
+    assert_eq!(back.predict(&GaussianBatch::deterministic(DMatrix::from_element(1, 1, 0.3))).unwrap(),
+               lwr.predict(&GaussianBatch::deterministic(DMatrix::from_element(1, 1, 0.3))).unwrap());
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let nn = trained_nn(9, SpecialFns::Fast);
+    let wrong = GaussianBatch::deterministic(DMatrix::zeros(2, 1));
+    assert!(matches!(nn.predict(&wrong), Err(ModelError::Dimension { .. })));
+    let nan = GaussianBatch::deterministic(DMatrix::from_element(3, 1, f64::NAN));
+    assert!(matches!(nn.predict(&nan), Err(ModelError::Invalid { .. })));
+    let negvar = GaussianBatch {
+        mean: DMatrix::zeros(3, 1),
+        cov: BatchCov::Diagonal(DMatrix::from_element(3, 1, -1.0)),
+    };
+    assert!(nn.predict(&negvar).is_err());
+    let (_, tape) = nn.predict_with_tape(&GaussianBatch::deterministic(DMatrix::zeros(3, 2))).unwrap();
+    assert!(matches!(nn.vjp_mean(&tape, &DMatrix::zeros(2, 3)), Err(ModelError::Dimension { .. })));
+    let mut nn2 = nn.clone();
+    assert!(nn2.add_sample(&[1.0], &[1.0, 2.0]).is_err());
+    // A tape from before a retrain is stale.
+    let (_, tape) = nn2.predict_with_tape(&GaussianBatch::deterministic(DMatrix::zeros(3, 1))).unwrap();
+    nn2.update(&[0.0; 3], &[0.0; 2]).unwrap();
+    assert!(matches!(nn2.vjp_mean(&tape, &DMatrix::zeros(2, 1)), Err(ModelError::ForeignTape)));
+    // predict_one agrees with the batch call.
+    let (m, c) = nn.predict_one(&[0.1, 0.2, 0.3], None).unwrap();
+    let p = nn.predict(&GaussianBatch::deterministic(DMatrix::from_column_slice(3, 1, &[0.1, 0.2, 0.3]))).unwrap();
+    assert_eq!(m, p.mean.column(0).into_owned());
+    assert_eq!(c, p.cov[0]);
+    let _ = TrainConfig::paper();
+}
