@@ -1,1 +1,324 @@
-//! System-test harness.
+//! System-test harness: finds the real binaries, gives every test its own bus prefix
+//! and scratch directory, captures each child's output line by line, kills children on
+//! drop, removes the test's bus files, and enforces a deadline per test.
+
+use anyhow::{Context, Result, anyhow, bail};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Directory of the binaries of the build that compiled this test (target/<profile>).
+pub fn bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("current_exe")?;
+    let mut dir = exe
+        .parent()
+        .context("test binary has no directory")?
+        .to_path_buf();
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    Ok(dir)
+}
+
+/// Path of the workspace binary `name`, built by the same `cargo test` invocation.
+pub fn bin_path(name: &str) -> Result<PathBuf> {
+    let path = bin_dir()?.join(name);
+    if !path.is_file() {
+        bail!(
+            "binary {name} not found at {}: build it with `cargo build --release --workspace --bins` \
+             (the README test command does)",
+            path.display()
+        );
+    }
+    Ok(path)
+}
+
+/// A line a child printed, with when the harness read it.
+#[derive(Debug, Clone)]
+pub struct Line {
+    pub at: Instant,
+    pub text: String,
+    /// True for stderr.
+    pub stderr: bool,
+}
+
+/// A running child process; killed on drop.
+#[derive(Debug)]
+pub struct Proc {
+    pub name: String,
+    child: Child,
+    lines: Receiver<Line>,
+    seen: Vec<Line>,
+    deadline: Instant,
+}
+
+impl Proc {
+    /// OS process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Waits (until the test deadline at most) for a stdout line that `pred` accepts;
+    /// returns it. Lines read meanwhile are kept in [`Proc::output`].
+    pub fn expect_line(&mut self, timeout: Duration, pred: impl Fn(&str) -> bool) -> Result<Line> {
+        if let Some(l) = self.seen.iter().find(|l| !l.stderr && pred(&l.text)) {
+            return Ok(l.clone());
+        }
+        let until = (Instant::now() + timeout).min(self.deadline);
+        loop {
+            let left = until.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    let hit = !line.stderr && pred(&line.text);
+                    self.seen.push(line.clone());
+                    if hit {
+                        return Ok(line);
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {
+                    bail!(
+                        "{}: no matching line within {:?}; output so far:\n{}",
+                        self.name,
+                        timeout,
+                        self.output()
+                    )
+                }
+                Err(RecvTimeoutError::Disconnected) => {
+                    bail!(
+                        "{}: exited without a matching line; output:\n{}",
+                        self.name,
+                        self.output()
+                    )
+                }
+            }
+        }
+    }
+
+    /// Everything read so far (stdout and stderr, in arrival order).
+    pub fn output(&self) -> String {
+        self.seen
+            .iter()
+            .map(|l| format!("{}{}\n", if l.stderr { "[err] " } else { "" }, l.text))
+            .collect()
+    }
+
+    /// Waits for the process to exit (until the test deadline at most), collecting its
+    /// remaining output. Returns the exit status.
+    pub fn wait_exit(&mut self, timeout: Duration) -> Result<std::process::ExitStatus> {
+        let until = (Instant::now() + timeout).min(self.deadline);
+        loop {
+            while let Ok(line) = self.lines.try_recv() {
+                self.seen.push(line);
+            }
+            if let Some(status) = self.child.try_wait()? {
+                // Let the reader threads hand over the last lines.
+                let grace = Instant::now() + Duration::from_millis(500);
+                while let Ok(line) = self
+                    .lines
+                    .recv_timeout(grace.saturating_duration_since(Instant::now()))
+                {
+                    self.seen.push(line);
+                }
+                return Ok(status);
+            }
+            if Instant::now() >= until {
+                bail!(
+                    "{}: still running after {:?}; output so far:\n{}",
+                    self.name,
+                    timeout,
+                    self.output()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// SIGKILL, and reap.
+    pub fn kill(&mut self) -> Result<Instant> {
+        self.child.kill().context("kill")?;
+        let at = Instant::now();
+        let _ = self.child.wait();
+        Ok(at)
+    }
+
+    /// SIGTERM (the clean-stop request).
+    pub fn terminate(&self) -> Result<()> {
+        let status = Command::new("kill")
+            .arg("-TERM")
+            .arg(self.child.id().to_string())
+            .status()
+            .context("running kill -TERM")?;
+        if !status.success() {
+            bail!("kill -TERM {} failed", self.child.id());
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// One system test's environment.
+#[derive(Debug)]
+pub struct Harness {
+    pub name: String,
+    pub prefix: String,
+    pub dir: PathBuf,
+    deadline: Instant,
+    done: Arc<AtomicBool>,
+    pids: Arc<Mutex<Vec<u32>>>,
+}
+
+impl Harness {
+    /// A fresh prefix and scratch directory; the test must end within `deadline`, or the
+    /// watchdog kills its children and aborts the test binary with a message.
+    pub fn new(name: &str, deadline: Duration) -> Result<Self> {
+        let prefix = tasklevel_bus::unique_prefix(name);
+        let dir = std::env::temp_dir().join(format!("tasklevel-test-{prefix}"));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let done = Arc::new(AtomicBool::new(false));
+        let pids: Arc<Mutex<Vec<u32>>> = Arc::new(Mutex::new(Vec::new()));
+        {
+            let done = done.clone();
+            let pids = pids.clone();
+            let name = name.to_string();
+            let prefix = prefix.clone();
+            std::thread::spawn(move || {
+                let end = Instant::now() + deadline;
+                while Instant::now() < end {
+                    if done.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                if done.load(Ordering::Relaxed) {
+                    return;
+                }
+                eprintln!("system test {name} exceeded its deadline of {deadline:?}: aborting");
+                if let Ok(pids) = pids.lock() {
+                    for pid in pids.iter() {
+                        let _ = Command::new("kill")
+                            .arg("-KILL")
+                            .arg(pid.to_string())
+                            .status();
+                    }
+                }
+                let _ = tasklevel_bus::remove_bus_files(&prefix);
+                std::process::abort();
+            });
+        }
+        Ok(Self {
+            name: name.to_string(),
+            prefix,
+            dir,
+            deadline: Instant::now() + deadline,
+            done,
+            pids,
+        })
+    }
+
+    /// Time left before the deadline.
+    pub fn left(&self) -> Duration {
+        self.deadline.saturating_duration_since(Instant::now())
+    }
+
+    /// Starts workspace binary `bin` with `args`, on this test's bus.
+    pub fn spawn(&self, bin: &str, args: &[&str]) -> Result<Proc> {
+        self.spawn_path(&bin_path(bin)?, bin, args)
+    }
+
+    /// Starts the program at `path`.
+    pub fn spawn_path(&self, path: &Path, label: &str, args: &[&str]) -> Result<Proc> {
+        let mut child = Command::new(path)
+            .args(args)
+            .env(tasklevel_bus::PREFIX_ENV, &self.prefix)
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .env("NO_COLOR", "1")
+            .current_dir(&self.dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting {}", path.display()))?;
+        if let Ok(mut pids) = self.pids.lock() {
+            pids.push(child.id());
+        }
+        let (tx, rx) = channel();
+        let out = child.stdout.take().ok_or_else(|| anyhow!("no stdout"))?;
+        let err = child.stderr.take().ok_or_else(|| anyhow!("no stderr"))?;
+        let tx2 = tx.clone();
+        std::thread::spawn(move || {
+            for text in BufReader::new(out).lines().map_while(|l| l.ok()) {
+                if tx
+                    .send(Line {
+                        at: Instant::now(),
+                        text,
+                        stderr: false,
+                    })
+                    .is_err()
+                {
+                    break;
+                }
+            }
+        });
+        std::thread::spawn(move || {
+            for text in BufReader::new(err).lines().map_while(|l| l.ok()) {
+                if tx2
+                    .send(Line {
+                        at: Instant::now(),
+                        text,
+                        stderr: true,
+                    })
+                    .is_err()
+                {
+                    break;
+                }
+            }
+        });
+        Ok(Proc {
+            name: label.to_string(),
+            child,
+            lines: rx,
+            seen: Vec::new(),
+            deadline: self.deadline,
+        })
+    }
+}
+
+impl Drop for Harness {
+    fn drop(&mut self) {
+        self.done.store(true, Ordering::Relaxed);
+        let _ = tasklevel_bus::remove_bus_files(&self.prefix);
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Parses `key=value` pairs of a summary line such as `summary accepted=5 rejected=0`.
+pub fn fields(line: &str) -> std::collections::BTreeMap<String, String> {
+    line.split_whitespace()
+        .filter_map(|kv| kv.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
+}
+
+/// The numeric field `key` of a summary line.
+pub fn field_u64(line: &str, key: &str) -> Result<u64> {
+    fields(line)
+        .get(key)
+        .ok_or_else(|| anyhow!("no {key}= in {line:?}"))?
+        .parse()
+        .with_context(|| format!("{key} in {line:?}"))
+}

@@ -6,6 +6,7 @@ use crate::node::drain;
 use crate::{Bus, BusError, Svc};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use std::time::Duration;
 use tasklevel_msgs::{MAX_MODEL_BYTES, MAX_PORTS, Message, ModelUpdate, crc32};
@@ -39,6 +40,7 @@ pub struct BlobPublisher {
     name: String,
     port: iceoryx2::port::publisher::Publisher<Svc, [u8], ModelUpdate>,
     data: Notifier<Svc>,
+    ready: Listener<Svc>,
     next_seq: u64,
     source: u32,
 }
@@ -52,6 +54,25 @@ impl std::fmt::Debug for BlobPublisher {
 }
 
 impl BlobPublisher {
+    /// Hands the latest blob to subscribers that announced themselves since the last call
+    /// (a restarted planner gets the current model at once). Call it from the owner's
+    /// wait loop. Returns whether any joined.
+    pub fn serve_joiners(&self) -> Result<bool, BusError> {
+        let mut any = false;
+        let _ = self.ready.try_wait(|_| any = true);
+        if any {
+            self.port
+                .update_connections()
+                .map_err(|e| BusError::ipc("update connections", &self.name, e))?;
+        }
+        Ok(any)
+    }
+
+    /// The ready listener, to wait on together with other events.
+    pub fn ready_listener(&self) -> &Listener<Svc> {
+        &self.ready
+    }
+
     /// Sends `payload` with `header`; fills in seq, source, length and checksum.
     pub fn send(&mut self, mut header: ModelUpdate, payload: &[u8]) -> Result<u64, BusError> {
         if payload.len() > MAX_MODEL_BYTES {
@@ -97,6 +118,7 @@ pub struct BlobSubscriber {
     name: String,
     port: iceoryx2::port::subscriber::Subscriber<Svc, [u8], ModelUpdate>,
     data: Listener<Svc>,
+    _announce: Notifier<Svc>,
     rejected: u64,
 }
 
@@ -193,10 +215,16 @@ impl Bus {
             .notifier_builder()
             .create()
             .map_err(|e| BusError::ipc("notifier create", service, e))?;
+        let ready = self
+            .event_service(&format!("{service}/ready"))?
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::ipc("listener create", service, e))?;
         Ok(BlobPublisher {
             name: service.to_string(),
             port,
             data,
+            ready,
             next_seq: 0,
             source,
         })
@@ -214,10 +242,19 @@ impl Bus {
             .listener_builder()
             .create()
             .map_err(|e| BusError::ipc("listener create", service, e))?;
+        let announce = self
+            .event_service(&format!("{service}/ready"))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::ipc("notifier create", service, e))?;
+        announce
+            .notify()
+            .map_err(|e| BusError::ipc("notify", service, e))?;
         Ok(BlobSubscriber {
             name: service.to_string(),
             port,
             data,
+            _announce: announce,
             rejected: 0,
         })
     }

@@ -10,6 +10,7 @@ use crate::node::drain;
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
@@ -73,7 +74,15 @@ pub struct Publisher<T: Message + ZeroCopySend> {
     ready: Listener<Svc>,
     source: u32,
     next_seq: u64,
+    qos: Qos,
+    /// Sends that reached fewer subscribers than exist and were repeated.
+    redelivered: std::cell::Cell<u64>,
 }
+
+/// How often a lossless send is repeated when it reached fewer subscribers than exist
+/// (iceoryx2 drops a sample silently when a receiver's used-chunk list is momentarily
+/// full, even with `RetryUntilDelivered`).
+const SHORT_DELIVERY_RETRIES: u32 = 10_000;
 
 impl<T: Message + ZeroCopySend> std::fmt::Debug for Publisher<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -124,7 +133,14 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
             ready,
             source,
             next_seq: 0,
+            qos,
+            redelivered: std::cell::Cell::new(0),
         })
+    }
+
+    /// Number of lossless sends that had to be repeated because a subscriber missed them.
+    pub fn redelivered(&self) -> u64 {
+        self.redelivered.get()
     }
 
     /// The seq the next [`send`](Self::send) will stamp.
@@ -158,9 +174,28 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
     /// Sends `msg` exactly as given: no stamping, no validation. For re-sending a kept
     /// message and for tests that must put a malformed payload on the wire.
     pub fn send_raw(&self, msg: T) -> Result<(), BusError> {
-        self.port
+        let mut delivered = self
+            .port
             .send_copy(msg)
             .map_err(|e| BusError::ipc("send", &self.name, e))?;
+        if self.qos == Qos::Lossless {
+            let mut tries = 0;
+            while delivered < self.subscriber_count() && tries < SHORT_DELIVERY_RETRIES {
+                // Receivers drop the duplicate this makes for those that did get it.
+                self.data
+                    .notify()
+                    .map_err(|e| BusError::ipc("notify", &self.name, e))?;
+                std::thread::yield_now();
+                delivered = self
+                    .port
+                    .send_copy(msg)
+                    .map_err(|e| BusError::ipc("send", &self.name, e))?;
+                tries += 1;
+            }
+            if tries > 0 {
+                self.redelivered.set(self.redelivered.get() + 1);
+            }
+        }
         self.data
             .notify()
             .map_err(|e| BusError::ipc("notify", &self.name, e))?;
@@ -201,6 +236,19 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
     /// The ready listener, to wait on together with other events.
     pub fn ready_listener(&self) -> &Listener<Svc> {
         &self.ready
+    }
+
+    /// Connects subscribers that announced themselves since the last call and hands them
+    /// the history (the last value of a latest-value stream) at once, instead of at the
+    /// next send. Call it from the owner's wait loop. Returns whether any joined.
+    pub fn serve_joiners(&self) -> Result<bool, BusError> {
+        if !self.take_new_subscribers() {
+            return Ok(false);
+        }
+        self.port
+            .update_connections()
+            .map_err(|e| BusError::ipc("update connections", &self.name, e))?;
+        Ok(true)
     }
 }
 

@@ -4,9 +4,9 @@
 
 use crate::{Bus, BusError, Publisher, Subscriber};
 use iceoryx2::prelude::ZeroCopySend;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::{Duration, Instant};
-#[allow(unused_imports)]
+#[allow(unused_imports)] // named in docs
 use tasklevel_msgs::MAX_ACK_SOURCES;
 use tasklevel_msgs::{Ack, Header, Message, SourceAck};
 
@@ -18,7 +18,13 @@ pub struct ReliableSender<T: Message + ZeroCopySend> {
     source: u32,
     durable_seq: Option<u64>,
     resent: u64,
+    /// When the oldest unacked message last made progress (sent, acked or re-sent).
+    last_progress: Instant,
 }
+
+/// Re-send everything unacknowledged when no ack progress was seen for this long (a
+/// message dropped on the way, e.g. by a receiver that was stuck).
+const RESEND_AFTER: Duration = Duration::from_secs(1);
 
 impl<T: Message + ZeroCopySend> std::fmt::Debug for ReliableSender<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -45,6 +51,7 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
             source,
             durable_seq: None,
             resent: 0,
+            last_progress: Instant::now(),
         })
     }
 
@@ -100,10 +107,16 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
         if let Some(d) = self.durable_seq {
             while self.unacked.front().is_some_and(|m| m.header().seq <= d) {
                 self.unacked.pop_front();
+                self.last_progress = Instant::now();
             }
         }
-        if self.publisher.take_new_subscribers() && !self.unacked.is_empty() {
+        if self.unacked.is_empty() {
+            self.last_progress = Instant::now();
+        }
+        let joined = self.publisher.take_new_subscribers();
+        if !self.unacked.is_empty() && (joined || self.last_progress.elapsed() > RESEND_AFTER) {
             self.resend_all()?;
+            self.last_progress = Instant::now();
         }
         Ok(())
     }
@@ -155,9 +168,14 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
         self.durable_seq
     }
 
-    /// Messages re-sent so far.
+    /// Messages re-sent so far (after a stall or a receiver restart).
     pub fn resent(&self) -> u64 {
         self.resent
+    }
+
+    /// Sends repeated at once because a subscriber missed them.
+    pub fn redelivered(&self) -> u64 {
+        self.publisher.redelivered()
     }
 
     /// The seq the next message gets.
@@ -182,16 +200,24 @@ pub enum Arrival {
     Gap { expected: u64 },
 }
 
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 struct SourceProgress {
-    /// All seqs ≤ this are stored (None: nothing yet).
+    /// All seqs ≤ this are stored (None: not even seq 0).
     durable: Option<u64>,
-    /// Highest seq stored.
-    highest: Option<u64>,
+    /// Stored seqs beyond `durable` (arrived after a gap).
+    ahead: BTreeSet<u64>,
     stored: u64,
 }
 
-/// The receiver side: duplicate detection per source and the ack to publish.
+impl SourceProgress {
+    fn next_expected(&self) -> u64 {
+        self.durable.map_or(0, |d| d + 1)
+    }
+}
+
+/// The receiver side: duplicate detection per source and the ack to publish. Durable
+/// means contiguous: an ack never covers a seq that has not arrived, so the sender keeps
+/// (and re-sends) whatever a gap lost.
 #[derive(Debug, Default, Clone)]
 pub struct AckTracker {
     sources: BTreeMap<u32, SourceProgress>,
@@ -218,9 +244,15 @@ impl AckTracker {
     /// Classifies an incoming message by its header. Does not record it: call
     /// [`mark_stored`](Self::mark_stored) once it is durable.
     pub fn accept(&self, h: &Header) -> Arrival {
-        let p = self.sources.get(&h.source).copied().unwrap_or_default();
-        let expected = p.highest.map_or(0, |s| s + 1);
-        if p.highest.is_some_and(|hi| h.seq <= hi) {
+        let Some(p) = self.sources.get(&h.source) else {
+            return if h.seq == 0 {
+                Arrival::New
+            } else {
+                Arrival::Gap { expected: 0 }
+            };
+        };
+        let expected = p.next_expected();
+        if h.seq < expected || p.ahead.contains(&h.seq) {
             Arrival::Duplicate
         } else if h.seq == expected {
             Arrival::New
@@ -232,17 +264,23 @@ impl AckTracker {
     /// Records that the message with header `h` is durably stored.
     pub fn mark_stored(&mut self, h: &Header) {
         let p = self.sources.entry(h.source).or_default();
-        p.highest = Some(p.highest.map_or(h.seq, |s| s.max(h.seq)));
+        if h.seq < p.next_expected() || !p.ahead.insert(h.seq) {
+            return;
+        }
         p.stored += 1;
-        // Durable means everything up to here arrived; a gap (e.g. a sender that resumed
-        // numbering after a restart) moves it forward too, since the earlier seqs will
-        // never come from that sender again.
-        p.durable = p.highest;
+        while p.ahead.remove(&p.next_expected()) {
+            p.durable = Some(p.next_expected());
+        }
     }
 
     /// Transitions stored of `source`.
     pub fn stored(&self, source: u32) -> u64 {
         self.sources.get(&source).map_or(0, |p| p.stored)
+    }
+
+    /// Highest seq of `source` below which everything is stored.
+    pub fn durable(&self, source: u32) -> Option<u64> {
+        self.sources.get(&source).and_then(|p| p.durable)
     }
 
     /// The ack reporting every source (the first [`MAX_ACK_SOURCES`] by source id).
@@ -260,5 +298,53 @@ impl AckTracker {
             }
         }
         ack
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn h(source: u32, seq: u64) -> Header {
+        Header::new(source, seq, 0, 0, 0.0)
+    }
+
+    #[test]
+    fn in_order_arrivals_advance_durable() {
+        let mut t = AckTracker::new();
+        for seq in 0..5 {
+            assert_eq!(t.accept(&h(1, seq)), Arrival::New);
+            t.mark_stored(&h(1, seq));
+        }
+        assert_eq!(t.durable(1), Some(4));
+        assert_eq!(t.accept(&h(1, 3)), Arrival::Duplicate);
+        assert_eq!(t.ack().for_source(1).map(|s| s.durable_seq), Some(4));
+    }
+
+    #[test]
+    fn a_gap_holds_the_ack_back_until_it_is_filled() {
+        let mut t = AckTracker::new();
+        t.mark_stored(&h(1, 0));
+        assert_eq!(t.accept(&h(1, 2)), Arrival::Gap { expected: 1 });
+        t.mark_stored(&h(1, 2));
+        t.mark_stored(&h(1, 3));
+        assert_eq!(t.durable(1), Some(0), "seq 1 is missing");
+        assert_eq!(t.accept(&h(1, 2)), Arrival::Duplicate);
+        assert_eq!(t.accept(&h(1, 1)), Arrival::New);
+        t.mark_stored(&h(1, 1));
+        assert_eq!(t.durable(1), Some(3));
+        assert_eq!(t.stored(1), 4);
+    }
+
+    #[test]
+    fn sources_are_independent_and_rebuild_from_the_log() {
+        let log = [h(1, 0), h(2, 0), h(1, 1), h(1, 1), h(2, 1)];
+        let t = AckTracker::from_stored(log.iter());
+        assert_eq!(t.durable(1), Some(1));
+        assert_eq!(t.durable(2), Some(1));
+        assert_eq!(t.stored(1), 2);
+        let ack = t.ack();
+        assert_eq!(ack.for_source(2).map(|s| s.stored), Some(2));
+        assert!(ack.for_source(3).is_none());
     }
 }

@@ -47,7 +47,7 @@ fn check_header(h: &Header) -> Result<(), ValidationError> {
             expected: PROTOCOL_VERSION,
         });
     }
-    if h.stage as usize >= MAX_STAGES + 1 {
+    if h.stage as usize > MAX_STAGES {
         return Err(ValidationError::Length {
             field: "header.stage",
             len: h.stage as usize,
