@@ -1,1 +1,126 @@
-fn main() {}
+//! Simulator benchmark (a bench binary printing medians; `cargo bench -p
+//! tasklevel-simulator`).
+//!
+//! - `pile N`: wall time per simulated second of N spheres resting in the source cup
+//!   (240 Hz, serial).
+//! - `pour N`: wall time per simulated second over a whole episode with a fixed good
+//!   pour (a0 = 0.5, a1 = (0, 0.11)): the flow, contacts with both cups, settling.
+//! - `episode`: wall time of one whole episode with the default settings (random
+//!   actions), median over 5 seeds.
+//!
+//! `BENCH_QUICK=1` runs one repetition of each (for a smoke run); `BENCH_CONFIG=file`
+//! starts from that TOML config instead of the defaults; `BENCH_ONLY=pile|pour|episode`
+//! runs one part; `BENCH_SIZES=100,1000` chooses the sphere counts.
+
+use std::time::Instant;
+use tasklevel_simulator::scene::Scene;
+use tasklevel_simulator::{CollectSink, FixedActions, RandomActions, SimConfig, run_episode};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn base() -> SimConfig {
+    match std::env::var("BENCH_CONFIG") {
+        Ok(p) => match SimConfig::load(std::path::Path::new(&p)) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!("{e}");
+                std::process::exit(2);
+            }
+        },
+        Err(_) => SimConfig::default(),
+    }
+}
+
+fn main() {
+    let only = std::env::var("BENCH_ONLY").unwrap_or_default();
+    let run = |part: &str| only.is_empty() || only == part;
+    let sizes: Vec<usize> = std::env::var("BENCH_SIZES")
+        .ok()
+        .map(|v| v.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![100, 300, 1000]);
+    // cargo bench passes `--bench`; ignore arguments.
+    let quick = std::env::var("BENCH_QUICK").is_ok_and(|v| v == "1");
+    let reps = if quick { 1 } else { 3 };
+    println!("simulator benchmark: medians of {reps} runs (wall s per simulated s unless noted)");
+    for &n in &sizes {
+        if !run("pile") {
+            break;
+        }
+        let cfg = SimConfig {
+            particles: n,
+            ..base()
+        };
+        let mut t = Vec::new();
+        for rep in 0..reps {
+            let Ok(mut scene) = Scene::new(&cfg, 0.26, 0.0, rep as u64) else {
+                eprintln!("scene with {n} spheres failed");
+                return;
+            };
+            for _ in 0..48 {
+                scene.step();
+            }
+            let steps = (1.0 / cfg.dt).round() as usize;
+            let start = Instant::now();
+            for _ in 0..steps {
+                scene.step();
+            }
+            t.push(start.elapsed().as_secs_f64());
+        }
+        println!("pile {n:5}: {:.3} s per simulated s", median(t));
+    }
+    for &n in &sizes {
+        if !run("pour") {
+            break;
+        }
+        let cfg = SimConfig {
+            particles: n,
+            ..base()
+        };
+        let mut t = Vec::new();
+        for rep in 0..reps {
+            let mut src = FixedActions {
+                grasp: 0.5,
+                pour: [0.0, 0.11],
+            };
+            let mut sink = CollectSink::default();
+            match run_episode(&cfg, 100 + rep as u64, &mut src, &mut sink) {
+                Ok(s) => t.push(s.wall_time / s.duration),
+                Err(e) => {
+                    eprintln!("episode failed: {e}");
+                    return;
+                }
+            }
+        }
+        println!("pour {n:5}: {:.3} s per simulated s", median(t));
+    }
+    if !run("episode") {
+        return;
+    }
+    let cfg = base();
+    let mut t = Vec::new();
+    let mut d = Vec::new();
+    for rep in 0..if quick { 1 } else { 5 } {
+        let mut src = RandomActions::new(rep, cfg.bounds.clone());
+        let mut sink = CollectSink::default();
+        let start = Instant::now();
+        match run_episode(&cfg, rep, &mut src, &mut sink) {
+            Ok(s) => {
+                t.push(start.elapsed().as_secs_f64());
+                d.push(s.duration);
+            }
+            Err(e) => {
+                eprintln!("episode failed: {e}");
+                return;
+            }
+        }
+    }
+    println!(
+        "episode (defaults: {} spheres, {:.2} simulated s): {:.3} s wall",
+        cfg.particles,
+        median(d),
+        median(t)
+    );
+}

@@ -90,6 +90,11 @@ pub struct SceneConfig {
     /// Angular damping of the spheres, 1/s (default 5.0): rolling resistance, so
     /// spilled grains come to rest on the table.
     pub particle_angular_damping: f64,
+    /// Soft-CCD prediction distance of the spheres, in radii (default 1.0; 0 = off).
+    pub particle_soft_ccd: f64,
+    /// Flow below this rate (fraction of the material per second) counts as stopped,
+    /// so the controller tips further (default 0.05).
+    pub min_flow_rate: f64,
     /// Gripper travel speed, m/s (default 0.4).
     pub move_speed: f64,
     /// Tipping speed until flow starts, rad/s (default 1.5).
@@ -116,6 +121,8 @@ impl Default for SceneConfig {
             particle_friction: 0.3,
             particle_restitution: 0.1,
             particle_angular_damping: 5.0,
+            particle_soft_ccd: 1.0,
+            min_flow_rate: 0.05,
             move_speed: 0.4,
             tip_speed: 1.5,
             tip_more_speed: 0.6,
@@ -301,6 +308,9 @@ impl SimConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(format!("scene.{name} = {v} (must be > 0)"));
             }
+        }
+        if s.particle_soft_ccd < 0.0 || s.min_flow_rate < 0.0 {
+            return bad("scene: particle_soft_ccd and min_flow_rate must be >= 0".into());
         }
         if s.grip_damping < 0.0 || s.particle_friction < 0.0 || s.particle_restitution < 0.0 {
             return bad("scene: damping, friction and restitution must be >= 0".into());

@@ -96,8 +96,8 @@ pub struct EpisodeSummary {
     pub duration: f64,
     /// Wall time, s (not part of determinism).
     pub wall_time: f64,
-    /// Whether source + flight + receiver + spilled = total at every boundary and no
-    /// sphere was lost.
+    /// Whether source + flight + receiver + spilled = total at every boundary, no
+    /// sphere was lost and none sits inside a wall.
     pub particles_conserved: bool,
     /// The stage states x0..x4.
     pub states: Vec<Vec<f64>>,
@@ -252,7 +252,9 @@ pub fn run_episode_with(
     let x4 = &raw[NUM_STATES - 1];
     let ret = reward_from_amounts(x4.poured, x4.spilled, cfg.target)?;
     let total = ep.scene.particles.len();
-    let conserved = counts.iter().all(|c| c.lost == 0 && c.accounted() == total);
+    let conserved = counts
+        .iter()
+        .all(|c| c.lost == 0 && c.in_walls == 0 && c.accounted() == total);
     let summary = EpisodeSummary {
         episode: opts.index,
         seed,
@@ -289,6 +291,9 @@ type RunOutput = (
     Vec<RawObservation>,
     StopReason,
 );
+
+/// Minimum height of the source cup above the table while tipping, m.
+const TABLE_CLEARANCE: f64 = 0.008;
 
 /// Stage labels in recordings.
 pub const STAGE_LABELS: [&str; 6] = ["fill", "grasp", "move", "flow", "settle", "done"];
@@ -462,7 +467,7 @@ impl<'c> Runner<'c> {
         self.rim_start = self.scene.receiver_rim_center();
         self.observe_receiver();
         let x0 = features(set, 0, &self.obs)?;
-        counts.push(self.scene.counts());
+        counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
         states.push(x0);
 
@@ -508,7 +513,7 @@ impl<'c> Runner<'c> {
         self.observe_receiver();
         let x1 = features(set, 1, &self.obs)?;
         self.emit(sink, episode, 0, &states[0], &a0, &x1)?;
-        counts.push(self.scene.counts());
+        counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
         states.push(x1);
         actions.push(a0);
@@ -554,7 +559,7 @@ impl<'c> Runner<'c> {
         self.observe_receiver();
         let x2 = features(set, 2, &self.obs)?;
         self.emit(sink, episode, 1, &states[1], &a1, &x2)?;
-        counts.push(self.scene.counts());
+        counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
         states.push(x2);
         actions.push(a1);
@@ -563,7 +568,7 @@ impl<'c> Runner<'c> {
         self.stage_label = 3;
         let stop = self.flow_control()?;
         let rim = self.scene.receiver_rim_center();
-        let c = self.scene.counts();
+        let c = self.scene.boundary_counts();
         let n = self.scene.particles.len().max(1) as f64;
         let points: Vec<[f64; 2]> = self.crossing.iter().flatten().copied().collect();
         let lip = self.scene.lip() - rim;
@@ -582,7 +587,7 @@ impl<'c> Runner<'c> {
         // Sub-process 3: flow to amounts (settle).
         self.stage_label = 4;
         self.hold(cfg.settle_time)?;
-        let c = self.scene.counts();
+        let c = self.scene.boundary_counts();
         let (poured, spilled) = self.fractions(&c);
         self.obs.poured = poured;
         self.obs.spilled = spilled;
@@ -627,6 +632,7 @@ impl<'c> Runner<'c> {
         let mut history: std::collections::VecDeque<usize> =
             std::collections::VecDeque::with_capacity(window + 1);
         let start = self.scene.time;
+        let n_total = self.scene.particles.len() as f64;
         let mut flow_started = false;
         let mut idle_at_max = 0.0;
         let mut theta = 0.0f64;
@@ -648,15 +654,24 @@ impl<'c> Runner<'c> {
             if history.len() > window {
                 history.pop_front();
             }
-            let flowing = history.front().is_some_and(|&old| self.left_count > old);
+            let min_left = (sc.min_flow_rate * n_total * window as f64 * self.dt).max(1.0);
+            let flowing = history
+                .front()
+                .is_some_and(|&old| (self.left_count - old) as f64 >= min_left);
             if !flow_started {
                 theta += sc.tip_speed * self.dt;
                 flow_started = self.left_count > 0;
             } else if !flowing {
                 theta += sc.tip_more_speed * self.dt;
             }
-            if theta >= max_tilt {
-                theta = max_tilt;
+            // Kinematic safety: never tip the cup into the table.
+            let mut at_limit = false;
+            if theta > self.tilt && self.scene.cup_min_z_at_tilt(theta) < TABLE_CLEARANCE {
+                theta = self.tilt;
+                at_limit = true;
+            }
+            if theta >= max_tilt || at_limit {
+                theta = theta.min(max_tilt);
                 if flowing {
                     idle_at_max = 0.0;
                 } else {

@@ -128,6 +128,9 @@ pub struct Counts {
     pub spilled: usize,
     /// Lost (should be 0).
     pub lost: usize,
+    /// Sphere centres inside a wall, cup bottom or the table (tunnelled; should be 0).
+    /// Counted only at stage boundaries (see [`Scene::boundary_counts`]).
+    pub in_walls: usize,
 }
 
 impl Counts {
@@ -165,6 +168,8 @@ pub struct Scene {
     pub particles: Vec<RigidBodyHandle>,
     /// The grip joint once grasped.
     pub grip: Option<ImpulseJointHandle>,
+    /// The grip point in the source cup's frame (set by [`Scene::attach_grip`]).
+    pub grip_anchor: Vec3,
     /// Commanded wrist pose (applied at every step).
     pub wrist_pose: Pose,
     /// Finger opening beyond contact, m (0 = closed on the cup).
@@ -327,7 +332,7 @@ impl Scene {
                     .translation(p)
                     // Rolling resistance of grains: spheres would roll off the table.
                     .angular_damping(cfg.scene.particle_angular_damping as f32)
-                    .soft_ccd_prediction((2.0 * r) as f32),
+                    .soft_ccd_prediction((cfg.scene.particle_soft_ccd * r) as f32),
             );
             world.insert_collider(
                 ColliderBuilder::ball(r as f32)
@@ -357,6 +362,7 @@ impl Scene {
             solid_colliders,
             particles,
             grip: None,
+            grip_anchor: Vec3::ZERO,
             wrist_pose,
             finger_opening: geom.finger_open,
             time: 0.0,
@@ -412,6 +418,7 @@ impl Scene {
         let anchor2 = src
             .position()
             .inverse_transform_point(self.wrist_pose.translation);
+        self.grip_anchor = anchor2;
         let joint = RevoluteJointBuilder::new(Vec3::Y)
             .local_anchor1(Vec3::ZERO)
             .local_anchor2(anchor2)
@@ -424,6 +431,21 @@ impl Scene {
             .impulse_joints
             .insert(self.wrist, self.source, joint, true);
         self.grip = Some(h);
+    }
+
+    /// Lowest z of the source cup's outer corners if the wrist were tilted by `theta`
+    /// (rigid grip assumed): the controller's table-clearance check.
+    pub fn cup_min_z_at_tilt(&self, theta: f64) -> f64 {
+        let rot = Rotation::from_rotation_y(theta as f32);
+        let (a, h) = (self.geom.src_half as f32, self.geom.src_height as f32);
+        let mut lo = f32::INFINITY;
+        for x in [-a, a] {
+            for z in [0.0, h] {
+                let c = Vec3::new(x, 0.0, z) - self.grip_anchor;
+                lo = lo.min(self.wrist_pose.translation.z + (rot * c).z);
+            }
+        }
+        lo as f64
     }
 
     /// Pose of a body (identity if the handle is stale, which cannot happen here).
@@ -513,6 +535,13 @@ impl Scene {
                 Place::Lost => c.lost += 1,
             }
         }
+        c
+    }
+
+    /// [`Scene::counts`] plus the tunnelling check, for stage boundaries.
+    pub fn boundary_counts(&self) -> Counts {
+        let mut c = self.counts();
+        c.in_walls = self.particles_in_walls();
         c
     }
 

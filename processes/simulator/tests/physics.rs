@@ -1,0 +1,215 @@
+//! Physics and episode tests with ~100 spheres (run in release:
+//! `cargo test --release -p tasklevel-simulator`).
+
+#![allow(clippy::unwrap_used)]
+
+use tasklevel_simulator::scene::Scene;
+use tasklevel_simulator::{
+    CollectSink, EpisodeSummary, FixedActions, RandomActions, SimConfig, run_episode,
+};
+use tasklevel_task::{FeatureSet, NUM_STATES};
+
+fn cfg100() -> SimConfig {
+    SimConfig {
+        particles: 100,
+        ..SimConfig::default()
+    }
+}
+
+fn episode(cfg: &SimConfig, seed: u64, a0: f64, x: f64, z: f64) -> (EpisodeSummary, CollectSink) {
+    let mut src = FixedActions {
+        grasp: a0,
+        pour: [x, z],
+    };
+    let mut sink = CollectSink::default();
+    let s = run_episode(cfg, seed, &mut src, &mut sink).unwrap();
+    (s, sink)
+}
+
+fn check_accounting(s: &EpisodeSummary, n: usize) {
+    assert_eq!(s.counts.len(), NUM_STATES);
+    for (k, c) in s.counts.iter().enumerate() {
+        assert_eq!(c.lost, 0, "boundary {k}: lost spheres {c:?}");
+        assert_eq!(c.in_walls, 0, "boundary {k}: spheres inside walls {c:?}");
+        assert_eq!(
+            c.source + c.flight + c.receiver + c.spilled,
+            n,
+            "boundary {k}: {c:?}"
+        );
+    }
+    assert!(s.particles_conserved);
+}
+
+#[test]
+fn conservation_and_no_tunnelling_for_several_actions() {
+    let cfg = cfg100();
+    // Centre pour, spill beside, a low pour that hits the rim, a low grasp near the wall.
+    for (seed, a) in [
+        (3, [0.5, 0.0, 0.11]),
+        (4, [0.2, 0.15, 0.05]),
+        (5, [0.5, 0.0, 0.0]),
+        (6, [0.0, -0.06, 0.02]),
+    ] {
+        let (s, sink) = episode(&cfg, seed, a[0], a[1], a[2]);
+        check_accounting(&s, cfg.particles);
+        assert_eq!(sink.transitions.len(), 4);
+        assert_eq!(sink.summaries.len(), 1);
+        // Transitions chain: y of stage n is x of stage n+1.
+        for n in 0..3 {
+            assert_eq!(sink.transitions[n].y, sink.transitions[n + 1].x);
+        }
+        for (n, t) in sink.transitions.iter().enumerate() {
+            assert_eq!(t.stage, n);
+            assert_eq!(t.x, s.states[n]);
+            assert_eq!(t.y, s.states[n + 1]);
+        }
+        // Initially everything is in the source.
+        assert_eq!(s.counts[0].source, cfg.particles);
+        assert!((0.0..=1.0).contains(&s.poured) && (0.0..=1.0).contains(&s.spilled));
+    }
+}
+
+#[test]
+fn deterministic_bit_for_bit() {
+    let cfg = cfg100();
+    let run = || {
+        let mut src = RandomActions::new(11, cfg.bounds.clone());
+        let mut sink = CollectSink::default();
+        let s = run_episode(&cfg, 42, &mut src, &mut sink).unwrap();
+        (s, sink)
+    };
+    let (a, sa) = run();
+    let (b, sb) = run();
+    assert!(a.deterministic_eq(&b), "{a:?}\n{b:?}");
+    let bits = |s: &EpisodeSummary| -> Vec<u64> {
+        s.states.iter().flatten().map(|v| v.to_bits()).collect()
+    };
+    assert_eq!(bits(&a), bits(&b));
+    assert_eq!(a.ret.to_bits(), b.ret.to_bits());
+    assert_eq!(sa.transitions, sb.transitions);
+}
+
+#[test]
+fn pour_over_centre_fills_and_beside_spills() {
+    let cfg = cfg100();
+    let (good, _) = episode(&cfg, 7, 0.5, 0.0, 0.11);
+    let left = good.states[3][0];
+    assert!(left > 0.3, "little material left the source: {good:?}");
+    assert!(
+        good.poured > 0.8 * left,
+        "centre pour: poured {} of {} left",
+        good.poured,
+        left
+    );
+    let (bad, _) = episode(&cfg, 7, 0.5, 0.15, 0.11);
+    let left = bad.states[3][0];
+    assert!(left > 0.3);
+    assert!(
+        bad.spilled > 0.8 * left && bad.poured < 0.1,
+        "15 cm beside: poured {} spilled {} of {} left",
+        bad.poured,
+        bad.spilled,
+        left
+    );
+    assert!(good.ret > bad.ret);
+}
+
+#[test]
+fn higher_target_pours_more() {
+    let mut last = -1.0;
+    for target in [0.2, 0.45, 0.7] {
+        let cfg = SimConfig { target, ..cfg100() };
+        let (s, _) = episode(&cfg, 8, 0.5, 0.0, 0.11);
+        assert!(
+            s.poured > last,
+            "target {target}: poured {} after {last}",
+            s.poured
+        );
+        last = s.poured;
+    }
+}
+
+#[test]
+fn grasp_height_changes_the_outcome() {
+    let cfg = cfg100();
+    let (low, _) = episode(&cfg, 9, 0.0, 0.0, 0.11);
+    let (high, _) = episode(&cfg, 9, 1.0, 0.0, 0.11);
+    // Same receiver (same seed), so x0 agrees and x1's grasp component differs.
+    assert_eq!(low.states[0], high.states[0]);
+    assert!(high.states[1][2] - low.states[1][2] > 0.5);
+    // The flow centre (x3[1]) moves: a low grasp swings the lip further when tipping.
+    let dx = (low.states[3][1] - high.states[3][1]).abs();
+    assert!(
+        dx > 0.01,
+        "flow centre low {:?} high {:?}",
+        low.states[3],
+        high.states[3]
+    );
+}
+
+#[test]
+fn low_pour_collides_with_receiver() {
+    let cfg = cfg100();
+    let (s, _) = episode(&cfg, 10, 0.5, 0.0, 0.0);
+    // Compact x2 = (dx, dy, collision, lip x, lip z).
+    assert!(
+        s.states[2][2] > 0.0,
+        "no collision observed: {:?}",
+        s.states[2]
+    );
+    assert!(s.guard_stopped);
+    // The guarded stop leaves the lip above the commanded height.
+    assert!(s.states[2][4] > 0.02);
+    // A high pour does not collide.
+    let (s, _) = episode(&cfg, 10, 0.5, 0.0, 0.14);
+    assert_eq!(s.states[2][2], 0.0);
+}
+
+#[test]
+fn feature_dims_both_sets_and_random_receiver() {
+    for set in [FeatureSet::Compact, FeatureSet::Redundant] {
+        let cfg = SimConfig {
+            feature_set: set,
+            ..cfg100()
+        };
+        let mut src = RandomActions::new(1, cfg.bounds.clone());
+        let mut sink = CollectSink::default();
+        let s = run_episode(&cfg, 12, &mut src, &mut sink).unwrap();
+        for (n, x) in s.states.iter().enumerate() {
+            assert_eq!(x.len(), set.dims()[n], "{set} x{n}");
+            assert!(x.iter().all(|v| v.is_finite()), "{set} x{n} = {x:?}");
+        }
+        for (t, sub) in sink.transitions.iter().zip([1usize, 2, 0, 0]) {
+            assert_eq!(t.a.len(), sub);
+        }
+        for (a, b) in s.actions.iter().zip([cfg.bounds.grasp, cfg.bounds.pour_x]) {
+            assert!(a[0] >= b[0] && a[0] <= b[1]);
+        }
+    }
+    // The receiver position is random per episode, inside the configured range.
+    let cfg = cfg100();
+    let mut xs = Vec::new();
+    for seed in [20, 21] {
+        let (s, _) = episode(&cfg, seed, 0.5, 0.0, 0.11);
+        let x0 = &s.states[0];
+        assert!(x0[0] >= cfg.receiver_x[0] - 0.005 && x0[0] <= cfg.receiver_x[1] + 0.005);
+        assert!(x0[1] >= cfg.receiver_y[0] - 0.005 && x0[1] <= cfg.receiver_y[1] + 0.005);
+        xs.push(x0.clone());
+    }
+    assert_ne!(xs[0], xs[1]);
+}
+
+#[test]
+fn thousand_spheres_fit_and_stay_put() {
+    let cfg = SimConfig {
+        particles: 1000,
+        ..SimConfig::default()
+    };
+    let mut scene = Scene::new(&cfg, 0.26, 0.0, 1).unwrap();
+    for _ in 0..60 {
+        scene.step();
+    }
+    let c = scene.boundary_counts();
+    assert_eq!(c.source, 1000, "{c:?}");
+    assert_eq!(c.in_walls, 0);
+}
