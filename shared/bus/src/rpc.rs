@@ -121,11 +121,14 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
             why: e.to_string(),
         })?;
         // A server may exist yet not be connected to this client's port on the first
-        // try; re-send until a connection carries it.
-        let pending = bus
-            .wait_until(
+        // try, or a connection may lead to a server that just went away (a restarted
+        // planner): re-send until a live connection answers or the deadline passes.
+        let mut last_err = BusError::NoServer(self.name.clone());
+        while start.elapsed() < timeout {
+            let left = timeout.saturating_sub(start.elapsed());
+            let pending = match bus.wait_until(
                 &[],
-                timeout,
+                left,
                 Duration::from_millis(5),
                 &format!("a {} server", self.name),
                 || {
@@ -138,56 +141,63 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
                         .map_err(|e| BusError::ipc("request send", &self.name, e))?;
                     Ok((pending.number_of_server_connections() > 0).then_some(pending))
                 },
-            )
-            .map_err(|e| match e {
-                BusError::Timeout(..) => BusError::NoServer(self.name.clone()),
-                e => e,
-            })?;
-        self.request_event
-            .notify()
-            .map_err(|e| BusError::ipc("notify", &self.name, e))?;
-        loop {
-            while let Some(resp) = pending
-                .receive()
-                .map_err(|e| BusError::ipc("response receive", &self.name, e))?
-            {
-                let msg = *resp.payload();
-                drop(resp);
-                match msg.validate() {
-                    Ok(()) if msg.header().seq == seq => return Ok(msg),
-                    Ok(()) => {
-                        tracing::debug!(service = %self.name, got = msg.header().seq, want = seq, "stale response")
-                    }
-                    Err(e) => {
-                        self.rejected += 1;
-                        tracing::warn!(service = %self.name, error = %e, "rejected response");
+            ) {
+                Ok(p) => p,
+                Err(BusError::Timeout(..)) => break,
+                Err(e) => return Err(e),
+            };
+            self.request_event
+                .notify()
+                .map_err(|e| BusError::ipc("notify", &self.name, e))?;
+            loop {
+                // Read the connection state before draining: a server may answer and drop
+                // the request between the two, and its answer must still be taken.
+                let connected = pending.is_connected();
+                while let Some(resp) = pending
+                    .receive()
+                    .map_err(|e| BusError::ipc("response receive", &self.name, e))?
+                {
+                    let msg = *resp.payload();
+                    drop(resp);
+                    match msg.validate() {
+                        Ok(()) if msg.header().seq == seq => return Ok(msg),
+                        Ok(()) => {
+                            tracing::debug!(service = %self.name, got = msg.header().seq, want = seq, "stale response")
+                        }
+                        Err(e) => {
+                            self.rejected += 1;
+                            tracing::warn!(service = %self.name, error = %e, "rejected response");
+                        }
                     }
                 }
-            }
-            if !pending.is_connected() {
-                return Err(BusError::NoServer(format!(
-                    "{} (the server dropped the request)",
-                    self.name
-                )));
-            }
-            let left = timeout.saturating_sub(start.elapsed());
-            if left.is_zero() {
-                return Err(BusError::Timeout(
-                    timeout,
-                    format!("{} response", self.name),
-                ));
-            }
-            match mode {
-                WaitMode::BusyPoll => std::hint::spin_loop(),
-                WaitMode::Blocking => {
-                    bus.wait_on(
-                        &[&self.response_event],
-                        left.min(Duration::from_millis(100)),
-                    )?;
-                    drain(&self.response_event);
+                if !connected {
+                    last_err = BusError::NoServer(format!(
+                        "{} (the server dropped the request)",
+                        self.name
+                    ));
+                    bus.sleep(Duration::from_millis(2))?;
+                    break;
+                }
+                let left = timeout.saturating_sub(start.elapsed());
+                if left.is_zero() {
+                    return Err(BusError::Timeout(
+                        timeout,
+                        format!("{} response", self.name),
+                    ));
+                }
+                match mode {
+                    WaitMode::BusyPoll => std::hint::spin_loop(),
+                    WaitMode::Blocking => {
+                        bus.wait_on(
+                            &[&self.response_event],
+                            left.min(Duration::from_millis(100)),
+                        )?;
+                        drain(&self.response_event);
+                    }
                 }
             }
         }
+        Err(last_err)
     }
 }
 
