@@ -93,8 +93,15 @@ pub struct DdpConfig {
     pub eval: EvalConfig,
     /// The update rule. Default: [`StepRule::quasi_newton`].
     pub step: StepRule,
-    /// Uniform random starts added to the caller's warm starts. Default 8.
+    /// Uniform random starts added to the caller's warm starts. Default 16.
     pub random_starts: usize,
+    /// When larger than `random_starts`: draw this many uniform candidates, evaluate
+    /// them in one forward batch and start from the best `random_starts` of them.
+    /// Default 128.
+    pub screening: usize,
+    /// Screened starts are kept at least this far apart (∞-norm in normalised units)
+    /// while enough candidates allow. Default 0.1.
+    pub screening_distance: f64,
     /// Iteration cap (each iteration is one batched forward and backward pass).
     /// Default 100.
     pub max_iterations: usize,
@@ -105,10 +112,18 @@ pub struct DdpConfig {
     /// this. Default 1e-12.
     pub gradient_tolerance: f64,
     /// A start stops after `patience` consecutive trials changing `J` by at most
-    /// `value_tolerance · (1 + |J|)`. Default 1e-10.
+    /// `value_tolerance · (1 + |J|)`. Default 1e-8.
     pub value_tolerance: f64,
     /// See `value_tolerance`. Default 2.
     pub patience: usize,
+    /// After a start's backward-pass phase stops, continue it with gradients of the
+    /// full `J` by central differences of step `fd_step` (normalised units; 2P extra
+    /// plans per start and iteration) until it stops again. The backward pass ignores
+    /// how the predicted covariances move with the actions (the model interface has
+    /// vector-Jacobian products of the mean only); near an optimum where the
+    /// uncertainty terms dominate `J` its gradient can point the wrong way, and this
+    /// phase finds the true local optimum. 0 disables it. Default 1e-5.
+    pub fd_step: f64,
     /// Seed of the random starts.
     pub seed: u64,
     /// Optional wall-time budget. Off by default: a budget makes results depend on
@@ -121,12 +136,15 @@ impl Default for DdpConfig {
         Self {
             eval: EvalConfig::default(),
             step: StepRule::quasi_newton(),
-            random_starts: 8,
+            random_starts: 16,
+            screening: 128,
+            screening_distance: 0.1,
             max_iterations: 100,
             step_tolerance: 1e-9,
             gradient_tolerance: 1e-12,
-            value_tolerance: 1e-10,
+            value_tolerance: 1e-8,
             patience: 2,
+            fd_step: 1e-5,
             seed: 0,
             max_time: None,
         }
@@ -137,10 +155,12 @@ impl DdpConfig {
     /// Disables every stopping rule but the iteration cap (fixed work per plan).
     pub fn fixed_work(mut self, starts: usize, iterations: usize) -> Self {
         self.random_starts = starts;
+        self.screening = 0;
         self.max_iterations = iterations;
         self.step_tolerance = 0.0;
         self.gradient_tolerance = 0.0;
         self.value_tolerance = -1.0;
+        self.fd_step = 0.0;
         self
     }
 }
@@ -329,6 +349,9 @@ struct Start {
     h: Option<DMatrix<f64>>,
     dir: Option<DVector<f64>>,
     reset: bool,
+    // Finite-difference phase (gradient of the full J by central differences).
+    fd: bool,
+    needs_grad: bool,
 }
 
 /// Stochastic DDP: multi-start projected gradient ascent with batched evaluation.
@@ -403,7 +426,63 @@ impl DdpPlanner {
             stats.starts = 1;
             return finish_plan(evaluator, &DVector::zeros(0), stats, started);
         }
-        let init = initial_points(evaluator, warm_starts, cfg.random_starts, &mut rng)?;
+        let init = if cfg.screening > cfg.random_starts {
+            // Draw `screening` uniform candidates, evaluate them in one forward batch and
+            // keep the best `random_starts` (after the warm starts).
+            let pool = initial_points(evaluator, &[], cfg.screening, &mut rng)?;
+            let eval = evaluator.evaluate(&pool)?;
+            stats.evaluations += pool.ncols();
+            stats.batches += 1;
+            let mut ranked: Vec<usize> = (0..pool.ncols()).collect();
+            ranked.sort_by(|a, b| eval.value[*b].total_cmp(&eval.value[*a]));
+            // Greedy selection in order of value, skipping candidates closer than
+            // `screening_distance` (∞-norm, normalised units) to one already chosen, so
+            // the starts cover several basins; fill up with the best skipped ones.
+            let (lo, hi) = evaluator.param_bounds();
+            let dist = |a: usize, b: usize| {
+                (0..p)
+                    .map(|i| {
+                        let w = hi[i] - lo[i];
+                        if w > 0.0 { (pool[(i, a)] - pool[(i, b)]).abs() / w } else { 0.0 }
+                    })
+                    .fold(0.0, f64::max)
+            };
+            let mut order: Vec<usize> = Vec::with_capacity(cfg.random_starts);
+            let mut skipped = Vec::new();
+            for &c in &ranked {
+                if order.len() == cfg.random_starts {
+                    break;
+                }
+                if order.iter().all(|&o| dist(o, c) >= cfg.screening_distance) {
+                    order.push(c);
+                } else {
+                    skipped.push(c);
+                }
+            }
+            for c in skipped {
+                if order.len() == cfg.random_starts {
+                    break;
+                }
+                order.push(c);
+            }
+            let warm = if warm_starts.is_empty() {
+                DMatrix::zeros(p, 0)
+            } else {
+                initial_points(evaluator, warm_starts, 0, &mut rng)?
+            };
+            let nw = warm.ncols();
+            DMatrix::from_fn(p, nw + cfg.random_starts, |i, j| {
+                if j < nw { warm[(i, j)] } else { pool[(i, order[j - nw])] }
+            })
+        } else {
+            initial_points(evaluator, warm_starts, cfg.random_starts, &mut rng)?
+        };
+        if init.ncols() == 0 {
+            return Err(DdpError::Invalid {
+                what: "starts",
+                why: "no warm start and no random start".into(),
+            });
+        }
         let n_starts = init.ncols();
         stats.starts = n_starts;
         let (lo, hi) = evaluator.param_bounds();
@@ -463,6 +542,8 @@ impl DdpPlanner {
                     h: None,
                     dir: None,
                     reset: false,
+                    fd: false,
+                    needs_grad: false,
                 }
             })
             .collect();
@@ -473,21 +554,43 @@ impl DdpPlanner {
             {
                 break;
             }
-            let mut trial_idx = Vec::new();
-            let mut trials = Vec::new();
+            // (start, first column, number of columns) of this iteration's trials. A
+            // start in its finite-difference phase adds the 2P neighbours of its trial
+            // (or only those of its current point when it still needs a gradient there).
+            let mut owners: Vec<(usize, usize, usize)> = Vec::new();
+            let mut trials: Vec<DVector<f64>> = Vec::new();
             for (idx, st) in starts.iter_mut().enumerate() {
                 if !st.active {
                     continue;
                 }
-                match propose(st, cfg, &width) {
-                    Some(u) => {
-                        trial_idx.push(idx);
-                        trials.push(u);
+                let first = trials.len();
+                if st.fd && st.needs_grad {
+                    trials.extend(fd_points(&st.u, cfg.fd_step, &width).into_iter().map(|(p, _)| p));
+                } else {
+                    match propose(st, cfg, &width) {
+                        Some(u) => {
+                            if st.fd {
+                                let nb = fd_points(&u, cfg.fd_step, &width);
+                                trials.push(u);
+                                trials.extend(nb.into_iter().map(|(p, _)| p));
+                            } else {
+                                trials.push(u);
+                            }
+                        }
+                        None => {
+                            finish_start(st, cfg);
+                            if st.active {
+                                trials.extend(fd_points(&st.u, cfg.fd_step, &width).into_iter().map(|(p, _)| p));
+                            }
+                        }
                     }
-                    None => {
-                        st.active = false;
-                        st.converged = true;
-                    }
+                }
+                if trials.len() > first {
+                    owners.push((idx, first, trials.len() - first));
+                } else if st.active && st.fd && st.needs_grad {
+                    // No free dimension to difference: nothing left to do.
+                    st.active = false;
+                    st.converged = true;
                 }
             }
             if trials.is_empty() {
@@ -498,9 +601,23 @@ impl DdpPlanner {
             stats.evaluations += trials.len();
             stats.batches += 1;
             stats.iterations += 1;
-            for (col, (idx, u_new)) in trial_idx.into_iter().zip(trials).enumerate() {
-                let g_new = to_unit_grad(&grad, col);
-                update(&mut starts[idx], cfg, u_new, eval.value[col], g_new);
+            for (idx, first, count) in owners {
+                let st = &mut starts[idx];
+                if st.fd && st.needs_grad {
+                    st.g = fd_gradient(&st.u, cfg.fd_step, &width, &eval.value[first..first + count], st.j);
+                    st.needs_grad = false;
+                    continue;
+                }
+                let (u_new, j_new) = (trials[first].clone(), eval.value[first]);
+                let g_new = if st.fd {
+                    fd_gradient(&u_new, cfg.fd_step, &width, &eval.value[first + 1..first + count], j_new)
+                } else {
+                    to_unit_grad(&grad, first)
+                };
+                update(st, cfg, u_new, j_new, g_new);
+                if !st.active && st.converged {
+                    finish_start(st, cfg);
+                }
             }
         }
 
@@ -567,10 +684,75 @@ fn validate(cfg: &DdpConfig) -> Result<(), DdpError> {
             }
         }
     }
-    if cfg.random_starts == 0 && cfg.max_iterations == usize::MAX {
-        return bad("unbounded iterations");
+    if !(cfg.fd_step >= 0.0 && cfg.fd_step < 0.5) {
+        return bad("fd_step must be in [0, 0.5)");
     }
     Ok(())
+}
+
+/// Ends a start's backward-pass phase: into the finite-difference phase if enabled,
+/// else stopped.
+fn finish_start(st: &mut Start, cfg: &DdpConfig) {
+    if cfg.fd_step > 0.0 && !st.fd {
+        st.fd = true;
+        st.needs_grad = true;
+        st.active = true;
+        st.converged = false;
+        st.h = None;
+        st.dir = None;
+        st.reset = false;
+        st.stall = 0;
+        st.step = match cfg.step {
+            StepRule::QuasiNewton { .. } => 1.0,
+            StepRule::Backtracking { initial, .. } => initial,
+            StepRule::Adam { lr, .. } | StepRule::AdaDelta { lr, .. } => lr,
+        };
+    } else {
+        st.active = false;
+        st.converged = true;
+    }
+}
+
+/// The central-difference neighbours `u ± h·e_i` (clipped into the box) of the free
+/// dimensions, with the dimension of each.
+fn fd_points(u: &DVector<f64>, h: f64, width: &DVector<f64>) -> Vec<(DVector<f64>, usize)> {
+    let mut out = Vec::with_capacity(2 * u.len());
+    for i in 0..u.len() {
+        if width[i] <= 0.0 {
+            continue;
+        }
+        for sign in [1.0, -1.0] {
+            let mut p = u.clone();
+            p[i] = (p[i] + sign * h).clamp(0.0, 1.0);
+            out.push((p, i));
+        }
+    }
+    out
+}
+
+/// The gradient from the values at [`fd_points`] (one-sided at a bound).
+fn fd_gradient(u: &DVector<f64>, h: f64, width: &DVector<f64>, values: &[f64], j: f64) -> DVector<f64> {
+    let mut g = DVector::zeros(u.len());
+    let mut k = 0;
+    for i in 0..u.len() {
+        if width[i] <= 0.0 {
+            continue;
+        }
+        let (Some(vp), Some(vm)) = (values.get(k), values.get(k + 1)) else {
+            break;
+        };
+        k += 2;
+        let up = (u[i] + h).clamp(0.0, 1.0);
+        let um = (u[i] - h).clamp(0.0, 1.0);
+        let (vp, vm) = (
+            if up == u[i] { j } else { *vp },
+            if um == u[i] { j } else { *vm },
+        );
+        if up > um && vp.is_finite() && vm.is_finite() {
+            g[i] = (vp - vm) / (up - um);
+        }
+    }
+    g
 }
 
 /// The gradient with the components that push out of the box at an active bound

@@ -138,6 +138,7 @@ fn analytic_chain_other_step_rules() {
         let cfg = DdpConfig {
             step: rule,
             max_iterations: iters,
+            value_tolerance: 1e-12,
             ..DdpConfig::default()
         };
         let plan = DdpPlanner::new(cfg).plan(&p.chain, 0, p.x0.as_slice(), &[]).unwrap();
@@ -210,6 +211,7 @@ fn multistart_finds_narrow_higher_peak() {
         for seed in 0..seeds {
             let cfg = DdpConfig {
                 random_starts: starts,
+                screening: 0,
                 seed,
                 ..DdpConfig::default()
             };
@@ -261,6 +263,7 @@ fn stages_without_action_and_replanning() {
     let re = planner.replan(&chain, 1, &x1, &plan, &[]).unwrap();
     assert_eq!(re.stage, 1);
     assert_eq!(re.stats.starts, 1 + DdpConfig::default().random_starts);
+    assert_eq!(re.stats.evaluations - re.stats.iterations.min(re.stats.evaluations) > 0, true);
     let ev = Evaluator::new(&chain, 1, &x1, EvalConfig::default()).unwrap();
     let old = ev.evaluate(&DMatrix::from_column_slice(2, 1, a1.as_slice())).unwrap().value[0];
     println!("re-plan from observed x1: old actions J {old}, re-planned J {}", re.value);
@@ -328,6 +331,7 @@ fn baselines_agree_on_two_peaks() {
     // Warm-starting DDP at the grid optimum keeps it there.
     let ddp = DdpPlanner::new(DdpConfig {
         random_starts: 0,
+        screening: 0,
         ..DdpConfig::default()
     })
     .plan(&chain, 0, &[0.0], std::slice::from_ref(&grid.actions))
@@ -364,7 +368,7 @@ fn errors_are_returned() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 48, failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn bounds_always_respected(
