@@ -1,1 +1,265 @@
-fn main() {}
+//! Benchmarks of the stochastic NN on the net [8, 200, 200, 200, 5] (f64, one
+//! thread): one training step (batch 10 and 64), propagation (mean, variance, output
+//! covariance, error net) + exact VJP for a batch of 32, and propagation of one input.
+//! After criterion's report each figure is printed again as a median with its FLOP count
+//! (matrix products only) and GFLOP/s.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use criterion::{Criterion, criterion_group};
+use nalgebra::DMatrix;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+use tasklevel_models::gemm::{Op, gemm};
+use tasklevel_models::mlp::{Loss, Mlp, TrainScratch};
+use tasklevel_models::train::{OptimizerConfig, OptimizerState};
+use tasklevel_models::{
+    BatchCov, GaussianBatch, NnConfig, OnlineModel, StochasticModel, StochasticNn, TrainConfig,
+};
+
+const SIZES: [usize; 5] = [8, 200, 200, 200, 5];
+
+/// Weights of the layers (one multiply-add each per sample and product).
+fn weights() -> usize {
+    SIZES.windows(2).map(|w| w[0] * w[1]).sum()
+}
+
+/// FLOPs of a training step: forward W·X, backward dW = D·Xᵀ and dX = Wᵀ·D (not for the
+/// input layer).
+fn train_flops(n: usize) -> f64 {
+    let p = weights();
+    (2 * n * (3 * p - SIZES[0] * SIZES[1])) as f64
+}
+
+/// FLOPs of propagation + exact VJP: mean net forward (W·μ), variance (W∘W)·v for every
+/// layer but the output, output covariance pairs, error net forward, VJP through W and
+/// W∘W (not into the input layer's variance).
+fn prop_flops(n: usize, with_vjp: bool) -> f64 {
+    let p = weights();
+    let last_hidden = SIZES[SIZES.len() - 2];
+    let out = SIZES[SIZES.len() - 1];
+    let var_path: usize = SIZES.windows(2).take(SIZES.len() - 2).map(|w| w[0] * w[1]).sum();
+    let pairs = out * (out + 1) / 2 * last_hidden;
+    let fwd = p + var_path + pairs + p;
+    let vjp = if with_vjp { p + (var_path - SIZES[0] * SIZES[1]) } else { 0 };
+    (2 * n * (fwd + vjp)) as f64
+}
+
+fn net(seed: u64) -> Mlp {
+    let mut rng = StdRng::seed_from_u64(seed);
+    Mlp::new(&SIZES, (-1.0, 1.0), &mut rng).unwrap()
+}
+
+fn trained_model() -> StochasticNn {
+    let mut cfg = NnConfig::paper(1);
+    cfg.train_mean = TrainConfig {
+        max_updates: 20,
+        ..TrainConfig::paper()
+    };
+    cfg.train_err = cfg.train_mean.clone();
+    let mut m = StochasticNn::new(SIZES[0], SIZES[4], cfg).unwrap();
+    let mut rng = StdRng::seed_from_u64(3);
+    for _ in 0..20 {
+        let x: Vec<f64> = (0..8).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let y: Vec<f64> = (0..5).map(|j| x[j].sin() + x[j + 3]).collect();
+        m.add_sample(&x, &y).unwrap();
+    }
+    m.retrain().unwrap();
+    m
+}
+
+fn batch(n: usize, seed: u64) -> GaussianBatch {
+    let mut rng = StdRng::seed_from_u64(seed);
+    GaussianBatch {
+        mean: DMatrix::from_fn(8, n, |_, _| rng.random_range(-1.0..1.0)),
+        cov: BatchCov::Diagonal(DMatrix::from_fn(8, n, |_, _| rng.random_range(0.001..0.05))),
+    }
+}
+
+struct Case {
+    name: &'static str,
+    flops: f64,
+    target_us: f64,
+    run: Box<dyn FnMut()>,
+}
+
+fn cases() -> Vec<Case> {
+    let mut v = Vec::new();
+    for (n, target, opt, dropout, tag) in [
+        (10, 150.0, OptimizerConfig::paper(), 0.01, "train step b10 (AdaDelta, dropout 0.01)"),
+        (10, 150.0, OptimizerConfig::adam(1e-3), 0.0, "train step b10 (Adam, no dropout)"),
+        (64, 600.0, OptimizerConfig::paper(), 0.01, "train step b64 (AdaDelta, dropout 0.01)"),
+    ] {
+        let mut m = net(1);
+        let mut rng = StdRng::seed_from_u64(2);
+        let x = DMatrix::from_fn(8, n, |_, _| rng.random_range(-1.0..1.0));
+        let t = DMatrix::from_fn(5, n, |_, _| rng.random_range(-1.0..1.0));
+        let mut o = OptimizerState::new(opt, &m.param_lens());
+        let mut s = TrainScratch::default();
+        v.push(Case {
+            name: tag,
+            flops: train_flops(n),
+            target_us: target,
+            run: Box::new(move || {
+                black_box(m.train_step(&x, &t, Loss::Squared, dropout, &mut o, &mut s, &mut rng));
+            }),
+        });
+    }
+    let model = std::sync::Arc::new(trained_model());
+    {
+        let m = model.clone();
+        let b = batch(32, 5);
+        let g = DMatrix::from_element(5, 32, 1.0);
+        v.push(Case {
+            name: "propagate + exact VJP b32",
+            flops: prop_flops(32, true),
+            target_us: 600.0,
+            run: Box::new(move || {
+                let (p, tape) = m.predict_with_tape(&b).unwrap();
+                black_box(p);
+                black_box(m.vjp_mean(&tape, &g).unwrap());
+            }),
+        });
+    }
+    {
+        let m = model.clone();
+        let b = batch(1, 6);
+        v.push(Case {
+            name: "propagate one input",
+            flops: prop_flops(1, false),
+            target_us: 60.0,
+            run: Box::new(move || {
+                black_box(m.predict(&b).unwrap());
+            }),
+        });
+    }
+    {
+        let m = model.clone();
+        let b = batch(1, 7);
+        let g = DMatrix::from_element(5, 1, 1.0);
+        v.push(Case {
+            name: "propagate + exact VJP one input",
+            flops: prop_flops(1, true),
+            target_us: f64::NAN,
+            run: Box::new(move || {
+                let (p, tape) = m.predict_with_tape(&b).unwrap();
+                black_box(p);
+                black_box(m.vjp_mean(&tape, &g).unwrap());
+            }),
+        });
+    }
+    // Components of a training step (batch 10), for the profile.
+    let mut rng = StdRng::seed_from_u64(9);
+    let w = DMatrix::from_fn(200, 200, |_, _| rng.random_range(-1.0..1.0));
+    let x = DMatrix::from_fn(200, 10, |_, _| rng.random_range(-1.0..1.0));
+    {
+        let (w, x) = (w.clone(), x.clone());
+        let mut c = DMatrix::zeros(200, 10);
+        v.push(Case {
+            name: "part: W·X 200×200×10",
+            flops: 2.0 * 200.0 * 200.0 * 10.0,
+            target_us: f64::NAN,
+            run: Box::new(move || gemm(1.0, &w, Op::N, &x, Op::N, 0.0, black_box(&mut c))),
+        });
+    }
+    {
+        let (d, h) = (x.clone(), x.clone());
+        let mut c = DMatrix::zeros(200, 200);
+        v.push(Case {
+            name: "part: dW = D·Hᵀ 200×10×200",
+            flops: 2.0 * 200.0 * 200.0 * 10.0,
+            target_us: f64::NAN,
+            run: Box::new(move || gemm(1.0, &d, Op::N, &h, Op::T, 0.0, black_box(&mut c))),
+        });
+    }
+    {
+        let (w, d) = (w.clone(), x.clone());
+        let mut c = DMatrix::zeros(200, 10);
+        v.push(Case {
+            name: "part: dX = Wᵀ·D 200×200×10",
+            flops: 2.0 * 200.0 * 200.0 * 10.0,
+            target_us: f64::NAN,
+            run: Box::new(move || gemm(1.0, &w, Op::T, &d, Op::N, 0.0, black_box(&mut c))),
+        });
+    }
+    for (name, cfg) in [("part: AdaDelta update 82600 params", OptimizerConfig::paper()), ("part: Adam update 82600 params", OptimizerConfig::adam(1e-3))] {
+        let n = weights() + 605;
+        let mut p = vec![0.1; n];
+        let g = vec![0.01; n];
+        let mut o = OptimizerState::new(cfg, &[n]);
+        v.push(Case {
+            name,
+            flops: f64::NAN,
+            target_us: f64::NAN,
+            run: Box::new(move || {
+                o.begin_step();
+                o.update(0, black_box(&mut p), &g);
+            }),
+        });
+    }
+    v
+}
+
+fn bench(c: &mut Criterion) {
+    for mut case in cases() {
+        c.bench_function(case.name, |b| b.iter(&mut case.run));
+    }
+}
+
+/// Our own median over repeated timed blocks, printed with FLOPs and GFLOP/s.
+fn summary() {
+    println!("\nsummary (median of 31 blocks; FLOPs = matrix products only):");
+    println!("{:<42} {:>10} {:>10} {:>9} {:>8}", "case", "median µs", "MFLOP", "GFLOP/s", "target");
+    let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
+    for mut case in cases().into_iter().filter(|c| c.name.contains(filter.as_str())) {
+        // Warm up and size a block to ~20 ms.
+        let t0 = Instant::now();
+        let mut reps = 0u32;
+        while t0.elapsed() < Duration::from_millis(100) {
+            (case.run)();
+            reps += 1;
+        }
+        let per_block = (reps / 5).max(1);
+        let mut times: Vec<f64> = (0..31)
+            .map(|_| {
+                let t = Instant::now();
+                for _ in 0..per_block {
+                    (case.run)();
+                }
+                t.elapsed().as_secs_f64() / per_block as f64
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        let med = times[times.len() / 2];
+        let target = if case.target_us.is_nan() {
+            "-".to_string()
+        } else {
+            format!("≤{} {}", case.target_us, if med * 1e6 <= case.target_us { "met" } else { "MISSED" })
+        };
+        println!(
+            "{:<42} {:>10.1} {:>10.2} {:>9.2} {:>8}",
+            case.name,
+            med * 1e6,
+            case.flops / 1e6,
+            case.flops / med / 1e9,
+            target
+        );
+    }
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(30).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(500));
+    targets = bench
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--summary-only");
+    if !quick {
+        benches();
+        Criterion::default().configure_from_args().final_summary();
+    }
+    summary();
+}

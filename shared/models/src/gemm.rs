@@ -4,6 +4,7 @@
 
 #![allow(unsafe_code)]
 
+use crate::simd;
 use nalgebra::DMatrix;
 
 /// Whether an operand is used as stored or transposed.
@@ -26,6 +27,11 @@ fn view(a: &DMatrix<f64>, op: Op) -> (usize, usize, isize, isize) {
 
 /// C ← α·op(A)·op(B) + β·C. Shapes are the caller's invariant (checked, panics on a
 /// programming error; never on data).
+///
+/// With AVX2/AVX-512 available, `A·op(B)` and `Aᵀ·B` go through register-tiled kernels
+/// without packing (the batches here are narrow: packing the weight matrix on every
+/// call cost matrixmultiply as much as the products); other cases and very large
+/// products use `matrixmultiply::dgemm` with strides.
 pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta: f64, c: &mut DMatrix<f64>) {
     let (m, k, rsa, csa) = view(a, ta);
     let (k2, n, rsb, csb) = view(b, tb);
@@ -41,6 +47,35 @@ pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta
             *c *= beta;
         }
         return;
+    }
+    let small = (m as u64) * (n as u64) * (k as u64) <= 64 * 1024 * 1024;
+    if small && simd::level() != simd::Level::Base {
+        let (rsb, csb) = (rsb as usize, csb as usize);
+        match (ta, tb) {
+            (Op::N, _) => {
+                let args = (m, k, n, a.as_slice(), b.as_slice(), rsb, csb, alpha, beta, c.as_mut_slice());
+                if simd::level() == simd::Level::Avx512 {
+                    // SAFETY: AVX-512F, AVX2 and FMA were detected on this CPU.
+                    unsafe { axpy_avx512(args) }
+                } else {
+                    // SAFETY: AVX2 and FMA were detected on this CPU.
+                    unsafe { axpy_avx2(args) }
+                }
+                return;
+            }
+            (Op::T, Op::N) => {
+                let args = (k, m, n, a.as_slice(), b.as_slice(), alpha, beta, c.as_mut_slice());
+                if simd::level() == simd::Level::Avx512 {
+                    // SAFETY: as above.
+                    unsafe { dot_avx512(args) }
+                } else {
+                    // SAFETY: as above.
+                    unsafe { dot_avx2(args) }
+                }
+                return;
+            }
+            (Op::T, Op::T) => {}
+        }
     }
     let rsc = 1isize;
     let csc = m as isize;
@@ -67,6 +102,211 @@ pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta
     }
 }
 
+type AxpyArgs<'a> = (usize, usize, usize, &'a [f64], &'a [f64], usize, usize, f64, f64, &'a mut [f64]);
+type DotArgs<'a> = (usize, usize, usize, &'a [f64], &'a [f64], f64, f64, &'a mut [f64]);
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f")]
+fn axpy_avx512(x: AxpyArgs<'_>) {
+    avx512::axpy(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn axpy_avx2(x: AxpyArgs<'_>) {
+    axpy_gemm::<8, 4>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f")]
+fn dot_avx512(x: DotArgs<'_>) {
+    avx512::dot(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn dot_avx2(x: DotArgs<'_>) {
+    dot_gemm::<4>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7)
+}
+
+#[inline(always)]
+fn store(c: &mut f64, alpha: f64, beta: f64, v: f64) {
+    *c = if beta == 0.0 { alpha * v } else { alpha * v + beta * *c };
+}
+
+/// One MR × NR tile of C = A·B: A is `m × k` column-major, B(p, q) = b[p·rsb + q·csb].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn axpy_tile<const MR: usize, const NR: usize>(
+    i0: usize,
+    q0: usize,
+    m: usize,
+    k: usize,
+    a: &[f64],
+    b: &[f64],
+    rsb: usize,
+    csb: usize,
+    alpha: f64,
+    beta: f64,
+    c: &mut [f64],
+) {
+    let mut acc = [[0.0f64; MR]; NR];
+    for p in 0..k {
+        let col: &[f64; MR] = a[p * m + i0..p * m + i0 + MR].try_into().unwrap_or(&[0.0; MR]);
+        for j in 0..NR {
+            let bj = b[p * rsb + (q0 + j) * csb];
+            for i in 0..MR {
+                acc[j][i] = col[i].mul_add(bj, acc[j][i]);
+            }
+        }
+    }
+    for j in 0..NR {
+        let cc = &mut c[(q0 + j) * m + i0..(q0 + j) * m + i0 + MR];
+        for i in 0..MR {
+            store(&mut cc[i], alpha, beta, acc[j][i]);
+        }
+    }
+}
+
+/// Rows `[r0, m)` of columns `[q0, q0 + NR)` in tiles of MR rows; returns the first row
+/// not covered.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn axpy_rows<const MR: usize, const NR: usize>(
+    r0: usize,
+    q0: usize,
+    m: usize,
+    k: usize,
+    a: &[f64],
+    b: &[f64],
+    rsb: usize,
+    csb: usize,
+    alpha: f64,
+    beta: f64,
+    c: &mut [f64],
+) -> usize {
+    let mut i0 = r0;
+    while i0 + MR <= m {
+        axpy_tile::<MR, NR>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+        i0 += MR;
+    }
+    i0
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn axpy_scalar(r0: usize, q0: usize, q1: usize, m: usize, k: usize, a: &[f64], b: &[f64], rsb: usize, csb: usize, alpha: f64, beta: f64, c: &mut [f64]) {
+    for q in q0..q1 {
+        for i in r0..m {
+            let mut s = 0.0;
+            for p in 0..k {
+                s = a[p * m + i].mul_add(b[p * rsb + q * csb], s);
+            }
+            store(&mut c[q * m + i], alpha, beta, s);
+        }
+    }
+}
+
+/// C (m × n) = α·A·B + β·C, A column-major `m × k`, B strided.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn axpy_gemm<const MR: usize, const NR: usize>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f64],
+    b: &[f64],
+    rsb: usize,
+    csb: usize,
+    alpha: f64,
+    beta: f64,
+    c: &mut [f64],
+) {
+    let mut q0 = 0;
+    while q0 + NR <= n {
+        let r = axpy_rows::<MR, NR>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+        axpy_scalar(r, q0, q0 + NR, m, k, a, b, rsb, csb, alpha, beta, c);
+        q0 += NR;
+    }
+    // Leftover columns one at a time, with taller tiles (a matrix-vector product
+    // needs more independent accumulators).
+    for q in q0..n {
+        let r = axpy_rows::<MR, 1>(0, q, m, k, a, b, rsb, csb, alpha, beta, c);
+        let r = if r == 0 { 0 } else { r };
+        axpy_scalar(r, q, q + 1, m, k, a, b, rsb, csb, alpha, beta, c);
+    }
+}
+
+/// C (k × n) = α·Aᵀ·B + β·C, A column-major `len × k`, B column-major `len × n`:
+/// dot products of columns, tiled 4 × 2 with W-lane partial sums.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn dot_gemm<const W: usize>(len: usize, k: usize, n: usize, a: &[f64], b: &[f64], alpha: f64, beta: f64, c: &mut [f64]) {
+    const P: usize = 4;
+    const Q: usize = 2;
+    let lfull = len / W * W;
+    let dot_tail = |p: usize, q: usize| -> f64 {
+        let mut s = 0.0;
+        for i in lfull..len {
+            s = a[p * len + i].mul_add(b[q * len + i], s);
+        }
+        s
+    };
+    let mut q0 = 0;
+    while q0 < n {
+        let qn = (n - q0).min(Q);
+        let mut p0 = 0;
+        while p0 < k {
+            let pn = (k - p0).min(P);
+            if pn == P && qn == Q {
+                let mut acc = [[[0.0f64; W]; Q]; P];
+                let mut i = 0;
+                while i < lfull {
+                    let mut av = [[0.0f64; W]; P];
+                    for (pp, v) in av.iter_mut().enumerate() {
+                        v.copy_from_slice(&a[(p0 + pp) * len + i..(p0 + pp) * len + i + W]);
+                    }
+                    let mut bv = [[0.0f64; W]; Q];
+                    for (qq, v) in bv.iter_mut().enumerate() {
+                        v.copy_from_slice(&b[(q0 + qq) * len + i..(q0 + qq) * len + i + W]);
+                    }
+                    for pp in 0..P {
+                        for qq in 0..Q {
+                            for l in 0..W {
+                                acc[pp][qq][l] = av[pp][l].mul_add(bv[qq][l], acc[pp][qq][l]);
+                            }
+                        }
+                    }
+                    i += W;
+                }
+                for pp in 0..P {
+                    for qq in 0..Q {
+                        let s: f64 = acc[pp][qq].iter().sum::<f64>() + dot_tail(p0 + pp, q0 + qq);
+                        store(&mut c[(q0 + qq) * k + p0 + pp], alpha, beta, s);
+                    }
+                }
+            } else {
+                for pp in p0..p0 + pn {
+                    for qq in q0..q0 + qn {
+                        let mut acc = [0.0f64; W];
+                        let mut i = 0;
+                        while i < lfull {
+                            for l in 0..W {
+                                acc[l] = a[pp * len + i + l].mul_add(b[qq * len + i + l], acc[l]);
+                            }
+                            i += W;
+                        }
+                        let s: f64 = acc.iter().sum::<f64>() + dot_tail(pp, qq);
+                        store(&mut c[qq * k + pp], alpha, beta, s);
+                    }
+                }
+            }
+            p0 += pn;
+        }
+        q0 += qn;
+    }
+}
+
 /// op(A)·op(B) into a new matrix.
 pub fn matmul(a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op) -> DMatrix<f64> {
     let m = view(a, ta).0;
@@ -74,6 +314,212 @@ pub fn matmul(a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op) -> DMatrix<f64
     let mut c = DMatrix::zeros(m, n);
     gemm(1.0, a, ta, b, tb, 0.0, &mut c);
     c
+}
+
+/// AVX-512 kernels with explicit vector registers (auto-vectorisation of the generic
+/// tiles spills the accumulators).
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{axpy_scalar, store};
+    use std::arch::x86_64::*;
+
+    /// Stores α·acc (+ β·C) at `c[off..off + 8]`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    fn put(c: &mut [f64], off: usize, acc: __m512d, alpha: f64, beta: f64) {
+        let dst = &mut c[off..off + 8];
+        let va = _mm512_set1_pd(alpha);
+        // SAFETY: `dst` holds exactly 8 elements (bounds-checked slice above).
+        unsafe {
+            let v = if beta == 0.0 {
+                _mm512_mul_pd(acc, va)
+            } else {
+                _mm512_fmadd_pd(acc, va, _mm512_mul_pd(_mm512_loadu_pd(dst.as_ptr()), _mm512_set1_pd(beta)))
+            };
+            _mm512_storeu_pd(dst.as_mut_ptr(), v);
+        }
+    }
+
+    /// Tile of MV·8 rows × NR columns of C = A·B (A column-major m × k, B strided).
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    fn tile<const MV: usize, const NR: usize>(
+        i0: usize,
+        q0: usize,
+        m: usize,
+        k: usize,
+        a: &[f64],
+        b: &[f64],
+        rsb: usize,
+        csb: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        // Bounds of everything the loop reads, checked once.
+        assert!(k >= 1 && (k - 1) * m + i0 + 8 * MV <= a.len());
+        assert!((k - 1) * rsb + (q0 + NR - 1) * csb < b.len());
+        let mut acc = [[_mm512_setzero_pd(); MV]; NR];
+        let (ap, bp) = (a.as_ptr(), b.as_ptr());
+        for p in 0..k {
+            // SAFETY: p·m + i0 + 8·MV ≤ a.len() and p·rsb + (q0 + j)·csb < b.len() for all
+            // p < k, j < NR, by the asserts above.
+            unsafe {
+                let col = ap.add(p * m + i0);
+                let mut av = [_mm512_setzero_pd(); MV];
+                for (v, x) in av.iter_mut().enumerate() {
+                    *x = _mm512_loadu_pd(col.add(8 * v));
+                }
+                for (j, accj) in acc.iter_mut().enumerate() {
+                    let bj = _mm512_set1_pd(*bp.add(p * rsb + (q0 + j) * csb));
+                    for v in 0..MV {
+                        accj[v] = _mm512_fmadd_pd(av[v], bj, accj[v]);
+                    }
+                }
+            }
+        }
+        for (j, accj) in acc.iter().enumerate() {
+            for (v, x) in accj.iter().enumerate() {
+                put(c, (q0 + j) * m + i0 + 8 * v, *x, alpha, beta);
+            }
+        }
+    }
+
+    /// Rows from `r0` in tiles of MV·8; returns the first row not covered.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    fn rows<const MV: usize, const NR: usize>(
+        r0: usize,
+        q0: usize,
+        m: usize,
+        k: usize,
+        a: &[f64],
+        b: &[f64],
+        rsb: usize,
+        csb: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) -> usize {
+        let mut i0 = r0;
+        while i0 + 8 * MV <= m {
+            tile::<MV, NR>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            i0 += 8 * MV;
+        }
+        i0
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn axpy(m: usize, k: usize, n: usize, a: &[f64], b: &[f64], rsb: usize, csb: usize, alpha: f64, beta: f64, c: &mut [f64]) {
+        let mut q0 = 0;
+        while q0 + 8 <= n {
+            let r = rows::<3, 8>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            let r = rows::<1, 8>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            axpy_scalar(r, q0, q0 + 8, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += 8;
+        }
+        while q0 + 4 <= n {
+            let r = rows::<2, 4>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            let r = rows::<1, 4>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            axpy_scalar(r, q0, q0 + 4, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += 4;
+        }
+        while q0 + 2 <= n {
+            let r = rows::<4, 2>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            let r = rows::<1, 2>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            axpy_scalar(r, q0, q0 + 2, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += 2;
+        }
+        for q in q0..n {
+            let r = rows::<8, 1>(0, q, m, k, a, b, rsb, csb, alpha, beta, c);
+            let r = rows::<1, 1>(r, q, m, k, a, b, rsb, csb, alpha, beta, c);
+            axpy_scalar(r, q, q + 1, m, k, a, b, rsb, csb, alpha, beta, c);
+        }
+    }
+
+    /// Tile of P × Q dot products of columns (A: len × k, B: len × n, both contiguous).
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    fn dot_tile<const P: usize, const Q: usize>(
+        p0: usize,
+        q0: usize,
+        len: usize,
+        k: usize,
+        a: &[f64],
+        b: &[f64],
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        let lfull = len / 8 * 8;
+        assert!((p0 + P) * len <= a.len() && (q0 + Q) * len <= b.len());
+        let mut acc = [[_mm512_setzero_pd(); Q]; P];
+        let (ap, bp) = (a.as_ptr(), b.as_ptr());
+        let mut i = 0;
+        while i < lfull {
+            // SAFETY: (p0 + pp)·len + i + 8 ≤ (p0 + P)·len ≤ a.len() since i + 8 ≤ len;
+            // likewise for b.
+            unsafe {
+                let mut bv = [_mm512_setzero_pd(); Q];
+                for (qq, x) in bv.iter_mut().enumerate() {
+                    *x = _mm512_loadu_pd(bp.add((q0 + qq) * len + i));
+                }
+                for (pp, accp) in acc.iter_mut().enumerate() {
+                    let av = _mm512_loadu_pd(ap.add((p0 + pp) * len + i));
+                    for qq in 0..Q {
+                        accp[qq] = _mm512_fmadd_pd(av, bv[qq], accp[qq]);
+                    }
+                }
+            }
+            i += 8;
+        }
+        for (pp, accp) in acc.iter().enumerate() {
+            for (qq, x) in accp.iter().enumerate() {
+                let mut s = _mm512_reduce_add_pd(*x);
+                for l in lfull..len {
+                    s = a[(p0 + pp) * len + l].mul_add(b[(q0 + qq) * len + l], s);
+                }
+                store(&mut c[(q0 + qq) * k + p0 + pp], alpha, beta, s);
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    fn dot_cols<const P: usize, const Q: usize>(q0: usize, len: usize, k: usize, a: &[f64], b: &[f64], alpha: f64, beta: f64, c: &mut [f64]) {
+        let mut p0 = 0;
+        while p0 + P <= k {
+            dot_tile::<P, Q>(p0, q0, len, k, a, b, alpha, beta, c);
+            p0 += P;
+        }
+        while p0 < k {
+            dot_tile::<1, Q>(p0, q0, len, k, a, b, alpha, beta, c);
+            p0 += 1;
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn dot(len: usize, k: usize, n: usize, a: &[f64], b: &[f64], alpha: f64, beta: f64, c: &mut [f64]) {
+        let mut q0 = 0;
+        while q0 + 4 <= n {
+            dot_cols::<2, 4>(q0, len, k, a, b, alpha, beta, c);
+            q0 += 4;
+        }
+        while q0 + 2 <= n {
+            dot_cols::<4, 2>(q0, len, k, a, b, alpha, beta, c);
+            q0 += 2;
+        }
+        if q0 < n {
+            dot_cols::<8, 1>(q0, len, k, a, b, alpha, beta, c);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -95,6 +541,21 @@ mod tests {
         ] {
             let got = matmul(x, tx, y, ty);
             assert!((got - &want).abs().max() < 1e-14);
+        }
+        // Shapes that hit every tile and remainder path, against nalgebra.
+        for &(m, k, n) in &[(1, 1, 1), (5, 200, 10), (200, 8, 10), (200, 200, 1), (37, 19, 13), (16, 3, 4), (33, 65, 9)] {
+            let a = DMatrix::from_fn(m, k, |i, j| ((i * 7 + j * 3) as f64 * 0.37).sin());
+            let b = DMatrix::from_fn(k, n, |i, j| ((i * 5 + j * 11) as f64 * 0.21).cos());
+            let want = &a * &b;
+            let at = a.transpose();
+            let bt = b.transpose();
+            for (x, tx, y, ty) in [(&a, Op::N, &b, Op::N), (&at, Op::T, &b, Op::N), (&a, Op::N, &bt, Op::T), (&at, Op::T, &bt, Op::T)] {
+                let mut c = DMatrix::from_element(m, n, 0.5);
+                gemm(1.5, x, tx, y, ty, 2.0, &mut c);
+                let w2 = &want * 1.5 + DMatrix::from_element(m, n, 1.0);
+                let err = (c - w2).abs().max();
+                assert!(err < 1e-12 * (k as f64), "{m}x{k}x{n} {tx:?}{ty:?}: {err}");
+            }
         }
         let mut c = DMatrix::from_element(7, 4, 1.0);
         gemm(2.0, &a, Op::N, &b, Op::N, 0.5, &mut c);

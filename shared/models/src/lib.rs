@@ -35,6 +35,7 @@ pub mod io;
 pub mod lwr;
 pub mod mlp;
 pub mod nn;
+pub mod simd;
 pub mod special;
 pub mod train;
 

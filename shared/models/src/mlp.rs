@@ -244,9 +244,12 @@ impl Mlp {
         s: &mut TrainScratch,
         rng: &mut StdRng,
     ) -> f64 {
-        let l = self.loss_grad(x, t, loss, dropout, s, rng);
+        let l = self.forward_loss(x, t, loss, dropout, s, rng);
+        // Layer by layer from the top: gradient, the input gradient with the old weights,
+        // then the update (while this layer's data are still in cache).
         opt.begin_step();
-        for layer in 0..self.w.len() {
+        for layer in (0..self.w.len()).rev() {
+            self.backward_layer(layer, s);
             opt.update(2 * layer, self.w[layer].as_mut_slice(), s.gw[layer].as_slice());
             opt.update(2 * layer + 1, &mut self.b[layer], &s.gb[layer]);
         }
@@ -260,6 +263,23 @@ impl Mlp {
 
     /// Loss of a batch and its gradient (left in the scratch), with dropout when > 0.
     pub fn loss_grad(
+        &self,
+        x: &DMatrix<f64>,
+        t: &DMatrix<f64>,
+        loss: Loss,
+        dropout: f64,
+        s: &mut TrainScratch,
+        rng: &mut StdRng,
+    ) -> f64 {
+        let l = self.forward_loss(x, t, loss, dropout, s, rng);
+        for layer in (0..self.w.len()).rev() {
+            self.backward_layer(layer, s);
+        }
+        l
+    }
+
+    /// Forward pass with dropout, loss, and the loss gradient w.r.t. the output.
+    fn forward_loss(
         &self,
         x: &DMatrix<f64>,
         t: &DMatrix<f64>,
@@ -331,30 +351,33 @@ impl Mlp {
                 }
             }
         }
-        // Backward.
-        for l in (0..nl).rev() {
-            let (wr, wc) = self.w[l].shape();
-            resize(&mut s.gw[l], wr, wc);
-            gemm(1.0, &s.d[l + 1], Op::N, &s.h[l], Op::T, 0.0, &mut s.gw[l]);
-            let gb = &mut s.gb[l];
-            gb.clear();
-            gb.resize(wr, 0.0);
-            for col in s.d[l + 1].column_iter() {
-                for (g, v) in gb.iter_mut().zip(col.iter()) {
-                    *g += v;
-                }
-            }
-            if l > 0 {
-                let (dlo, dhi) = s.d.split_at_mut(l + 1);
-                let dl = &mut dlo[l];
-                resize(dl, wc, n);
-                gemm(1.0, &self.w[l], Op::T, &dhi[0], Op::N, 0.0, dl);
-                for (d, m) in dl.as_mut_slice().iter_mut().zip(s.mask[l - 1].as_slice()) {
-                    *d *= m;
-                }
+        total / cnt
+    }
+
+    /// Gradients of layer `l` and the gradient flowing into its input (masked by the
+    /// layer below's ReLU and dropout), from `s.d[l + 1]`.
+    fn backward_layer(&self, l: usize, s: &mut TrainScratch) {
+        let n = s.h[0].ncols();
+        let (wr, wc) = self.w[l].shape();
+        resize(&mut s.gw[l], wr, wc);
+        gemm(1.0, &s.d[l + 1], Op::N, &s.h[l], Op::T, 0.0, &mut s.gw[l]);
+        let gb = &mut s.gb[l];
+        gb.clear();
+        gb.resize(wr, 0.0);
+        for col in s.d[l + 1].column_iter() {
+            for (g, v) in gb.iter_mut().zip(col.iter()) {
+                *g += v;
             }
         }
-        total / cnt
+        if l > 0 {
+            let (dlo, dhi) = s.d.split_at_mut(l + 1);
+            let dl = &mut dlo[l];
+            resize(dl, wc, n);
+            gemm(1.0, &self.w[l], Op::T, &dhi[0], Op::N, 0.0, dl);
+            for (d, m) in dl.as_mut_slice().iter_mut().zip(s.mask[l - 1].as_slice()) {
+                *d *= m;
+            }
+        }
     }
 
     /// Retrains on all data `x` (`in × N`), `t` (`out × N`) with the given schedule:

@@ -75,17 +75,7 @@ impl OptimizerState {
         let n = p.len().min(g.len()).min(s1.len()).min(s2.len());
         let (p, g, s1, s2) = (&mut p[..n], &g[..n], &mut s1[..n], &mut s2[..n]);
         match self.config {
-            OptimizerConfig::AdaDelta { rho, eps } => {
-                // s1: running E[g²]; s2: running E[Δx²].
-                for i in 0..n {
-                    let gi = g[i];
-                    let msg = rho * s1[i] + (1.0 - rho) * gi * gi;
-                    s1[i] = msg;
-                    let dx = ((s2[i] + eps) / (msg + eps)).sqrt() * gi;
-                    s2[i] = rho * s2[i] + (1.0 - rho) * dx * dx;
-                    p[i] -= dx;
-                }
-            }
+            OptimizerConfig::AdaDelta { rho, eps } => crate::simd::adadelta(p, g, s1, s2, rho, eps),
             OptimizerConfig::Adam {
                 lr,
                 beta1,
@@ -97,12 +87,7 @@ impl OptimizerState {
                 let c2 = 1.0 - beta2.powi(t);
                 let step = lr * c2.sqrt() / c1;
                 let eps_hat = eps * c2.sqrt();
-                for i in 0..n {
-                    let gi = g[i];
-                    s1[i] = beta1 * s1[i] + (1.0 - beta1) * gi;
-                    s2[i] = beta2 * s2[i] + (1.0 - beta2) * gi * gi;
-                    p[i] -= step * s1[i] / (s2[i].sqrt() + eps_hat);
-                }
+                crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
             }
         }
     }
