@@ -1,6 +1,308 @@
-//! The launcher (not yet implemented; see the issues).
+//! The launcher: reads a launch file, creates the run directory, picks a unique bus
+//! prefix, starts every process, prefixes and collects their logs, shows episode
+//! progress, restarts a process that dies (bounded), and at the end (or on Ctrl-C)
+//! stops everything cleanly, removes its bus files, and writes `episodes.csv`, the
+//! learning curve and a summary table.
 
-/// Runs a launch file.
-pub fn run() -> anyhow::Result<()> {
-    anyhow::bail!("the launcher is not implemented yet")
+pub mod config;
+pub mod results;
+mod supervise;
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use config::LaunchFile;
+use indicatif::{ProgressBar, ProgressStyle};
+use results::{CsvWriter, EpisodeRow};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use supervise::{Exit, Supervisor};
+use tasklevel_bus::{Bus, BusError};
+use tasklevel_msgs::{EPISODES, EpisodeSummary};
+
+/// Command line of the launcher.
+#[derive(Debug, Parser)]
+#[command(
+    name = "launcher",
+    about = "Start a tasklevel run: simulator (or bridge), learner and planner on one bus",
+    long_about = "Reads a launch file (TOML), creates a run directory, starts every process \
+                  on a fresh iceoryx2 prefix, shows progress, and writes episodes.csv, \
+                  learning_curve.png/.svg and a summary when the episodes are done. \
+                  Flags override the launch file's [run] table."
+)]
+pub struct Cli {
+    /// Launch file.
+    #[arg(default_value = "launch/default.toml")]
+    pub launch_file: PathBuf,
+    /// Run directory (default: <runs_dir>/<name>-<seed>-<unix time>).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// "nn" or "lwr".
+    #[arg(long)]
+    pub model: Option<String>,
+    /// "compact" or "redundant".
+    #[arg(long)]
+    pub feature_set: Option<String>,
+    /// Target poured fraction.
+    #[arg(long)]
+    pub target: Option<f64>,
+    /// Planner waits for up-to-date models (true) or uses what it has (false).
+    #[arg(long)]
+    pub lock_step: Option<bool>,
+    /// Do not echo the processes' logs (they still go to <run dir>/logs/).
+    #[arg(long)]
+    pub quiet: bool,
+    /// Directory of the process binaries (default: next to the launcher).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+fn init_logging(quiet: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(if quiet { "warn" } else { "info" })
+    });
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+fn unix_time() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    pub run_dir: PathBuf,
+    pub rows: Vec<EpisodeRow>,
+    pub interrupted: bool,
+}
+
+/// Parses the command line and runs.
+pub fn main_with_args() -> Result<()> {
+    let cli = Cli::parse();
+    init_logging(cli.quiet);
+    let outcome = run(&cli)?;
+    if outcome.interrupted {
+        bail!(
+            "run interrupted; partial results in {}",
+            outcome.run_dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Runs the launch file of `cli` to the end.
+pub fn run(cli: &Cli) -> Result<RunOutcome> {
+    let mut launch = LaunchFile::load(&cli.launch_file)?;
+    let r = &mut launch.run;
+    if let Some(v) = cli.seed {
+        r.seed = v;
+    }
+    if let Some(v) = cli.episodes {
+        r.episodes = v;
+    }
+    if let Some(v) = &cli.model {
+        r.model = v.clone();
+    }
+    if let Some(v) = &cli.feature_set {
+        r.feature_set = v.clone();
+    }
+    if let Some(v) = cli.target {
+        r.target = v;
+    }
+    if let Some(v) = cli.lock_step {
+        r.lock_step = v;
+    }
+    launch.validate()?;
+    let run = launch.run.clone();
+
+    let run_dir = cli.run_dir.clone().unwrap_or_else(|| {
+        run.runs_dir
+            .join(format!("{}-seed{}-{}", run.name, run.seed, unix_time()))
+    });
+    std::fs::create_dir_all(run_dir.join("logs"))
+        .with_context(|| format!("creating run directory {}", run_dir.display()))?;
+    let run_dir = run_dir.canonicalize()?;
+    let tables = launch.process_tables();
+    write_used_config(&run_dir, &launch, &tables)?;
+
+    let prefix = tasklevel_bus::unique_prefix("run");
+    let bin_dir = match &cli.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()?
+            .parent()
+            .context("launcher binary has no directory")?
+            .to_path_buf(),
+    };
+    tracing::info!(run_dir = %run_dir.display(), prefix = %prefix, episodes = run.episodes, "starting run");
+
+    let bus = Bus::open(&prefix, "launcher")?;
+    let mut episodes_sub = bus.lossless_subscriber::<EpisodeSummary>(EPISODES)?;
+
+    let spec = tasklevel_task::chain_spec(
+        run.feature_set
+            .parse()
+            .unwrap_or(tasklevel_task::FeatureSet::Compact),
+        &tasklevel_task::ActionBounds::default(),
+    );
+    let decision = spec.decision_stages();
+    let action_names: Vec<String> = decision
+        .iter()
+        .flat_map(|&n| spec.stages[n].action_names.clone())
+        .collect();
+    let mut csv = CsvWriter::create(&run_dir.join("episodes.csv"), &action_names)?;
+
+    let bar = if cli.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(run.episodes);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b
+    };
+
+    let mut sup = Supervisor::new(&bin_dir, &run_dir, &prefix, bar.clone(), cli.quiet);
+    for (name, _) in &tables {
+        sup.start(name, &[])?;
+    }
+    let source = launch.episode_source().to_string();
+
+    let mut rows: Vec<EpisodeRow> = Vec::new();
+    let mut interrupted = false;
+    let mut source_done_at: Option<Instant> = None;
+    let result: Result<()> = (|| {
+        loop {
+            match bus.wait_any(&[episodes_sub.listener()], Duration::from_millis(200)) {
+                Ok(_) => episodes_sub.clear_events(),
+                Err(BusError::Terminated) => {
+                    interrupted = true;
+                    bar.println("interrupted: stopping all processes");
+                    return Ok(());
+                }
+                Err(e) => return Err(e.into()),
+            }
+            while let Some(s) = episodes_sub.try_recv()? {
+                let row = EpisodeRow::from_summary(&s, &decision);
+                csv.append(&row)?;
+                let kind = if row.exploratory != 0 {
+                    "explore"
+                } else {
+                    "planned"
+                };
+                bar.set_message(format!(
+                    "last return {:.3} (poured {:.3}, spilled {:.3}, {kind})",
+                    row.episode_return, row.poured, row.spilled
+                ));
+                bar.inc(1);
+                tracing::info!(
+                    episode = row.episode,
+                    ret = format!("{:.4}", row.episode_return),
+                    poured = format!("{:.3}", row.poured),
+                    spilled = format!("{:.3}", row.spilled),
+                    predicted = format!("{:.4}", row.predicted_return),
+                    kind,
+                    "episode"
+                );
+                rows.push(row);
+            }
+            if rows.len() as u64 >= run.episodes {
+                return Ok(());
+            }
+            for exit in sup.poll_exits()? {
+                match exit {
+                    Exit::Clean(name) if name == source => {
+                        source_done_at.get_or_insert_with(Instant::now);
+                    }
+                    Exit::Clean(name) => {
+                        bail!(
+                            "{name} exited before the run ended; see {}/logs/{name}.log",
+                            run_dir.display()
+                        )
+                    }
+                    Exit::Failed(name, why) => {
+                        let start_episode = rows.len().to_string();
+                        let extra: Vec<&str> = if name == source {
+                            vec!["--start-episode", start_episode.as_str()]
+                        } else {
+                            vec![]
+                        };
+                        if sup.restarts(&name) >= run.max_restarts {
+                            bail!(
+                                "{name} failed ({why}) and was restarted {} times already; see {}/logs/{name}.log",
+                                run.max_restarts,
+                                run_dir.display()
+                            );
+                        }
+                        bar.println(format!("{name} failed ({why}); restarting"));
+                        tracing::warn!(process = %name, %why, "restarting");
+                        sup.start(&name, &extra)?;
+                    }
+                }
+            }
+            if let Some(t) = source_done_at {
+                // The source is done; give the last summaries a moment to arrive.
+                if t.elapsed() > Duration::from_secs(5) {
+                    bail!(
+                        "{source} finished but only {} of {} episode summaries arrived",
+                        rows.len(),
+                        run.episodes
+                    );
+                }
+            }
+        }
+    })();
+    bar.finish_and_clear();
+    sup.stop_all(Duration::from_secs(10));
+    drop(episodes_sub);
+    drop(bus);
+    match tasklevel_bus::remove_bus_files(&prefix) {
+        Ok(n) => tracing::debug!(removed = n, "bus files removed"),
+        Err(e) => tracing::warn!(error = %e, "could not remove bus files"),
+    }
+    if !rows.is_empty() {
+        results::plot_learning_curve(&run_dir, &rows)?;
+    }
+    let table = results::summary_table(&rows);
+    std::fs::write(run_dir.join("summary.txt"), &table)?;
+    println!("{table}");
+    println!("run directory: {}", run_dir.display());
+    result?;
+    Ok(RunOutcome {
+        run_dir,
+        rows,
+        interrupted,
+    })
+}
+
+fn write_used_config(
+    run_dir: &std::path::Path,
+    launch: &LaunchFile,
+    tables: &[(String, toml::Table)],
+) -> Result<()> {
+    let mut all = toml::Table::new();
+    all.insert(
+        "run".into(),
+        toml::Value::try_from(&launch.run).context("serialising [run]")?,
+    );
+    for (name, t) in tables {
+        all.insert(name.clone(), toml::Value::Table(t.clone()));
+        std::fs::write(
+            run_dir.join(format!("{name}.toml")),
+            toml::to_string_pretty(t)?,
+        )?;
+    }
+    std::fs::write(run_dir.join("launch.toml"), toml::to_string_pretty(&all)?)?;
+    Ok(())
 }

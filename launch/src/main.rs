@@ -1,3 +1,3 @@
 fn main() -> anyhow::Result<()> {
-    tasklevel_launch::run()
+    tasklevel_launch::main_with_args()
 }

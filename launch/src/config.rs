@@ -1,0 +1,261 @@
+//! The launch file: the run's settings and one table per process.
+//!
+//! ```toml
+//! [run]
+//! name = "default"       # run directory name prefix (default "run")
+//! runs_dir = "runs"      # where run directories go (default "runs")
+//! seed = 1               # every random source of the run derives from it (default 1)
+//! episodes = 60          # episodes the simulator runs (default 60)
+//! feature_set = "compact" # "compact" (2,3,5,4,2) or "redundant" (12,13,16,4,2)
+//! model = "nn"           # "nn" or "lwr"
+//! target = 0.5           # target poured fraction
+//! lock_step = true       # planner waits for models trained on every sample sent
+//! max_restarts = 3       # per process, then the run is aborted
+//! processes = ["learner", "planner", "simulator"]
+//!
+//! [simulator]            # the simulator's own config keys (see its --help)
+//! particles = 100
+//! [learner]              # the learner's own config keys
+//! [planner]              # the planner's own config keys
+//! ```
+//!
+//! The launcher writes each process table to `<run dir>/<process>.toml` with the run-level
+//! keys it owns (seed, episodes, feature_set, model, target, lock_step) filled in, and
+//! starts the process with `--config` on that file. A run-level key repeated in a process
+//! table is an error (one place decides it).
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Processes the launcher knows how to start; the episode source is the one whose
+/// clean exit ends the run.
+pub const KNOWN_PROCESSES: [&str; 4] = ["learner", "planner", "simulator", "bridge"];
+
+/// The `[run]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSettings {
+    pub name: String,
+    pub runs_dir: PathBuf,
+    pub seed: u64,
+    pub episodes: u64,
+    pub feature_set: String,
+    pub model: String,
+    pub target: f64,
+    pub lock_step: bool,
+    pub max_restarts: u32,
+    pub processes: Vec<String>,
+}
+
+impl Default for RunSettings {
+    fn default() -> Self {
+        Self {
+            name: "run".into(),
+            runs_dir: "runs".into(),
+            seed: 1,
+            episodes: 60,
+            feature_set: "compact".into(),
+            model: "nn".into(),
+            target: 0.5,
+            lock_step: true,
+            max_restarts: 3,
+            processes: vec!["learner".into(), "planner".into(), "simulator".into()],
+        }
+    }
+}
+
+/// A parsed launch file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LaunchFile {
+    pub run: RunSettings,
+    /// The process tables as written (run-level keys not yet filled in).
+    pub raw: std::collections::BTreeMap<String, toml::Table>,
+    /// Where the file came from, for errors.
+    pub origin: String,
+}
+
+/// Which run-level keys go to which process.
+fn owned_keys(process: &str) -> &'static [&'static str] {
+    match process {
+        "simulator" | "bridge" => &["seed", "episodes", "feature_set", "target"],
+        "learner" => &["seed", "feature_set", "model"],
+        "planner" => &["seed", "feature_set", "lock_step"],
+        _ => &[],
+    }
+}
+
+impl LaunchFile {
+    /// Parses `text`; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self> {
+        let mut table: toml::Table =
+            toml::from_str(text).with_context(|| format!("{origin}: not valid TOML"))?;
+        let run: RunSettings = match table.remove("run") {
+            Some(v) => v
+                .try_into()
+                .with_context(|| format!("{origin}: in [run]"))?,
+            None => RunSettings::default(),
+        };
+        let mut raw = std::collections::BTreeMap::new();
+        for (key, value) in table {
+            if !KNOWN_PROCESSES.contains(&key.as_str()) {
+                bail!(
+                    "{origin}: unknown table [{key}] (known: [run], {})",
+                    KNOWN_PROCESSES.map(|p| format!("[{p}]")).join(", ")
+                );
+            }
+            match value {
+                toml::Value::Table(t) => {
+                    raw.insert(key, t);
+                }
+                _ => bail!("{origin}: [{key}] must be a table"),
+            }
+        }
+        let file = Self {
+            run,
+            raw,
+            origin: origin.to_string(),
+        };
+        file.validate()?;
+        Ok(file)
+    }
+
+    /// Checks the run settings (call again after changing them).
+    pub fn validate(&self) -> Result<()> {
+        let (origin, run) = (&self.origin, &self.run);
+        if run.processes.is_empty() {
+            bail!("{origin}: [run] processes is empty");
+        }
+        for p in &run.processes {
+            if !KNOWN_PROCESSES.contains(&p.as_str()) {
+                bail!("{origin}: [run] processes names unknown process {p:?}");
+            }
+        }
+        let sources = run
+            .processes
+            .iter()
+            .filter(|p| *p == "simulator" || *p == "bridge")
+            .count();
+        if sources != 1 {
+            bail!("{origin}: [run] processes must contain exactly one of simulator or bridge");
+        }
+        if !["compact", "redundant"].contains(&run.feature_set.as_str()) {
+            bail!(
+                "{origin}: [run] feature_set {:?} is not \"compact\" or \"redundant\"",
+                run.feature_set
+            );
+        }
+        if !["nn", "lwr"].contains(&run.model.as_str()) {
+            bail!(
+                "{origin}: [run] model {:?} is not \"nn\" or \"lwr\"",
+                run.model
+            );
+        }
+        if !(run.target.is_finite() && (0.0..=1.0).contains(&run.target)) {
+            bail!(
+                "{origin}: [run] target {} is not a fraction in [0, 1]",
+                run.target
+            );
+        }
+        if run.episodes == 0 {
+            bail!("{origin}: [run] episodes must be at least 1");
+        }
+        for (p, t) in &self.raw {
+            for key in owned_keys(p) {
+                if t.contains_key(*key) {
+                    bail!("{origin}: set {key} in [run], not in [{p}]");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The config table of each process to start, in start order, with the run-level
+    /// keys filled in.
+    pub fn process_tables(&self) -> Vec<(String, toml::Table)> {
+        let run = &self.run;
+        run.processes
+            .iter()
+            .map(|p| {
+                let mut t = self.raw.get(p).cloned().unwrap_or_default();
+                for key in owned_keys(p) {
+                    let v = match *key {
+                        "seed" => toml::Value::Integer(run.seed as i64),
+                        "episodes" => toml::Value::Integer(run.episodes as i64),
+                        "feature_set" => toml::Value::String(run.feature_set.clone()),
+                        "model" => toml::Value::String(run.model.clone()),
+                        "target" => toml::Value::Float(run.target),
+                        "lock_step" => toml::Value::Boolean(run.lock_step),
+                        _ => continue,
+                    };
+                    t.insert((*key).to_string(), v);
+                }
+                (p.clone(), t)
+            })
+            .collect()
+    }
+
+    /// Reads and parses the file at `path`.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading launch file {}", path.display()))?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// The episode source (simulator or bridge).
+    pub fn episode_source(&self) -> &str {
+        self.run
+            .processes
+            .iter()
+            .find(|p| *p == "simulator" || *p == "bridge")
+            .map_or("simulator", |s| s.as_str())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_and_run_keys_flow_into_process_tables() -> Result<()> {
+        let f = LaunchFile::parse(
+            "[run]\nseed = 7\nepisodes = 3\n[simulator]\nparticles = 100\n",
+            "t",
+        )?;
+        assert_eq!(f.run.episodes, 3);
+        let tables = f.process_tables();
+        let sim = &tables
+            .iter()
+            .find(|(n, _)| n == "simulator")
+            .expect("sim")
+            .1;
+        assert_eq!(sim["particles"].as_integer(), Some(100));
+        assert_eq!(sim["seed"].as_integer(), Some(7));
+        assert_eq!(sim["episodes"].as_integer(), Some(3));
+        let learner = &tables
+            .iter()
+            .find(|(n, _)| n == "learner")
+            .expect("learner")
+            .1;
+        assert_eq!(learner["model"].as_str(), Some("nn"));
+        assert!(!learner.contains_key("episodes"));
+        Ok(())
+    }
+
+    #[test]
+    fn errors_name_what_is_wrong() {
+        let cases = [
+            ("[run]\nsed = 1\n", "sed"),
+            ("[run]\nmodel = \"gp\"\n", "model"),
+            ("[simulatr]\n", "simulatr"),
+            ("[simulator]\nseed = 3\n", "set seed in [run]"),
+            ("[run]\nprocesses = [\"learner\"]\n", "exactly one"),
+            ("[run]\ntarget = 1.5\n", "target"),
+            ("not toml [", "not valid TOML"),
+        ];
+        for (text, needle) in cases {
+            let err = format!("{:#}", LaunchFile::parse(text, "f.toml").expect_err(text));
+            assert!(err.contains(needle), "{text:?} gave {err}");
+        }
+    }
+}

@@ -1,0 +1,348 @@
+//! What a run leaves behind: `episodes.csv` rows from episode summaries, the learning
+//! curve (PNG + SVG) and the summary table.
+
+use anyhow::{Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::io::Write;
+use std::path::Path;
+use tasklevel_msgs::EpisodeSummary;
+
+/// One row of `episodes.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRow {
+    pub episode: u64,
+    pub episode_return: f64,
+    pub poured: f64,
+    pub spilled: f64,
+    pub target: f64,
+    /// Executed actions, flattened over the stages that have one.
+    pub actions: Vec<f64>,
+    /// Bit n: stage n's action was exploratory.
+    pub exploratory: u8,
+    pub predicted_return: f64,
+    pub plan_time_ms: f64,
+    pub model_versions: Vec<u64>,
+    pub particles_conserved: bool,
+    pub sim_time_s: f64,
+    pub wall_time_s: f64,
+}
+
+impl EpisodeRow {
+    pub fn from_summary(s: &EpisodeSummary, decision_stages: &[usize]) -> Self {
+        let actions = decision_stages
+            .iter()
+            .flat_map(|&n| {
+                s.actions
+                    .get(n)
+                    .map(|a| a.as_slice().to_vec())
+                    .unwrap_or_default()
+            })
+            .collect();
+        Self {
+            episode: s.header.episode,
+            episode_return: s.episode_return,
+            poured: s.poured,
+            spilled: s.spilled,
+            target: s
+                .reward_params
+                .as_slice()
+                .first()
+                .copied()
+                .unwrap_or(f64::NAN),
+            actions,
+            exploratory: s.exploratory_stages,
+            predicted_return: s.predicted_return,
+            plan_time_ms: s.plan_time_us as f64 / 1e3,
+            model_versions: s.model_versions[..4].to_vec(),
+            particles_conserved: s.particles_conserved == 1,
+            sim_time_s: s.duration,
+            wall_time_s: s.wall_time,
+        }
+    }
+
+    /// |poured − target|.
+    pub fn target_error(&self) -> f64 {
+        (self.poured - self.target).abs()
+    }
+}
+
+/// Columns that depend on timing, not on the seed (left out when comparing runs).
+pub const TIMING_COLUMNS: [&str; 2] = ["plan_time_ms", "wall_time_s"];
+
+/// The CSV header for `action_names`.
+pub fn csv_header(action_names: &[String]) -> String {
+    let mut cols = vec!["episode", "return", "poured", "spilled", "target"]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>();
+    cols.extend(action_names.iter().cloned());
+    cols.extend(
+        [
+            "exploratory",
+            "predicted_return",
+            "plan_time_ms",
+            "model_versions",
+            "particles_conserved",
+            "sim_time_s",
+            "wall_time_s",
+        ]
+        .map(String::from),
+    );
+    cols.join(",")
+}
+
+/// One CSV line (full precision, so runs can be compared exactly).
+pub fn csv_line(r: &EpisodeRow) -> String {
+    let mut f = vec![
+        r.episode.to_string(),
+        format!("{:?}", r.episode_return),
+        format!("{:?}", r.poured),
+        format!("{:?}", r.spilled),
+        format!("{:?}", r.target),
+    ];
+    f.extend(r.actions.iter().map(|a| format!("{a:?}")));
+    f.push(r.exploratory.to_string());
+    f.push(format!("{:?}", r.predicted_return));
+    f.push(format!("{:.3}", r.plan_time_ms));
+    f.push(
+        r.model_versions
+            .iter()
+            .map(|v| v.to_string())
+            .collect::<Vec<_>>()
+            .join(";"),
+    );
+    f.push(u8::from(r.particles_conserved).to_string());
+    f.push(format!("{:?}", r.sim_time_s));
+    f.push(format!("{:.3}", r.wall_time_s));
+    f.join(",")
+}
+
+/// Appends rows to `episodes.csv`, flushing each so a crash loses nothing written.
+#[derive(Debug)]
+pub struct CsvWriter {
+    file: std::fs::File,
+}
+
+impl CsvWriter {
+    pub fn create(path: &Path, action_names: &[String]) -> Result<Self> {
+        let mut file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        writeln!(file, "{}", csv_header(action_names))?;
+        Ok(Self { file })
+    }
+
+    pub fn append(&mut self, row: &EpisodeRow) -> Result<()> {
+        writeln!(self.file, "{}", csv_line(row))?;
+        self.file.flush()?;
+        Ok(())
+    }
+}
+
+/// Trailing moving average over `window` values.
+pub fn moving_average(v: &[f64], window: usize) -> Vec<f64> {
+    let w = window.max(1);
+    (0..v.len())
+        .map(|i| {
+            let lo = (i + 1).saturating_sub(w);
+            let s = &v[lo..=i];
+            s.iter().sum::<f64>() / s.len() as f64
+        })
+        .collect()
+}
+
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    xs: &[f64],
+    ys: &[f64],
+    window: usize,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let (mut lo, mut hi) = ys
+        .iter()
+        .filter(|y| y.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &y| {
+            (l.min(y), h.max(y))
+        });
+    if !lo.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        hi = lo + 1.0;
+    }
+    let pad = 0.05 * (hi - lo);
+    let x_end = xs.last().copied().unwrap_or(1.0).max(1.0);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 18))
+        .margin(8)
+        .x_label_area_size(28)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..x_end, (lo - pad)..(hi + pad))
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("episode")
+        .draw()
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    chart
+        .draw_series(
+            xs.iter()
+                .zip(ys)
+                .map(|(&x, &y)| Circle::new((x, y), 3, BLUE.mix(0.6).filled())),
+        )
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?
+        .label("per episode")
+        .legend(|(x, y)| Circle::new((x, y), 3, BLUE.filled()));
+    let avg = moving_average(ys, window);
+    chart
+        .draw_series(LineSeries::new(
+            xs.iter().copied().zip(avg),
+            RED.stroke_width(2),
+        ))
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?
+        .label(format!("moving average ({window})"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    Ok(())
+}
+
+fn draw_curve<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, rows: &[EpisodeRow]) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    let panels = root.split_evenly((3, 1));
+    let xs: Vec<f64> = rows.iter().map(|r| r.episode as f64).collect();
+    let window = 5;
+    panel(
+        &panels[0],
+        "return",
+        &xs,
+        &rows.iter().map(|r| r.episode_return).collect::<Vec<_>>(),
+        window,
+    )?;
+    panel(
+        &panels[1],
+        "|poured − target|",
+        &xs,
+        &rows
+            .iter()
+            .map(EpisodeRow::target_error)
+            .collect::<Vec<_>>(),
+        window,
+    )?;
+    panel(
+        &panels[2],
+        "spilled (fraction)",
+        &xs,
+        &rows.iter().map(|r| r.spilled).collect::<Vec<_>>(),
+        window,
+    )?;
+    root.present().map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    Ok(())
+}
+
+/// Writes `learning_curve.png` and `learning_curve.svg` into `dir`.
+pub fn plot_learning_curve(dir: &Path, rows: &[EpisodeRow]) -> Result<()> {
+    let png = dir.join("learning_curve.png");
+    draw_curve(
+        BitMapBackend::new(&png, (900, 900)).into_drawing_area(),
+        rows,
+    )
+    .with_context(|| format!("drawing {}", png.display()))?;
+    let svg = dir.join("learning_curve.svg");
+    draw_curve(SVGBackend::new(&svg, (900, 900)).into_drawing_area(), rows)
+        .with_context(|| format!("drawing {}", svg.display()))?;
+    Ok(())
+}
+
+/// The summary table printed at the end of a run.
+pub fn summary_table(rows: &[EpisodeRow]) -> String {
+    let mut out = String::new();
+    let n = rows.len();
+    if n == 0 {
+        return "no episode finished\n".into();
+    }
+    let block = |name: &str, sel: &[EpisodeRow]| {
+        let m = |f: &dyn Fn(&EpisodeRow) -> f64| {
+            sel.iter().map(f).sum::<f64>() / sel.len().max(1) as f64
+        };
+        format!(
+            "{name:<22} {:>4} {:>10.4} {:>10.4} {:>10.4} {:>8.3}\n",
+            sel.len(),
+            m(&|r| r.episode_return),
+            m(&|r| r.target_error()),
+            m(&|r| r.spilled),
+            sel.iter().filter(|r| r.spilled <= 0.02).count() as f64 / sel.len().max(1) as f64,
+        )
+    };
+    out.push_str(&format!(
+        "{:<22} {:>4} {:>10} {:>10} {:>10} {:>8}\n",
+        "episodes", "n", "return", "|p−trg|", "spilled", "spill≤2%"
+    ));
+    out.push_str(&block("all", rows));
+    let explore: Vec<_> = rows
+        .iter()
+        .filter(|r| r.exploratory != 0)
+        .cloned()
+        .collect();
+    let planned: Vec<_> = rows
+        .iter()
+        .filter(|r| r.exploratory == 0)
+        .cloned()
+        .collect();
+    if !explore.is_empty() {
+        out.push_str(&block("exploratory", &explore));
+    }
+    if !planned.is_empty() {
+        out.push_str(&block("planned", &planned));
+    }
+    let last = &rows[n.saturating_sub(20)..];
+    out.push_str(&block(&format!("last {}", last.len()), last));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_is_trailing() {
+        assert_eq!(
+            moving_average(&[1.0, 3.0, 5.0, 7.0], 2),
+            vec![1.0, 2.0, 4.0, 6.0]
+        );
+    }
+
+    #[test]
+    fn csv_line_matches_header_width() {
+        let names = vec!["grasp_ratio".to_string(), "pour_x".into(), "pour_z".into()];
+        let row = EpisodeRow {
+            episode: 3,
+            episode_return: -1.5,
+            poured: 0.4,
+            spilled: 0.01,
+            target: 0.5,
+            actions: vec![0.5, 0.0, 0.1],
+            exploratory: 3,
+            predicted_return: -2.0,
+            plan_time_ms: 12.0,
+            model_versions: vec![3, 3, 3, 3],
+            particles_conserved: true,
+            sim_time_s: 4.0,
+            wall_time_s: 0.5,
+        };
+        let header = csv_header(&names);
+        assert_eq!(header.split(',').count(), csv_line(&row).split(',').count());
+        assert!(header.contains("plan_time_ms"));
+    }
+}

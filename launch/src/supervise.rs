@@ -1,0 +1,185 @@
+//! Child processes: start with the run's prefix and config, prefix and collect their
+//! output, notice exits, restart, and stop them (SIGTERM, then SIGKILL).
+
+use anyhow::{Context, Result};
+use indicatif::ProgressBar;
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// How a child ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Exit {
+    /// Exit status 0.
+    Clean(String),
+    /// Non-zero status or a signal, with a description.
+    Failed(String, String),
+}
+
+#[derive(Debug)]
+struct Running {
+    child: Child,
+}
+
+/// The run's children.
+#[derive(Debug)]
+pub struct Supervisor {
+    bin_dir: PathBuf,
+    run_dir: PathBuf,
+    prefix: String,
+    bar: ProgressBar,
+    quiet: bool,
+    children: BTreeMap<String, Running>,
+    starts: BTreeMap<String, u32>,
+}
+
+impl Supervisor {
+    pub fn new(
+        bin_dir: &Path,
+        run_dir: &Path,
+        prefix: &str,
+        bar: ProgressBar,
+        quiet: bool,
+    ) -> Self {
+        Self {
+            bin_dir: bin_dir.to_path_buf(),
+            run_dir: run_dir.to_path_buf(),
+            prefix: prefix.to_string(),
+            bar,
+            quiet,
+            children: BTreeMap::new(),
+            starts: BTreeMap::new(),
+        }
+    }
+
+    /// Times `name` has been restarted.
+    pub fn restarts(&self, name: &str) -> u32 {
+        self.starts.get(name).map_or(0, |s| s.saturating_sub(1))
+    }
+
+    /// Starts (or restarts) `name` with `--config <run>/<name>.toml --run-dir <run>` and
+    /// `extra` arguments.
+    pub fn start(&mut self, name: &str, extra: &[&str]) -> Result<()> {
+        let bin = self.bin_dir.join(name);
+        if !bin.is_file() {
+            anyhow::bail!(
+                "binary {} not found; build with `cargo build --release --workspace --bins`",
+                bin.display()
+            );
+        }
+        let config = self.run_dir.join(format!("{name}.toml"));
+        let mut child = Command::new(&bin)
+            .arg("--config")
+            .arg(&config)
+            .arg("--run-dir")
+            .arg(&self.run_dir)
+            .args(extra)
+            .env(tasklevel_bus::PREFIX_ENV, &self.prefix)
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        // The first start is not a restart: count starts and subtract one.
+        let starts = self.starts.entry(name.to_string()).or_insert(0);
+        *starts += 1;
+        let restarts = *starts - 1;
+        let log_path = self.run_dir.join("logs").join(format!("{name}.log"));
+        let log = Arc::new(Mutex::new(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&log_path)
+                .with_context(|| format!("opening {}", log_path.display()))?,
+        ));
+        for stream in [
+            child
+                .stdout
+                .take()
+                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+            child
+                .stderr
+                .take()
+                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let log = log.clone();
+            let bar = self.bar.clone();
+            let quiet = self.quiet;
+            let label = name.to_string();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stream).lines().map_while(|l| l.ok()) {
+                    if let Ok(mut f) = log.lock() {
+                        let _ = writeln!(f, "{line}");
+                    }
+                    if !quiet {
+                        bar.println(format!("[{label}] {line}"));
+                    }
+                }
+            });
+        }
+        tracing::debug!(process = name, pid = child.id(), restarts, "started");
+        self.children.insert(name.to_string(), Running { child });
+        Ok(())
+    }
+
+    /// Children that exited since the last call (they are forgotten).
+    pub fn poll_exits(&mut self) -> Result<Vec<Exit>> {
+        let mut exits = Vec::new();
+        let mut gone = Vec::new();
+        for (name, r) in self.children.iter_mut() {
+            if let Some(status) = r.child.try_wait()? {
+                gone.push(name.clone());
+                if status.success() {
+                    exits.push(Exit::Clean(name.clone()));
+                } else {
+                    exits.push(Exit::Failed(name.clone(), status.to_string()));
+                }
+            }
+        }
+        for name in gone {
+            self.children.remove(&name);
+        }
+        Ok(exits)
+    }
+
+    /// SIGTERM every child, wait up to `grace` for all, then SIGKILL the rest.
+    pub fn stop_all(&mut self, grace: Duration) {
+        for (name, r) in &self.children {
+            let status = Command::new("kill")
+                .arg("-TERM")
+                .arg(r.child.id().to_string())
+                .status();
+            if !status.is_ok_and(|s| s.success()) {
+                tracing::debug!(process = %name, "SIGTERM not delivered (already gone?)");
+            }
+        }
+        let until = Instant::now() + grace;
+        while Instant::now() < until && !self.children.is_empty() {
+            self.children
+                .retain(|_, r| matches!(r.child.try_wait(), Ok(None)));
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        for (name, r) in self.children.iter_mut() {
+            tracing::warn!(process = %name, "did not stop after SIGTERM; killing");
+            let _ = r.child.kill();
+            let _ = r.child.wait();
+        }
+        self.children.clear();
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        for r in self.children.values_mut() {
+            let _ = r.child.kill();
+            let _ = r.child.wait();
+        }
+    }
+}
