@@ -357,17 +357,16 @@ impl<'c> Runner<'c> {
         if self.track_flow {
             self.update_flow();
         }
-        if let Some(rec) = self.recorder.as_mut() {
-            if self.steps % self.cfg.record_every as u64 == 0 {
-                rec.frame(&self.scene, self.stage_label, self.tilt as f32)?;
-            }
+        if let Some(rec) = self.recorder.as_mut()
+            && self.steps.is_multiple_of(self.cfg.record_every as u64)
+        {
+            rec.frame(&self.scene, self.stage_label, self.tilt as f32)?;
         }
         Ok(())
     }
 
     fn update_flow(&mut self) {
         let src = self.scene.source_pose();
-        let rcv = self.scene.receiver_pose();
         let rim = self.scene.receiver_rim_center();
         let g = self.scene.geom;
         let r = self.scene.radius as f32;
@@ -390,7 +389,6 @@ impl<'c> Runner<'c> {
                 self.crossing[i] = Some([(p.x - rim.x) as f64, (p.y - rim.y) as f64]);
             }
         }
-        let _ = rcv;
     }
 
     fn hold(&mut self, seconds: f64) -> Result<(), SimError> {

@@ -1,5 +1,6 @@
 //! Renders recorded frames to PNG with plotters: a side view (x–z) and a top view
-//! (x–y) per frame, plus `pour.png`, a strip of side views across the pour.
+//! (x–y) per frame, `frame_peak.png` (the frame with the most material in the air) and
+//! `pour.png`, a strip of side views: flow start, peak, end.
 
 use crate::episode::STAGE_LABELS;
 use crate::record::{Frame, RecordMeta, read_recording};
@@ -64,13 +65,23 @@ pub fn render_recording(record: &Path, out: &Path, n: usize) -> anyhow::Result<V
         }
         files.push(path);
     }
-    // A strip of side views through the pour (the middle picks).
-    let strip_picks: Vec<usize> = if picks.len() > 3 {
-        let m = picks.len() / 2;
-        vec![picks[1], picks[m], picks[picks.len() - 2]]
-    } else {
-        picks.clone()
-    };
+    // The frame with the most material in the air, and a strip: start of the flow,
+    // that frame, the end.
+    let peak = (0..frames.len())
+        .max_by_key(|&i| (airborne(&meta, &frames[i]), usize::MAX - i))
+        .unwrap_or(0);
+    let path = out.join("frame_peak.png");
+    {
+        let root = BitMapBackend::new(&path, (900, 360)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let (left, right) = root.split_horizontally(540);
+        draw_view(&left, &meta, &frames[peak], View::Side, true)?;
+        draw_view(&right, &meta, &frames[peak], View::Top, true)?;
+        root.present()?;
+    }
+    files.push(path);
+    let first_flow = picks.get(1).copied().unwrap_or(0).min(peak);
+    let strip_picks = vec![first_flow, peak, frames.len() - 1];
     let path = out.join("pour.png");
     {
         let w = 300 * strip_picks.len() as u32;
@@ -84,6 +95,25 @@ pub fn render_recording(record: &Path, out: &Path, n: usize) -> anyhow::Result<V
     }
     files.push(path);
     Ok(files)
+}
+
+/// Spheres outside both cups and above the table: the stream.
+pub fn airborne(meta: &RecordMeta, f: &Frame) -> usize {
+    let g = &meta.geometry;
+    let inside = |pose: &Pose, half: f64, height: f64, p: Vec3| {
+        let l = pose.inverse_transform_point(p);
+        l.x.abs() as f64 <= half && l.y.abs() as f64 <= half && (l.z as f64) <= height
+    };
+    let (src, rcv) = (f.bodies[0].pose(), f.bodies[1].pose());
+    f.particles
+        .iter()
+        .map(|p| Vec3::from_array(*p))
+        .filter(|&p| {
+            p.z as f64 > 2.0 * meta.radius
+                && !inside(&src, g.src_half, g.src_height + meta.radius, p)
+                && !inside(&rcv, g.rcv_half, g.rcv_height + meta.radius, p)
+        })
+        .count()
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -121,6 +151,13 @@ fn cup_outline(v: View, pose: &Pose, half: f64, height: f64) -> Vec<(f64, f64)> 
     pts.into_iter()
         .map(|p| project(v, pose.transform_point(p)))
         .collect()
+}
+
+/// Drops consecutive (near-)duplicate points: plotters' thick lines break on
+/// zero-length segments.
+fn dedup(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
+    pts.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-6 && (a.1 - b.1).abs() < 1e-6);
+    pts
 }
 
 fn box_outline(v: View, pose: &Pose, hx: f64, hy: f64, hz: f64) -> Vec<(f64, f64)> {
@@ -183,13 +220,27 @@ fn draw_view(
             BLACK.stroke_width(2),
         )))?;
     }
+    // Spheres first (translucent in the top view), outlines on top.
+    let rpx = ((meta.radius * px_per_m).round() as i32).max(1);
+    let alpha = if v == View::Top { 0.5 } else { 1.0 };
+    chart.draw_series(f.particles.iter().map(|p| {
+        let (x, y) = project(v, Vec3::from_array(*p));
+        Circle::new((x, y), rpx, PART_COLOR.mix(alpha).filled())
+    }))?;
     let src = f.bodies[0].pose();
     chart.draw_series(std::iter::once(PathElement::new(
-        cup_outline(v, &rcv, g.rcv_half, g.rcv_height),
+        dedup(cup_outline(v, &rcv, g.rcv_half, g.rcv_height)),
         RCV_COLOR.stroke_width(3),
     )))?;
+    if v == View::Top {
+        // The source's bottom square too: a tipped cup shows its extent.
+        chart.draw_series(std::iter::once(PathElement::new(
+            dedup(cup_outline(v, &src, g.src_half, 0.0)),
+            SRC_COLOR.stroke_width(1),
+        )))?;
+    }
     chart.draw_series(std::iter::once(PathElement::new(
-        cup_outline(v, &src, g.src_half, g.src_height),
+        dedup(cup_outline(v, &src, g.src_half, g.src_height)),
         SRC_COLOR.stroke_width(3),
     )))?;
     for k in [3, 4] {
@@ -206,10 +257,5 @@ fn draw_view(
             FINGER_COLOR.mix(0.8).filled(),
         )))?;
     }
-    let rpx = ((meta.radius * px_per_m).round() as i32).max(1);
-    chart.draw_series(f.particles.iter().map(|p| {
-        let (x, y) = project(v, Vec3::from_array(*p));
-        Circle::new((x, y), rpx, PART_COLOR.filled())
-    }))?;
     Ok(())
 }

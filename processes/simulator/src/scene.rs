@@ -279,7 +279,7 @@ impl Scene {
             world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(wrist_pose));
         let mut fingers = Vec::new();
         let mut finger_colliders = Vec::new();
-        for sign in [1.0f32, -1.0] {
+        for _ in 0..2 {
             let f = world.insert_body(RigidBodyBuilder::kinematic_position_based());
             let c = world.insert_collider(
                 ColliderBuilder::cuboid(
@@ -291,7 +291,6 @@ impl Scene {
                 .collision_groups(groups(G_FINGER, G_RCV | G_PART)),
                 Some(f),
             );
-            let _ = sign;
             fingers.push(f);
             finger_colliders.push(c);
         }
@@ -312,7 +311,7 @@ impl Scene {
                 max: per_layer * layers_fit,
             });
         }
-        let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_0f_5a_11);
+        let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_0f5a_1100);
         let mass = cfg.scene.material_mass / n as f64;
         let density = (mass / (4.0 / 3.0 * std::f64::consts::PI * r.powi(3))) as f32;
         let x0 = -inner + r;
@@ -590,11 +589,6 @@ impl Scene {
             }
         }
         sum
-    }
-
-    /// Seeded random source used by callers that need scene-local randomness.
-    pub fn rng(seed: u64) -> StdRng {
-        StdRng::seed_from_u64(seed)
     }
 
     /// Particle positions (world, f32), for recording.
