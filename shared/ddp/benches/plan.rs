@@ -1,1 +1,173 @@
-fn main() {}
+//! Planner benchmark: a chain of four stochastic NNs [in, 200, 200, 200, out] with the
+//! pouring dimensions (2, 3, 5, 4, 2), actions at stages 0 (1-d) and 1 (2-d), and the
+//! quadratic end reward −100 (0.5 − x4₀)² − x4₁².
+//!
+//! - `fixed_work`: 16 starts × 50 iterations (no early stop, no screening, no
+//!   finite-difference phase); prints its FLOP count and achieved GFLOP/s.
+//! - `default`: the default planner configuration, run to its own stopping rules.
+//! - `time_to_quality`: the default configuration capped at the fewest iterations
+//!   whose plan is within 1% of the 21×21×21 grid optimum
+//!   ((J_grid − J)/|J_grid| ≤ 0.01, right for negative returns).
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use common::*;
+use criterion::{Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+use tasklevel_ddp::*;
+use tasklevel_models::StochasticNn;
+
+const X0: [f64; 2] = [0.2, -0.4];
+
+/// Multiply-adds per plan column of one batched forward pass with tape plus the
+/// backward pass, counting the matrix products only (mean path, variance path where
+/// the stage input is uncertain, error net at the mean, output covariances, and the
+/// transposed products of the vector-Jacobian product); FLOPs are twice this.
+fn macs_per_column(sizes: &[Vec<usize>], with_backward: bool) -> f64 {
+    let mut total = 0.0;
+    for (n, s) in sizes.iter().enumerate() {
+        let layers: Vec<f64> = s.windows(2).map(|w| (w[0] * w[1]) as f64).collect();
+        let mean: f64 = layers.iter().sum();
+        let hidden_to_hidden: f64 = layers[1..layers.len() - 1].iter().sum();
+        let uncertain = n > 0;
+        let out = s[s.len() - 1] as f64;
+        let last_hidden = s[s.len() - 2] as f64;
+        let mut f = 2.0 * mean; // mean net + error net at the mean
+        if uncertain {
+            f += layers[0] + hidden_to_hidden + last_hidden * out * (out + 1.0) / 2.0;
+        }
+        if with_backward {
+            f += mean;
+            if uncertain {
+                f += hidden_to_hidden;
+            }
+        }
+        total += f;
+    }
+    total
+}
+
+fn median_time(mut f: impl FnMut(), reps: usize) -> Duration {
+    let mut t: Vec<Duration> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed()
+        })
+        .collect();
+    t.sort();
+    t[reps / 2]
+}
+
+fn bench(c: &mut Criterion) {
+    let chain = nn_chain(1, &[200, 200, 200], 40, 300, false);
+    let sizes: Vec<Vec<usize>> = (0..4)
+        .map(|n| {
+            let m = chain.model(n).unwrap();
+            let _ = m; // the sizes come from the construction below
+            let mut s = vec![DIMS[n] + ACTION_DIMS[n]];
+            s.extend([200, 200, 200]);
+            s.push(DIMS[n + 1]);
+            s
+        })
+        .collect();
+    let _ = std::any::type_name::<StochasticNn>();
+
+    let t = Instant::now();
+    let grid = GridSearch::new(21)
+        .plan(&chain, 0, &X0, EvalConfig::default())
+        .unwrap();
+    println!(
+        "grid 21^3: J {:.6} at a0 {:.3?} a1 {:.3?} ({} plans, {:.2?})",
+        grid.value,
+        grid.action(0).unwrap().as_slice(),
+        grid.action(1).unwrap().as_slice(),
+        grid.stats.evaluations,
+        t.elapsed()
+    );
+
+    // Fixed work.
+    let fixed = DdpPlanner::new(DdpConfig::default().fixed_work(16, 50));
+    let p = fixed.plan(&chain, 0, &X0, &[]).unwrap();
+    assert_eq!(p.stats.iterations, 50);
+    let grad_cols = (p.stats.evaluations - 1) as f64; // the last one is forward only
+    let flops = 2.0 * (grad_cols * macs_per_column(&sizes, true) + macs_per_column(&sizes, false));
+    let med = median_time(
+        || {
+            black_box(fixed.plan(&chain, 0, &X0, &[]).unwrap());
+        },
+        11,
+    );
+    println!(
+        "fixed work 16 starts x 50 iterations: {} plan columns, {:.3} GFLOP (matrix products), \
+         median {:.1} ms -> {:.1} GFLOP/s; J {:.6} (gap to grid {:.2e})",
+        p.stats.evaluations,
+        flops * 1e-9,
+        med.as_secs_f64() * 1e3,
+        flops * 1e-9 / med.as_secs_f64(),
+        p.value,
+        relative_gap(p.value, grid.value)
+    );
+
+    // Default configuration and time to quality.
+    let default = DdpPlanner::default();
+    let d = default.plan(&chain, 0, &X0, &[]).unwrap();
+    println!(
+        "default config: J {:.6} (gap {:.2e}), {} iterations, {} plan columns, {} starts",
+        d.value,
+        relative_gap(d.value, grid.value),
+        d.stats.iterations,
+        d.stats.evaluations,
+        d.stats.starts
+    );
+    let mut cap = 0;
+    let ttq = loop {
+        let cfg = DdpConfig {
+            max_iterations: cap,
+            ..DdpConfig::default()
+        };
+        let q = DdpPlanner::new(cfg.clone())
+            .plan(&chain, 0, &X0, &[])
+            .unwrap();
+        if relative_gap(q.value, grid.value) <= 0.01 || cap >= 100 {
+            println!(
+                "time to quality: {cap} iterations reach J {:.6} (gap {:.2e}), {} plan columns",
+                q.value,
+                relative_gap(q.value, grid.value),
+                q.stats.evaluations
+            );
+            break DdpPlanner::new(cfg);
+        }
+        cap += 1;
+    };
+    let med = median_time(
+        || {
+            black_box(ttq.plan(&chain, 0, &X0, &[]).unwrap());
+        },
+        11,
+    );
+    println!(
+        "time to quality (median of 11): {:.1} ms",
+        med.as_secs_f64() * 1e3
+    );
+
+    let mut g = c.benchmark_group("plan");
+    g.sample_size(10);
+    g.measurement_time(Duration::from_secs(3));
+    g.bench_function("fixed_work_16x50", |b| {
+        b.iter(|| black_box(fixed.plan(&chain, 0, &X0, &[]).unwrap()))
+    });
+    g.bench_function("time_to_quality", |b| {
+        b.iter(|| black_box(ttq.plan(&chain, 0, &X0, &[]).unwrap()))
+    });
+    g.bench_function("default", |b| {
+        b.iter(|| black_box(default.plan(&chain, 0, &X0, &[]).unwrap()))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -10,9 +10,10 @@ use crate::reward::Reward;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 
 /// How `E[R(x)]` and `Var[R(x)]` are computed for `x ~ N(μ, Σ)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum ExpectationMethod {
     /// The reward's closed form where it has one, otherwise second order.
+    #[default]
     Auto,
     /// Second-order Taylor expansion with the correct ½ factor.
     SecondOrder,
@@ -20,12 +21,6 @@ pub enum ExpectationMethod {
     Unscented { alpha: f64, beta: f64, kappa: f64 },
     /// The reward's closed form; an error if it has none.
     ClosedForm,
-}
-
-impl Default for ExpectationMethod {
-    fn default() -> Self {
-        Self::Auto
-    }
 }
 
 impl ExpectationMethod {
@@ -206,7 +201,7 @@ pub fn unscented(
     let df = d as f64;
     let lambda = alpha * alpha * (df + kappa) - df;
     let c = df + lambda;
-    if !(c > 0.0) || !c.is_finite() {
+    if c.is_nan() || c <= 0.0 || !c.is_finite() {
         return Err(DdpError::Invalid {
             what: "unscented transform",
             why: format!("d + λ = {c} must be positive"),

@@ -124,8 +124,15 @@ pub struct DdpConfig {
     /// uncertainty terms dominate `J` its gradient can point the wrong way, and this
     /// phase finds the true local optimum. 0 disables it. Default 1e-5.
     pub fd_step: f64,
+    /// Only starts whose value ranks among the best `fd_starts` when their backward
+    /// phase ends enter the finite-difference phase. Default 2.
+    pub fd_starts: usize,
     /// Seed of the random starts.
     pub seed: u64,
+    /// Benchmark mode: every start takes a trial in every iteration, even after it
+    /// has stopped (it re-evaluates its point), so the work is exactly
+    /// starts × iterations. Default false.
+    pub fixed_work: bool,
     /// Optional wall-time budget. Off by default: a budget makes results depend on
     /// timing, so plans are no longer reproducible from the seed.
     pub max_time: Option<Duration>,
@@ -145,14 +152,17 @@ impl Default for DdpConfig {
             value_tolerance: 1e-8,
             patience: 2,
             fd_step: 1e-5,
+            fd_starts: 2,
             seed: 0,
+            fixed_work: false,
             max_time: None,
         }
     }
 }
 
 impl DdpConfig {
-    /// Disables every stopping rule but the iteration cap (fixed work per plan).
+    /// Fixed work per plan: `starts` random starts, no screening, no finite-difference
+    /// phase, and every start evaluated in each of the `iterations` iterations.
     pub fn fixed_work(mut self, starts: usize, iterations: usize) -> Self {
         self.random_starts = starts;
         self.screening = 0;
@@ -161,6 +171,7 @@ impl DdpConfig {
         self.gradient_tolerance = 0.0;
         self.value_tolerance = -1.0;
         self.fd_step = 0.0;
+        self.fixed_work = true;
         self
     }
 }
@@ -443,7 +454,11 @@ impl DdpPlanner {
                 (0..p)
                     .map(|i| {
                         let w = hi[i] - lo[i];
-                        if w > 0.0 { (pool[(i, a)] - pool[(i, b)]).abs() / w } else { 0.0 }
+                        if w > 0.0 {
+                            (pool[(i, a)] - pool[(i, b)]).abs() / w
+                        } else {
+                            0.0
+                        }
                     })
                     .fold(0.0, f64::max)
             };
@@ -472,7 +487,11 @@ impl DdpPlanner {
             };
             let nw = warm.ncols();
             DMatrix::from_fn(p, nw + cfg.random_starts, |i, j| {
-                if j < nw { warm[(i, j)] } else { pool[(i, order[j - nw])] }
+                if j < nw {
+                    warm[(i, j)]
+                } else {
+                    pool[(i, order[j - nw])]
+                }
             })
         } else {
             initial_points(evaluator, warm_starts, cfg.random_starts, &mut rng)?
@@ -559,13 +578,18 @@ impl DdpPlanner {
             // (or only those of its current point when it still needs a gradient there).
             let mut owners: Vec<(usize, usize, usize)> = Vec::new();
             let mut trials: Vec<DVector<f64>> = Vec::new();
+            let best_js: Vec<f64> = starts.iter().map(|s| s.best_j).collect();
             for (idx, st) in starts.iter_mut().enumerate() {
                 if !st.active {
                     continue;
                 }
                 let first = trials.len();
                 if st.fd && st.needs_grad {
-                    trials.extend(fd_points(&st.u, cfg.fd_step, &width).into_iter().map(|(p, _)| p));
+                    trials.extend(
+                        fd_points(&st.u, cfg.fd_step, &width)
+                            .into_iter()
+                            .map(|(p, _)| p),
+                    );
                 } else {
                     match propose(st, cfg, &width) {
                         Some(u) => {
@@ -578,9 +602,14 @@ impl DdpPlanner {
                             }
                         }
                         None => {
-                            finish_start(st, cfg);
+                            let rank = best_js.iter().filter(|b| **b > st.best_j).count();
+                            finish_start(st, cfg, rank);
                             if st.active {
-                                trials.extend(fd_points(&st.u, cfg.fd_step, &width).into_iter().map(|(p, _)| p));
+                                trials.extend(
+                                    fd_points(&st.u, cfg.fd_step, &width)
+                                        .into_iter()
+                                        .map(|(p, _)| p),
+                                );
                             }
                         }
                     }
@@ -593,6 +622,14 @@ impl DdpPlanner {
                     st.converged = true;
                 }
             }
+            if cfg.fixed_work {
+                for (idx, st) in starts.iter().enumerate() {
+                    if !owners.iter().any(|o| o.0 == idx) {
+                        owners.push((idx, trials.len(), 1));
+                        trials.push(st.u.clone());
+                    }
+                }
+            }
             if trials.is_empty() {
                 break;
             }
@@ -601,22 +638,40 @@ impl DdpPlanner {
             stats.evaluations += trials.len();
             stats.batches += 1;
             stats.iterations += 1;
+            let best_js: Vec<f64> = starts.iter().map(|s| s.best_j).collect();
             for (idx, first, count) in owners {
                 let st = &mut starts[idx];
+                if !st.active {
+                    // A stopped start re-evaluated for fixed work.
+                    continue;
+                }
                 if st.fd && st.needs_grad {
-                    st.g = fd_gradient(&st.u, cfg.fd_step, &width, &eval.value[first..first + count], st.j);
+                    st.g = fd_gradient(
+                        &st.u,
+                        cfg.fd_step,
+                        &width,
+                        &eval.value[first..first + count],
+                        st.j,
+                    );
                     st.needs_grad = false;
                     continue;
                 }
                 let (u_new, j_new) = (trials[first].clone(), eval.value[first]);
                 let g_new = if st.fd {
-                    fd_gradient(&u_new, cfg.fd_step, &width, &eval.value[first + 1..first + count], j_new)
+                    fd_gradient(
+                        &u_new,
+                        cfg.fd_step,
+                        &width,
+                        &eval.value[first + 1..first + count],
+                        j_new,
+                    )
                 } else {
                     to_unit_grad(&grad, first)
                 };
                 update(st, cfg, u_new, j_new, g_new);
                 if !st.active && st.converged {
-                    finish_start(st, cfg);
+                    let rank = best_js.iter().filter(|b| **b > st.best_j).count();
+                    finish_start(st, cfg, rank);
                 }
             }
         }
@@ -692,8 +747,8 @@ fn validate(cfg: &DdpConfig) -> Result<(), DdpError> {
 
 /// Ends a start's backward-pass phase: into the finite-difference phase if enabled,
 /// else stopped.
-fn finish_start(st: &mut Start, cfg: &DdpConfig) {
-    if cfg.fd_step > 0.0 && !st.fd {
+fn finish_start(st: &mut Start, cfg: &DdpConfig, rank: usize) {
+    if cfg.fd_step > 0.0 && !st.fd && rank < cfg.fd_starts {
         st.fd = true;
         st.needs_grad = true;
         st.active = true;
@@ -731,7 +786,13 @@ fn fd_points(u: &DVector<f64>, h: f64, width: &DVector<f64>) -> Vec<(DVector<f64
 }
 
 /// The gradient from the values at [`fd_points`] (one-sided at a bound).
-fn fd_gradient(u: &DVector<f64>, h: f64, width: &DVector<f64>, values: &[f64], j: f64) -> DVector<f64> {
+fn fd_gradient(
+    u: &DVector<f64>,
+    h: f64,
+    width: &DVector<f64>,
+    values: &[f64],
+    j: f64,
+) -> DVector<f64> {
     let mut g = DVector::zeros(u.len());
     let mut k = 0;
     for i in 0..u.len() {

@@ -13,7 +13,12 @@ use tasklevel_ddp::{ExpectationMethod, FnReward, QuadraticReward, Reward};
 const N: usize = 1_000_000;
 
 /// Monte Carlo mean, standard error of the mean and variance of `R(x)`.
-fn monte_carlo(reward: &dyn Reward, mean: &[f64], cov: &DMatrix<f64>, seed: u64) -> (f64, f64, f64) {
+fn monte_carlo(
+    reward: &dyn Reward,
+    mean: &[f64],
+    cov: &DMatrix<f64>,
+    seed: u64,
+) -> (f64, f64, f64) {
     let d = mean.len();
     let l = cov.clone().cholesky().expect("positive definite").l();
     let mu = DVector::from_column_slice(mean);
@@ -42,7 +47,11 @@ fn monte_carlo(reward: &dyn Reward, mean: &[f64], cov: &DMatrix<f64>, seed: u64)
 }
 
 fn cov3() -> DMatrix<f64> {
-    DMatrix::from_row_slice(3, 3, &[0.09, 0.02, -0.01, 0.02, 0.04, 0.015, -0.01, 0.015, 0.06])
+    DMatrix::from_row_slice(
+        3,
+        3,
+        &[0.09, 0.02, -0.01, 0.02, 0.04, 0.015, -0.01, 0.015, 0.06],
+    )
 }
 
 #[test]
@@ -69,7 +78,11 @@ fn quadratic_reward_matches_monte_carlo() {
     assert!((doubled - mc).abs() > 20.0 * se);
     assert!((closed.mean - second.mean).abs() < 1e-12);
     // The variance formula is exact for a quadratic of a Gaussian.
-    assert!((closed.var - mc_var).abs() < 0.01 * mc_var, "{} vs {mc_var}", closed.var);
+    assert!(
+        (closed.var - mc_var).abs() < 0.01 * mc_var,
+        "{} vs {mc_var}",
+        closed.var
+    );
     assert!((second.var - closed.var).abs() < 1e-12);
 }
 
@@ -79,10 +92,30 @@ fn non_quadratic() -> FnReward {
     FnReward::new(
         3,
         |x| (0.8 * x[0]).exp() + (2.0 * x[1]).cos() + x[0] * x[2],
-        |x| DVector::from_vec(vec![0.8 * (0.8 * x[0]).exp() + x[2], -2.0 * (2.0 * x[1]).sin(), x[0]]),
+        |x| {
+            DVector::from_vec(vec![
+                0.8 * (0.8 * x[0]).exp() + x[2],
+                -2.0 * (2.0 * x[1]).sin(),
+                x[0],
+            ])
+        },
     )
     .with_hessian(|x| {
-        DMatrix::from_row_slice(3, 3, &[0.64 * (0.8 * x[0]).exp(), 0.0, 1.0, 0.0, -4.0 * (2.0 * x[1]).cos(), 0.0, 1.0, 0.0, 0.0])
+        DMatrix::from_row_slice(
+            3,
+            3,
+            &[
+                0.64 * (0.8 * x[0]).exp(),
+                0.0,
+                1.0,
+                0.0,
+                -4.0 * (2.0 * x[1]).cos(),
+                0.0,
+                1.0,
+                0.0,
+                0.0,
+            ],
+        )
     })
 }
 
@@ -108,16 +141,29 @@ fn non_quadratic_reward_matches_monte_carlo() {
     );
     assert!((mc - exact).abs() < 4.0 * se, "MC sanity");
     assert_eq!(second, auto);
-    assert!((second.mean - mc).abs() < 4.0 * se, "second order {} vs MC {mc}", second.mean);
+    assert!(
+        (second.mean - mc).abs() < 4.0 * se,
+        "second order {} vs MC {mc}",
+        second.mean
+    );
     assert!((ut.mean - mc).abs() < 4.0 * se, "UT {} vs MC {mc}", ut.mean);
-    assert!((doubled - mc).abs() > 20.0 * se, "the doubled term must be rejected");
+    assert!(
+        (doubled - mc).abs() > 20.0 * se,
+        "the doubled term must be rejected"
+    );
     assert!((second.var - mc_var).abs() < 0.05 * mc_var);
     assert!((ut.var - mc_var).abs() < 0.05 * mc_var);
     // Without an analytic Hessian (finite differences of the gradient) the same result.
     let no_h = FnReward::new(
         3,
         |x| (0.8 * x[0]).exp() + (2.0 * x[1]).cos() + x[0] * x[2],
-        |x| DVector::from_vec(vec![0.8 * (0.8 * x[0]).exp() + x[2], -2.0 * (2.0 * x[1]).sin(), x[0]]),
+        |x| {
+            DVector::from_vec(vec![
+                0.8 * (0.8 * x[0]).exp() + x[2],
+                -2.0 * (2.0 * x[1]).sin(),
+                x[0],
+            ])
+        },
     );
     let fd = reward_moments(&no_h, &mean, &cov, ExpectationMethod::SecondOrder).unwrap();
     assert!((fd.mean - second.mean).abs() < 1e-8 && (fd.var - second.var).abs() < 1e-8);
@@ -154,9 +200,20 @@ fn moment_gradients_match_finite_differences() {
                 let gv = (up.var - dn.var) / (2.0 * h);
                 let gs = (up.std() - dn.std()) / (2.0 * h);
                 let tol = |v: f64| 1e-5 * (1.0 + v.abs());
-                assert!((gm - m.grad_mean[i]).abs() < tol(gm), "{name} {method:?} mean {i}: {gm} vs {}", m.grad_mean[i]);
-                assert!((gv - m.grad_var[i]).abs() < tol(gv), "{name} {method:?} var {i}: {gv} vs {}", m.grad_var[i]);
-                assert!((gs - m.grad_std()[i]).abs() < tol(gs), "{name} {method:?} std {i}");
+                assert!(
+                    (gm - m.grad_mean[i]).abs() < tol(gm),
+                    "{name} {method:?} mean {i}: {gm} vs {}",
+                    m.grad_mean[i]
+                );
+                assert!(
+                    (gv - m.grad_var[i]).abs() < tol(gv),
+                    "{name} {method:?} var {i}: {gv} vs {}",
+                    m.grad_var[i]
+                );
+                assert!(
+                    (gs - m.grad_std()[i]).abs() < tol(gs),
+                    "{name} {method:?} std {i}"
+                );
             }
         }
     }
@@ -166,7 +223,11 @@ fn moment_gradients_match_finite_differences() {
 fn deterministic_state_gives_point_value() {
     let r = non_quadratic();
     let zero = DMatrix::zeros(3, 3);
-    for method in [ExpectationMethod::SecondOrder, ExpectationMethod::unscented(), ExpectationMethod::Auto] {
+    for method in [
+        ExpectationMethod::SecondOrder,
+        ExpectationMethod::unscented(),
+        ExpectationMethod::Auto,
+    ] {
         let m = reward_moments(&r, &[0.1, 0.2, 0.3], &zero, method).unwrap();
         assert_eq!(m.mean, r.value(&[0.1, 0.2, 0.3]));
         assert_eq!(m.var, 0.0);

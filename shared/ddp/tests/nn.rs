@@ -27,7 +27,9 @@ fn gradient_matches_finite_differences_through_nns() {
         let params = DMatrix::from_column_slice(
             3,
             4,
-            &[0.2, -0.3, 0.1, 0.7, 0.4, -0.1, 0.5, 0.0, 0.3, 0.9, -0.45, 0.35],
+            &[
+                0.2, -0.3, 0.1, 0.7, 0.4, -0.1, 0.5, 0.0, 0.3, 0.9, -0.45, 0.35,
+            ],
         );
         let (reference, g) = ev.evaluate_with_gradient(&params).unwrap();
         let mut worst_frozen: f64 = 0.0;
@@ -47,7 +49,11 @@ fn gradient_matches_finite_differences_through_nns() {
                 let fd_full = (jp - jm) / (2.0 * h);
                 let err = (fd_frozen - g[(i, j)]).abs() / (1.0 + fd_frozen.abs());
                 worst_frozen = worst_frozen.max(err);
-                assert!(err < 1e-5, "κ {kappa} {method:?} ({i},{j}): FD {fd_frozen} vs backward {}", g[(i, j)]);
+                assert!(
+                    err < 1e-5,
+                    "κ {kappa} {method:?} ({i},{j}): FD {fd_frozen} vs backward {}",
+                    g[(i, j)]
+                );
                 full_dot += fd_full * g[(i, j)];
                 full_n += fd_full * fd_full;
                 g_n += g[(i, j)] * g[(i, j)];
@@ -87,7 +93,12 @@ fn ddp_within_one_percent_of_grid_on_nn_chains() {
             // Re-plan at stage 1 from the predicted mean: no worse than keeping the plan.
             let x1 = d.state(1).unwrap().mean.as_slice().to_vec();
             let r = planner.replan(&chain, 1, &x1, &d, &[]).unwrap();
-            assert!(r.value >= d.value - 1e-9 * (1.0 + d.value.abs()), "re-plan {} vs plan {}", r.value, d.value);
+            assert!(
+                r.value >= d.value - 1e-9 * (1.0 + d.value.abs()),
+                "re-plan {} vs plan {}",
+                r.value,
+                d.value
+            );
             assert_eq!(r.action(0), None);
         }
     }
@@ -101,8 +112,12 @@ fn deterministic_through_nns() {
         seed: 9,
         ..DdpConfig::default()
     };
-    let a = DdpPlanner::new(cfg.clone()).plan(&chain, 0, &[0.1, 0.1], &[]).unwrap();
-    let b = DdpPlanner::new(cfg).plan(&chain, 0, &[0.1, 0.1], &[]).unwrap();
+    let a = DdpPlanner::new(cfg.clone())
+        .plan(&chain, 0, &[0.1, 0.1], &[])
+        .unwrap();
+    let b = DdpPlanner::new(cfg)
+        .plan(&chain, 0, &[0.1, 0.1], &[])
+        .unwrap();
     assert_eq!(a.actions, b.actions);
     assert_eq!(a.value.to_bits(), b.value.to_bits());
     assert_eq!(a.states, b.states);

@@ -41,11 +41,11 @@ fn analytic(seed: u64) -> Analytic {
         let (a1x, a1a) = (m1.a().columns(0, 3), m1.a().columns(3, 2));
         let mut m_1 = DMatrix::zeros(3, 3);
         m_1.columns_mut(0, 1).copy_from(&a0a);
-        let c_1 = &a0x * &x0 + m0.b();
-        let mut m_2 = &a1x * &m_1;
+        let c_1 = a0x * &x0 + m0.b();
+        let mut m_2 = a1x * &m_1;
         let upd = m_2.columns(1, 2) + a1a;
         m_2.columns_mut(1, 2).copy_from(&upd);
-        let c_2 = &a1x * &c_1 + m1.b();
+        let c_2 = a1x * &c_1 + m1.b();
         let m_3 = m2.a() * &m_2;
         let c_3 = m2.a() * &c_2 + m2.b();
         // Residuals r = S (M a + c − t) with S = diag(√w); J = −|r|² − Σ tr(W Σ).
@@ -78,7 +78,9 @@ fn analytic(seed: u64) -> Analytic {
         let s2 = m1.a().columns(0, 3) * diag(&s1) * m1.a().columns(0, 3).transpose() + m1.q();
         let s3 = m2.a() * diag(&s2) * m2.a().transpose() + m2.q();
         let r = &jm * &a_star + &r0;
-        let tr = |w: &DVector<f64>, s: &DMatrix<f64>| (0..w.len()).map(|i| w[i] * s[(i, i)]).sum::<f64>();
+        let tr = |w: &DVector<f64>, s: &DMatrix<f64>| {
+            (0..w.len()).map(|i| w[i] * s[(i, i)]).sum::<f64>()
+        };
         let j_star = -r.norm_squared() - tr(&w1, &s1) - tr(&w3, &s3);
         let chain = Chain::builder(vec![2, 3, 2, 2])
             .model(0, Arc::new(m0))
@@ -86,8 +88,20 @@ fn analytic(seed: u64) -> Analytic {
             .model(2, Arc::new(m2))
             .action(0, Bounds::new(vec![-2.0], vec![2.0]).unwrap())
             .action(1, Bounds::new(vec![-2.0, -2.0], vec![2.0, 2.0]).unwrap())
-            .reward(1, Arc::new(QuadraticReward::target(t1.as_slice().to_vec(), w1.as_slice().to_vec()).unwrap()))
-            .reward(3, Arc::new(QuadraticReward::target(t3.as_slice().to_vec(), w3.as_slice().to_vec()).unwrap()))
+            .reward(
+                1,
+                Arc::new(
+                    QuadraticReward::target(t1.as_slice().to_vec(), w1.as_slice().to_vec())
+                        .unwrap(),
+                ),
+            )
+            .reward(
+                3,
+                Arc::new(
+                    QuadraticReward::target(t3.as_slice().to_vec(), w3.as_slice().to_vec())
+                        .unwrap(),
+                ),
+            )
             .build()
             .unwrap();
         return Analytic {
@@ -141,14 +155,19 @@ fn analytic_chain_other_step_rules() {
             value_tolerance: 1e-12,
             ..DdpConfig::default()
         };
-        let plan = DdpPlanner::new(cfg).plan(&p.chain, 0, p.x0.as_slice(), &[]).unwrap();
+        let plan = DdpPlanner::new(cfg)
+            .plan(&p.chain, 0, p.x0.as_slice(), &[])
+            .unwrap();
         let a = [
             plan.action(0).unwrap()[0],
             plan.action(1).unwrap()[0],
             plan.action(1).unwrap()[1],
         ];
         let err = (DVector::from_row_slice(&a) - &p.a_star).amax();
-        println!("{rule:?}: |a − a*|∞ = {err:.2e}, iterations {}", plan.stats.iterations);
+        println!(
+            "{rule:?}: |a − a*|∞ = {err:.2e}, iterations {}",
+            plan.stats.iterations
+        );
         assert!(err < tol, "{rule:?}: {err}");
     }
 }
@@ -158,7 +177,11 @@ fn gradient_is_exact_for_linear_chain() {
     // Covariances do not depend on actions here, so the backward pass is the exact
     // gradient of the full J; check against central differences.
     let p = analytic(2);
-    for method in [ExpectationMethod::Auto, ExpectationMethod::SecondOrder, ExpectationMethod::unscented()] {
+    for method in [
+        ExpectationMethod::Auto,
+        ExpectationMethod::SecondOrder,
+        ExpectationMethod::unscented(),
+    ] {
         let cfg = EvalConfig {
             expectation: method,
             ..EvalConfig::default()
@@ -176,7 +199,11 @@ fn gradient_is_exact_for_linear_chain() {
                 pp[(i, j)] -= 2.0 * h;
                 let jm = ev.evaluate(&pp).unwrap().value[j];
                 let fd = (jp - jm) / (2.0 * h);
-                assert!((fd - g[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()), "{method:?} {i} {j}: {fd} vs {}", g[(i, j)]);
+                assert!(
+                    (fd - g[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{method:?} {i} {j}: {fd} vs {}",
+                    g[(i, j)]
+                );
             }
         }
     }
@@ -254,19 +281,36 @@ fn stages_without_action_and_replanning() {
     let plan = planner.plan(&chain, 0, &x0, &[]).unwrap();
     assert!(plan.action(0).is_none() && plan.action(2).is_none());
     let a1 = plan.action(1).unwrap().clone();
-    let grid = GridSearch::new(41).plan(&chain, 0, &x0, EvalConfig::default()).unwrap();
-    println!("no-action chain: DDP J {} grid J {}", plan.value, grid.value);
+    let grid = GridSearch::new(41)
+        .plan(&chain, 0, &x0, EvalConfig::default())
+        .unwrap();
+    println!(
+        "no-action chain: DDP J {} grid J {}",
+        plan.value, grid.value
+    );
     assert!(plan.value >= grid.value - 1e-9);
 
     // Observe x1 away from its prediction and re-plan from stage 1.
-    let x1: Vec<f64> = plan.state(1).unwrap().mean.iter().map(|v| v + 0.3).collect();
+    let x1: Vec<f64> = plan
+        .state(1)
+        .unwrap()
+        .mean
+        .iter()
+        .map(|v| v + 0.3)
+        .collect();
     let re = planner.replan(&chain, 1, &x1, &plan, &[]).unwrap();
     assert_eq!(re.stage, 1);
     assert_eq!(re.stats.starts, 1 + DdpConfig::default().random_starts);
-    assert_eq!(re.stats.evaluations - re.stats.iterations.min(re.stats.evaluations) > 0, true);
+    assert!(re.stats.evaluations > re.stats.starts);
     let ev = Evaluator::new(&chain, 1, &x1, EvalConfig::default()).unwrap();
-    let old = ev.evaluate(&DMatrix::from_column_slice(2, 1, a1.as_slice())).unwrap().value[0];
-    println!("re-plan from observed x1: old actions J {old}, re-planned J {}", re.value);
+    let old = ev
+        .evaluate(&DMatrix::from_column_slice(2, 1, a1.as_slice()))
+        .unwrap()
+        .value[0];
+    println!(
+        "re-plan from observed x1: old actions J {old}, re-planned J {}",
+        re.value
+    );
     assert!(re.value >= old);
     assert_eq!(re.states.len(), 3);
     assert_eq!(re.states[0].mean.as_slice(), &x1[..]);
@@ -288,19 +332,29 @@ fn deterministic_for_a_seed() {
             seed,
             ..DdpConfig::default()
         };
-        let a = DdpPlanner::new(cfg.clone()).plan(&p.chain, 0, p.x0.as_slice(), &[]).unwrap();
-        let b = DdpPlanner::new(cfg.clone()).plan(&p.chain, 0, p.x0.as_slice(), &[]).unwrap();
+        let a = DdpPlanner::new(cfg.clone())
+            .plan(&p.chain, 0, p.x0.as_slice(), &[])
+            .unwrap();
+        let b = DdpPlanner::new(cfg.clone())
+            .plan(&p.chain, 0, p.x0.as_slice(), &[])
+            .unwrap();
         assert_eq!(a.actions, b.actions);
         assert_eq!(a.value.to_bits(), b.value.to_bits());
         assert_eq!(a.states, b.states);
-        let a = DdpPlanner::new(cfg.clone()).plan(&chain, 0, &[0.0], &[]).unwrap();
+        let a = DdpPlanner::new(cfg.clone())
+            .plan(&chain, 0, &[0.0], &[])
+            .unwrap();
         let b = DdpPlanner::new(cfg).plan(&chain, 0, &[0.0], &[]).unwrap();
         assert_eq!(a.actions, b.actions);
         assert_eq!(a.stats.evaluations, b.stats.evaluations);
     }
     let cem = Cem::default();
-    let a = cem.plan(&chain, 0, &[0.0], EvalConfig::default(), &[]).unwrap();
-    let b = cem.plan(&chain, 0, &[0.0], EvalConfig::default(), &[]).unwrap();
+    let a = cem
+        .plan(&chain, 0, &[0.0], EvalConfig::default(), &[])
+        .unwrap();
+    let b = cem
+        .plan(&chain, 0, &[0.0], EvalConfig::default(), &[])
+        .unwrap();
     assert_eq!(a.actions, b.actions);
 }
 
@@ -344,23 +398,56 @@ fn baselines_agree_on_two_peaks() {
 fn errors_are_returned() {
     let chain = two_peaks();
     let planner = DdpPlanner::default();
-    assert!(matches!(planner.plan(&chain, 1, &[0.0], &[]), Err(DdpError::StageOutOfRange { .. })));
-    assert!(matches!(planner.plan(&chain, 0, &[0.0, 1.0], &[]), Err(DdpError::Dimension { .. })));
-    assert!(matches!(planner.plan(&chain, 0, &[f64::NAN], &[]), Err(DdpError::Invalid { .. })));
+    assert!(matches!(
+        planner.plan(&chain, 1, &[0.0], &[]),
+        Err(DdpError::StageOutOfRange { .. })
+    ));
+    assert!(matches!(
+        planner.plan(&chain, 0, &[0.0, 1.0], &[]),
+        Err(DdpError::Dimension { .. })
+    ));
+    assert!(matches!(
+        planner.plan(&chain, 0, &[f64::NAN], &[]),
+        Err(DdpError::Invalid { .. })
+    ));
     let bad_warm = vec![Some(DVector::from_vec(vec![0.1, 0.2]))];
-    assert!(matches!(planner.plan(&chain, 0, &[0.0], &[bad_warm]), Err(DdpError::Dimension { .. })));
+    assert!(matches!(
+        planner.plan(&chain, 0, &[0.0], &[bad_warm]),
+        Err(DdpError::Dimension { .. })
+    ));
     let mut missing = chain.clone();
     missing.clear_model(0).unwrap();
-    assert!(matches!(planner.plan(&missing, 0, &[0.0], &[]), Err(DdpError::MissingModel(0))));
+    assert!(matches!(
+        planner.plan(&missing, 0, &[0.0], &[]),
+        Err(DdpError::MissingModel(0))
+    ));
     let wrong: Arc<dyn StochasticModel> = Arc::new(
-        LinearGaussianModel::new(DMatrix::zeros(1, 3), DVector::zeros(1), DMatrix::zeros(1, 1)).unwrap(),
+        LinearGaussianModel::new(
+            DMatrix::zeros(1, 3),
+            DVector::zeros(1),
+            DMatrix::zeros(1, 1),
+        )
+        .unwrap(),
     );
-    assert!(matches!(missing.set_model(0, wrong), Err(DdpError::InvalidChain(_))));
-    assert!(Chain::builder(vec![1, 1]).reward(1, pour_reward()).build().is_err());
+    assert!(matches!(
+        missing.set_model(0, wrong),
+        Err(DdpError::InvalidChain(_))
+    ));
+    assert!(
+        Chain::builder(vec![1, 1])
+            .reward(1, pour_reward())
+            .build()
+            .is_err()
+    );
     assert!(Bounds::new(vec![1.0], vec![0.0]).is_err());
     assert!(Bounds::new(vec![0.0], vec![f64::INFINITY]).is_err());
     // A model that returns NaN: a numerical error, not a panic.
-    let nan = LinearGaussianModel::new(DMatrix::from_element(1, 2, 1e308), DVector::zeros(1), DMatrix::zeros(1, 1)).unwrap();
+    let nan = LinearGaussianModel::new(
+        DMatrix::from_element(1, 2, 1e308),
+        DVector::zeros(1),
+        DMatrix::zeros(1, 1),
+    )
+    .unwrap();
     let mut c = chain.clone();
     c.set_model(0, Arc::new(nan)).unwrap();
     let r = planner.plan(&c, 0, &[1e308], &[]);
@@ -396,7 +483,7 @@ proptest! {
         let warm = vec![Some(DVector::from_vec(vec![warm[0]])), Some(DVector::from_vec(vec![warm[1], warm[2]]))];
         let plans = [
             DdpPlanner::new(cfg).plan(&chain, 0, &[0.5, -0.5], std::slice::from_ref(&warm)).unwrap(),
-            RandomSearch { samples: 20, ..RandomSearch::default() }.plan(&chain, 0, &[0.5, -0.5], EvalConfig::default(), &[warm.clone()]).unwrap(),
+            RandomSearch { samples: 20, ..RandomSearch::default() }.plan(&chain, 0, &[0.5, -0.5], EvalConfig::default(), std::slice::from_ref(&warm)).unwrap(),
             Cem { population: 10, elites: 3, iterations: 3, ..Cem::default() }.plan(&chain, 0, &[0.5, -0.5], EvalConfig::default(), &[warm]).unwrap(),
             GridSearch::new(3).plan(&chain, 0, &[0.5, -0.5], EvalConfig::default()).unwrap(),
         ];

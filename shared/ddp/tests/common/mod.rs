@@ -123,12 +123,19 @@ impl Teacher {
 /// A chain with the pouring dimensions whose stage models are stochastic NNs
 /// (`hidden` layers) trained on `rollouts` random rollouts of random teachers.
 /// `max_updates` limits training (for large benchmark nets).
-pub fn nn_chain(seed: u64, hidden: &[usize], rollouts: usize, max_updates: usize, precise: bool) -> Chain {
+pub fn nn_chain(
+    seed: u64,
+    hidden: &[usize],
+    rollouts: usize,
+    max_updates: usize,
+    precise: bool,
+) -> Chain {
     let mut rng = StdRng::seed_from_u64(seed);
     let teachers: Vec<Teacher> = (0..4)
         .map(|n| Teacher::new(&mut rng, DIMS[n] + ACTION_DIMS[n], DIMS[n + 1]))
         .collect();
-    let mut data: Vec<(Vec<DVector<f64>>, Vec<DVector<f64>>)> = vec![(vec![], vec![]); 4];
+    type Samples = (Vec<DVector<f64>>, Vec<DVector<f64>>);
+    let mut data: Vec<Samples> = vec![(vec![], vec![]); 4];
     for _ in 0..rollouts {
         let mut x = DVector::from_fn(2, |_, _| rng.random_range(-1.0..1.0));
         for n in 0..4 {
@@ -137,7 +144,9 @@ pub fn nn_chain(seed: u64, hidden: &[usize], rollouts: usize, max_updates: usize
                 inp.extend(b.sample(&mut rng).iter());
             }
             let inp = DVector::from_vec(inp);
-            let y = teachers[n].eval(&inp).map(|v| v + 0.02 * rng.random_range(-1.0..1.0));
+            let y = teachers[n]
+                .eval(&inp)
+                .map(|v| v + 0.02 * rng.random_range(-1.0..1.0));
             data[n].0.push(inp);
             data[n].1.push(y.clone());
             x = y;
@@ -150,7 +159,11 @@ pub fn nn_chain(seed: u64, hidden: &[usize], rollouts: usize, max_updates: usize
         cfg.hidden = hidden.to_vec();
         cfg.train_mean.max_updates = max_updates;
         cfg.train_err.max_updates = max_updates;
-        cfg.special = if precise { SpecialFns::Precise } else { SpecialFns::Fast };
+        cfg.special = if precise {
+            SpecialFns::Precise
+        } else {
+            SpecialFns::Fast
+        };
         let mut nn = StochasticNn::new(din, DIMS[n + 1], cfg).unwrap();
         for (x, y) in data[n].0.iter().zip(&data[n].1) {
             nn.add_sample(x.as_slice(), y.as_slice()).unwrap();
