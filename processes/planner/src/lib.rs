@@ -1,6 +1,175 @@
-//! The planner process (not yet implemented; see the issues).
+//! The planner process: holds the latest model of every stage (from the learner's model
+//! updates), remembers finished episodes, and answers plan requests with stochastic DDP
+//! over the chain of learned models. In lock-step it answers a request only once it
+//! holds models trained on the samples the request says were sent (or after a timeout,
+//! flagged). Until a stage's model is predictable it answers with random actions in
+//! bounds, flagged exploratory.
 
-/// Runs the planner process.
-pub fn run() -> anyhow::Result<()> {
-    anyhow::bail!("the planner process is not implemented yet")
+pub mod config;
+pub mod planning;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use config::PlannerConfig;
+use planning::PlannerCore;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tasklevel_bus::{BlobSubscriber, Bus, BusError, PendingPlan};
+use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_service};
+
+/// Command line of the planner.
+#[derive(Debug, Parser)]
+#[command(
+    name = "planner",
+    about = "Serve plan requests with stochastic DDP over the learned sub-task models",
+    long_about = "Joins the bus named by TASKLEVEL_BUS_PREFIX, subscribes to the learner's \
+                  model updates and the episode summaries, and answers plan requests. \
+                  Stops cleanly on SIGTERM/SIGINT."
+)]
+pub struct Cli {
+    /// Configuration file (TOML; see `PlannerConfig` for keys and defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory (the planner writes nothing there yet; accepted for the launcher).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Overrides `lock_step` of the config.
+    #[arg(long)]
+    pub lock_step: Option<bool>,
+    /// Only warnings and errors.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn init_logging(quiet: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(if quiet { "warn" } else { "info" })
+    });
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+/// Parses the command line and runs until terminated.
+pub fn main_with_args() -> Result<()> {
+    let cli = Cli::parse();
+    init_logging(cli.quiet);
+    let mut config = match &cli.config {
+        Some(p) => PlannerConfig::load(p)?,
+        None => PlannerConfig::default(),
+    };
+    if let Some(v) = cli.lock_step {
+        config.lock_step = v;
+    }
+    let bus = Bus::from_env("planner").context("joining the bus")?;
+    run(&bus, config, None)
+}
+
+struct Waiting {
+    plan: PendingPlan<PlanRequest, PlanResponse>,
+    since: Instant,
+}
+
+/// Serves until SIGTERM/SIGINT (Ok) or until `max_requests` are answered (tests).
+pub fn run(bus: &Bus, config: PlannerConfig, max_requests: Option<u64>) -> Result<()> {
+    let mut core = PlannerCore::new(config)?;
+    let stages = core.spec.stages.len();
+    // Listeners first, then the server that announces us.
+    let mut models: Vec<BlobSubscriber> = (0..stages)
+        .map(|n| bus.blob_subscriber(&model_service(n)))
+        .collect::<Result<_, _>>()?;
+    let mut episodes = bus.lossless_subscriber::<EpisodeSummary>(EPISODES)?;
+    let mut server = bus.plan_server()?;
+    let timeout = Duration::from_millis(core.config.lock_step_timeout_ms);
+    let mut waiting: Vec<Waiting> = Vec::new();
+    let mut answered = 0u64;
+    tracing::info!(feature_set = %core.spec.feature_set, lock_step = core.config.lock_step, "planner ready");
+    loop {
+        let mut listeners = vec![server.listener(), episodes.listener()];
+        listeners.extend(models.iter().map(|m| m.listener()));
+        match bus.wait_any(&listeners, Duration::from_millis(100)) {
+            Ok(_) => {}
+            Err(BusError::Terminated) => {
+                tracing::info!(answered, "terminated; stopping");
+                return Ok(());
+            }
+            Err(e) => return Err(e.into()),
+        }
+        server.clear_events();
+        episodes.clear_events();
+        for (n, sub) in models.iter_mut().enumerate() {
+            sub.clear_events();
+            while let Some(r) = sub
+                .try_recv_with(|h, bytes| core.accept_model(h, bytes).map(|new| (new, h.version)))?
+            {
+                match r {
+                    Ok((true, v)) => tracing::debug!(stage = n, version = v, "model updated"),
+                    Ok((false, _)) => {}
+                    Err(e) => {
+                        tracing::warn!(stage = n, error = %format!("{e:#}"), "model update refused")
+                    }
+                }
+            }
+        }
+        while let Some(s) = episodes.try_recv()? {
+            core.accept_episode(&s);
+        }
+        while let Some(p) = server.try_recv()? {
+            waiting.push(Waiting {
+                plan: p,
+                since: Instant::now(),
+            });
+        }
+        let mut still = Vec::with_capacity(waiting.len());
+        for w in waiting.drain(..) {
+            let req = *w.plan.request();
+            let ready = core.ready(&req);
+            let late = w.since.elapsed()
+                >= timeout.min(Duration::from_millis(req.deadline_ms.max(1) as u64));
+            if !w.plan.client_waiting() {
+                tracing::warn!(
+                    episode = req.header.episode,
+                    stage = req.header.stage,
+                    "requester gave up; dropping request"
+                );
+                continue;
+            }
+            if !(ready || late) {
+                still.push(w);
+                continue;
+            }
+            if late && !ready {
+                tracing::warn!(
+                    episode = req.header.episode,
+                    stage = req.header.stage,
+                    "lock-step wait timed out; planning with the models at hand"
+                );
+            }
+            let mut resp = core.answer(&req, late && !ready);
+            resp.stats.wait_time_us = w.since.elapsed().as_micros() as u64;
+            let kind = if resp.exploratory_stages != 0 {
+                "exploratory"
+            } else {
+                "planned"
+            };
+            tracing::info!(
+                episode = req.header.episode,
+                stage = req.header.stage,
+                kind,
+                expected_return = format!("{:.4}", resp.expected_return),
+                plan_ms = format!("{:.1}", resp.stats.plan_time_us as f64 / 1e3),
+                "plan"
+            );
+            if let Err(e) = w.plan.respond(&server, resp) {
+                tracing::warn!(error = %e, "could not send the plan");
+            }
+            answered += 1;
+        }
+        waiting = still;
+        if max_requests.is_some_and(|m| answered >= m) {
+            return Ok(());
+        }
+    }
 }

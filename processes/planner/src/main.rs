@@ -1,3 +1,3 @@
 fn main() -> anyhow::Result<()> {
-    tasklevel_planner::run()
+    tasklevel_planner::main_with_args()
 }

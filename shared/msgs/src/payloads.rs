@@ -165,6 +165,9 @@ pub struct PlannerStats {
 pub const PLAN_RESP_EXPLORATORY: u8 = 1;
 /// Lock-step waiting ran out of time: models older than requested were used.
 pub const PLAN_RESP_TIMED_OUT: u8 = 2;
+/// The request did not fit the planner's task (dims, stage); no actions are given and
+/// the reason is in the planner's log.
+pub const PLAN_RESP_INVALID_REQUEST: u8 = 4;
 
 /// The planned actions of stages `first_stage..num_stages`.
 #[repr(C)]

@@ -4,7 +4,8 @@
 use crate::{
     Ack, EpisodeSummary, FixedVec, Header, MAX_MODEL_BYTES, MAX_STAGES, MODEL_KIND_LWR,
     MODEL_KIND_NN, ModelUpdate, PLAN_FLAG_EXPLORE, PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY,
-    PLAN_RESP_TIMED_OUT, PROTOCOL_VERSION, PlanRequest, PlanResponse, StageState, Transition,
+    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PROTOCOL_VERSION, PlanRequest, PlanResponse,
+    StageState, Transition,
 };
 
 /// Why a payload was rejected. Each variant names the offending field.
@@ -183,7 +184,7 @@ impl Message for PlanResponse {
         check_flags(
             "flags",
             self.flags,
-            PLAN_RESP_EXPLORATORY | PLAN_RESP_TIMED_OUT,
+            PLAN_RESP_EXPLORATORY | PLAN_RESP_TIMED_OUT | PLAN_RESP_INVALID_REQUEST,
         )
     }
 }

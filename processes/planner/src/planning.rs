@@ -1,0 +1,391 @@
+//! What the planner knows (the latest model of every stage, past episodes) and how it
+//! answers a plan request: exploratory random actions until every remaining stage is
+//! predictable, stochastic DDP over the chain of learned models after that.
+
+use crate::config::PlannerConfig;
+use anyhow::{Context, Result, bail};
+use nalgebra::DVector;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use tasklevel_ddp::{Actions, Bounds, Chain, DdpConfig, DdpPlanner, EvalConfig, QuadraticReward};
+use tasklevel_models::{AnyModel, StochasticModel};
+use tasklevel_msgs::{
+    ActionVec, EpisodeSummary, Header, MAX_STAGES, ModelUpdate, PLAN_FLAG_EXPLORE,
+    PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT,
+    PlanRequest, PlanResponse, PlannerStats,
+};
+use tasklevel_task::{ActionBounds, ChainSpec, FeatureSet, TARGET_WEIGHT};
+
+/// A stage's current model.
+#[derive(Clone)]
+pub struct StageModel {
+    /// Samples it was trained on.
+    pub version: u64,
+    pub model: Arc<dyn StochasticModel>,
+}
+
+impl std::fmt::Debug for StageModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StageModel")
+            .field("version", &self.version)
+            .finish()
+    }
+}
+
+/// The planner's state, free of IPC.
+#[derive(Debug)]
+pub struct PlannerCore {
+    pub spec: ChainSpec,
+    pub config: PlannerConfig,
+    models: Vec<Option<StageModel>>,
+    /// Episode → (return, actions by stage).
+    past: BTreeMap<u64, (f64, Actions)>,
+}
+
+/// The pouring task's end reward as the planner's quadratic:
+/// `R(x4) = −100 (target − x4[0])² − x4[1]²` (`x4[1]` is the scaled spill).
+pub fn end_reward(target: f64) -> Result<QuadraticReward> {
+    QuadraticReward::target(vec![target, 0.0], vec![TARGET_WEIGHT, 1.0])
+        .map_err(|e| anyhow::anyhow!("end reward: {e}"))
+}
+
+impl PlannerCore {
+    pub fn new(config: PlannerConfig) -> Result<Self> {
+        let set: FeatureSet = config
+            .feature_set
+            .parse()
+            .map_err(|e| anyhow::anyhow!("feature_set: {e}"))?;
+        let spec = tasklevel_task::chain_spec(set, &ActionBounds::default());
+        let n = spec.stages.len();
+        Ok(Self {
+            spec,
+            config,
+            models: vec![None; n],
+            past: BTreeMap::new(),
+        })
+    }
+
+    /// Version of stage `n`'s model (0 when none).
+    pub fn version(&self, n: usize) -> u64 {
+        self.models
+            .get(n)
+            .and_then(|m| m.as_ref())
+            .map_or(0, |m| m.version)
+    }
+
+    /// Takes a model update (already checksum-verified by the bus). Returns whether it
+    /// replaced the stage's model; an update that does not fit the task is refused with
+    /// an error naming why, and the current model stays.
+    pub fn accept_model(&mut self, header: &ModelUpdate, bytes: &[u8]) -> Result<bool> {
+        let n = header.header.stage as usize;
+        let Some(stage) = self.spec.stages.get(n) else {
+            bail!(
+                "model update for stage {n}, the chain has {}",
+                self.spec.stages.len()
+            );
+        };
+        let (want_in, want_out) = (stage.input_dim + stage.action_dim, stage.output_dim);
+        if header.input_dim as usize != want_in || header.output_dim as usize != want_out {
+            bail!(
+                "model update for stage {n} has dims {}→{}, the task needs {want_in}→{want_out}",
+                header.input_dim,
+                header.output_dim
+            );
+        }
+        if header.version <= self.version(n) {
+            return Ok(false);
+        }
+        let model: Arc<dyn StochasticModel> = match AnyModel::from_bytes(bytes)
+            .with_context(|| format!("decoding stage {n} model version {}", header.version))?
+        {
+            AnyModel::Nn(m) => Arc::new(*m),
+            AnyModel::Lwr(m) => Arc::new(m),
+        };
+        if model.input_dim() != want_in || model.output_dim() != want_out {
+            bail!(
+                "stage {n} model decodes to {}→{}, the task needs {want_in}→{want_out}",
+                model.input_dim(),
+                model.output_dim()
+            );
+        }
+        self.models[n] = Some(StageModel {
+            version: header.version,
+            model,
+        });
+        Ok(true)
+    }
+
+    /// Remembers a finished episode's return and actions (starting points later).
+    pub fn accept_episode(&mut self, s: &EpisodeSummary) {
+        let actions: Actions = (0..self.spec.stages.len())
+            .map(|n| {
+                let a = s.actions.get(n).map(|a| a.as_slice()).unwrap_or(&[]);
+                (self.spec.stages[n].action_dim > 0 && a.len() == self.spec.stages[n].action_dim)
+                    .then(|| DVector::from_column_slice(a))
+            })
+            .collect();
+        self.past
+            .insert(s.header.episode, (s.episode_return, actions));
+    }
+
+    /// Episodes remembered.
+    pub fn past_episodes(&self) -> usize {
+        self.past.len()
+    }
+
+    /// Lock-step: does the planner hold models trained on every sample the requester has
+    /// sent, and the summary of the requester's previous episode?
+    pub fn ready(&self, req: &PlanRequest) -> bool {
+        if !self.lock_step(req) {
+            return true;
+        }
+        let models_ready = (0..self.spec.stages.len().min(MAX_STAGES))
+            .all(|k| self.version(k) >= req.samples_sent[k]);
+        let e = req.header.episode;
+        models_ready && (e == 0 || self.past.contains_key(&(e - 1)))
+    }
+
+    /// Whether `req` is answered in lock-step.
+    pub fn lock_step(&self, req: &PlanRequest) -> bool {
+        self.config.lock_step || req.flags & PLAN_FLAG_LOCK_STEP != 0
+    }
+
+    fn check_request(&self, req: &PlanRequest) -> Result<()> {
+        let n = req.header.stage as usize;
+        if req.num_stages as usize != self.spec.stages.len() {
+            bail!(
+                "request says {} stages, the task has {}",
+                req.num_stages,
+                self.spec.stages.len()
+            );
+        }
+        let want = self.spec.state_dims[n];
+        if req.state.as_slice().len() != want {
+            bail!(
+                "state of stage {n} has {} values, the {} feature set has {want}",
+                req.state.as_slice().len(),
+                self.spec.feature_set
+            );
+        }
+        Ok(())
+    }
+
+    fn target(req: &PlanRequest) -> f64 {
+        req.reward_params
+            .as_slice()
+            .first()
+            .copied()
+            .unwrap_or(tasklevel_task::DEFAULT_TARGET)
+    }
+
+    /// Is every stage from `n` on predictable (enough samples, trained)?
+    pub fn predictable_from(&self, n: usize) -> bool {
+        (n..self.spec.stages.len()).all(|k| {
+            self.models[k]
+                .as_ref()
+                .is_some_and(|m| m.version >= self.config.min_samples && m.model.is_predictable())
+        })
+    }
+
+    fn bounds(&self, n: usize) -> Result<Option<Bounds>> {
+        let s = &self.spec.stages[n];
+        if s.action_dim == 0 {
+            return Ok(None);
+        }
+        Bounds::new(s.action_lower.clone(), s.action_upper.clone())
+            .map(Some)
+            .map_err(|e| anyhow::anyhow!("bounds of stage {n}: {e}"))
+    }
+
+    fn chain(&self, target: f64) -> Result<Chain> {
+        let mut b = Chain::builder(self.spec.state_dims.clone());
+        for n in 0..self.spec.stages.len() {
+            if let Some(m) = &self.models[n] {
+                b = b.model(n, m.model.clone());
+            }
+            if let Some(bounds) = self.bounds(n)? {
+                b = b.action(n, bounds);
+            }
+        }
+        b = b.reward(self.spec.reward_stage, Arc::new(end_reward(target)?));
+        b.build()
+            .map_err(|e| anyhow::anyhow!("building the chain: {e}"))
+    }
+
+    /// The best past episodes' actions (by return), as starting points.
+    fn warm_starts(&self) -> Vec<Actions> {
+        let mut v: Vec<&(f64, Actions)> = self.past.values().collect();
+        v.sort_by(|a, b| b.0.total_cmp(&a.0));
+        v.into_iter()
+            .take(self.config.past_starts)
+            .map(|(_, a)| a.clone())
+            .collect()
+    }
+
+    /// Answers `req`. `timed_out`: lock-step waiting ran out.
+    pub fn answer(&self, req: &PlanRequest, timed_out: bool) -> PlanResponse {
+        let n = req.header.stage as usize;
+        let mut resp = PlanResponse {
+            header: Header::new(
+                0,
+                0,
+                req.header.episode,
+                req.header.stage,
+                req.header.sim_time,
+            ),
+            first_stage: req.header.stage,
+            num_stages: self.spec.stages.len() as u32,
+            ..Default::default()
+        };
+        for (k, v) in resp
+            .model_versions
+            .iter_mut()
+            .enumerate()
+            .take(self.spec.stages.len())
+        {
+            *v = self.version(k);
+        }
+        if timed_out {
+            resp.flags |= PLAN_RESP_TIMED_OUT;
+        }
+        if let Err(e) = self.check_request(req) {
+            tracing::warn!(episode = req.header.episode, stage = n, error = %e, "invalid plan request");
+            resp.flags |= PLAN_RESP_INVALID_REQUEST;
+            return resp;
+        }
+        let explore = req.flags & PLAN_FLAG_EXPLORE != 0 || !self.predictable_from(n);
+        let result = if explore {
+            self.explore(req, &mut resp)
+        } else {
+            self.optimise(req, &mut resp)
+        };
+        if let Err(e) = result {
+            // Numerical failure of planning: fall back to exploration, say so.
+            tracing::warn!(episode = req.header.episode, stage = n, error = %e, "planning failed; exploring");
+            resp.flags &= !PLAN_RESP_EXPLORATORY;
+            if let Err(e) = self.explore(req, &mut resp) {
+                tracing::warn!(error = %e, "exploration failed too");
+                resp.flags |= PLAN_RESP_INVALID_REQUEST;
+            }
+        }
+        resp
+    }
+
+    fn explore(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
+        let n = req.header.stage as usize;
+        let mut rng = StdRng::seed_from_u64(req.seed as u64 ^ 0x9e37_79b9_7f4a_7c15);
+        for k in n..self.spec.stages.len() {
+            let s = &self.spec.stages[k];
+            if s.action_dim == 0 {
+                continue;
+            }
+            let a: Vec<f64> = s
+                .action_lower
+                .iter()
+                .zip(&s.action_upper)
+                .map(|(&l, &h)| l + (h - l) * rng.random::<f64>())
+                .collect();
+            resp.actions[k] = ActionVec::from_slice(&a).context("action too long")?;
+            resp.exploratory_stages |= 1 << k;
+        }
+        resp.flags |= PLAN_RESP_EXPLORATORY;
+        resp.expected_return = 0.0;
+        resp.return_std = 0.0;
+        Ok(())
+    }
+
+    fn optimise(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
+        let n = req.header.stage as usize;
+        let chain = self.chain(Self::target(req))?;
+        let config = DdpConfig {
+            eval: EvalConfig {
+                kappa: self.config.kappa,
+                ..EvalConfig::default()
+            },
+            random_starts: self.config.random_starts,
+            screening: self.config.screening,
+            max_iterations: self.config.max_iterations,
+            seed: req.seed as u64,
+            ..DdpConfig::default()
+        };
+        let planner = DdpPlanner::new(config);
+        let plan = planner
+            .plan(&chain, n, req.state.as_slice(), &self.warm_starts())
+            .map_err(|e| anyhow::anyhow!("DDP: {e}"))?;
+        for k in n..self.spec.stages.len() {
+            if let Some(a) = plan.action(k) {
+                resp.actions[k] = ActionVec::from_slice(a.as_slice()).context("action too long")?;
+            }
+        }
+        resp.expected_return = plan.expected_return;
+        resp.return_std = plan.spread;
+        resp.stats = PlannerStats {
+            starts: plan.stats.starts as u32,
+            iterations: plan.stats.iterations as u32,
+            evaluations: plan.stats.evaluations as u64,
+            plan_time_us: plan.stats.wall_time.as_micros() as u64,
+            wait_time_us: 0,
+        };
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tasklevel_ddp::Reward;
+
+    #[test]
+    fn the_planner_reward_is_the_task_reward() -> Result<()> {
+        let r = end_reward(0.3)?;
+        for x in [[0.3, 0.0], [0.1, 0.5], [0.9, -0.2]] {
+            let want = tasklevel_task::reward(&x, 0.3)?;
+            let got = r.value(&x);
+            assert!((want - got).abs() < 1e-12, "{x:?}: {want} vs {got}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_stage_without_model_gets_an_exploratory_answer_in_bounds() -> Result<()> {
+        let core = PlannerCore::new(PlannerConfig::default())?;
+        let req = PlanRequest {
+            header: Header::new(0, 0, 0, 0, 0.0),
+            state: tasklevel_msgs::StateVec::from_slice(&[0.1, 0.2]).context("fits")?,
+            num_stages: 4,
+            seed: 5,
+            ..Default::default()
+        };
+        let resp = core.answer(&req, false);
+        assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
+        assert_eq!(resp.exploratory_stages, 0b11);
+        let bounds = ActionBounds::default();
+        for (k, sub) in [
+            (0, tasklevel_task::SubProcess::Grasp),
+            (1, tasklevel_task::SubProcess::MoveToPour),
+        ] {
+            bounds.check(sub, resp.actions[k].as_slice())?;
+        }
+        // Same seed, same answer; another seed, another answer.
+        assert_eq!(core.answer(&req, false).actions, resp.actions);
+        let other = PlanRequest { seed: 6, ..req };
+        assert_ne!(core.answer(&other, false).actions, resp.actions);
+        Ok(())
+    }
+
+    #[test]
+    fn a_request_with_wrong_dims_is_flagged_invalid() -> Result<()> {
+        let core = PlannerCore::new(PlannerConfig::default())?;
+        let req = PlanRequest {
+            header: Header::new(0, 0, 0, 1, 0.0),
+            state: tasklevel_msgs::StateVec::from_slice(&[0.1, 0.2]).context("fits")?,
+            num_stages: 4,
+            ..Default::default()
+        };
+        let resp = core.answer(&req, false);
+        assert_ne!(resp.flags & PLAN_RESP_INVALID_REQUEST, 0);
+        Ok(())
+    }
+}
