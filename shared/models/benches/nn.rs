@@ -40,10 +40,18 @@ fn prop_flops(n: usize, with_vjp: bool) -> f64 {
     let p = weights();
     let last_hidden = SIZES[SIZES.len() - 2];
     let out = SIZES[SIZES.len() - 1];
-    let var_path: usize = SIZES.windows(2).take(SIZES.len() - 2).map(|w| w[0] * w[1]).sum();
+    let var_path: usize = SIZES
+        .windows(2)
+        .take(SIZES.len() - 2)
+        .map(|w| w[0] * w[1])
+        .sum();
     let pairs = out * (out + 1) / 2 * last_hidden;
     let fwd = p + var_path + pairs + p;
-    let vjp = if with_vjp { p + (var_path - SIZES[0] * SIZES[1]) } else { 0 };
+    let vjp = if with_vjp {
+        p + (var_path - SIZES[0] * SIZES[1])
+    } else {
+        0
+    };
     (2 * n * (fwd + vjp)) as f64
 }
 
@@ -88,9 +96,27 @@ struct Case {
 fn cases() -> Vec<Case> {
     let mut v = Vec::new();
     for (n, target, opt, dropout, tag) in [
-        (10, 150.0, OptimizerConfig::paper(), 0.01, "train step b10 (AdaDelta, dropout 0.01)"),
-        (10, 150.0, OptimizerConfig::adam(1e-3), 0.0, "train step b10 (Adam, no dropout)"),
-        (64, 600.0, OptimizerConfig::paper(), 0.01, "train step b64 (AdaDelta, dropout 0.01)"),
+        (
+            10,
+            150.0,
+            OptimizerConfig::paper(),
+            0.01,
+            "train step b10 (AdaDelta, dropout 0.01)",
+        ),
+        (
+            10,
+            150.0,
+            OptimizerConfig::adam(1e-3),
+            0.0,
+            "train step b10 (Adam, no dropout)",
+        ),
+        (
+            64,
+            600.0,
+            OptimizerConfig::paper(),
+            0.01,
+            "train step b64 (AdaDelta, dropout 0.01)",
+        ),
     ] {
         let mut m = net(1);
         let mut rng = StdRng::seed_from_u64(2);
@@ -184,7 +210,16 @@ fn cases() -> Vec<Case> {
             run: Box::new(move || gemm(1.0, &w, Op::T, &d, Op::N, 0.0, black_box(&mut c))),
         });
     }
-    for (name, cfg) in [("part: AdaDelta update 82600 params", OptimizerConfig::paper()), ("part: Adam update 82600 params", OptimizerConfig::adam(1e-3))] {
+    for (name, cfg) in [
+        (
+            "part: AdaDelta update 82600 params",
+            OptimizerConfig::paper(),
+        ),
+        (
+            "part: Adam update 82600 params",
+            OptimizerConfig::adam(1e-3),
+        ),
+    ] {
         let n = weights() + 605;
         let mut p = vec![0.1; n];
         let g = vec![0.01; n];
@@ -211,9 +246,15 @@ fn bench(c: &mut Criterion) {
 /// Our own median over repeated timed blocks, printed with FLOPs and GFLOP/s.
 fn summary() {
     println!("\nsummary (median of 31 blocks; FLOPs = matrix products only):");
-    println!("{:<42} {:>10} {:>10} {:>9} {:>8}", "case", "median µs", "MFLOP", "GFLOP/s", "target");
+    println!(
+        "{:<42} {:>10} {:>10} {:>9} {:>8}",
+        "case", "median µs", "MFLOP", "GFLOP/s", "target"
+    );
     let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
-    for mut case in cases().into_iter().filter(|c| c.name.contains(filter.as_str())) {
+    for mut case in cases()
+        .into_iter()
+        .filter(|c| c.name.contains(filter.as_str()))
+    {
         // Warm up and size a block to ~20 ms.
         let t0 = Instant::now();
         let mut reps = 0u32;
@@ -236,7 +277,15 @@ fn summary() {
         let target = if case.target_us.is_nan() {
             "-".to_string()
         } else {
-            format!("≤{} {}", case.target_us, if med * 1e6 <= case.target_us { "met" } else { "MISSED" })
+            format!(
+                "≤{} {}",
+                case.target_us,
+                if med * 1e6 <= case.target_us {
+                    "met"
+                } else {
+                    "MISSED"
+                }
+            )
         };
         println!(
             "{:<42} {:>10.1} {:>10.2} {:>9.2} {:>8}",

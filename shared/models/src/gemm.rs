@@ -32,7 +32,15 @@ fn view(a: &DMatrix<f64>, op: Op) -> (usize, usize, isize, isize) {
 /// without packing (the batches here are narrow: packing the weight matrix on every
 /// call cost matrixmultiply as much as the products); other cases and very large
 /// products use `matrixmultiply::dgemm` with strides.
-pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta: f64, c: &mut DMatrix<f64>) {
+pub fn gemm(
+    alpha: f64,
+    a: &DMatrix<f64>,
+    ta: Op,
+    b: &DMatrix<f64>,
+    tb: Op,
+    beta: f64,
+    c: &mut DMatrix<f64>,
+) {
     let (m, k, rsa, csa) = view(a, ta);
     let (k2, n, rsb, csb) = view(b, tb);
     assert_eq!(k, k2, "gemm: inner dimensions differ");
@@ -53,7 +61,18 @@ pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta
         let (rsb, csb) = (rsb as usize, csb as usize);
         match (ta, tb) {
             (Op::N, _) => {
-                let args = (m, k, n, a.as_slice(), b.as_slice(), rsb, csb, alpha, beta, c.as_mut_slice());
+                let args = (
+                    m,
+                    k,
+                    n,
+                    a.as_slice(),
+                    b.as_slice(),
+                    rsb,
+                    csb,
+                    alpha,
+                    beta,
+                    c.as_mut_slice(),
+                );
                 if simd::level() == simd::Level::Avx512 {
                     // SAFETY: AVX-512F, AVX2 and FMA were detected on this CPU.
                     unsafe { axpy_avx512(args) }
@@ -64,7 +83,16 @@ pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta
                 return;
             }
             (Op::T, Op::N) => {
-                let args = (k, m, n, a.as_slice(), b.as_slice(), alpha, beta, c.as_mut_slice());
+                let args = (
+                    k,
+                    m,
+                    n,
+                    a.as_slice(),
+                    b.as_slice(),
+                    alpha,
+                    beta,
+                    c.as_mut_slice(),
+                );
                 if simd::level() == simd::Level::Avx512 {
                     // SAFETY: as above.
                     unsafe { dot_avx512(args) }
@@ -102,8 +130,28 @@ pub fn gemm(alpha: f64, a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op, beta
     }
 }
 
-type AxpyArgs<'a> = (usize, usize, usize, &'a [f64], &'a [f64], usize, usize, f64, f64, &'a mut [f64]);
-type DotArgs<'a> = (usize, usize, usize, &'a [f64], &'a [f64], f64, f64, &'a mut [f64]);
+type AxpyArgs<'a> = (
+    usize,
+    usize,
+    usize,
+    &'a [f64],
+    &'a [f64],
+    usize,
+    usize,
+    f64,
+    f64,
+    &'a mut [f64],
+);
+type DotArgs<'a> = (
+    usize,
+    usize,
+    usize,
+    &'a [f64],
+    &'a [f64],
+    f64,
+    f64,
+    &'a mut [f64],
+);
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma,avx512f")]
@@ -131,7 +179,11 @@ fn dot_avx2(x: DotArgs<'_>) {
 
 #[inline(always)]
 fn store(c: &mut f64, alpha: f64, beta: f64, v: f64) {
-    *c = if beta == 0.0 { alpha * v } else { alpha * v + beta * *c };
+    *c = if beta == 0.0 {
+        alpha * v
+    } else {
+        alpha * v + beta * *c
+    };
 }
 
 /// One MR × NR tile of C = A·B: A is `m × k` column-major, B(p, q) = b[p·rsb + q·csb].
@@ -152,7 +204,9 @@ fn axpy_tile<const MR: usize, const NR: usize>(
 ) {
     let mut acc = [[0.0f64; MR]; NR];
     for p in 0..k {
-        let col: &[f64; MR] = a[p * m + i0..p * m + i0 + MR].try_into().unwrap_or(&[0.0; MR]);
+        let col: &[f64; MR] = a[p * m + i0..p * m + i0 + MR]
+            .try_into()
+            .unwrap_or(&[0.0; MR]);
         for j in 0..NR {
             let bj = b[p * rsb + (q0 + j) * csb];
             for i in 0..MR {
@@ -195,7 +249,20 @@ fn axpy_rows<const MR: usize, const NR: usize>(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn axpy_scalar(r0: usize, q0: usize, q1: usize, m: usize, k: usize, a: &[f64], b: &[f64], rsb: usize, csb: usize, alpha: f64, beta: f64, c: &mut [f64]) {
+fn axpy_scalar(
+    r0: usize,
+    q0: usize,
+    q1: usize,
+    m: usize,
+    k: usize,
+    a: &[f64],
+    b: &[f64],
+    rsb: usize,
+    csb: usize,
+    alpha: f64,
+    beta: f64,
+    c: &mut [f64],
+) {
     for q in q0..q1 {
         for i in r0..m {
             let mut s = 0.0;
@@ -241,7 +308,16 @@ fn axpy_gemm<const MR: usize, const NR: usize>(
 /// dot products of columns, tiled 4 × 2 with W-lane partial sums.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn dot_gemm<const W: usize>(len: usize, k: usize, n: usize, a: &[f64], b: &[f64], alpha: f64, beta: f64, c: &mut [f64]) {
+fn dot_gemm<const W: usize>(
+    len: usize,
+    k: usize,
+    n: usize,
+    a: &[f64],
+    b: &[f64],
+    alpha: f64,
+    beta: f64,
+    c: &mut [f64],
+) {
     const P: usize = 4;
     const Q: usize = 2;
     let lfull = len / W * W;
@@ -334,7 +410,11 @@ mod avx512 {
             let v = if beta == 0.0 {
                 _mm512_mul_pd(acc, va)
             } else {
-                _mm512_fmadd_pd(acc, va, _mm512_mul_pd(_mm512_loadu_pd(dst.as_ptr()), _mm512_set1_pd(beta)))
+                _mm512_fmadd_pd(
+                    acc,
+                    va,
+                    _mm512_mul_pd(_mm512_loadu_pd(dst.as_ptr()), _mm512_set1_pd(beta)),
+                )
             };
             _mm512_storeu_pd(dst.as_mut_ptr(), v);
         }
@@ -414,7 +494,18 @@ mod avx512 {
     #[inline]
     #[target_feature(enable = "avx2,fma,avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn axpy(m: usize, k: usize, n: usize, a: &[f64], b: &[f64], rsb: usize, csb: usize, alpha: f64, beta: f64, c: &mut [f64]) {
+    pub(super) fn axpy(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f64],
+        b: &[f64],
+        rsb: usize,
+        csb: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
         let mut q0 = 0;
         while q0 + 8 <= n {
             let r = rows::<3, 8>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
@@ -491,7 +582,17 @@ mod avx512 {
 
     #[inline]
     #[target_feature(enable = "avx2,fma,avx512f")]
-    fn dot_cols<const P: usize, const Q: usize>(q0: usize, len: usize, k: usize, a: &[f64], b: &[f64], alpha: f64, beta: f64, c: &mut [f64]) {
+    #[allow(clippy::too_many_arguments)]
+    fn dot_cols<const P: usize, const Q: usize>(
+        q0: usize,
+        len: usize,
+        k: usize,
+        a: &[f64],
+        b: &[f64],
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
         let mut p0 = 0;
         while p0 + P <= k {
             dot_tile::<P, Q>(p0, q0, len, k, a, b, alpha, beta, c);
@@ -506,7 +607,16 @@ mod avx512 {
     #[inline]
     #[target_feature(enable = "avx2,fma,avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn dot(len: usize, k: usize, n: usize, a: &[f64], b: &[f64], alpha: f64, beta: f64, c: &mut [f64]) {
+    pub(super) fn dot(
+        len: usize,
+        k: usize,
+        n: usize,
+        a: &[f64],
+        b: &[f64],
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
         let mut q0 = 0;
         while q0 + 4 <= n {
             dot_cols::<2, 4>(q0, len, k, a, b, alpha, beta, c);
@@ -543,13 +653,26 @@ mod tests {
             assert!((got - &want).abs().max() < 1e-14);
         }
         // Shapes that hit every tile and remainder path, against nalgebra.
-        for &(m, k, n) in &[(1, 1, 1), (5, 200, 10), (200, 8, 10), (200, 200, 1), (37, 19, 13), (16, 3, 4), (33, 65, 9)] {
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (5, 200, 10),
+            (200, 8, 10),
+            (200, 200, 1),
+            (37, 19, 13),
+            (16, 3, 4),
+            (33, 65, 9),
+        ] {
             let a = DMatrix::from_fn(m, k, |i, j| ((i * 7 + j * 3) as f64 * 0.37).sin());
             let b = DMatrix::from_fn(k, n, |i, j| ((i * 5 + j * 11) as f64 * 0.21).cos());
             let want = &a * &b;
             let at = a.transpose();
             let bt = b.transpose();
-            for (x, tx, y, ty) in [(&a, Op::N, &b, Op::N), (&at, Op::T, &b, Op::N), (&a, Op::N, &bt, Op::T), (&at, Op::T, &bt, Op::T)] {
+            for (x, tx, y, ty) in [
+                (&a, Op::N, &b, Op::N),
+                (&at, Op::T, &b, Op::N),
+                (&a, Op::N, &bt, Op::T),
+                (&at, Op::T, &bt, Op::T),
+            ] {
                 let mut c = DMatrix::from_element(m, n, 0.5);
                 gemm(1.5, x, tx, y, ty, 2.0, &mut c);
                 let w2 = &want * 1.5 + DMatrix::from_element(m, n, 1.0);

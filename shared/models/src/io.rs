@@ -70,11 +70,18 @@ fn crc(header28: &[u8], payload: &[u8]) -> u32 {
 }
 
 /// Encodes `value` with a header.
-pub fn encode<T: Serialize>(kind: ModelKind, in_dim: usize, out_dim: usize, value: &T) -> Result<Vec<u8>, ModelError> {
-    let payload = bincode::serde::encode_to_vec(value, bincode::config::standard())
-        .map_err(|e| ModelError::Invalid {
-            what: "model for encoding",
-            why: e.to_string(),
+pub fn encode<T: Serialize>(
+    kind: ModelKind,
+    in_dim: usize,
+    out_dim: usize,
+    value: &T,
+) -> Result<Vec<u8>, ModelError> {
+    let payload =
+        bincode::serde::encode_to_vec(value, bincode::config::standard()).map_err(|e| {
+            ModelError::Invalid {
+                what: "model for encoding",
+                why: e.to_string(),
+            }
         })?;
     let dim32 = |d: usize| {
         u32::try_from(d).map_err(|_| ModelError::Invalid {
@@ -128,9 +135,14 @@ pub fn read_header(bytes: &[u8]) -> Result<Header, ModelError> {
     let present = (bytes.len() - HEADER_LEN) as u64;
     if payload_len != present {
         return Err(c(if payload_len > present {
-            format!("truncated: the header announces {payload_len} payload bytes, {present} present")
+            format!(
+                "truncated: the header announces {payload_len} payload bytes, {present} present"
+            )
         } else {
-            format!("{} trailing bytes after the announced {payload_len}-byte payload", present - payload_len)
+            format!(
+                "{} trailing bytes after the announced {payload_len}-byte payload",
+                present - payload_len
+            )
         }));
     }
     let stored = le_u32(&bytes[28..32]);
@@ -140,9 +152,12 @@ pub fn read_header(bytes: &[u8]) -> Result<Header, ModelError> {
             "checksum mismatch (stored {stored:08x}, computed {computed:08x}): the file is damaged"
         )));
     }
-    let kind = ModelKind::from_code(bytes[10]).ok_or_else(|| c(format!("unknown model kind code {}", bytes[10])))?;
+    let kind = ModelKind::from_code(bytes[10])
+        .ok_or_else(|| c(format!("unknown model kind code {}", bytes[10])))?;
     if payload_len as usize > MAX_PAYLOAD {
-        return Err(c(format!("payload of {payload_len} bytes exceeds the {MAX_PAYLOAD}-byte limit")));
+        return Err(c(format!(
+            "payload of {payload_len} bytes exceeds the {MAX_PAYLOAD}-byte limit"
+        )));
     }
     Ok(Header {
         version,
@@ -154,7 +169,10 @@ pub fn read_header(bytes: &[u8]) -> Result<Header, ModelError> {
 }
 
 /// Checks the header and decodes the payload of a model of the expected kind.
-pub fn decode<T: DeserializeOwned>(bytes: &[u8], expected: ModelKind) -> Result<(Header, T), ModelError> {
+pub fn decode<T: DeserializeOwned>(
+    bytes: &[u8],
+    expected: ModelKind,
+) -> Result<(Header, T), ModelError> {
     let h = read_header(bytes)?;
     if h.kind != expected {
         return Err(ModelError::Corrupt(format!(

@@ -172,8 +172,11 @@ pub trait StochasticModel: Send + Sync {
     /// Vector-Jacobian product of the predicted mean with respect to the input mean:
     /// for each column i, `g_iᵀ ∂E[y_i]/∂μ_i`. `out_grad` is `out × n`; the result is
     /// `in × n`.
-    fn vjp_mean(&self, tape: &ModelTape, out_grad: &DMatrix<f64>)
-    -> Result<DMatrix<f64>, ModelError>;
+    fn vjp_mean(
+        &self,
+        tape: &ModelTape,
+        out_grad: &DMatrix<f64>,
+    ) -> Result<DMatrix<f64>, ModelError>;
 
     /// Convenience for one input: E[y] and Cov[y] for N(mean, cov) (`cov`: `None` for a
     /// deterministic input, else the full `d × d` covariance).
@@ -235,7 +238,7 @@ pub trait OnlineModel: StochasticModel {
 /// Either model, as decoded from a file of unknown kind.
 #[derive(Debug, Clone)]
 pub enum AnyModel {
-    Nn(StochasticNn),
+    Nn(Box<StochasticNn>),
     Lwr(Lwr),
 }
 
@@ -243,7 +246,7 @@ impl AnyModel {
     /// Decodes a model file of either kind.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
         match io::read_header(bytes)?.kind {
-            ModelKind::Nn => Ok(Self::Nn(StochasticNn::from_bytes(bytes)?)),
+            ModelKind::Nn => Ok(Self::Nn(Box::new(StochasticNn::from_bytes(bytes)?))),
             ModelKind::Lwr => Ok(Self::Lwr(Lwr::from_bytes(bytes)?)),
         }
     }
@@ -251,7 +254,7 @@ impl AnyModel {
     /// The model behind the planner's trait.
     pub fn as_model(&self) -> &dyn StochasticModel {
         match self {
-            Self::Nn(m) => m,
+            Self::Nn(m) => m.as_ref(),
             Self::Lwr(m) => m,
         }
     }
@@ -259,7 +262,7 @@ impl AnyModel {
     /// The model behind the online-learning trait.
     pub fn as_online_mut(&mut self) -> &mut dyn OnlineModel {
         match self {
-            Self::Nn(m) => m,
+            Self::Nn(m) => m.as_mut(),
             Self::Lwr(m) => m,
         }
     }

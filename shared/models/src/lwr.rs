@@ -6,7 +6,10 @@
 
 use crate::io::{self, ModelKind};
 use crate::nn::{check_batch, check_samples};
-use crate::{BatchCov, GaussianBatch, ModelError, ModelTape, OnlineModel, PredictionBatch, StochasticModel, TrainReport};
+use crate::{
+    BatchCov, GaussianBatch, ModelError, ModelTape, OnlineModel, PredictionBatch, StochasticModel,
+    TrainReport,
+};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -60,6 +63,9 @@ pub struct Lwr {
     uid: u64,
 }
 
+/// Mean, covariance and local coefficients of one prediction.
+type LocalFit = (Vec<f64>, DMatrix<f64>, DMatrix<f64>);
+
 #[derive(Debug)]
 struct LwrTape {
     uid: u64,
@@ -92,7 +98,11 @@ impl Lwr {
     }
 
     fn validate_config(c: &LwrConfig) -> Result<(), ModelError> {
-        let ok = c.c_gain > 0.0 && c.c_min > 0.0 && c.c_max >= c.c_min && c.ridge >= 0.0 && c.c_max.is_finite();
+        let ok = c.c_gain > 0.0
+            && c.c_min > 0.0
+            && c.c_max >= c.c_min
+            && c.ridge >= 0.0
+            && c.c_max.is_finite();
         if !ok {
             return Err(ModelError::Invalid {
                 what: "LWR config",
@@ -128,10 +138,18 @@ impl Lwr {
                 let xi = self.sample(i);
                 let mut best = f64::INFINITY;
                 for j in (0..n).filter(|&j| j != i) {
-                    let d2: f64 = xi.iter().zip(self.sample(j)).map(|(a, b)| (a - b) * (a - b)).sum();
+                    let d2: f64 = xi
+                        .iter()
+                        .zip(self.sample(j))
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum();
                     best = best.min(d2);
                 }
-                let d = if best.is_finite() { best.sqrt() } else { c.c_max };
+                let d = if best.is_finite() {
+                    best.sqrt()
+                } else {
+                    c.c_max
+                };
                 (c.c_gain * d).clamp(c.c_min, c.c_max)
             })
             .collect();
@@ -140,7 +158,12 @@ impl Lwr {
     }
 
     /// Prediction for one input: mean, covariance and local coefficients G (`in × out`).
-    fn predict_one_impl(&self, mu: &[f64], sigma: Option<&DMatrix<f64>>) -> Result<(Vec<f64>, DMatrix<f64>, DMatrix<f64>), ModelError> {
+    #[allow(clippy::needless_range_loop)]
+    fn predict_one_impl(
+        &self,
+        mu: &[f64],
+        sigma: Option<&DMatrix<f64>>,
+    ) -> Result<LocalFit, ModelError> {
         let (d, o, n) = (self.in_dim, self.out_dim, self.fitted);
         let var_d: Vec<f64> = (0..d).map(|j| sigma.map_or(0.0, |s| s[(j, j)])).collect();
         // Log-weights, shifted so the largest weight is 1 (no underflow far from data;
@@ -183,9 +206,9 @@ impl Lwr {
             }
             a[(r, r)] += self.config.ridge;
         }
-        let chol = a
-            .cholesky()
-            .ok_or_else(|| ModelError::Numerical("LWR normal equations are not positive definite".into()))?;
+        let chol = a.cholesky().ok_or_else(|| {
+            ModelError::Numerical("LWR normal equations are not positive definite".into())
+        })?;
         let beta = chol.solve(&b); // p × o
         let mut mean = vec![0.0; o];
         for k in 0..o {
@@ -215,13 +238,21 @@ impl Lwr {
         if let Some(s) = sigma {
             cov += g.transpose() * s * &g;
         }
-        if mean.iter().chain(cov.iter()).chain(g.iter()).any(|x| !x.is_finite()) {
+        if mean
+            .iter()
+            .chain(cov.iter())
+            .chain(g.iter())
+            .any(|x| !x.is_finite())
+        {
             return Err(ModelError::Numerical("LWR prediction is not finite".into()));
         }
         Ok((mean, cov, g))
     }
 
-    fn forward_impl(&self, inputs: &GaussianBatch) -> Result<(PredictionBatch, Vec<DMatrix<f64>>), ModelError> {
+    fn forward_impl(
+        &self,
+        inputs: &GaussianBatch,
+    ) -> Result<(PredictionBatch, Vec<DMatrix<f64>>), ModelError> {
         if !self.is_predictable() {
             return Err(ModelError::NotTrained(format!(
                 "LWR fitted on {} samples, needs {}",
@@ -265,7 +296,11 @@ impl Lwr {
         }
         Self::validate_config(&m.config).map_err(|e| c(e.to_string()))?;
         let n = m.data_x.len() / m.in_dim;
-        if m.data_x.len() % m.in_dim != 0 || m.data_y.len() != n * m.out_dim || m.fitted > n || m.widths.len() != m.fitted {
+        if m.data_x.len() % m.in_dim != 0
+            || m.data_y.len() != n * m.out_dim
+            || m.fitted > n
+            || m.widths.len() != m.fitted
+        {
             return Err(c("LWR sample arrays have inconsistent lengths".into()));
         }
         m.uid = new_uid();
@@ -300,7 +335,10 @@ impl StochasticModel for Lwr {
         Ok(self.forward_impl(inputs)?.0)
     }
 
-    fn predict_with_tape(&self, inputs: &GaussianBatch) -> Result<(PredictionBatch, ModelTape), ModelError> {
+    fn predict_with_tape(
+        &self,
+        inputs: &GaussianBatch,
+    ) -> Result<(PredictionBatch, ModelTape), ModelError> {
         let (p, grads) = self.forward_impl(inputs)?;
         Ok((
             p,
@@ -312,8 +350,15 @@ impl StochasticModel for Lwr {
         ))
     }
 
-    fn vjp_mean(&self, tape: &ModelTape, out_grad: &DMatrix<f64>) -> Result<DMatrix<f64>, ModelError> {
-        let t = tape.0.downcast_ref::<LwrTape>().ok_or(ModelError::ForeignTape)?;
+    fn vjp_mean(
+        &self,
+        tape: &ModelTape,
+        out_grad: &DMatrix<f64>,
+    ) -> Result<DMatrix<f64>, ModelError> {
+        let t = tape
+            .0
+            .downcast_ref::<LwrTape>()
+            .ok_or(ModelError::ForeignTape)?;
         if t.uid != self.uid || t.version != self.version {
             return Err(ModelError::ForeignTape);
         }

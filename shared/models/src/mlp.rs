@@ -8,9 +8,9 @@ use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
 use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
 use crate::{BatchCov, ModelError};
 use nalgebra::DMatrix;
+use rand::Rng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
-use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +35,12 @@ pub struct Mlp {
     /// Rows W_L[j,·]∘W_L[k,·] for j ≤ k (output covariance as one product).
     #[serde(skip)]
     out_pairs: DMatrix<f64>,
+    /// Transposes of W and W∘W: the VJP's products then take the fast plain-product
+    /// kernel instead of the dot-product one.
+    #[serde(skip)]
+    wt: Vec<DMatrix<f64>>,
+    #[serde(skip)]
+    w2t: Vec<DMatrix<f64>>,
 }
 
 /// How the variance path enters the gradient.
@@ -100,7 +106,10 @@ impl Mlp {
                 why: format!("need input, ≥ 1 hidden and output layer, all > 0; got {sizes:?}"),
             });
         }
-        if !(bias.0 <= bias.1) {
+        if !matches!(
+            bias.0.partial_cmp(&bias.1),
+            Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+        ) {
             return Err(ModelError::Invalid {
                 what: "bias init range",
                 why: format!("{bias:?}"),
@@ -110,14 +119,21 @@ impl Mlp {
         let mut b = Vec::new();
         for l in 0..sizes.len() - 1 {
             let (fin, fout) = (sizes[l], sizes[l + 1]);
-            let normal = Normal::new(0.0, (1.0 / fin as f64).sqrt()).map_err(|e| ModelError::Invalid {
-                what: "weight init",
-                why: e.to_string(),
-            })?;
+            let normal =
+                Normal::new(0.0, (1.0 / fin as f64).sqrt()).map_err(|e| ModelError::Invalid {
+                    what: "weight init",
+                    why: e.to_string(),
+                })?;
             w.push(DMatrix::from_fn(fout, fin, |_, _| normal.sample(rng)));
             b.push(
                 (0..fout)
-                    .map(|_| if bias.1 > bias.0 { rng.random_range(bias.0..bias.1) } else { bias.0 })
+                    .map(|_| {
+                        if bias.1 > bias.0 {
+                            rng.random_range(bias.0..bias.1)
+                        } else {
+                            bias.0
+                        }
+                    })
                     .collect(),
             );
         }
@@ -127,6 +143,8 @@ impl Mlp {
             b,
             w2: Vec::new(),
             out_pairs: DMatrix::zeros(0, 0),
+            wt: Vec::new(),
+            w2t: Vec::new(),
         };
         net.refresh();
         Ok(net)
@@ -167,12 +185,18 @@ impl Mlp {
 
     /// Lengths of the parameter tensors in optimiser order (w0, b0, w1, b1, …).
     pub fn param_lens(&self) -> Vec<usize> {
-        self.w.iter().zip(&self.b).flat_map(|(w, b)| [w.len(), b.len()]).collect()
+        self.w
+            .iter()
+            .zip(&self.b)
+            .flat_map(|(w, b)| [w.len(), b.len()])
+            .collect()
     }
 
     /// Rebuilds the derived caches after the weights changed or after decoding.
     pub fn refresh(&mut self) {
         self.w2 = self.w.iter().map(|w| w.map(|x| x * x)).collect();
+        self.wt = self.w.iter().map(|w| w.transpose()).collect();
+        self.w2t = self.w2.iter().map(|w| w.transpose()).collect();
         let wl = &self.w[self.w.len() - 1];
         let (out, h) = wl.shape();
         let npairs = out * (out + 1) / 2;
@@ -198,7 +222,9 @@ impl Mlp {
             return Err("layer count does not match sizes".into());
         }
         for l in 0..self.w.len() {
-            if self.w[l].shape() != (self.sizes[l + 1], self.sizes[l]) || self.b[l].len() != self.sizes[l + 1] {
+            if self.w[l].shape() != (self.sizes[l + 1], self.sizes[l])
+                || self.b[l].len() != self.sizes[l + 1]
+            {
                 return Err(format!("layer {l} has the wrong shape"));
             }
             if self.w[l].iter().chain(&self.b[l]).any(|x| !x.is_finite()) {
@@ -250,7 +276,11 @@ impl Mlp {
         opt.begin_step();
         for layer in (0..self.w.len()).rev() {
             self.backward_layer(layer, s);
-            opt.update(2 * layer, self.w[layer].as_mut_slice(), s.gw[layer].as_slice());
+            opt.update(
+                2 * layer,
+                self.w[layer].as_mut_slice(),
+                s.gw[layer].as_slice(),
+            );
             opt.update(2 * layer + 1, &mut self.b[layer], &s.gb[layer]);
         }
         l
@@ -419,17 +449,22 @@ impl Mlp {
                     scratch.xb.set_column(j, &x.column(i));
                     scratch.tb.set_column(j, &t.column(i));
                 }
-                let (xb, tb) = (std::mem::take(&mut scratch.xb), std::mem::take(&mut scratch.tb));
+                let (xb, tb) = (
+                    std::mem::take(&mut scratch.xb),
+                    std::mem::take(&mut scratch.tb),
+                );
                 let l = self.train_step(&xb, &tb, loss, cfg.dropout, opt, &mut scratch, rng);
                 scratch.xb = xb;
                 scratch.tb = tb;
                 if !l.is_finite() {
                     self.refresh();
-                    return Err(ModelError::Numerical(format!("training loss became {l} after {updates} updates")));
+                    return Err(ModelError::Numerical(format!(
+                        "training loss became {l} after {updates} updates"
+                    )));
                 }
                 updates += 1;
                 sum_loss += l;
-                if updates % cfg.check_every == 0 {
+                if updates.is_multiple_of(cfg.check_every) {
                     maf.update(sum_loss / cfg.check_every as f64);
                     sum_loss = 0.0;
                     if maf.stddev() < cfg.stop_stddev {
@@ -494,7 +529,11 @@ impl Mlp {
             let mut a = DMatrix::zeros(h, n);
             match v.take() {
                 None => {
-                    let mut phi = if record.is_some() { DMatrix::zeros(h, n) } else { DMatrix::zeros(0, 0) };
+                    let mut phi = if record.is_some() {
+                        DMatrix::zeros(h, n)
+                    } else {
+                        DMatrix::zeros(0, 0)
+                    };
                     for (i, (&z, o)) in m.as_slice().iter().zip(a.as_mut_slice()).enumerate() {
                         *o = z.max(0.0);
                         if record.is_some() {
@@ -521,12 +560,20 @@ impl Mlp {
                     };
                     let mut d: Vec<DMatrix<f64>> = Vec::new();
                     if want > 0 {
-                        let mut d4: Vec<DMatrix<f64>> = (0..4).map(|_| DMatrix::zeros(h, n)).collect();
-                        let [d0, d1, d2, d3] = &mut d4[..] else { unreachable!() };
+                        let mut d4: Vec<DMatrix<f64>> =
+                            (0..4).map(|_| DMatrix::zeros(h, n)).collect();
+                        let [d0, d1, d2, d3] = &mut d4[..] else {
+                            unreachable!()
+                        };
                         let mut out = MomentOut {
                             mean: a.as_mut_slice(),
                             var: u.as_mut_slice(),
-                            derivs: Some([d0.as_mut_slice(), d1.as_mut_slice(), d2.as_mut_slice(), d3.as_mut_slice()]),
+                            derivs: Some([
+                                d0.as_mut_slice(),
+                                d1.as_mut_slice(),
+                                d2.as_mut_slice(),
+                                d3.as_mut_slice(),
+                            ]),
                         };
                         relu_moments_slice(fns, m.as_slice(), vv.as_slice(), &mut out);
                         d = d4;
@@ -588,7 +635,7 @@ impl Mlp {
     /// gᵢᵀ ∂E[yᵢ]/∂μᵢ for each column, following a tape of [`propagate`](Self::propagate).
     pub fn vjp(&self, tape: &PropTape, g: &DMatrix<f64>) -> DMatrix<f64> {
         let nl = self.w.len();
-        let mut ga = matmul(&self.w[nl - 1], Op::T, g, Op::N);
+        let mut ga = matmul(&self.wt[nl - 1], Op::N, g, Op::N);
         let mut gu: Option<DMatrix<f64>> = None;
         let use_var = tape.mode == GradientMode::Exact && !tape.deterministic;
         for l in (0..nl - 1).rev() {
@@ -606,11 +653,11 @@ impl Mlp {
                 gv = Some(gvv);
             }
             if l == 0 {
-                return matmul(&self.w[0], Op::T, &gm, Op::N);
+                return matmul(&self.wt[0], Op::N, &gm, Op::N);
             }
-            ga = matmul(&self.w[l], Op::T, &gm, Op::N);
+            ga = matmul(&self.wt[l], Op::N, &gm, Op::N);
             // The input layer's variance does not depend on μ: no adjoint needed there.
-            gu = gv.map(|gv| matmul(&self.w2[l], Op::T, &gv, Op::N));
+            gu = gv.map(|gv| matmul(&self.w2t[l], Op::N, &gv, Op::N));
         }
         // Unreachable for nets with ≥ 1 hidden layer (checked at construction).
         DMatrix::zeros(self.input_dim(), g.ncols())

@@ -8,7 +8,8 @@ use crate::mlp::{GradientMode, Loss, Mlp, PropTape};
 use crate::special::SpecialFns;
 use crate::train::{NetTrainStats, OptimizerState, TrainConfig};
 use crate::{
-    BatchCov, GaussianBatch, ModelError, ModelTape, OnlineModel, PredictionBatch, StochasticModel, TrainReport,
+    BatchCov, GaussianBatch, ModelError, ModelTape, OnlineModel, PredictionBatch, StochasticModel,
+    TrainReport,
 };
 use nalgebra::DMatrix;
 use rand::SeedableRng;
@@ -102,12 +103,22 @@ impl NnConfig {
 
     /// Checks the configuration.
     pub fn validate(&self) -> Result<(), ModelError> {
-        let bad = |why: String| ModelError::Invalid { what: "NN config", why };
+        let bad = |why: String| ModelError::Invalid {
+            what: "NN config",
+            why,
+        };
         if self.hidden.is_empty() || self.hidden.contains(&0) {
-            return Err(bad(format!("hidden layers must be non-empty and > 0: {:?}", self.hidden)));
+            return Err(bad(format!(
+                "hidden layers must be non-empty and > 0: {:?}",
+                self.hidden
+            )));
         }
-        self.train_mean.validate().map_err(|e| bad(format!("train_mean: {e}")))?;
-        self.train_err.validate().map_err(|e| bad(format!("train_err: {e}")))?;
+        self.train_mean
+            .validate()
+            .map_err(|e| bad(format!("train_mean: {e}")))?;
+        self.train_err
+            .validate()
+            .map_err(|e| bad(format!("train_err: {e}")))?;
         if !(self.std_floor > 0.0 && self.std_floor.is_finite()) {
             return Err(bad(format!("std_floor {} must be > 0", self.std_floor)));
         }
@@ -317,18 +328,23 @@ impl StochasticNn {
                 h.in_dim, h.out_dim, self.in_dim, self.out_dim
             )));
         }
-        self.config.validate().map_err(|e| c(format!("config: {e}")))?;
+        self.config
+            .validate()
+            .map_err(|e| c(format!("config: {e}")))?;
         for (name, net) in [("mean net", &self.mean_net), ("error net", &self.err_net)] {
             net.validate().map_err(|e| c(format!("{name}: {e}")))?;
             let mut want = vec![self.in_dim];
             want.extend(&self.config.hidden);
             want.push(self.out_dim);
             if net.sizes() != want.as_slice() {
-                return Err(c(format!("{name} has sizes {:?}, config says {want:?}", net.sizes())));
+                return Err(c(format!(
+                    "{name} has sizes {:?}, config says {want:?}",
+                    net.sizes()
+                )));
             }
         }
-        if self.data_x.len() % self.in_dim != 0
-            || self.data_y.len() % self.out_dim != 0
+        if !self.data_x.len().is_multiple_of(self.in_dim)
+            || !self.data_y.len().is_multiple_of(self.out_dim)
             || self.data_x.len() / self.in_dim != self.data_y.len() / self.out_dim
         {
             return Err(c("sample arrays have inconsistent lengths".into()));
@@ -337,11 +353,18 @@ impl StochasticNn {
             || self.norm_x.std.len() != self.in_dim
             || self.norm_y.mean.len() != self.out_dim
             || self.norm_y.std.len() != self.out_dim
-            || self.norm_x.std.iter().chain(&self.norm_y.std).any(|s| !(*s > 0.0 && s.is_finite()))
+            || self
+                .norm_x
+                .std
+                .iter()
+                .chain(&self.norm_y.std)
+                .any(|s| !(*s > 0.0 && s.is_finite()))
         {
             return Err(c("standardisation statistics are malformed".into()));
         }
-        if !self.opt_mean.fits(&self.mean_net.param_lens()) || !self.opt_err.fits(&self.err_net.param_lens()) {
+        if !self.opt_mean.fits(&self.mean_net.param_lens())
+            || !self.opt_err.fits(&self.err_net.param_lens())
+        {
             return Err(c("optimiser state does not fit the networks".into()));
         }
         Ok(())
@@ -359,7 +382,10 @@ impl StochasticNn {
     }
 
     /// Raw inputs → normalised mean and covariance.
-    fn normalise_inputs(&self, inputs: &GaussianBatch) -> Result<(DMatrix<f64>, BatchCov), ModelError> {
+    fn normalise_inputs(
+        &self,
+        inputs: &GaussianBatch,
+    ) -> Result<(DMatrix<f64>, BatchCov), ModelError> {
         check_batch(self.in_dim, inputs)?;
         let (xm, xs) = (&self.norm_x.mean, &self.norm_x.std);
         let mut mu = inputs.mean.clone();
@@ -381,7 +407,11 @@ impl StochasticNn {
             }
             BatchCov::Full(list) => BatchCov::Full(
                 list.iter()
-                    .map(|s| DMatrix::from_fn(self.in_dim, self.in_dim, |r, c| s[(r, c)] / (xs[r] * xs[c])))
+                    .map(|s| {
+                        DMatrix::from_fn(self.in_dim, self.in_dim, |r, c| {
+                            s[(r, c)] / (xs[r] * xs[c])
+                        })
+                    })
                     .collect(),
             ),
         };
@@ -399,12 +429,19 @@ impl StochasticNn {
         y
     }
 
-    fn forward_impl(&self, inputs: &GaussianBatch, record: bool) -> Result<(PredictionBatch, Option<NnTape>), ModelError> {
+    fn forward_impl(
+        &self,
+        inputs: &GaussianBatch,
+        record: bool,
+    ) -> Result<(PredictionBatch, Option<NnTape>), ModelError> {
         self.ensure_ready()?;
         let (mu, cov) = self.normalise_inputs(inputs)?;
-        let prop = self
-            .mean_net
-            .propagate(&mu, &cov, self.config.special, record.then_some(self.config.gradient));
+        let prop = self.mean_net.propagate(
+            &mu,
+            &cov,
+            self.config.special,
+            record.then_some(self.config.gradient),
+        );
         let err = self.err_net.forward(&mu);
         let mean = self.denormalise_mean(&prop.mean);
         let ys = &self.norm_y.std;
@@ -423,7 +460,9 @@ impl StochasticNn {
                 }
             }
         }
-        if mean.iter().any(|x| !x.is_finite()) || covs.iter().any(|c| c.iter().any(|x| !x.is_finite())) {
+        if mean.iter().any(|x| !x.is_finite())
+            || covs.iter().any(|c| c.iter().any(|x| !x.is_finite()))
+        {
             return Err(ModelError::Numerical("NN prediction is not finite".into()));
         }
         let tape = prop.tape.map(|tape| NnTape {
@@ -515,7 +554,12 @@ impl StochasticNn {
     }
 }
 
-pub(crate) fn check_samples(in_dim: usize, out_dim: usize, x: &DMatrix<f64>, y: &DMatrix<f64>) -> Result<(), ModelError> {
+pub(crate) fn check_samples(
+    in_dim: usize,
+    out_dim: usize,
+    x: &DMatrix<f64>,
+    y: &DMatrix<f64>,
+) -> Result<(), ModelError> {
     if x.nrows() != in_dim {
         return Err(ModelError::Dimension {
             what: "sample input",
@@ -624,14 +668,24 @@ impl StochasticModel for StochasticNn {
         Ok(self.forward_impl(inputs, false)?.0)
     }
 
-    fn predict_with_tape(&self, inputs: &GaussianBatch) -> Result<(PredictionBatch, ModelTape), ModelError> {
+    fn predict_with_tape(
+        &self,
+        inputs: &GaussianBatch,
+    ) -> Result<(PredictionBatch, ModelTape), ModelError> {
         let (p, t) = self.forward_impl(inputs, true)?;
         let t = t.ok_or_else(|| ModelError::Numerical("no tape recorded".into()))?;
         Ok((p, ModelTape(Box::new(t))))
     }
 
-    fn vjp_mean(&self, tape: &ModelTape, out_grad: &DMatrix<f64>) -> Result<DMatrix<f64>, ModelError> {
-        let t = tape.0.downcast_ref::<NnTape>().ok_or(ModelError::ForeignTape)?;
+    fn vjp_mean(
+        &self,
+        tape: &ModelTape,
+        out_grad: &DMatrix<f64>,
+    ) -> Result<DMatrix<f64>, ModelError> {
+        let t = tape
+            .0
+            .downcast_ref::<NnTape>()
+            .ok_or(ModelError::ForeignTape)?;
         if t.uid != self.uid || t.version != self.num_train {
             return Err(ModelError::ForeignTape);
         }

@@ -103,7 +103,15 @@ pub fn adadelta(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], rho: f
 }
 
 /// Reference AdaDelta from element `from` on.
-pub fn adadelta_scalar(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], rho: f64, eps: f64, from: usize) {
+pub fn adadelta_scalar(
+    p: &mut [f64],
+    g: &[f64],
+    s1: &mut [f64],
+    s2: &mut [f64],
+    rho: f64,
+    eps: f64,
+    from: usize,
+) {
     for i in from..p.len() {
         let gi = g[i];
         let msg = rho * s1[i] + (1.0 - rho) * gi * gi;
@@ -115,7 +123,17 @@ pub fn adadelta_scalar(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64],
 }
 
 /// Adam update of one tensor given the bias-corrected step and ε̂.
-pub fn adam(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], b1: f64, b2: f64, step: f64, eps_hat: f64) {
+#[allow(clippy::too_many_arguments)]
+pub fn adam(
+    p: &mut [f64],
+    g: &[f64],
+    s1: &mut [f64],
+    s2: &mut [f64],
+    b1: f64,
+    b2: f64,
+    step: f64,
+    eps_hat: f64,
+) {
     let n = p.len().min(g.len()).min(s1.len()).min(s2.len());
     let (p, g, s1, s2) = (&mut p[..n], &g[..n], &mut s1[..n], &mut s2[..n]);
     #[cfg(target_arch = "x86_64")]
@@ -136,7 +154,16 @@ pub fn adam(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], b1: f64, b
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn adam_scalar(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], b1: f64, b2: f64, step: f64, eps_hat: f64) {
+fn adam_scalar(
+    p: &mut [f64],
+    g: &[f64],
+    s1: &mut [f64],
+    s2: &mut [f64],
+    b1: f64,
+    b2: f64,
+    step: f64,
+    eps_hat: f64,
+) {
     for i in 0..p.len() {
         let gi = g[i];
         s1[i] = b1 * s1[i] + (1.0 - b1) * gi;
@@ -150,11 +177,22 @@ mod x86 {
     use std::arch::x86_64::*;
 
     #[target_feature(enable = "avx2,fma,avx512f")]
-    pub(super) fn adadelta_avx512(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], rho: f64, eps: f64) {
+    pub(super) fn adadelta_avx512(
+        p: &mut [f64],
+        g: &[f64],
+        s1: &mut [f64],
+        s2: &mut [f64],
+        rho: f64,
+        eps: f64,
+    ) {
         let n = p.len();
         assert!(g.len() >= n && s1.len() >= n && s2.len() >= n);
         let full = n / 8 * 8;
-        let (vr, v1r, ve) = (_mm512_set1_pd(rho), _mm512_set1_pd(1.0 - rho), _mm512_set1_pd(eps));
+        let (vr, v1r, ve) = (
+            _mm512_set1_pd(rho),
+            _mm512_set1_pd(1.0 - rho),
+            _mm512_set1_pd(eps),
+        );
         let (half, three_half) = (_mm512_set1_pd(0.5), _mm512_set1_pd(1.5));
         // 1/√x with one Newton step: y·(1.5 − 0.5·x·y²).
         let rsqrt = |x: __m512d| {
@@ -172,7 +210,10 @@ mod x86 {
                 let msg = _mm512_fmadd_pd(vr, a, _mm512_mul_pd(v1r, _mm512_mul_pd(gi, gi)));
                 _mm512_storeu_pd(s1.as_mut_ptr().add(i), msg);
                 let num = _mm512_add_pd(b, ve);
-                let dx = _mm512_mul_pd(_mm512_mul_pd(num, rsqrt(num)), _mm512_mul_pd(rsqrt(_mm512_add_pd(msg, ve)), gi));
+                let dx = _mm512_mul_pd(
+                    _mm512_mul_pd(num, rsqrt(num)),
+                    _mm512_mul_pd(rsqrt(_mm512_add_pd(msg, ve)), gi),
+                );
                 let nb = _mm512_fmadd_pd(vr, b, _mm512_mul_pd(v1r, _mm512_mul_pd(dx, dx)));
                 _mm512_storeu_pd(s2.as_mut_ptr().add(i), nb);
                 let pi = _mm512_loadu_pd(p.as_ptr().add(i));
@@ -183,15 +224,97 @@ mod x86 {
         super::adadelta_scalar(p, g, s1, s2, rho, eps, full);
     }
 
+    /// Adam with √v = v·rsqrt(v) and 1/(√v + ε̂) by `vrcp14pd`, each with one Newton step
+    /// (relative error < 1e-8).
     #[target_feature(enable = "avx2,fma,avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn adam_avx512(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], b1: f64, b2: f64, step: f64, eps_hat: f64) {
-        super::adam_scalar(p, g, s1, s2, b1, b2, step, eps_hat)
+    pub(super) fn adam_avx512(
+        p: &mut [f64],
+        g: &[f64],
+        s1: &mut [f64],
+        s2: &mut [f64],
+        b1: f64,
+        b2: f64,
+        step: f64,
+        eps_hat: f64,
+    ) {
+        let n = p.len();
+        assert!(g.len() >= n && s1.len() >= n && s2.len() >= n);
+        let full = n / 8 * 8;
+        let (vb1, v1b1, vb2, v1b2) = (
+            _mm512_set1_pd(b1),
+            _mm512_set1_pd(1.0 - b1),
+            _mm512_set1_pd(b2),
+            _mm512_set1_pd(1.0 - b2),
+        );
+        let (vstep, veps, tiny) = (
+            _mm512_set1_pd(step),
+            _mm512_set1_pd(eps_hat),
+            _mm512_set1_pd(1e-300),
+        );
+        let (half, three_half, two) = (
+            _mm512_set1_pd(0.5),
+            _mm512_set1_pd(1.5),
+            _mm512_set1_pd(2.0),
+        );
+        let mut i = 0;
+        while i < full {
+            // SAFETY: i + 8 ≤ n ≤ every slice's length (asserted above).
+            unsafe {
+                let gi = _mm512_loadu_pd(g.as_ptr().add(i));
+                let m = _mm512_fmadd_pd(
+                    vb1,
+                    _mm512_loadu_pd(s1.as_ptr().add(i)),
+                    _mm512_mul_pd(v1b1, gi),
+                );
+                let v = _mm512_fmadd_pd(
+                    vb2,
+                    _mm512_loadu_pd(s2.as_ptr().add(i)),
+                    _mm512_mul_pd(v1b2, _mm512_mul_pd(gi, gi)),
+                );
+                _mm512_storeu_pd(s1.as_mut_ptr().add(i), m);
+                _mm512_storeu_pd(s2.as_mut_ptr().add(i), v);
+                let vs = _mm512_max_pd(v, tiny);
+                let y = _mm512_rsqrt14_pd(vs);
+                let y = _mm512_mul_pd(
+                    y,
+                    _mm512_fnmadd_pd(half, _mm512_mul_pd(_mm512_mul_pd(vs, y), y), three_half),
+                );
+                let den = _mm512_add_pd(_mm512_mul_pd(vs, y), veps);
+                let r = _mm512_rcp14_pd(den);
+                let r = _mm512_mul_pd(r, _mm512_fnmadd_pd(den, r, two));
+                let pi = _mm512_loadu_pd(p.as_ptr().add(i));
+                _mm512_storeu_pd(
+                    p.as_mut_ptr().add(i),
+                    _mm512_fnmadd_pd(_mm512_mul_pd(vstep, m), r, pi),
+                );
+            }
+            i += 8;
+        }
+        super::adam_scalar(
+            &mut p[full..],
+            &g[full..n],
+            &mut s1[full..n],
+            &mut s2[full..n],
+            b1,
+            b2,
+            step,
+            eps_hat,
+        );
     }
 
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn adam_avx2(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], b1: f64, b2: f64, step: f64, eps_hat: f64) {
+    pub(super) fn adam_avx2(
+        p: &mut [f64],
+        g: &[f64],
+        s1: &mut [f64],
+        s2: &mut [f64],
+        b1: f64,
+        b2: f64,
+        step: f64,
+        eps_hat: f64,
+    ) {
         super::adam_scalar(p, g, s1, s2, b1, b2, step, eps_hat)
     }
 }
@@ -214,9 +337,29 @@ mod tests {
             super::adadelta(&mut p, &g, &mut s1, &mut s2, 0.9, 1e-6);
             super::adadelta_scalar(&mut q, &g, &mut t1, &mut t2, 0.9, 1e-6, 0);
         }
+        let (mut a, mut a1, mut a2) = mk();
+        let (mut b, mut c1, mut c2) = mk();
+        for _ in 0..3 {
+            super::adam(&mut a, &g, &mut a1, &mut a2, 0.9, 0.999, 1e-3, 1e-8);
+            super::adam_scalar(&mut b, &g, &mut c1, &mut c2, 0.9, 0.999, 1e-3, 1e-8);
+        }
+        for i in 0..n {
+            let step = (b[i] - (i as f64 * 0.01).cos()).abs();
+            assert!(
+                (a[i] - b[i]).abs() <= 1e-12 + 1e-7 * step,
+                "adam p[{i}] {} vs {}",
+                a[i],
+                b[i]
+            );
+        }
         for i in 0..n {
             let dp = (p[i] - q[i]).abs();
-            assert!(dp < 1e-12 + 1e-7 * (q[i] - (i as f64 * 0.01).cos()).abs(), "p[{i}] {} vs {}", p[i], q[i]);
+            assert!(
+                dp < 1e-12 + 1e-7 * (q[i] - (i as f64 * 0.01).cos()).abs(),
+                "p[{i}] {} vs {}",
+                p[i],
+                q[i]
+            );
             assert!((s2[i] - t2[i]).abs() <= 1e-7 * t2[i].abs() + 1e-300);
         }
     }

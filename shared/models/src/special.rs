@@ -11,7 +11,7 @@
 use serde::{Deserialize, Serialize};
 
 const LOG2E: f64 = std::f64::consts::LOG2_E;
-const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
+const LN2_HI: f64 = 6.931_471_803_691_238e-1;
 const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 /// 1.5·2^52: adding it rounds to an integer held in the low mantissa bits.
 const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
@@ -220,6 +220,14 @@ fn kernel_avx2(m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
     kernel_generic(m, v, out)
 }
 
+// No FMA contraction happens without explicit `mul_add`, so this gives the same bits as
+// the scalar formula, eight lanes at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,avx512f")]
+fn kernel_avx512(m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
+    kernel_generic(m, v, out)
+}
+
 /// Elementwise ReLU moments over slices (`m` pre-activation means, `v` variances).
 pub fn relu_moments_slice(which: SpecialFns, m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
     assert_eq!(m.len(), v.len(), "relu_moments_slice: length mismatch");
@@ -241,6 +249,11 @@ pub fn relu_moments_slice(which: SpecialFns, m: &[f64], v: &[f64], out: &mut Mom
         SpecialFns::Fast => {
             #[cfg(target_arch = "x86_64")]
             {
+                if crate::simd::level() == crate::simd::Level::Avx512 {
+                    // SAFETY: AVX-512F and AVX2 were detected on this CPU.
+                    unsafe { kernel_avx512(m, v, out) };
+                    return;
+                }
                 if std::is_x86_feature_detected!("avx2") {
                     // SAFETY: the CPU supports AVX2 (checked just above), which is the
                     // only requirement of the target-feature function.
@@ -322,8 +335,8 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(11);
         let z: Vec<f64> = (0..N).map(|_| rng.sample(StandardNormal)).collect();
         let alphas = [
-            -8.0, -6.0, -4.0, -3.0, -2.0, -1.0, -0.5, -0.1, 0.0, 0.1, 0.5, 1.0, 2.0, 3.0, 4.0,
-            6.0, 8.0,
+            -8.0, -6.0, -4.0, -3.0, -2.0, -1.0, -0.5, -0.1, 0.0, 0.1, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0,
+            8.0,
         ];
         let scales = [1e-8, 1e-4, 1e-2, 1.0, 30.0];
         for &s in &scales {
@@ -410,8 +423,14 @@ mod tests {
             let f = relu_moments_fast(m, s * s);
             // erfc's 1.2e-7 relative error, amplified by the cancellation in the far
             // left tail (values there are ~s·φ(α)/α², so bounded in absolute terms).
-            assert!((f.mean - qm).abs() <= 3e-7 * s * (qm / s).max(0.05), "fast mean a={a}");
-            assert!((f.var - qv).abs() <= 1e-6 * s * s * (qv / (s * s)).max(0.05), "fast var a={a}");
+            assert!(
+                (f.mean - qm).abs() <= 3e-7 * s * (qm / s).max(0.05),
+                "fast mean a={a}"
+            );
+            assert!(
+                (f.var - qv).abs() <= 1e-6 * s * s * (qv / (s * s)).max(0.05),
+                "fast var a={a}"
+            );
         }
     }
 
@@ -419,7 +438,10 @@ mod tests {
     fn relu_moment_limits() {
         for f in [relu_moments_fast, relu_moments_precise] {
             let r = f(2.5, 0.0);
-            assert_eq!((r.mean, r.var, r.dmean_dm, r.dmean_dv), (2.5, 0.0, 1.0, 0.0));
+            assert_eq!(
+                (r.mean, r.var, r.dmean_dm, r.dmean_dv),
+                (2.5, 0.0, 1.0, 0.0)
+            );
             let r = f(-2.5, 0.0);
             assert_eq!((r.mean, r.var, r.dmean_dm), (0.0, 0.0, 0.0));
             let r = f(0.0, 0.0);
@@ -458,7 +480,10 @@ mod tests {
                 (r.dvar_dm, d_var_dm, "dvar/dm"),
                 (r.dvar_dv, d_var_dv, "dvar/dv"),
             ] {
-                assert!((a - b).abs() < 1e-7 * (1.0 + b.abs()), "{what} at ({m},{v}): {a} vs {b}");
+                assert!(
+                    (a - b).abs() < 1e-7 * (1.0 + b.abs()),
+                    "{what} at ({m},{v}): {a} vs {b}"
+                );
             }
         }
     }
@@ -466,9 +491,13 @@ mod tests {
     #[test]
     fn slice_kernel_matches_scalar() {
         let m: Vec<f64> = (0..37).map(|i| (i as f64 - 18.0) * 0.31).collect();
-        let v: Vec<f64> = (0..37).map(|i| if i % 5 == 0 { 0.0 } else { 0.01 * i as f64 }).collect();
+        let v: Vec<f64> = (0..37)
+            .map(|i| if i % 5 == 0 { 0.0 } else { 0.01 * i as f64 })
+            .collect();
         let mut bufs = vec![vec![0.0; 37]; 6];
-        let [a, b, c, d, e, f] = &mut bufs[..] else { unreachable!() };
+        let [a, b, c, d, e, f] = &mut bufs[..] else {
+            unreachable!()
+        };
         let mut out = MomentOut {
             mean: a,
             var: b,

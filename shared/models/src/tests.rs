@@ -9,8 +9,8 @@ use crate::mlp::{GradientMode, Loss, Mlp, TrainScratch};
 use crate::special::SpecialFns;
 use crate::train::TrainConfig;
 use crate::{
-    AnyModel, BatchCov, GaussianBatch, Lwr, LwrConfig, ModelError, NnConfig, OnlineModel, StochasticModel,
-    StochasticNn,
+    AnyModel, BatchCov, GaussianBatch, Lwr, LwrConfig, ModelError, NnConfig, OnlineModel,
+    StochasticModel, StochasticNn,
 };
 use nalgebra::DMatrix;
 use rand::rngs::StdRng;
@@ -29,7 +29,13 @@ fn rand_cov(rng: &mut StdRng, d: usize, scale: f64) -> DMatrix<f64> {
 
 /// Monte Carlo of a deterministic net under N(μ, Σ): per-sample outputs and, for a net
 /// with one hidden layer, the hidden activations.
-fn mc_outputs(net: &Mlp, mu: &[f64], sigma: &DMatrix<f64>, n: usize, rng: &mut StdRng) -> DMatrix<f64> {
+fn mc_outputs(
+    net: &Mlp,
+    mu: &[f64],
+    sigma: &DMatrix<f64>,
+    n: usize,
+    rng: &mut StdRng,
+) -> DMatrix<f64> {
     let d = mu.len();
     let l = sigma.clone().cholesky().unwrap().l();
     let z = randn(rng, d, n);
@@ -74,10 +80,17 @@ fn one_hidden_layer_propagation_matches_monte_carlo() {
     let mut rng = StdRng::seed_from_u64(3);
     let net = Mlp::new(&[3, 24, 2], (-1.0, 1.0), &mut rng).unwrap();
     for trial in 0..3 {
-        let mu: Vec<f64> = (0..3).map(|_| rng.sample::<f64, _>(StandardNormal) * 0.7).collect();
+        let mu: Vec<f64> = (0..3)
+            .map(|_| rng.sample::<f64, _>(StandardNormal) * 0.7)
+            .collect();
         let sigma = rand_cov(&mut rng, 3, 0.5);
         let batch_mu = DMatrix::from_column_slice(3, 1, &mu);
-        let prop = net.propagate(&batch_mu, &BatchCov::Full(vec![sigma.clone()]), SpecialFns::Fast, None);
+        let prop = net.propagate(
+            &batch_mu,
+            &BatchCov::Full(vec![sigma.clone()]),
+            SpecialFns::Fast,
+            None,
+        );
         // Hidden layer exactly: p = W1 x + b1 is Gaussian per unit.
         const N: usize = 1_000_000;
         let l = sigma.clone().cholesky().unwrap().l();
@@ -102,19 +115,32 @@ fn one_hidden_layer_propagation_matches_monte_carlo() {
         for j in 0..2 {
             let se = (yv[j] / N as f64).sqrt();
             let got = prop.mean[(j, 0)] - net.bias(1)[j];
-            assert!((got - ym[j]).abs() < 5.0 * se, "trial {trial} output mean {j}: {got} vs {} (se {se:e})", ym[j]);
+            assert!(
+                (got - ym[j]).abs() < 5.0 * se,
+                "trial {trial} output mean {j}: {got} vs {} (se {se:e})",
+                ym[j]
+            );
         }
         for k in 0..24 {
             let se = hse[k] + 1e-15;
-            assert!((u[(k, 0)] - hv[k]).abs() < 5.0 * se, "trial {trial} hidden var {k}: {} vs {}", u[(k, 0)], hv[k]);
+            assert!(
+                (u[(k, 0)] - hv[k]).abs() < 5.0 * se,
+                "trial {trial} hidden var {k}: {} vs {}",
+                u[(k, 0)],
+                hv[k]
+            );
         }
         // Output covariance: W2 diag(v) W2ᵀ is exactly what the diagonal approximation
         // claims; compare with that oracle from the MC variances.
         let covs = net.output_covs(u);
         let w2 = net.weight(1);
-        let oracle = w2 * DMatrix::from_diagonal(&nalgebra::DVector::from_vec(hv.clone())) * w2.transpose();
+        let oracle =
+            w2 * DMatrix::from_diagonal(&nalgebra::DVector::from_vec(hv.clone())) * w2.transpose();
         let rel = (&covs[0] - &oracle).abs().max() / oracle.abs().max();
-        assert!(rel < 0.01, "trial {trial}: diag-approx output cov off by {rel}");
+        assert!(
+            rel < 0.01,
+            "trial {trial}: diag-approx output cov off by {rel}"
+        );
         // The true output covariance includes the hidden correlations the approximation
         // drops; print how far that is on this net.
         println!(
@@ -132,12 +158,22 @@ fn hidden_means_match_monte_carlo() {
     let net = Mlp::new(&[2, 12, 1], (-1.0, 1.0), &mut rng).unwrap();
     let mu = DMatrix::from_column_slice(2, 1, &[0.3, -0.4]);
     let var = DMatrix::from_column_slice(2, 1, &[0.6, 0.2]);
-    let prop = net.propagate(&mu, &BatchCov::Diagonal(var.clone()), SpecialFns::Precise, None);
+    let prop = net.propagate(
+        &mu,
+        &BatchCov::Diagonal(var.clone()),
+        SpecialFns::Precise,
+        None,
+    );
     let sigma = DMatrix::from_diagonal(&var.column(0).into_owned());
     let y = mc_outputs(&net, &[0.3, -0.4], &sigma, 1_000_000, &mut rng);
     let (m, v, _) = mean_var_rows(&y);
     let se = (v[0] / 1e6).sqrt();
-    assert!((prop.mean[(0, 0)] - m[0]).abs() < 5.0 * se, "{} vs {}", prop.mean[(0, 0)], m[0]);
+    assert!(
+        (prop.mean[(0, 0)] - m[0]).abs() < 5.0 * se,
+        "{} vs {}",
+        prop.mean[(0, 0)],
+        m[0]
+    );
 }
 
 #[test]
@@ -148,7 +184,9 @@ fn deep_propagation_is_close_to_monte_carlo() {
     let (mut err_prop, mut err_plugin) = (0.0, 0.0);
     for _ in 0..4 {
         let net = Mlp::new(&[3, 32, 32, 32, 2], (-1.0, 1.0), &mut rng).unwrap();
-        let mu: Vec<f64> = (0..3).map(|_| rng.sample::<f64, _>(StandardNormal) * 0.5).collect();
+        let mu: Vec<f64> = (0..3)
+            .map(|_| rng.sample::<f64, _>(StandardNormal) * 0.5)
+            .collect();
         let sigma = rand_cov(&mut rng, 3, 0.15);
         let prop = net.propagate(
             &DMatrix::from_column_slice(3, 1, &mu),
@@ -177,8 +215,14 @@ fn deep_propagation_is_close_to_monte_carlo() {
     // prints the same effect on the output variance). The propagated mean must still be
     // clearly better than ignoring the input distribution (F(μ)).
     assert!(worst_mean < 0.6, "mean error {worst_mean} sd");
-    assert!(var_ratios.iter().all(|r| (0.25..4.0).contains(r)), "var ratios {var_ratios:?}");
-    assert!(err_prop < 0.7 * err_plugin, "propagation {err_prop} vs plug-in {err_plugin}");
+    assert!(
+        var_ratios.iter().all(|r| (0.25..4.0).contains(r)),
+        "var ratios {var_ratios:?}"
+    );
+    assert!(
+        err_prop < 0.7 * err_plugin,
+        "propagation {err_prop} vs plug-in {err_plugin}"
+    );
 }
 
 /// A trained small NN (standardised) on a smooth 3 → 2 function.
@@ -193,7 +237,11 @@ fn trained_nn(seed: u64, special: SpecialFns) -> StochasticNn {
     let x: DMatrix<f64> = DMatrix::from_fn(3, 60, |_, _| rng.random_range(-1.0..1.0) * 2.0 + 1.0);
     let y = DMatrix::from_fn(2, 60, |j, i| {
         let c = x.column(i);
-        if j == 0 { (c[0] * c[1]).sin() + c[2] } else { c[0] * 10.0 - c[2].powi(2) }
+        if j == 0 {
+            (c[0] * c[1]).sin() + c[2]
+        } else {
+            c[0] * 10.0 - c[2].powi(2)
+        }
     });
     nn.add_samples(&x, &y).unwrap();
     assert!(nn.retrain().unwrap().trained);
@@ -210,7 +258,13 @@ fn mean_of(nn: &dyn StochasticModel, mu: &DMatrix<f64>, cov: &BatchCov) -> DMatr
 }
 
 /// Central finite differences of gᵢᵀ E[yᵢ] w.r.t. each input mean.
-fn fd_vjp(m: &dyn StochasticModel, mu: &DMatrix<f64>, cov: &BatchCov, g: &DMatrix<f64>, h: f64) -> DMatrix<f64> {
+fn fd_vjp(
+    m: &dyn StochasticModel,
+    mu: &DMatrix<f64>,
+    cov: &BatchCov,
+    g: &DMatrix<f64>,
+    h: f64,
+) -> DMatrix<f64> {
     let mut out = DMatrix::zeros(mu.nrows(), mu.ncols());
     for j in 0..mu.nrows() {
         let mut p = mu.clone();
@@ -240,7 +294,11 @@ fn vjp_matches_finite_differences() {
     let g = randn(&mut rng, 2, n);
     let diag = BatchCov::Diagonal(DMatrix::from_fn(3, n, |_, _| rng.random_range(0.05..0.8)));
     let full = BatchCov::Full((0..n).map(|_| rand_cov(&mut rng, 3, 0.4)).collect());
-    for (name, cov) in [("diagonal", &diag), ("full", &full), ("zero", &BatchCov::Zero)] {
+    for (name, cov) in [
+        ("diagonal", &diag),
+        ("full", &full),
+        ("zero", &BatchCov::Zero),
+    ] {
         let batch = GaussianBatch {
             mean: mu.clone(),
             cov: cov.clone(),
@@ -265,11 +323,17 @@ fn vjp_matches_finite_differences() {
     let fd = fd_vjp(&nn, &mu, &diag, &g, 1e-5);
     let e_orig = rel_err(&v1, &fd);
     println!("mean-path-only gradient vs FD (diagonal): relative error {e_orig:e}");
-    assert!(e_orig > 1e-3, "mean-path-only should differ from the exact gradient");
+    assert!(
+        e_orig > 1e-3,
+        "mean-path-only should differ from the exact gradient"
+    );
     let det = GaussianBatch::deterministic(mu.clone());
     let (_, t2) = orig.predict_with_tape(&det).unwrap();
     let (_, t3) = nn.predict_with_tape(&det).unwrap();
-    assert_eq!(orig.vjp_mean(&t2, &g).unwrap(), nn.vjp_mean(&t3, &g).unwrap());
+    assert_eq!(
+        orig.vjp_mean(&t2, &g).unwrap(),
+        nn.vjp_mean(&t3, &g).unwrap()
+    );
 }
 
 #[test]
@@ -316,7 +380,10 @@ fn training_gradient_matches_finite_differences() {
                     - q.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng))
                     / (2.0 * h);
                 let a = gw.as_slice()[idx];
-                assert!((a - fd).abs() < 1e-6 * (1.0 + fd.abs()), "{loss:?} layer {l} w[{idx}]: {a} vs {fd}");
+                assert!(
+                    (a - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{loss:?} layer {l} w[{idx}]: {a} vs {fd}"
+                );
             }
             let mut p = net.clone();
             let mut q = net.clone();
@@ -326,7 +393,10 @@ fn training_gradient_matches_finite_differences() {
             let fd = (p.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng)
                 - q.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng))
                 / 2e-6;
-            assert!((gb[0] - fd).abs() < 1e-6 * (1.0 + fd.abs()), "{loss:?} layer {l} bias");
+            assert!(
+                (gb[0] - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+                "{loss:?} layer {l} bias"
+            );
         }
     }
 }
@@ -355,12 +425,16 @@ fn restandardise_keeps_the_raw_function() {
 fn hetero_data(rng: &mut StdRng, n: usize) -> (DMatrix<f64>, DMatrix<f64>, Vec<f64>) {
     let x = DMatrix::from_fn(1, n, |_, _| rng.random_range(-1.0..1.0));
     let sd: Vec<f64> = x.iter().map(|x| 0.05 + 0.15 * (x + 1.0) / 2.0).collect();
-    let y = DMatrix::from_fn(1, n, |_, i| (3.0 * x[i]).sin() + sd[i] * rng.sample::<f64, _>(StandardNormal));
+    let y = DMatrix::from_fn(1, n, |_, i| {
+        (3.0 * x[i]).sin() + sd[i] * rng.sample::<f64, _>(StandardNormal)
+    });
     (x, y, sd)
 }
 
 fn coverage(nn: &StochasticNn, x: &DMatrix<f64>, y: &DMatrix<f64>) -> (f64, f64) {
-    let p = nn.predict(&GaussianBatch::deterministic(x.clone())).unwrap();
+    let p = nn
+        .predict(&GaussianBatch::deterministic(x.clone()))
+        .unwrap();
     let mut inside = 0;
     let mut rmse = 0.0;
     for i in 0..x.ncols() {
@@ -372,7 +446,10 @@ fn coverage(nn: &StochasticNn, x: &DMatrix<f64>, y: &DMatrix<f64>) -> (f64, f64)
         let t = (3.0 * x[(0, i)]).sin() - p.mean[(0, i)];
         rmse += t * t;
     }
-    (inside as f64 / x.ncols() as f64, (rmse / x.ncols() as f64).sqrt())
+    (
+        inside as f64 / x.ncols() as f64,
+        (rmse / x.ncols() as f64).sqrt(),
+    )
 }
 
 #[test]
@@ -390,7 +467,11 @@ fn learns_sin_with_conservative_error_band() {
     let (cov, rmse) = coverage(&nn, &xt, &yt);
     // Predicted σ at the quiet and the noisy end.
     let ends = nn
-        .predict(&GaussianBatch::deterministic(DMatrix::from_row_slice(1, 2, &[-0.9, 0.9])))
+        .predict(&GaussianBatch::deterministic(DMatrix::from_row_slice(
+            1,
+            2,
+            &[-0.9, 0.9],
+        )))
         .unwrap();
     let (s_lo, s_hi) = (ends.cov[0][(0, 0)].sqrt(), ends.cov[1][(0, 0)].sqrt());
     println!(
@@ -407,7 +488,10 @@ fn learns_sin_with_conservative_error_band() {
     assert!((0.74..0.93).contains(&cov), "±1σ coverage {cov}");
     // σ̂ also carries the mean net's own error (largest where the data are quiet), so
     // the ratio is below the true 3.3: observed ~1.7.
-    assert!(s_hi > 1.4 * s_lo, "heteroscedasticity not captured: {s_lo} vs {s_hi}");
+    assert!(
+        s_hi > 1.4 * s_lo,
+        "heteroscedasticity not captured: {s_lo} vs {s_hi}"
+    );
 }
 
 #[test]
@@ -425,7 +509,10 @@ fn paper_preset_trains_and_stops() {
     let rep = nn.retrain().unwrap();
     let (xt, yt, _) = hetero_data(&mut rng, 500);
     let (cov, rmse) = coverage(&nn, &xt, &yt);
-    println!("paper preset on 40 samples: {rep:?}; coverage {:.1}%, RMSE {rmse:.3}", cov * 100.0);
+    println!(
+        "paper preset on 40 samples: {rep:?}; coverage {:.1}%, RMSE {rmse:.3}",
+        cov * 100.0
+    );
     assert!(rep.mean.updates > 0 && rep.mean.updates <= 5000 && rep.error.updates <= 5000);
     assert!(rmse < 0.3, "paper preset RMSE {rmse}");
     // Warm start: a second retrain starts from the trained weights (low initial loss).
@@ -462,13 +549,19 @@ fn read_ode(name: &str, din: usize, dout: usize) -> (DMatrix<f64>, DMatrix<f64>)
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let v: Vec<f64> = line.split_whitespace().map(|t| t.parse().unwrap()).collect();
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|t| t.parse().unwrap())
+            .collect();
         assert_eq!(v.len(), 2 + din + dout, "{name}: bad line {line}");
         xs.extend_from_slice(&v[2..2 + din]);
         ys.extend_from_slice(&v[2 + din..]);
     }
     let n = xs.len() / din;
-    (DMatrix::from_column_slice(din, n, &xs), DMatrix::from_column_slice(dout, n, &ys))
+    (
+        DMatrix::from_column_slice(din, n, &xs),
+        DMatrix::from_column_slice(dout, n, &ys),
+    )
 }
 
 /// k-fold normalised MSE (mean over outputs of MSE/Var) of a model and of predicting
@@ -482,7 +575,12 @@ struct KFold {
     n_in: usize,
 }
 
-fn kfold(x: &DMatrix<f64>, y: &DMatrix<f64>, k: usize, make: &dyn Fn() -> Box<dyn OnlineModelBox>) -> KFold {
+fn kfold(
+    x: &DMatrix<f64>,
+    y: &DMatrix<f64>,
+    k: usize,
+    make: &dyn Fn() -> Box<dyn OnlineModelBox>,
+) -> KFold {
     let n = x.ncols();
     let dout = y.nrows();
     let var: Vec<f64> = (0..dout)
@@ -500,7 +598,10 @@ fn kfold(x: &DMatrix<f64>, y: &DMatrix<f64>, k: usize, make: &dyn Fn() -> Box<dy
         let ytr = y.select_columns(&train);
         let mut m = make();
         m.add_all(&xtr, &ytr);
-        let p = m.model().predict(&GaussianBatch::deterministic(x.select_columns(&test))).unwrap();
+        let p = m
+            .model()
+            .predict(&GaussianBatch::deterministic(x.select_columns(&test)))
+            .unwrap();
         for (c, &i) in test.iter().enumerate() {
             let inside = (0..x.nrows()).all(|d| {
                 let r = xtr.row(d);
@@ -509,7 +610,10 @@ fn kfold(x: &DMatrix<f64>, y: &DMatrix<f64>, k: usize, make: &dyn Fn() -> Box<dy
             n_in += inside as usize;
             for j in 0..dout {
                 let mean_j = ytr.row(j).mean();
-                let (a, b) = ((p.mean[(j, c)] - y[(j, i)]).powi(2), (mean_j - y[(j, i)]).powi(2));
+                let (a, b) = (
+                    (p.mean[(j, c)] - y[(j, i)]).powi(2),
+                    (mean_j - y[(j, i)]).powi(2),
+                );
                 se_model[j] += a;
                 se_mean[j] += b;
                 if inside {
@@ -520,7 +624,10 @@ fn kfold(x: &DMatrix<f64>, y: &DMatrix<f64>, k: usize, make: &dyn Fn() -> Box<dy
         }
     }
     let nm = |se: &[f64], cnt: usize| {
-        (0..dout).map(|j| se[j] / cnt.max(1) as f64 / var[j].max(1e-300)).sum::<f64>() / dout as f64
+        (0..dout)
+            .map(|j| se[j] / cnt.max(1) as f64 / var[j].max(1e-300))
+            .sum::<f64>()
+            / dout as f64
     };
     KFold {
         model: nm(&se_model, n),
@@ -558,7 +665,11 @@ impl OnlineModelBox for Lwr {
 
 #[test]
 fn kfold_error_on_original_ode_samples() {
-    for (name, din, dout) in [("ode_f1_3_smp.dat", 5, 5), ("ode_f3_smp.dat", 3, 2), ("ode_f2_smp.dat", 5, 2)] {
+    for (name, din, dout) in [
+        ("ode_f1_3_smp.dat", 5, 5),
+        ("ode_f3_smp.dat", 3, 2),
+        ("ode_f2_smp.dat", 5, 2),
+    ] {
         let (x, y) = read_ode(name, din, dout);
         let k = 5;
         let nn_cfg = || {
@@ -568,8 +679,12 @@ fn kfold_error_on_original_ode_samples() {
             c.train_err.max_updates = 300;
             c
         };
-        let nn = kfold(&x, &y, k, &|| Box::new(StochasticNn::new(din, dout, nn_cfg()).unwrap()));
-        let lwr = kfold(&x, &y, k, &|| Box::new(Lwr::new(din, dout, LwrConfig::default()).unwrap()));
+        let nn = kfold(&x, &y, k, &|| {
+            Box::new(StochasticNn::new(din, dout, nn_cfg()).unwrap())
+        });
+        let lwr = kfold(&x, &y, k, &|| {
+            Box::new(Lwr::new(din, dout, LwrConfig::default()).unwrap())
+        });
         println!(
             "{name} ({} samples, {k}-fold) normalised MSE: NN {:.3}  LWR {:.3}  predict-the-mean {:.3}; \
              on the {} test points inside the training box: NN {:.3}  LWR {:.3}  mean {:.3}",
@@ -582,7 +697,12 @@ fn kfold_error_on_original_ode_samples() {
             lwr.model_in,
             nn.mean_in
         );
-        assert!(lwr.model < lwr.mean, "{name}: LWR {} does not beat the mean {}", lwr.model, lwr.mean);
+        assert!(
+            lwr.model < lwr.mean,
+            "{name}: LWR {} does not beat the mean {}",
+            lwr.model,
+            lwr.mean
+        );
         // ode_f2 has only 15 samples of a 5-D input (12 per training fold), and one input
         // that is constant (0.00205) except in one sample (0.1465): in the fold that tests
         // that sample the NN extrapolates ~140 normalised units, and even inside the
@@ -590,8 +710,18 @@ fn kfold_error_on_original_ode_samples() {
         // vs 0.46 there). It is printed, not asserted, for the NN; the two real-size sets
         // (87 and 84 samples) are asserted whole and inside the box.
         if name != "ode_f2_smp.dat" {
-            assert!(nn.model < nn.mean, "{name}: NN {} does not beat the mean {}", nn.model, nn.mean);
-            assert!(nn.model_in < nn.mean_in, "{name}: NN (inside box) {} vs mean {}", nn.model_in, nn.mean_in);
+            assert!(
+                nn.model < nn.mean,
+                "{name}: NN {} does not beat the mean {}",
+                nn.model,
+                nn.mean
+            );
+            assert!(
+                nn.model_in < nn.mean_in,
+                "{name}: NN (inside box) {} vs mean {}",
+                nn.model_in,
+                nn.mean_in
+            );
         }
     }
 }
@@ -630,11 +760,17 @@ fn save_load_gives_bit_identical_predictions() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("nn.bin");
     nn.save(&path).unwrap();
-    assert_eq!(StochasticNn::load(&path).unwrap().predict(&batch).unwrap(), p0);
+    assert_eq!(
+        StochasticNn::load(&path).unwrap().predict(&batch).unwrap(),
+        p0
+    );
     let any = AnyModel::from_bytes(&bytes).unwrap();
     assert_eq!(any.as_model().predict(&batch).unwrap(), p0);
     std::fs::remove_dir_all(&dir).ok();
-    assert!(matches!(StochasticNn::load(&dir.join("missing")), Err(ModelError::Io { .. })));
+    assert!(matches!(
+        StochasticNn::load(&dir.join("missing")),
+        Err(ModelError::Io { .. })
+    ));
 }
 
 fn corrupt_msg(r: Result<StochasticNn, ModelError>) -> String {
@@ -665,7 +801,11 @@ fn damaged_or_mismatched_files_are_refused() {
             b[pos] ^= 1 << bit;
             let m = corrupt_msg(StochasticNn::from_bytes(&b));
             assert!(
-                m.contains("checksum") || m.contains("magic") || m.contains("version") || m.contains("truncated") || m.contains("trailing"),
+                m.contains("checksum")
+                    || m.contains("magic")
+                    || m.contains("version")
+                    || m.contains("truncated")
+                    || m.contains("trailing"),
                 "flip at {pos}.{bit}: {m}"
             );
         }
@@ -718,7 +858,9 @@ fn lwr_reproduces_a_linear_map_and_its_gradient() {
     }
     let q = DMatrix::from_fn(3, 3, |_, _| rng.random_range(-0.8..0.8));
     let sigma = rand_cov(&mut rng, 3, 0.2);
-    let det = lwr.predict(&GaussianBatch::deterministic(q.clone())).unwrap();
+    let det = lwr
+        .predict(&GaussianBatch::deterministic(q.clone()))
+        .unwrap();
     let (sto, tape) = lwr
         .predict_with_tape(&GaussianBatch {
             mean: q.clone(),
@@ -729,10 +871,17 @@ fn lwr_reproduces_a_linear_map_and_its_gradient() {
     let vjp = lwr.vjp_mean(&tape, &g).unwrap();
     for i in 0..3 {
         let want = &a * q.column(i) + nalgebra::DVector::from_vec(vec![1.0, -2.0]);
-        assert!((det.mean.column(i) - &want).norm() < 1e-3, "{} vs {want}", det.mean.column(i));
+        assert!(
+            (det.mean.column(i) - &want).norm() < 1e-3,
+            "{} vs {want}",
+            det.mean.column(i)
+        );
         assert!((sto.mean.column(i) - &want).norm() < 1e-3);
         // Gradient = local linear coefficients = A.
-        assert!((vjp.column(i) - a.transpose() * g.column(i)).norm() < 1e-3 * (1.0 + g.column(i).norm()));
+        assert!(
+            (vjp.column(i) - a.transpose() * g.column(i)).norm()
+                < 1e-3 * (1.0 + g.column(i).norm())
+        );
         // Noise-free data: residual covariance ≈ 0; input uncertainty adds A Σ Aᵀ.
         let added = &sto.cov[i] - &det.cov[i];
         let want_add = &a * &sigma * a.transpose();
@@ -748,7 +897,8 @@ fn lwr_input_variance_widens_the_kernels() {
     let xs: Vec<f64> = (0..40).map(|i| -1.0 + i as f64 * 0.05).collect();
     let mut lwr = Lwr::new(1, 1, LwrConfig::default()).unwrap();
     for &x in &xs {
-        lwr.add_sample(&[x], &[if x < 0.0 { 0.0 } else { 1.0 }]).unwrap();
+        lwr.add_sample(&[x], &[if x < 0.0 { 0.0 } else { 1.0 }])
+            .unwrap();
     }
     lwr.retrain().unwrap();
     let at = |var: f64| {
@@ -761,19 +911,34 @@ fn lwr_input_variance_widens_the_kernels() {
     let (p0, p1) = (at(0.0), at(4.0));
     assert!((p0.mean[(0, 0)] - 1.0).abs() < 1e-3, "{}", p0.mean[(0, 0)]);
     // Wide kernels → the global linear fit, whose value at 0.6 is ≈ 0.5 + slope·0.625.
-    assert!(p1.mean[(0, 0)] < 0.999 && p1.mean[(0, 0)] > 0.9, "{}", p1.mean[(0, 0)]);
+    assert!(
+        p1.mean[(0, 0)] < 0.999 && p1.mean[(0, 0)] > 0.9,
+        "{}",
+        p1.mean[(0, 0)]
+    );
     assert!(p1.cov[0][(0, 0)] > p0.cov[0][(0, 0)]);
     // LWR round trip.
     let back = Lwr::from_bytes(&lwr.to_bytes().unwrap()).unwrap();
-    assert_eq!(back.predict(&GaussianBatch::deterministic(DMatrix::from_element(1, 1, 0.3))).unwrap(),
-               lwr.predict(&GaussianBatch::deterministic(DMatrix::from_element(1, 1, 0.3))).unwrap());
+    assert_eq!(
+        back.predict(&GaussianBatch::deterministic(DMatrix::from_element(
+            1, 1, 0.3
+        )))
+        .unwrap(),
+        lwr.predict(&GaussianBatch::deterministic(DMatrix::from_element(
+            1, 1, 0.3
+        )))
+        .unwrap()
+    );
 }
 
 #[test]
 fn bad_inputs_are_errors_not_panics() {
     let nn = trained_nn(9, SpecialFns::Fast);
     let wrong = GaussianBatch::deterministic(DMatrix::zeros(2, 1));
-    assert!(matches!(nn.predict(&wrong), Err(ModelError::Dimension { .. })));
+    assert!(matches!(
+        nn.predict(&wrong),
+        Err(ModelError::Dimension { .. })
+    ));
     let nan = GaussianBatch::deterministic(DMatrix::from_element(3, 1, f64::NAN));
     assert!(matches!(nn.predict(&nan), Err(ModelError::Invalid { .. })));
     let negvar = GaussianBatch {
@@ -781,17 +946,33 @@ fn bad_inputs_are_errors_not_panics() {
         cov: BatchCov::Diagonal(DMatrix::from_element(3, 1, -1.0)),
     };
     assert!(nn.predict(&negvar).is_err());
-    let (_, tape) = nn.predict_with_tape(&GaussianBatch::deterministic(DMatrix::zeros(3, 2))).unwrap();
-    assert!(matches!(nn.vjp_mean(&tape, &DMatrix::zeros(2, 3)), Err(ModelError::Dimension { .. })));
+    let (_, tape) = nn
+        .predict_with_tape(&GaussianBatch::deterministic(DMatrix::zeros(3, 2)))
+        .unwrap();
+    assert!(matches!(
+        nn.vjp_mean(&tape, &DMatrix::zeros(2, 3)),
+        Err(ModelError::Dimension { .. })
+    ));
     let mut nn2 = nn.clone();
     assert!(nn2.add_sample(&[1.0], &[1.0, 2.0]).is_err());
     // A tape from before a retrain is stale.
-    let (_, tape) = nn2.predict_with_tape(&GaussianBatch::deterministic(DMatrix::zeros(3, 1))).unwrap();
+    let (_, tape) = nn2
+        .predict_with_tape(&GaussianBatch::deterministic(DMatrix::zeros(3, 1)))
+        .unwrap();
     nn2.update(&[0.0; 3], &[0.0; 2]).unwrap();
-    assert!(matches!(nn2.vjp_mean(&tape, &DMatrix::zeros(2, 1)), Err(ModelError::ForeignTape)));
+    assert!(matches!(
+        nn2.vjp_mean(&tape, &DMatrix::zeros(2, 1)),
+        Err(ModelError::ForeignTape)
+    ));
     // predict_one agrees with the batch call.
     let (m, c) = nn.predict_one(&[0.1, 0.2, 0.3], None).unwrap();
-    let p = nn.predict(&GaussianBatch::deterministic(DMatrix::from_column_slice(3, 1, &[0.1, 0.2, 0.3]))).unwrap();
+    let p = nn
+        .predict(&GaussianBatch::deterministic(DMatrix::from_column_slice(
+            3,
+            1,
+            &[0.1, 0.2, 0.3],
+        )))
+        .unwrap();
     assert_eq!(m, p.mean.column(0).into_owned());
     assert_eq!(c, p.cov[0]);
     let _ = TrainConfig::paper();

@@ -21,7 +21,10 @@ pub enum OptimizerConfig {
 impl OptimizerConfig {
     /// The paper's optimiser.
     pub fn paper() -> Self {
-        Self::AdaDelta { rho: 0.9, eps: 1e-6 }
+        Self::AdaDelta {
+            rho: 0.9,
+            eps: 1e-6,
+        }
     }
 
     /// Adam with the usual defaults and the given learning rate.
@@ -168,7 +171,9 @@ impl TrainConfig {
         }
         match self.optimizer {
             OptimizerConfig::AdaDelta { rho, eps } => {
-                if !(0.0..1.0).contains(&rho) || eps.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+                if !(0.0..1.0).contains(&rho)
+                    || eps.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                {
                     return Err("AdaDelta needs rho in [0,1) and eps > 0".into());
                 }
             }
