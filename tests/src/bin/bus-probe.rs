@@ -63,6 +63,9 @@ enum Cmd {
         busy: bool,
         #[arg(long)]
         count: u64,
+        /// Answer with the centre of the pouring task's action bounds (a stub planner).
+        #[arg(long)]
+        fill_actions: bool,
     },
     /// Read model blobs and print the write→read latency of each.
     ReadBlobs {
@@ -99,7 +102,11 @@ fn main() -> Result<()> {
             linger_ms,
         } => receive(expect, timeout_s, ack_every, linger_ms),
         Cmd::SendMalformed { source } => send_malformed(source),
-        Cmd::ServePlans { busy, count } => serve_plans(busy, count),
+        Cmd::ServePlans {
+            busy,
+            count,
+            fill_actions,
+        } => serve_plans(busy, count, fill_actions),
         Cmd::ReadBlobs { count, service } => read_blobs(count, &service),
         Cmd::UnixEcho { path, frame, count } => unix_echo(&path, frame, count),
     }
@@ -304,7 +311,7 @@ fn send_malformed(source: u32) -> Result<()> {
     Ok(())
 }
 
-fn serve_plans(busy: bool, count: u64) -> Result<()> {
+fn serve_plans(busy: bool, count: u64, fill_actions: bool) -> Result<()> {
     let bus = Bus::from_env("probe-planner")?;
     let mut server = bus.plan_server()?;
     let mode = if busy {
@@ -318,7 +325,7 @@ fn serve_plans(busy: bool, count: u64) -> Result<()> {
         match server.recv_timeout(&bus, Duration::from_secs(30), mode) {
             Ok(Some(pending)) => {
                 let req = *pending.request();
-                let resp = PlanResponse {
+                let mut resp = PlanResponse {
                     header: Header::new(
                         0,
                         0,
@@ -331,6 +338,32 @@ fn serve_plans(busy: bool, count: u64) -> Result<()> {
                     expected_return: req.state.as_slice().iter().sum(),
                     ..Default::default()
                 };
+                if fill_actions {
+                    let spec = tasklevel_task::chain_spec(
+                        tasklevel_task::FeatureSet::Compact,
+                        &tasklevel_task::ActionBounds::default(),
+                    );
+                    for (k, st) in spec
+                        .stages
+                        .iter()
+                        .enumerate()
+                        .skip(req.header.stage as usize)
+                    {
+                        let centre: Vec<f64> = st
+                            .action_lower
+                            .iter()
+                            .zip(&st.action_upper)
+                            .map(|(l, h)| 0.5 * (l + h))
+                            .collect();
+                        resp.actions[k] = ActionVec::from_slice(&centre).unwrap_or_default();
+                    }
+                    println_flush(&format!(
+                        "request episode={} stage={} samples_sent={:?}",
+                        req.header.episode,
+                        req.header.stage,
+                        &req.samples_sent[..4]
+                    ));
+                }
                 pending.respond(&server, resp)?;
                 served += 1;
             }
