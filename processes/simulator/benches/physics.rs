@@ -16,6 +16,26 @@ use std::time::Instant;
 use tasklevel_simulator::scene::Scene;
 use tasklevel_simulator::{CollectSink, FixedActions, RandomActions, SimConfig, run_episode};
 
+/// CPU time of this thread, s (Linux `/proc`; NaN elsewhere): wall time on a shared
+/// machine depends on the load, CPU time much less.
+fn cpu_time() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/thread-self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the command name in parentheses; utime and stime are 14 and 15.
+    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    // Field k (1-based) is at index k - 3 after the ')'. Clock ticks are 100 Hz on Linux.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -44,7 +64,7 @@ fn main() {
     // cargo bench passes `--bench`; ignore arguments.
     let quick = std::env::var("BENCH_QUICK").is_ok_and(|v| v == "1");
     let reps = if quick { 1 } else { 3 };
-    println!("simulator benchmark: medians of {reps} runs (wall s per simulated s unless noted)");
+    println!("simulator benchmark: medians of {reps} runs");
     for &n in &sizes {
         if !run("pile") {
             break;
@@ -53,7 +73,7 @@ fn main() {
             particles: n,
             ..base()
         };
-        let mut t = Vec::new();
+        let (mut t, mut c) = (Vec::new(), Vec::new());
         for rep in 0..reps {
             let Ok(mut scene) = Scene::new(&cfg, 0.26, 0.0, rep as u64) else {
                 eprintln!("scene with {n} spheres failed");
@@ -63,13 +83,18 @@ fn main() {
                 scene.step();
             }
             let steps = (1.0 / cfg.dt).round() as usize;
-            let start = Instant::now();
+            let (start, c0) = (Instant::now(), cpu_time());
             for _ in 0..steps {
                 scene.step();
             }
             t.push(start.elapsed().as_secs_f64());
+            c.push(cpu_time() - c0);
         }
-        println!("pile {n:5}: {:.3} s per simulated s", median(t));
+        println!(
+            "pile {n:5}: {:.3} s wall, {:.3} s cpu per simulated s",
+            median(t),
+            median(c)
+        );
     }
     for &n in &sizes {
         if !run("pour") {
@@ -79,36 +104,44 @@ fn main() {
             particles: n,
             ..base()
         };
-        let mut t = Vec::new();
+        let (mut t, mut c) = (Vec::new(), Vec::new());
         for rep in 0..reps {
+            let c0 = cpu_time();
             let mut src = FixedActions {
                 grasp: 0.5,
                 pour: [0.0, 0.11],
             };
             let mut sink = CollectSink::default();
             match run_episode(&cfg, 100 + rep as u64, &mut src, &mut sink) {
-                Ok(s) => t.push(s.wall_time / s.duration),
+                Ok(s) => {
+                    t.push(s.wall_time / s.duration);
+                    c.push((cpu_time() - c0) / s.duration);
+                }
                 Err(e) => {
                     eprintln!("episode failed: {e}");
                     return;
                 }
             }
         }
-        println!("pour {n:5}: {:.3} s per simulated s", median(t));
+        println!(
+            "pour {n:5}: {:.3} s wall, {:.3} s cpu per simulated s",
+            median(t),
+            median(c)
+        );
     }
     if !run("episode") {
         return;
     }
     let cfg = base();
-    let mut t = Vec::new();
-    let mut d = Vec::new();
+    let (mut t, mut c, mut d) = (Vec::new(), Vec::new(), Vec::new());
     for rep in 0..if quick { 1 } else { 5 } {
         let mut src = RandomActions::new(rep, cfg.bounds.clone());
         let mut sink = CollectSink::default();
-        let start = Instant::now();
+        let (start, c0) = (Instant::now(), cpu_time());
         match run_episode(&cfg, rep, &mut src, &mut sink) {
             Ok(s) => {
                 t.push(start.elapsed().as_secs_f64());
+                c.push(cpu_time() - c0);
                 d.push(s.duration);
             }
             Err(e) => {
@@ -118,9 +151,10 @@ fn main() {
         }
     }
     println!(
-        "episode (defaults: {} spheres, {:.2} simulated s): {:.3} s wall",
+        "episode (defaults: {} spheres, {:.2} simulated s): {:.3} s wall, {:.3} s cpu",
         cfg.particles,
         median(d),
-        median(t)
+        median(t),
+        median(c)
     );
 }

@@ -60,6 +60,48 @@ pub trait TransitionSink {
     fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError>;
 }
 
+/// An action source and a transition sink in one object, e.g. a bus client that owns
+/// all its ports (which are not `Send`) and counts the transitions it has sent for
+/// its plan requests. Anything implementing both traits is one.
+pub trait EpisodeIo {
+    /// See [`ActionSource::actions`].
+    fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError>;
+    /// See [`TransitionSink::transition`].
+    fn transition(&mut self, t: &Transition) -> Result<(), BoxError>;
+    /// See [`TransitionSink::episode_end`].
+    fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError>;
+}
+
+impl<T: ActionSource + TransitionSink> EpisodeIo for T {
+    fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
+        ActionSource::actions(self, episode, stage, state)
+    }
+    fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
+        TransitionSink::transition(self, t)
+    }
+    fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError> {
+        TransitionSink::episode_end(self, s)
+    }
+}
+
+/// A separate source and sink seen as one [`EpisodeIo`].
+struct Split<'a> {
+    source: &'a mut dyn ActionSource,
+    sink: &'a mut dyn TransitionSink,
+}
+
+impl EpisodeIo for Split<'_> {
+    fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
+        self.source.actions(episode, stage, state)
+    }
+    fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
+        self.sink.transition(t)
+    }
+    fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError> {
+        self.sink.episode_end(s)
+    }
+}
+
 /// One transition of the chain.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Transition {
@@ -234,6 +276,16 @@ pub fn run_episode_with(
     source: &mut dyn ActionSource,
     sink: &mut dyn TransitionSink,
 ) -> Result<EpisodeSummary, SimError> {
+    run_episode_io(cfg, seed, opts, &mut Split { source, sink })
+}
+
+/// Runs one episode talking to a single [`EpisodeIo`] (e.g. a bus client).
+pub fn run_episode_io(
+    cfg: &SimConfig,
+    seed: u64,
+    opts: &EpisodeOptions<'_>,
+    io: &mut dyn EpisodeIo,
+) -> Result<EpisodeSummary, SimError> {
     let wall = Instant::now();
     let mut rng = StdRng::seed_from_u64(seed);
     let rx = sample(&mut rng, cfg.receiver_x);
@@ -244,7 +296,7 @@ pub fn run_episode_with(
         None => None,
     };
     let mut ep = Runner::new(cfg, scene, recorder);
-    let result = ep.run(opts.index, source, sink);
+    let result = ep.run(opts.index, io);
     if let Some(r) = ep.recorder.take() {
         r.finish()?;
     }
@@ -272,7 +324,7 @@ pub fn run_episode_with(
         stop_reason,
         guard_stopped: ep.guard_stopped,
     };
-    sink.episode_end(&summary).map_err(SimError::Sink)?;
+    io.episode_end(&summary).map_err(SimError::Sink)?;
     Ok(summary)
 }
 
@@ -444,12 +496,7 @@ impl<'c> Runner<'c> {
         (c.receiver as f64 / n, c.spilled as f64 / n)
     }
 
-    fn run(
-        &mut self,
-        episode: u64,
-        source: &mut dyn ActionSource,
-        sink: &mut dyn TransitionSink,
-    ) -> Result<RunOutput, SimError> {
+    fn run(&mut self, episode: u64, io: &mut dyn EpisodeIo) -> Result<RunOutput, SimError> {
         let cfg = self.cfg;
         let set = cfg.feature_set;
         let bounds = &cfg.bounds;
@@ -471,7 +518,7 @@ impl<'c> Runner<'c> {
 
         // Sub-process 0: grasp at height a0 and lift.
         self.stage_label = 1;
-        let mut a0 = source
+        let mut a0 = io
             .actions(episode, 0, &states[0])
             .map_err(SimError::Action)?;
         if a0.len() != 1 {
@@ -510,7 +557,7 @@ impl<'c> Runner<'c> {
         self.obs.grasp_height = wrist_local.z as f64 / g.src_height;
         self.observe_receiver();
         let x1 = features(set, 1, &self.obs)?;
-        self.emit(sink, episode, 0, &states[0], &a0, &x1)?;
+        self.emit(io, episode, 0, &states[0], &a0, &x1)?;
         counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
         states.push(x1);
@@ -518,7 +565,7 @@ impl<'c> Runner<'c> {
 
         // Sub-process 1: move the lip to the pouring point a1, approaching from above.
         self.stage_label = 2;
-        let mut a1 = source
+        let mut a1 = io
             .actions(episode, 1, &states[1])
             .map_err(SimError::Action)?;
         if a1.len() != 2 {
@@ -556,7 +603,7 @@ impl<'c> Runner<'c> {
         self.obs.collision = self.collision;
         self.observe_receiver();
         let x2 = features(set, 2, &self.obs)?;
-        self.emit(sink, episode, 1, &states[1], &a1, &x2)?;
+        self.emit(io, episode, 1, &states[1], &a1, &x2)?;
         counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
         states.push(x2);
@@ -577,7 +624,7 @@ impl<'c> Runner<'c> {
         );
         self.observe_receiver();
         let x3 = features(set, 3, &self.obs)?;
-        self.emit(sink, episode, 2, &states[2], &[], &x3)?;
+        self.emit(io, episode, 2, &states[2], &[], &x3)?;
         counts.push(c);
         raws.push(self.obs);
         states.push(x3);
@@ -591,7 +638,7 @@ impl<'c> Runner<'c> {
         self.obs.spilled = spilled;
         self.observe_receiver();
         let x4 = features(set, 4, &self.obs)?;
-        self.emit(sink, episode, 3, &states[3], &[], &x4)?;
+        self.emit(io, episode, 3, &states[3], &[], &x4)?;
         counts.push(c);
         raws.push(self.obs);
         states.push(x4);
@@ -601,7 +648,7 @@ impl<'c> Runner<'c> {
 
     fn emit(
         &self,
-        sink: &mut dyn TransitionSink,
+        io: &mut dyn EpisodeIo,
         episode: u64,
         stage: usize,
         x: &[f64],
@@ -616,7 +663,7 @@ impl<'c> Runner<'c> {
             y: y.to_vec(),
             sim_time: self.scene.time,
         };
-        sink.transition(&t).map_err(SimError::Sink)
+        io.transition(&t).map_err(SimError::Sink)
     }
 
     /// Tip until flow starts, hold while it flows, tip further when it stops; stop on

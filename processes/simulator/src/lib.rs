@@ -19,8 +19,9 @@ pub mod scene;
 
 pub use config::{ActionMode, SimConfig};
 pub use episode::{
-    ActionSource, BoxError, CollectSink, EpisodeOptions, EpisodeSummary, FixedActions,
-    RandomActions, SimError, Transition, TransitionSink, run_episode, run_episode_with,
+    ActionSource, BoxError, CollectSink, EpisodeIo, EpisodeOptions, EpisodeSummary, FixedActions,
+    RandomActions, SimError, StopReason, Transition, TransitionSink, run_episode, run_episode_io,
+    run_episode_with,
 };
 
 use anyhow::Context;

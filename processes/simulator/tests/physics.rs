@@ -213,3 +213,53 @@ fn thousand_spheres_fit_and_stay_put() {
     assert_eq!(c.source, 1000, "{c:?}");
     assert_eq!(c.in_walls, 0);
 }
+
+/// A bus client will be one object that both answers actions and receives transitions.
+#[derive(Default)]
+struct OneObject {
+    requests: Vec<(usize, usize)>,
+    transitions: usize,
+    summaries: usize,
+}
+
+impl tasklevel_simulator::ActionSource for OneObject {
+    fn actions(
+        &mut self,
+        _episode: u64,
+        stage: usize,
+        state: &[f64],
+    ) -> Result<Vec<f64>, tasklevel_simulator::BoxError> {
+        self.requests.push((stage, state.len()));
+        // Out of bounds on purpose: the episode clamps.
+        Ok(if stage == 0 {
+            vec![2.0]
+        } else {
+            vec![0.0, 0.11]
+        })
+    }
+}
+
+impl tasklevel_simulator::TransitionSink for OneObject {
+    fn transition(
+        &mut self,
+        _t: &tasklevel_simulator::Transition,
+    ) -> Result<(), tasklevel_simulator::BoxError> {
+        self.transitions += 1;
+        Ok(())
+    }
+    fn episode_end(&mut self, _s: &EpisodeSummary) -> Result<(), tasklevel_simulator::BoxError> {
+        self.summaries += 1;
+        Ok(())
+    }
+}
+
+#[test]
+fn single_io_object_and_clamped_actions() {
+    let cfg = cfg100();
+    let mut io = OneObject::default();
+    let opts = tasklevel_simulator::EpisodeOptions::default();
+    let s = tasklevel_simulator::run_episode_io(&cfg, 30, &opts, &mut io).unwrap();
+    assert_eq!(io.requests, vec![(0, 2), (1, 3)]);
+    assert_eq!((io.transitions, io.summaries), (4, 1));
+    assert_eq!(s.actions[0], vec![1.0]);
+}
