@@ -191,6 +191,17 @@ fn cases() -> Vec<Case> {
         });
     }
     {
+        let w = w.clone();
+        let x = DMatrix::from_fn(200, 32, |_, _| rng.random_range(-1.0..1.0));
+        let mut c = DMatrix::zeros(200, 32);
+        v.push(Case {
+            name: "part: W·X 200×200×32",
+            flops: 2.0 * 200.0 * 200.0 * 32.0,
+            target_us: f64::NAN,
+            run: Box::new(move || gemm(1.0, &w, Op::N, &x, Op::N, 0.0, black_box(&mut c))),
+        });
+    }
+    {
         let (d, h) = (x.clone(), x.clone());
         let mut c = DMatrix::zeros(200, 200);
         v.push(Case {
@@ -245,10 +256,12 @@ fn bench(c: &mut Criterion) {
 
 /// Our own median over repeated timed blocks, printed with FLOPs and GFLOP/s.
 fn summary() {
-    println!("\nsummary (median of 31 blocks; FLOPs = matrix products only):");
     println!(
-        "{:<42} {:>10} {:>10} {:>9} {:>8}",
-        "case", "median µs", "MFLOP", "GFLOP/s", "target"
+        "\nsummary (median and min of 31 blocks; FLOPs = matrix products only; GFLOP/s at the median):"
+    );
+    println!(
+        "{:<42} {:>10} {:>8} {:>9} {:>9} {:>12}",
+        "case", "median µs", "min µs", "MFLOP", "GFLOP/s", "target"
     );
     let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
     for mut case in cases()
@@ -288,9 +301,10 @@ fn summary() {
             )
         };
         println!(
-            "{:<42} {:>10.1} {:>10.2} {:>9.2} {:>8}",
+            "{:<42} {:>10.1} {:>8.1} {:>9.2} {:>9.2} {:>12}",
             case.name,
             med * 1e6,
+            times[0] * 1e6,
             case.flops / 1e6,
             case.flops / med / 1e9,
             target

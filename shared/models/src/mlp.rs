@@ -635,7 +635,25 @@ impl Mlp {
     /// gᵢᵀ ∂E[yᵢ]/∂μᵢ for each column, following a tape of [`propagate`](Self::propagate).
     pub fn vjp(&self, tape: &PropTape, g: &DMatrix<f64>) -> DMatrix<f64> {
         let nl = self.w.len();
-        let mut ga = matmul(&self.wt[nl - 1], Op::N, g, Op::N);
+        // Wide batches: plain products on the cached transposes (fastest kernel). One or
+        // two inputs: dot products on W itself, so the transposes need not be pulled
+        // into cache (the products are memory-bound then).
+        let narrow = g.ncols() <= 2;
+        let wt = |l: usize, x: &DMatrix<f64>| {
+            if narrow {
+                matmul(&self.w[l], Op::T, x, Op::N)
+            } else {
+                matmul(&self.wt[l], Op::N, x, Op::N)
+            }
+        };
+        let w2t = |l: usize, x: &DMatrix<f64>| {
+            if narrow {
+                matmul(&self.w2[l], Op::T, x, Op::N)
+            } else {
+                matmul(&self.w2t[l], Op::N, x, Op::N)
+            }
+        };
+        let mut ga = wt(nl - 1, g);
         let mut gu: Option<DMatrix<f64>> = None;
         let use_var = tape.mode == GradientMode::Exact && !tape.deterministic;
         for l in (0..nl - 1).rev() {
@@ -653,11 +671,11 @@ impl Mlp {
                 gv = Some(gvv);
             }
             if l == 0 {
-                return matmul(&self.wt[0], Op::N, &gm, Op::N);
+                return wt(0, &gm);
             }
-            ga = matmul(&self.wt[l], Op::N, &gm, Op::N);
+            ga = wt(l, &gm);
             // The input layer's variance does not depend on μ: no adjoint needed there.
-            gu = gv.map(|gv| matmul(&self.w2t[l], Op::N, &gv, Op::N));
+            gu = gv.map(|gv| w2t(l, &gv));
         }
         // Unreachable for nets with ≥ 1 hidden layer (checked at construction).
         DMatrix::zeros(self.input_dim(), g.ncols())

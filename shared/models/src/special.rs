@@ -254,7 +254,7 @@ pub fn relu_moments_slice(which: SpecialFns, m: &[f64], v: &[f64], out: &mut Mom
                     unsafe { kernel_avx512(m, v, out) };
                     return;
                 }
-                if std::is_x86_feature_detected!("avx2") {
+                if crate::simd::level() == crate::simd::Level::Avx2 {
                     // SAFETY: the CPU supports AVX2 (checked just above), which is the
                     // only requirement of the target-feature function.
                     unsafe { kernel_avx2(m, v, out) };

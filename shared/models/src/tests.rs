@@ -977,3 +977,27 @@ fn bad_inputs_are_errors_not_panics() {
     assert_eq!(c, p.cov[0]);
     let _ = TrainConfig::paper();
 }
+
+#[test]
+fn fast_preset_online_run_is_quick() {
+    // The system tests' use: ~10 episodes × 4 stages of add-then-retrain on small nets.
+    let mut nn = StochasticNn::new(5, 4, NnConfig::fast(1)).unwrap();
+    let mut rng = StdRng::seed_from_u64(3);
+    let t0 = std::time::Instant::now();
+    let mut last = None;
+    for _ in 0..40 {
+        let x: Vec<f64> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let y = [
+            x[0] + x[1] * x[2],
+            (2.0 * x[3]).sin(),
+            x[4].abs(),
+            0.1 * x[0],
+        ];
+        last = Some(nn.update(&x, &y).unwrap());
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    println!("fast preset: 40 online updates in {secs:.2} s; last {last:?}");
+    assert!(nn.is_predictable() && nn.num_train() == 38);
+    let (m, c) = nn.predict_one(&[0.1, 0.2, 0.3, 0.4, 0.5], None).unwrap();
+    assert!(m.iter().all(|v| v.is_finite()) && c.iter().all(|v| v.is_finite()));
+}
