@@ -5,8 +5,10 @@
 //! simulator has sent, so the planner answers with models trained on all of them; with
 //! the seeds below a run is reproducible whatever the process timing.
 
-use crate::episode::{BoxError, EpisodeIo, EpisodeOptions, EpisodeSummary, Transition, run_episode_io};
 use crate::SimConfig;
+use crate::episode::{
+    BoxError, EpisodeIo, EpisodeOptions, EpisodeSummary, Transition, run_episode_io,
+};
 use anyhow::{Context, Result, bail};
 use std::time::Duration;
 use tasklevel_bus::{Bus, PlanClient, Publisher, ReliableSender, WaitMode};
@@ -118,7 +120,11 @@ impl BusEpisodeIo {
             header: Header::new(self.opts.source, 0, episode, stage as u32, 0.0),
             state: StateVec::from_slice(state).context("state longer than the message allows")?,
             num_stages: tasklevel_task::NUM_SUBPROCESSES as u32,
-            flags: if self.opts.lock_step { PLAN_FLAG_LOCK_STEP } else { 0 },
+            flags: if self.opts.lock_step {
+                PLAN_FLAG_LOCK_STEP
+            } else {
+                0
+            },
             samples_sent: self.samples_sent,
             reward_params: FixedVec::from_slice(&[self.target]).context("reward params")?,
             deadline_ms: self.opts.plan_timeout.as_millis().min(u32::MAX as u128) as u32,
@@ -130,10 +136,16 @@ impl BusEpisodeIo {
             .request(&self.bus, req, self.opts.plan_timeout, WaitMode::Blocking)
             .with_context(|| format!("plan for episode {episode} stage {stage}"))?;
         if resp.flags & PLAN_RESP_INVALID_REQUEST != 0 {
-            bail!("the planner refused the request of episode {episode} stage {stage} (see its log)");
+            bail!(
+                "the planner refused the request of episode {episode} stage {stage} (see its log)"
+            );
         }
         if resp.flags & PLAN_RESP_TIMED_OUT != 0 {
-            tracing::warn!(episode, stage, "planner answered after its lock-step timeout");
+            tracing::warn!(
+                episode,
+                stage,
+                "planner answered after its lock-step timeout"
+            );
         }
         Ok(resp)
     }
@@ -148,7 +160,9 @@ impl EpisodeIo for BusEpisodeIo {
             .map(|a: &ActionVec| a.as_slice().to_vec())
             .unwrap_or_default();
         if a.is_empty() {
-            return Err(format!("the plan for episode {episode} has no action for stage {stage}").into());
+            return Err(
+                format!("the plan for episode {episode} has no action for stage {stage}").into(),
+            );
         }
         self.plans.exploratory |= resp.exploratory_stages & (1 << stage);
         self.plans.plan_time_us += resp.stats.plan_time_us;

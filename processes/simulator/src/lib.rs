@@ -8,9 +8,10 @@
 //! - [`record`], [`render`]: per-frame recordings and PNG frames of them.
 //!
 //! Standalone mode (`simulator --standalone`) uses a built-in action source (random or
-//! fixed actions); bus mode (the default once wired) plugs a bus client into the same
-//! two traits.
+//! fixed actions); bus mode (the default, [`bus_mode`]) plugs a bus client into the
+//! same episode runner: plans from the planner, transitions to the learner.
 
+pub mod bus_mode;
 pub mod config;
 pub mod episode;
 pub mod record;
@@ -118,6 +119,21 @@ pub struct RunArgs {
     /// Only warnings and errors.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Bus mode: run directory of the run (given by the launcher; unused so far).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Bus mode: first episode index (a restarted simulator continues the run).
+    #[arg(long, default_value_t = 0)]
+    pub start_episode: u64,
+    /// Bus mode: sender id in message headers.
+    #[arg(long, default_value_t = 1)]
+    pub source: u32,
+    /// Bus mode: do not ask for lock-step plans (the planner uses what it has).
+    #[arg(long)]
+    pub free_running: bool,
+    /// Bus mode: longest wait for a plan or for the learner, seconds.
+    #[arg(long, default_value_t = 180.0)]
+    pub plan_timeout: f64,
 }
 
 fn parse_floats<const N: usize>(s: &str) -> Result<[f64; N], String> {
@@ -279,13 +295,25 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         None => {
             let cfg = cli.run.config()?;
-            if !cli.run.standalone {
-                anyhow::bail!(
-                    "bus mode is not yet wired (the IPC layer is being added); run with --standalone"
-                );
+            if cli.run.standalone {
+                run_standalone(&cfg, cli.run.record.as_deref(), cli.run.quiet)?;
+                return Ok(());
             }
-            run_standalone(&cfg, cli.run.record.as_deref(), cli.run.quiet)?;
-            Ok(())
+            if cli.run.record.is_some() {
+                anyhow::bail!("--record works in --standalone mode only");
+            }
+            if !(cli.run.plan_timeout.is_finite() && cli.run.plan_timeout > 0.0) {
+                anyhow::bail!("--plan-timeout must be a positive number of seconds");
+            }
+            bus_mode::run_on_bus(
+                &cfg,
+                bus_mode::BusOptions {
+                    source: cli.run.source,
+                    lock_step: !cli.run.free_running,
+                    plan_timeout: std::time::Duration::from_secs_f64(cli.run.plan_timeout),
+                    start_episode: cli.run.start_episode,
+                },
+            )
         }
     }
 }
