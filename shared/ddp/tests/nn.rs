@@ -77,32 +77,62 @@ fn ddp_within_one_percent_of_grid_on_nn_chains() {
     let planner = DdpPlanner::default();
     let grid = GridSearch::new(21);
     let mut worst: f64 = f64::NEG_INFINITY;
-    for seed in 0..4u64 {
+    let mut worst_range: f64 = f64::NEG_INFINITY;
+    for seed in 0..12u64 {
         let chain = nn_chain(100 + seed, &[32, 32], 40, 600, false);
         for x0 in [[0.2, -0.4], [-0.7, 0.5]] {
             let g = grid.plan(&chain, 0, &x0, EvalConfig::default()).unwrap();
             let d = planner.plan(&chain, 0, &x0, &[]).unwrap();
             let gap = relative_gap(d.value, g.value);
             worst = worst.max(gap);
+            // Also on the scale of the problem: the gap over the grid's range of J.
+            let ev = Evaluator::new(&chain, 0, &x0, EvalConfig::default()).unwrap();
+            worst_range = worst_range.max((g.value - d.value) / (g.value - grid_min(&ev)));
             println!(
                 "seed {seed} x0 {x0:?}: grid J {:.6} ({} plans), DDP J {:.6} ({} evaluations, {} iterations), gap {gap:.2e}",
                 g.value, g.stats.evaluations, d.value, d.stats.evaluations, d.stats.iterations
             );
             assert_eq!(g.stats.evaluations, 21 * 21 * 21 + 1);
             assert!(gap <= 0.01, "DDP J {} vs grid J {}", d.value, g.value);
-            // Re-plan at stage 1 from the predicted mean: no worse than keeping the plan.
+            // Re-plan at stage 1 from the predicted mean: no worse than keeping the old
+            // stage-1 action (the warm start) from that observed state.
             let x1 = d.state(1).unwrap().mean.as_slice().to_vec();
             let r = planner.replan(&chain, 1, &x1, &d, &[]).unwrap();
+            let keep = Evaluator::new(&chain, 1, &x1, EvalConfig::default())
+                .unwrap()
+                .evaluate(&DMatrix::from_column_slice(
+                    2,
+                    1,
+                    d.action(1).unwrap().as_slice(),
+                ))
+                .unwrap()
+                .value[0];
             assert!(
-                r.value >= d.value - 1e-9 * (1.0 + d.value.abs()),
-                "re-plan {} vs plan {}",
-                r.value,
-                d.value
+                r.value >= keep,
+                "re-plan {} vs keeping the plan {keep}",
+                r.value
             );
             assert_eq!(r.action(0), None);
         }
     }
-    println!("worst relative gap to the grid: {worst:.2e}");
+    println!(
+        "worst relative gap to the grid: {worst:.2e} (on the grid's range of J: {worst_range:.2e})"
+    );
+}
+
+/// The lowest J on the 21³ grid.
+fn grid_min(ev: &Evaluator<'_>) -> f64 {
+    let (lo, hi) = ev.param_bounds();
+    let g = 21;
+    let p = DMatrix::from_fn(3, g * g * g, |i, j| {
+        let k = (j / g.pow(i as u32)) % g;
+        lo[i] + (hi[i] - lo[i]) * k as f64 / (g - 1) as f64
+    });
+    ev.evaluate(&p)
+        .unwrap()
+        .value
+        .into_iter()
+        .fold(f64::INFINITY, f64::min)
 }
 
 #[test]
