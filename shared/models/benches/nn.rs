@@ -254,14 +254,23 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-/// Our own median over repeated timed blocks, printed with FLOPs and GFLOP/s.
+/// Time this thread has spent on a CPU (ns), from /proc/thread-self/schedstat: unlike
+/// wall time it does not count the time the scheduler gave to other processes, which on
+/// this shared 2-core machine is often more than half.
+fn cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
+/// Our own medians over repeated timed blocks (wall and on-CPU time), printed with
+/// FLOPs and GFLOP/s.
 fn summary() {
     println!(
-        "\nsummary (median and min of 31 blocks; FLOPs = matrix products only; GFLOP/s at the median):"
+        "\nsummary (31 blocks of ~20 ms; wall = elapsed, cpu = this thread on a CPU; FLOPs = matrix products only; GFLOP/s at the cpu median):"
     );
     println!(
-        "{:<42} {:>10} {:>8} {:>9} {:>9} {:>12}",
-        "case", "median µs", "min µs", "MFLOP", "GFLOP/s", "target"
+        "{:<42} {:>9} {:>8} {:>9} {:>8} {:>8} {:>12}",
+        "case", "wall med", "wall min", "cpu med", "MFLOP", "GFLOP/s", "target (cpu)"
     );
     let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
     for mut case in cases()
@@ -276,24 +285,34 @@ fn summary() {
             reps += 1;
         }
         let per_block = (reps / 5).max(1);
-        let mut times: Vec<f64> = (0..31)
-            .map(|_| {
-                let t = Instant::now();
-                for _ in 0..per_block {
-                    (case.run)();
-                }
-                t.elapsed().as_secs_f64() / per_block as f64
-            })
-            .collect();
-        times.sort_by(f64::total_cmp);
-        let med = times[times.len() / 2];
+        let mut wall = Vec::new();
+        let mut cpu = Vec::new();
+        for _ in 0..31 {
+            let c0 = cpu_ns();
+            let t = Instant::now();
+            for _ in 0..per_block {
+                (case.run)();
+            }
+            wall.push(t.elapsed().as_secs_f64() / per_block as f64);
+            if let (Some(a), Some(b)) = (c0, cpu_ns()) {
+                cpu.push((b - a) as f64 * 1e-9 / per_block as f64);
+            }
+        }
+        wall.sort_by(f64::total_cmp);
+        cpu.sort_by(f64::total_cmp);
+        let wmed = wall[wall.len() / 2];
+        let cmed = if cpu.is_empty() {
+            wmed
+        } else {
+            cpu[cpu.len() / 2]
+        };
         let target = if case.target_us.is_nan() {
             "-".to_string()
         } else {
             format!(
                 "≤{} {}",
                 case.target_us,
-                if med * 1e6 <= case.target_us {
+                if cmed * 1e6 <= case.target_us {
                     "met"
                 } else {
                     "MISSED"
@@ -301,12 +320,13 @@ fn summary() {
             )
         };
         println!(
-            "{:<42} {:>10.1} {:>8.1} {:>9.2} {:>9.2} {:>12}",
+            "{:<42} {:>9.1} {:>8.1} {:>9.1} {:>8.2} {:>8.2} {:>12}",
             case.name,
-            med * 1e6,
-            times[0] * 1e6,
+            wmed * 1e6,
+            wall[0] * 1e6,
+            cmed * 1e6,
             case.flops / 1e6,
-            case.flops / med / 1e9,
+            case.flops / cmed / 1e9,
             target
         );
     }

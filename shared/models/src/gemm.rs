@@ -204,9 +204,7 @@ fn axpy_tile<const MR: usize, const NR: usize>(
 ) {
     let mut acc = [[0.0f64; MR]; NR];
     for p in 0..k {
-        let col: &[f64; MR] = a[p * m + i0..p * m + i0 + MR]
-            .try_into()
-            .unwrap_or(&[0.0; MR]);
+        let col = &a[p * m + i0..p * m + i0 + MR];
         for j in 0..NR {
             let bj = b[p * rsb + (q0 + j) * csb];
             for i in 0..MR {

@@ -560,11 +560,9 @@ impl Mlp {
                     };
                     let mut d: Vec<DMatrix<f64>> = Vec::new();
                     if want > 0 {
-                        let mut d4: Vec<DMatrix<f64>> =
-                            (0..4).map(|_| DMatrix::zeros(h, n)).collect();
-                        let [d0, d1, d2, d3] = &mut d4[..] else {
-                            unreachable!()
-                        };
+                        let mut d4: [DMatrix<f64>; 4] =
+                            std::array::from_fn(|_| DMatrix::zeros(h, n));
+                        let [d0, d1, d2, d3] = &mut d4;
                         let mut out = MomentOut {
                             mean: a.as_mut_slice(),
                             var: u.as_mut_slice(),
@@ -576,7 +574,7 @@ impl Mlp {
                             ]),
                         };
                         relu_moments_slice(fns, m.as_slice(), vv.as_slice(), &mut out);
-                        d = d4;
+                        d = Vec::from(d4);
                     } else {
                         let mut out = MomentOut {
                             mean: a.as_mut_slice(),

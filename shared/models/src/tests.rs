@@ -975,6 +975,11 @@ fn bad_inputs_are_errors_not_panics() {
         .unwrap();
     assert_eq!(m, p.mean.column(0).into_owned());
     assert_eq!(c, p.cov[0]);
+    // An empty batch is a valid, empty answer.
+    let empty = nn
+        .predict(&GaussianBatch::deterministic(DMatrix::zeros(3, 0)))
+        .unwrap();
+    assert_eq!((empty.mean.shape(), empty.cov.len()), ((2, 0), 0));
     let _ = TrainConfig::paper();
 }
 
