@@ -370,3 +370,101 @@ impl ChainBuilder {
         Ok(chain)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::linear::LinearGaussianModel;
+    use crate::reward::QuadraticReward;
+    use nalgebra::DMatrix;
+    use rand::SeedableRng;
+
+    fn model(din: usize, dout: usize) -> Arc<dyn StochasticModel> {
+        Arc::new(
+            LinearGaussianModel::new(
+                DMatrix::zeros(dout, din),
+                DVector::zeros(dout),
+                DMatrix::zeros(dout, dout),
+            )
+            .unwrap(),
+        )
+    }
+
+    #[test]
+    fn bounds_clip_contain_sample() {
+        let b = Bounds::new(vec![0.0, -1.0], vec![1.0, 1.0]).unwrap();
+        let mut a = [2.0, f64::NAN];
+        b.clip(&mut a);
+        assert_eq!(a, [1.0, -1.0]);
+        assert!(b.contains(&a) && !b.contains(&[0.5]) && !b.contains(&[0.5, 1.5]));
+        assert_eq!(b.center().as_slice(), &[0.5, 0.0]);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        for _ in 0..100 {
+            assert!(b.contains(b.sample(&mut rng).as_slice()));
+        }
+        assert!(Bounds::new(vec![], vec![]).is_err());
+        assert!(Bounds::new(vec![0.0], vec![1.0, 2.0]).is_err());
+    }
+
+    #[test]
+    fn builder_checks_dimensions() {
+        let ok = Chain::builder(vec![2, 3, 1])
+            .model(0, model(3, 3))
+            .action(0, Bounds::unit(1).unwrap())
+            .model(1, model(3, 1))
+            .reward(
+                2,
+                Arc::new(QuadraticReward::target(vec![0.0], vec![1.0]).unwrap()),
+            )
+            .build()
+            .unwrap();
+        assert_eq!(ok.n_stages(), 2);
+        assert_eq!((ok.action_dim(0), ok.action_dim(1)), (1, 0));
+        assert_eq!(ok.n_action_params(0), 1);
+        assert_eq!(ok.n_action_params(1), 0);
+        assert!(ok.ready_from(0).is_ok());
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let a = ok.random_actions(0, &mut rng);
+        assert!(a[0].is_some() && a[1].is_none());
+        // Model input must be state + action.
+        let bad = Chain::builder(vec![2, 3])
+            .model(0, model(2, 3))
+            .action(0, Bounds::unit(1).unwrap())
+            .build();
+        assert!(matches!(bad, Err(DdpError::InvalidChain(_))));
+        // Output must match the next state.
+        assert!(
+            Chain::builder(vec![2, 3])
+                .model(0, model(2, 2))
+                .build()
+                .is_err()
+        );
+        // Stage out of range, duplicates, empty chains, zero dimensions.
+        assert!(
+            Chain::builder(vec![2, 3])
+                .action(1, Bounds::unit(1).unwrap())
+                .build()
+                .is_err()
+        );
+        assert!(
+            Chain::builder(vec![2, 3])
+                .model(0, model(2, 3))
+                .model(0, model(2, 3))
+                .build()
+                .is_err()
+        );
+        assert!(Chain::builder(vec![2]).build().is_err());
+        assert!(Chain::builder(vec![2, 0]).build().is_err());
+        // Missing models are allowed until planning.
+        let partial = Chain::builder(vec![2, 3]).build().unwrap();
+        assert!(matches!(
+            partial.ready_from(0),
+            Err(DdpError::MissingModel(0))
+        ));
+        assert!(matches!(
+            partial.ready_from(1),
+            Err(DdpError::StageOutOfRange { .. })
+        ));
+    }
+}

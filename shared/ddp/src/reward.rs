@@ -225,3 +225,36 @@ impl Reward for FnReward {
         self.hessian.as_ref().map(|h| h(x))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn quadratic_value_gradient_and_moments() {
+        let r = QuadraticReward::target(vec![0.5, 0.0], vec![100.0, 1.0]).unwrap();
+        assert_eq!(r.value(&[0.5, 0.0]), 0.0);
+        assert!((r.value(&[0.4, 0.2]) - (-100.0 * 0.01 - 0.04)).abs() < 1e-12);
+        let g = r.gradient(&[0.4, 0.2]);
+        assert!((g[0] - 20.0).abs() < 1e-12 && (g[1] + 0.4).abs() < 1e-12);
+        // E = R(μ) + ½ tr(HΣ) = R(μ) − Σ w_i Σ_ii; Var = gᵀΣg + ½ tr(HΣHΣ).
+        let cov = DMatrix::from_diagonal(&DVector::from_vec(vec![0.01, 0.04]));
+        let m = r.gaussian_moments(&[0.4, 0.2], &cov).unwrap();
+        assert!((m.mean - (-1.04 - 100.0 * 0.01 - 0.04)).abs() < 1e-12);
+        let var = 400.0 * 0.01 + 0.16 * 0.04 + 0.5 * (200.0f64.powi(2) * 1e-4 + 4.0 * 0.0016);
+        assert!((m.var - var).abs() < 1e-12);
+        // General form with a non-symmetric H (symmetrised).
+        let q = QuadraticReward::new(
+            1.0,
+            vec![1.0, 0.0],
+            DMatrix::from_row_slice(2, 2, &[-2.0, 1.0, 0.0, -2.0]),
+        )
+        .unwrap();
+        assert_eq!(q.h()[(0, 1)], 0.5);
+        assert!((q.value(&[1.0, 1.0]) - (1.0 + 1.0 + 0.5 * (-2.0 + 1.0 - 2.0))).abs() < 1e-12);
+        assert!(QuadraticReward::target(vec![0.0], vec![1.0, 2.0]).is_err());
+        assert!(QuadraticReward::new(0.0, vec![1.0], DMatrix::zeros(2, 2)).is_err());
+        assert!(QuadraticReward::new(f64::NAN, vec![1.0], DMatrix::zeros(1, 1)).is_err());
+    }
+}
