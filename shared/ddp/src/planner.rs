@@ -112,7 +112,7 @@ pub struct DdpConfig {
     /// this. Default 1e-12.
     pub gradient_tolerance: f64,
     /// A start stops after `patience` consecutive trials changing `J` by at most
-    /// `value_tolerance · (1 + |J|)`. Default 1e-8.
+    /// `value_tolerance · (1 + |J|)`. Default 1e-7.
     pub value_tolerance: f64,
     /// See `value_tolerance`. Default 2.
     pub patience: usize,
@@ -122,7 +122,7 @@ pub struct DdpConfig {
     /// how the predicted covariances move with the actions (the model interface has
     /// vector-Jacobian products of the mean only); near an optimum where the
     /// uncertainty terms dominate `J` its gradient can point the wrong way, and this
-    /// phase finds the true local optimum. 0 disables it. Default 1e-5.
+    /// phase finds the true local optimum. 0 disables it. Default 1e-4.
     pub fd_step: f64,
     /// Only starts whose value ranks among the best `fd_starts` when their backward
     /// phase ends enter the finite-difference phase. Default 2.
@@ -149,9 +149,9 @@ impl Default for DdpConfig {
             max_iterations: 100,
             step_tolerance: 1e-9,
             gradient_tolerance: 1e-12,
-            value_tolerance: 1e-8,
+            value_tolerance: 1e-7,
             patience: 2,
-            fd_step: 1e-5,
+            fd_step: 1e-4,
             fd_starts: 2,
             seed: 0,
             fixed_work: false,
