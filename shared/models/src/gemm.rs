@@ -82,7 +82,9 @@ pub fn gemm(
                 }
                 return;
             }
-            (Op::T, Op::N) => {
+            // The portable dot kernel measured 6.6 GFLOP/s under AVX2 (spilled
+            // accumulators): there matrixmultiply is used instead.
+            (Op::T, Op::N) if simd::level() == simd::Level::Avx512 => {
                 let args = (
                     k,
                     m,
@@ -93,16 +95,11 @@ pub fn gemm(
                     beta,
                     c.as_mut_slice(),
                 );
-                if simd::level() == simd::Level::Avx512 {
-                    // SAFETY: as above.
-                    unsafe { dot_avx512(args) }
-                } else {
-                    // SAFETY: as above.
-                    unsafe { dot_avx2(args) }
-                }
+                // SAFETY: AVX-512F, AVX2 and FMA were detected on this CPU.
+                unsafe { dot_avx512(args) }
                 return;
             }
-            (Op::T, Op::T) => {}
+            _ => {}
         }
     }
     let rsc = 1isize;
@@ -169,12 +166,6 @@ fn axpy_avx2(x: AxpyArgs<'_>) {
 #[target_feature(enable = "avx2,fma,avx512f")]
 fn dot_avx512(x: DotArgs<'_>) {
     avx512::dot(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn dot_avx2(x: DotArgs<'_>) {
-    dot_gemm::<4>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7)
 }
 
 #[inline(always)]
@@ -299,85 +290,6 @@ fn axpy_gemm<const MR: usize, const NR: usize>(
         let r = axpy_rows::<MR, 1>(0, q, m, k, a, b, rsb, csb, alpha, beta, c);
         let r = if r == 0 { 0 } else { r };
         axpy_scalar(r, q, q + 1, m, k, a, b, rsb, csb, alpha, beta, c);
-    }
-}
-
-/// C (k × n) = α·Aᵀ·B + β·C, A column-major `len × k`, B column-major `len × n`:
-/// dot products of columns, tiled 4 × 2 with W-lane partial sums.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn dot_gemm<const W: usize>(
-    len: usize,
-    k: usize,
-    n: usize,
-    a: &[f64],
-    b: &[f64],
-    alpha: f64,
-    beta: f64,
-    c: &mut [f64],
-) {
-    const P: usize = 4;
-    const Q: usize = 2;
-    let lfull = len / W * W;
-    let dot_tail = |p: usize, q: usize| -> f64 {
-        let mut s = 0.0;
-        for i in lfull..len {
-            s = a[p * len + i].mul_add(b[q * len + i], s);
-        }
-        s
-    };
-    let mut q0 = 0;
-    while q0 < n {
-        let qn = (n - q0).min(Q);
-        let mut p0 = 0;
-        while p0 < k {
-            let pn = (k - p0).min(P);
-            if pn == P && qn == Q {
-                let mut acc = [[[0.0f64; W]; Q]; P];
-                let mut i = 0;
-                while i < lfull {
-                    let mut av = [[0.0f64; W]; P];
-                    for (pp, v) in av.iter_mut().enumerate() {
-                        v.copy_from_slice(&a[(p0 + pp) * len + i..(p0 + pp) * len + i + W]);
-                    }
-                    let mut bv = [[0.0f64; W]; Q];
-                    for (qq, v) in bv.iter_mut().enumerate() {
-                        v.copy_from_slice(&b[(q0 + qq) * len + i..(q0 + qq) * len + i + W]);
-                    }
-                    for pp in 0..P {
-                        for qq in 0..Q {
-                            for l in 0..W {
-                                acc[pp][qq][l] = av[pp][l].mul_add(bv[qq][l], acc[pp][qq][l]);
-                            }
-                        }
-                    }
-                    i += W;
-                }
-                for pp in 0..P {
-                    for qq in 0..Q {
-                        let s: f64 = acc[pp][qq].iter().sum::<f64>() + dot_tail(p0 + pp, q0 + qq);
-                        store(&mut c[(q0 + qq) * k + p0 + pp], alpha, beta, s);
-                    }
-                }
-            } else {
-                for pp in p0..p0 + pn {
-                    for qq in q0..q0 + qn {
-                        let mut acc = [0.0f64; W];
-                        let mut i = 0;
-                        while i < lfull {
-                            for l in 0..W {
-                                acc[l] = a[pp * len + i + l].mul_add(b[qq * len + i + l], acc[l]);
-                            }
-                            i += W;
-                        }
-                        let s: f64 = acc.iter().sum::<f64>() + dot_tail(pp, qq);
-                        store(&mut c[qq * k + pp], alpha, beta, s);
-                    }
-                }
-            }
-            p0 += pn;
-        }
-        q0 += qn;
     }
 }
 

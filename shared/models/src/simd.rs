@@ -44,10 +44,15 @@ pub fn level() -> Level {
 fn detect() -> Level {
     #[cfg(target_arch = "x86_64")]
     {
+        // TASKLEVEL_NO_SIMD=1 forces the portable path, TASKLEVEL_SIMD=avx2 the AVX2 one
+        // (to test them on an AVX-512 machine).
         if std::env::var_os("TASKLEVEL_NO_SIMD").is_some() {
             return Level::Base;
         }
         let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        if avx2 && std::env::var("TASKLEVEL_SIMD").is_ok_and(|v| v == "avx2") {
+            return Level::Avx2;
+        }
         if avx2 && std::is_x86_feature_detected!("avx512f") {
             return Level::Avx512;
         }
