@@ -18,7 +18,6 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 use tasklevel_ddp::*;
-use tasklevel_models::StochasticNn;
 
 const X0: [f64; 2] = [0.2, -0.4];
 
@@ -50,31 +49,46 @@ fn macs_per_column(sizes: &[Vec<usize>], with_backward: bool) -> f64 {
     total
 }
 
-fn median_time(mut f: impl FnMut(), reps: usize) -> Duration {
-    let mut t: Vec<Duration> = (0..reps)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed()
-        })
-        .collect();
-    t.sort();
-    t[reps / 2]
+/// On-CPU time of the calling thread (from /proc/thread-self/schedstat, ns), so that
+/// results can be read beside wall time on a shared machine.
+fn thread_cpu() -> Option<Duration> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(Duration::from_nanos(ns))
+}
+
+/// Median wall time and median on-CPU time of `reps` runs.
+fn median_time(mut f: impl FnMut(), reps: usize) -> (Duration, Option<Duration>) {
+    let mut wall = Vec::with_capacity(reps);
+    let mut cpu = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let c0 = thread_cpu();
+        let s = Instant::now();
+        f();
+        wall.push(s.elapsed());
+        if let (Some(a), Some(b)) = (c0, thread_cpu()) {
+            cpu.push(b.saturating_sub(a));
+        }
+    }
+    wall.sort();
+    cpu.sort();
+    (wall[reps / 2], cpu.get(cpu.len() / 2).copied())
+}
+
+fn ms(d: Option<Duration>) -> String {
+    d.map_or("n/a".into(), |d| format!("{:.1} ms", d.as_secs_f64() * 1e3))
 }
 
 fn bench(c: &mut Criterion) {
     let chain = nn_chain(1, &[200, 200, 200], 40, 300, false);
     let sizes: Vec<Vec<usize>> = (0..4)
         .map(|n| {
-            let m = chain.model(n).unwrap();
-            let _ = m; // the sizes come from the construction below
             let mut s = vec![DIMS[n] + ACTION_DIMS[n]];
             s.extend([200, 200, 200]);
             s.push(DIMS[n + 1]);
             s
         })
         .collect();
-    let _ = std::any::type_name::<StochasticNn>();
 
     let t = Instant::now();
     let grid = GridSearch::new(21)
@@ -95,19 +109,22 @@ fn bench(c: &mut Criterion) {
     assert_eq!(p.stats.iterations, 50);
     let grad_cols = (p.stats.evaluations - 1) as f64; // the last one is forward only
     let flops = 2.0 * (grad_cols * macs_per_column(&sizes, true) + macs_per_column(&sizes, false));
-    let med = median_time(
+    let (med, cpu) = median_time(
         || {
             black_box(fixed.plan(&chain, 0, &X0, &[]).unwrap());
         },
         11,
     );
+    let best = cpu.unwrap_or(med).min(med);
     println!(
         "fixed work 16 starts x 50 iterations: {} plan columns, {:.3} GFLOP (matrix products), \
-         median {:.1} ms -> {:.1} GFLOP/s; J {:.6} (gap to grid {:.2e})",
+         median wall {:.1} ms, on-CPU {} -> {:.1} GFLOP/s (wall), {:.1} GFLOP/s (on-CPU); J {:.6} (gap to grid {:.2e})",
         p.stats.evaluations,
         flops * 1e-9,
         med.as_secs_f64() * 1e3,
+        ms(cpu),
         flops * 1e-9 / med.as_secs_f64(),
+        flops * 1e-9 / best.as_secs_f64(),
         p.value,
         relative_gap(p.value, grid.value)
     );
@@ -143,15 +160,27 @@ fn bench(c: &mut Criterion) {
         }
         cap += 1;
     };
-    let med = median_time(
+    let (med, cpu) = median_time(
         || {
             black_box(ttq.plan(&chain, 0, &X0, &[]).unwrap());
         },
         11,
     );
     println!(
-        "time to quality (median of 11): {:.1} ms",
-        med.as_secs_f64() * 1e3
+        "time to quality (median of 11): wall {:.1} ms, on-CPU {}",
+        med.as_secs_f64() * 1e3,
+        ms(cpu)
+    );
+    let (med, cpu) = median_time(
+        || {
+            black_box(default.plan(&chain, 0, &X0, &[]).unwrap());
+        },
+        5,
+    );
+    println!(
+        "default config to its own stop (median of 5): wall {:.1} ms, on-CPU {}",
+        med.as_secs_f64() * 1e3,
+        ms(cpu)
     );
 
     let mut g = c.benchmark_group("plan");
