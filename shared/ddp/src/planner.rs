@@ -633,10 +633,38 @@ impl DdpPlanner {
             if trials.is_empty() {
                 break;
             }
-            let params = to_params(&trials.iter().collect::<Vec<_>>());
-            let (eval, grad) = evaluator.evaluate_with_gradient(&params)?;
+            // Columns whose backward-pass gradient is used go through one batch with tape
+            // and backward pass; finite-difference columns through a forward-only batch.
+            let mut needs_backward = vec![false; trials.len()];
+            for &(idx, first, _) in &owners {
+                if !starts[idx].fd || !starts[idx].active {
+                    needs_backward[first] = true;
+                }
+            }
+            let (bw, fw): (Vec<usize>, Vec<usize>) =
+                (0..trials.len()).partition(|c| needs_backward[*c]);
+            let mut values = vec![f64::NEG_INFINITY; trials.len()];
+            let mut grad_col = vec![usize::MAX; trials.len()];
+            let mut grad = DMatrix::zeros(p, 0);
+            if !bw.is_empty() {
+                let params = to_params(&bw.iter().map(|c| &trials[*c]).collect::<Vec<_>>());
+                let (eval, g) = evaluator.evaluate_with_gradient(&params)?;
+                for (k, c) in bw.iter().enumerate() {
+                    values[*c] = eval.value[k];
+                    grad_col[*c] = k;
+                }
+                grad = g;
+                stats.batches += 1;
+            }
+            if !fw.is_empty() {
+                let params = to_params(&fw.iter().map(|c| &trials[*c]).collect::<Vec<_>>());
+                let eval = evaluator.evaluate(&params)?;
+                for (k, c) in fw.iter().enumerate() {
+                    values[*c] = eval.value[k];
+                }
+                stats.batches += 1;
+            }
             stats.evaluations += trials.len();
-            stats.batches += 1;
             stats.iterations += 1;
             let best_js: Vec<f64> = starts.iter().map(|s| s.best_j).collect();
             for (idx, first, count) in owners {
@@ -650,23 +678,23 @@ impl DdpPlanner {
                         &st.u,
                         cfg.fd_step,
                         &width,
-                        &eval.value[first..first + count],
+                        &values[first..first + count],
                         st.j,
                     );
                     st.needs_grad = false;
                     continue;
                 }
-                let (u_new, j_new) = (trials[first].clone(), eval.value[first]);
+                let (u_new, j_new) = (trials[first].clone(), values[first]);
                 let g_new = if st.fd {
                     fd_gradient(
                         &u_new,
                         cfg.fd_step,
                         &width,
-                        &eval.value[first + 1..first + count],
+                        &values[first + 1..first + count],
                         j_new,
                     )
                 } else {
-                    to_unit_grad(&grad, first)
+                    to_unit_grad(&grad, grad_col[first])
                 };
                 update(st, cfg, u_new, j_new, g_new);
                 if !st.active && st.converged {
