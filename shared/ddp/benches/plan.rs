@@ -129,6 +129,23 @@ fn bench(c: &mut Criterion) {
         relative_gap(p.value, grid.value)
     );
 
+    // The same with batches split over two threads.
+    let mut cfg2 = DdpConfig::default().fixed_work(16, 50);
+    cfg2.eval.threads = 2;
+    let fixed2 = DdpPlanner::new(cfg2);
+    let (med2, cpu2) = median_time(
+        || {
+            black_box(fixed2.plan(&chain, 0, &X0, &[]).unwrap());
+        },
+        11,
+    );
+    println!(
+        "fixed work, 2 threads: median wall {:.1} ms ({:.1} GFLOP/s), main-thread on-CPU {}",
+        med2.as_secs_f64() * 1e3,
+        flops * 1e-9 / med2.as_secs_f64(),
+        ms(cpu2)
+    );
+
     // Default configuration and time to quality.
     let default = DdpPlanner::default();
     let d = default.plan(&chain, 0, &X0, &[]).unwrap();

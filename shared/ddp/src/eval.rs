@@ -40,6 +40,9 @@ pub struct EvalConfig {
     pub expectation: ExpectationMethod,
     /// Covariance passed between stages. Default [`CovPropagation::Diagonal`].
     pub covariance: CovPropagation,
+    /// Threads a batch is split over (contiguous column blocks, each through the
+    /// models on its own scoped thread). Results do not depend on it. Default 1.
+    pub threads: usize,
 }
 
 impl Default for EvalConfig {
@@ -48,6 +51,7 @@ impl Default for EvalConfig {
             kappa: 0.0,
             expectation: ExpectationMethod::Auto,
             covariance: CovPropagation::Diagonal,
+            threads: 1,
         }
     }
 }
@@ -250,7 +254,7 @@ impl<'a> Evaluator<'a> {
 
     /// Evaluates a `P × S` batch of plans.
     pub fn evaluate(&self, params: &DMatrix<f64>) -> Result<BatchEvaluation, DdpError> {
-        Ok(self.forward(params, false, None)?.0)
+        Ok(self.split(params, false)?.0)
     }
 
     /// Evaluates a batch and returns `∂J/∂params` (`P × S`) from the backward pass.
@@ -258,9 +262,68 @@ impl<'a> Evaluator<'a> {
         &self,
         params: &DMatrix<f64>,
     ) -> Result<(BatchEvaluation, DMatrix<f64>), DdpError> {
-        let (eval, tapes, grads) = self.forward(params, true, None)?;
-        let g = self.backward(params.ncols(), &eval, &tapes, &grads)?;
-        Ok((eval, g))
+        self.split(params, true)
+    }
+
+    fn single(
+        &self,
+        params: &DMatrix<f64>,
+        gradient: bool,
+    ) -> Result<(BatchEvaluation, DMatrix<f64>), DdpError> {
+        if gradient {
+            let (eval, tapes, grads) = self.forward(params, true, None)?;
+            let g = self.backward(params.ncols(), &eval, &tapes, &grads)?;
+            Ok((eval, g))
+        } else {
+            Ok((
+                self.forward(params, false, None)?.0,
+                DMatrix::zeros(params.nrows(), 0),
+            ))
+        }
+    }
+
+    /// Runs [`single`](Self::single) on contiguous column blocks on scoped threads and
+    /// joins the results in column order.
+    fn split(
+        &self,
+        params: &DMatrix<f64>,
+        gradient: bool,
+    ) -> Result<(BatchEvaluation, DMatrix<f64>), DdpError> {
+        const MIN_COLUMNS: usize = 4;
+        let s = params.ncols();
+        let threads = self.config.threads.min(s / MIN_COLUMNS).max(1);
+        if threads == 1 {
+            return self.single(params, gradient);
+        }
+        self.check_params(params)?;
+        let chunk = s.div_ceil(threads);
+        let blocks: Vec<(usize, usize)> = (0..s)
+            .step_by(chunk)
+            .map(|first| (first, chunk.min(s - first)))
+            .collect();
+        let results: Vec<Result<(BatchEvaluation, DMatrix<f64>), DdpError>> =
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = blocks
+                    .iter()
+                    .map(|&(first, n)| {
+                        let block = params.columns(first, n).into_owned();
+                        scope.spawn(move || self.single(&block, gradient))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(DdpError::Numerical("an evaluation thread panicked".into()))
+                        })
+                    })
+                    .collect()
+            });
+        let mut parts = Vec::with_capacity(results.len());
+        for r in results {
+            parts.push(r?);
+        }
+        Ok(join(parts, params.nrows()))
     }
 
     /// Evaluates a batch with every state covariance (model inputs and rewards) held at
@@ -554,6 +617,54 @@ impl<'a> Evaluator<'a> {
         }
         Ok(out)
     }
+}
+
+/// Concatenates evaluations (and gradients) of consecutive column blocks.
+fn join(parts: Vec<(BatchEvaluation, DMatrix<f64>)>, p: usize) -> (BatchEvaluation, DMatrix<f64>) {
+    let total: usize = parts.iter().map(|(e, _)| e.value.len()).sum();
+    let n_states = parts.first().map_or(0, |(e, _)| e.states.len());
+    let mut value = Vec::with_capacity(total);
+    let mut expected_return = Vec::with_capacity(total);
+    let mut spread = Vec::with_capacity(total);
+    let mut states: Vec<StateBatch> = (0..n_states)
+        .map(|k| {
+            let d = parts[0].0.states[k].mean.nrows();
+            StateBatch {
+                mean: DMatrix::zeros(d, total),
+                cov: Vec::with_capacity(total),
+                reward_mean: Vec::with_capacity(total),
+                reward_std: Vec::with_capacity(total),
+            }
+        })
+        .collect();
+    let with_grad = parts.iter().all(|(_, g)| g.ncols() > 0);
+    let mut grad = DMatrix::zeros(p, if with_grad { total } else { 0 });
+    let mut first = 0;
+    for (e, g) in parts {
+        let n = e.value.len();
+        value.extend(e.value);
+        expected_return.extend(e.expected_return);
+        spread.extend(e.spread);
+        for (dst, src) in states.iter_mut().zip(e.states) {
+            dst.mean.columns_mut(first, n).copy_from(&src.mean);
+            dst.cov.extend(src.cov);
+            dst.reward_mean.extend(src.reward_mean);
+            dst.reward_std.extend(src.reward_std);
+        }
+        if with_grad {
+            grad.columns_mut(first, n).copy_from(&g);
+        }
+        first += n;
+    }
+    (
+        BatchEvaluation {
+            value,
+            expected_return,
+            spread,
+            states,
+        },
+        grad,
+    )
 }
 
 fn objective_grad(m: &RewardMoments, kappa: f64) -> DVector<f64> {

@@ -155,4 +155,38 @@ fn deterministic_through_nns() {
         assert!(s.cov.iter().all(|v| v.is_finite()));
         assert!(s.cov.diagonal().iter().all(|v| *v >= 0.0));
     }
+    // Splitting batches over threads changes nothing.
+    let threaded = DdpConfig {
+        seed: 9,
+        eval: EvalConfig {
+            threads: 3,
+            ..EvalConfig::default()
+        },
+        ..DdpConfig::default()
+    };
+    let c = DdpPlanner::new(threaded)
+        .plan(&chain, 0, &[0.1, 0.1], &[])
+        .unwrap();
+    assert_eq!(a.actions, c.actions);
+    assert_eq!(a.value.to_bits(), c.value.to_bits());
+    let params = DMatrix::from_fn(3, 19, |i, j| 0.03 * (i + 2 * j) as f64 - 0.2);
+    let one = Evaluator::new(&chain, 0, &[0.1, 0.1], EvalConfig::default()).unwrap();
+    let two = Evaluator::new(
+        &chain,
+        0,
+        &[0.1, 0.1],
+        EvalConfig {
+            threads: 2,
+            ..EvalConfig::default()
+        },
+    )
+    .unwrap();
+    let (e1, g1) = one.evaluate_with_gradient(&params).unwrap();
+    let (e2, g2) = two.evaluate_with_gradient(&params).unwrap();
+    assert_eq!(e1, e2);
+    assert_eq!(g1, g2);
+    assert_eq!(
+        one.evaluate(&params).unwrap(),
+        two.evaluate(&params).unwrap()
+    );
 }
