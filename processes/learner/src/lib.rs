@@ -1,6 +1,171 @@
-//! The learner process (not yet implemented; see the issues).
+//! The learner process: keeps every transition durably, trains one model per stage and
+//! publishes each new version, and acknowledges what it has stored (DESIGN §1).
+//!
+//! - [`config`]: the TOML configuration and its defaults.
+//! - [`log`]: the durable transition log (`transitions.log`).
+//! - [`stage`]: dims check, the model of a stage, checkpoints.
+//! - [`learner`]: the state without the bus (log, ack tracker, models, restart).
+//! - [`service`]: the bus loop.
+//! - [`replay`]: offline relearning of a recorded run with other settings.
+//! - [`synthetic`]: deterministic transitions for tests and measurements.
+//!
+//! `learner --config FILE --run-dir DIR` serves on the bus of `TASKLEVEL_BUS_PREFIX`;
+//! `learner --replay RUN_DIR [--config FILE] [--out DIR]` works offline.
 
-/// Runs the learner process.
-pub fn run() -> anyhow::Result<()> {
-    anyhow::bail!("the learner process is not implemented yet")
+pub mod config;
+pub mod learner;
+pub mod log;
+pub mod replay;
+pub mod service;
+pub mod stage;
+pub mod synthetic;
+
+pub use config::{LearnerConfig, ModelChoice, NnPreset};
+pub use learner::{Learner, LearnerError};
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use std::path::{Path, PathBuf};
+use tasklevel_task::FeatureSet;
+
+/// Command line of the `learner` binary.
+#[derive(Debug, Parser)]
+#[command(
+    name = "learner",
+    about = "Store transitions durably, learn one model per stage, publish the models (tasklevel)",
+    long_about = "Serve mode (--run-dir): joins the bus named by TASKLEVEL_BUS_PREFIX, appends \
+                  every transition to <run-dir>/transitions.log (fsynced before the ack), \
+                  retrains the stage's model after every new sample, publishes it on \
+                  tasklevel/models/<stage> and checkpoints it in <run-dir>/models/. A restart \
+                  reloads log and checkpoints. Stops cleanly on SIGTERM/SIGINT.\n\n\
+                  Replay mode (--replay RUN_DIR): rebuilds the models of a recorded run from \
+                  its transition log with the given settings and reports the prequential and \
+                  final training errors per stage (no bus).",
+    after_help = config::KEYS_HELP
+)]
+pub struct Cli {
+    /// TOML config file (keys below). In replay mode the default is RUN_DIR/learner.toml
+    /// when it exists.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Run directory: transitions.log and models/ live here (serve mode).
+    #[arg(long, value_name = "DIR", required_unless_present_any = ["replay", "print_config"], conflicts_with = "replay")]
+    pub run_dir: Option<PathBuf>,
+    /// Rebuild the models of RUN_DIR's transition log offline and report their errors.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub replay: Option<PathBuf>,
+    /// Replay output directory: replay.txt and models/ (default: replay.txt in RUN_DIR,
+    /// models in RUN_DIR/replay-models).
+    #[arg(long, value_name = "DIR", requires = "replay")]
+    pub out: Option<PathBuf>,
+    /// Print the configuration (defaults, file and flags applied) as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// Override `seed`.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override `feature_set` (compact or redundant).
+    #[arg(long)]
+    pub feature_set: Option<FeatureSet>,
+    /// Override `model`.
+    #[arg(long, value_enum)]
+    pub model: Option<ModelChoice>,
+    /// Override `nn_preset`.
+    #[arg(long, value_enum)]
+    pub nn_preset: Option<NnPreset>,
+    /// Override `hidden`, e.g. "64,64".
+    #[arg(long, value_delimiter = ',')]
+    pub hidden: Option<Vec<usize>>,
+    /// Override `max_updates`.
+    #[arg(long)]
+    pub max_updates: Option<usize>,
+    /// Override `min_samples`.
+    #[arg(long)]
+    pub min_samples: Option<usize>,
+    /// Only warnings and errors (RUST_LOG overrides).
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+impl Cli {
+    /// The config file (or defaults) with the flags applied, validated. `fallback` is
+    /// read when no --config is given and it exists.
+    pub fn config(&self, fallback: Option<&Path>) -> Result<LearnerConfig> {
+        let path = self
+            .config
+            .clone()
+            .or_else(|| fallback.filter(|p| p.is_file()).map(Path::to_path_buf));
+        let mut c = match &path {
+            Some(p) => LearnerConfig::load(p)?,
+            None => LearnerConfig::default(),
+        };
+        if let Some(v) = self.seed {
+            c.seed = v;
+        }
+        if let Some(v) = self.feature_set {
+            c.feature_set = v;
+        }
+        if let Some(v) = self.model {
+            c.model = v;
+        }
+        if let Some(v) = self.nn_preset {
+            c.nn_preset = v;
+        }
+        if let Some(v) = &self.hidden {
+            c.hidden = Some(v.clone());
+        }
+        if let Some(v) = self.max_updates {
+            c.max_updates = Some(v);
+        }
+        if let Some(v) = self.min_samples {
+            c.min_samples = v;
+        }
+        c.validate()?;
+        if let Some(p) = path {
+            tracing::debug!(file = %p.display(), "config read");
+        }
+        Ok(c)
+    }
+}
+
+fn init_logging(quiet: bool) {
+    let level = if quiet { "warn" } else { "info" };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Entry point of the binary.
+pub fn run(cli: Cli) -> Result<()> {
+    init_logging(cli.quiet);
+    if let Some(run_dir) = &cli.replay {
+        let config = cli.config(Some(&run_dir.join("learner.toml")))?;
+        if cli.print_config {
+            print!("{}", config.to_toml());
+            return Ok(());
+        }
+        let report = replay::replay(run_dir, cli.out.as_deref(), &config, !cli.quiet)
+            .with_context(|| format!("replaying {}", run_dir.display()))?;
+        let table = report.table();
+        print!("{table}");
+        let (dir, _) = replay::out_paths(run_dir, cli.out.as_deref());
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join("replay.txt");
+        std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
+        tracing::info!(file = %path.display(), "replay report written");
+        return Ok(());
+    }
+    let config = cli.config(None)?;
+    if cli.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    let run_dir = cli
+        .run_dir
+        .as_deref()
+        .context("--run-dir is required in serve mode")?;
+    service::serve(config, run_dir)
 }

@@ -1,0 +1,294 @@
+//! The learner's configuration: a TOML file (serde, `deny_unknown_fields`) in which
+//! every key has a documented default; the launcher fills `seed`, `feature_set` and
+//! `model` from its `[run]` table, and CLI flags override single keys.
+//!
+//! `learner --print-config` writes the defaults as TOML.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tasklevel_models::{LwrConfig, NnConfig};
+use tasklevel_task::FeatureSet;
+
+/// Every key with its default, as shown by `--help` (kept next to the struct so the two
+/// are read together).
+pub const KEYS_HELP: &str = "\
+Config keys (TOML, all optional):
+  seed = 1                 run seed; the model of stage n is seeded with seed*1000 + n
+  feature_set = \"compact\"  state features: \"compact\" (2,3,5,4,2) or \"redundant\" (12,13,16,4,2)
+  model = \"nn\"             \"nn\" (stochastic neural network) or \"lwr\" (locally weighted regression)
+  nn_preset = \"fast\"       NN settings: \"paper\" (3x200, AdaDelta), \"adam\" (3x200, Adam), \"fast\" (2x32, Adam)
+  hidden = [32, 32]        override the preset's hidden layer sizes (default: the preset's)
+  max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
+  min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
+  checkpoint_every = 1     checkpoint a stage's model after every k-th retrain (0 = only on clean exit)
+  train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
+                           false: samples of a stage that wait together are added and trained once
+  source = 0               source id in the learner's acks and model updates";
+
+/// Which model learns each stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelChoice {
+    /// The stochastic neural network (DESIGN §3.1).
+    #[default]
+    Nn,
+    /// Locally weighted regression (DESIGN §3.2).
+    Lwr,
+}
+
+impl ModelChoice {
+    /// Name as used in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Nn => "nn",
+            Self::Lwr => "lwr",
+        }
+    }
+}
+
+/// Base settings of the stochastic NN.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum NnPreset {
+    /// The paper: 3×200 ReLU, AdaDelta, ≤ 5000 updates, dropout 0.01, no standardisation.
+    Paper,
+    /// 3×200 with Adam and standardisation.
+    Adam,
+    /// 2×32 with Adam, ≤ 600 updates, standardised (quick online runs and tests).
+    #[default]
+    Fast,
+}
+
+impl NnPreset {
+    /// Name as used in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Adam => "adam",
+            Self::Fast => "fast",
+        }
+    }
+}
+
+/// Errors while loading or validating a configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for this schema.
+    #[error("parsing {path}: {source}")]
+    Parse {
+        path: String,
+        #[source]
+        source: Box<toml::de::Error>,
+    },
+    /// A value is out of its valid range.
+    #[error("invalid learner config: {0}")]
+    Invalid(String),
+}
+
+/// The learner's configuration (see [`KEYS_HELP`] for the keys and defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Run seed (default 1). The model of stage n is seeded with `seed·1000 + n`.
+    pub seed: u64,
+    /// State features, `"compact"` or `"redundant"` (default `"compact"`).
+    pub feature_set: FeatureSet,
+    /// `"nn"` or `"lwr"` (default `"nn"`).
+    pub model: ModelChoice,
+    /// NN base settings: `"paper"`, `"adam"` or `"fast"` (default `"fast"`).
+    pub nn_preset: NnPreset,
+    /// Hidden layer sizes overriding the preset's (default: the preset's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hidden: Option<Vec<usize>>,
+    /// Mini-batch updates per retrain overriding the preset's, both nets (default: the
+    /// preset's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_updates: Option<usize>,
+    /// A model is trained, and predictable, from this many samples on (default 3).
+    pub min_samples: usize,
+    /// Checkpoint a stage's model after every k-th retrain; 0 = only on a clean exit
+    /// (default 1).
+    pub checkpoint_every: u64,
+    /// Retrain after every new sample (default true: the paper's protocol, and the model
+    /// after k samples depends on those k samples only, so runs are bit-reproducible).
+    /// When false, samples of one stage that are waiting together (free-running senders,
+    /// catch-up after a restart) are added at once and trained once.
+    pub train_every_sample: bool,
+    /// Source id stamped on acks and model updates (default 0).
+    pub source: u32,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            feature_set: FeatureSet::Compact,
+            model: ModelChoice::Nn,
+            nn_preset: NnPreset::Fast,
+            hidden: None,
+            max_updates: None,
+            min_samples: 3,
+            checkpoint_every: 1,
+            train_every_sample: true,
+            source: 0,
+        }
+    }
+}
+
+impl LearnerConfig {
+    /// Parses TOML text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let c: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            source: Box::new(e),
+        })?;
+        Ok(c)
+    }
+
+    /// Reads a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+            path: path.display().to_string(),
+            source: e,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// The configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
+    }
+
+    /// Checks the values, including that every stage's model can be built.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |s: String| Err(ConfigError::Invalid(s));
+        if self.min_samples == 0 {
+            return bad("min_samples must be at least 1".into());
+        }
+        if let Some(h) = &self.hidden
+            && (h.is_empty() || h.contains(&0))
+        {
+            return bad(format!(
+                "hidden must list at least one layer size > 0, got {h:?}"
+            ));
+        }
+        if self.max_updates == Some(0) {
+            return bad("max_updates must be at least 1".into());
+        }
+        self.nn_config(0)
+            .validate()
+            .map_err(|e| ConfigError::Invalid(e.to_string()))
+    }
+
+    /// Seed of the model of `stage`: `seed·1000 + stage` (wrapping).
+    pub fn model_seed(&self, stage: usize) -> u64 {
+        self.seed.wrapping_mul(1000).wrapping_add(stage as u64)
+    }
+
+    /// The NN settings of `stage`'s model.
+    pub fn nn_config(&self, stage: usize) -> NnConfig {
+        let seed = self.model_seed(stage);
+        let mut c = match self.nn_preset {
+            NnPreset::Paper => NnConfig::paper(seed),
+            NnPreset::Adam => NnConfig::adam(seed),
+            NnPreset::Fast => NnConfig::fast(seed),
+        };
+        if let Some(h) = &self.hidden {
+            c.hidden = h.clone();
+        }
+        if let Some(m) = self.max_updates {
+            c.train_mean.max_updates = m;
+            c.train_err.max_updates = m;
+        }
+        c.min_samples = self.min_samples;
+        c
+    }
+
+    /// The LWR settings (every stage alike).
+    pub fn lwr_config(&self) -> LwrConfig {
+        LwrConfig {
+            min_samples: self.min_samples,
+            ..LwrConfig::default()
+        }
+    }
+
+    /// One line describing the model settings, for logs and reports.
+    pub fn describe_model(&self) -> String {
+        match self.model {
+            ModelChoice::Lwr => format!("lwr (min_samples {})", self.min_samples),
+            ModelChoice::Nn => {
+                let c = self.nn_config(0);
+                format!(
+                    "nn preset {} hidden {:?} max_updates {} min_samples {} seed {}·1000+n",
+                    self.nn_preset.name(),
+                    c.hidden,
+                    c.train_mean.max_updates,
+                    self.min_samples,
+                    self.seed
+                )
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_unknown_keys_are_refused() {
+        let d = LearnerConfig::default();
+        let back = LearnerConfig::parse(&d.to_toml(), "defaults").expect("parses");
+        assert_eq!(back, d);
+        assert_eq!(LearnerConfig::parse("", "empty").expect("empty"), d);
+        let err = LearnerConfig::parse("sede = 3\n", "typo").expect_err("unknown key");
+        assert!(err.to_string().contains("sede"), "{err}");
+    }
+
+    #[test]
+    fn launcher_keys_and_overrides_apply() {
+        let c = LearnerConfig::parse(
+            "seed = 7\nfeature_set = \"redundant\"\nmodel = \"lwr\"\nnn_preset = \"paper\"\n\
+             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\n",
+            "t",
+        )
+        .expect("parses");
+        c.validate().expect("valid");
+        assert_eq!(c.feature_set, FeatureSet::Redundant);
+        assert_eq!(c.model, ModelChoice::Lwr);
+        assert_eq!(c.model_seed(2), 7002);
+        let nn = c.nn_config(3);
+        assert_eq!(nn.seed, 7003);
+        assert_eq!(nn.hidden, vec![8, 4]);
+        assert_eq!(nn.train_mean.max_updates, 50);
+        assert_eq!(nn.train_err.max_updates, 50);
+        assert_eq!(nn.min_samples, 5);
+        assert_eq!(c.lwr_config().min_samples, 5);
+        // the preset's own values otherwise
+        assert_eq!(
+            LearnerConfig::default().nn_config(0).hidden,
+            NnConfig::fast(0).hidden
+        );
+    }
+
+    #[test]
+    fn bad_values_are_refused() {
+        for text in [
+            "min_samples = 0",
+            "hidden = []",
+            "hidden = [4, 0]",
+            "max_updates = 0",
+        ] {
+            let c = LearnerConfig::parse(text, "t").expect("parses");
+            assert!(c.validate().is_err(), "{text} should be invalid");
+        }
+        assert!(LearnerConfig::parse("model = \"gp\"", "t").is_err());
+    }
+}

@@ -1,0 +1,701 @@
+//! The learner's state without the bus: the transition log, the ack tracker and one model
+//! per stage, with the start-up reconciliation of log and checkpoints.
+//!
+//! The flow per transition is [`Learner::ingest`] (check, classify, append, mark
+//! stored), [`Learner::commit`] (fsync; only then may the ack go out) and later
+//! [`Learner::train_next`] (add to the stage's model, retrain, serialise, checkpoint).
+//! Training is kept apart from storing so that acks never wait for training.
+
+use crate::config::LearnerConfig;
+use crate::log::{LogError, LogRecord, TransitionLog};
+use crate::stage::{
+    CheckpointUse, DimError, StageModel, check_dims, checkpoint_path, judge_checkpoint, model_dims,
+    write_atomic,
+};
+use std::collections::{BTreeSet, VecDeque};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tasklevel_bus::{AckTracker, Arrival};
+use tasklevel_models::{ModelError, TrainReport};
+use tasklevel_msgs::{Ack, Transition};
+use tasklevel_task::{ActionBounds, ChainSpec, chain_spec};
+
+/// Errors of the learner core.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// The configuration is unusable.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The transition log failed.
+    #[error(transparent)]
+    Log(#[from] LogError),
+    /// A logged record does not fit the configured chain.
+    #[error(
+        "{path}: record {index} does not fit the configured chain ({why}); was the log \
+         written with another feature set?"
+    )]
+    LogMismatch {
+        path: String,
+        index: usize,
+        why: DimError,
+    },
+    /// A model could not be built or encoded.
+    #[error("stage {stage} model: {source}")]
+    Model {
+        stage: usize,
+        #[source]
+        source: ModelError,
+    },
+    /// A directory could not be created.
+    #[error("creating {path}: {source}")]
+    Dir {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// What [`Learner::ingest`] did with a transition.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Ingest {
+    /// Appended to the log (durable after the next commit) and queued for training.
+    Stored(Arrival),
+    /// Seen before: ignored.
+    Duplicate,
+    /// Does not fit the chain: not stored, not acked (logged once per source and seq).
+    Rejected { why: DimError, first_time: bool },
+}
+
+/// Counters since start.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub stored: u64,
+    pub gaps: u64,
+    pub duplicates: u64,
+    pub rejected: u64,
+    pub retrains: u64,
+    pub train_failures: u64,
+    pub checkpoints: u64,
+}
+
+/// A finished retrain, ready to be published.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    pub stage: usize,
+    /// Samples the model holds (the model-update version).
+    pub version: u64,
+    pub report: TrainReport,
+    /// The model file bytes (as checkpointed).
+    pub bytes: Vec<u8>,
+    pub kind: u32,
+    pub dims: (usize, usize),
+    /// Episode and time of the newest sample.
+    pub episode: u64,
+    pub sim_time: f64,
+    pub train_time: Duration,
+    /// True when the newest sample was the last stage of its episode.
+    pub episode_done: bool,
+}
+
+#[derive(Debug)]
+struct Stage {
+    model: StageModel,
+    dims: (usize, usize),
+    checkpoint: PathBuf,
+    /// Checkpoint lags the model.
+    stale: bool,
+    retrains_since_checkpoint: u64,
+    last_report: Option<TrainReport>,
+    last_episode: u64,
+    last_time: f64,
+}
+
+/// How each stage was set up at start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Startup {
+    /// Records in the log.
+    pub records: usize,
+    /// Episodes seen in the log (distinct episode numbers).
+    pub episodes: usize,
+    /// Per stage: samples in the log and what its checkpoint was good for.
+    pub stages: Vec<(usize, CheckpointUse)>,
+    /// Samples that must be (re)trained before the models are current.
+    pub to_train: usize,
+    /// Bytes of a torn tail that was cut off, and where they were saved.
+    pub cut: Option<(u64, PathBuf)>,
+}
+
+/// The learner core.
+#[derive(Debug)]
+pub struct Learner {
+    config: LearnerConfig,
+    spec: ChainSpec,
+    log: TransitionLog,
+    tracker: AckTracker,
+    stages: Vec<Stage>,
+    pending: VecDeque<LogRecord>,
+    rejected: BTreeSet<(u32, u64)>,
+    counters: Counters,
+}
+
+impl Learner {
+    /// Opens the run directory: reads (and if torn, cuts) the log, rebuilds the ack
+    /// tracker, loads or rebuilds each stage's model. Samples a checkpoint lacks are
+    /// queued for training (see [`train_next`](Self::train_next)).
+    pub fn open(run_dir: &Path, config: LearnerConfig) -> Result<(Self, Startup), LearnerError> {
+        config.validate()?;
+        let spec = chain_spec(config.feature_set, &ActionBounds::default());
+        let models_dir = run_dir.join("models");
+        std::fs::create_dir_all(&models_dir).map_err(|e| LearnerError::Dir {
+            path: models_dir.display().to_string(),
+            source: e,
+        })?;
+        let opened = TransitionLog::open(run_dir)?;
+        if let Some((tail, kept)) = &opened.cut {
+            tracing::warn!(
+                offset = tail.offset,
+                bytes = tail.len,
+                why = %tail.why,
+                kept = %kept.display(),
+                "cut a torn record off the end of the transition log (a crash mid-write); \
+                 its bytes are kept aside"
+            );
+        }
+        let records = opened.records;
+        for (index, r) in records.iter().enumerate() {
+            check_dims(
+                &spec,
+                r.stage,
+                r.state.len(),
+                r.action.len(),
+                r.next_state.len(),
+            )
+            .map_err(|why| LearnerError::LogMismatch {
+                path: opened.log.path().display().to_string(),
+                index,
+                why,
+            })?;
+        }
+        let headers: Vec<_> = records.iter().map(LogRecord::header).collect();
+        let tracker = AckTracker::from_stored(headers.iter());
+        let mut stages = Vec::with_capacity(spec.stages.len());
+        let mut uses = Vec::with_capacity(spec.stages.len());
+        let mut have = Vec::with_capacity(spec.stages.len());
+        for n in 0..spec.stages.len() {
+            let dims = model_dims(&spec, n);
+            let logged: Vec<&LogRecord> =
+                records.iter().filter(|r| r.stage as usize == n).collect();
+            let path = checkpoint_path(&models_dir, n);
+            let (model, used) = match std::fs::read(&path) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                    (None, CheckpointUse::Missing)
+                }
+                Err(e) => (
+                    None,
+                    CheckpointUse::Rejected {
+                        why: format!("cannot read it: {e}"),
+                    },
+                ),
+                Ok(bytes) => judge_checkpoint(&bytes, &config, n, dims, &logged),
+            };
+            if let CheckpointUse::Rejected { why } = &used {
+                tracing::warn!(
+                    file = %path.display(),
+                    "checkpoint not used ({why}); stage {n} is retrained from the log"
+                );
+            }
+            let model = match model {
+                Some(m) => m,
+                None => StageModel::new(&config, n, dims.0, dims.1).map_err(|e| {
+                    LearnerError::Model {
+                        stage: n,
+                        source: e,
+                    }
+                })?,
+            };
+            have.push(model.num_samples());
+            let last = logged.last();
+            stages.push(Stage {
+                stale: model.num_samples() < logged.len(),
+                model,
+                dims,
+                checkpoint: path,
+                retrains_since_checkpoint: 0,
+                last_report: None,
+                last_episode: last.map_or(0, |r| r.episode),
+                last_time: last.map_or(0.0, |r| r.sim_time),
+            });
+            uses.push((logged.len(), used));
+        }
+        // Queue what each model lacks, in log order.
+        let mut seen = vec![0usize; spec.stages.len()];
+        let mut pending = VecDeque::new();
+        for r in &records {
+            let n = r.stage as usize;
+            if seen[n] >= have[n] {
+                pending.push_back(r.clone());
+            }
+            seen[n] += 1;
+        }
+        let episodes: BTreeSet<u64> = records.iter().map(|r| r.episode).collect();
+        let startup = Startup {
+            records: records.len(),
+            episodes: episodes.len(),
+            stages: uses,
+            to_train: pending.len(),
+            cut: opened.cut.map(|(t, p)| (t.len, p)),
+        };
+        Ok((
+            Self {
+                config,
+                spec,
+                log: opened.log,
+                tracker,
+                stages,
+                pending,
+                rejected: BTreeSet::new(),
+                counters: Counters::default(),
+            },
+            startup,
+        ))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+
+    /// The chain of the configured feature set.
+    pub fn spec(&self) -> &ChainSpec {
+        &self.spec
+    }
+
+    /// Checks, classifies and (if new) appends `t` to the log and queues it for
+    /// training. Not durable until [`commit`](Self::commit).
+    pub fn ingest(&mut self, t: &Transition) -> Result<Ingest, LearnerError> {
+        let h = &t.header;
+        if let Err(why) = check_dims(
+            &self.spec,
+            h.stage,
+            t.state.as_slice().len(),
+            t.action.as_slice().len(),
+            t.next_state.as_slice().len(),
+        ) {
+            self.counters.rejected += 1;
+            let first_time = self.rejected.insert((h.source, h.seq));
+            return Ok(Ingest::Rejected { why, first_time });
+        }
+        let arrival = self.tracker.accept(h);
+        if arrival == Arrival::Duplicate {
+            self.counters.duplicates += 1;
+            return Ok(Ingest::Duplicate);
+        }
+        let rec = LogRecord::from_transition(t);
+        self.log.append(&rec)?;
+        // Marked now so that a re-delivery in the same batch is a duplicate; the ack that
+        // reports it is only built after `commit`.
+        self.tracker.mark_stored(h);
+        self.counters.stored += 1;
+        if matches!(arrival, Arrival::Gap { .. }) {
+            self.counters.gaps += 1;
+        }
+        self.pending.push_back(rec);
+        Ok(Ingest::Stored(arrival))
+    }
+
+    /// Makes every appended record durable. Call before publishing [`ack`](Self::ack).
+    pub fn commit(&mut self) -> Result<(), LearnerError> {
+        Ok(self.log.sync()?)
+    }
+
+    /// The ack covering what is stored (durable once [`commit`](Self::commit) returned).
+    pub fn ack(&self) -> Ack {
+        self.tracker.ack()
+    }
+
+    /// The ack tracker.
+    pub fn tracker(&self) -> &AckTracker {
+        &self.tracker
+    }
+
+    /// True while samples wait for training.
+    pub fn has_pending(&self) -> bool {
+        !self.pending.is_empty()
+    }
+
+    /// Samples waiting for training.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Counters since start.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// Records in the log.
+    pub fn logged(&self) -> u64 {
+        self.log.records()
+    }
+
+    /// Samples in each stage's model.
+    pub fn samples(&self) -> Vec<usize> {
+        self.stages.iter().map(|s| s.model.num_samples()).collect()
+    }
+
+    /// Last mean-net training loss of each stage (None before any training here).
+    pub fn losses(&self) -> Vec<Option<f64>> {
+        self.stages
+            .iter()
+            .map(|s| s.last_report.filter(|r| r.trained).map(|r| r.mean.loss))
+            .collect()
+    }
+
+    /// The current model of `stage`.
+    pub fn model(&self, stage: usize) -> Option<&StageModel> {
+        self.stages.get(stage).map(|s| &s.model)
+    }
+
+    /// The current model of `stage` as a publishable update (None when it holds no
+    /// sample).
+    pub fn current(&self, stage: usize) -> Result<Option<Trained>, LearnerError> {
+        let Some(s) = self.stages.get(stage) else {
+            return Ok(None);
+        };
+        if s.model.num_samples() == 0 {
+            return Ok(None);
+        }
+        let bytes = s
+            .model
+            .to_bytes()
+            .map_err(|e| LearnerError::Model { stage, source: e })?;
+        Ok(Some(Trained {
+            stage,
+            version: s.model.num_samples() as u64,
+            report: s.last_report.unwrap_or_default(),
+            bytes,
+            kind: s.model.kind_code(),
+            dims: s.dims,
+            episode: s.last_episode,
+            sim_time: s.last_time,
+            train_time: Duration::ZERO,
+            episode_done: false,
+        }))
+    }
+
+    /// Trains on the oldest waiting sample (with `train_every_sample = false`: on every
+    /// waiting sample of its stage at once), checkpoints if due, and returns the new
+    /// model. `Ok(None)` when nothing waits or training failed (logged; the model is not
+    /// published, the next sample retrains it).
+    pub fn train_next(&mut self) -> Result<Option<Trained>, LearnerError> {
+        let Some(first) = self.pending.pop_front() else {
+            return Ok(None);
+        };
+        let n = first.stage as usize;
+        let mut batch = vec![first];
+        if !self.config.train_every_sample {
+            let (same, rest): (VecDeque<_>, VecDeque<_>) = std::mem::take(&mut self.pending)
+                .into_iter()
+                .partition(|r| r.stage as usize == n);
+            batch.extend(same);
+            self.pending = rest;
+        }
+        let Some(last) = batch.last().cloned() else {
+            return Ok(None);
+        };
+        let refs: Vec<&LogRecord> = batch.iter().collect();
+        let stage = &mut self.stages[n];
+        let start = Instant::now();
+        let result = stage.model.learn(&refs);
+        let train_time = start.elapsed();
+        stage.last_episode = last.episode;
+        stage.last_time = last.sim_time;
+        stage.stale = true;
+        let report = match result {
+            Ok(r) => r,
+            Err(e) => {
+                self.counters.train_failures += 1;
+                tracing::error!(
+                    stage = n,
+                    samples = stage.model.num_samples(),
+                    error = %e,
+                    "retrain failed; the model is not published"
+                );
+                return Ok(None);
+            }
+        };
+        self.counters.retrains += 1;
+        stage.last_report = Some(report);
+        stage.retrains_since_checkpoint += 1;
+        let bytes = stage.model.to_bytes().map_err(|e| LearnerError::Model {
+            stage: n,
+            source: e,
+        })?;
+        let every = self.config.checkpoint_every;
+        if every > 0 && stage.retrains_since_checkpoint >= every {
+            Self::write_checkpoint(stage, &bytes, &mut self.counters);
+        }
+        let trained = Trained {
+            stage: n,
+            version: stage.model.num_samples() as u64,
+            report,
+            bytes,
+            kind: stage.model.kind_code(),
+            dims: stage.dims,
+            episode: last.episode,
+            sim_time: last.sim_time,
+            train_time,
+            episode_done: n + 1 == self.spec.stages.len(),
+        };
+        Ok(Some(trained))
+    }
+
+    fn write_checkpoint(stage: &mut Stage, bytes: &[u8], counters: &mut Counters) {
+        match write_atomic(&stage.checkpoint, bytes) {
+            Ok(()) => {
+                stage.stale = false;
+                stage.retrains_since_checkpoint = 0;
+                counters.checkpoints += 1;
+            }
+            Err(e) => tracing::warn!(
+                file = %stage.checkpoint.display(),
+                error = %e,
+                "checkpoint not written (the log still has every sample)"
+            ),
+        }
+    }
+
+    /// Writes the checkpoint of every stage whose file lags its model (clean exit).
+    pub fn flush_checkpoints(&mut self) -> Result<(), LearnerError> {
+        for (n, stage) in self.stages.iter_mut().enumerate() {
+            if stage.stale {
+                let bytes = stage.model.to_bytes().map_err(|e| LearnerError::Model {
+                    stage: n,
+                    source: e,
+                })?;
+                Self::write_checkpoint(stage, &bytes, &mut self.counters);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::log::tests::Scratch;
+    use crate::synthetic;
+
+    fn tiny() -> LearnerConfig {
+        LearnerConfig {
+            hidden: Some(vec![4]),
+            max_updates: Some(20),
+            ..LearnerConfig::default()
+        }
+    }
+
+    fn feed(l: &mut Learner, seqs: std::ops::Range<u64>) {
+        let spec = l.spec().clone();
+        for seq in seqs {
+            let t = synthetic::transition(&spec, 1, seq);
+            assert!(matches!(l.ingest(&t).expect("ingest"), Ingest::Stored(_)));
+        }
+        l.commit().expect("commit");
+        while l.train_next().expect("train").is_some() {}
+    }
+
+    fn bytes_of(l: &Learner) -> Vec<Vec<u8>> {
+        (0..4)
+            .map(|n| l.model(n).expect("stage").to_bytes().expect("bytes"))
+            .collect()
+    }
+
+    #[test]
+    fn duplicates_are_ignored_bad_dims_rejected_and_acks_cover_the_prefix() {
+        let s = Scratch::new("ingest");
+        let (mut l, st) = Learner::open(&s.0, tiny()).expect("open");
+        assert_eq!(st.records, 0);
+        let spec = l.spec().clone();
+        let t0 = synthetic::transition(&spec, 1, 0);
+        assert_eq!(l.ingest(&t0).expect("i"), Ingest::Stored(Arrival::New));
+        assert_eq!(l.ingest(&t0).expect("i"), Ingest::Duplicate);
+        let mut bad = synthetic::transition(&spec, 1, 1);
+        bad.action.len = 1; // stage 1 takes two actions
+        assert!(matches!(
+            l.ingest(&bad).expect("i"),
+            Ingest::Rejected {
+                first_time: true,
+                ..
+            }
+        ));
+        assert!(matches!(
+            l.ingest(&bad).expect("i"),
+            Ingest::Rejected {
+                first_time: false,
+                ..
+            }
+        ));
+        let t2 = synthetic::transition(&spec, 1, 2);
+        assert_eq!(
+            l.ingest(&t2).expect("i"),
+            Ingest::Stored(Arrival::Gap { expected: 1 })
+        );
+        l.commit().expect("commit");
+        let ack = l.ack();
+        let a = ack.for_source(1).expect("source 1");
+        assert_eq!((a.durable_seq, a.stored), (0, 2), "seq 1 is missing");
+        assert_eq!(l.logged(), 2);
+        let c = l.counters();
+        assert_eq!((c.duplicates, c.rejected, c.gaps), (1, 2, 1));
+    }
+
+    #[test]
+    fn restart_reuses_current_checkpoints_and_retrains_only_what_is_missing() {
+        let s = Scratch::new("restart");
+        let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
+        feed(&mut l, 0..8);
+        // keep stage 0's checkpoint after 2 samples for the "behind" case
+        let behind = std::fs::read(s.0.join("models/stage-0.model")).expect("ckpt");
+        feed(&mut l, 8..12);
+        assert_eq!(l.samples(), vec![3, 3, 3, 3]);
+        let full = bytes_of(&l);
+        drop(l);
+
+        // every checkpoint current: nothing to train, identical models
+        let (l, st) = Learner::open(&s.0, tiny()).expect("reopen");
+        assert_eq!(st.records, 12);
+        assert_eq!(st.to_train, 0);
+        assert!(
+            st.stages
+                .iter()
+                .all(|(n, u)| *n == 3 && *u == CheckpointUse::Current { samples: 3 })
+        );
+        assert_eq!(bytes_of(&l), full);
+        let ack = l.ack();
+        assert_eq!(ack.for_source(1).map(|a| a.durable_seq), Some(11));
+        drop(l);
+
+        // stage 0 behind by one, stage 1 missing, stage 2 damaged, stage 3 other settings
+        let models = s.0.join("models");
+        std::fs::write(models.join("stage-0.model"), &behind).expect("w");
+        std::fs::remove_file(models.join("stage-1.model")).expect("rm");
+        let mut b = std::fs::read(models.join("stage-2.model")).expect("r");
+        let mid = b.len() / 2;
+        b[mid] ^= 1;
+        std::fs::write(models.join("stage-2.model"), &b).expect("w");
+        let other = LearnerConfig {
+            hidden: Some(vec![5]),
+            ..tiny()
+        };
+        let s2 = Scratch::new("other");
+        let (mut o, _) = Learner::open(&s2.0, other).expect("other");
+        feed(&mut o, 0..12);
+        let other_bytes = o.model(3).expect("m").to_bytes().expect("b");
+        drop(o);
+        std::fs::write(models.join("stage-3.model"), &other_bytes).expect("w");
+
+        let (mut l, st) = Learner::open(&s.0, tiny()).expect("reopen");
+        assert_eq!(
+            st.stages[0].1,
+            CheckpointUse::Behind {
+                samples: 2,
+                logged: 3
+            }
+        );
+        assert_eq!(st.stages[1].1, CheckpointUse::Missing);
+        assert!(
+            matches!(&st.stages[2].1, CheckpointUse::Rejected { why } if why.contains("checksum")),
+            "{:?}",
+            st.stages[2]
+        );
+        assert!(
+            matches!(&st.stages[3].1, CheckpointUse::Rejected { why } if why.contains("settings")),
+            "{:?}",
+            st.stages[3]
+        );
+        assert_eq!(st.to_train, 1 + 3 + 3 + 3);
+        while l.train_next().expect("train").is_some() {}
+        // the paper protocol is replayed sample by sample: bit-identical models
+        assert_eq!(bytes_of(&l), full);
+    }
+
+    #[test]
+    fn a_checkpoint_of_other_samples_or_kind_is_rejected() {
+        let s = Scratch::new("foreign");
+        let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
+        feed(&mut l, 0..4);
+        drop(l);
+        // a log with different samples under the same checkpoints
+        std::fs::remove_file(s.0.join(crate::log::LOG_FILE)).expect("rm");
+        let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
+        let spec = l.spec().clone();
+        let mut t = synthetic::transition(&spec, 1, 0);
+        t.state.data[0] += 1.0;
+        l.ingest(&t).expect("i");
+        l.commit().expect("c");
+        drop(l);
+        let (_, st) = Learner::open(&s.0, tiny()).expect("open");
+        assert!(
+            matches!(&st.stages[0].1, CheckpointUse::Rejected { why } if why.contains("sample 0")),
+            "{:?}",
+            st.stages[0]
+        );
+        // stage 1's checkpoint holds a sample the log does not have
+        assert!(
+            matches!(&st.stages[1].1, CheckpointUse::Rejected { why } if why.contains("holds 1")),
+            "{:?}",
+            st.stages[1]
+        );
+        let lwr = LearnerConfig {
+            model: crate::config::ModelChoice::Lwr,
+            ..tiny()
+        };
+        let (_, st) = Learner::open(&s.0, lwr).expect("open");
+        assert!(
+            matches!(&st.stages[0].1, CheckpointUse::Rejected { why } if why.contains("lwr")),
+            "{:?}",
+            st.stages[0]
+        );
+    }
+
+    #[test]
+    fn a_log_of_another_feature_set_is_refused() {
+        let s = Scratch::new("fs");
+        let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
+        feed(&mut l, 0..2);
+        drop(l);
+        let red = LearnerConfig {
+            feature_set: tasklevel_task::FeatureSet::Redundant,
+            ..tiny()
+        };
+        let err = Learner::open(&s.0, red).expect_err("mismatch");
+        assert!(err.to_string().contains("record 0"), "{err}");
+    }
+
+    #[test]
+    fn coalesced_training_adds_waiting_samples_of_a_stage_at_once() {
+        let s = Scratch::new("coalesce");
+        let cfg = LearnerConfig {
+            train_every_sample: false,
+            checkpoint_every: 0,
+            ..tiny()
+        };
+        let (mut l, _) = Learner::open(&s.0, cfg).expect("open");
+        let spec = l.spec().clone();
+        for seq in 0..12 {
+            l.ingest(&synthetic::transition(&spec, 1, seq)).expect("i");
+        }
+        l.commit().expect("c");
+        let mut versions = Vec::new();
+        while let Some(t) = l.train_next().expect("t") {
+            versions.push((t.stage, t.version));
+        }
+        assert_eq!(versions, vec![(0, 3), (1, 3), (2, 3), (3, 3)]);
+        assert!(
+            !s.0.join("models/stage-0.model").exists(),
+            "checkpoint_every 0"
+        );
+        l.flush_checkpoints().expect("flush");
+        assert!(s.0.join("models/stage-0.model").exists());
+    }
+}

@@ -1,0 +1,454 @@
+//! Offline replay (`learner --replay RUN_DIR`): rebuilds every stage's model from a run's
+//! transition log, in log order and with the configured settings (no bus, no other
+//! process), and reports per stage the prequential error — each sample predicted by the
+//! model trained on the samples before it, from the 4th sample on — and the final
+//! training error, per output dimension and overall. Writes `replay.txt` and the models.
+
+use crate::config::LearnerConfig;
+use crate::log::{self, LOG_FILE, LogError, LogRecord};
+use crate::stage::{DimError, StageModel, check_dims, checkpoint_path, model_dims, write_atomic};
+use nalgebra::DMatrix;
+use std::fmt::Write as _;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tasklevel_models::{GaussianBatch, ModelError, TrainReport};
+use tasklevel_task::{ActionBounds, chain_spec};
+
+/// Prequential errors are counted from this many samples before the predicted one on.
+pub const PREQUENTIAL_FROM: usize = 3;
+
+/// Errors of a replay.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The configuration is unusable.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The log cannot be read.
+    #[error(transparent)]
+    Log(#[from] LogError),
+    /// A record does not fit the configured chain.
+    #[error(
+        "record {index} of the log does not fit the configured chain ({why}); pass a \
+         --config (or --feature-set) matching the run"
+    )]
+    Mismatch { index: usize, why: DimError },
+    /// A model failed.
+    #[error("stage {stage}: {source}")]
+    Model {
+        stage: usize,
+        #[source]
+        source: ModelError,
+    },
+    /// Writing results failed.
+    #[error("writing {path}: {source}")]
+    Write {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Replay results of one stage.
+#[derive(Debug, Clone)]
+pub struct StageReplay {
+    pub stage: usize,
+    pub name: String,
+    /// Names of the output dimensions (x_{n+1}).
+    pub outputs: Vec<String>,
+    pub samples: usize,
+    /// Samples predicted prequentially.
+    pub evaluated: usize,
+    /// Prequential RMSE per output dimension.
+    pub preq_rmse: Vec<f64>,
+    /// Prequential RMSE over all output dimensions.
+    pub preq_rmse_all: f64,
+    /// Root mean predicted variance (the model's own error estimate) over the same
+    /// predictions, all output dimensions.
+    pub preq_pred_sd: f64,
+    /// Final model's RMSE on its own training samples, per output dimension.
+    pub train_rmse: Vec<f64>,
+    pub train_rmse_all: f64,
+    /// The last retrain's report.
+    pub last_report: TrainReport,
+    /// Retrains done and their total time.
+    pub retrains: usize,
+    pub train_time: Duration,
+    /// Whether the final model is bit-identical to the run's checkpoint (None: none).
+    pub same_as_checkpoint: Option<bool>,
+}
+
+/// Replay results.
+#[derive(Debug, Clone)]
+pub struct ReplayReport {
+    pub log: PathBuf,
+    pub records: usize,
+    pub episodes: usize,
+    pub settings: String,
+    pub stages: Vec<StageReplay>,
+    pub models_dir: PathBuf,
+    /// A torn tail that was ignored (the file is not changed by a replay).
+    pub ignored_tail: Option<log::Tail>,
+}
+
+fn rmse(sum_sq: f64, n: usize) -> f64 {
+    if n == 0 {
+        f64::NAN
+    } else {
+        (sum_sq / n as f64).sqrt()
+    }
+}
+
+fn fmt_num(x: f64) -> String {
+    if x.is_nan() {
+        "-".into()
+    } else {
+        format!("{x:.3e}")
+    }
+}
+
+impl ReplayReport {
+    /// The report as text (printed and written to `replay.txt`).
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "replay of {}: {} transitions, {} episodes",
+            self.log.display(),
+            self.records,
+            self.episodes
+        );
+        let _ = writeln!(s, "settings: {}", self.settings);
+        if let Some(t) = &self.ignored_tail {
+            let _ = writeln!(
+                s,
+                "note: {} bytes of a torn record at offset {} were ignored ({})",
+                t.len, t.offset, t.why
+            );
+        }
+        let _ = writeln!(
+            s,
+            "prequential error: each sample predicted by the model trained on the samples \
+             before it (from sample {} on)",
+            PREQUENTIAL_FROM + 1
+        );
+        let _ = writeln!(s);
+        let _ = writeln!(
+            s,
+            "{:<5} {:<16} {:>7} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}  checkpoint",
+            "stage",
+            "name",
+            "samples",
+            "predicted",
+            "preq_rmse",
+            "pred_sd",
+            "train_rmse",
+            "mean_loss",
+            "err_loss",
+            "ms/retrain"
+        );
+        for r in &self.stages {
+            let trained = r.last_report.trained;
+            let ms = if r.retrains == 0 {
+                f64::NAN
+            } else {
+                r.train_time.as_secs_f64() * 1e3 / r.retrains as f64
+            };
+            let _ = writeln!(
+                s,
+                "{:<5} {:<16} {:>7} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}  {}",
+                r.stage,
+                r.name,
+                r.samples,
+                r.evaluated,
+                fmt_num(r.preq_rmse_all),
+                fmt_num(r.preq_pred_sd),
+                fmt_num(r.train_rmse_all),
+                if trained && r.last_report.mean.updates > 0 {
+                    fmt_num(r.last_report.mean.loss)
+                } else {
+                    "-".into()
+                },
+                if trained && r.last_report.error.updates > 0 {
+                    fmt_num(r.last_report.error.loss)
+                } else {
+                    "-".into()
+                },
+                if ms.is_nan() {
+                    "-".into()
+                } else {
+                    format!("{ms:.1}")
+                },
+                match r.same_as_checkpoint {
+                    None => "none",
+                    Some(true) => "identical",
+                    Some(false) => "differs",
+                }
+            );
+        }
+        let _ = writeln!(s);
+        for (title, pick) in [
+            (
+                "prequential RMSE per output dimension",
+                (|r: &StageReplay| &r.preq_rmse) as fn(&StageReplay) -> &Vec<f64>,
+            ),
+            ("final training RMSE per output dimension", |r| {
+                &r.train_rmse
+            }),
+        ] {
+            let _ = writeln!(s, "{title}:");
+            for r in &self.stages {
+                let parts: Vec<String> = r
+                    .outputs
+                    .iter()
+                    .zip(pick(r))
+                    .map(|(n, v)| format!("{n} {}", fmt_num(*v)))
+                    .collect();
+                let _ = writeln!(s, "  stage {} {:<16} {}", r.stage, r.name, parts.join("  "));
+            }
+        }
+        let _ = writeln!(s);
+        let _ = writeln!(s, "models written to {}", self.models_dir.display());
+        s
+    }
+}
+
+/// Where a replay of `run_dir` writes: (`replay.txt` directory, models directory). With
+/// `--out DIR`: DIR and DIR/models; without: the run directory and
+/// RUN_DIR/replay-models (the run's own checkpoints are never overwritten).
+pub fn out_paths(run_dir: &Path, out: Option<&Path>) -> (PathBuf, PathBuf) {
+    match out {
+        Some(o) => (o.to_path_buf(), o.join("models")),
+        None => (run_dir.to_path_buf(), run_dir.join("replay-models")),
+    }
+}
+
+/// Rebuilds the models of `run_dir`'s log with `config`; see the module doc.
+pub fn replay(
+    run_dir: &Path,
+    out: Option<&Path>,
+    config: &LearnerConfig,
+    progress: bool,
+) -> Result<ReplayReport, ReplayError> {
+    config.validate()?;
+    let spec = chain_spec(config.feature_set, &ActionBounds::default());
+    let log_path = run_dir.join(LOG_FILE);
+    let parsed = log::read(&log_path)?;
+    if let Some(t) = &parsed.tail {
+        tracing::warn!(
+            offset = t.offset,
+            bytes = t.len,
+            why = %t.why,
+            "the log ends in a torn record; it is ignored (the file is not changed)"
+        );
+    }
+    let records = parsed.records;
+    for (index, r) in records.iter().enumerate() {
+        check_dims(
+            &spec,
+            r.stage,
+            r.state.len(),
+            r.action.len(),
+            r.next_state.len(),
+        )
+        .map_err(|why| ReplayError::Mismatch { index, why })?;
+    }
+    let n_stages = spec.stages.len();
+    let mut models = Vec::with_capacity(n_stages);
+    for n in 0..n_stages {
+        let (i, o) = model_dims(&spec, n);
+        models.push(
+            StageModel::new(config, n, i, o).map_err(|e| ReplayError::Model {
+                stage: n,
+                source: e,
+            })?,
+        );
+    }
+    let mut reports: Vec<StageReplay> = (0..n_stages)
+        .map(|n| StageReplay {
+            stage: n,
+            name: spec.stages[n].name.clone(),
+            outputs: config.feature_set.feature_names(n + 1).unwrap_or_else(|_| {
+                (0..spec.stages[n].output_dim)
+                    .map(|j| format!("y{j}"))
+                    .collect()
+            }),
+            samples: 0,
+            evaluated: 0,
+            preq_rmse: vec![0.0; spec.stages[n].output_dim],
+            preq_rmse_all: f64::NAN,
+            preq_pred_sd: f64::NAN,
+            train_rmse: vec![f64::NAN; spec.stages[n].output_dim],
+            train_rmse_all: f64::NAN,
+            last_report: TrainReport::default(),
+            retrains: 0,
+            train_time: Duration::ZERO,
+            same_as_checkpoint: None,
+        })
+        .collect();
+    let mut pred_var = vec![0.0; n_stages];
+    let bar = (progress && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(records.len() as u64);
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "replay {bar:40.cyan/blue} {pos}/{len} transitions [{elapsed_precise}, eta {eta}]",
+        ) {
+            b.set_style(style);
+        }
+        b
+    });
+    for r in &records {
+        let n = r.stage as usize;
+        let (model, rep) = (&mut models[n], &mut reports[n]);
+        let x = r.input();
+        if model.num_samples() >= PREQUENTIAL_FROM && model.model().is_predictable() {
+            let (mean, cov) =
+                model
+                    .model()
+                    .predict_one(&x, None)
+                    .map_err(|e| ReplayError::Model {
+                        stage: n,
+                        source: e,
+                    })?;
+            for (j, y) in r.next_state.iter().enumerate() {
+                let e = y - mean[j];
+                rep.preq_rmse[j] += e * e;
+                pred_var[n] += cov[(j, j)].max(0.0);
+            }
+            rep.evaluated += 1;
+        }
+        let start = Instant::now();
+        rep.last_report = model.learn(&[r]).map_err(|e| ReplayError::Model {
+            stage: n,
+            source: e,
+        })?;
+        rep.train_time += start.elapsed();
+        rep.retrains += 1;
+        rep.samples += 1;
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let (_, models_dir) = out_paths(run_dir, out);
+    std::fs::create_dir_all(&models_dir).map_err(|e| ReplayError::Write {
+        path: models_dir.display().to_string(),
+        source: e,
+    })?;
+    for (n, (model, rep)) in models.iter().zip(reports.iter_mut()).enumerate() {
+        let d = rep.preq_rmse.len();
+        let total: f64 = rep.preq_rmse.iter().sum();
+        rep.preq_rmse_all = rmse(total, rep.evaluated * d);
+        rep.preq_pred_sd = rmse(pred_var[n], rep.evaluated * d);
+        for v in &mut rep.preq_rmse {
+            *v = rmse(*v, rep.evaluated);
+        }
+        let mine: Vec<&LogRecord> = records.iter().filter(|r| r.stage as usize == n).collect();
+        if !mine.is_empty() && model.model().is_predictable() {
+            let (i, _) = model_dims(&spec, n);
+            let xs: Vec<f64> = mine.iter().flat_map(|r| r.input()).collect();
+            let batch =
+                GaussianBatch::deterministic(DMatrix::from_column_slice(i, mine.len(), &xs));
+            let p = model
+                .model()
+                .predict(&batch)
+                .map_err(|e| ReplayError::Model {
+                    stage: n,
+                    source: e,
+                })?;
+            let mut per = vec![0.0; d];
+            for (c, r) in mine.iter().enumerate() {
+                for (j, y) in r.next_state.iter().enumerate() {
+                    per[j] += (y - p.mean[(j, c)]).powi(2);
+                }
+            }
+            rep.train_rmse_all = rmse(per.iter().sum(), mine.len() * d);
+            rep.train_rmse = per.iter().map(|s| rmse(*s, mine.len())).collect();
+        }
+        let bytes = model.to_bytes().map_err(|e| ReplayError::Model {
+            stage: n,
+            source: e,
+        })?;
+        let ckpt = checkpoint_path(&run_dir.join("models"), n);
+        rep.same_as_checkpoint = std::fs::read(&ckpt).ok().map(|b| b == bytes);
+        let path = checkpoint_path(&models_dir, n);
+        write_atomic(&path, &bytes).map_err(|e| ReplayError::Write {
+            path: path.display().to_string(),
+            source: e,
+        })?;
+    }
+    let episodes: std::collections::BTreeSet<u64> = records.iter().map(|r| r.episode).collect();
+    Ok(ReplayReport {
+        log: log_path,
+        records: records.len(),
+        episodes: episodes.len(),
+        settings: format!(
+            "feature set {}, model {}",
+            config.feature_set,
+            config.describe_model()
+        ),
+        stages: reports,
+        models_dir,
+        ignored_tail: parsed.tail,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learner::Learner;
+    use crate::log::tests::Scratch;
+    use crate::synthetic;
+
+    #[test]
+    fn replay_rebuilds_the_live_models_bit_for_bit_and_reports_errors() {
+        let s = Scratch::new("replay");
+        let cfg = LearnerConfig {
+            hidden: Some(vec![6]),
+            max_updates: Some(40),
+            ..LearnerConfig::default()
+        };
+        let (mut l, _) = Learner::open(&s.0, cfg.clone()).expect("open");
+        let spec = l.spec().clone();
+        for seq in 0..24 {
+            l.ingest(&synthetic::transition(&spec, 1, seq)).expect("i");
+            l.commit().expect("c");
+            while l.train_next().expect("t").is_some() {}
+        }
+        drop(l);
+        let out = s.0.join("out");
+        let rep = replay(&s.0, Some(&out), &cfg, false).expect("replay");
+        assert_eq!(rep.records, 24);
+        assert_eq!(rep.episodes, 6);
+        for r in &rep.stages {
+            assert_eq!(r.samples, 6);
+            assert_eq!(r.evaluated, 3);
+            assert_eq!(r.same_as_checkpoint, Some(true), "stage {}", r.stage);
+            assert!(r.preq_rmse_all.is_finite() && r.preq_rmse_all >= 0.0);
+            assert!(r.train_rmse_all.is_finite());
+            assert_eq!(r.preq_rmse.len(), spec.stages[r.stage].output_dim);
+            assert!(
+                out.join(format!("models/stage-{}.model", r.stage))
+                    .is_file()
+            );
+        }
+        let table = rep.table();
+        assert!(
+            table.contains("preq_rmse") && table.contains("identical"),
+            "{table}"
+        );
+        // another model kind on the same log: differs from the checkpoints
+        let lwr = LearnerConfig {
+            model: crate::config::ModelChoice::Lwr,
+            ..cfg
+        };
+        let rep = replay(&s.0, None, &lwr, false).expect("replay lwr");
+        assert!(
+            rep.stages
+                .iter()
+                .all(|r| r.same_as_checkpoint == Some(false))
+        );
+        assert!(s.0.join("replay-models/stage-0.model").is_file());
+    }
+}

@@ -1,0 +1,240 @@
+//! The learner on the bus: receives transitions, stores and acks them, retrains and
+//! publishes each stage's model, serves late joiners, and stops cleanly on SIGTERM.
+//!
+//! Loop: hand the latest ack/models to joiners → drain every queued transition (store,
+//! one fsync, ack) → train one waiting sample and publish it (then loop again, so new
+//! transitions are acked between retrains) → when nothing is left, sleep on the
+//! transition listener and the joiners' ready events.
+
+use crate::config::LearnerConfig;
+use crate::learner::{Ingest, Learner, Trained};
+use crate::stage::CheckpointUse;
+use anyhow::{Context, Result};
+use std::path::Path;
+use std::time::{Duration, Instant};
+use tasklevel_bus::{Arrival, BlobPublisher, Bus, BusError, Publisher, Subscriber};
+use tasklevel_msgs::{ACKS, Ack, Header, ModelUpdate, TRANSITIONS, Transition, model_service};
+
+/// Longest sleep without an event (the loop also re-checks joiners then).
+const IDLE_WAKE: Duration = Duration::from_millis(500);
+
+struct Ports {
+    transitions: Subscriber<Transition>,
+    acks: Publisher<Ack>,
+    models: Vec<BlobPublisher>,
+}
+
+fn publish(ports: &mut Ports, t: &Trained, source: u32) -> Result<()> {
+    let header = ModelUpdate {
+        header: Header::new(source, 0, t.episode, t.stage as u32, t.sim_time),
+        version: t.version,
+        kind: t.kind,
+        input_dim: t.dims.0 as u32,
+        output_dim: t.dims.1 as u32,
+        checksum: 0,
+        payload_len: 0,
+    };
+    ports.models[t.stage]
+        .send(header, &t.bytes)
+        .with_context(|| format!("publishing the stage {} model", t.stage))?;
+    Ok(())
+}
+
+fn fmt_losses(l: &[Option<f64>]) -> String {
+    let parts: Vec<String> = l
+        .iter()
+        .map(|x| x.map_or("-".into(), |v| format!("{v:.3e}")))
+        .collect();
+    format!("[{}]", parts.join(", "))
+}
+
+/// Receives everything queued; returns (stored, duplicates seen).
+fn drain(ports: &mut Ports, learner: &mut Learner) -> Result<(u64, u64)> {
+    let (mut stored, mut dups) = (0, 0);
+    while let Some(t) = ports.transitions.try_recv()? {
+        let h = t.header;
+        match learner.ingest(&t)? {
+            Ingest::Stored(arrival) => {
+                stored += 1;
+                if let Arrival::Gap { expected } = arrival {
+                    tracing::warn!(
+                        source = h.source,
+                        seq = h.seq,
+                        expected,
+                        "gap in the sequence: stored; the ack waits for the missing ones"
+                    );
+                }
+                tracing::debug!(
+                    source = h.source,
+                    seq = h.seq,
+                    episode = h.episode,
+                    stage = h.stage,
+                    "transition stored"
+                );
+            }
+            Ingest::Duplicate => {
+                dups += 1;
+                tracing::debug!(source = h.source, seq = h.seq, "duplicate ignored");
+            }
+            Ingest::Rejected { why, first_time } => {
+                if first_time {
+                    tracing::warn!(
+                        source = h.source,
+                        seq = h.seq,
+                        episode = h.episode,
+                        error = %why,
+                        "transition rejected: not stored, not acked"
+                    );
+                } else {
+                    tracing::debug!(
+                        source = h.source,
+                        seq = h.seq,
+                        "rejected transition re-sent"
+                    );
+                }
+            }
+        }
+    }
+    if stored > 0 {
+        learner.commit()?;
+    }
+    Ok((stored, dups))
+}
+
+fn describe_startup(st: &crate::learner::Startup) -> String {
+    let parts: Vec<String> = st
+        .stages
+        .iter()
+        .enumerate()
+        .map(|(n, (logged, u))| match u {
+            CheckpointUse::Missing if *logged == 0 => format!("stage {n}: empty"),
+            CheckpointUse::Missing => format!("stage {n}: no checkpoint, {logged} to train"),
+            CheckpointUse::Current { samples } => {
+                format!("stage {n}: checkpoint current ({samples})")
+            }
+            CheckpointUse::Behind { samples, logged } => {
+                format!("stage {n}: checkpoint has {samples} of {logged}")
+            }
+            CheckpointUse::Rejected { .. } => {
+                format!("stage {n}: checkpoint rejected, {logged} to train")
+            }
+        })
+        .collect();
+    parts.join("; ")
+}
+
+/// Runs the learner on the bus of `TASKLEVEL_BUS_PREFIX` until SIGTERM/SIGINT.
+pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("creating the run directory {}", run_dir.display()))?;
+    let source = config.source;
+    let described = config.describe_model();
+    let (mut learner, startup) = Learner::open(run_dir, config)?;
+    tracing::info!(
+        "loaded {} transitions ({} episodes) from {}; {}; {}",
+        startup.records,
+        startup.episodes,
+        run_dir.join(crate::log::LOG_FILE).display(),
+        describe_startup(&startup),
+        if startup.to_train == 0 {
+            "no retrain needed".to_string()
+        } else {
+            format!("{} sample(s) to train", startup.to_train)
+        }
+    );
+    tracing::info!(model = %described, feature_set = %learner.config().feature_set, "learner settings");
+    let bus = Bus::from_env("learner").context("joining the bus")?;
+    // Listener and ports first, then announce (the subscriber announces itself).
+    let mut ports = Ports {
+        transitions: bus.lossless_subscriber::<Transition>(TRANSITIONS)?,
+        acks: bus.latest_publisher::<Ack>(ACKS, source)?,
+        models: (0..learner.spec().stages.len())
+            .map(|n| bus.blob_publisher(&model_service(n), source))
+            .collect::<Result<_, _>>()?,
+    };
+    ports.acks.send(learner.ack())?;
+    for n in 0..learner.spec().stages.len() {
+        if let Some(t) = learner.current(n)? {
+            publish(&mut ports, &t, source)?;
+        }
+    }
+    let result = main_loop(&bus, &mut ports, &mut learner, source);
+    // Checkpoint what lags (clean exit), even after an error of the loop.
+    let flushed = learner.flush_checkpoints();
+    let c = learner.counters();
+    tracing::info!(
+        logged = learner.logged(),
+        stored = c.stored,
+        duplicates = c.duplicates,
+        rejected = c.rejected,
+        rejected_by_bus = ports.transitions.stats().rejected,
+        retrains = c.retrains,
+        train_failures = c.train_failures,
+        untrained = learner.pending(),
+        "learner stopped"
+    );
+    result?;
+    flushed?;
+    Ok(())
+}
+
+fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -> Result<()> {
+    let mut last_episode_log = Instant::now();
+    loop {
+        ports.acks.serve_joiners()?;
+        for m in &ports.models {
+            m.serve_joiners()?;
+        }
+        let (stored, dups) = drain(ports, learner)?;
+        if stored > 0 || dups > 0 {
+            // After duplicates too: a re-sending sender evidently missed the last ack.
+            ports.acks.send(learner.ack())?;
+        }
+        if learner.has_pending() {
+            if let Some(t) = learner.train_next()? {
+                tracing::debug!(
+                    stage = t.stage,
+                    version = t.version,
+                    trained = t.report.trained,
+                    loss = t.report.mean.loss,
+                    err_loss = t.report.error.loss,
+                    updates = t.report.mean.updates,
+                    ms = format!("{:.1}", t.train_time.as_secs_f64() * 1e3),
+                    "retrained"
+                );
+                publish(ports, &t, source)?;
+                if t.episode_done {
+                    tracing::info!(
+                        episode = t.episode,
+                        samples = ?learner.samples(),
+                        loss = %fmt_losses(&learner.losses()),
+                        ms = format!("{:.1}", t.train_time.as_secs_f64() * 1e3),
+                        "episode learned"
+                    );
+                    last_episode_log = Instant::now();
+                }
+            }
+            if learner.has_pending() && last_episode_log.elapsed() > Duration::from_secs(10) {
+                tracing::info!(
+                    waiting = learner.pending(),
+                    samples = ?learner.samples(),
+                    "catching up"
+                );
+                last_episode_log = Instant::now();
+            }
+            // SIGTERM is only seen in a wait: look between retrains.
+            match bus.sleep(Duration::ZERO) {
+                Err(BusError::Terminated) => return Ok(()),
+                Err(e) => return Err(e.into()),
+                Ok(()) => continue,
+            }
+        }
+        let mut listeners = vec![ports.transitions.listener(), ports.acks.ready_listener()];
+        listeners.extend(ports.models.iter().map(|m| m.ready_listener()));
+        match bus.wait_any(&listeners, IDLE_WAKE) {
+            Ok(_) => ports.transitions.clear_events(),
+            Err(BusError::Terminated) => return Ok(()),
+            Err(e) => return Err(e.into()),
+        }
+    }
+}

@@ -1,0 +1,312 @@
+//! One stage's model: the dimension check of incoming transitions, the model of either
+//! kind behind one type, and the checkpoint file `<run-dir>/models/stage-<n>.model`
+//! (written atomically: temporary file, fsync, rename, directory fsync) with the
+//! decision whether a checkpoint found at start can be used.
+
+use crate::config::{LearnerConfig, ModelChoice};
+use crate::log::LogRecord;
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tasklevel_models::io::{self as model_io, ModelKind};
+use tasklevel_models::{Lwr, ModelError, OnlineModel, StochasticModel, StochasticNn, TrainReport};
+use tasklevel_msgs::{MODEL_KIND_LWR, MODEL_KIND_NN};
+use tasklevel_task::ChainSpec;
+
+/// Why a transition does not fit the configured chain.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DimError {
+    /// The stage index is beyond the chain.
+    #[error("stage {stage} is not a stage of the chain (it has {stages})")]
+    Stage { stage: u32, stages: usize },
+    /// A vector has the wrong length.
+    #[error("stage {stage}: {field} has dimension {got}, the {set} feature set needs {expected}")]
+    Dim {
+        stage: u32,
+        field: &'static str,
+        expected: usize,
+        got: usize,
+        set: &'static str,
+    },
+}
+
+/// Checks stage index and vector lengths against the chain of the configured feature
+/// set: state = dims[n], action = the stage's action dim, next state = dims[n+1].
+pub fn check_dims(
+    spec: &ChainSpec,
+    stage: u32,
+    state: usize,
+    action: usize,
+    next_state: usize,
+) -> Result<(), DimError> {
+    let s = spec.stages.get(stage as usize).ok_or(DimError::Stage {
+        stage,
+        stages: spec.stages.len(),
+    })?;
+    let set = spec.feature_set.name();
+    for (field, expected, got) in [
+        ("state", s.input_dim, state),
+        ("action", s.action_dim, action),
+        ("next_state", s.output_dim, next_state),
+    ] {
+        if expected != got {
+            return Err(DimError::Dim {
+                stage,
+                field,
+                expected,
+                got,
+                set,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Model input and output dimensions of `stage`: ([x_n; a_n], x_{n+1}).
+pub fn model_dims(spec: &ChainSpec, stage: usize) -> (usize, usize) {
+    let s = &spec.stages[stage];
+    (s.input_dim + s.action_dim, s.output_dim)
+}
+
+/// A stage's model, of the configured kind.
+#[derive(Debug, Clone)]
+pub enum StageModel {
+    /// Stochastic neural network.
+    Nn(Box<StochasticNn>),
+    /// Locally weighted regression.
+    Lwr(Lwr),
+}
+
+impl StageModel {
+    /// A fresh model of `stage` as configured.
+    pub fn new(
+        config: &LearnerConfig,
+        stage: usize,
+        in_dim: usize,
+        out_dim: usize,
+    ) -> Result<Self, ModelError> {
+        Ok(match config.model {
+            ModelChoice::Nn => Self::Nn(Box::new(StochasticNn::new(
+                in_dim,
+                out_dim,
+                config.nn_config(stage),
+            )?)),
+            ModelChoice::Lwr => Self::Lwr(Lwr::new(in_dim, out_dim, config.lwr_config())?),
+        })
+    }
+
+    /// The `MODEL_KIND_*` code of the model-update header.
+    pub fn kind_code(&self) -> u32 {
+        match self {
+            Self::Nn(_) => MODEL_KIND_NN,
+            Self::Lwr(_) => MODEL_KIND_LWR,
+        }
+    }
+
+    /// The planner's view.
+    pub fn model(&self) -> &dyn StochasticModel {
+        match self {
+            Self::Nn(m) => m.as_ref(),
+            Self::Lwr(m) => m,
+        }
+    }
+
+    /// The learning view.
+    pub fn online(&mut self) -> &mut dyn OnlineModel {
+        match self {
+            Self::Nn(m) => m.as_mut(),
+            Self::Lwr(m) => m,
+        }
+    }
+
+    /// Samples stored in the model.
+    pub fn num_samples(&self) -> usize {
+        match self {
+            Self::Nn(m) => m.num_samples(),
+            Self::Lwr(m) => m.num_samples(),
+        }
+    }
+
+    /// The model file bytes (with samples): checkpoint and model update alike.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
+        match self {
+            Self::Nn(m) => m.to_bytes(),
+            Self::Lwr(m) => m.to_bytes(),
+        }
+    }
+
+    /// Adds samples and retrains once.
+    pub fn learn(&mut self, samples: &[&LogRecord]) -> Result<TrainReport, ModelError> {
+        let m = self.online();
+        for r in samples {
+            m.add_sample(&r.input(), &r.next_state)?;
+        }
+        m.retrain()
+    }
+}
+
+/// Path of the checkpoint of `stage`.
+pub fn checkpoint_path(models_dir: &Path, stage: usize) -> PathBuf {
+    models_dir.join(format!("stage-{stage}.model"))
+}
+
+/// Writes `bytes` to `path` atomically and durably.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    {
+        let mut f = File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent() {
+        File::open(dir)?.sync_all()?;
+    }
+    Ok(())
+}
+
+/// What the checkpoint of a stage was good for at start.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CheckpointUse {
+    /// No checkpoint file: the model is built from the log.
+    Missing,
+    /// The checkpoint holds every logged sample of the stage: used as is.
+    Current { samples: usize },
+    /// The checkpoint holds the first `samples` of the `logged` ones: the rest is added.
+    Behind { samples: usize, logged: usize },
+    /// Unusable (damaged, other kind, dims or settings, or other samples): rebuilt from
+    /// the log.
+    Rejected { why: String },
+}
+
+fn same_bits(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// Decodes the checkpoint `bytes` of `stage` and decides whether it can stand in for
+/// training on (a prefix of) `logged`, the stage's samples in log order. Returns the
+/// model when it can.
+pub fn judge_checkpoint(
+    bytes: &[u8],
+    config: &LearnerConfig,
+    stage: usize,
+    dims: (usize, usize),
+    logged: &[&LogRecord],
+) -> (Option<StageModel>, CheckpointUse) {
+    let reject = |why: String| (None, CheckpointUse::Rejected { why });
+    let header = match model_io::read_header(bytes) {
+        Ok(h) => h,
+        Err(e) => return reject(e.to_string()),
+    };
+    let want_kind = match config.model {
+        ModelChoice::Nn => ModelKind::Nn,
+        ModelChoice::Lwr => ModelKind::Lwr,
+    };
+    if header.kind != want_kind {
+        return reject(format!(
+            "it holds a {} model, the config asks for {}",
+            header.kind,
+            config.model.name()
+        ));
+    }
+    if (header.in_dim, header.out_dim) != dims {
+        return reject(format!(
+            "its dims {} → {} differ from the stage's {} → {}",
+            header.in_dim, header.out_dim, dims.0, dims.1
+        ));
+    }
+    let model = match want_kind {
+        ModelKind::Nn => match StochasticNn::from_bytes(bytes) {
+            Ok(m) => {
+                let want = config.nn_config(stage);
+                if *m.config() != want {
+                    return reject(format!(
+                        "its NN settings differ from the config's (checkpoint {:?}, config {:?})",
+                        m.config(),
+                        want
+                    ));
+                }
+                let (x, y) = m.samples();
+                let k = x.ncols().min(logged.len());
+                if let Some(i) = (0..k).find(|&i| {
+                    !same_bits(x.column(i).as_slice(), &logged[i].input())
+                        || !same_bits(y.column(i).as_slice(), &logged[i].next_state)
+                }) {
+                    return reject(format!(
+                        "its sample {i} differs from the log's sample {i} of this stage"
+                    ));
+                }
+                StageModel::Nn(Box::new(m))
+            }
+            Err(e) => return reject(e.to_string()),
+        },
+        ModelKind::Lwr => match Lwr::from_bytes(bytes) {
+            Ok(m) => StageModel::Lwr(m),
+            Err(e) => return reject(e.to_string()),
+        },
+    };
+    let samples = model.num_samples();
+    if samples > logged.len() {
+        return reject(format!(
+            "it holds {samples} samples, the log only {} of this stage",
+            logged.len()
+        ));
+    }
+    let decision = if samples == logged.len() {
+        CheckpointUse::Current { samples }
+    } else {
+        CheckpointUse::Behind {
+            samples,
+            logged: logged.len(),
+        }
+    };
+    (Some(model), decision)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
+
+    #[test]
+    fn dims_are_checked_against_the_feature_set() {
+        let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
+        assert_eq!(check_dims(&spec, 0, 2, 1, 3), Ok(()));
+        assert_eq!(check_dims(&spec, 1, 3, 2, 5), Ok(()));
+        assert_eq!(check_dims(&spec, 2, 5, 0, 4), Ok(()));
+        assert_eq!(check_dims(&spec, 3, 4, 0, 2), Ok(()));
+        assert!(matches!(
+            check_dims(&spec, 4, 2, 0, 2),
+            Err(DimError::Stage { stage: 4, .. })
+        ));
+        let e = check_dims(&spec, 1, 3, 1, 5).expect_err("action");
+        assert!(matches!(
+            e,
+            DimError::Dim {
+                field: "action",
+                expected: 2,
+                got: 1,
+                ..
+            }
+        ));
+        assert!(e.to_string().contains("compact"), "{e}");
+        assert!(check_dims(&spec, 0, 12, 1, 13).is_err());
+        assert!(check_dims(&spec, 2, 5, 0, 5).is_err());
+        let red = chain_spec(FeatureSet::Redundant, &ActionBounds::default());
+        assert_eq!(check_dims(&red, 0, 12, 1, 13), Ok(()));
+        assert_eq!(model_dims(&red, 1), (15, 16));
+        assert_eq!(model_dims(&spec, 0), (3, 3));
+    }
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temporary() {
+        let s = crate::log::tests::Scratch::new("atomic");
+        let p = s.0.join("x.model");
+        write_atomic(&p, b"one").expect("write");
+        write_atomic(&p, b"two").expect("write");
+        assert_eq!(std::fs::read(&p).expect("read"), b"two");
+        assert_eq!(std::fs::read_dir(&s.0).expect("ls").count(), 1);
+    }
+}
