@@ -253,7 +253,23 @@ fn multistart_finds_narrow_higher_peak() {
     // quarter of the seeds, k starts in about 1 − 0.73^k (8: ~0.9, 16: ~0.99).
     let single = rate(1);
     let multi = rate(16);
-    println!("higher peak found: single start {single:.3}, 16 starts {multi:.3}");
+    // The default configuration (16 starts screened from 128 candidates).
+    let mut hits = 0;
+    for seed in 0..seeds {
+        let cfg = DdpConfig {
+            seed,
+            ..DdpConfig::default()
+        };
+        let plan = DdpPlanner::new(cfg).plan(&chain, 0, &[0.0], &[]).unwrap();
+        if (plan.action(0).unwrap()[0] - 0.8).abs() < 1e-3 {
+            hits += 1;
+        }
+    }
+    let default = hits as f64 / seeds as f64;
+    println!(
+        "higher peak found: single start {single:.3}, 16 starts {multi:.3}, default config {default:.3}"
+    );
+    assert!(default >= 0.95, "default rate {default}");
     assert!(multi >= 0.95, "multi-start rate {multi}");
     assert!(single < 0.5, "single-start rate {single}");
 }
@@ -321,6 +337,67 @@ fn stages_without_action_and_replanning() {
     assert!(last.actions.iter().all(Option::is_none));
     assert!(last.value.is_finite());
     assert_eq!(last.stats.iterations, 0);
+}
+
+#[test]
+fn full_covariance_propagation_and_uncertain_observation() {
+    // Linear stages: with full propagation the predicted covariances are exact,
+    // Σ_{k+1} = A_x Σ_k A_xᵀ + Q (the action is deterministic).
+    let mut rng = StdRng::seed_from_u64(5);
+    let m0 = linear(&mut rng, 3, 2, 0.02);
+    let m1 = linear(&mut rng, 2, 2, 0.02);
+    let chain = Chain::builder(vec![2, 2, 2])
+        .model(0, Arc::new(m0.clone()))
+        .model(1, Arc::new(m1.clone()))
+        .action(0, Bounds::unit(1).unwrap())
+        .reward(
+            2,
+            Arc::new(QuadraticReward::target(vec![0.1, 0.2], vec![1.0, 2.0]).unwrap()),
+        )
+        .build()
+        .unwrap();
+    let sx = DMatrix::from_row_slice(2, 2, &[0.04, 0.01, 0.01, 0.02]);
+    let params = DMatrix::from_element(1, 1, 0.3);
+    for (prop, full) in [
+        (CovPropagation::Full, true),
+        (CovPropagation::Diagonal, false),
+    ] {
+        let cfg = EvalConfig {
+            covariance: prop,
+            ..EvalConfig::default()
+        };
+        let ev = Evaluator::new(&chain, 0, &[0.2, -0.1], cfg)
+            .unwrap()
+            .with_state_cov(sx.clone())
+            .unwrap();
+        let e = ev.evaluate(&params).unwrap();
+        let a0 = m0.a().columns(0, 2);
+        let s0 = if full {
+            sx.clone()
+        } else {
+            DMatrix::from_diagonal(&sx.diagonal())
+        };
+        let s1 = a0 * s0 * a0.transpose() + m0.q();
+        let s1_in = if full {
+            s1.clone()
+        } else {
+            DMatrix::from_diagonal(&s1.diagonal())
+        };
+        let s2 = m1.a() * s1_in * m1.a().transpose() + m1.q();
+        assert_eq!(e.states[0].cov[0], sx);
+        assert!((&e.states[1].cov[0] - &s1).amax() < 1e-14);
+        assert!((&e.states[2].cov[0] - &s2).amax() < 1e-14);
+        // The expected reward uses the full covariance of x2.
+        let r = QuadraticReward::target(vec![0.1, 0.2], vec![1.0, 2.0]).unwrap();
+        let mu2 = e.states[2]
+            .mean
+            .column(0)
+            .iter()
+            .copied()
+            .collect::<Vec<_>>();
+        let exact = r.value(&mu2) - s2[(0, 0)] - 2.0 * s2[(1, 1)];
+        assert!((e.value[0] - exact).abs() < 1e-12);
+    }
 }
 
 #[test]
