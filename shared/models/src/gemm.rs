@@ -306,7 +306,7 @@ pub fn matmul(a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op) -> DMatrix<f64
 /// tiles spills the accumulators).
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{axpy_scalar, store};
+    use super::store;
     use std::arch::x86_64::*;
 
     /// Stores α·acc (+ β·C) at `c[off..off + 8]`.
@@ -401,6 +401,61 @@ mod avx512 {
         i0
     }
 
+    /// The last `m − i0` (< 8) rows of columns `[q0, q0 + NR)`, with masked loads/stores.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    fn masked_tile<const NR: usize>(
+        i0: usize,
+        q0: usize,
+        m: usize,
+        k: usize,
+        a: &[f64],
+        b: &[f64],
+        rsb: usize,
+        csb: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        let rem = m - i0;
+        assert!(rem > 0 && rem < 8);
+        assert!(k >= 1 && (k - 1) * m + m <= a.len());
+        assert!((k - 1) * rsb + (q0 + NR - 1) * csb < b.len());
+        assert!((q0 + NR - 1) * m + m <= c.len());
+        let mask: __mmask8 = ((1u16 << rem) - 1) as __mmask8;
+        let mut acc = [_mm512_setzero_pd(); NR];
+        let (ap, bp) = (a.as_ptr(), b.as_ptr());
+        for p in 0..k {
+            // SAFETY: the masked load touches only rows i0..m of column p, inside `a`
+            // (asserted above); the B index is inside `b` likewise.
+            unsafe {
+                let av = _mm512_maskz_loadu_pd(mask, ap.add(p * m + i0));
+                for (j, x) in acc.iter_mut().enumerate() {
+                    let bj = _mm512_set1_pd(*bp.add(p * rsb + (q0 + j) * csb));
+                    *x = _mm512_fmadd_pd(av, bj, *x);
+                }
+            }
+        }
+        let va = _mm512_set1_pd(alpha);
+        for (j, x) in acc.iter().enumerate() {
+            // SAFETY: rows i0..m of column q0 + j lie inside `c` (asserted above).
+            unsafe {
+                let dst = c.as_mut_ptr().add((q0 + j) * m + i0);
+                let v = if beta == 0.0 {
+                    _mm512_mul_pd(*x, va)
+                } else {
+                    _mm512_fmadd_pd(
+                        *x,
+                        va,
+                        _mm512_mul_pd(_mm512_maskz_loadu_pd(mask, dst), _mm512_set1_pd(beta)),
+                    )
+                };
+                _mm512_mask_storeu_pd(dst, mask, v);
+            }
+        }
+    }
+
     #[inline]
     #[target_feature(enable = "avx2,fma,avx512f")]
     #[allow(clippy::too_many_arguments)]
@@ -420,25 +475,33 @@ mod avx512 {
         while q0 + 8 <= n {
             let r = rows::<3, 8>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
             let r = rows::<1, 8>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            axpy_scalar(r, q0, q0 + 8, m, k, a, b, rsb, csb, alpha, beta, c);
+            if r < m {
+                masked_tile::<8>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            }
             q0 += 8;
         }
         while q0 + 4 <= n {
             let r = rows::<2, 4>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
             let r = rows::<1, 4>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            axpy_scalar(r, q0, q0 + 4, m, k, a, b, rsb, csb, alpha, beta, c);
+            if r < m {
+                masked_tile::<4>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            }
             q0 += 4;
         }
         while q0 + 2 <= n {
             let r = rows::<4, 2>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
             let r = rows::<1, 2>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            axpy_scalar(r, q0, q0 + 2, m, k, a, b, rsb, csb, alpha, beta, c);
+            if r < m {
+                masked_tile::<2>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            }
             q0 += 2;
         }
         for q in q0..n {
             let r = rows::<8, 1>(0, q, m, k, a, b, rsb, csb, alpha, beta, c);
             let r = rows::<1, 1>(r, q, m, k, a, b, rsb, csb, alpha, beta, c);
-            axpy_scalar(r, q, q + 1, m, k, a, b, rsb, csb, alpha, beta, c);
+            if r < m {
+                masked_tile::<1>(r, q, m, k, a, b, rsb, csb, alpha, beta, c);
+            }
         }
     }
 
