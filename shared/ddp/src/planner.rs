@@ -125,7 +125,7 @@ pub struct DdpConfig {
     /// phase finds the true local optimum. 0 disables it. Default 1e-4.
     pub fd_step: f64,
     /// Only starts whose value ranks among the best `fd_starts` when their backward
-    /// phase ends enter the finite-difference phase. Default 2.
+    /// phase ends enter the finite-difference phase. Default 4.
     pub fd_starts: usize,
     /// Seed of the random starts.
     pub seed: u64,
@@ -152,7 +152,7 @@ impl Default for DdpConfig {
             value_tolerance: 1e-7,
             patience: 2,
             fd_step: 1e-4,
-            fd_starts: 2,
+            fd_starts: 4,
             seed: 0,
             fixed_work: false,
             max_time: None,
