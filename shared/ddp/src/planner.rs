@@ -194,7 +194,9 @@ pub struct StateDistribution {
 pub struct PlanStats {
     /// Number of starting points (warm + random) or candidates of a search.
     pub starts: usize,
-    /// Optimisation iterations (batched forward+backward passes after the first).
+    /// Optimisation iterations after the initial evaluation (each: one batch with
+    /// backward pass for the gradient-phase trials, one forward-only batch for
+    /// finite-difference points).
     pub iterations: usize,
     /// Plans evaluated (columns through the chain, all passes counted).
     pub evaluations: usize,
