@@ -181,9 +181,18 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
 fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -> Result<()> {
     let mut last_episode_log = Instant::now();
     loop {
-        ports.acks.serve_joiners()?;
-        for m in &ports.models {
-            m.serve_joiners()?;
+        // A joiner gets the history at once, but no data event comes with it: send the
+        // current ack/model again so that a subscriber asleep in a wait wakes up too.
+        if ports.acks.serve_joiners()? {
+            ports.acks.send(learner.ack())?;
+        }
+        for n in 0..ports.models.len() {
+            if ports.models[n].serve_joiners()?
+                && let Some(t) = learner.current(n)?
+            {
+                tracing::debug!(stage = n, version = t.version, "model re-sent to a joiner");
+                publish(ports, &t, source)?;
+            }
         }
         let (stored, dups) = drain(ports, learner)?;
         if stored > 0 || dups > 0 {
