@@ -59,6 +59,8 @@ pub struct StageReplay {
     pub samples: usize,
     /// Samples predicted prequentially.
     pub evaluated: usize,
+    /// Prequential predictions that failed (numerical errors), not in the errors.
+    pub failed_predictions: usize,
     /// Prequential RMSE per output dimension.
     pub preq_rmse: Vec<f64>,
     /// Prequential RMSE over all output dimensions.
@@ -186,6 +188,13 @@ impl ReplayReport {
                 }
             );
         }
+        for r in self.stages.iter().filter(|r| r.failed_predictions > 0) {
+            let _ = writeln!(
+                s,
+                "note: stage {}: {} prequential prediction(s) failed and are not counted",
+                r.stage, r.failed_predictions
+            );
+        }
         let _ = writeln!(s);
         for (title, pick) in [
             (
@@ -275,6 +284,7 @@ pub fn replay(
             }),
             samples: 0,
             evaluated: 0,
+            failed_predictions: 0,
             preq_rmse: vec![0.0; spec.stages[n].output_dim],
             preq_rmse_all: f64::NAN,
             preq_pred_sd: f64::NAN,
@@ -301,20 +311,22 @@ pub fn replay(
         let (model, rep) = (&mut models[n], &mut reports[n]);
         let x = r.input();
         if model.num_samples() >= PREQUENTIAL_FROM && model.model().is_predictable() {
-            let (mean, cov) =
-                model
-                    .model()
-                    .predict_one(&x, None)
-                    .map_err(|e| ReplayError::Model {
-                        stage: n,
-                        source: e,
-                    })?;
-            for (j, y) in r.next_state.iter().enumerate() {
-                let e = y - mean[j];
-                rep.preq_rmse[j] += e * e;
-                pred_var[n] += cov[(j, j)].max(0.0);
+            match model.model().predict_one(&x, None) {
+                Ok((mean, cov)) => {
+                    for (j, y) in r.next_state.iter().enumerate() {
+                        let e = y - mean[j];
+                        rep.preq_rmse[j] += e * e;
+                        pred_var[n] += cov[(j, j)].max(0.0);
+                    }
+                    rep.evaluated += 1;
+                }
+                Err(e) => {
+                    if rep.failed_predictions == 0 {
+                        tracing::warn!(stage = n, seq = r.seq, error = %e, "prediction failed; counted and skipped");
+                    }
+                    rep.failed_predictions += 1;
+                }
             }
-            rep.evaluated += 1;
         }
         let start = Instant::now();
         rep.last_report = model.learn(&[r]).map_err(|e| ReplayError::Model {

@@ -229,6 +229,49 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
         12
     );
 
+    // A killed learner (no clean exit) is replaced by a new one that takes over its
+    // ports, reloads, and goes on with episode 3 from a resuming sender.
+    let mut killed = Learner::start(&prefix, &config, &run_dir, "killed");
+    killed.wait_for_log("loaded 12 transitions", Duration::from_secs(20));
+    killed.child.kill().unwrap();
+    killed.child.wait().unwrap();
+    drop(killed);
+    let learner = Learner::start(&prefix, &config, &run_dir, "after-kill");
+    let text = learner.wait_for_log("loaded 12 transitions", Duration::from_secs(20));
+    assert!(text.contains("no retrain needed"), "{text}");
+    drop((again, sender));
+    let mut sender = ReliableSender::<Transition>::create(&bus, TRANSITIONS, ACKS, 1).unwrap();
+    assert_eq!(sender.resume(&bus, Duration::from_secs(10)).unwrap(), 12);
+    sender
+        .wait_for_receiver(&bus, Duration::from_secs(20))
+        .unwrap();
+    for seq in 12..16 {
+        let t = synthetic::transition(&spec, 1, seq);
+        assert_eq!(sender.send(t).unwrap(), seq);
+        sent.push(t);
+    }
+    sender
+        .wait_all_acked(&bus, Duration::from_secs(20))
+        .unwrap();
+    let mut last = bus.blob_subscriber(&model_service(3)).unwrap();
+    let until = Instant::now() + Duration::from_secs(20);
+    while last
+        .recv_with_timeout(&bus, Duration::from_millis(200), |h, _| h.version)
+        .unwrap()
+        != Some(4)
+    {
+        assert!(Instant::now() < until, "no version-4 model of stage 3");
+    }
+    drop(last);
+    let (status, text) = learner.terminate(Duration::from_secs(10));
+    eprintln!("--- learner after a kill ---\n{text}");
+    assert!(status.success(), "exit {status:?}; log:\n{text}");
+    let stored = log::read(&run_dir.join(log::LOG_FILE)).unwrap();
+    assert_eq!(stored.records.len(), 16);
+    for (r, t) in stored.records.iter().zip(&sent) {
+        assert_eq!(r, &log::LogRecord::from_transition(t));
+    }
+
     // Offline replay with the run's settings rebuilds identical models.
     let out = tmp.join("replay");
     let o = Command::new(BIN)
@@ -249,7 +292,7 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     );
     eprintln!("--- replay ---\n{table}");
     assert!(table.contains("preq_rmse"), "{table}");
-    assert!(table.contains("12 transitions"), "{table}");
+    assert!(table.contains("16 transitions"), "{table}");
     assert_eq!(table.matches("identical").count(), 4, "{table}");
     assert!(out.join("replay.txt").is_file());
     assert!(out.join("models/stage-3.model").is_file());
