@@ -56,7 +56,7 @@ pub struct Cli {
     pub replay: Option<PathBuf>,
     /// Replay output directory: replay.txt and models/ (default: replay.txt in RUN_DIR,
     /// models in RUN_DIR/replay-models).
-    #[arg(long, value_name = "DIR", requires = "replay")]
+    #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
     pub out: Option<PathBuf>,
     /// Print the configuration (defaults, file and flags applied) as TOML and exit.
     #[arg(long)]
@@ -168,4 +168,43 @@ pub fn run(cli: Cli) -> Result<()> {
         .as_deref()
         .context("--run-dir is required in serve mode")?;
     service::serve(config, run_dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn serve_and_replay_command_lines() {
+        let c = Cli::try_parse_from(["learner", "--config", "c.toml", "--run-dir", "r", "-q"])
+            .expect("serve");
+        assert!(c.quiet && c.replay.is_none());
+        let c = Cli::try_parse_from([
+            "learner", "--replay", "r", "--out", "o", "--model", "lwr", "--hidden", "8,4",
+        ])
+        .expect("replay");
+        let cfg = c.config(None).expect("config");
+        assert_eq!(cfg.model, ModelChoice::Lwr);
+        assert_eq!(cfg.hidden, Some(vec![8, 4]));
+        assert!(Cli::try_parse_from(["learner"]).is_err(), "needs a mode");
+        assert!(Cli::try_parse_from(["learner", "--run-dir", "r", "--replay", "r"]).is_err());
+        assert!(Cli::try_parse_from(["learner", "--run-dir", "r", "--out", "o"]).is_err());
+        assert!(Cli::try_parse_from(["learner", "--print-config"]).is_ok());
+    }
+
+    #[test]
+    fn every_config_key_is_documented_in_the_help() {
+        let c = LearnerConfig {
+            hidden: Some(vec![1]),
+            max_updates: Some(1),
+            ..LearnerConfig::default()
+        };
+        let table: toml::Table = toml::from_str(&c.to_toml()).expect("toml");
+        for key in table.keys() {
+            assert!(
+                config::KEYS_HELP.contains(&format!("  {key} = ")),
+                "{key} is missing from KEYS_HELP"
+            );
+        }
+    }
 }
