@@ -97,7 +97,7 @@ pub struct SceneConfig {
     pub min_flow_rate: f64,
     /// Gripper travel speed, m/s (default 0.4).
     pub move_speed: f64,
-    /// Tipping speed until flow starts, rad/s (default 1.5).
+    /// Tipping speed until flow starts, rad/s (default 0.8).
     pub tip_speed: f64,
     /// Tipping speed when the flow has stopped, rad/s (default 0.6).
     pub tip_more_speed: f64,
@@ -124,7 +124,7 @@ impl Default for SceneConfig {
             particle_soft_ccd: 1.0,
             min_flow_rate: 0.05,
             move_speed: 0.4,
-            tip_speed: 1.5,
+            tip_speed: 0.8,
             tip_more_speed: 0.6,
             rotate_back_speed: 4.0,
             max_tilt_deg: 150.0,

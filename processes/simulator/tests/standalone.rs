@@ -99,11 +99,20 @@ fn standalone_three_episodes() {
     assert!(!String::from_utf8_lossy(&out.stderr).contains("INFO"));
 }
 
+/// Bus mode (the default) is tested by the system tests in `tests/`; here only its
+/// argument check, which needs no bus.
 #[test]
-fn bus_mode_reports_not_wired_and_bad_config_fails() {
-    let out = run(&["--episodes", "1"], Duration::from_secs(30));
+fn record_needs_standalone() {
+    let out = run(
+        &["--episodes", "1", "--record", "/nonexistent"],
+        Duration::from_secs(30),
+    );
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not yet wired"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--standalone"));
+}
+
+#[test]
+fn bad_config_fails_and_print_config_round_trips() {
     let dir = tmp("cfg");
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("bad.toml");
