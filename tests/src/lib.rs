@@ -24,14 +24,58 @@ pub fn bin_dir() -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// Path of the workspace binary `name`, built by the same `cargo test` invocation.
+fn newest_source(dir: &Path) -> Option<std::time::SystemTime> {
+    let mut newest = None;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).ok()?.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path.extension().is_some_and(|e| e == "rs" || e == "toml")
+                && let Ok(t) = entry.metadata().and_then(|m| m.modified())
+            {
+                newest = Some(newest.map_or(t, |n: std::time::SystemTime| n.max(t)));
+            }
+        }
+    }
+    newest
+}
+
+/// Crate directory of a workspace binary, for the staleness check.
+fn crate_dir(name: &str) -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent()?;
+    let rel = match name {
+        "simulator" | "learner" | "planner" | "bridge" => format!("processes/{name}"),
+        "launcher" => "launch".to_string(),
+        "bus-probe" => "tests".to_string(),
+        _ => return None,
+    };
+    Some(root.join(rel))
+}
+
+/// Path of the workspace binary `name`, built by the same `cargo test --workspace`
+/// invocation (cargo builds the binaries of every package before running any test; a
+/// nested `cargo build` would wait forever on the build lock). Refuses a binary older
+/// than its crate's sources, which `cargo test -p tasklevel-system-tests` alone would
+/// leave behind.
 pub fn bin_path(name: &str) -> Result<PathBuf> {
     let path = bin_dir()?.join(name);
     if !path.is_file() {
         bail!(
-            "binary {name} not found at {}: build it with `cargo build --release --workspace --bins` \
-             (the README test command does)",
+            "binary {name} not found at {}: run the README test command \
+             (`cargo test --release --workspace`) or `cargo build --release --workspace --bins`",
             path.display()
+        );
+    }
+    if let (Some(dir), Ok(built)) = (crate_dir(name), path.metadata().and_then(|m| m.modified()))
+        && newest_source(&dir).is_some_and(|src| src > built)
+    {
+        bail!(
+            "binary {} is older than the sources in {}: run the README test command \
+             (`cargo test --release --workspace`) or `cargo build --release --workspace --bins`",
+            path.display(),
+            dir.display()
         );
     }
     Ok(path)
@@ -321,4 +365,24 @@ pub fn field_u64(line: &str, key: &str) -> Result<u64> {
         .ok_or_else(|| anyhow!("no {key}= in {line:?}"))?
         .parse()
         .with_context(|| format!("{key} in {line:?}"))
+}
+
+/// Samples per stage from the table `learner --replay` prints (rows `stage name samples …`
+/// after the `stage name samples` header).
+pub fn replay_sample_counts(out: &str) -> Result<Vec<u64>> {
+    let mut lines = out.lines().skip_while(|l| !l.starts_with("stage name"));
+    if lines.next().is_none() {
+        bail!("no table in the replay output:\n{out}");
+    }
+    let mut counts = Vec::new();
+    for l in lines.take_while(|l| !l.trim().is_empty()) {
+        let cols: Vec<&str> = l.split_whitespace().collect();
+        let n = cols
+            .get(2)
+            .ok_or_else(|| anyhow!("short replay row {l:?}"))?
+            .parse()
+            .with_context(|| format!("samples in {l:?}"))?;
+        counts.push(n);
+    }
+    Ok(counts)
 }

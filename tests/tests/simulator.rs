@@ -12,13 +12,24 @@ fn simulator_against_a_stub_planner_delivers_every_transition() -> Result<()> {
     let config = h.dir.join("sim.toml");
     std::fs::write(&config, "particles = 100\nepisodes = 2\nseed = 3\n")?;
     let config = config.to_string_lossy().to_string();
-    let mut rx = h.spawn("bus-probe", &["receive", "--expect", "8", "--timeout-s", "200"])?;
+    let mut rx = h.spawn(
+        "bus-probe",
+        &["receive", "--expect", "8", "--timeout-s", "200"],
+    )?;
     rx.expect_line(Duration::from_secs(20), |l| l == "ready")?;
-    let mut planner = h.spawn("bus-probe", &["serve-plans", "--count", "4", "--fill-actions"])?;
+    let mut planner = h.spawn(
+        "bus-probe",
+        &["serve-plans", "--count", "4", "--fill-actions"],
+    )?;
     planner.expect_line(Duration::from_secs(20), |l| l == "ready")?;
-    let mut sim = h.spawn("simulator", &["--config", &config, "--run-dir", &h.dir.to_string_lossy()])?;
+    let mut sim = h.spawn(
+        "simulator",
+        &["--config", &config, "--run-dir", &h.dir.to_string_lossy()],
+    )?;
 
-    let rx_summary = rx.expect_line(Duration::from_secs(200), |l| l.starts_with("summary"))?.text;
+    let rx_summary = rx
+        .expect_line(Duration::from_secs(200), |l| l.starts_with("summary"))?
+        .text;
     let status = sim.wait_exit(Duration::from_secs(60))?;
     assert!(status.success(), "simulator failed:\n{}", sim.output());
     planner.wait_exit(Duration::from_secs(20))?;

@@ -64,6 +64,10 @@ impl BlobPublisher {
             self.port
                 .update_connections()
                 .map_err(|e| BusError::ipc("update connections", &self.name, e))?;
+            // The history went out without a send: wake the joiner.
+            self.data
+                .notify()
+                .map_err(|e| BusError::ipc("notify", &self.name, e))?;
         }
         Ok(any)
     }

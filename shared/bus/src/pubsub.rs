@@ -222,7 +222,10 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
             Duration::from_millis(50),
             &what,
             || Ok((self.subscriber_count() >= n).then_some(())),
-        )
+        )?;
+        // Those announcements are answered by this wait; a later one is a new joiner.
+        drain(&self.ready);
+        Ok(())
     }
 
     /// True when a subscriber announced itself since the last call (then, for example,
@@ -248,6 +251,10 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
         self.port
             .update_connections()
             .map_err(|e| BusError::ipc("update connections", &self.name, e))?;
+        // The history went out without a send: wake the joiner, which may be asleep.
+        self.data
+            .notify()
+            .map_err(|e| BusError::ipc("notify", &self.name, e))?;
         Ok(true)
     }
 }

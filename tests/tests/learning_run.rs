@@ -1,0 +1,187 @@
+//! End-to-end: the launcher starts learner, planner and simulator as separate processes
+//! on one bus; short lock-step runs (100 spheres, small nets) must complete, keep every
+//! transition exactly once, plan with models of the requested versions, be reproducible
+//! from the seed, and learn (planned episodes predict their return better over time).
+
+use anyhow::{Context, Result, bail};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use tasklevel_system_tests::{Harness, bin_path};
+
+const TIMING_COLUMNS: [&str; 2] = ["plan_time_ms", "wall_time_s"];
+
+fn launch_file(dir: &Path, episodes: u64, seed: u64) -> Result<PathBuf> {
+    let path = dir.join(format!("short-{seed}-{episodes}.toml"));
+    std::fs::write(
+        &path,
+        format!(
+            "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = {seed}\nepisodes = {episodes}\n\
+             max_restarts = 0\n\n[simulator]\nparticles = 100\n\n[learner]\nnn_preset = \"fast\"\n\n\
+             [planner]\nrandom_starts = 8\nscreening = 64\nmax_iterations = 40\n",
+            dir.join("runs").display()
+        ),
+    )?;
+    Ok(path)
+}
+
+struct Csv {
+    header: Vec<String>,
+    rows: Vec<BTreeMap<String, String>>,
+}
+
+fn read_csv(path: &Path) -> Result<Csv> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .context("empty csv")?
+        .split(',')
+        .map(String::from)
+        .collect();
+    let rows = lines
+        .map(|l| {
+            header
+                .iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
+        .collect();
+    Ok(Csv { header, rows })
+}
+
+fn num(row: &BTreeMap<String, String>, key: &str) -> Result<f64> {
+    row.get(key)
+        .with_context(|| format!("no column {key}"))?
+        .parse()
+        .with_context(|| format!("column {key}"))
+}
+
+fn run_launcher(h: &Harness, file: &Path, run_dir: &Path) -> Result<tasklevel_system_tests::Proc> {
+    let mut p = h.spawn_path(
+        &bin_path("launcher")?,
+        "launcher",
+        &[
+            &file.to_string_lossy(),
+            "--run-dir",
+            &run_dir.to_string_lossy(),
+            "--quiet",
+        ],
+    )?;
+    let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
+    if !status.success() {
+        bail!("launcher failed ({status}):\n{}", p.output());
+    }
+    Ok(p)
+}
+
+#[test]
+fn short_lock_step_run_completes_keeps_every_transition_and_learns() -> Result<()> {
+    let h = Harness::new("run", Duration::from_secs(420))?;
+    let episodes = 10;
+    let file = launch_file(&h.dir, episodes, 5)?;
+    let run_dir = h.dir.join("run-a");
+    run_launcher(&h, &file, &run_dir)?;
+
+    let csv = read_csv(&run_dir.join("episodes.csv"))?;
+    assert_eq!(csv.rows.len() as u64, episodes, "one row per episode");
+    for f in [
+        "learning_curve.png",
+        "learning_curve.svg",
+        "transitions.log",
+        "launch.toml",
+    ] {
+        assert!(
+            run_dir.join(f).is_file(),
+            "{f} missing in the run directory"
+        );
+    }
+    for (e, row) in csv.rows.iter().enumerate() {
+        assert_eq!(num(row, "episode")? as usize, e);
+        assert_eq!(row["particles_conserved"], "1", "episode {e}");
+        // Lock-step: the first plan of episode e used models trained on exactly the e
+        // transitions of each stage sent before it.
+        let want = vec![e.to_string(); 4].join(";");
+        assert_eq!(
+            row["model_versions"], want,
+            "episode {e} planned with other models"
+        );
+        let exploratory = num(row, "exploratory")? as u32;
+        if e < 3 {
+            assert_eq!(
+                exploratory, 0b11,
+                "episode {e} should explore (fewer than 3 samples)"
+            );
+        } else {
+            assert_eq!(exploratory, 0, "episode {e} should be planned");
+        }
+    }
+
+    // Every transition is in the learner's log exactly once.
+    let replay = std::process::Command::new(bin_path("learner")?)
+        .arg("--replay")
+        .arg(&run_dir)
+        .arg("--out")
+        .arg(h.dir.join("replay"))
+        .output()?;
+    let out = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay.status.success(),
+        "replay failed: {out}\n{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let counts = tasklevel_system_tests::replay_sample_counts(&out)?;
+    assert_eq!(
+        counts,
+        vec![episodes; 4],
+        "samples per stage in the log:\n{out}"
+    );
+
+    // Learning: once planning starts, the predicted return tracks the observed one
+    // better in the later planned episodes than in the first ones.
+    let planned: Vec<(f64, f64)> = csv
+        .rows
+        .iter()
+        .filter(|r| r["exploratory"] == "0")
+        .map(|r| Ok((num(r, "predicted_return")?, num(r, "return")?)))
+        .collect::<Result<_>>()?;
+    let err: Vec<f64> = planned.iter().map(|(p, o)| (p - o).abs()).collect();
+    let half = err.len() / 2;
+    let early = err[..half].iter().sum::<f64>() / half as f64;
+    let late = err[half..].iter().sum::<f64>() / (err.len() - half) as f64;
+    println!("prediction error early {early:.4}, late {late:.4}: {err:?}");
+    assert!(
+        late < early,
+        "prediction error did not shrink: early {early}, late {late}"
+    );
+    Ok(())
+}
+
+#[test]
+fn the_same_seed_gives_the_same_episodes() -> Result<()> {
+    let h = Harness::new("det", Duration::from_secs(420))?;
+    let file = launch_file(&h.dir, 5, 9)?;
+    let a = h.dir.join("a");
+    let b = h.dir.join("b");
+    run_launcher(&h, &file, &a)?;
+    run_launcher(&h, &file, &b)?;
+    let (ca, cb) = (
+        read_csv(&a.join("episodes.csv"))?,
+        read_csv(&b.join("episodes.csv"))?,
+    );
+    assert_eq!(ca.header, cb.header);
+    assert_eq!(ca.rows.len(), 5);
+    for (i, (ra, rb)) in ca.rows.iter().zip(&cb.rows).enumerate() {
+        for col in &ca.header {
+            if TIMING_COLUMNS.contains(&col.as_str()) {
+                continue;
+            }
+            assert_eq!(
+                ra[col], rb[col],
+                "episode {i} column {col} differs between runs"
+            );
+        }
+    }
+    Ok(())
+}
