@@ -127,6 +127,38 @@ pub fn gemm(
     }
 }
 
+/// C = A·B on raw column-major slices through the register-tiled kernels: A is `m × k`,
+/// B(p, q) = b[p·rsb + q·csb] (k × n), C is `m × n` with leading dimension m. Each
+/// element is the same sequential FMA chain as in [`gemm`], so results are bit-identical
+/// to it. Returns false (and does nothing) without AVX2/AVX-512: callers fall back.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn axpy_slices(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f64],
+    b: &[f64],
+    rsb: usize,
+    csb: usize,
+    c: &mut [f64],
+) -> bool {
+    if m == 0 || n == 0 || k == 0 {
+        return false;
+    }
+    // The kernels bound-check their tiles; these make the contract explicit.
+    assert!(a.len() >= m * k && c.len() >= m * n);
+    assert!((k - 1) * rsb + (n - 1) * csb < b.len());
+    let args = (m, k, n, a, b, rsb, csb, 1.0, 0.0, c);
+    match simd::level() {
+        // SAFETY: AVX-512F, AVX2 and FMA were detected on this CPU.
+        simd::Level::Avx512 => unsafe { axpy_avx512(args) },
+        // SAFETY: AVX2 and FMA were detected on this CPU.
+        simd::Level::Avx2 => unsafe { axpy_avx2(args) },
+        simd::Level::Base => return false,
+    }
+    true
+}
+
 type AxpyArgs<'a> = (
     usize,
     usize,

@@ -87,6 +87,8 @@ pub struct TrainScratch {
     d: Vec<DMatrix<f64>>,
     gw: Vec<DMatrix<f64>>,
     gb: Vec<Vec<f64>>,
+    /// One block of columns of ∂W (fused gradient-and-update path).
+    gblk: Vec<f64>,
     xb: DMatrix<f64>,
     tb: DMatrix<f64>,
 }
@@ -274,7 +276,12 @@ impl Mlp {
         // Layer by layer from the top: gradient, the input gradient with the old weights,
         // then the update (while this layer's data are still in cache).
         opt.begin_step();
+        let fused = crate::simd::level() != crate::simd::Level::Base;
         for layer in (0..self.w.len()).rev() {
+            if fused {
+                self.backward_update_layer(layer, s, opt);
+                continue;
+            }
             self.backward_layer(layer, s);
             opt.update(
                 2 * layer,
@@ -284,6 +291,36 @@ impl Mlp {
             opt.update(2 * layer + 1, &mut self.b[layer], &s.gb[layer]);
         }
         l
+    }
+
+    /// [`backward_layer`](Self::backward_layer) and the optimiser update of layer `l`
+    /// fused: the weight gradient is computed a block of columns at a time into a small
+    /// buffer and applied at once, while the block, W's columns and the optimiser state
+    /// are in L1. The whole ∂W is never written (for [8,200,200,200,5] it is 660 kB of
+    /// stores and loads per step on top of W and two states that already exceed L2).
+    /// Same arithmetic per element as the unfused path, so bit-identical results.
+    fn backward_update_layer(&mut self, l: usize, s: &mut TrainScratch, opt: &mut OptimizerState) {
+        let n = s.h[0].ncols();
+        let (wr, wc) = self.w[l].shape();
+        self.bias_and_input_grad(l, s);
+        // Blocks of ~2k elements (16 kB), a multiple of 8 columns: then every block but
+        // the last starts and ends on an 8-element boundary (same vector/scalar split as a
+        // whole-tensor update).
+        let nc = ((2048 / wr.max(1)) / 8 * 8).max(8);
+        s.gblk.resize(wr * nc.min(wc), 0.0);
+        let (h, d) = (s.h[l].as_slice(), s.d[l + 1].as_slice());
+        let w = self.w[l].as_mut_slice();
+        let mut c0 = 0;
+        while c0 < wc {
+            let cols = nc.min(wc - c0);
+            let blk = &mut s.gblk[..wr * cols];
+            // ∂W[:, c0..c0+cols] = D·H[c0..c0+cols, :]ᵀ: B(p, q) = H[c0 + q, p].
+            let done = crate::gemm::axpy_slices(wr, n, cols, d, &h[c0..], wc, 1, blk);
+            debug_assert!(done, "fused path needs a SIMD level");
+            opt.update_part(2 * l, c0 * wr, &mut w[c0 * wr..(c0 + cols) * wr], blk);
+            c0 += cols;
+        }
+        opt.update(2 * l + 1, &mut self.b[l], &s.gb[l]);
     }
 
     /// Gradient of layer `l`'s weights and bias from the last [`loss_grad`](Self::loss_grad).
@@ -387,10 +424,17 @@ impl Mlp {
     /// Gradients of layer `l` and the gradient flowing into its input (masked by the
     /// layer below's ReLU and dropout), from `s.d[l + 1]`.
     fn backward_layer(&self, l: usize, s: &mut TrainScratch) {
-        let n = s.h[0].ncols();
         let (wr, wc) = self.w[l].shape();
         resize(&mut s.gw[l], wr, wc);
         gemm(1.0, &s.d[l + 1], Op::N, &s.h[l], Op::T, 0.0, &mut s.gw[l]);
+        self.bias_and_input_grad(l, s);
+    }
+
+    /// Bias gradient of layer `l` and the gradient flowing into its input (with the
+    /// current, not yet updated, weights), from `s.d[l + 1]`.
+    fn bias_and_input_grad(&self, l: usize, s: &mut TrainScratch) {
+        let n = s.h[0].ncols();
+        let (wr, wc) = self.w[l].shape();
         let gb = &mut s.gb[l];
         gb.clear();
         gb.resize(wr, 0.0);

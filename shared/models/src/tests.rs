@@ -1006,3 +1006,51 @@ fn fast_preset_online_run_is_quick() {
     let (m, c) = nn.predict_one(&[0.1, 0.2, 0.3, 0.4, 0.5], None).unwrap();
     assert!(m.iter().all(|v| v.is_finite()) && c.iter().all(|v| v.is_finite()));
 }
+
+/// The fused gradient-and-update training step equals the unfused reference (whole
+/// gradient, then the optimiser) bit for bit, for both optimisers, with dropout and on
+/// shapes whose tensors are not multiples of the block or vector widths.
+#[test]
+fn fused_train_step_is_bit_identical_to_gradient_then_update() {
+    use crate::train::{OptimizerConfig, OptimizerState};
+    for sizes in [&[3usize, 13, 7, 2][..], &[8, 200, 200, 5], &[5, 33, 4]] {
+        for (cfg, dropout) in [
+            (OptimizerConfig::paper(), 0.01),
+            (OptimizerConfig::adam(1e-3), 0.0),
+        ] {
+            let mut rng = StdRng::seed_from_u64(21);
+            let mut fused = Mlp::new(sizes, (-1.0, 1.0), &mut rng).unwrap();
+            let mut reference = fused.clone();
+            let (i, o) = (sizes[0], sizes[sizes.len() - 1]);
+            let mut of = OptimizerState::new(cfg, &fused.param_lens());
+            let mut or = of.clone();
+            let (mut sf, mut sr) = (TrainScratch::default(), TrainScratch::default());
+            let (mut rf, mut rr) = (StdRng::seed_from_u64(5), StdRng::seed_from_u64(5));
+            for step in 0..4 {
+                let x = randn(&mut rng, i, 7 + step);
+                let t = randn(&mut rng, o, 7 + step);
+                let lf =
+                    fused.train_step(&x, &t, Loss::Squared, dropout, &mut of, &mut sf, &mut rf);
+                let lr = reference.loss_grad(&x, &t, Loss::Squared, dropout, &mut sr, &mut rr);
+                or.begin_step();
+                for l in 0..reference.num_layers() {
+                    let (gw, gb) = reference.scratch_grad(&sr, l);
+                    let (gw, gb) = (gw.clone(), gb.to_vec());
+                    let (w, b) = reference.layer_mut(l);
+                    or.update(2 * l, w.as_mut_slice(), gw.as_slice());
+                    or.update(2 * l + 1, b, &gb);
+                }
+                assert_eq!(lf.to_bits(), lr.to_bits(), "{sizes:?} {cfg:?} loss");
+                for l in 0..fused.num_layers() {
+                    assert_eq!(
+                        fused.weight(l),
+                        reference.weight(l),
+                        "{sizes:?} {cfg:?} w{l}"
+                    );
+                    assert_eq!(fused.bias(l), reference.bias(l), "{sizes:?} {cfg:?} b{l}");
+                }
+            }
+            assert_eq!(of, or);
+        }
+    }
+}

@@ -85,15 +85,49 @@ impl OptimizerState {
                 beta2,
                 eps,
             } => {
-                let t = self.steps.max(1) as i32;
-                let c1 = 1.0 - beta1.powi(t);
-                let c2 = 1.0 - beta2.powi(t);
-                let step = lr * c2.sqrt() / c1;
-                let eps_hat = eps * c2.sqrt();
+                let (step, eps_hat) = adam_step(self.steps, lr, beta1, beta2, eps);
                 crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
             }
         }
     }
+}
+
+impl OptimizerState {
+    /// Updates elements `[from, from + p.len())` of tensor `idx` only (`g` holds their
+    /// gradient). Used by the fused gradient-and-update pass: with `from` a multiple of 8
+    /// and every part but the last a multiple of 8 long, the vector/scalar split is the
+    /// one of a whole-tensor [`update`](Self::update), so the results are bit-identical.
+    pub fn update_part(&mut self, idx: usize, from: usize, p: &mut [f64], g: &[f64]) {
+        let len = p.len().min(g.len());
+        let (s1, s2) = (&mut self.s1[idx], &mut self.s2[idx]);
+        let end = (from + len).min(s1.len()).min(s2.len());
+        if from >= end {
+            return;
+        }
+        let n = end - from;
+        let (p, g) = (&mut p[..n], &g[..n]);
+        let (s1, s2) = (&mut s1[from..end], &mut s2[from..end]);
+        match self.config {
+            OptimizerConfig::AdaDelta { rho, eps } => crate::simd::adadelta(p, g, s1, s2, rho, eps),
+            OptimizerConfig::Adam {
+                lr,
+                beta1,
+                beta2,
+                eps,
+            } => {
+                let (step, eps_hat) = adam_step(self.steps, lr, beta1, beta2, eps);
+                crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
+            }
+        }
+    }
+}
+
+/// Adam's bias-corrected step size and ε̂ at step `steps`.
+fn adam_step(steps: u64, lr: f64, beta1: f64, beta2: f64, eps: f64) -> (f64, f64) {
+    let t = steps.max(1) as i32;
+    let c1 = 1.0 - beta1.powi(t);
+    let c2 = 1.0 - beta2.powi(t);
+    (lr * c2.sqrt() / c1, eps * c2.sqrt())
 }
 
 /// How one network is trained on all data (a retrain).
