@@ -91,6 +91,20 @@ pub fn dispatch<R>(f: impl FnOnce(Level) -> R) -> R {
     f(l)
 }
 
+/// Optimiser states below this magnitude are set to zero. A parameter whose gradient
+/// stays zero (a dead ReLU unit) has its moving averages decay by ρ or β₁ every step;
+/// after a few thousand steps they reach the subnormal range, where every multiply costs
+/// ~100 cycles: the Adam preset's retrains at 30–60 samples measured 3.5× slower per
+/// update. States this small change nothing else: they enter the update only through
+/// `s + ε` (AdaDelta, ε ≥ 1e-300 ≫ this) or `step·m/(√v + ε̂)` (< 1e-280, far below
+/// the ulp of any parameter), so the parameters stay bit-identical in practice.
+pub const STATE_FLUSH: f64 = 1e-290;
+
+#[inline(always)]
+fn flush(x: f64) -> f64 {
+    if x.abs() < STATE_FLUSH { 0.0 } else { x }
+}
+
 /// AdaDelta update of one tensor (s1: E[g²], s2: E[Δx²]). With AVX-512 the square roots
 /// use `vrsqrt14pd` plus one Newton step (relative error < 1e-8), else exact.
 pub fn adadelta(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], rho: f64, eps: f64) {
@@ -119,10 +133,10 @@ pub fn adadelta_scalar(
 ) {
     for i in from..p.len() {
         let gi = g[i];
-        let msg = rho * s1[i] + (1.0 - rho) * gi * gi;
+        let msg = flush(rho * s1[i] + (1.0 - rho) * gi * gi);
         s1[i] = msg;
         let dx = ((s2[i] + eps) / (msg + eps)).sqrt() * gi;
-        s2[i] = rho * s2[i] + (1.0 - rho) * dx * dx;
+        s2[i] = flush(rho * s2[i] + (1.0 - rho) * dx * dx);
         p[i] -= dx;
     }
 }
@@ -171,8 +185,8 @@ fn adam_scalar(
 ) {
     for i in 0..p.len() {
         let gi = g[i];
-        s1[i] = b1 * s1[i] + (1.0 - b1) * gi;
-        s2[i] = b2 * s2[i] + (1.0 - b2) * gi * gi;
+        s1[i] = flush(b1 * s1[i] + (1.0 - b1) * gi);
+        s2[i] = flush(b2 * s2[i] + (1.0 - b2) * gi * gi);
         p[i] -= step * s1[i] / (s2[i].sqrt() + eps_hat);
     }
 }
@@ -180,6 +194,15 @@ fn adam_scalar(
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use std::arch::x86_64::*;
+
+    /// Lanes with |x| < [`STATE_FLUSH`](super::STATE_FLUSH) set to zero.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,avx512f")]
+    fn flush(x: __m512d) -> __m512d {
+        let keep =
+            _mm512_cmp_pd_mask::<_CMP_GE_OQ>(_mm512_abs_pd(x), _mm512_set1_pd(super::STATE_FLUSH));
+        _mm512_maskz_mov_pd(keep, x)
+    }
 
     #[target_feature(enable = "avx2,fma,avx512f")]
     pub(super) fn adadelta_avx512(
@@ -212,14 +235,22 @@ mod x86 {
                 let gi = _mm512_loadu_pd(g.as_ptr().add(i));
                 let a = _mm512_loadu_pd(s1.as_ptr().add(i));
                 let b = _mm512_loadu_pd(s2.as_ptr().add(i));
-                let msg = _mm512_fmadd_pd(vr, a, _mm512_mul_pd(v1r, _mm512_mul_pd(gi, gi)));
+                let msg = flush(_mm512_fmadd_pd(
+                    vr,
+                    a,
+                    _mm512_mul_pd(v1r, _mm512_mul_pd(gi, gi)),
+                ));
                 _mm512_storeu_pd(s1.as_mut_ptr().add(i), msg);
                 let num = _mm512_add_pd(b, ve);
                 let dx = _mm512_mul_pd(
                     _mm512_mul_pd(num, rsqrt(num)),
                     _mm512_mul_pd(rsqrt(_mm512_add_pd(msg, ve)), gi),
                 );
-                let nb = _mm512_fmadd_pd(vr, b, _mm512_mul_pd(v1r, _mm512_mul_pd(dx, dx)));
+                let nb = flush(_mm512_fmadd_pd(
+                    vr,
+                    b,
+                    _mm512_mul_pd(v1r, _mm512_mul_pd(dx, dx)),
+                ));
                 _mm512_storeu_pd(s2.as_mut_ptr().add(i), nb);
                 let pi = _mm512_loadu_pd(p.as_ptr().add(i));
                 _mm512_storeu_pd(p.as_mut_ptr().add(i), _mm512_sub_pd(pi, dx));
@@ -267,16 +298,16 @@ mod x86 {
             // SAFETY: i + 8 ≤ n ≤ every slice's length (asserted above).
             unsafe {
                 let gi = _mm512_loadu_pd(g.as_ptr().add(i));
-                let m = _mm512_fmadd_pd(
+                let m = flush(_mm512_fmadd_pd(
                     vb1,
                     _mm512_loadu_pd(s1.as_ptr().add(i)),
                     _mm512_mul_pd(v1b1, gi),
-                );
-                let v = _mm512_fmadd_pd(
+                ));
+                let v = flush(_mm512_fmadd_pd(
                     vb2,
                     _mm512_loadu_pd(s2.as_ptr().add(i)),
                     _mm512_mul_pd(v1b2, _mm512_mul_pd(gi, gi)),
-                );
+                ));
                 _mm512_storeu_pd(s1.as_mut_ptr().add(i), m);
                 _mm512_storeu_pd(s2.as_mut_ptr().add(i), v);
                 let vs = _mm512_max_pd(v, tiny);
@@ -366,6 +397,37 @@ mod tests {
                 q[i]
             );
             assert!((s2[i] - t2[i]).abs() <= 1e-7 * t2[i].abs() + 1e-300);
+        }
+    }
+
+    /// With zero gradients the states decay geometrically; they must end at zero, never
+    /// in the (slow) subnormal range, on the vector and the scalar path alike.
+    #[test]
+    fn decaying_states_skip_the_subnormal_range() {
+        let n = 19;
+        let g = vec![0.0; n];
+        for vector in [true, false] {
+            let (mut p, mut s1, mut s2) = (vec![0.5; n], vec![1e-3; n], vec![1e-3; n]);
+            let (mut q, mut t1, mut t2) = (vec![0.5; n], vec![1e-3; n], vec![1e-3; n]);
+            for _ in 0..8000 {
+                if vector {
+                    super::adadelta(&mut p, &g, &mut s1, &mut s2, 0.9, 1e-6);
+                    super::adam(&mut q, &g, &mut t1, &mut t2, 0.9, 0.9, 1e-3, 1e-8);
+                } else {
+                    super::adadelta_scalar(&mut p, &g, &mut s1, &mut s2, 0.9, 1e-6, 0);
+                    super::adam_scalar(&mut q, &g, &mut t1, &mut t2, 0.9, 0.9, 1e-3, 1e-8);
+                }
+                for x in s1.iter().chain(&s2).chain(&t1).chain(&t2) {
+                    assert!(*x == 0.0 || x.is_normal(), "subnormal state {x:e}");
+                }
+            }
+            assert!(
+                s1.iter()
+                    .chain(&s2)
+                    .chain(&t1)
+                    .chain(&t2)
+                    .all(|&x| x == 0.0)
+            );
         }
     }
 }
