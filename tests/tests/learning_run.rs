@@ -79,7 +79,7 @@ fn run_launcher(h: &Harness, file: &Path, run_dir: &Path) -> Result<tasklevel_sy
 #[test]
 fn short_lock_step_run_completes_keeps_every_transition_and_learns() -> Result<()> {
     let h = Harness::new("run", Duration::from_secs(420))?;
-    let episodes = 10;
+    let episodes = 16;
     let file = launch_file(&h.dir, episodes, 5)?;
     let run_dir = h.dir.join("run-a");
     run_launcher(&h, &file, &run_dir)?;
