@@ -97,7 +97,12 @@ pub struct SceneConfig {
     pub min_flow_rate: f64,
     /// Gripper travel speed, m/s (default 0.4).
     pub move_speed: f64,
-    /// Tipping speed until flow starts, rad/s (default 0.8).
+    /// Tilt reached quickly before the careful tipping starts, degrees (default 60;
+    /// the material cannot flow before).
+    pub pre_tilt_deg: f64,
+    /// Tipping speed up to `pre_tilt_deg`, rad/s (default 2.0).
+    pub pre_tilt_speed: f64,
+    /// Tipping speed from `pre_tilt_deg` until flow starts, rad/s (default 0.8).
     pub tip_speed: f64,
     /// Tipping speed when the flow has stopped, rad/s (default 0.6).
     pub tip_more_speed: f64,
@@ -124,6 +129,8 @@ impl Default for SceneConfig {
             particle_soft_ccd: 1.0,
             min_flow_rate: 0.05,
             move_speed: 0.4,
+            pre_tilt_deg: 60.0,
+            pre_tilt_speed: 2.0,
             tip_speed: 0.8,
             tip_more_speed: 0.6,
             rotate_back_speed: 4.0,
@@ -156,7 +163,7 @@ pub struct SimConfig {
     pub receiver_y: [f64; 2],
     /// Flow control stops once this fraction is spilled (default 0.3).
     pub spill_limit: f64,
-    /// Flow control timeout, simulated s (default 3.0).
+    /// Flow control timeout, simulated s (default 4.0).
     pub flow_timeout: f64,
     /// Settling time of the last sub-process, s (default 0.6).
     pub settle_time: f64,
@@ -188,7 +195,7 @@ impl Default for SimConfig {
             receiver_x: [0.22, 0.30],
             receiver_y: [-0.05, 0.05],
             spill_limit: 0.3,
-            flow_timeout: 3.0,
+            flow_timeout: 4.0,
             settle_time: 0.6,
             seed: 1,
             episodes: 3,
@@ -299,6 +306,7 @@ impl SimConfig {
             ("grip_stiffness", s.grip_stiffness),
             ("move_speed", s.move_speed),
             ("tip_speed", s.tip_speed),
+            ("pre_tilt_speed", s.pre_tilt_speed),
             ("tip_more_speed", s.tip_more_speed),
             ("rotate_back_speed", s.rotate_back_speed),
             ("max_tilt_deg", s.max_tilt_deg),
@@ -308,6 +316,12 @@ impl SimConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(format!("scene.{name} = {v} (must be > 0)"));
             }
+        }
+        if !(0.0..=s.max_tilt_deg).contains(&s.pre_tilt_deg) {
+            return bad(format!(
+                "scene.pre_tilt_deg = {} (0..=max_tilt_deg)",
+                s.pre_tilt_deg
+            ));
         }
         if s.particle_soft_ccd < 0.0 || s.min_flow_rate < 0.0 {
             return bad("scene: particle_soft_ccd and min_flow_rate must be >= 0".into());

@@ -704,7 +704,12 @@ impl<'c> Runner<'c> {
                 .front()
                 .is_some_and(|&old| (self.left_count - old) as f64 >= min_left);
             if !flow_started {
-                theta += sc.tip_speed * self.dt;
+                let speed = if theta < sc.pre_tilt_deg.to_radians() {
+                    sc.pre_tilt_speed
+                } else {
+                    sc.tip_speed
+                };
+                theta += speed * self.dt;
                 flow_started = self.left_count > 0;
             } else if !flowing {
                 theta += sc.tip_more_speed * self.dt;
