@@ -269,8 +269,8 @@ fn summary() {
         "\nsummary (31 blocks of ~20 ms; wall = elapsed, cpu = this thread on a CPU; FLOPs = matrix products only; GFLOP/s at the cpu median):"
     );
     println!(
-        "{:<42} {:>9} {:>8} {:>9} {:>8} {:>8} {:>12}",
-        "case", "wall med", "wall min", "cpu med", "MFLOP", "GFLOP/s", "target (cpu)"
+        "{:<42} {:>9} {:>8} {:>9} {:>8} {:>8} {:>8} {:>12}",
+        "case", "wall med", "wall min", "cpu med", "cpu min", "MFLOP", "GFLOP/s", "target (cpu)"
     );
     let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
     for mut case in cases()
@@ -320,14 +320,98 @@ fn summary() {
             )
         };
         println!(
-            "{:<42} {:>9.1} {:>8.1} {:>9.1} {:>8.2} {:>8.2} {:>12}",
+            "{:<42} {:>9.1} {:>8.1} {:>9.1} {:>8.1} {:>8.2} {:>8.2} {:>12}",
             case.name,
             wmed * 1e6,
             wall[0] * 1e6,
             cmed * 1e6,
+            cpu.first().copied().unwrap_or(wmed) * 1e6,
             case.flops / 1e6,
             case.flops / cmed / 1e9,
             target
+        );
+    }
+}
+
+/// What the learner pays: one online `retrain()` of a stochastic NN (mean and error
+/// net) at 10, 30 and 60 samples, for the pouring stages' compact dims and each preset,
+/// warm started as in the learner (a retrain after every added sample; each retrain is
+/// timed, the figures at N = 10, 30, 60 and the mean over all 60 are printed). Samples: a
+/// smooth nonlinear map plus noise, inputs in [−1, 1]. Presets: `fast,online` by
+/// default; `NN_RETRAIN_PRESETS=fast,online,adam` adds the Adam preset (~5 min).
+fn retrain_group() {
+    const STAGES: [(&str, usize, usize); 4] = [
+        ("stage0 3→3", 3, 3),
+        ("stage1 5→5", 5, 5),
+        ("stage2 5→4", 5, 4),
+        ("stage3 4→2", 4, 2),
+    ];
+    type Preset = fn(u64) -> NnConfig;
+    let presets: [(&str, Preset); 3] = [
+        ("fast", NnConfig::fast),
+        ("online", NnConfig::online),
+        ("adam", NnConfig::adam),
+    ];
+    let only = std::env::var("NN_RETRAIN_PRESETS").unwrap_or_else(|_| "fast,online".into());
+    println!(
+        "\nretrain (one OnlineModel::retrain at N samples, warm started; cpu = this thread on a CPU; updates = mean + error net):"
+    );
+    println!(
+        "{:<8} {:<11} {:>4} {:>10} {:>10} {:>8} {:>10}",
+        "preset", "stage", "N", "wall ms", "cpu ms", "updates", "µs/update"
+    );
+    for (pname, preset) in presets {
+        if !only.split(',').any(|p| p == pname) {
+            continue;
+        }
+        let mut sum_cpu = [0.0f64; 3];
+        let (mut all_cpu, mut worst) = (0.0f64, 0.0f64);
+        for (sname, i, o) in STAGES {
+            let mut m = StochasticNn::new(i, o, preset(11)).unwrap();
+            let mut rng = StdRng::seed_from_u64(12);
+            let a = DMatrix::from_fn(o, i, |_, _| rng.random_range(-1.5..1.5));
+            for n in 1..=60usize {
+                let x: Vec<f64> = (0..i).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let y: Vec<f64> = (0..o)
+                    .map(|r| {
+                        let z: f64 = (0..i).map(|c| a[(r, c)] * x[c]).sum();
+                        z.sin() + 0.3 * z + 0.02 * rng.random_range(-1.0..1.0)
+                    })
+                    .collect();
+                m.add_sample(&x, &y).unwrap();
+                let c0 = cpu_ns();
+                let t = Instant::now();
+                let rep = m.retrain().unwrap();
+                let wall = t.elapsed().as_secs_f64();
+                let cpu = match (c0, cpu_ns()) {
+                    (Some(a), Some(b)) => (b - a) as f64 * 1e-9,
+                    _ => wall,
+                };
+                all_cpu += cpu;
+                worst = worst.max(cpu);
+                if let Some(k) = [10, 30, 60].iter().position(|&k| k == n) {
+                    sum_cpu[k] += cpu;
+                    let updates = rep.mean.updates + rep.error.updates;
+                    println!(
+                        "{:<8} {:<11} {:>4} {:>10.1} {:>10.1} {:>8} {:>10.1}",
+                        pname,
+                        sname,
+                        n,
+                        wall * 1e3,
+                        cpu * 1e3,
+                        updates,
+                        cpu * 1e6 / updates.max(1) as f64
+                    );
+                }
+            }
+        }
+        println!(
+            "{pname}: cpu per retrain, mean of the 4 stages at N = 10, 30, 60: {:.1}, {:.1}, {:.1} ms; over all 4×60 retrains: mean {:.1} ms, worst {:.1} ms",
+            sum_cpu[0] / 4.0 * 1e3,
+            sum_cpu[1] / 4.0 * 1e3,
+            sum_cpu[2] / 4.0 * 1e3,
+            all_cpu / 240.0 * 1e3,
+            worst * 1e3
         );
     }
 }
@@ -345,4 +429,8 @@ fn main() {
         Criterion::default().configure_from_args().final_summary();
     }
     summary();
+    let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
+    if filter.is_empty() || filter.contains("retrain") {
+        retrain_group();
+    }
 }
