@@ -254,12 +254,33 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-/// Time this thread has spent on a CPU (ns), from /proc/thread-self/schedstat: unlike
-/// wall time it does not count the time the scheduler gave to other processes, which on
-/// this shared 2-core machine is often more than half.
+/// Time this thread has spent on a CPU (ns), from `clock_gettime(CLOCK_THREAD_CPUTIME_ID)`:
+/// unlike wall time it does not count the time the scheduler gave to other processes,
+/// which on this shared 2-core machine is often more than half. (/proc/thread-self/
+/// schedstat, used before, is only brought up to date at scheduler ticks: ±4 ms per
+/// reading, which made 20 ms blocks read anywhere from 0 to 2× their true time.)
+#[cfg(target_os = "linux")]
+#[allow(unsafe_code)]
 fn cpu_ns() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    s.split_whitespace().next()?.parse().ok()
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    unsafe extern "C" {
+        fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec (two i64 on x86-64 Linux); the call
+    // writes only into it.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    (rc == 0).then(|| ts.sec as u64 * 1_000_000_000 + ts.nsec as u64)
+}
+
+#[cfg(not(target_os = "linux"))]
+fn cpu_ns() -> Option<u64> {
+    None
 }
 
 /// Our own medians over repeated timed blocks (wall and on-CPU time), printed with
