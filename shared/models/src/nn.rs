@@ -105,8 +105,9 @@ impl NnConfig {
     /// [`adam`](Self::adam) (Adam lr 1e-3, standardised, stopping rule at 1e-4) but at
     /// most 400 updates per net and retrain. Retrained after every sample (warm start),
     /// each retrain continues from a model that already fits all but one sample; the
-    /// `adam` preset's 5000-update cap makes a retrain ~1–1.5 s of the 3×200 net, this
-    /// one ~0.1–0.25 s (measured on a 2-core machine under load: README, "retrain").
+    /// `adam` preset's mean net runs into its 5000-update cap from ~30 samples on
+    /// (1.3–1.7 s cpu per retrain), this one stops at 600–650 updates for both nets
+    /// (mean 0.17 s, worst 0.33 s cpu; 2-core machine under load: README, "retrain").
     /// On a synthetic 5→5 map, 60 online samples, held-out RMSE 0.31 vs 0.41 with a
     /// 1000-update cap: more updates per retrain over-fit the few samples.
     pub fn online(seed: u64) -> Self {
