@@ -60,15 +60,15 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
     /// taken for duplicates). Returns the next seq.
     pub fn resume(&mut self, bus: &Bus, timeout: Duration) -> Result<u64, BusError> {
         let start = Instant::now();
-        while start.elapsed() < timeout {
-            if let Some(ack) =
-                self.acks
-                    .recv_timeout(bus, timeout - start.elapsed(), Default::default())?
-            {
-                if let Some(s) = ack.for_source(self.source) {
-                    self.durable_seq = Some(s.durable_seq);
-                    self.publisher.set_next_seq(s.durable_seq + 1);
-                }
+        // Keep reading until an ack that reports this source arrives: the first one may
+        // be older than the receiver's current state, or not know this source yet.
+        while let Some(left) = timeout.checked_sub(start.elapsed()) {
+            let Some(ack) = self.acks.recv_timeout(bus, left, Default::default())? else {
+                break;
+            };
+            if let Some(s) = ack.for_source(self.source) {
+                self.durable_seq = Some(s.durable_seq);
+                self.publisher.set_next_seq(s.durable_seq + 1);
                 break;
             }
         }
