@@ -158,6 +158,10 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
             publish(&mut ports, &t, source)?;
         }
     }
+    tracing::info!(
+        prefix = bus.prefix(),
+        "serving: ports up, current ack and models published"
+    );
     let result = main_loop(&bus, &mut ports, &mut learner, source);
     // Checkpoint what lags (clean exit), even after an error of the loop.
     let flushed = learner.flush_checkpoints();

@@ -233,6 +233,9 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     // ports, reloads, and goes on with episode 3 from a resuming sender.
     let mut killed = Learner::start(&prefix, &config, &run_dir, "killed");
     killed.wait_for_log("loaded 12 transitions", Duration::from_secs(20));
+    // Kill it once its ports are up (a kill in the middle of creating a service is a
+    // different case: see the issue note).
+    killed.wait_for_log("serving", Duration::from_secs(20));
     killed.child.kill().unwrap();
     killed.child.wait().unwrap();
     drop(killed);
