@@ -42,7 +42,8 @@ fn newest_source(dir: &Path) -> Option<std::time::SystemTime> {
     newest
 }
 
-/// Crate directory of a workspace binary, for the staleness check.
+/// Crate directory of a workspace binary, for the staleness check (the shared
+/// libraries are checked too).
 fn crate_dir(name: &str) -> Option<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent()?;
     let rel = match name {
@@ -68,8 +69,12 @@ pub fn bin_path(name: &str) -> Result<PathBuf> {
             path.display()
         );
     }
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared");
     if let (Some(dir), Ok(built)) = (crate_dir(name), path.metadata().and_then(|m| m.modified()))
-        && newest_source(&dir).is_some_and(|src| src > built)
+        && [newest_source(&dir), newest_source(&shared)]
+            .into_iter()
+            .flatten()
+            .any(|src| src > built)
     {
         bail!(
             "binary {} is older than the sources in {}: run the README test command \

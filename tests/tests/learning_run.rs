@@ -147,13 +147,30 @@ fn short_lock_step_run_completes_keeps_every_transition_and_learns() -> Result<(
         .map(|r| Ok((num(r, "predicted_return")?, num(r, "return")?)))
         .collect::<Result<_>>()?;
     let err: Vec<f64> = planned.iter().map(|(p, o)| (p - o).abs()).collect();
-    let half = err.len() / 2;
-    let early = err[..half].iter().sum::<f64>() / half as f64;
-    let late = err[half..].iter().sum::<f64>() / (err.len() - half) as f64;
-    println!("prediction error early {early:.4}, late {late:.4}: {err:?}");
+    // Outcomes are bimodal (a clean pour or about half spilled), so compare the first and
+    // the last four planned episodes rather than halves.
+    let k = 4.min(err.len() / 2);
+    let early = err[..k].iter().sum::<f64>() / k as f64;
+    let late = err[err.len() - k..].iter().sum::<f64>() / k as f64;
+    println!("prediction error first {k} {early:.4}, last {k} {late:.4}: {err:?}");
     assert!(
         late < early,
         "prediction error did not shrink: early {early}, late {late}"
+    );
+
+    // Planned actions are not random: the last planned pours aim at the receiver
+    // (uniform random pour_x in [-0.15, 0.15] lands within 5 cm of the centre with
+    // probability 1/3, so four in a row by chance is about 1 %).
+    let last: Vec<f64> = csv
+        .rows
+        .iter()
+        .rev()
+        .take(4)
+        .map(|r| num(r, "pour_x"))
+        .collect::<Result<_>>()?;
+    assert!(
+        last.iter().all(|x| x.abs() < 0.05),
+        "late planned pours do not aim at the receiver: pour_x {last:?}"
     );
     Ok(())
 }

@@ -2,8 +2,8 @@
 //! power-of-two allocation (a bigger model makes the publisher grow its segment), and
 //! history 1 so that a restarted subscriber gets the latest model at once.
 
-use crate::node::drain;
-use crate::{Bus, BusError, Svc};
+use crate::node::{drain, recv_until};
+use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -173,18 +173,14 @@ impl BlobSubscriber {
         timeout: Duration,
         mut f: impl FnMut(&ModelUpdate, &[u8]) -> R,
     ) -> Result<Option<R>, BusError> {
-        let start = std::time::Instant::now();
-        loop {
-            if let Some(r) = self.try_recv_with(&mut f)? {
-                return Ok(Some(r));
-            }
-            let left = timeout.saturating_sub(start.elapsed());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            bus.wait_on(&[&self.data], left)?;
-            drain(&self.data);
-        }
+        recv_until(
+            bus,
+            self,
+            timeout,
+            WaitMode::Blocking,
+            |s| s.try_recv_with(&mut f),
+            |s| &s.data,
+        )
     }
 
     /// Blobs that failed their checks so far.

@@ -244,6 +244,35 @@ impl Bus {
     }
 }
 
+/// The receive loop every port shares: `try_once` until it yields, sleeping on the
+/// port's listener (or spinning, in busy-poll mode) in between, up to `timeout`.
+pub(crate) fn recv_until<P, T>(
+    bus: &Bus,
+    port: &mut P,
+    timeout: Duration,
+    mode: WaitMode,
+    mut try_once: impl FnMut(&mut P) -> Result<Option<T>, BusError>,
+    listener: impl Fn(&P) -> &Listener<Svc>,
+) -> Result<Option<T>, BusError> {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = try_once(port)? {
+            return Ok(Some(v));
+        }
+        let left = timeout.saturating_sub(start.elapsed());
+        if left.is_zero() {
+            return Ok(None);
+        }
+        match mode {
+            WaitMode::BusyPoll => std::hint::spin_loop(),
+            WaitMode::Blocking => {
+                bus.wait_on(&[listener(port)], left)?;
+                drain(listener(port));
+            }
+        }
+    }
+}
+
 /// Consumes every pending notification of `listener` (they coalesce; a stale one would
 /// make the next wait return at once).
 pub(crate) fn drain(listener: &Listener<Svc>) {

@@ -6,7 +6,7 @@
 //! announces itself once its port and listener exist, so a publisher can wait for it
 //! before its first real sample and re-send what was not acknowledged).
 
-use crate::node::drain;
+use crate::node::{drain, recv_until};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -14,7 +14,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tasklevel_msgs::{LATEST_BUFFER, LATEST_HISTORY, LOSSLESS_BUFFER, MAX_PORTS, Message};
 
 /// Delivery guarantee of a stream.
@@ -352,23 +352,7 @@ impl<T: Message + ZeroCopySend> Subscriber<T> {
         timeout: Duration,
         mode: WaitMode,
     ) -> Result<Option<T>, BusError> {
-        let start = Instant::now();
-        loop {
-            if let Some(msg) = self.try_recv()? {
-                return Ok(Some(msg));
-            }
-            let left = timeout.saturating_sub(start.elapsed());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            match mode {
-                WaitMode::BusyPoll => std::hint::spin_loop(),
-                WaitMode::Blocking => {
-                    bus.wait_on(&[&self.data], left)?;
-                    drain(&self.data);
-                }
-            }
-        }
+        recv_until(bus, self, timeout, mode, Self::try_recv, |s| &s.data)
     }
 
     /// Drains the data listener (after a multi-listener wait woke on it).

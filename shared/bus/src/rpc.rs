@@ -2,7 +2,7 @@
 //! client nor the server busy-loops: `S/request` wakes the server, `S/response` the
 //! client.
 
-use crate::node::drain;
+use crate::node::{drain, recv_until};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::listener::Listener;
@@ -334,23 +334,9 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Server<Req, Resp
         timeout: Duration,
         mode: WaitMode,
     ) -> Result<Option<PendingPlan<Req, Resp>>, BusError> {
-        let start = Instant::now();
-        loop {
-            if let Some(p) = self.try_recv()? {
-                return Ok(Some(p));
-            }
-            let left = timeout.saturating_sub(start.elapsed());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            match mode {
-                WaitMode::BusyPoll => std::hint::spin_loop(),
-                WaitMode::Blocking => {
-                    bus.wait_on(&[&self.request_event], left)?;
-                    drain(&self.request_event);
-                }
-            }
-        }
+        recv_until(bus, self, timeout, mode, Self::try_recv, |s| {
+            &s.request_event
+        })
     }
 
     /// The request listener, to wait on together with other events.
