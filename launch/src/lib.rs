@@ -189,7 +189,7 @@ pub fn run(cli: &Cli) -> Result<RunOutcome> {
                 Ok(_) => episodes_sub.clear_events(),
                 Err(BusError::Terminated) => {
                     interrupted = true;
-                    bar.println("interrupted: stopping all processes");
+                    supervise::say(&bar, "interrupted: stopping all processes");
                     return Ok(());
                 }
                 Err(e) => return Err(e.into()),
@@ -246,7 +246,7 @@ pub fn run(cli: &Cli) -> Result<RunOutcome> {
                                 run_dir.display()
                             );
                         }
-                        bar.println(format!("{name} failed ({why}); restarting"));
+                        supervise::say(&bar, format!("{name} failed ({why}); restarting"));
                         tracing::warn!(process = %name, %why, "restarting");
                         sup.start(&name, &extra)?;
                     }

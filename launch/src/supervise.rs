@@ -10,6 +10,16 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// Prints a line above the progress bar, or plainly to stderr when the bar is hidden
+/// (not a terminal: indicatif then drops `println`).
+pub fn say(bar: &ProgressBar, line: impl AsRef<str>) {
+    if bar.is_hidden() {
+        eprintln!("{}", line.as_ref());
+    } else {
+        bar.println(line);
+    }
+}
+
 /// How a child ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Exit {
@@ -119,7 +129,7 @@ impl Supervisor {
                         let _ = writeln!(f, "{line}");
                     }
                     if !quiet {
-                        bar.println(format!("[{label}] {line}"));
+                        say(&bar, format!("[{label}] {line}"));
                     }
                 }
             });
