@@ -539,7 +539,7 @@ fn online_training_is_deterministic() {
 /// Reads one of the original simulator's sample files: [2 plot, in, out] columns.
 fn read_ode(name: &str, din: usize, dout: usize) -> (DMatrix<f64>, DMatrix<f64>) {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/original-ode-samples")
+        .join("tests/data/original-ode-samples")
         .join(name);
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut xs = Vec::new();
