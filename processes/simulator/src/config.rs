@@ -97,14 +97,15 @@ pub struct SceneConfig {
     pub min_flow_rate: f64,
     /// Gripper travel speed, m/s (default 0.4).
     pub move_speed: f64,
-    /// Tilt reached quickly before the careful tipping starts, degrees (default 60;
-    /// the material cannot flow before).
+    /// Tilt reached quickly before the careful tipping starts, degrees (default 75;
+    /// the full cup starts to flow near 90°).
     pub pre_tilt_deg: f64,
     /// Tipping speed up to `pre_tilt_deg`, rad/s (default 2.0).
     pub pre_tilt_speed: f64,
-    /// Tipping speed from `pre_tilt_deg` until flow starts, rad/s (default 0.8).
+    /// Tipping speed from `pre_tilt_deg` until flow starts, rad/s (default 0.3: slow
+    /// enough that the flow starts as a trickle, not an avalanche).
     pub tip_speed: f64,
-    /// Tipping speed when the flow has stopped, rad/s (default 0.6).
+    /// Tipping speed when the flow has stopped, rad/s (default 0.3).
     pub tip_more_speed: f64,
     /// Rotate-back speed, rad/s (default 4.0).
     pub rotate_back_speed: f64,
@@ -129,10 +130,10 @@ impl Default for SceneConfig {
             particle_soft_ccd: 1.0,
             min_flow_rate: 0.05,
             move_speed: 0.4,
-            pre_tilt_deg: 60.0,
+            pre_tilt_deg: 75.0,
             pre_tilt_speed: 2.0,
-            tip_speed: 0.8,
-            tip_more_speed: 0.6,
+            tip_speed: 0.3,
+            tip_more_speed: 0.3,
             rotate_back_speed: 4.0,
             max_tilt_deg: 150.0,
             guard_force: 30.0,
@@ -161,8 +162,13 @@ pub struct SimConfig {
     pub receiver_x: [f64; 2],
     /// Receiver centre y range, m (default [-0.05, 0.05]).
     pub receiver_y: [f64; 2],
-    /// Flow control stops once this fraction is spilled (default 0.3).
+    /// Flow control stops once this fraction is spilled (default 0.03). A grain counts as spilled the moment it crosses the receiver's
+    /// rim plane outside the opening, or once it rests outside both cups.
     pub spill_limit: f64,
+    /// Flow control stops when what is in the receiver, plus what is falling toward its
+    /// opening, plus the outflow of the next `stop_lead` seconds (the outflow while the
+    /// cup rotates back) reaches the target, s (default 0.1).
+    pub stop_lead: f64,
     /// Flow control timeout, simulated s (default 4.0).
     pub flow_timeout: f64,
     /// Settling time of the last sub-process, s (default 0.6).
@@ -194,7 +200,8 @@ impl Default for SimConfig {
             target: tasklevel_task::DEFAULT_TARGET,
             receiver_x: [0.22, 0.30],
             receiver_y: [-0.05, 0.05],
-            spill_limit: 0.3,
+            spill_limit: 0.03,
+            stop_lead: 0.1,
             flow_timeout: 4.0,
             settle_time: 0.6,
             seed: 1,
@@ -278,6 +285,9 @@ impl SimConfig {
         }
         if self.receiver_x[0] < 0.15 {
             return bad("receiver_x must stay >= 0.15 m (the cups would overlap)".into());
+        }
+        if !(self.stop_lead >= 0.0 && self.stop_lead <= 2.0) {
+            return bad(format!("stop_lead = {} (0..=2 s)", self.stop_lead));
         }
         if !(self.flow_timeout > 0.0 && self.settle_time >= 0.0) {
             return bad("flow_timeout must be > 0 and settle_time >= 0".into());

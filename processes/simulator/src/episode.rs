@@ -8,8 +8,9 @@
 //! can be plugged in without touching the physics.
 
 use crate::config::SimConfig;
+use crate::flow::FlowMonitor;
 use crate::record::Recorder;
-use crate::scene::{Counts, Scene, SceneError};
+use crate::scene::{Counts, Scene, SceneError, pitch};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rapier3d::prelude::*;
@@ -153,6 +154,10 @@ pub struct EpisodeSummary {
     pub stop_reason: StopReason,
     /// Whether the guarded descent stopped on a collision.
     pub guard_stopped: bool,
+    /// Largest distance of the lip from the pouring point while tipping, m.
+    pub lip_deviation: f64,
+    /// Fraction spilled (as flow control counts it) when flow control decided to stop.
+    pub spill_at_stop: f64,
 }
 
 impl EpisodeSummary {
@@ -323,6 +328,8 @@ pub fn run_episode_io(
         raw,
         stop_reason,
         guard_stopped: ep.guard_stopped,
+        lip_deviation: ep.lip_deviation,
+        spill_at_stop: ep.spill_at_stop,
     };
     io.episode_end(&summary).map_err(SimError::Sink)?;
     Ok(summary)
@@ -360,9 +367,12 @@ struct Runner<'c> {
     steps: u64,
     // Flow tracking.
     track_flow: bool,
-    left: Vec<bool>,
-    crossing: Vec<Option<[f64; 2]>>,
-    left_count: usize,
+    flow: FlowMonitor,
+    // Lip servo while tipping about the lip.
+    lip_correction: Vec3,
+    grip_deflection: f64,
+    lip_deviation: f64,
+    spill_at_stop: f64,
     // Collision tracking.
     track_collision: bool,
     collision: f64,
@@ -385,9 +395,11 @@ impl<'c> Runner<'c> {
             tilt: 0.0,
             steps: 0,
             track_flow: false,
-            left: vec![false; n],
-            crossing: vec![None; n],
-            left_count: 0,
+            flow: FlowMonitor::new(n, FLOW_RATE_WINDOW),
+            lip_correction: Vec3::ZERO,
+            grip_deflection: 0.0,
+            lip_deviation: 0.0,
+            spill_at_stop: 0.0,
             track_collision: false,
             collision: 0.0,
             last_force: 0.0,
@@ -407,7 +419,7 @@ impl<'c> Runner<'c> {
             self.last_force = imp / self.dt;
         }
         if self.track_flow {
-            self.update_flow();
+            self.flow.update(&self.scene);
         }
         if let Some(rec) = self.recorder.as_mut()
             && self.steps.is_multiple_of(self.cfg.record_every as u64)
@@ -415,32 +427,6 @@ impl<'c> Runner<'c> {
             rec.frame(&self.scene, self.stage_label, self.tilt as f32)?;
         }
         Ok(())
-    }
-
-    fn update_flow(&mut self) {
-        let src = self.scene.source_pose();
-        let rim = self.scene.receiver_rim_center();
-        let g = self.scene.geom;
-        let r = self.scene.radius as f32;
-        let inner = (g.src_half - g.wall) as f32;
-        for (i, h) in self.scene.particles.iter().enumerate() {
-            let Some(b) = self.scene.world.bodies.get(*h) else {
-                continue;
-            };
-            let p = b.translation();
-            if !self.left[i] {
-                let l = src.inverse_transform_point(p);
-                let inside =
-                    l.x.abs() <= inner && l.y.abs() <= inner && l.z <= g.src_height as f32 + r;
-                if !inside {
-                    self.left[i] = true;
-                    self.left_count += 1;
-                }
-            }
-            if self.left[i] && self.crossing[i].is_none() && p.z <= rim.z {
-                self.crossing[i] = Some([(p.x - rim.x) as f64, (p.y - rim.y) as f64]);
-            }
-        }
     }
 
     fn hold(&mut self, seconds: f64) -> Result<(), SimError> {
@@ -471,9 +457,22 @@ impl<'c> Runner<'c> {
         Ok(false)
     }
 
-    fn set_tilt(&mut self, theta: f64) {
+    /// Commands the wrist so that the cup is tipped by `theta` about its lip held at
+    /// `pivot` (the pouring point), as a robot's pouring controller does. The grip is
+    /// compliant, so the cup's tilt differs from the wrist's by the grip's deflection;
+    /// the wrist position uses a low-passed estimate of it, and a slow integral of the
+    /// lip's position error takes out what remains.
+    fn tip_about_lip(&mut self, theta: f64, pivot: Vec3) {
+        let arm = self.scene.geom.lip_local() - self.scene.grip_anchor;
+        let deflection = self.scene.source_tilt() - pitch(&self.scene.wrist_pose.rotation);
+        self.grip_deflection += DEFLECTION_FILTER * (deflection - self.grip_deflection);
+        let err = pivot - self.scene.lip();
+        self.lip_correction =
+            (self.lip_correction + err * LIP_SERVO_GAIN).clamp_length_max(LIP_SERVO_MAX_CORRECTION);
+        let cup = Rotation::from_rotation_y((theta + self.grip_deflection) as f32);
         self.tilt = theta;
         self.scene.wrist_pose.rotation = Rotation::from_rotation_y(theta as f32);
+        self.scene.wrist_pose.translation = pivot - cup * arm + self.lip_correction;
     }
 
     fn observe_receiver(&mut self) {
@@ -615,7 +614,7 @@ impl<'c> Runner<'c> {
         let rim = self.scene.receiver_rim_center();
         let c = self.scene.boundary_counts();
         let n = self.scene.particles.len().max(1) as f64;
-        let points: Vec<[f64; 2]> = self.crossing.iter().flatten().copied().collect();
+        let points = self.flow.crossing_points();
         let lip = self.scene.lip() - rim;
         self.obs.flow = FlowStats::from_points(
             1.0 - c.source as f64 / n,
@@ -666,81 +665,140 @@ impl<'c> Runner<'c> {
         io.transition(&t).map_err(SimError::Sink)
     }
 
-    /// Tip until flow starts, hold while it flows, tip further when it stops; stop on
-    /// target, spill limit, timeout or an empty cup; rotate back.
+    /// Tip about the lip until flow starts, hold while it flows, tip further when it
+    /// stops; stop when the forecast of what ends up in the receiver reaches the target,
+    /// on the spill limit, a timeout or an empty cup; rotate back about the lip.
     fn flow_control(&mut self) -> Result<StopReason, SimError> {
         let cfg = self.cfg;
         let sc = &cfg.scene;
+        let pivot = self.scene.lip();
+        self.flow = FlowMonitor::new(self.scene.particles.len(), FLOW_RATE_WINDOW);
         self.track_flow = true;
-        let max_tilt = sc.max_tilt_deg.to_radians();
-        let window = (0.15 / self.dt).round().max(1.0) as usize;
-        let mut history: std::collections::VecDeque<usize> =
-            std::collections::VecDeque::with_capacity(window + 1);
+        let mut tipping = Tipping::new(sc);
         let start = self.scene.time;
-        let n_total = self.scene.particles.len() as f64;
-        let mut flow_started = false;
-        let mut idle_at_max = 0.0;
-        let mut theta = 0.0f64;
         let stop = loop {
-            let c = self.scene.counts();
-            let (_, spilled) = self.fractions(&c);
-            // The robot weighs what left the source (wrist force), as a scale would.
-            let left = 1.0 - c.source as f64 / self.scene.particles.len().max(1) as f64;
-            if left >= cfg.target {
-                break StopReason::Target;
+            if let Some(reason) = self.stop_reason(start) {
+                break reason;
             }
-            if spilled >= cfg.spill_limit {
-                break StopReason::SpillLimit;
-            }
-            if self.scene.time - start >= cfg.flow_timeout {
-                break StopReason::Timeout;
-            }
-            history.push_back(self.left_count);
-            if history.len() > window {
-                history.pop_front();
-            }
-            let min_left = (sc.min_flow_rate * n_total * window as f64 * self.dt).max(1.0);
-            let flowing = history
-                .front()
-                .is_some_and(|&old| (self.left_count - old) as f64 >= min_left);
-            if !flow_started {
-                let speed = if theta < sc.pre_tilt_deg.to_radians() {
-                    sc.pre_tilt_speed
-                } else {
-                    sc.tip_speed
-                };
-                theta += speed * self.dt;
-                flow_started = self.left_count > 0;
-            } else if !flowing {
-                theta += sc.tip_more_speed * self.dt;
-            }
+            let flowing =
+                !self.flow.rate_known(self.scene.time) || self.flow.rate() >= sc.min_flow_rate;
+            let mut theta = tipping.next(self.tilt, self.flow.left_count() > 0, flowing, self.dt);
             // Kinematic safety: never tip the cup into the table.
-            let mut at_limit = false;
-            if theta > self.tilt && self.scene.cup_min_z_at_tilt(theta) < TABLE_CLEARANCE {
+            let at_limit = theta > self.tilt
+                && self.scene.cup_min_z_tipped_about(pivot, theta) < TABLE_CLEARANCE;
+            if at_limit {
                 theta = self.tilt;
-                at_limit = true;
             }
-            if theta >= max_tilt || at_limit {
-                theta = theta.min(max_tilt);
-                if flowing {
-                    idle_at_max = 0.0;
-                } else {
-                    idle_at_max += self.dt;
-                }
-                if idle_at_max > 0.5 {
-                    break StopReason::Empty;
-                }
+            if tipping.idle_too_long(theta, at_limit, flowing, self.dt) {
+                break StopReason::Empty;
             }
-            self.set_tilt(theta);
+            self.tip_about_lip(theta, pivot);
             self.tick()?;
+            if self.steps.is_multiple_of(6) {
+                tracing::trace!(
+                    t = format!("{:.3}", self.scene.time - start),
+                    tilt_deg = format!("{:.1}", theta.to_degrees()),
+                    left = self.flow.left_count(),
+                    rate = format!("{:.3}", self.flow.rate()),
+                    spill = format!("{:.3}", self.flow.spilled_fraction(&self.scene)),
+                    forecast = format!(
+                        "{:.3}",
+                        self.flow.forecast_poured(&self.scene, cfg.stop_lead)
+                    ),
+                    "flow control"
+                );
+            }
+            let dev = (self.scene.lip() - pivot).length() as f64;
+            self.lip_deviation = self.lip_deviation.max(dev);
         };
-        // Rotate back.
+        self.spill_at_stop = self.flow.spilled_fraction(&self.scene);
+        let mut theta = self.tilt;
         while theta > 0.0 {
             theta = (theta - sc.rotate_back_speed * self.dt).max(0.0);
-            self.set_tilt(theta);
+            self.tip_about_lip(theta, pivot);
             self.tick()?;
         }
         self.hold(0.1)?;
         Ok(stop)
+    }
+
+    /// Why flow control should stop now, if it should.
+    fn stop_reason(&self, start: f64) -> Option<StopReason> {
+        let cfg = self.cfg;
+        if self.flow.forecast_poured(&self.scene, cfg.stop_lead) >= cfg.target {
+            Some(StopReason::Target)
+        } else if self.flow.spilled_fraction(&self.scene) >= cfg.spill_limit {
+            Some(StopReason::SpillLimit)
+        } else if self.scene.time - start >= cfg.flow_timeout {
+            Some(StopReason::Timeout)
+        } else {
+            None
+        }
+    }
+}
+
+/// Window over which the outflow rate is measured, s.
+const FLOW_RATE_WINDOW: f64 = 0.15;
+/// Per-step gain of the low-pass estimate of the grip's deflection.
+const DEFLECTION_FILTER: f64 = 0.05;
+/// Per-step gain of the lip position error integral.
+const LIP_SERVO_GAIN: f32 = 0.02;
+/// Largest correction the lip servo applies, m.
+const LIP_SERVO_MAX_CORRECTION: f32 = 0.02;
+/// With the cup at its tipping limit and no flow for this long, it is empty, s.
+const EMPTY_AFTER: f64 = 0.5;
+
+/// The tipping schedule: quickly to the pre-tilt, then slowly until the flow starts,
+/// hold while it flows, tip further when it stops.
+struct Tipping {
+    pre_tilt: f64,
+    pre_tilt_speed: f64,
+    tip_speed: f64,
+    tip_more_speed: f64,
+    max_tilt: f64,
+    flow_started: bool,
+    idle_at_max: f64,
+}
+
+impl Tipping {
+    fn new(sc: &crate::config::SceneConfig) -> Self {
+        Self {
+            pre_tilt: sc.pre_tilt_deg.to_radians(),
+            pre_tilt_speed: sc.pre_tilt_speed,
+            tip_speed: sc.tip_speed,
+            tip_more_speed: sc.tip_more_speed,
+            max_tilt: sc.max_tilt_deg.to_radians(),
+            flow_started: false,
+            idle_at_max: 0.0,
+        }
+    }
+
+    /// The next commanded tilt from the current one.
+    fn next(&mut self, theta: f64, any_left: bool, flowing: bool, dt: f64) -> f64 {
+        let speed = if !self.flow_started {
+            self.flow_started = any_left;
+            if theta < self.pre_tilt {
+                self.pre_tilt_speed
+            } else {
+                self.tip_speed
+            }
+        } else if flowing {
+            0.0
+        } else {
+            self.tip_more_speed
+        };
+        (theta + speed * dt).min(self.max_tilt)
+    }
+
+    /// Counts time spent at the tipping limit with no flow; true once it is too long.
+    fn idle_too_long(&mut self, theta: f64, at_limit: bool, flowing: bool, dt: f64) -> bool {
+        if theta >= self.max_tilt || at_limit {
+            if flowing && self.flow_started {
+                self.idle_at_max = 0.0;
+            } else {
+                self.idle_at_max += dt;
+            }
+        }
+        self.idle_at_max > EMPTY_AFTER
     }
 }

@@ -5,6 +5,7 @@
 //! - [`scene`]: the physics scene and particle accounting.
 //! - [`episode`]: the behaviour, [`ActionSource`] / [`TransitionSink`] and
 //!   [`run_episode`].
+//! - [`flow`]: what flow control watches (outflow, rim crossings, spill, forecast).
 //! - [`record`], [`render`]: per-frame recordings and PNG frames of them.
 //!
 //! Standalone mode (`simulator --standalone`) uses a built-in action source (random or
@@ -14,9 +15,11 @@
 pub mod bus_mode;
 pub mod config;
 pub mod episode;
+pub mod flow;
 pub mod record;
 pub mod render;
 pub mod scene;
+pub mod sweep;
 
 pub use config::{ActionMode, SimConfig};
 pub use episode::{
@@ -49,6 +52,43 @@ pub enum Command {
     Render(RenderArgs),
     /// Print the default configuration as TOML.
     PrintConfig,
+    /// Run fixed actions over a grid of grasp heights × pouring points × seeds and
+    /// print what each did (poured, spilled, flow centre).
+    Sweep(SweepArgs),
+}
+
+/// Options of the sweep command.
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// Grasp heights a0, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.5,1")]
+    pub grasp: Vec<f64>,
+    /// Pouring point x values relative to the receiver centre, m, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        default_value = "-0.06,-0.04,-0.02,0,0.02,0.04"
+    )]
+    pub pour_x: Vec<f64>,
+    /// Pouring point heights above the receiver rim, m, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.08")]
+    pub pour_z: Vec<f64>,
+    /// Episode seeds, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "3,4")]
+    pub seeds: Vec<u64>,
+    /// Worker threads (episodes are independent; results do not depend on it).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Also write every episode as CSV to this file.
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+    /// TOML config file (keys: see `simulator print-config`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Number of spheres.
+    #[arg(long)]
+    pub particles: Option<usize>,
 }
 
 /// Options of the render command.
@@ -272,6 +312,32 @@ pub fn run_standalone(
     Ok(out)
 }
 
+fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
+    let mut cfg = match &a.config {
+        Some(p) => SimConfig::load(p)?,
+        None => SimConfig::default(),
+    };
+    if let Some(n) = a.particles {
+        cfg.particles = n;
+    }
+    cfg.validate()?;
+    let points = sweep::grid(&a.grasp, &a.pour_x, &a.pour_z, &a.seeds);
+    let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        indicatif::ProgressBar::new(points.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let results = sweep::run_sweep(&cfg, &points, a.threads, &|done| {
+        bar.set_position(done as u64)
+    })?;
+    bar.finish_and_clear();
+    if let Some(path) = &a.csv {
+        sweep::write_csv(path, &results)?;
+    }
+    print!("{}", sweep::to_tables(&results));
+    Ok(())
+}
+
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     let level = if cli.run.quiet { "warn" } else { "info" };
@@ -287,6 +353,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", SimConfig::default().to_toml());
             Ok(())
         }
+        Some(Command::Sweep(a)) => run_sweep_command(&a),
         Some(Command::Render(a)) => {
             let files = render::render_recording(&a.record, &a.out, a.frames)?;
             for f in files {

@@ -89,6 +89,13 @@ impl Geometry {
     }
 }
 
+/// Rotation angle about y of `rot`, rad (from where it sends the x axis; exact for a
+/// pure rotation about y, the dominant part otherwise).
+pub fn pitch(rot: &Rotation) -> f64 {
+    let x = *rot * Vec3::X;
+    f64::from((-x.z).atan2(x.x))
+}
+
 /// Collision groups.
 const G_TABLE: Group = Group::GROUP_1;
 const G_RCV: Group = Group::GROUP_2;
@@ -432,19 +439,25 @@ impl Scene {
         self.grip = Some(h);
     }
 
-    /// Lowest z of the source cup's outer corners if the wrist were tilted by `theta`
-    /// (rigid grip assumed): the controller's table-clearance check.
-    pub fn cup_min_z_at_tilt(&self, theta: f64) -> f64 {
+    /// Lowest z of the source cup's outer corners if the cup were tipped by `theta`
+    /// about its lip held at `pivot` (rigid grip assumed): the controller's
+    /// table-clearance check.
+    pub fn cup_min_z_tipped_about(&self, pivot: Vec3, theta: f64) -> f64 {
         let rot = Rotation::from_rotation_y(theta as f32);
         let (a, h) = (self.geom.src_half as f32, self.geom.src_height as f32);
+        let lip = self.geom.lip_local();
         let mut lo = f32::INFINITY;
         for x in [-a, a] {
             for z in [0.0, h] {
-                let c = Vec3::new(x, 0.0, z) - self.grip_anchor;
-                lo = lo.min(self.wrist_pose.translation.z + (rot * c).z);
+                lo = lo.min(pivot.z + (rot * (Vec3::new(x, 0.0, z) - lip)).z);
             }
         }
         lo as f64
+    }
+
+    /// Tilt of the source cup about y (its pitch), rad; positive tips the lip side down.
+    pub fn source_tilt(&self) -> f64 {
+        pitch(&self.source_pose().rotation)
     }
 
     /// Pose of a body (identity if the handle is stale, which cannot happen here).

@@ -101,11 +101,12 @@ fn pour_over_centre_fills_and_beside_spills() {
         good.poured,
         left
     );
+    // 15 cm beside: the spill limit stops the pour early; what left is spilled.
     let (bad, _) = episode(&cfg, 7, 0.5, 0.15, 0.11);
     let left = bad.states[3][0];
-    assert!(left > 0.3);
+    assert!(left > 0.0);
     assert!(
-        bad.spilled > 0.8 * left && bad.poured < 0.1,
+        bad.spilled > 0.8 * left && bad.poured < 0.02,
         "15 cm beside: poured {} spilled {} of {} left",
         bad.poured,
         bad.spilled,
@@ -137,7 +138,8 @@ fn grasp_height_changes_the_outcome() {
     // Same receiver (same seed), so x0 agrees and x1's grasp component differs.
     assert_eq!(low.states[0], high.states[0]);
     assert!(high.states[1][2] - low.states[1][2] > 0.5);
-    // The flow centre (x3[1]) moves: a low grasp swings the lip further when tipping.
+    // The flow centre (x3[1]) moves: the front finger of a high grasp stands above the
+    // rim, in the stream, and pushes it outward.
     let dx = (low.states[3][1] - high.states[3][1]).abs();
     assert!(
         dx > 0.01,
@@ -151,7 +153,7 @@ fn grasp_height_changes_the_outcome() {
 fn low_pour_collides_with_receiver() {
     let cfg = cfg100();
     let (s, _) = episode(&cfg, 10, 0.5, 0.0, 0.0);
-    // Compact x2 = (dx, dy, collision, lip x, lip z).
+    // Compact x2 = (dx, dy, collision, lip x, lip z, grasp).
     assert!(
         s.states[2][2] > 0.0,
         "no collision observed: {:?}",

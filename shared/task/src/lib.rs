@@ -1,4 +1,4 @@
-//! The pouring task as a hierarchical (sub-task level) dynamic system (DESIGN §4).
+//! The pouring task as a hierarchical (sub-task level) dynamic system.
 //!
 //! Five stage states `x0..x4` are linked by four sub-processes:
 //!
@@ -14,6 +14,14 @@
 //! chain from [`chain_spec`] and the end reward from [`reward`].
 //!
 //! Units: metres, fractions of the material, N·s for the collision magnitude.
+//!
+//! **What each state must carry.** A model of the chain can only learn an effect of
+//! an action if it shows in the next state. The flow-control controller holds the lip
+//! at the pouring point, so where the stream lands depends on the lip position and,
+//! for grasps high enough that the front finger stands above the rim (a0 ≳ 0.8), on
+//! the grasp height (the finger sits in the stream and pushes it out by 1–2 cm). So
+//! the compact `x2` carries the grasp height too: (2, 3, 6, 4, 2) where the paper,
+//! whose gripper only detected collisions, had (2, 3, 5, 4, 2).
 //!
 //! **Spill scaling.** The state `x4 = (a_pour, s)` carries the spill as
 //! `s = SPILL_SCALE · spilled_fraction` with [`SPILL_SCALE`] = 10, so the reward
@@ -115,7 +123,9 @@ impl SubProcess {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FeatureSet {
-    /// The paper's dimensions (2, 3, 5, 4, 2).
+    /// The paper's states, dimensions (2, 3, 6, 4, 2): x2 also carries the grasp height,
+    /// because a high grasp puts the front finger into the stream (see `x2` in the
+    /// module docs).
     #[default]
     Compact,
     /// Receiver as four rim corners: (12, 13, 16, 4, 2).
@@ -126,7 +136,7 @@ impl FeatureSet {
     /// Dimension of each stage state `x0..x4`.
     pub fn dims(self) -> [usize; NUM_STATES] {
         match self {
-            FeatureSet::Compact => [2, 3, 5, 4, 2],
+            FeatureSet::Compact => [2, 3, 6, 4, 2],
             FeatureSet::Redundant => [12, 13, 16, 4, 2],
         }
     }
@@ -152,7 +162,9 @@ impl FeatureSet {
         Ok(match (self, stage) {
             (FeatureSet::Compact, 0) => s(&["rcv_x", "rcv_y"]),
             (FeatureSet::Compact, 1) => s(&["rcv_x", "rcv_y", "grasp_h"]),
-            (FeatureSet::Compact, 2) => s(&["rcv_dx", "rcv_dy", "collision", "lip_x", "lip_z"]),
+            (FeatureSet::Compact, 2) => {
+                s(&["rcv_dx", "rcv_dy", "collision", "lip_x", "lip_z", "grasp_h"])
+            }
             (FeatureSet::Redundant, 0) => corners(),
             (FeatureSet::Redundant, 1) => {
                 let mut v = corners();
@@ -456,6 +468,7 @@ pub fn features(set: FeatureSet, stage: usize, o: &RawObservation) -> Result<Vec
             o.collision,
             o.lip[0],
             o.lip[2],
+            o.grasp_height,
         ],
         (FeatureSet::Redundant, 0) => corners(),
         (FeatureSet::Redundant, 1) => {
@@ -561,7 +574,7 @@ mod tests {
                 assert_eq!(set.feature_names(n).unwrap().len(), x.len());
             }
         }
-        assert_eq!(FeatureSet::Compact.dims(), [2, 3, 5, 4, 2]);
+        assert_eq!(FeatureSet::Compact.dims(), [2, 3, 6, 4, 2]);
         assert_eq!(FeatureSet::Redundant.dims(), [12, 13, 16, 4, 2]);
         assert!(features(FeatureSet::Compact, 5, &sample_obs()).is_err());
     }
