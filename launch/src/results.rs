@@ -151,6 +151,49 @@ pub fn moving_average(v: &[f64], window: usize) -> Vec<f64> {
         .collect()
 }
 
+/// The y range of a panel: the span of the finite values padded by 5 % (0..1 if none).
+pub(crate) fn padded_range(ys: impl IntoIterator<Item = f64>) -> std::ops::Range<f64> {
+    let (mut lo, mut hi) = ys
+        .into_iter()
+        .filter(|y| y.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), y| {
+            (l.min(y), h.max(y))
+        });
+    if !lo.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        hi = lo + 1.0;
+    }
+    let pad = 0.05 * (hi - lo);
+    (lo - pad)..(hi + pad)
+}
+
+/// A figure that can be drawn on any plotters backend.
+pub(crate) trait Figure {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static;
+}
+
+/// Draws `figure` into `<dir>/<stem>.png` and `<dir>/<stem>.svg`.
+pub(crate) fn save_png_and_svg(
+    dir: &Path,
+    stem: &str,
+    size: (u32, u32),
+    figure: &impl Figure,
+) -> Result<()> {
+    let png = dir.join(format!("{stem}.png"));
+    figure
+        .draw(BitMapBackend::new(&png, size).into_drawing_area())
+        .with_context(|| format!("drawing {}", png.display()))?;
+    let svg = dir.join(format!("{stem}.svg"));
+    figure
+        .draw(SVGBackend::new(&svg, size).into_drawing_area())
+        .with_context(|| format!("drawing {}", svg.display()))?;
+    Ok(())
+}
+
 fn panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     title: &str,
@@ -161,26 +204,13 @@ fn panel<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    let (mut lo, mut hi) = ys
-        .iter()
-        .filter(|y| y.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &y| {
-            (l.min(y), h.max(y))
-        });
-    if !lo.is_finite() {
-        (lo, hi) = (0.0, 1.0);
-    }
-    if hi - lo < 1e-9 {
-        hi = lo + 1.0;
-    }
-    let pad = 0.05 * (hi - lo);
     let x_end = xs.last().copied().unwrap_or(1.0).max(1.0);
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 18))
         .margin(8)
         .x_label_area_size(28)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..x_end, (lo - pad)..(hi + pad))
+        .build_cartesian_2d(0.0..x_end, padded_range(ys.iter().copied()))
         .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
     chart
         .configure_mesh()
@@ -251,18 +281,20 @@ where
     Ok(())
 }
 
+struct LearningCurve<'a>(&'a [EpisodeRow]);
+
+impl Figure for LearningCurve<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        draw_curve(root, self.0)
+    }
+}
+
 /// Writes `learning_curve.png` and `learning_curve.svg` into `dir`.
 pub fn plot_learning_curve(dir: &Path, rows: &[EpisodeRow]) -> Result<()> {
-    let png = dir.join("learning_curve.png");
-    draw_curve(
-        BitMapBackend::new(&png, (900, 900)).into_drawing_area(),
-        rows,
-    )
-    .with_context(|| format!("drawing {}", png.display()))?;
-    let svg = dir.join("learning_curve.svg");
-    draw_curve(SVGBackend::new(&svg, (900, 900)).into_drawing_area(), rows)
-        .with_context(|| format!("drawing {}", svg.display()))?;
-    Ok(())
+    save_png_and_svg(dir, "learning_curve", (900, 900), &LearningCurve(rows))
 }
 
 /// The summary table printed at the end of a run.
