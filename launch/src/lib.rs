@@ -2,14 +2,16 @@
 //! prefix, starts every process, prefixes and collects their logs, shows episode
 //! progress, restarts a process that dies (bounded), and at the end (or on Ctrl-C)
 //! stops everything cleanly, removes its bus files, and writes `episodes.csv`, the
-//! learning curve and a summary table.
+//! learning curve and a summary table. `launcher study` runs many such runs (see
+//! [`study`]).
 
 pub mod config;
 pub mod results;
+pub mod study;
 mod supervise;
 
 use anyhow::{Context, Result, bail};
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use config::LaunchFile;
 use indicatif::{ProgressBar, ProgressStyle};
 use results::{CsvWriter, EpisodeRow};
@@ -19,7 +21,8 @@ use supervise::{Exit, Supervisor};
 use tasklevel_bus::{Bus, BusError};
 use tasklevel_msgs::{EPISODES, EpisodeSummary};
 
-/// Command line of the launcher.
+/// Command line of the launcher: one run (`launcher [LAUNCH_FILE] [flags]`) or a study
+/// (`launcher study NAME_OR_FILE [flags]`).
 #[derive(Debug, Parser)]
 #[command(
     name = "launcher",
@@ -27,17 +30,44 @@ use tasklevel_msgs::{EPISODES, EpisodeSummary};
     long_about = "Reads a launch file (TOML), creates a run directory, starts every process \
                   on a fresh iceoryx2 prefix, shows progress, and writes episodes.csv, \
                   learning_curve.png/.svg and a summary when the episodes are done. \
-                  Flags override the launch file's [run] table."
+                  Flags override the launch file's [run] table. \
+                  `launcher study NAME` runs a study instead (see `launcher study --help`).",
+    args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+/// Subcommands of the launcher.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run every config of a study file over its seeds and write a report.
+    #[command(
+        long_about = "Reads a study file (TOML: a base launch file, configs that modify it, \
+                      seeds, episodes), validates every config, runs each (config, seed) as \
+                      its own launcher run, PARALLEL at a time, and writes a report directory: \
+                      study.toml, runs/, episodes.csv, runs.csv, summary.csv/.txt and \
+                      curves.png/.svg. Flags override the file's [study] table."
+    )]
+    Study(study::StudyArgs),
+}
+
+/// The flags of one run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
     /// Launch file.
     #[arg(default_value = "launch/default.toml")]
     pub launch_file: PathBuf,
-    /// Run directory (default: <runs_dir>/<name>-<seed>-<unix time>).
+    /// Run directory (default: <runs_dir>/<name>-seed<seed>-<unix time>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// Seed of the run: every random source derives from it.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Episodes to run.
     #[arg(long)]
     pub episodes: Option<u64>,
     /// "nn" or "lwr".
@@ -60,7 +90,7 @@ pub struct Cli {
     pub bin_dir: Option<PathBuf>,
 }
 
-fn init_logging(quiet: bool) {
+pub(crate) fn init_logging(quiet: bool) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
         tracing_subscriber::EnvFilter::new(if quiet { "warn" } else { "info" })
     });
@@ -72,7 +102,7 @@ fn init_logging(quiet: bool) {
         .try_init();
 }
 
-fn unix_time() -> u64 {
+pub(crate) fn unix_time() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs())
@@ -89,6 +119,11 @@ pub struct RunOutcome {
 /// Parses the command line and runs.
 pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
+    if let Some(Command::Study(args)) = &cli.command {
+        init_logging(args.quiet);
+        return study::run_study(args).map(drop);
+    }
+    let cli = cli.run;
     init_logging(cli.quiet);
     let outcome = run(&cli)?;
     if outcome.interrupted {
@@ -101,7 +136,7 @@ pub fn main_with_args() -> Result<()> {
 }
 
 /// Runs the launch file of `cli` to the end.
-pub fn run(cli: &Cli) -> Result<RunOutcome> {
+pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
     let mut launch = LaunchFile::load(&cli.launch_file)?;
     let r = &mut launch.run;
     if let Some(v) = cli.seed {
@@ -306,4 +341,37 @@ fn write_used_config(
     }
     std::fs::write(run_dir.join("launch.toml"), toml::to_string_pretty(&all)?)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_launch_file_and_a_study_parse_side_by_side() {
+        let cli = Cli::try_parse_from(["launcher", "x.toml", "--seed", "3"]).expect("run form");
+        assert!(cli.command.is_none());
+        assert_eq!(cli.run.launch_file, PathBuf::from("x.toml"));
+        assert_eq!(cli.run.seed, Some(3));
+        let cli = Cli::try_parse_from(["launcher"]).expect("bare");
+        assert_eq!(cli.run.launch_file, PathBuf::from("launch/default.toml"));
+        let cli = Cli::try_parse_from([
+            "launcher",
+            "study",
+            "smoke",
+            "--seeds",
+            "1,2",
+            "--parallel",
+            "1",
+        ])
+        .expect("study form");
+        let Some(Command::Study(s)) = cli.command else {
+            panic!("not a study: {cli:?}");
+        };
+        assert_eq!(
+            (s.study.as_str(), s.seeds, s.parallel),
+            ("smoke", Some(vec![1, 2]), Some(1))
+        );
+        assert!(Cli::try_parse_from(["launcher", "study", "smoke", "--seed", "1"]).is_err());
+    }
 }
