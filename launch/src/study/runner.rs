@@ -1,6 +1,8 @@
 //! Runs a study's (config, seed) runs as child launchers, K at a time, each in its own
 //! process group; shows progress; stops them all cleanly on SIGINT/SIGTERM.
 
+use super::metrics::run_metrics;
+use super::table::CsvTable;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::os::unix::process::CommandExt;
@@ -197,10 +199,28 @@ impl Progress {
         let name = r.spec.name();
         let wall = format!("{:.1}", r.wall.as_secs_f64());
         match &r.status {
-            RunStatus::Completed if self.bar.is_hidden() => {
-                tracing::info!(run = %name, wall_s = %wall, "run completed");
+            RunStatus::Completed => {
+                let metrics = CsvTable::read(&r.spec.episodes_csv())
+                    .and_then(|t| t.outcomes())
+                    .map(|o| run_metrics(&o));
+                let Ok(m) = metrics else {
+                    self.say(format!("{name}: completed in {wall} s"));
+                    return;
+                };
+                let (err, spill, ret) = (
+                    format!("{:.3}", m.last_error),
+                    format!("{:.3}", m.last_spill),
+                    format!("{:.2}", m.last_return),
+                );
+                if self.bar.is_hidden() {
+                    tracing::info!(run = %name, wall_s = %wall, last_n = m.last_n, last_error = %err, last_spill = %spill, last_return = %ret, "run completed");
+                } else {
+                    self.bar.println(format!(
+                        "{name}: completed in {wall} s; last {}: |poured − target| {err}, spilled {spill}, return {ret}",
+                        m.last_n
+                    ));
+                }
             }
-            RunStatus::Completed => self.bar.println(format!("{name}: completed in {wall} s")),
             RunStatus::Failed(why) => {
                 let log = r.spec.log_path();
                 if !self.bar.is_hidden() {
@@ -210,6 +230,15 @@ impl Progress {
                 tracing::warn!(run = %name, %why, log = %log.display(), "run failed");
             }
             RunStatus::Interrupted | RunStatus::NotStarted => {}
+        }
+    }
+
+    /// A line above the bar, or a log line without one.
+    fn say(&self, line: String) {
+        if self.bar.is_hidden() {
+            tracing::info!("{line}");
+        } else {
+            self.bar.println(line);
         }
     }
 }
