@@ -42,8 +42,7 @@ fn newest_source(dir: &Path) -> Option<std::time::SystemTime> {
     newest
 }
 
-/// Crate directory of a workspace binary, for the staleness check (the shared
-/// libraries are checked too).
+/// Crate directory of a workspace binary, for the staleness check.
 fn crate_dir(name: &str) -> Option<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent()?;
     let rel = match name {
@@ -53,6 +52,16 @@ fn crate_dir(name: &str) -> Option<PathBuf> {
         _ => return None,
     };
     Some(root.join(rel))
+}
+
+/// Directories besides its own crate whose sources a binary is built from.
+fn linked_dirs(name: &str) -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut dirs = vec![root.join("shared")];
+    if name == "launcher" {
+        dirs.push(root.join("processes"));
+    }
+    dirs
 }
 
 /// Path of the workspace binary `name`, built by the same `cargo test --workspace`
@@ -69,11 +78,10 @@ pub fn bin_path(name: &str) -> Result<PathBuf> {
             path.display()
         );
     }
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared");
     if let (Some(dir), Ok(built)) = (crate_dir(name), path.metadata().and_then(|m| m.modified()))
-        && [newest_source(&dir), newest_source(&shared)]
-            .into_iter()
-            .flatten()
+        && std::iter::once(&dir)
+            .chain(&linked_dirs(name))
+            .filter_map(|d| newest_source(d))
             .any(|src| src > built)
     {
         bail!(
