@@ -213,3 +213,52 @@ pub fn to_tables(results: &[SweepResult]) -> String {
 pub fn write_csv(path: &Path, results: &[SweepResult]) -> Result<()> {
     std::fs::write(path, to_csv(results)).with_context(|| format!("writing {}", path.display()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(grasp: f64, pour_x: f64, seed: u64, poured: f64) -> SweepResult {
+        SweepResult {
+            point: SweepPoint {
+                grasp,
+                pour_x,
+                pour_z: 0.08,
+                seed,
+            },
+            poured,
+            spilled: 0.1,
+            left_source: 0.5,
+            flow_center: [pour_x + 0.02, 0.0],
+            flow_spread: 0.01,
+            collision: 0.0,
+            lip_deviation: 0.001,
+            stop: StopReason::Target,
+            ret: -1.0,
+        }
+    }
+
+    #[test]
+    fn the_grid_has_every_combination_with_seeds_innermost() {
+        let g = grid(&[0.0, 1.0], &[-0.1, 0.1], &[0.08], &[3, 4]);
+        assert_eq!(g.len(), 8);
+        assert_eq!((g[0].seed, g[1].seed), (3, 4));
+        assert_eq!((g[1].pour_x, g[2].pour_x), (-0.1, 0.1));
+        assert_eq!(g[4].grasp, 1.0);
+    }
+
+    #[test]
+    fn tables_average_over_seeds_and_the_csv_has_a_row_per_episode() {
+        let rs = [
+            result(0.5, -0.02, 3, 0.4),
+            result(0.5, -0.02, 4, 0.6),
+            result(0.5, 0.04, 3, 0.0),
+        ];
+        let t = to_tables(&rs);
+        assert!(
+            t.contains("| 0.5 | 0.50 / 0.10 (+0.000) | 0.00 / 0.10 (+0.060) |"),
+            "{t}"
+        );
+        assert_eq!(to_csv(&rs).lines().count(), 4);
+    }
+}
