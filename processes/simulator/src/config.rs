@@ -92,8 +92,9 @@ pub struct SceneConfig {
     pub particle_angular_damping: f64,
     /// Soft-CCD prediction distance of the spheres, in radii (default 1.0; 0 = off).
     pub particle_soft_ccd: f64,
-    /// Flow below this rate (fraction of the material per second) counts as stopped,
-    /// so the controller tips further (default 0.05).
+    /// Flow below this rate (fraction of the material per second) is too slow, so the
+    /// controller tips further; at or above it, it holds the tilt (default 0.2: half
+    /// the material in about 2.5 s).
     pub min_flow_rate: f64,
     /// Gripper travel speed, m/s (default 0.4).
     pub move_speed: f64,
@@ -112,7 +113,8 @@ pub struct SceneConfig {
     /// Maximum tipping angle, degrees (default 150).
     pub max_tilt_deg: f64,
     /// Contact force between gripper/source and receiver that stops the descent, N
-    /// (default 30): a guarded move, as a robot's collision detection would.
+    /// (default 2): a guarded move, as a robot's collision detection would. While the
+    /// cup tips, a contact above it lifts the pouring point until the cup is free.
     pub guard_force: f64,
 }
 
@@ -128,7 +130,7 @@ impl Default for SceneConfig {
             particle_restitution: 0.1,
             particle_angular_damping: 5.0,
             particle_soft_ccd: 1.0,
-            min_flow_rate: 0.05,
+            min_flow_rate: 0.2,
             move_speed: 0.4,
             pre_tilt_deg: 75.0,
             pre_tilt_speed: 2.0,
@@ -136,7 +138,7 @@ impl Default for SceneConfig {
             tip_more_speed: 0.3,
             rotate_back_speed: 4.0,
             max_tilt_deg: 150.0,
-            guard_force: 30.0,
+            guard_force: 2.0,
         }
     }
 }

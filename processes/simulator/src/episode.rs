@@ -462,13 +462,18 @@ impl<'c> Runner<'c> {
     /// compliant, so the cup's tilt differs from the wrist's by the grip's deflection;
     /// the wrist position uses a low-passed estimate of it, and a slow integral of the
     /// lip's position error takes out what remains.
+    ///
+    /// While the cup or a finger touches the receiver the servo holds still: pushing
+    /// the lip toward the point would press the cup into the receiver.
     fn tip_about_lip(&mut self, theta: f64, pivot: Vec3) {
         let arm = self.scene.geom.lip_local() - self.scene.grip_anchor;
-        let deflection = self.scene.source_tilt() - pitch(&self.scene.wrist_pose.rotation);
-        self.grip_deflection += DEFLECTION_FILTER * (deflection - self.grip_deflection);
-        let err = pivot - self.scene.lip();
-        self.lip_correction =
-            (self.lip_correction + err * LIP_SERVO_GAIN).clamp_length_max(LIP_SERVO_MAX_CORRECTION);
+        if self.last_force <= 0.0 {
+            let deflection = self.scene.source_tilt() - pitch(&self.scene.wrist_pose.rotation);
+            self.grip_deflection += DEFLECTION_FILTER * (deflection - self.grip_deflection);
+            let err = pivot - self.scene.lip();
+            self.lip_correction = (self.lip_correction + err * LIP_SERVO_GAIN)
+                .clamp_length_max(LIP_SERVO_MAX_CORRECTION);
+        }
         let cup = Rotation::from_rotation_y((theta + self.grip_deflection) as f32);
         self.tilt = theta;
         self.scene.wrist_pose.rotation = Rotation::from_rotation_y(theta as f32);
@@ -671,9 +676,13 @@ impl<'c> Runner<'c> {
     fn flow_control(&mut self) -> Result<StopReason, SimError> {
         let cfg = self.cfg;
         let sc = &cfg.scene;
-        let pivot = self.scene.lip();
+        let mut pivot = self.scene.lip();
         self.flow = FlowMonitor::new(self.scene.particles.len(), FLOW_RATE_WINDOW);
         self.track_flow = true;
+        // Contacts with the receiver while tipping lift the pouring point (the
+        // original's height control) instead of pushing the receiver over.
+        self.track_collision = true;
+        self.last_force = 0.0;
         let mut tipping = Tipping::new(sc);
         let start = self.scene.time;
         let stop = loop {
@@ -682,7 +691,13 @@ impl<'c> Runner<'c> {
             }
             let flowing =
                 !self.flow.rate_known(self.scene.time) || self.flow.rate() >= sc.min_flow_rate;
-            let mut theta = tipping.next(self.tilt, self.flow.left_count() > 0, flowing, self.dt);
+            let touching = self.last_force > sc.guard_force;
+            let mut theta = if touching {
+                pivot.z += (LIFT_ON_CONTACT_SPEED * self.dt) as f32;
+                self.tilt
+            } else {
+                tipping.next(self.tilt, self.flow.left_count() > 0, flowing, self.dt)
+            };
             // Kinematic safety: never tip the cup into the table.
             let at_limit = theta > self.tilt
                 && self.scene.cup_min_z_tipped_about(pivot, theta) < TABLE_CLEARANCE;
@@ -714,10 +729,16 @@ impl<'c> Runner<'c> {
         self.spill_at_stop = self.flow.spilled_fraction(&self.scene);
         let mut theta = self.tilt;
         while theta > 0.0 {
-            theta = (theta - sc.rotate_back_speed * self.dt).max(0.0);
+            if self.last_force > sc.guard_force {
+                pivot.z += (LIFT_ON_CONTACT_SPEED * self.dt) as f32;
+            } else {
+                theta = (theta - sc.rotate_back_speed * self.dt).max(0.0);
+            }
             self.tip_about_lip(theta, pivot);
             self.tick()?;
         }
+        self.track_collision = false;
+        self.last_force = 0.0;
         self.hold(0.1)?;
         Ok(stop)
     }
@@ -745,6 +766,8 @@ const DEFLECTION_FILTER: f64 = 0.05;
 const LIP_SERVO_GAIN: f32 = 0.02;
 /// Largest correction the lip servo applies, m.
 const LIP_SERVO_MAX_CORRECTION: f32 = 0.02;
+/// How fast the pouring point rises while the cup touches the receiver, m/s.
+const LIFT_ON_CONTACT_SPEED: f64 = 0.05;
 /// With the cup at its tipping limit and no flow for this long, it is empty, s.
 const EMPTY_AFTER: f64 = 0.5;
 

@@ -108,9 +108,10 @@ fn x2_carries_what_the_flow_depends_on() {
     // Noise: the same actions, other receivers (seeds).
     let same: Vec<EpisodeSummary> = (1..=3).map(|seed| episode(&cfg, seed, 0.3, x, z)).collect();
     let noise = centre_range(&same);
-    // Grasps whose front finger stays below the rim: x2 differs in the grasp component
-    // only, and the flow does not depend on it beyond the noise.
-    let low: Vec<EpisodeSummary> = [0.0, 0.35, 0.7]
+    // Mid-height grasps (the front finger below the rim, the fingers clear of the
+    // cup's bottom): x2 differs in the grasp component only, and the flow does not
+    // depend on it beyond the noise.
+    let low: Vec<EpisodeSummary> = [0.2, 0.45, 0.7]
         .iter()
         .map(|&a0| episode(&cfg, 1, a0, x, z))
         .collect();

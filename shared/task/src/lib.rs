@@ -17,9 +17,10 @@
 //!
 //! **What each state must carry.** A model of the chain can only learn an effect of
 //! an action if it shows in the next state. The flow-control controller holds the lip
-//! at the pouring point, so where the stream lands depends on the lip position and,
-//! for grasps high enough that the front finger stands above the rim (a0 ≳ 0.8), on
-//! the grasp height (the finger sits in the stream and pushes it out by 1–2 cm). So
+//! at the pouring point, so where the stream lands depends on the lip position and on
+//! the grasp height at its extremes: a grasp high enough that the front finger stands
+//! above the rim (a0 ≳ 0.8) puts the finger in the stream, which it pushes out by
+//! 1–2 cm; the lowest grasps land it about 5 mm closer. So
 //! the compact `x2` carries the grasp height too: (2, 3, 6, 4, 2) where the paper,
 //! whose gripper only detected collisions, had (2, 3, 5, 4, 2).
 //!
