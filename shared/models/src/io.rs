@@ -11,7 +11,9 @@ use std::path::Path;
 /// First bytes of every model file.
 pub const MAGIC: [u8; 8] = *b"TLMODEL\0";
 /// Version of the payload layout; bump on any change of the serialized structs.
-pub const FORMAT_VERSION: u16 = 1;
+/// 2: the NN config names its error targets and the NN stores each sample's prequential
+/// residual.
+pub const FORMAT_VERSION: u16 = 2;
 /// Header length in bytes.
 pub const HEADER_LEN: usize = 32;
 /// Largest payload accepted (guards allocations while decoding).
@@ -123,8 +125,15 @@ pub fn read_header(bytes: &[u8]) -> Result<Header, ModelError> {
     }
     let version = u16::from_le_bytes([bytes[8], bytes[9]]);
     if version != FORMAT_VERSION {
+        let age = if version < FORMAT_VERSION {
+            "an older"
+        } else {
+            "a newer"
+        };
         return Err(c(format!(
-            "format version {version} is not supported (this build reads version {FORMAT_VERSION})"
+            "format version {version} is not supported (this build reads version \
+             {FORMAT_VERSION}): the file was written by {age} build; rebuild the model from \
+             its samples (the learner retrains from its transition log)"
         )));
     }
     let in_dim = le_u32(&bytes[12..16]) as usize;

@@ -7,8 +7,9 @@
 //!
 //! Files: `special` (fast erfc/exp, ReLU moments), `gemm` (strided matrix products),
 //! `mlp` (the network: training step, moment propagation, VJP), `train` (optimisers,
-//! schedules, stopping rule), `nn` (the stochastic NN), `lwr` (the LWR baseline), `io`
-//! (the checked file format).
+//! schedules, stopping rule), `error_model` (what the error net is trained on), `nn`
+//! (the stochastic NN), `lwr` (the LWR baseline), `io`
+//! (the checked file format), `calibration` (coverage of predicted intervals).
 //!
 //! ```
 //! use nalgebra::DMatrix;
@@ -30,6 +31,8 @@
 use nalgebra::{DMatrix, DVector};
 use std::any::Any;
 
+pub mod calibration;
+pub mod error_model;
 pub mod gemm;
 pub mod io;
 pub mod lwr;
@@ -42,6 +45,8 @@ pub mod train;
 #[cfg(test)]
 mod tests;
 
+pub use calibration::Coverage;
+pub use error_model::ErrorTargets;
 pub use io::{Header, ModelKind};
 pub use lwr::{Lwr, LwrConfig};
 pub use mlp::GradientMode;

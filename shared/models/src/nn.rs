@@ -3,6 +3,7 @@
 //! kept inside the model so that the API speaks raw units, moment propagation, VJP and
 //! serialisation.
 
+use crate::error_model::{self, ErrorTargets};
 use crate::io::{self, ModelKind};
 use crate::mlp::{GradientMode, Loss, Mlp, PropTape};
 use crate::special::SpecialFns;
@@ -34,6 +35,9 @@ pub struct NnConfig {
     pub train_err: TrainConfig,
     /// β of the error net's asymmetric loss (paper 0.1).
     pub error_neg_weight: f64,
+    /// What the error net is trained on: in-sample residuals (the paper, every preset's
+    /// default) or out-of-sample ones (see [`ErrorTargets`]).
+    pub error_targets: ErrorTargets,
     /// Bias initialisation range of the mean net (paper U[−1, 1]).
     pub bias_init_mean: (f64, f64),
     /// Bias initialisation range of the error net (paper U[0, 0.5]).
@@ -64,6 +68,7 @@ impl NnConfig {
             train_mean: TrainConfig::paper(),
             train_err: TrainConfig::paper(),
             error_neg_weight: 0.1,
+            error_targets: ErrorTargets::InSample,
             bias_init_mean: (-1.0, 1.0),
             bias_init_err: (0.0, 0.5),
             standardize: false,
@@ -200,6 +205,11 @@ pub struct StochasticNn {
     /// Raw samples, column-major (`in × N` and `out × N`).
     data_x: Vec<f64>,
     data_y: Vec<f64>,
+    /// |F_before(x_i) − y_i| per sample (raw units, `out × N` like `data_y`): the
+    /// residual of the mean net as it was when sample i arrived; NaN until the first
+    /// training for samples that arrived before it (then filled, see
+    /// [`ErrorTargets::Prequential`]).
+    preq_resid: Vec<f64>,
     norm_x: Affine,
     norm_y: Affine,
     /// Number of retrains done; 0 = never trained.
@@ -237,6 +247,7 @@ impl StochasticNn {
             opt_err,
             data_x: Vec::new(),
             data_y: Vec::new(),
+            preq_resid: Vec::new(),
             norm_x: Affine::identity(in_dim),
             norm_y: Affine::identity(out_dim),
             num_train: 0,
@@ -276,12 +287,32 @@ impl StochasticNn {
         self.num_train
     }
 
-    /// Adds many samples (columns of `x`: `in × N`, `y`: `out × N`) without training.
+    /// Adds many samples (columns of `x`: `in × N`, `y`: `out × N`) without training,
+    /// recording the current mean net's residual on each (its prequential residual).
     pub fn add_samples(&mut self, x: &DMatrix<f64>, y: &DMatrix<f64>) -> Result<(), ModelError> {
         check_samples(self.in_dim, self.out_dim, x, y)?;
+        let resid = if self.num_train > 0 {
+            let r = (self.predict_mean_deterministic(x)? - y).abs();
+            if r.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::Numerical(
+                    "mean net residual of a new sample is not finite".into(),
+                ));
+            }
+            r
+        } else {
+            DMatrix::from_element(y.nrows(), y.ncols(), f64::NAN)
+        };
         self.data_x.extend_from_slice(x.as_slice());
         self.data_y.extend_from_slice(y.as_slice());
+        self.preq_resid.extend_from_slice(resid.as_slice());
         Ok(())
+    }
+
+    /// The residual |F_before(x_i) − y_i| of each stored sample under the mean net as it
+    /// was when the sample arrived (`out × N`, raw units); NaN for samples that arrived
+    /// before the first training, until that training fills them.
+    pub fn prequential_residuals(&self) -> DMatrix<f64> {
+        DMatrix::from_column_slice(self.out_dim, self.num_samples(), &self.preq_resid)
     }
 
     /// The stored samples as `(in × N, out × N)`.
@@ -313,6 +344,7 @@ impl StochasticNn {
         let mut c = self.clone();
         c.data_x.clear();
         c.data_y.clear();
+        c.preq_resid.clear();
         io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
     }
 
@@ -364,6 +396,21 @@ impl StochasticNn {
             || self.data_x.len() / self.in_dim != self.data_y.len() / self.out_dim
         {
             return Err(c("sample arrays have inconsistent lengths".into()));
+        }
+        if self.preq_resid.len() != self.data_y.len() {
+            return Err(c(format!(
+                "{} prequential residuals for {} sample outputs",
+                self.preq_resid.len(),
+                self.data_y.len()
+            )));
+        }
+        // NaN marks a sample that arrived before the first training; any training fills it.
+        if self
+            .preq_resid
+            .iter()
+            .any(|r| !((r.is_nan() && self.num_train == 0) || (r.is_finite() && *r >= 0.0)))
+        {
+            return Err(c("prequential residuals are malformed".into()));
         }
         if self.norm_x.mean.len() != self.in_dim
             || self.norm_x.std.len() != self.in_dim
@@ -489,6 +536,36 @@ impl StochasticNn {
         Ok((PredictionBatch { mean, cov: covs }, tape))
     }
 
+    /// The error net's targets (normalised) given the in-sample residuals (normalised);
+    /// fills the prequential residuals of samples that arrived before the first training.
+    fn error_targets(&mut self, in_sample: DMatrix<f64>) -> DMatrix<f64> {
+        let ys = &self.norm_y.std;
+        if self.preq_resid.iter().any(|r| r.is_nan()) {
+            let mut raw = in_sample.clone();
+            for mut col in raw.column_iter_mut() {
+                for j in 0..self.out_dim {
+                    col[j] *= ys[j];
+                }
+            }
+            error_model::fill_unpredicted(
+                &mut self.preq_resid,
+                &self.data_y,
+                self.out_dim,
+                raw.as_slice(),
+            );
+        }
+        if self.config.error_targets == ErrorTargets::InSample {
+            return in_sample;
+        }
+        let mut preq = self.prequential_residuals();
+        for mut col in preq.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] /= ys[j];
+            }
+        }
+        error_model::targets(self.config.error_targets, in_sample, &preq)
+    }
+
     fn retrain_impl(&mut self) -> Result<TrainReport, ModelError> {
         let n = self.num_samples();
         if n < self.config.min_samples.max(1) {
@@ -547,8 +624,8 @@ impl StochasticNn {
             &mut self.opt_mean,
             &mut rng,
         )?;
-        let fx = self.mean_net.forward(&x);
-        let target = (fx - &y).abs();
+        let in_sample = (self.mean_net.forward(&x) - &y).abs();
+        let target = self.error_targets(in_sample);
         let err_stats = self.err_net.train(
             &x,
             &target,

@@ -422,7 +422,7 @@ fn restandardise_keeps_the_raw_function() {
 }
 
 /// y = sin(3x) + ε, ε ~ N(0, σ(x)²), σ(x) = 0.05 + 0.15·(x + 1)/2.
-fn hetero_data(rng: &mut StdRng, n: usize) -> (DMatrix<f64>, DMatrix<f64>, Vec<f64>) {
+pub(crate) fn hetero_data(rng: &mut StdRng, n: usize) -> (DMatrix<f64>, DMatrix<f64>, Vec<f64>) {
     let x = DMatrix::from_fn(1, n, |_, _| rng.random_range(-1.0..1.0));
     let sd: Vec<f64> = x.iter().map(|x| 0.05 + 0.15 * (x + 1.0) / 2.0).collect();
     let y = DMatrix::from_fn(1, n, |_, i| {
@@ -1053,4 +1053,23 @@ fn fused_train_step_is_bit_identical_to_gradient_then_update() {
             assert_eq!(of, or);
         }
     }
+}
+
+#[test]
+fn a_file_of_the_previous_format_version_is_refused_with_a_clear_error() {
+    let mut b = trained_nn(8, SpecialFns::Fast).to_bytes().unwrap();
+    b[8..10].copy_from_slice(&1u16.to_le_bytes());
+    let mut h = crc32fast::Hasher::new();
+    h.update(&b[..28]);
+    h.update(&b[crate::io::HEADER_LEN..]);
+    let crc = h.finalize();
+    b[28..32].copy_from_slice(&crc.to_le_bytes());
+    let m = corrupt_msg(StochasticNn::from_bytes(&b));
+    assert!(
+        m.contains("format version 1 is not supported")
+            && m.contains("reads version 2")
+            && m.contains("older build"),
+        "{m}"
+    );
+    assert!(AnyModel::from_bytes(&b).is_err());
 }
