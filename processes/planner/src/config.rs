@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use tasklevel_task::ActionBounds;
 
 /// Planner settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +32,12 @@ pub struct PlannerConfig {
     pub past_starts: usize,
     /// κ: weight of the summed reward standard deviations (> 0 optimistic). Default 0.
     pub kappa: f64,
+    /// Box bounds of the planned actions, table `[bounds]`: `grasp` (ratio, within
+    /// [0, 1]), `pour_x` and `pour_z` (m), each `[lo, hi]` with lo < hi. Default
+    /// grasp [0, 1], pour_x [-0.15, 0.15], pour_z [0, 0.16] (`ActionBounds::default`).
+    /// Exploratory and optimised actions both stay inside; they must match the
+    /// simulator's.
+    pub bounds: ActionBounds,
 }
 
 impl Default for PlannerConfig {
@@ -46,6 +53,7 @@ impl Default for PlannerConfig {
             max_iterations: 100,
             past_starts: 4,
             kappa: 0.0,
+            bounds: ActionBounds::default(),
         }
     }
 }
@@ -72,6 +80,58 @@ impl PlannerConfig {
         if self.max_iterations == 0 {
             anyhow::bail!("planner config max_iterations must be at least 1");
         }
+        let b = &self.bounds;
+        for (name, [lo, hi]) in [
+            ("grasp", b.grasp),
+            ("pour_x", b.pour_x),
+            ("pour_z", b.pour_z),
+        ] {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                anyhow::bail!(
+                    "planner config bounds.{name} = [{lo}, {hi}] must be finite with lo < hi"
+                );
+            }
+        }
+        if b.grasp[0] < 0.0 || b.grasp[1] > 1.0 {
+            anyhow::bail!(
+                "planner config bounds.grasp = {:?} must lie within [0, 1]",
+                b.grasp
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounds_are_read_from_a_table_and_checked() -> anyhow::Result<()> {
+        let c: PlannerConfig =
+            toml::from_str("[bounds]\ngrasp = [0.2, 0.6]\npour_x = [0.0, 0.05]\n")?;
+        c.validate()?;
+        assert_eq!(c.bounds.grasp, [0.2, 0.6]);
+        assert_eq!(c.bounds.pour_x, [0.0, 0.05]);
+        assert_eq!(c.bounds.pour_z, ActionBounds::default().pour_z);
+        assert_eq!(
+            toml::from_str::<PlannerConfig>("")?,
+            PlannerConfig::default()
+        );
+        for (text, named) in [
+            ("[bounds]\ngrasp = [0.6, 0.2]", "bounds.grasp"),
+            ("[bounds]\npour_x = [0.1, 0.1]", "bounds.pour_x"),
+            ("[bounds]\npour_z = [0.0, inf]", "bounds.pour_z"),
+            ("[bounds]\npour_z = [nan, 0.1]", "bounds.pour_z"),
+            ("[bounds]\ngrasp = [-0.1, 0.5]", "within [0, 1]"),
+            ("[bounds]\ngrasp = [0.5, 1.5]", "within [0, 1]"),
+        ] {
+            let c: PlannerConfig = toml::from_str(text)?;
+            let e = c.validate().expect_err(text);
+            assert!(e.to_string().contains(named), "{text}: {e}");
+        }
+        let e = toml::from_str::<PlannerConfig>("[bounds]\npour_y = [0.0, 0.1]").expect_err("key");
+        assert!(e.to_string().contains("pour_y"), "{e}");
         Ok(())
     }
 }

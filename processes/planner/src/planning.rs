@@ -16,7 +16,7 @@ use tasklevel_msgs::{
     PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT,
     PlanRequest, PlanResponse, PlannerStats,
 };
-use tasklevel_task::{ActionBounds, ChainSpec, FeatureSet, TARGET_WEIGHT};
+use tasklevel_task::{ChainSpec, FeatureSet, TARGET_WEIGHT};
 
 /// A stage's current model.
 #[derive(Clone)]
@@ -57,7 +57,8 @@ impl PlannerCore {
             .feature_set
             .parse()
             .map_err(|e| anyhow::anyhow!("feature_set: {e}"))?;
-        let spec = tasklevel_task::chain_spec(set, &ActionBounds::default());
+        config.validate()?;
+        let spec = tasklevel_task::chain_spec(set, &config.bounds);
         let n = spec.stages.len();
         Ok(Self {
             spec,
@@ -336,6 +337,7 @@ impl PlannerCore {
 mod tests {
     use super::*;
     use tasklevel_ddp::Reward;
+    use tasklevel_task::ActionBounds;
 
     #[test]
     fn the_planner_reward_is_the_task_reward() -> Result<()> {
@@ -372,6 +374,88 @@ mod tests {
         assert_eq!(core.answer(&req, false).actions, resp.actions);
         let other = PlanRequest { seed: 6, ..req };
         assert_ne!(core.answer(&other, false).actions, resp.actions);
+        Ok(())
+    }
+
+    /// A linear chain whose best actions with the default bounds are grasp 1 and
+    /// pour_x 0.1: x1 = (x0, a0); x2 = (0, 0, 0.5 − 0.5·a0, a1); x3 = (0.3 + 2·lip_x,
+    /// x2[2], 0, 0); x4 = (x3[0], x3[1]): poured 0.3 + 2·pour_x, spill 0.5 − 0.5·grasp.
+    fn feed_linear_chain(core: &mut PlannerCore) -> Result<()> {
+        type StageMap = fn(&[f64]) -> Vec<f64>;
+        let maps: [StageMap; 4] = [
+            |x| x.to_vec(),
+            |x| vec![0.0, 0.0, 0.5 - 0.5 * x[2], x[3], x[4]],
+            |x| vec![0.3 + 2.0 * x[3], x[2], 0.0, 0.0],
+            |x| vec![x[0], x[1]],
+        ];
+        let mut rng = StdRng::seed_from_u64(11);
+        for (n, map) in maps.iter().enumerate() {
+            let s = &core.spec.stages[n];
+            let (din, dout) = (s.input_dim + s.action_dim, s.output_dim);
+            let mut m =
+                tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
+            for _ in 0..30 {
+                let x: Vec<f64> = (0..din).map(|_| rng.random_range(-0.2..1.0)).collect();
+                tasklevel_models::OnlineModel::update(&mut m, &x, &map(&x))?;
+            }
+            let header = ModelUpdate {
+                header: Header::new(0, 0, 0, n as u32, 0.0),
+                version: 30,
+                input_dim: din as u32,
+                output_dim: dout as u32,
+                ..Default::default()
+            };
+            assert!(core.accept_model(&header, &m.to_bytes()?)?);
+        }
+        Ok(())
+    }
+
+    fn inside(b: &ActionBounds, resp: &PlanResponse) -> bool {
+        use tasklevel_task::SubProcess::{Grasp, MoveToPour};
+        b.check(Grasp, resp.actions[0].as_slice()).is_ok()
+            && b.check(MoveToPour, resp.actions[1].as_slice()).is_ok()
+    }
+
+    #[test]
+    fn plans_stay_inside_the_configured_bounds() -> Result<()> {
+        let narrow = ActionBounds {
+            grasp: [0.2, 0.6],
+            pour_x: [-0.05, 0.02],
+            pour_z: [0.05, 0.08],
+        };
+        let config = PlannerConfig {
+            bounds: narrow.clone(),
+            ..PlannerConfig::default()
+        };
+        let req = |seed: u32| PlanRequest {
+            header: Header::new(0, 0, 0, 0, 0.0),
+            state: tasklevel_msgs::StateVec::from_slice(&[0.3, 0.1]).unwrap_or_default(),
+            num_stages: 4,
+            seed,
+            ..Default::default()
+        };
+        let mut core = PlannerCore::new(config)?;
+        assert_eq!(core.spec.stages[1].action_upper, vec![0.02, 0.08]);
+        for seed in 0..50 {
+            let resp = core.answer(&req(seed), false);
+            assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
+            assert!(inside(&narrow, &resp), "exploratory {:?}", resp.actions);
+        }
+        feed_linear_chain(&mut core)?;
+        let mut wide = PlannerCore::new(PlannerConfig::default())?;
+        feed_linear_chain(&mut wide)?;
+        for seed in 0..3 {
+            let resp = core.answer(&req(seed), false);
+            assert_eq!(resp.flags & PLAN_RESP_EXPLORATORY, 0, "planned");
+            assert!(inside(&narrow, &resp), "DDP {:?}", resp.actions);
+            // the optimum sits on the narrowed box's corner ...
+            let (g, x) = (resp.actions[0].as_slice()[0], resp.actions[1].as_slice()[0]);
+            assert!(g > 0.59 && x > 0.019, "grasp {g}, pour_x {x}");
+            // ... and outside it when the default bounds apply
+            let free = wide.answer(&req(seed), false);
+            assert_eq!(free.flags & PLAN_RESP_EXPLORATORY, 0);
+            assert!(!inside(&narrow, &free), "default bounds {:?}", free.actions);
+        }
         Ok(())
     }
 
