@@ -1,6 +1,8 @@
 //! Learner figures (medians): retrain time of one new sample at 10 and 50 samples per
-//! model kind/preset, model file size, checkpoint write, and store+fsync of a transition.
-//! `cargo bench -p tasklevel-learner --bench retrain [-- quick]` (quick: fast and lwr only).
+//! model kind/preset and error-target mode, model file size, checkpoint write, and
+//! store+fsync of a transition.
+//! `cargo bench -p tasklevel-learner --bench retrain [-- quick]` (quick: fast, online and
+//! lwr only).
 
 #![allow(clippy::unwrap_used)]
 
@@ -10,6 +12,7 @@ use tasklevel_learner::learner::Learner;
 use tasklevel_learner::log::LogRecord;
 use tasklevel_learner::stage::{StageModel, model_dims, write_atomic};
 use tasklevel_learner::synthetic;
+use tasklevel_models::ErrorTargets;
 use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
 
 fn median(mut v: Vec<Duration>) -> Duration {
@@ -29,16 +32,31 @@ fn main() {
     let records: Vec<LogRecord> = (0..60)
         .map(|e| LogRecord::from_transition(&synthetic::transition(&spec, 1, 4 * e + stage as u64)))
         .collect();
+    let (paper, preq) = (ErrorTargets::InSample, ErrorTargets::Prequential);
     let mut cases = vec![
-        ("nn fast (2x32, Adam)", ModelChoice::Nn, NnPreset::Fast),
-        ("lwr", ModelChoice::Lwr, NnPreset::Fast),
+        ("nn fast in_sample", ModelChoice::Nn, NnPreset::Fast, paper),
+        ("nn fast prequential", ModelChoice::Nn, NnPreset::Fast, preq),
+        (
+            "nn online in_sample",
+            ModelChoice::Nn,
+            NnPreset::Online,
+            paper,
+        ),
+        (
+            "nn online prequential",
+            ModelChoice::Nn,
+            NnPreset::Online,
+            preq,
+        ),
+        ("lwr", ModelChoice::Lwr, NnPreset::Fast, paper),
     ];
     if !quick {
-        cases.push(("nn adam (3x200, Adam)", ModelChoice::Nn, NnPreset::Adam));
+        cases.push(("nn adam in_sample", ModelChoice::Nn, NnPreset::Adam, paper));
         cases.push((
-            "nn paper (3x200, AdaDelta)",
+            "nn paper in_sample",
             ModelChoice::Nn,
             NnPreset::Paper,
+            paper,
         ));
     }
     println!("stage {stage} model {i} -> {o}, synthetic samples");
@@ -48,10 +66,11 @@ fn main() {
     );
     let dir = std::env::temp_dir().join(format!("tl-learner-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    for (name, kind, preset) in cases {
+    for (name, kind, preset, error_targets) in cases {
         let config = LearnerConfig {
             model: kind,
             nn_preset: preset,
+            error_targets,
             ..LearnerConfig::default()
         };
         for n in [10usize, 50] {

@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use tasklevel_models::{LwrConfig, NnConfig};
+use tasklevel_models::{ErrorTargets, LwrConfig, NnConfig};
 use tasklevel_task::FeatureSet;
 
 /// Every key with its default, as shown by `--help` (kept next to the struct so the two
@@ -16,7 +16,11 @@ Config keys (TOML, all optional):
   seed = 1                 run seed; the model of stage n is seeded with seed*1000 + n
   feature_set = \"compact\"  state features: \"compact\" (2,3,5,4,2) or \"redundant\" (12,13,16,4,2)
   model = \"nn\"             \"nn\" (stochastic neural network) or \"lwr\" (locally weighted regression)
-  nn_preset = \"fast\"       NN settings: \"paper\" (3x200, AdaDelta), \"adam\" (3x200, Adam), \"fast\" (2x32, Adam)
+  nn_preset = \"fast\"       NN settings: \"paper\" (3x200, AdaDelta), \"adam\" (3x200, Adam),
+                           \"fast\" (2x32, Adam), \"online\" (3x200, Adam, <=400 updates per net)
+  error_targets = \"in_sample\"  NN error net targets: \"in_sample\" (|F(x)-y| of the mean net
+                           just trained on x, the paper), \"prequential\" (|F(x)-y| of the mean
+                           net before x joined: out-of-sample), \"blend\" (the mean of the two)
   hidden = [32, 32]        override the preset's hidden layer sizes (default: the preset's)
   max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
@@ -24,6 +28,12 @@ Config keys (TOML, all optional):
   train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
                            false: samples of a stage that wait together are added and trained once
   source = 0               source id in the learner's acks and model updates";
+
+/// Default of `error_targets`: the paper's until a study over seeds picks another. On
+/// recorded runs the out-of-sample modes are far better calibrated, but with
+/// prequential targets the κ = 0 planner stopped pouring in 2 of 3 seeds
+/// (shared/models/README.md, "Error targets").
+pub const DEFAULT_ERROR_TARGETS: ErrorTargets = ErrorTargets::InSample;
 
 /// Which model learns each stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -57,6 +67,9 @@ pub enum NnPreset {
     /// 2×32 with Adam, ≤ 600 updates, standardised (quick online runs and tests).
     #[default]
     Fast,
+    /// 3×200 with Adam and standardisation, ≤ 400 updates per net and retrain (the
+    /// paper's architecture at a cost an online run can pay).
+    Online,
 }
 
 impl NnPreset {
@@ -66,6 +79,7 @@ impl NnPreset {
             Self::Paper => "paper",
             Self::Adam => "adam",
             Self::Fast => "fast",
+            Self::Online => "online",
         }
     }
 }
@@ -102,8 +116,11 @@ pub struct LearnerConfig {
     pub feature_set: FeatureSet,
     /// `"nn"` or `"lwr"` (default `"nn"`).
     pub model: ModelChoice,
-    /// NN base settings: `"paper"`, `"adam"` or `"fast"` (default `"fast"`).
+    /// NN base settings: `"paper"`, `"adam"`, `"fast"` or `"online"` (default `"fast"`).
     pub nn_preset: NnPreset,
+    /// What the NN's error net is trained on, whatever the preset: `"in_sample"` (the
+    /// paper), `"prequential"` or `"blend"` (default `"in_sample"`; see [`ErrorTargets`]).
+    pub error_targets: ErrorTargets,
     /// Hidden layer sizes overriding the preset's (default: the preset's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub hidden: Option<Vec<usize>>,
@@ -132,6 +149,7 @@ impl Default for LearnerConfig {
             feature_set: FeatureSet::Compact,
             model: ModelChoice::Nn,
             nn_preset: NnPreset::Fast,
+            error_targets: DEFAULT_ERROR_TARGETS,
             hidden: None,
             max_updates: None,
             min_samples: 3,
@@ -199,7 +217,9 @@ impl LearnerConfig {
             NnPreset::Paper => NnConfig::paper(seed),
             NnPreset::Adam => NnConfig::adam(seed),
             NnPreset::Fast => NnConfig::fast(seed),
+            NnPreset::Online => NnConfig::online(seed),
         };
+        c.error_targets = self.error_targets;
         if let Some(h) = &self.hidden {
             c.hidden = h.clone();
         }
@@ -226,9 +246,11 @@ impl LearnerConfig {
             ModelChoice::Nn => {
                 let c = self.nn_config(0);
                 format!(
-                    "nn preset {} hidden {:?} max_updates {} min_samples {} seed {}·1000+n",
+                    "nn preset {} hidden {:?} error targets {} max_updates {} min_samples {} \
+                     seed {}·1000+n",
                     self.nn_preset.name(),
                     c.hidden,
+                    c.error_targets,
                     c.train_mean.max_updates,
                     self.min_samples,
                     self.seed
@@ -276,6 +298,55 @@ mod tests {
             LearnerConfig::default().nn_config(0).hidden,
             NnConfig::fast(0).hidden
         );
+    }
+
+    #[test]
+    fn every_preset_and_error_target_mode_is_selectable() {
+        type Preset = fn(u64) -> NnConfig;
+        let presets: [(&str, Preset); 4] = [
+            ("paper", NnConfig::paper),
+            ("adam", NnConfig::adam),
+            ("fast", NnConfig::fast),
+            ("online", NnConfig::online),
+        ];
+        for (name, preset) in presets {
+            for mode in ErrorTargets::ALL {
+                let text = format!(
+                    "nn_preset = \"{name}\"\nerror_targets = \"{}\"\nseed = 2\n",
+                    mode.name()
+                );
+                let c = LearnerConfig::parse(&text, "t").expect("parses");
+                c.validate().expect("valid");
+                assert_eq!(c.nn_preset.name(), name);
+                let nn = c.nn_config(1);
+                // the preset's settings, with the configured error targets
+                let want = NnConfig {
+                    error_targets: mode,
+                    min_samples: c.min_samples,
+                    ..preset(2001)
+                };
+                assert_eq!(nn, want, "{text}");
+                assert!(c.describe_model().contains(mode.name()));
+                assert_eq!(LearnerConfig::parse(&c.to_toml(), "back").expect("toml"), c);
+            }
+        }
+        assert_eq!(
+            LearnerConfig::default().error_targets,
+            DEFAULT_ERROR_TARGETS
+        );
+        assert!(KEYS_HELP.contains(&format!(
+            "error_targets = \"{}\"",
+            DEFAULT_ERROR_TARGETS.name()
+        )));
+        for (bad, named) in [
+            ("error_targets = \"kfold\"", "kfold"),
+            ("error_targets = 1", "error_targets"),
+            ("nn_preset = \"tiny\"", "tiny"),
+        ] {
+            let e = LearnerConfig::parse(bad, "t").expect_err(bad);
+            let msg = format!("{e}: {:?}", std::error::Error::source(&e));
+            assert!(msg.contains(named), "{bad}: {msg}");
+        }
     }
 
     #[test]

@@ -26,6 +26,7 @@ pub use learner::{Learner, LearnerError};
 use anyhow::{Context, Result};
 use clap::Parser;
 use std::path::{Path, PathBuf};
+use tasklevel_models::ErrorTargets;
 use tasklevel_task::FeatureSet;
 
 /// Command line of the `learner` binary.
@@ -39,8 +40,11 @@ use tasklevel_task::FeatureSet;
                   tasklevel/models/<stage> and checkpoints it in <run-dir>/models/. A restart \
                   reloads log and checkpoints. Stops cleanly on SIGTERM/SIGINT.\n\n\
                   Replay mode (--replay RUN_DIR): rebuilds the models of a recorded run from \
-                  its transition log with the given settings and reports the prequential and \
-                  final training errors per stage (no bus).",
+                  its transition log with the given settings and reports per stage the \
+                  prequential error, the calibration of the prequential predictions (outputs \
+                  within ±1σ/±2σ) and the final training error (no bus). Replay once with \
+                  --error-targets in_sample and once with prequential to compare the paper's \
+                  error model with the out-of-sample one.",
     after_help = config::KEYS_HELP
 )]
 pub struct Cli {
@@ -73,6 +77,9 @@ pub struct Cli {
     /// Override `nn_preset`.
     #[arg(long, value_enum)]
     pub nn_preset: Option<NnPreset>,
+    /// Override `error_targets` (in_sample, prequential or blend).
+    #[arg(long, value_name = "MODE")]
+    pub error_targets: Option<ErrorTargets>,
     /// Override `hidden`, e.g. "64,64".
     #[arg(long, value_delimiter = ',')]
     pub hidden: Option<Vec<usize>>,
@@ -110,6 +117,9 @@ impl Cli {
         }
         if let Some(v) = self.nn_preset {
             c.nn_preset = v;
+        }
+        if let Some(v) = self.error_targets {
+            c.error_targets = v;
         }
         if let Some(v) = &self.hidden {
             c.hidden = Some(v.clone());
@@ -181,11 +191,26 @@ mod tests {
             .expect("serve");
         assert!(c.quiet && c.replay.is_none());
         let c = Cli::try_parse_from([
-            "learner", "--replay", "r", "--out", "o", "--model", "lwr", "--hidden", "8,4",
+            "learner",
+            "--replay",
+            "r",
+            "--out",
+            "o",
+            "--model",
+            "lwr",
+            "--hidden",
+            "8,4",
+            "--nn-preset",
+            "online",
+            "--error-targets",
+            "in_sample",
         ])
         .expect("replay");
         let cfg = c.config(None).expect("config");
         assert_eq!(cfg.model, ModelChoice::Lwr);
+        assert_eq!(cfg.nn_preset, NnPreset::Online);
+        assert_eq!(cfg.error_targets, ErrorTargets::InSample);
+        assert!(Cli::try_parse_from(["learner", "--replay", "r", "--error-targets", "x"]).is_err());
         assert_eq!(cfg.hidden, Some(vec![8, 4]));
         assert!(Cli::try_parse_from(["learner"]).is_err(), "needs a mode");
         assert!(Cli::try_parse_from(["learner", "--run-dir", "r", "--replay", "r"]).is_err());

@@ -1,8 +1,9 @@
 //! Offline replay (`learner --replay RUN_DIR`): rebuilds every stage's model from a run's
 //! transition log, in log order and with the configured settings (no bus, no other
 //! process), and reports per stage the prequential error — each sample predicted by the
-//! model trained on the samples before it, from the 4th sample on — and the final
-//! training error, per output dimension and overall. Writes `replay.txt` and the models.
+//! model trained on the samples before it, from the 4th sample on — its calibration (the
+//! fraction of outputs within ±1σ and ±2σ of that prediction) and the final training
+//! error, per output dimension and overall. Writes `replay.txt` and the models.
 
 use crate::config::LearnerConfig;
 use crate::log::{self, LOG_FILE, LogError, LogRecord};
@@ -12,7 +13,7 @@ use std::fmt::Write as _;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-use tasklevel_models::{GaussianBatch, ModelError, TrainReport};
+use tasklevel_models::{Coverage, GaussianBatch, ModelError, TrainReport};
 use tasklevel_task::{ActionBounds, chain_spec};
 
 /// Prequential errors are counted from this many samples before the predicted one on.
@@ -68,14 +69,17 @@ pub struct StageReplay {
     /// Root mean predicted variance (the model's own error estimate) over the same
     /// predictions, all output dimensions.
     pub preq_pred_sd: f64,
+    /// How often the observed output fell within ±1σ / ±2σ of those predictions.
+    pub preq_coverage: Coverage,
     /// Final model's RMSE on its own training samples, per output dimension.
     pub train_rmse: Vec<f64>,
     pub train_rmse_all: f64,
     /// The last retrain's report.
     pub last_report: TrainReport,
-    /// Retrains done and their total time.
+    /// Retrains done, their total time and mini-batch updates (both nets).
     pub retrains: usize,
     pub train_time: Duration,
+    pub updates: usize,
     /// Whether the final model is bit-identical to the run's checkpoint (None: none).
     pub same_as_checkpoint: Option<bool>,
 }
@@ -137,7 +141,7 @@ impl ReplayReport {
         let _ = writeln!(s);
         let _ = writeln!(
             s,
-            "{:<5} {:<16} {:>7} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}  checkpoint",
+            "{:<5} {:<16} {:>7} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  checkpoint",
             "stage",
             "name",
             "samples",
@@ -147,18 +151,21 @@ impl ReplayReport {
             "train_rmse",
             "mean_loss",
             "err_loss",
-            "ms/retrain"
+            "ms/retrain",
+            "upd/retrain"
         );
         for r in &self.stages {
             let trained = r.last_report.trained;
-            let ms = if r.retrains == 0 {
-                f64::NAN
-            } else {
-                r.train_time.as_secs_f64() * 1e3 / r.retrains as f64
+            let per_retrain = |total: f64| {
+                if r.retrains == 0 {
+                    "-".to_string()
+                } else {
+                    format!("{:.1}", total / r.retrains as f64)
+                }
             };
             let _ = writeln!(
                 s,
-                "{:<5} {:<16} {:>7} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}  {}",
+                "{:<5} {:<16} {:>7} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  {}",
                 r.stage,
                 r.name,
                 r.samples,
@@ -176,11 +183,8 @@ impl ReplayReport {
                 } else {
                     "-".into()
                 },
-                if ms.is_nan() {
-                    "-".into()
-                } else {
-                    format!("{ms:.1}")
-                },
+                per_retrain(r.train_time.as_secs_f64() * 1e3),
+                per_retrain(r.updates as f64),
                 match r.same_as_checkpoint {
                     None => "none",
                     Some(true) => "identical",
@@ -216,9 +220,45 @@ impl ReplayReport {
                 let _ = writeln!(s, "  stage {} {:<16} {}", r.stage, r.name, parts.join("  "));
             }
         }
+        self.calibration_table(&mut s);
         let _ = writeln!(s);
         let _ = writeln!(s, "models written to {}", self.models_dir.display());
         s
+    }
+}
+
+impl ReplayReport {
+    fn calibration_table(&self, s: &mut String) {
+        let pct = |x: f64| {
+            if x.is_nan() {
+                "-".to_string()
+            } else {
+                format!("{:.0}%", 100.0 * x)
+            }
+        };
+        let _ = writeln!(
+            s,
+            "calibration of the prequential prediction: outputs within ±1σ / ±2σ (a \
+             Gaussian: 68% / 95%):"
+        );
+        for r in &self.stages {
+            let c = &r.preq_coverage;
+            let parts: Vec<String> = r
+                .outputs
+                .iter()
+                .zip(c.within_1sd().into_iter().zip(c.within_2sd()))
+                .map(|(n, (a, b))| format!("{n} {}/{}", pct(a), pct(b)))
+                .collect();
+            let _ = writeln!(
+                s,
+                "  stage {} {:<16} all {}/{}  {}",
+                r.stage,
+                r.name,
+                pct(c.pooled_1sd()),
+                pct(c.pooled_2sd()),
+                parts.join("  ")
+            );
+        }
     }
 }
 
@@ -288,11 +328,13 @@ pub fn replay(
             preq_rmse: vec![0.0; spec.stages[n].output_dim],
             preq_rmse_all: f64::NAN,
             preq_pred_sd: f64::NAN,
+            preq_coverage: Coverage::new(spec.stages[n].output_dim),
             train_rmse: vec![f64::NAN; spec.stages[n].output_dim],
             train_rmse_all: f64::NAN,
             last_report: TrainReport::default(),
             retrains: 0,
             train_time: Duration::ZERO,
+            updates: 0,
             same_as_checkpoint: None,
         })
         .collect();
@@ -313,6 +355,12 @@ pub fn replay(
         if model.num_samples() >= PREQUENTIAL_FROM && model.model().is_predictable() {
             match model.model().predict_one(&x, None) {
                 Ok((mean, cov)) => {
+                    rep.preq_coverage
+                        .add(&mean, &cov, &r.next_state)
+                        .map_err(|e| ReplayError::Model {
+                            stage: n,
+                            source: e,
+                        })?;
                     for (j, y) in r.next_state.iter().enumerate() {
                         let e = y - mean[j];
                         rep.preq_rmse[j] += e * e;
@@ -334,6 +382,7 @@ pub fn replay(
             source: e,
         })?;
         rep.train_time += start.elapsed();
+        rep.updates += rep.last_report.mean.updates + rep.last_report.error.updates;
         rep.retrains += 1;
         rep.samples += 1;
         if let Some(b) = &bar {
@@ -412,6 +461,7 @@ mod tests {
     use crate::learner::Learner;
     use crate::log::tests::Scratch;
     use crate::synthetic;
+    use tasklevel_models::ErrorTargets;
 
     #[test]
     fn replay_rebuilds_the_live_models_bit_for_bit_and_reports_errors() {
@@ -462,5 +512,61 @@ mod tests {
                 .all(|r| r.same_as_checkpoint == Some(false))
         );
         assert!(s.0.join("replay-models/stage-0.model").is_file());
+    }
+
+    /// A real 30-episode pouring run (tests/data/README.md): relearnt with the paper's
+    /// in-sample error targets and with prequential ones, the calibration of the
+    /// prequential predictions per stage.
+    #[test]
+    fn prequential_error_targets_are_calibrated_on_a_recorded_run() {
+        let run = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pour-30-episodes");
+        let s = Scratch::new("replay-calibration");
+        let mut pooled = Vec::new();
+        for mode in [ErrorTargets::InSample, ErrorTargets::Prequential] {
+            let cfg = LearnerConfig {
+                error_targets: mode,
+                ..LearnerConfig::default()
+            };
+            let rep = replay(&run, Some(&s.0.join(mode.name())), &cfg, false).expect("replay");
+            assert_eq!((rep.records, rep.episodes), (120, 30));
+            let table = rep.table();
+            println!("error targets {mode}:");
+            for line in table
+                .lines()
+                .skip_while(|l| !l.starts_with("calibration"))
+                .take(5)
+            {
+                println!("  {line}");
+            }
+            for r in &rep.stages {
+                assert_eq!(r.preq_coverage.count(), 27, "stage {}", r.stage);
+                assert_eq!(r.preq_coverage.dim(), r.outputs.len());
+            }
+            let stage_cov: Vec<(f64, f64)> = rep
+                .stages
+                .iter()
+                .map(|r| (r.preq_coverage.pooled_1sd(), r.preq_coverage.pooled_2sd()))
+                .collect();
+            pooled.push((mode, stage_cov));
+        }
+        let (_, paper) = &pooled[0];
+        let (_, preq) = &pooled[1];
+        for (n, (&(p1, _), &(q1, q2))) in paper.iter().zip(preq).enumerate() {
+            // the paper's interpolating nets are confident where they are wrong
+            assert!(p1 < 0.35, "stage {n}: in-sample ±1σ coverage {p1}");
+            assert!(
+                (0.45..=0.95).contains(&q1),
+                "stage {n}: prequential ±1σ {q1}"
+            );
+            assert!(
+                (0.65..=1.0).contains(&q2) && q2 >= q1,
+                "stage {n}: prequential ±2σ {q2}"
+            );
+        }
+        let mean_1sd = preq.iter().map(|c| c.0).sum::<f64>() / preq.len() as f64;
+        assert!(
+            (0.55..=0.85).contains(&mean_1sd),
+            "mean ±1σ over stages {mean_1sd}"
+        );
     }
 }
