@@ -620,6 +620,51 @@ mod tests {
     }
 
     #[test]
+    fn prequential_models_restart_from_checkpoints_bit_for_bit() {
+        let preq = LearnerConfig {
+            error_targets: tasklevel_models::ErrorTargets::Prequential,
+            ..tiny()
+        };
+        let s = Scratch::new("restart-preq");
+        let (mut l, _) = Learner::open(&s.0, preq.clone()).expect("open");
+        let models = s.0.join("models");
+        let ckpt = |n: usize| std::fs::read(models.join(format!("stage-{n}.model"))).expect("ckpt");
+        feed(&mut l, 0..8);
+        let untrained = ckpt(0); // 2 samples, no training yet: no residuals
+        feed(&mut l, 8..16);
+        let trained = ckpt(1); // 4 samples
+        feed(&mut l, 16..24);
+        let full = bytes_of(&l);
+        drop(l);
+        std::fs::write(models.join("stage-0.model"), &untrained).expect("w");
+        std::fs::write(models.join("stage-1.model"), &trained).expect("w");
+        let (mut l, st) = Learner::open(&s.0, preq.clone()).expect("reopen");
+        assert_eq!(
+            (st.stages[0].1.clone(), st.stages[1].1.clone()),
+            (
+                CheckpointUse::Behind {
+                    samples: 2,
+                    logged: 6
+                },
+                CheckpointUse::Behind {
+                    samples: 4,
+                    logged: 6
+                }
+            )
+        );
+        while l.train_next().expect("train").is_some() {}
+        assert_eq!(bytes_of(&l), full);
+        drop(l);
+        // the paper's targets are other settings: rebuilt from the log
+        let (_, st) = Learner::open(&s.0, tiny()).expect("reopen");
+        assert!(
+            matches!(&st.stages[2].1, CheckpointUse::Rejected { why } if why.contains("settings")),
+            "{:?}",
+            st.stages[2]
+        );
+    }
+
+    #[test]
     fn a_checkpoint_of_other_samples_or_kind_is_rejected() {
         let s = Scratch::new("foreign");
         let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
