@@ -504,6 +504,14 @@ mod tests {
         while l.train_next().expect("train").is_some() {}
     }
 
+    /// Asserts that a stage's checkpoint was rejected for a reason mentioning `why`.
+    fn assert_rejected(stage: &(usize, CheckpointUse), why: &str) {
+        assert!(
+            matches!(&stage.1, CheckpointUse::Rejected { why: w } if w.contains(why)),
+            "{stage:?} is no rejection for {why:?}"
+        );
+    }
+
     fn bytes_of(l: &Learner) -> Vec<Vec<u8>> {
         (0..4)
             .map(|n| l.model(n).expect("stage").to_bytes().expect("bytes"))
@@ -603,16 +611,8 @@ mod tests {
             }
         );
         assert_eq!(st.stages[1].1, CheckpointUse::Missing);
-        assert!(
-            matches!(&st.stages[2].1, CheckpointUse::Rejected { why } if why.contains("checksum")),
-            "{:?}",
-            st.stages[2]
-        );
-        assert!(
-            matches!(&st.stages[3].1, CheckpointUse::Rejected { why } if why.contains("settings")),
-            "{:?}",
-            st.stages[3]
-        );
+        assert_rejected(&st.stages[2], "checksum");
+        assert_rejected(&st.stages[3], "settings");
         assert_eq!(st.to_train, 1 + 3 + 3 + 3);
         while l.train_next().expect("train").is_some() {}
         // the paper protocol is replayed sample by sample: bit-identical models
@@ -657,11 +657,7 @@ mod tests {
         drop(l);
         // the paper's targets are other settings: rebuilt from the log
         let (_, st) = Learner::open(&s.0, tiny()).expect("reopen");
-        assert!(
-            matches!(&st.stages[2].1, CheckpointUse::Rejected { why } if why.contains("settings")),
-            "{:?}",
-            st.stages[2]
-        );
+        assert_rejected(&st.stages[2], "settings");
     }
 
     #[test]
@@ -680,27 +676,15 @@ mod tests {
         l.commit().expect("c");
         drop(l);
         let (_, st) = Learner::open(&s.0, tiny()).expect("open");
-        assert!(
-            matches!(&st.stages[0].1, CheckpointUse::Rejected { why } if why.contains("sample 0")),
-            "{:?}",
-            st.stages[0]
-        );
+        assert_rejected(&st.stages[0], "sample 0");
         // stage 1's checkpoint holds a sample the log does not have
-        assert!(
-            matches!(&st.stages[1].1, CheckpointUse::Rejected { why } if why.contains("holds 1")),
-            "{:?}",
-            st.stages[1]
-        );
+        assert_rejected(&st.stages[1], "holds 1");
         let lwr = LearnerConfig {
             model: crate::config::ModelChoice::Lwr,
             ..tiny()
         };
         let (_, st) = Learner::open(&s.0, lwr).expect("open");
-        assert!(
-            matches!(&st.stages[0].1, CheckpointUse::Rejected { why } if why.contains("lwr")),
-            "{:?}",
-            st.stages[0]
-        );
+        assert_rejected(&st.stages[0], "lwr");
     }
 
     #[test]
