@@ -504,6 +504,14 @@ mod tests {
         while l.train_next().expect("train").is_some() {}
     }
 
+    /// Asserts that a stage's checkpoint was rejected for a reason mentioning `why`.
+    fn assert_rejected(stage: &(usize, CheckpointUse), why: &str) {
+        assert!(
+            matches!(&stage.1, CheckpointUse::Rejected { why: w } if w.contains(why)),
+            "{stage:?} is no rejection for {why:?}"
+        );
+    }
+
     fn bytes_of(l: &Learner) -> Vec<Vec<u8>> {
         (0..4)
             .map(|n| l.model(n).expect("stage").to_bytes().expect("bytes"))
@@ -603,20 +611,53 @@ mod tests {
             }
         );
         assert_eq!(st.stages[1].1, CheckpointUse::Missing);
-        assert!(
-            matches!(&st.stages[2].1, CheckpointUse::Rejected { why } if why.contains("checksum")),
-            "{:?}",
-            st.stages[2]
-        );
-        assert!(
-            matches!(&st.stages[3].1, CheckpointUse::Rejected { why } if why.contains("settings")),
-            "{:?}",
-            st.stages[3]
-        );
+        assert_rejected(&st.stages[2], "checksum");
+        assert_rejected(&st.stages[3], "settings");
         assert_eq!(st.to_train, 1 + 3 + 3 + 3);
         while l.train_next().expect("train").is_some() {}
         // the paper protocol is replayed sample by sample: bit-identical models
         assert_eq!(bytes_of(&l), full);
+    }
+
+    #[test]
+    fn prequential_models_restart_from_checkpoints_bit_for_bit() {
+        let preq = LearnerConfig {
+            error_targets: tasklevel_models::ErrorTargets::Prequential,
+            ..tiny()
+        };
+        let s = Scratch::new("restart-preq");
+        let (mut l, _) = Learner::open(&s.0, preq.clone()).expect("open");
+        let models = s.0.join("models");
+        let ckpt = |n: usize| std::fs::read(models.join(format!("stage-{n}.model"))).expect("ckpt");
+        feed(&mut l, 0..8);
+        let untrained = ckpt(0); // 2 samples, no training yet: no residuals
+        feed(&mut l, 8..16);
+        let trained = ckpt(1); // 4 samples
+        feed(&mut l, 16..24);
+        let full = bytes_of(&l);
+        drop(l);
+        std::fs::write(models.join("stage-0.model"), &untrained).expect("w");
+        std::fs::write(models.join("stage-1.model"), &trained).expect("w");
+        let (mut l, st) = Learner::open(&s.0, preq.clone()).expect("reopen");
+        assert_eq!(
+            (st.stages[0].1.clone(), st.stages[1].1.clone()),
+            (
+                CheckpointUse::Behind {
+                    samples: 2,
+                    logged: 6
+                },
+                CheckpointUse::Behind {
+                    samples: 4,
+                    logged: 6
+                }
+            )
+        );
+        while l.train_next().expect("train").is_some() {}
+        assert_eq!(bytes_of(&l), full);
+        drop(l);
+        // the paper's targets are other settings: rebuilt from the log
+        let (_, st) = Learner::open(&s.0, tiny()).expect("reopen");
+        assert_rejected(&st.stages[2], "settings");
     }
 
     #[test]
@@ -635,27 +676,15 @@ mod tests {
         l.commit().expect("c");
         drop(l);
         let (_, st) = Learner::open(&s.0, tiny()).expect("open");
-        assert!(
-            matches!(&st.stages[0].1, CheckpointUse::Rejected { why } if why.contains("sample 0")),
-            "{:?}",
-            st.stages[0]
-        );
+        assert_rejected(&st.stages[0], "sample 0");
         // stage 1's checkpoint holds a sample the log does not have
-        assert!(
-            matches!(&st.stages[1].1, CheckpointUse::Rejected { why } if why.contains("holds 1")),
-            "{:?}",
-            st.stages[1]
-        );
+        assert_rejected(&st.stages[1], "holds 1");
         let lwr = LearnerConfig {
             model: crate::config::ModelChoice::Lwr,
             ..tiny()
         };
         let (_, st) = Learner::open(&s.0, lwr).expect("open");
-        assert!(
-            matches!(&st.stages[0].1, CheckpointUse::Rejected { why } if why.contains("lwr")),
-            "{:?}",
-            st.stages[0]
-        );
+        assert_rejected(&st.stages[0], "lwr");
     }
 
     #[test]
