@@ -274,14 +274,14 @@ mod tests {
     fn dims_are_checked_against_the_feature_set() {
         let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
         assert_eq!(check_dims(&spec, 0, 2, 1, 3), Ok(()));
-        assert_eq!(check_dims(&spec, 1, 3, 2, 5), Ok(()));
-        assert_eq!(check_dims(&spec, 2, 5, 0, 4), Ok(()));
+        assert_eq!(check_dims(&spec, 1, 3, 2, 6), Ok(()));
+        assert_eq!(check_dims(&spec, 2, 6, 0, 4), Ok(()));
         assert_eq!(check_dims(&spec, 3, 4, 0, 2), Ok(()));
         assert!(matches!(
             check_dims(&spec, 4, 2, 0, 2),
             Err(DimError::Stage { stage: 4, .. })
         ));
-        let e = check_dims(&spec, 1, 3, 1, 5).expect_err("action");
+        let e = check_dims(&spec, 1, 3, 1, 6).expect_err("action");
         assert!(matches!(
             e,
             DimError::Dim {

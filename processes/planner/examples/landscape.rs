@@ -1,0 +1,103 @@
+//! What the learned chain of a run predicts over the pouring point: loads the stage
+//! checkpoints of a run directory and prints, for one receiver position x0 and grasp
+//! a0, the planner's objective J and the predicted poured amount (mean ± sd) over a
+//! grid of pour_x × pour_z. For looking at why a plan went where it went.
+//!
+//! `cargo run --release -p tasklevel-planner --example landscape -- RUN_DIR X0,Y0 [A0] [TARGET]`
+
+use anyhow::{Context, Result, bail};
+use nalgebra::DMatrix;
+use std::sync::Arc;
+use tasklevel_ddp::{Bounds, Chain, EvalConfig, Evaluator};
+use tasklevel_models::{AnyModel, StochasticModel};
+use tasklevel_planner::planning::end_reward;
+use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let [run_dir, x0, rest @ ..] = args.as_slice() else {
+        bail!("usage: landscape RUN_DIR X0,Y0 [A0] [TARGET]");
+    };
+    let x0: Vec<f64> = x0
+        .split(',')
+        .map(|v| v.parse::<f64>())
+        .collect::<Result<_, _>>()
+        .context("X0,Y0")?;
+    let a0: f64 = rest.first().map_or(Ok(0.3), |v| v.parse())?;
+    let target: f64 = rest.get(1).map_or(Ok(0.5), |v| v.parse())?;
+    let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
+    let mut b = Chain::builder(spec.state_dims.clone());
+    for n in 0..spec.stages.len() {
+        let path = std::path::Path::new(run_dir).join(format!("models/stage-{n}.model"));
+        let bytes = std::fs::read(&path).with_context(|| format!("{}", path.display()))?;
+        let model: Arc<dyn StochasticModel> = match AnyModel::from_bytes(&bytes)? {
+            AnyModel::Nn(m) => Arc::new(*m),
+            AnyModel::Lwr(m) => Arc::new(m),
+        };
+        b = b.model(n, model);
+        let s = &spec.stages[n];
+        if s.action_dim > 0 {
+            b = b.action(
+                n,
+                Bounds::new(s.action_lower.clone(), s.action_upper.clone())?,
+            );
+        }
+    }
+    let chain = b
+        .reward(spec.reward_stage, Arc::new(end_reward(target)?))
+        .build()?;
+    let eval = Evaluator::new(&chain, 0, &x0, EvalConfig::default())?;
+    let xs: Vec<f64> = (0..=30).map(|i| -0.15 + 0.01 * i as f64).collect();
+    let zs = [0.02, 0.06, 0.1, 0.14];
+    println!("J (predicted poured mean±sd) at a0 = {a0}, x0 = {x0:?}, target {target}");
+    print!("{:>7}", "pour_x");
+    for z in zs {
+        print!(" | {:>22}", format!("z = {z}"));
+    }
+    println!();
+    for &x in &xs {
+        let mut p = DMatrix::zeros(3, zs.len());
+        for (j, &z) in zs.iter().enumerate() {
+            p[(0, j)] = a0;
+            p[(1, j)] = x;
+            p[(2, j)] = z;
+        }
+        let e = eval.evaluate(&p)?;
+        let x4 = e.states.last().context("no final state")?;
+        print!("{x:>7.2}");
+        for j in 0..zs.len() {
+            let sd = x4.cov[j][(0, 0)].max(0.0).sqrt();
+            print!(
+                " | {:>8.2} ({:>5.2}±{:>4.2})",
+                e.value[j],
+                x4.mean[(0, j)],
+                sd
+            );
+        }
+        println!();
+    }
+    println!(
+        "\nper stage at z = {}: predicted lip_x (x2), flow centre x (x3), poured (x4)",
+        zs[1]
+    );
+    for &x in &xs {
+        let mut p = DMatrix::zeros(3, 1);
+        p[(0, 0)] = a0;
+        p[(1, 0)] = x;
+        p[(2, 0)] = zs[1];
+        let e = eval.evaluate(&p)?;
+        let m = |k: usize, i: usize| e.states[k].mean[(i, 0)];
+        let sd = |k: usize, i: usize| e.states[k].cov[0][(i, i)].max(0.0).sqrt();
+        println!(
+            "{x:>7.2}: lip_x {:>6.3}±{:.3}  flow_cx {:>6.3}±{:.3}  left {:>5.2}  poured {:>5.2}±{:.2}",
+            m(2, 3),
+            sd(2, 3),
+            m(3, 1),
+            sd(3, 1),
+            m(3, 0),
+            m(4, 0),
+            sd(4, 0)
+        );
+    }
+    Ok(())
+}
