@@ -6,10 +6,12 @@
 //! runs_dir = "runs"      # where run directories go (default "runs")
 //! seed = 1               # every random source of the run derives from it (default 1)
 //! episodes = 60          # episodes the simulator runs (default 60)
-//! feature_set = "compact" # "compact" (2,3,5,4,2) or "redundant" (12,13,16,4,2)
+//! feature_set = "compact" # "compact" (2,3,6,4,2) or "redundant" (12,13,16,4,2)
 //! model = "nn"           # "nn" or "lwr"
 //! target = 0.5           # target poured fraction
 //! lock_step = true       # planner waits for models trained on every sample sent
+//! bounds = { grasp = [0.0, 1.0], pour_x = [-0.15, 0.15], pour_z = [0.0, 0.16] }
+//!                        # action bounds (the task's defaults), for simulator and planner
 //! max_restarts = 3       # per process, then the run is aborted
 //! processes = ["learner", "planner", "simulator"]
 //!
@@ -20,7 +22,7 @@
 //! ```
 //!
 //! The launcher writes each process table to `<run dir>/<process>.toml` with the run-level
-//! keys it owns (seed, episodes, feature_set, model, target, lock_step) filled in, and
+//! keys it owns (seed, episodes, feature_set, model, target, lock_step, bounds) filled in, and
 //! starts the process with `--config` on that file. A run-level key repeated in a process
 //! table is an error (one place decides it).
 
@@ -44,6 +46,8 @@ pub struct RunSettings {
     pub model: String,
     pub target: f64,
     pub lock_step: bool,
+    /// Action bounds: the simulator clamps to them, the planner plans inside them.
+    pub bounds: tasklevel_task::ActionBounds,
     pub max_restarts: u32,
     pub processes: Vec<String>,
 }
@@ -59,6 +63,7 @@ impl Default for RunSettings {
             model: "nn".into(),
             target: 0.5,
             lock_step: true,
+            bounds: tasklevel_task::ActionBounds::default(),
             max_restarts: 3,
             processes: vec!["learner".into(), "planner".into(), "simulator".into()],
         }
@@ -75,12 +80,22 @@ pub struct LaunchFile {
     pub origin: String,
 }
 
+/// The bounds as the `[bounds]` table of a process config.
+fn bounds_table(b: &tasklevel_task::ActionBounds) -> toml::Value {
+    let pair = |[lo, hi]: [f64; 2]| toml::Value::Array(vec![lo.into(), hi.into()]);
+    toml::Value::Table(toml::Table::from_iter([
+        ("grasp".to_string(), pair(b.grasp)),
+        ("pour_x".to_string(), pair(b.pour_x)),
+        ("pour_z".to_string(), pair(b.pour_z)),
+    ]))
+}
+
 /// Which run-level keys go to which process.
 fn owned_keys(process: &str) -> &'static [&'static str] {
     match process {
-        "simulator" | "bridge" => &["seed", "episodes", "feature_set", "target"],
+        "simulator" | "bridge" => &["seed", "episodes", "feature_set", "target", "bounds"],
         "learner" => &["seed", "feature_set", "model"],
-        "planner" => &["seed", "feature_set", "lock_step"],
+        "planner" => &["seed", "feature_set", "lock_step", "bounds"],
         _ => &[],
     }
 }
@@ -160,6 +175,9 @@ impl LaunchFile {
         if run.episodes == 0 {
             bail!("{origin}: [run] episodes must be at least 1");
         }
+        run.bounds
+            .validate()
+            .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
         for (p, t) in &self.raw {
             for key in owned_keys(p) {
                 if t.contains_key(*key) {
@@ -186,6 +204,7 @@ impl LaunchFile {
                         "model" => toml::Value::String(run.model.clone()),
                         "target" => toml::Value::Float(run.target),
                         "lock_step" => toml::Value::Boolean(run.lock_step),
+                        "bounds" => bounds_table(&run.bounds),
                         _ => continue,
                     };
                     t.insert((*key).to_string(), v);
@@ -238,6 +257,15 @@ mod tests {
             .expect("learner")
             .1;
         assert_eq!(learner["model"].as_str(), Some("nn"));
+        assert!(!learner.contains_key("bounds"));
+        let planner = &tables
+            .iter()
+            .find(|(n, _)| n == "planner")
+            .expect("planner")
+            .1;
+        let pour_x = planner["bounds"]["pour_x"].as_array().expect("pour_x");
+        assert_eq!(pour_x[0].as_float(), Some(-0.15));
+        assert_eq!(sim["bounds"]["grasp"].as_array().map(|a| a.len()), Some(2));
         assert!(!learner.contains_key("episodes"));
         Ok(())
     }
@@ -251,6 +279,14 @@ mod tests {
             ("[simulator]\nseed = 3\n", "set seed in [run]"),
             ("[run]\nprocesses = [\"learner\"]\n", "exactly one"),
             ("[run]\ntarget = 1.5\n", "target"),
+            (
+                "[run]\nbounds = { pour_x = [0.1, -0.1] }\n",
+                "bounds.pour_x",
+            ),
+            (
+                "[planner]\nbounds = { pour_x = [-0.1, 0.1] }\n",
+                "set bounds in [run]",
+            ),
             ("not toml [", "not valid TOML"),
         ];
         for (text, needle) in cases {

@@ -11,7 +11,7 @@ pub struct PlannerConfig {
     /// Run seed (the launcher sets it). Default 1. Each plan's random starts and
     /// exploration come from the request's own seed, which the simulator derives from it.
     pub seed: u64,
-    /// "compact" (2,3,5,4,2) or "redundant" (12,13,16,4,2). Default "compact".
+    /// "compact" (2,3,6,4,2) or "redundant" (12,13,16,4,2). Default "compact".
     pub feature_set: String,
     /// Wait for models trained on every sample the requester sent (reproducible, the
     /// paper's protocol). Default true. A request can also ask for it with its flag.
@@ -80,24 +80,9 @@ impl PlannerConfig {
         if self.max_iterations == 0 {
             anyhow::bail!("planner config max_iterations must be at least 1");
         }
-        let b = &self.bounds;
-        for (name, [lo, hi]) in [
-            ("grasp", b.grasp),
-            ("pour_x", b.pour_x),
-            ("pour_z", b.pour_z),
-        ] {
-            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                anyhow::bail!(
-                    "planner config bounds.{name} = [{lo}, {hi}] must be finite with lo < hi"
-                );
-            }
-        }
-        if b.grasp[0] < 0.0 || b.grasp[1] > 1.0 {
-            anyhow::bail!(
-                "planner config bounds.grasp = {:?} must lie within [0, 1]",
-                b.grasp
-            );
-        }
+        self.bounds
+            .validate()
+            .map_err(|e| anyhow::anyhow!("planner config {e}"))?;
         Ok(())
     }
 }

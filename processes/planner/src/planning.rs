@@ -384,7 +384,7 @@ mod tests {
         type StageMap = fn(&[f64]) -> Vec<f64>;
         let maps: [StageMap; 4] = [
             |x| x.to_vec(),
-            |x| vec![0.0, 0.0, 0.5 - 0.5 * x[2], x[3], x[4]],
+            |x| vec![0.0, 0.0, 0.5 - 0.5 * x[2], x[3], x[4], x[2]],
             |x| vec![0.3 + 2.0 * x[3], x[2], 0.0, 0.0],
             |x| vec![x[0], x[1]],
         ];

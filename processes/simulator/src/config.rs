@@ -297,19 +297,9 @@ impl SimConfig {
         if self.record_every == 0 {
             return bad("record_every = 0".into());
         }
-        let b = &self.bounds;
-        for (name, r) in [
-            ("grasp", b.grasp),
-            ("pour_x", b.pour_x),
-            ("pour_z", b.pour_z),
-        ] {
-            if !(r[0] < r[1] && r[0].is_finite() && r[1].is_finite()) {
-                return bad(format!("bounds.{name} = {r:?}"));
-            }
-        }
-        if b.grasp[0] < 0.0 || b.grasp[1] > 1.0 {
-            return bad("bounds.grasp must lie in [0, 1]".into());
-        }
+        self.bounds
+            .validate()
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
         let s = &self.scene;
         for (name, v) in [
             ("material_mass", s.material_mass),

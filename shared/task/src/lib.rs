@@ -66,6 +66,18 @@ pub enum TaskError {
     /// An unknown feature-set name.
     #[error("unknown feature set {0:?} (expected \"compact\" or \"redundant\")")]
     UnknownFeatureSet(String),
+    /// A bound pair that is not finite with lo < hi, or a grasp range outside [0, 1].
+    #[error("bounds.{name} = [{lo}, {hi}]: {why}")]
+    BadBounds {
+        /// Which bound (`grasp`, `pour_x`, `pour_z`).
+        name: &'static str,
+        /// Lower bound given.
+        lo: f64,
+        /// Upper bound given.
+        hi: f64,
+        /// What is wrong.
+        why: &'static str,
+    },
     /// An action outside its bounds.
     #[error("action {index} of stage {stage} is {value}, outside [{lo}, {hi}]")]
     OutOfBounds {
@@ -226,6 +238,33 @@ impl Default for ActionBounds {
 }
 
 impl ActionBounds {
+    /// Checks that every pair is finite with lo < hi and the grasp range lies in [0, 1].
+    pub fn validate(&self) -> Result<(), TaskError> {
+        for (name, [lo, hi]) in [
+            ("grasp", self.grasp),
+            ("pour_x", self.pour_x),
+            ("pour_z", self.pour_z),
+        ] {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(TaskError::BadBounds {
+                    name,
+                    lo,
+                    hi,
+                    why: "must be finite with lo < hi",
+                });
+            }
+        }
+        if self.grasp[0] < 0.0 || self.grasp[1] > 1.0 {
+            return Err(TaskError::BadBounds {
+                name: "grasp",
+                lo: self.grasp[0],
+                hi: self.grasp[1],
+                why: "must lie within [0, 1]",
+            });
+        }
+        Ok(())
+    }
+
     /// Lower and upper bound vectors of the action of `sub` (empty for no action).
     pub fn of(&self, sub: SubProcess) -> (Vec<f64>, Vec<f64>) {
         match sub {
@@ -674,6 +713,26 @@ mod tests {
     #[test]
     fn bounds_check_and_clamp() {
         let b = ActionBounds::default();
+        assert_eq!(b.validate(), Ok(()));
+        for bad in [
+            ActionBounds {
+                pour_x: [0.1, 0.1],
+                ..ActionBounds::default()
+            },
+            ActionBounds {
+                pour_z: [0.0, f64::INFINITY],
+                ..ActionBounds::default()
+            },
+            ActionBounds {
+                grasp: [-0.1, 1.0],
+                ..ActionBounds::default()
+            },
+        ] {
+            assert!(
+                matches!(bad.validate(), Err(TaskError::BadBounds { .. })),
+                "{bad:?}"
+            );
+        }
         assert!(b.check(SubProcess::Grasp, &[0.5]).is_ok());
         assert!(b.check(SubProcess::Grasp, &[1.5]).is_err());
         assert!(b.check(SubProcess::MoveToPour, &[0.0]).is_err());
