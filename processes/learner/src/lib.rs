@@ -13,6 +13,7 @@
 //! `learner --replay RUN_DIR [--config FILE] [--out DIR]` works offline.
 
 pub mod config;
+pub mod export;
 pub mod learner;
 pub mod log;
 pub mod replay;
@@ -53,15 +54,19 @@ pub struct Cli {
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Run directory: transitions.log and models/ live here (serve mode).
-    #[arg(long, value_name = "DIR", required_unless_present_any = ["replay", "print_config"], conflicts_with = "replay")]
+    #[arg(long, value_name = "DIR", required_unless_present_any = ["replay", "export", "print_config"], conflicts_with = "replay")]
     pub run_dir: Option<PathBuf>,
     /// Rebuild the models of RUN_DIR's transition log offline and report their errors.
     #[arg(long, value_name = "RUN_DIR")]
     pub replay: Option<PathBuf>,
     /// Replay output directory: replay.txt and models/ (default: replay.txt in RUN_DIR,
-    /// models in RUN_DIR/replay-models).
+    /// models in RUN_DIR/replay-models). With --export: the CSV file (default stdout).
     #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
     pub out: Option<PathBuf>,
+    /// Write RUN_DIR's transitions as CSV (episode, stage, source, seq, sim_time, x…,
+    /// a…, y…) to --out or stdout, and exit.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["run_dir", "replay"])]
+    pub export: Option<PathBuf>,
     /// Print the configuration (defaults, file and flags applied) as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
@@ -152,6 +157,18 @@ fn init_logging(quiet: bool) {
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> Result<()> {
     init_logging(cli.quiet);
+    if let Some(run_dir) = &cli.export {
+        let records = export::read_records(run_dir)
+            .with_context(|| format!("reading the transitions of {}", run_dir.display()))?;
+        let csv = export::to_csv(&records);
+        match &cli.out {
+            Some(path) => {
+                std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))?
+            }
+            None => print!("{csv}"),
+        }
+        return Ok(());
+    }
     if let Some(run_dir) = &cli.replay {
         let config = cli.config(Some(&run_dir.join("learner.toml")))?;
         if cli.print_config {

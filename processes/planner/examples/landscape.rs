@@ -98,6 +98,26 @@ fn main() -> Result<()> {
             m(4, 0),
             sd(4, 0)
         );
+        if std::env::var_os("LANDSCAPE_X2").is_some() {
+            // The flow model alone at the predicted x2 mean (no input uncertainty), and
+            // with the collision set to 0.
+            let mut x2: Vec<f64> = (0..e.states[2].mean.nrows()).map(|i| m(2, i)).collect();
+            let flow = chain.model(2).context("stage 2 model")?;
+            let (y, c) = flow.predict_one(&x2, None)?;
+            x2[2] = 0.0;
+            let (y0, c0) = flow.predict_one(&x2, None)?;
+            println!(
+                "         flow model at the x2 mean: cx {:.3}±{:.3}; with collision 0: cx {:.3}±{:.3}",
+                y[1],
+                c[(1, 1)].sqrt(),
+                y0[1],
+                c0[(1, 1)].sqrt()
+            );
+            let x2: Vec<String> = (0..e.states[2].mean.nrows())
+                .map(|i| format!("{:.4}±{:.4}", m(2, i), sd(2, i)))
+                .collect();
+            println!("         x2 = {}", x2.join(" "));
+        }
     }
     Ok(())
 }

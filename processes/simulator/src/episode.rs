@@ -375,7 +375,8 @@ struct Runner<'c> {
     spill_at_stop: f64,
     // Collision tracking.
     track_collision: bool,
-    collision: f64,
+    /// Time the cup or a finger touched the receiver while tracked, s.
+    contact_time: f64,
     last_force: f64,
     guard_stopped: bool,
     src_start: Vec3,
@@ -401,7 +402,7 @@ impl<'c> Runner<'c> {
             lip_deviation: 0.0,
             spill_at_stop: 0.0,
             track_collision: false,
-            collision: 0.0,
+            contact_time: 0.0,
             last_force: 0.0,
             guard_stopped: false,
             src_start: Vec3::ZERO,
@@ -415,8 +416,10 @@ impl<'c> Runner<'c> {
         self.steps += 1;
         if self.track_collision {
             let imp = self.scene.receiver_contact_impulse();
-            self.collision += imp;
             self.last_force = imp / self.dt;
+            if imp > 0.0 {
+                self.contact_time += self.dt;
+            }
         }
         if self.track_flow {
             self.flow.update(&self.scene);
@@ -604,7 +607,11 @@ impl<'c> Runner<'c> {
         }
         self.hold(0.25)?;
         self.track_collision = false;
-        self.obs.collision = self.collision;
+        // The contact impulse against a heavy receiver standing on the table is a solver
+        // artefact (the kinematic gripper has infinite mass): one step can report
+        // hundreds of N. How long the contact lasted is what a robot's force sensor
+        // reliably tells, and it stays bounded by the move.
+        self.obs.collision = self.contact_time;
         self.observe_receiver();
         let x2 = features(set, 2, &self.obs)?;
         self.emit(io, episode, 1, &states[1], &a1, &x2)?;

@@ -36,7 +36,7 @@ pub struct SweepResult {
     pub flow_center: [f64; 2],
     /// Flow spread (x3[3]), m.
     pub flow_spread: f64,
-    /// Collision magnitude of the move (from the raw observation), N·s.
+    /// Collision magnitude of the move (contact time, from the raw observation), s.
     pub collision: f64,
     /// Largest distance of the lip from the pouring point while tipping, m.
     pub lip_deviation: f64,

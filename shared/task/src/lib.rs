@@ -13,7 +13,8 @@
 //! bridge both fill a [`RawObservation`] and call [`features`]; the planner reads the
 //! chain from [`chain_spec`] and the end reward from [`reward`].
 //!
-//! Units: metres, fractions of the material, N·s for the collision magnitude.
+//! Units: metres, fractions of the material, seconds for the collision magnitude (how
+//! long the cup or the fingers touched the receiver during the move).
 //!
 //! **What each state must carry.** A model of the chain can only learn an effect of
 //! an action if it shows in the next state. The flow-control controller holds the lip
@@ -440,7 +441,8 @@ pub struct RawObservation {
     pub grasp_height: f64,
     /// Receiver displacement (x, y) since the start of the episode, m.
     pub receiver_displacement: [f64; 2],
-    /// Collision magnitude between gripper/source and receiver during the move, N·s.
+    /// Collision magnitude: how long the source cup or the fingers touched the receiver
+    /// during the move, s.
     pub collision: f64,
     /// Source lip (x, y, z) relative to the receiver rim centre.
     pub lip: [f64; 3],
