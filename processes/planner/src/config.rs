@@ -4,6 +4,19 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tasklevel_task::ActionBounds;
 
+/// How exploratory actions are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Exploration {
+    /// Uniform in the bounds (the paper).
+    #[default]
+    Uniform,
+    /// The one of 256 uniform candidates farthest from every past episode's actions
+    /// (in bound-normalised units): a space-filling design, so a few exploratory
+    /// episodes cover the action space instead of clustering.
+    SpaceFilling,
+}
+
 /// Planner settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -22,6 +35,17 @@ pub struct PlannerConfig {
     /// A stage is plannable once its model holds at least this many samples; until then
     /// actions are random in bounds (exploratory). Default 3 (the paper).
     pub min_samples: u64,
+    /// How exploratory actions are drawn: "uniform" (the paper) or "space_filling".
+    /// Default "uniform".
+    pub exploration: Exploration,
+    /// Keep exploring after `min_samples` until some past episode returned at least
+    /// this (for example -5: a pour that got near the target); absent = do not (the
+    /// paper). While every episode so far failed, the models have seen nothing of
+    /// where the task succeeds, and planning on them only repeats the failures.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub explore_until_return: Option<f64>,
+    /// Upper bound on the episodes `explore_until_return` keeps exploring. Default 20.
+    pub max_exploration_episodes: u64,
     /// Uniform random starting points per plan. Default 16.
     pub random_starts: usize,
     /// Candidates screened (one forward batch) to pick the random starts. Default 128.
@@ -48,6 +72,9 @@ impl Default for PlannerConfig {
             lock_step: true,
             lock_step_timeout_ms: 120_000,
             min_samples: 3,
+            exploration: Exploration::Uniform,
+            explore_until_return: None,
+            max_exploration_episodes: 20,
             random_starts: 16,
             screening: 128,
             max_iterations: 100,
@@ -74,6 +101,9 @@ impl PlannerConfig {
         self.feature_set
             .parse::<tasklevel_task::FeatureSet>()
             .map_err(|e| anyhow::anyhow!("planner config feature_set: {e}"))?;
+        if self.explore_until_return.is_some_and(|r| !r.is_finite()) {
+            anyhow::bail!("planner config explore_until_return must be finite");
+        }
         if !self.kappa.is_finite() {
             anyhow::bail!("planner config kappa must be finite");
         }

@@ -2,7 +2,7 @@
 //! answers a plan request: exploratory random actions until every remaining stage is
 //! predictable, stochastic DDP over the chain of learned models after that.
 
-use crate::config::PlannerConfig;
+use crate::config::{Exploration, PlannerConfig};
 use anyhow::{Context, Result, bail};
 use nalgebra::DVector;
 use rand::rngs::StdRng;
@@ -256,7 +256,9 @@ impl PlannerCore {
             resp.flags |= PLAN_RESP_INVALID_REQUEST;
             return resp;
         }
-        let explore = req.flags & PLAN_FLAG_EXPLORE != 0 || !self.predictable_from(n);
+        let explore = req.flags & PLAN_FLAG_EXPLORE != 0
+            || !self.predictable_from(n)
+            || self.no_success_yet(req.header.episode);
         let result = if explore {
             self.explore(req, &mut resp)
         } else {
@@ -274,22 +276,73 @@ impl PlannerCore {
         resp
     }
 
+    /// With `explore_until_return` set: is episode `episode` still within the
+    /// exploration budget with no past episode at or above the threshold?
+    pub fn no_success_yet(&self, episode: u64) -> bool {
+        let Some(threshold) = self.config.explore_until_return else {
+            return false;
+        };
+        episode < self.config.max_exploration_episodes
+            && self.past.values().all(|(ret, _)| *ret < threshold)
+    }
+
+    /// Uniform actions in bounds for the stages from `n` on, as absolute-stage slots.
+    fn uniform_actions(&self, n: usize, rng: &mut StdRng) -> Vec<Option<Vec<f64>>> {
+        (0..self.spec.stages.len())
+            .map(|k| {
+                let s = &self.spec.stages[k];
+                (k >= n && s.action_dim > 0).then(|| {
+                    s.action_lower
+                        .iter()
+                        .zip(&s.action_upper)
+                        .map(|(&l, &h)| l + (h - l) * rng.random::<f64>())
+                        .collect()
+                })
+            })
+            .collect()
+    }
+
+    /// Smallest bound-normalised distance of `cand` (stages from `n` on) to the
+    /// actions of any past episode; infinite without past episodes.
+    fn distance_to_past(&self, n: usize, cand: &[Option<Vec<f64>>]) -> f64 {
+        let mut best = f64::INFINITY;
+        for (_, past) in self.past.values() {
+            let mut d2 = 0.0;
+            for (k, a) in cand.iter().enumerate().skip(n) {
+                let (Some(a), Some(Some(p))) = (a, past.get(k)) else {
+                    continue;
+                };
+                let s = &self.spec.stages[k];
+                for (i, &v) in a.iter().enumerate() {
+                    let span = s.action_upper[i] - s.action_lower[i];
+                    d2 += ((v - p[i]) / span).powi(2);
+                }
+            }
+            best = best.min(d2.sqrt());
+        }
+        best
+    }
+
     fn explore(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
+        const CANDIDATES: usize = 256;
         let n = req.header.stage as usize;
         let mut rng = StdRng::seed_from_u64(req.seed as u64 ^ 0x9e37_79b9_7f4a_7c15);
-        for k in n..self.spec.stages.len() {
-            let s = &self.spec.stages[k];
-            if s.action_dim == 0 {
-                continue;
+        let mut actions = self.uniform_actions(n, &mut rng);
+        if self.config.exploration == Exploration::SpaceFilling && !self.past.is_empty() {
+            let mut best = self.distance_to_past(n, &actions);
+            for _ in 1..CANDIDATES {
+                let cand = self.uniform_actions(n, &mut rng);
+                let d = self.distance_to_past(n, &cand);
+                if d > best {
+                    (best, actions) = (d, cand);
+                }
             }
-            let a: Vec<f64> = s
-                .action_lower
-                .iter()
-                .zip(&s.action_upper)
-                .map(|(&l, &h)| l + (h - l) * rng.random::<f64>())
-                .collect();
-            resp.actions[k] = ActionVec::from_slice(&a).context("action too long")?;
-            resp.exploratory_stages |= 1 << k;
+        }
+        for (k, a) in actions.iter().enumerate() {
+            if let Some(a) = a {
+                resp.actions[k] = ActionVec::from_slice(a).context("action too long")?;
+                resp.exploratory_stages |= 1 << k;
+            }
         }
         resp.flags |= PLAN_RESP_EXPLORATORY;
         resp.expected_return = 0.0;
@@ -456,6 +509,98 @@ mod tests {
             assert_eq!(free.flags & PLAN_RESP_EXPLORATORY, 0);
             assert!(!inside(&narrow, &free), "default bounds {:?}", free.actions);
         }
+        Ok(())
+    }
+
+    fn past_episode(episode: u64, ret: f64, a0: f64, a1: [f64; 2]) -> Result<EpisodeSummary> {
+        let mut s = EpisodeSummary {
+            header: Header::new(0, 0, episode, 0, 0.0),
+            episode_return: ret,
+            ..Default::default()
+        };
+        s.actions[0] = ActionVec::from_slice(&[a0]).context("a0")?;
+        s.actions[1] = ActionVec::from_slice(&a1).context("a1")?;
+        Ok(s)
+    }
+
+    fn request(episode: u64, seed: u32) -> Result<PlanRequest> {
+        Ok(PlanRequest {
+            header: Header::new(0, 0, episode, 0, 0.0),
+            state: tasklevel_msgs::StateVec::from_slice(&[0.3, 0.1]).context("fits")?,
+            num_stages: 4,
+            seed,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn space_filling_exploration_keeps_away_from_past_actions() -> Result<()> {
+        let config = PlannerConfig {
+            exploration: Exploration::SpaceFilling,
+            ..PlannerConfig::default()
+        };
+        let mut filling = PlannerCore::new(config)?;
+        let mut uniform = PlannerCore::new(PlannerConfig::default())?;
+        // Past episodes crowd the high-x half of the action box.
+        for (e, x) in [0.05, 0.1, 0.15, 0.12, 0.08].iter().enumerate() {
+            for core in [&mut filling, &mut uniform] {
+                core.accept_episode(&past_episode(e as u64, -25.0, 0.5, [*x, 0.08])?);
+            }
+        }
+        let (mut near_f, mut near_u) = (0.0, 0.0);
+        for seed in 0..20 {
+            let req = request(5, seed)?;
+            let f = filling.answer(&req, false);
+            let u = uniform.answer(&req, false);
+            assert_ne!(f.flags & PLAN_RESP_EXPLORATORY, 0);
+            let dist = |r: &PlanResponse| {
+                let a = r.actions[..4]
+                    .iter()
+                    .map(|a| a.as_slice().to_vec())
+                    .collect::<Vec<_>>();
+                let cand: Vec<Option<Vec<f64>>> = a
+                    .into_iter()
+                    .map(|v| (!v.is_empty()).then_some(v))
+                    .collect();
+                filling.distance_to_past(0, &cand)
+            };
+            near_f += dist(&f);
+            near_u += dist(&u);
+            assert!(
+                f.actions[1].as_slice()[0] < 0.05,
+                "space filling went to {:?}",
+                f.actions[1]
+            );
+        }
+        assert!(
+            near_f > 1.5 * near_u,
+            "distance {near_f} vs uniform {near_u}"
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn exploration_goes_on_until_an_episode_succeeds() -> Result<()> {
+        let config = PlannerConfig {
+            explore_until_return: Some(-5.0),
+            max_exploration_episodes: 8,
+            ..PlannerConfig::default()
+        };
+        let mut core = PlannerCore::new(config)?;
+        feed_linear_chain(&mut core)?;
+        for e in 0..4 {
+            core.accept_episode(&past_episode(e, -25.0, 0.5, [0.1, 0.08])?);
+        }
+        let resp = core.answer(&request(4, 1)?, false);
+        assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0, "all failed: explore");
+        // The budget is bounded.
+        assert_eq!(
+            core.answer(&request(8, 1)?, false).flags & PLAN_RESP_EXPLORATORY,
+            0
+        );
+        core.accept_episode(&past_episode(4, -0.5, 0.5, [0.0, 0.08])?);
+        let resp = core.answer(&request(5, 1)?, false);
+        assert_eq!(resp.flags & PLAN_RESP_EXPLORATORY, 0, "a success: plan");
         Ok(())
     }
 
