@@ -20,7 +20,8 @@ Config keys (TOML, all optional):
                            \"fast\" (2x32, Adam), \"online\" (3x200, Adam, <=400 updates per net)
   error_targets = \"in_sample\"  NN error net targets: \"in_sample\" (|F(x)-y| of the mean net
                            just trained on x, the paper), \"prequential\" (|F(x)-y| of the mean
-                           net before x joined: out-of-sample), \"blend\" (the mean of the two)
+                           net before x joined: out-of-sample), \"blend\" (the mean of the two),
+                           \"cross_validated\" (|F_j(x)-y| of one of 4 fold nets never trained on x)
   hidden = [32, 32]        override the preset's hidden layer sizes (default: the preset's)
   max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
@@ -119,7 +120,8 @@ pub struct LearnerConfig {
     /// NN base settings: `"paper"`, `"adam"`, `"fast"` or `"online"` (default `"fast"`).
     pub nn_preset: NnPreset,
     /// What the NN's error net is trained on, whatever the preset: `"in_sample"` (the
-    /// paper), `"prequential"` or `"blend"` (default `"in_sample"`; see [`ErrorTargets`]).
+    /// paper), `"prequential"`, `"blend"` or `"cross_validated"` (default `"in_sample"`; see
+    /// [`ErrorTargets`]).
     pub error_targets: ErrorTargets,
     /// Hidden layer sizes overriding the preset's (default: the preset's).
     #[serde(skip_serializing_if = "Option::is_none")]

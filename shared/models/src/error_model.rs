@@ -1,5 +1,6 @@
 //! What the error net ΔF is trained on: the paper's in-sample residuals of the freshly
-//! trained mean net, or out-of-sample (prequential) residuals recorded as samples arrive.
+//! trained mean net, out-of-sample (prequential) residuals recorded as samples arrive,
+//! or cross-validated residuals of fold nets that never saw the sample.
 
 use crate::ModelError;
 use nalgebra::DMatrix;
@@ -23,11 +24,25 @@ pub enum ErrorTargets {
     /// prequential residual stays in the target set for ever, the in-sample half follows
     /// the current model.
     Blend,
+    /// |F_j(x_i) − y_i| with F_j one of [`FOLDS`] fold nets of the mean net's shape,
+    /// fold j trained (warm started at every retrain, like the mean net) on every sample
+    /// whose index is not ≡ j modulo [`FOLDS`]: the out-of-sample error of the current
+    /// state of knowledge, refreshed at every retrain (a prequential residual stays the
+    /// error of the model that was). Costs [`FOLDS`] more mean-net trainings per retrain.
+    CrossValidated,
 }
+
+/// Number of fold nets of [`ErrorTargets::CrossValidated`].
+pub const FOLDS: usize = 4;
 
 impl ErrorTargets {
     /// Every mode, in the order of their names in configs.
-    pub const ALL: [Self; 3] = [Self::InSample, Self::Prequential, Self::Blend];
+    pub const ALL: [Self; 4] = [
+        Self::InSample,
+        Self::Prequential,
+        Self::Blend,
+        Self::CrossValidated,
+    ];
 
     /// Name as used in configs and on the command line.
     pub fn name(self) -> &'static str {
@@ -35,6 +50,7 @@ impl ErrorTargets {
             Self::InSample => "in_sample",
             Self::Prequential => "prequential",
             Self::Blend => "blend",
+            Self::CrossValidated => "cross_validated",
         }
     }
 }
@@ -99,6 +115,8 @@ pub(crate) fn targets(
         ErrorTargets::InSample => in_sample,
         ErrorTargets::Prequential => prequential.clone(),
         ErrorTargets::Blend => (in_sample + prequential) * 0.5,
+        // The caller computes the fold residuals itself (they need the fold nets).
+        ErrorTargets::CrossValidated => in_sample,
     }
 }
 
@@ -242,7 +260,7 @@ mod tests {
                         );
                         continue;
                     }
-                    ErrorTargets::Prequential => 0.6..=0.95,
+                    ErrorTargets::Prequential | ErrorTargets::CrossValidated => 0.6..=0.95,
                     ErrorTargets::Blend => 0.6..=0.85,
                 };
                 for (what, c) in [("prequential", p1), ("held-out", h1)] {
@@ -254,6 +272,35 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn fold_nets_survive_a_checkpoint_and_never_see_their_fold() {
+        let mut cfg = NnConfig::fast(5);
+        cfg.error_targets = ErrorTargets::CrossValidated;
+        cfg.train_mean.max_updates = 60;
+        cfg.train_err.max_updates = 60;
+        let mut nn = StochasticNn::new(2, 1, cfg).unwrap();
+        let mut rng = StdRng::seed_from_u64(10);
+        let data: Vec<_> = (0..12).map(|_| sample(&mut rng)).collect();
+        let mut checkpoint = None;
+        for (i, (x, y)) in data.iter().enumerate() {
+            nn.update(x, y).unwrap();
+            if i == 5 {
+                checkpoint = Some(nn.to_bytes().unwrap());
+            }
+        }
+        let mut restored = StochasticNn::from_bytes(&checkpoint.unwrap()).unwrap();
+        for (x, y) in &data[6..] {
+            restored.update(x, y).unwrap();
+        }
+        assert_eq!(restored.to_bytes().unwrap(), nn.to_bytes().unwrap());
+        // a fold net fits its training samples better than the samples of its fold
+        let (held, seen) = nn.fold_net_errors();
+        assert!(
+            held > seen,
+            "held-out error {held} vs training error {seen}"
+        );
     }
 
     fn sample(rng: &mut StdRng) -> ([f64; 2], [f64; 1]) {

@@ -20,6 +20,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 static NEXT_UID: AtomicU64 = AtomicU64::new(1);
 
+/// Mixes fold indices and retrain counts into seeds of the fold nets.
+const FOLD_SEED: u64 = 0xD1B5_4A32_D192_ED03;
+
 fn new_uid() -> u64 {
     NEXT_UID.fetch_add(1, Ordering::Relaxed)
 }
@@ -210,6 +213,10 @@ pub struct StochasticNn {
     /// training for samples that arrived before it (then filled, see
     /// [`ErrorTargets::Prequential`]).
     preq_resid: Vec<f64>,
+    /// Fold nets of [`ErrorTargets::CrossValidated`] and their optimiser states (empty
+    /// in the other modes).
+    fold_nets: Vec<Mlp>,
+    fold_opts: Vec<OptimizerState>,
     norm_x: Affine,
     norm_y: Affine,
     /// Number of retrains done; 0 = never trained.
@@ -238,6 +245,19 @@ impl StochasticNn {
         let err_net = Mlp::new(&sizes, config.bias_init_err, &mut rng)?;
         let opt_mean = OptimizerState::new(config.train_mean.optimizer, &mean_net.param_lens());
         let opt_err = OptimizerState::new(config.train_err.optimizer, &err_net.param_lens());
+        let (mut fold_nets, mut fold_opts) = (Vec::new(), Vec::new());
+        if config.error_targets == ErrorTargets::CrossValidated {
+            for j in 0..error_model::FOLDS {
+                let mut rng =
+                    StdRng::seed_from_u64(config.seed ^ FOLD_SEED.wrapping_mul(j as u64 + 1));
+                let net = Mlp::new(&sizes, config.bias_init_mean, &mut rng)?;
+                fold_opts.push(OptimizerState::new(
+                    config.train_mean.optimizer,
+                    &net.param_lens(),
+                ));
+                fold_nets.push(net);
+            }
+        }
         Ok(Self {
             in_dim,
             out_dim,
@@ -248,6 +268,8 @@ impl StochasticNn {
             data_x: Vec::new(),
             data_y: Vec::new(),
             preq_resid: Vec::new(),
+            fold_nets,
+            fold_opts,
             norm_x: Affine::identity(in_dim),
             norm_y: Affine::identity(out_dim),
             num_train: 0,
@@ -425,6 +447,29 @@ impl StochasticNn {
         {
             return Err(c("standardisation statistics are malformed".into()));
         }
+        let want_folds = if self.config.error_targets == ErrorTargets::CrossValidated {
+            error_model::FOLDS
+        } else {
+            0
+        };
+        if self.fold_nets.len() != want_folds
+            || self.fold_opts.len() != want_folds
+            || self
+                .fold_nets
+                .iter()
+                .zip(&self.fold_opts)
+                .any(|(net, opt)| {
+                    net.validate().is_err()
+                        || net.sizes() != self.mean_net.sizes()
+                        || !opt.fits(&net.param_lens())
+                })
+        {
+            return Err(c(format!(
+                "{} fold nets for error targets {}, or one is malformed",
+                self.fold_nets.len(),
+                self.config.error_targets
+            )));
+        }
         if !self.opt_mean.fits(&self.mean_net.param_lens())
             || !self.opt_err.fits(&self.err_net.param_lens())
         {
@@ -566,6 +611,72 @@ impl StochasticNn {
         error_model::targets(self.config.error_targets, in_sample, &preq)
     }
 
+    /// Mean absolute error (raw units) of the fold nets on the samples of their own
+    /// folds and on their training samples.
+    #[cfg(test)]
+    pub(crate) fn fold_net_errors(&self) -> (f64, f64) {
+        let n = self.num_samples();
+        let x = DMatrix::from_fn(self.in_dim, n, |r, c| {
+            (self.data_x[c * self.in_dim + r] - self.norm_x.mean[r]) / self.norm_x.std[r]
+        });
+        let folds = self.fold_nets.len();
+        let (mut held, mut seen) = (0.0, 0.0);
+        for (j, net) in self.fold_nets.iter().enumerate() {
+            let f = net.forward(&x);
+            let (mut h, mut t) = (Vec::new(), Vec::new());
+            for i in 0..n {
+                let e: f64 = (0..self.out_dim)
+                    .map(|o| {
+                        let pred = f[(o, i)] * self.norm_y.std[o] + self.norm_y.mean[o];
+                        (pred - self.data_y[i * self.out_dim + o]).abs()
+                    })
+                    .sum();
+                if i % folds == j { h.push(e) } else { t.push(e) }
+            }
+            held += h.iter().sum::<f64>() / h.len().max(1) as f64;
+            seen += t.iter().sum::<f64>() / t.len().max(1) as f64;
+        }
+        (held, seen)
+    }
+
+    /// Trains every fold net on the samples outside its fold and writes each sample's
+    /// residual under the net of its fold into `target` (normalised units; a fold with
+    /// nothing to train on keeps the values already there).
+    fn fold_residuals(
+        &mut self,
+        x: &DMatrix<f64>,
+        y: &DMatrix<f64>,
+        target: &mut DMatrix<f64>,
+    ) -> Result<(), ModelError> {
+        let n = x.ncols();
+        let folds = self.fold_nets.len();
+        let mut rng = StdRng::seed_from_u64(
+            self.config.seed ^ FOLD_SEED.wrapping_mul(self.num_train + 0x1_0000),
+        );
+        for j in 0..folds {
+            let held: Vec<usize> = (0..n).filter(|i| i % folds == j).collect();
+            let train: Vec<usize> = (0..n).filter(|i| i % folds != j).collect();
+            if held.is_empty() || train.is_empty() {
+                continue;
+            }
+            let (xt, yt) = (x.select_columns(&train), y.select_columns(&train));
+            self.fold_nets[j].train(
+                &xt,
+                &yt,
+                &self.config.train_mean,
+                Loss::Squared,
+                &mut self.fold_opts[j],
+                &mut rng,
+            )?;
+            let xh = x.select_columns(&held);
+            let r = (self.fold_nets[j].forward(&xh) - y.select_columns(&held)).abs();
+            for (c, &i) in held.iter().enumerate() {
+                target.set_column(i, &r.column(c));
+            }
+        }
+        Ok(())
+    }
+
     fn retrain_impl(&mut self) -> Result<TrainReport, ModelError> {
         let n = self.num_samples();
         if n < self.config.min_samples.max(1) {
@@ -595,6 +706,15 @@ impl StochasticNn {
                     (&ny.mean, &ny.std),
                     false,
                 );
+                for net in &mut self.fold_nets {
+                    net.restandardise(
+                        (&ox.mean, &ox.std),
+                        (&nx.mean, &nx.std),
+                        (&oy.mean, &oy.std),
+                        (&ny.mean, &ny.std),
+                        true,
+                    );
+                }
             }
             self.norm_x = nx;
             self.norm_y = ny;
@@ -625,7 +745,10 @@ impl StochasticNn {
             &mut rng,
         )?;
         let in_sample = (self.mean_net.forward(&x) - &y).abs();
-        let target = self.error_targets(in_sample);
+        let mut target = self.error_targets(in_sample);
+        if self.config.error_targets == ErrorTargets::CrossValidated {
+            self.fold_residuals(&x, &y, &mut target)?;
+        }
         let err_stats = self.err_net.train(
             &x,
             &target,
