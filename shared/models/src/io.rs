@@ -12,8 +12,8 @@ use std::path::Path;
 pub const MAGIC: [u8; 8] = *b"TLMODEL\0";
 /// Version of the payload layout; bump on any change of the serialized structs.
 /// 2: the NN config names its error targets and the NN stores each sample's prequential
-/// residual.
-pub const FORMAT_VERSION: u16 = 2;
+/// residual. 3: the NN config names its propagation mode and error term.
+pub const FORMAT_VERSION: u16 = 3;
 /// Header length in bytes.
 pub const HEADER_LEN: usize = 32;
 /// Largest payload accepted (guards allocations while decoding).

@@ -6,7 +6,9 @@
 //! one input per column, so that a layer is a single `W · X` product.
 //!
 //! Files: `special` (fast erfc/exp, ReLU moments), `gemm` (strided matrix products),
-//! `mlp` (the network: training step, moment propagation, VJP), `train` (optimisers,
+//! `mlp` (the network: training step, the paper's diagonal moment propagation, VJP),
+//! `propagation` (the propagation modes, their reverse passes, bivariate integrals),
+//! `train` (optimisers,
 //! schedules, stopping rule), `error_model` (what the error net is trained on), `nn`
 //! (the stochastic NN), `lwr` (the LWR baseline), `io`
 //! (the checked file format), `calibration` (coverage of predicted intervals).
@@ -38,6 +40,7 @@ pub mod io;
 pub mod lwr;
 pub mod mlp;
 pub mod nn;
+pub mod propagation;
 pub mod simd;
 pub mod special;
 pub mod train;
@@ -51,6 +54,7 @@ pub use io::{Header, ModelKind};
 pub use lwr::{Lwr, LwrConfig};
 pub use mlp::GradientMode;
 pub use nn::{NnConfig, StochasticNn};
+pub use propagation::{ErrorTerm, InputAdjoint, PropagationMode};
 pub use special::SpecialFns;
 pub use train::{NetTrainStats, OptimizerConfig, TrainConfig};
 
@@ -140,6 +144,9 @@ pub enum ModelError {
     /// Invalid configuration or training data.
     #[error("invalid {what}: {why}")]
     Invalid { what: &'static str, why: String },
+    /// The model (or the mode it predicted in) does not offer this operation.
+    #[error("not supported: {0}")]
+    Unsupported(String),
     /// A serialized model could not be decoded or failed its checks.
     #[error("bad model file: {0}")]
     Corrupt(String),
@@ -182,6 +189,25 @@ pub trait StochasticModel: Send + Sync {
         tape: &ModelTape,
         out_grad: &DMatrix<f64>,
     ) -> Result<DMatrix<f64>, ModelError>;
+
+    /// Reverse-mode derivatives of the predicted moments w.r.t. the input moments, for
+    /// each column i of a scalar f with ∂f/∂E[yᵢ] = column i of `mean_grad` (`out × n`)
+    /// and ∂f/∂Cov[yᵢ] = `cov_grad[i]` (`out × out`; `None`: f does not depend on the
+    /// covariances): ∂f/∂μᵢ (`in × n`) and ∂f/∂Σᵢ (symmetric `in × in`, each entry its own
+    /// variable; for diagonal input covariances the diagonal is ∂f/∂varianceᵢ). What the
+    /// planner needs for exact gradients of E[R] through predicted covariances. Models
+    /// without it answer [`ModelError::Unsupported`].
+    fn vjp_moments(
+        &self,
+        tape: &ModelTape,
+        mean_grad: &DMatrix<f64>,
+        cov_grad: Option<&[DMatrix<f64>]>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let _ = (tape, mean_grad, cov_grad);
+        Err(ModelError::Unsupported(
+            "this model has no derivatives of its predicted moments".into(),
+        ))
+    }
 
     /// Convenience for one input: E[y] and Cov[y] for N(mean, cov) (`cov`: `None` for a
     /// deterministic input, else the full `d × d` covariance).

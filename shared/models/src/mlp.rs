@@ -4,6 +4,7 @@
 //! tape, and the vector-Jacobian product of the propagated mean.
 
 use crate::gemm::{Op, gemm, matmul};
+use crate::propagation::InputAdjoint;
 use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
 use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
 use crate::{BatchCov, ModelError};
@@ -674,29 +675,110 @@ impl Mlp {
             .collect()
     }
 
+    /// Adjoints of the last hidden layer's variances `u` from adjoints of the output
+    /// covariances [`output_covs`](Self::output_covs) gives (`n` symmetric `out × out`):
+    /// `h × n`, ∂f/∂u_k = w_kᵀ G w_k with w_k the k-th column of W_L.
+    pub fn output_covs_adjoint(&self, gs: &[DMatrix<f64>]) -> DMatrix<f64> {
+        let out = self.output_dim();
+        let mut gp = DMatrix::zeros(out * (out + 1) / 2, gs.len());
+        for (i, g) in gs.iter().enumerate() {
+            let mut r = 0;
+            for j in 0..out {
+                for k in 0..=j {
+                    gp[(r, i)] = if j == k {
+                        g[(j, j)]
+                    } else {
+                        g[(j, k)] + g[(k, j)]
+                    };
+                    r += 1;
+                }
+            }
+        }
+        matmul(&self.out_pairs, Op::T, &gp, Op::N)
+    }
+
+    /// W_l·X + b_l for a batch.
+    pub(crate) fn affine(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut out = DMatrix::zeros(0, 0);
+        self.affine_into(l, x, &mut out);
+        out
+    }
+
+    /// (W_l∘W_l)·X: how independent variances of layer l's inputs add up.
+    pub(crate) fn var_product(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
+        matmul(&self.w2[l], Op::N, x, Op::N)
+    }
+
+    /// W_lᵀ·X. Wide batches: a plain product on the cached transpose (fastest kernel);
+    /// one or two columns: dot products on W itself, so the transpose need not be pulled
+    /// into cache (the products are memory-bound then).
+    pub(crate) fn transpose_product(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
+        if x.ncols() <= 2 {
+            matmul(&self.w[l], Op::T, x, Op::N)
+        } else {
+            matmul(&self.wt[l], Op::N, x, Op::N)
+        }
+    }
+
+    /// (W_l∘W_l)ᵀ·X, as [`transpose_product`](Self::transpose_product).
+    pub(crate) fn var_transpose_product(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
+        if x.ncols() <= 2 {
+            matmul(&self.w2[l], Op::T, x, Op::N)
+        } else {
+            matmul(&self.w2t[l], Op::N, x, Op::N)
+        }
+    }
+
     /// gᵢᵀ ∂E[yᵢ]/∂μᵢ for each column, following a tape of [`propagate`](Self::propagate).
     pub fn vjp(&self, tape: &PropTape, g: &DMatrix<f64>) -> DMatrix<f64> {
+        self.diag_backward(tape, g, None).0
+    }
+
+    /// The reverse pass of [`propagate`](Self::propagate) with adjoints of the output
+    /// mean and (optionally) of the output covariances (symmetric): ∂f/∂μᵢ and ∂f/∂Σᵢ.
+    /// Needs the exact gradient mode (the mean-path-only tape has no variance path).
+    pub(crate) fn vjp_moments(
+        &self,
+        tape: &PropTape,
+        g: &DMatrix<f64>,
+        cov_grad: Option<&[DMatrix<f64>]>,
+    ) -> Result<InputAdjoint, ModelError> {
+        if tape.mode == GradientMode::MeanPathOnly {
+            return Err(ModelError::Unsupported(
+                "covariance adjoints need the exact gradient mode, the tape was recorded \
+                 with the mean-path-only gradient"
+                    .into(),
+            ));
+        }
+        let gu_top = cov_grad.map(|gs| self.output_covs_adjoint(gs));
+        let (mean, gv0) = self.diag_backward(tape, g, gu_top);
+        let d = self.input_dim();
+        let w0 = &self.w[0];
+        // The first layer's variances are diag(W₀ Σ W₀ᵀ).
+        let cov = (0..tape.n)
+            .map(|i| match &gv0 {
+                Some(gv) => {
+                    let scaled = DMatrix::from_fn(w0.nrows(), d, |r, c| gv[(r, i)] * w0[(r, c)]);
+                    w0.transpose() * scaled
+                }
+                None => DMatrix::zeros(d, d),
+            })
+            .collect();
+        Ok(InputAdjoint { mean, cov })
+    }
+
+    /// Reverse pass through the diagonal propagation, from the output mean's adjoint `g`
+    /// and the last hidden layer's variance adjoint `gu_top`: the input mean's adjoint and
+    /// the first layer's pre-activation variance adjoint (when any variance path exists).
+    fn diag_backward(
+        &self,
+        tape: &PropTape,
+        g: &DMatrix<f64>,
+        gu_top: Option<DMatrix<f64>>,
+    ) -> (DMatrix<f64>, Option<DMatrix<f64>>) {
         let nl = self.w.len();
-        // Wide batches: plain products on the cached transposes (fastest kernel). One or
-        // two inputs: dot products on W itself, so the transposes need not be pulled
-        // into cache (the products are memory-bound then).
-        let narrow = g.ncols() <= 2;
-        let wt = |l: usize, x: &DMatrix<f64>| {
-            if narrow {
-                matmul(&self.w[l], Op::T, x, Op::N)
-            } else {
-                matmul(&self.wt[l], Op::N, x, Op::N)
-            }
-        };
-        let w2t = |l: usize, x: &DMatrix<f64>| {
-            if narrow {
-                matmul(&self.w2[l], Op::T, x, Op::N)
-            } else {
-                matmul(&self.w2t[l], Op::N, x, Op::N)
-            }
-        };
-        let mut ga = wt(nl - 1, g);
-        let mut gu: Option<DMatrix<f64>> = None;
+        let mut ga = self.transpose_product(nl - 1, g);
+        let mut gu: Option<DMatrix<f64>> = gu_top;
         let use_var = tape.mode == GradientMode::Exact && !tape.deterministic;
         for l in (0..nl - 1).rev() {
             let d = &tape.layers[l];
@@ -711,16 +793,18 @@ impl Mlp {
                     }
                 }
                 gv = Some(gvv);
+            } else if let Some(gu) = &gu {
+                // Zero variance: ∂mean/∂v = ∂var/∂m = 0 and ∂var/∂v = Φ = the step.
+                gv = Some(gu.component_mul(&d[0]));
             }
             if l == 0 {
-                return wt(0, &gm);
+                return (self.transpose_product(0, &gm), gv);
             }
-            ga = wt(l, &gm);
-            // The input layer's variance does not depend on μ: no adjoint needed there.
-            gu = gv.map(|gv| w2t(l, &gv));
+            ga = self.transpose_product(l, &gm);
+            gu = gv.map(|gv| self.var_transpose_product(l, &gv));
         }
         // Unreachable for nets with ≥ 1 hidden layer (checked at construction).
-        DMatrix::zeros(self.input_dim(), g.ncols())
+        (DMatrix::zeros(self.input_dim(), g.ncols()), None)
     }
 
     /// Reparameterises for a change of input/output standardisation so that the raw-unit

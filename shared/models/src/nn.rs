@@ -5,7 +5,8 @@
 
 use crate::error_model::{self, ErrorTargets};
 use crate::io::{self, ModelKind};
-use crate::mlp::{GradientMode, Loss, Mlp, PropTape};
+use crate::mlp::{GradientMode, Loss, Mlp};
+use crate::propagation::{self, ErrorTerm, InputAdjoint, NetTape, PropagationMode};
 use crate::special::SpecialFns;
 use crate::train::{NetTrainStats, OptimizerState, TrainConfig};
 use crate::{
@@ -56,6 +57,14 @@ pub struct NnConfig {
     pub min_samples: usize,
     /// Seed of every random choice (initialisation, shuffling, dropout).
     pub seed: u64,
+    /// How a Gaussian input is pushed through the nets (every preset: the paper's
+    /// diagonal propagation, until a study picks the default).
+    #[serde(default)]
+    pub propagation: PropagationMode,
+    /// Which error-net term enters the predicted covariance: ΔF(μ)² (the paper, every
+    /// preset) or E[ΔF(x)²] under the input distribution.
+    #[serde(default)]
+    pub error_term: ErrorTerm,
 }
 
 impl NnConfig {
@@ -77,6 +86,8 @@ impl NnConfig {
             special: SpecialFns::Fast,
             min_samples: 3,
             seed,
+            propagation: PropagationMode::Diagonal,
+            error_term: ErrorTerm::AtMean,
         }
     }
 
@@ -189,7 +200,22 @@ impl Affine {
 struct NnTape {
     uid: u64,
     version: u64,
-    tape: PropTape,
+    n: usize,
+    mean: NetTape,
+    err: ErrorPart,
+}
+
+/// The error net's part of a prediction (normalised units).
+#[derive(Debug)]
+struct ErrorPart {
+    /// The normalised input means (the error net's input for [`ErrorTerm::AtMean`]).
+    mu: DMatrix<f64>,
+    /// ΔF(μ) or E[ΔF(x)], `out × n`.
+    mean: DMatrix<f64>,
+    /// What enters the covariance's diagonal, `out × n`.
+    var: DMatrix<f64>,
+    /// The error net's propagation tape ([`ErrorTerm::Expected`] with a tape only).
+    tape: Option<NetTape>,
 }
 
 /// The stochastic neural network (mean net + error net).
@@ -270,6 +296,16 @@ impl StochasticNn {
     /// Chooses fast or precise special functions.
     pub fn set_special_fns(&mut self, fns: SpecialFns) {
         self.config.special = fns;
+    }
+
+    /// Chooses how later predictions propagate their input distribution.
+    pub fn set_propagation(&mut self, mode: PropagationMode) {
+        self.config.propagation = mode;
+    }
+
+    /// Chooses the error-net term of later predictions.
+    pub fn set_error_term(&mut self, term: ErrorTerm) {
+        self.config.error_term = term;
     }
 
     /// The mean net (normalised units when standardising).
@@ -499,23 +535,21 @@ impl StochasticNn {
     ) -> Result<(PredictionBatch, Option<NnTape>), ModelError> {
         self.ensure_ready()?;
         let (mu, cov) = self.normalise_inputs(inputs)?;
-        let prop = self.mean_net.propagate(
+        let prop = propagation::propagate(
+            &self.mean_net,
+            self.config.propagation,
             &mu,
             &cov,
             self.config.special,
             record.then_some(self.config.gradient),
         );
-        let err = self.err_net.forward(&mu);
+        let err = self.error_part(mu, &cov, record);
         let mean = self.denormalise_mean(&prop.mean);
         let ys = &self.norm_y.std;
-        let n = mu.ncols();
-        let mut covs = match &prop.last_var {
-            Some(u) => self.mean_net.output_covs(u),
-            None => vec![DMatrix::zeros(self.out_dim, self.out_dim); n],
-        };
+        let mut covs = prop.cov;
         for (i, c) in covs.iter_mut().enumerate() {
             for j in 0..self.out_dim {
-                c[(j, j)] += err[(j, i)] * err[(j, i)];
+                c[(j, j)] += err.var[(j, i)];
             }
             for j in 0..self.out_dim {
                 for k in 0..self.out_dim {
@@ -528,12 +562,95 @@ impl StochasticNn {
         {
             return Err(ModelError::Numerical("NN prediction is not finite".into()));
         }
-        let tape = prop.tape.map(|tape| NnTape {
+        let tape = prop.tape.map(|mean| NnTape {
             uid: self.uid,
             version: self.num_train,
-            tape,
+            n: err.mu.ncols(),
+            mean,
+            err,
         });
         Ok((PredictionBatch { mean, cov: covs }, tape))
+    }
+
+    /// The error net's contribution to the covariance for normalised inputs.
+    fn error_part(&self, mu: DMatrix<f64>, cov: &BatchCov, record: bool) -> ErrorPart {
+        match self.config.error_term {
+            ErrorTerm::AtMean => {
+                let e = self.err_net.forward(&mu);
+                ErrorPart {
+                    var: e.map(|x| x * x),
+                    mean: e,
+                    mu,
+                    tape: None,
+                }
+            }
+            ErrorTerm::Expected => {
+                let p = propagation::propagate(
+                    &self.err_net,
+                    self.config.propagation,
+                    &mu,
+                    cov,
+                    self.config.special,
+                    record.then_some(GradientMode::Exact),
+                );
+                let var = DMatrix::from_fn(self.out_dim, mu.ncols(), |j, i| {
+                    p.mean[(j, i)] * p.mean[(j, i)] + p.cov[i][(j, j)]
+                });
+                ErrorPart {
+                    var,
+                    mean: p.mean,
+                    mu,
+                    tape: p.tape,
+                }
+            }
+        }
+    }
+
+    /// The NN tape behind `tape`, if it was recorded by this model as it is now.
+    fn own_tape<'a>(&self, tape: &'a ModelTape) -> Result<&'a NnTape, ModelError> {
+        let t = tape
+            .0
+            .downcast_ref::<NnTape>()
+            .ok_or(ModelError::ForeignTape)?;
+        if t.uid != self.uid || t.version != self.num_train {
+            return Err(ModelError::ForeignTape);
+        }
+        Ok(t)
+    }
+
+    /// The error term's adjoints: ∂f/∂(normalised μ, Σ) from the adjoints of the
+    /// covariance's diagonal, `diag` (`out × n`, normalised units).
+    fn error_backward(
+        &self,
+        err: &ErrorPart,
+        diag: &DMatrix<f64>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let e_bar = err.mean.component_mul(diag) * 2.0;
+        match &err.tape {
+            None => {
+                let det = self.err_net.propagate(
+                    &err.mu,
+                    &BatchCov::Zero,
+                    self.config.special,
+                    Some(GradientMode::Exact),
+                );
+                let t = det
+                    .tape
+                    .ok_or_else(|| ModelError::Numerical("no error-net tape".into()))?;
+                let d = self.in_dim;
+                Ok(InputAdjoint {
+                    mean: self.err_net.vjp(&t, &e_bar),
+                    cov: vec![DMatrix::zeros(d, d); diag.ncols()],
+                })
+            }
+            Some(t) => {
+                let g: Vec<DMatrix<f64>> = diag
+                    .column_iter()
+                    .map(|c| DMatrix::from_diagonal(&c.into_owned()))
+                    .collect();
+                propagation::backward(&self.err_net, t, &e_bar, Some(&g))
+            }
+        }
     }
 
     /// The error net's targets (normalised) given the in-sample residuals (normalised);
@@ -775,34 +892,13 @@ impl StochasticModel for StochasticNn {
         tape: &ModelTape,
         out_grad: &DMatrix<f64>,
     ) -> Result<DMatrix<f64>, ModelError> {
-        let t = tape
-            .0
-            .downcast_ref::<NnTape>()
-            .ok_or(ModelError::ForeignTape)?;
-        if t.uid != self.uid || t.version != self.num_train {
-            return Err(ModelError::ForeignTape);
-        }
-        if out_grad.nrows() != self.out_dim {
-            return Err(ModelError::Dimension {
-                what: "output gradient rows",
-                expected: self.out_dim,
-                got: out_grad.nrows(),
-            });
-        }
-        if out_grad.ncols() != t.tape.n {
-            return Err(ModelError::Dimension {
-                what: "output gradient columns",
-                expected: t.tape.n,
-                got: out_grad.ncols(),
-            });
-        }
-        let mut g = out_grad.clone();
-        for mut col in g.column_iter_mut() {
-            for j in 0..self.out_dim {
-                col[j] *= self.norm_y.std[j];
-            }
-        }
-        let mut r = self.mean_net.vjp(&t.tape, &g);
+        let t = self.own_tape(tape)?;
+        check_grad("output gradient", self.out_dim, t.n, out_grad)?;
+        let g = self.output_grad_to_normalised(out_grad);
+        let mut r = match &t.mean {
+            NetTape::Diagonal(pt) => self.mean_net.vjp(pt, &g),
+            other => propagation::backward(&self.mean_net, other, &g, None)?.mean,
+        };
         for mut col in r.column_iter_mut() {
             for j in 0..self.in_dim {
                 col[j] /= self.norm_x.std[j];
@@ -813,6 +909,121 @@ impl StochasticModel for StochasticNn {
         }
         Ok(r)
     }
+
+    fn vjp_moments(
+        &self,
+        tape: &ModelTape,
+        mean_grad: &DMatrix<f64>,
+        cov_grad: Option<&[DMatrix<f64>]>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let t = self.own_tape(tape)?;
+        check_grad("output mean gradient", self.out_dim, t.n, mean_grad)?;
+        let g = self.output_grad_to_normalised(mean_grad);
+        let gs = match cov_grad {
+            Some(list) => Some(self.cov_grads_to_normalised(list, t.n)?),
+            None => None,
+        };
+        let mut adj = propagation::backward(&self.mean_net, &t.mean, &g, gs.as_deref())?;
+        if let Some(gs) = &gs {
+            let diag = DMatrix::from_fn(self.out_dim, t.n, |j, i| gs[i][(j, j)]);
+            let e = self.error_backward(&t.err, &diag)?;
+            adj.mean += e.mean;
+            for (a, b) in adj.cov.iter_mut().zip(e.cov) {
+                *a += b;
+            }
+        }
+        let xs = &self.norm_x.std;
+        for mut col in adj.mean.column_iter_mut() {
+            for j in 0..self.in_dim {
+                col[j] /= xs[j];
+            }
+        }
+        for c in &mut adj.cov {
+            for j in 0..self.in_dim {
+                for k in 0..self.in_dim {
+                    c[(j, k)] /= xs[j] * xs[k];
+                }
+            }
+        }
+        if adj
+            .mean
+            .iter()
+            .chain(adj.cov.iter().flatten())
+            .any(|x| !x.is_finite())
+        {
+            return Err(ModelError::Numerical(
+                "NN moment gradient is not finite".into(),
+            ));
+        }
+        Ok(adj)
+    }
+}
+
+impl StochasticNn {
+    /// ∂f/∂E[y] in raw units → normalised output units.
+    fn output_grad_to_normalised(&self, g: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut g = g.clone();
+        for mut col in g.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] *= self.norm_y.std[j];
+            }
+        }
+        g
+    }
+
+    /// ∂f/∂Cov[y] in raw units → normalised, symmetrised.
+    fn cov_grads_to_normalised(
+        &self,
+        list: &[DMatrix<f64>],
+        n: usize,
+    ) -> Result<Vec<DMatrix<f64>>, ModelError> {
+        if list.len() != n {
+            return Err(ModelError::Dimension {
+                what: "number of output covariance gradients",
+                expected: n,
+                got: list.len(),
+            });
+        }
+        let ys = &self.norm_y.std;
+        list.iter()
+            .map(|g| {
+                if g.shape() != (self.out_dim, self.out_dim) {
+                    return Err(ModelError::Dimension {
+                        what: "output covariance gradient size",
+                        expected: self.out_dim,
+                        got: g.nrows(),
+                    });
+                }
+                Ok(DMatrix::from_fn(self.out_dim, self.out_dim, |j, k| {
+                    0.5 * (g[(j, k)] + g[(k, j)]) * ys[j] * ys[k]
+                }))
+            })
+            .collect()
+    }
+}
+
+/// Checks the shape of an output gradient (`rows × cols`).
+fn check_grad(
+    what: &'static str,
+    rows: usize,
+    cols: usize,
+    g: &DMatrix<f64>,
+) -> Result<(), ModelError> {
+    if g.nrows() != rows {
+        return Err(ModelError::Dimension {
+            what,
+            expected: rows,
+            got: g.nrows(),
+        });
+    }
+    if g.ncols() != cols {
+        return Err(ModelError::Dimension {
+            what,
+            expected: cols,
+            got: g.ncols(),
+        });
+    }
+    Ok(())
 }
 
 impl OnlineModel for StochasticNn {

@@ -9,20 +9,20 @@ use crate::mlp::{GradientMode, Loss, Mlp, TrainScratch};
 use crate::special::SpecialFns;
 use crate::train::TrainConfig;
 use crate::{
-    AnyModel, BatchCov, GaussianBatch, Lwr, LwrConfig, ModelError, NnConfig, OnlineModel,
-    StochasticModel, StochasticNn,
+    AnyModel, BatchCov, ErrorTerm, GaussianBatch, Lwr, LwrConfig, ModelError, NnConfig,
+    OnlineModel, PropagationMode, StochasticModel, StochasticNn,
 };
 use nalgebra::DMatrix;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
-fn randn(rng: &mut StdRng, r: usize, c: usize) -> DMatrix<f64> {
+pub(crate) fn randn(rng: &mut StdRng, r: usize, c: usize) -> DMatrix<f64> {
     DMatrix::from_fn(r, c, |_, _| rng.sample(StandardNormal))
 }
 
 /// A random SPD covariance with the given scale.
-fn rand_cov(rng: &mut StdRng, d: usize, scale: f64) -> DMatrix<f64> {
+pub(crate) fn rand_cov(rng: &mut StdRng, d: usize, scale: f64) -> DMatrix<f64> {
     let a = randn(rng, d, d) * scale;
     &a * a.transpose() + DMatrix::identity(d, d) * (0.05 * scale * scale)
 }
@@ -226,7 +226,7 @@ fn deep_propagation_is_close_to_monte_carlo() {
 }
 
 /// A trained small NN (standardised) on a smooth 3 → 2 function.
-fn trained_nn(seed: u64, special: SpecialFns) -> StochasticNn {
+pub(crate) fn trained_nn(seed: u64, special: SpecialFns) -> StochasticNn {
     let mut cfg = NnConfig::fast(seed);
     cfg.hidden = vec![24, 24];
     cfg.special = special;
@@ -258,7 +258,7 @@ fn mean_of(nn: &dyn StochasticModel, mu: &DMatrix<f64>, cov: &BatchCov) -> DMatr
 }
 
 /// Central finite differences of gᵢᵀ E[yᵢ] w.r.t. each input mean.
-fn fd_vjp(
+pub(crate) fn fd_vjp(
     m: &dyn StochasticModel,
     mu: &DMatrix<f64>,
     cov: &BatchCov,
@@ -281,7 +281,7 @@ fn fd_vjp(
     out
 }
 
-fn rel_err(a: &DMatrix<f64>, b: &DMatrix<f64>) -> f64 {
+pub(crate) fn rel_err(a: &DMatrix<f64>, b: &DMatrix<f64>) -> f64 {
     (a - b).norm() / b.norm().max(1e-300)
 }
 
@@ -773,7 +773,7 @@ fn save_load_gives_bit_identical_predictions() {
     ));
 }
 
-fn corrupt_msg(r: Result<StochasticNn, ModelError>) -> String {
+pub(crate) fn corrupt_msg(r: Result<StochasticNn, ModelError>) -> String {
     match r {
         Err(ModelError::Corrupt(m)) => m,
         Err(e) => panic!("wrong error kind: {e}"),
@@ -1058,7 +1058,7 @@ fn fused_train_step_is_bit_identical_to_gradient_then_update() {
 #[test]
 fn a_file_of_the_previous_format_version_is_refused_with_a_clear_error() {
     let mut b = trained_nn(8, SpecialFns::Fast).to_bytes().unwrap();
-    b[8..10].copy_from_slice(&1u16.to_le_bytes());
+    b[8..10].copy_from_slice(&2u16.to_le_bytes());
     let mut h = crc32fast::Hasher::new();
     h.update(&b[..28]);
     h.update(&b[crate::io::HEADER_LEN..]);
@@ -1066,10 +1066,47 @@ fn a_file_of_the_previous_format_version_is_refused_with_a_clear_error() {
     b[28..32].copy_from_slice(&crc.to_le_bytes());
     let m = corrupt_msg(StochasticNn::from_bytes(&b));
     assert!(
-        m.contains("format version 1 is not supported")
-            && m.contains("reads version 2")
+        m.contains("format version 2 is not supported")
+            && m.contains("reads version 3")
             && m.contains("older build"),
         "{m}"
     );
     assert!(AnyModel::from_bytes(&b).is_err());
+}
+
+#[test]
+fn configs_without_the_propagation_keys_keep_the_paper_s_propagation() {
+    let paper = NnConfig::paper(3);
+    let mut v = serde_json::to_value(&paper).unwrap();
+    let obj = v.as_object_mut().unwrap();
+    assert!(obj.remove("propagation").is_some() && obj.remove("error_term").is_some());
+    let old: NnConfig = serde_json::from_value(v.clone()).unwrap();
+    assert_eq!(old, paper);
+    assert_eq!(
+        (old.propagation, old.error_term),
+        (PropagationMode::Diagonal, ErrorTerm::AtMean)
+    );
+    for preset in [NnConfig::adam(1), NnConfig::fast(1), NnConfig::online(1)] {
+        assert_eq!(
+            (preset.propagation, preset.error_term),
+            (old.propagation, old.error_term)
+        );
+    }
+    let obj = v.as_object_mut().unwrap();
+    obj.insert("propagation".into(), "low_rank".into());
+    obj.insert("error_term".into(), "expected".into());
+    let new: NnConfig = serde_json::from_value(v).unwrap();
+    assert_eq!(
+        (new.propagation, new.error_term),
+        (PropagationMode::LowRank, ErrorTerm::Expected)
+    );
+    for m in PropagationMode::ALL {
+        assert_eq!(m.name().parse::<PropagationMode>().unwrap(), m);
+        assert_eq!(serde_json::to_value(m).unwrap(), m.name());
+    }
+    for t in ErrorTerm::ALL {
+        assert_eq!(t.name().parse::<ErrorTerm>().unwrap(), t);
+        assert_eq!(serde_json::to_value(t).unwrap(), t.name());
+    }
+    assert!("full".parse::<PropagationMode>().is_err());
 }

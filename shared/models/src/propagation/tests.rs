@@ -1,0 +1,248 @@
+//! Tests of the propagation modes: every reverse pass against central finite
+//! differences, the deterministic limit, and accuracy against Monte Carlo.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use crate::special::SpecialFns;
+use crate::tests::{rand_cov, randn, rel_err, trained_nn};
+use crate::{
+    BatchCov, ErrorTerm, GaussianBatch, ModelError, PropagationMode, StochasticModel, StochasticNn,
+};
+use nalgebra::DMatrix;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// Per input i: gᵢᵀE[yᵢ] + ⟨Gᵢ, Cov[yᵢ]⟩.
+fn objective(
+    nn: &StochasticNn,
+    mu: &DMatrix<f64>,
+    cov: &BatchCov,
+    g: &DMatrix<f64>,
+    gs: &[DMatrix<f64>],
+) -> Vec<f64> {
+    let p = nn
+        .predict(&GaussianBatch {
+            mean: mu.clone(),
+            cov: cov.clone(),
+        })
+        .unwrap();
+    (0..mu.ncols())
+        .map(|i| p.mean.column(i).dot(&g.column(i)) + p.cov[i].component_mul(&gs[i]).sum())
+        .collect()
+}
+
+/// Central differences of [`objective`] w.r.t. each input mean.
+fn fd_mean(
+    nn: &StochasticNn,
+    mu: &DMatrix<f64>,
+    cov: &BatchCov,
+    g: &DMatrix<f64>,
+    gs: &[DMatrix<f64>],
+    h: f64,
+) -> DMatrix<f64> {
+    let mut out = DMatrix::zeros(mu.nrows(), mu.ncols());
+    for j in 0..mu.nrows() {
+        let (mut p, mut q) = (mu.clone(), mu.clone());
+        p.row_mut(j).add_scalar_mut(h);
+        q.row_mut(j).add_scalar_mut(-h);
+        let (fp, fq) = (objective(nn, &p, cov, g, gs), objective(nn, &q, cov, g, gs));
+        for i in 0..mu.ncols() {
+            out[(j, i)] = (fp[i] - fq[i]) / (2.0 * h);
+        }
+    }
+    out
+}
+
+/// Central differences of [`objective`] w.r.t. each entry of each full input
+/// covariance (Σ_jk and Σ_kj moved together, the derivative shared between them).
+fn fd_cov(
+    nn: &StochasticNn,
+    mu: &DMatrix<f64>,
+    sigma: &[DMatrix<f64>],
+    g: &DMatrix<f64>,
+    gs: &[DMatrix<f64>],
+    h: f64,
+) -> Vec<DMatrix<f64>> {
+    let d = mu.nrows();
+    let mut out = vec![DMatrix::zeros(d, d); mu.ncols()];
+    for j in 0..d {
+        for k in 0..=j {
+            let moved = |sign: f64| {
+                let list = sigma
+                    .iter()
+                    .map(|s| {
+                        let mut s = s.clone();
+                        s[(j, k)] += sign * h;
+                        if j != k {
+                            s[(k, j)] += sign * h;
+                        }
+                        s
+                    })
+                    .collect();
+                objective(nn, mu, &BatchCov::Full(list), g, gs)
+            };
+            let (fp, fq) = (moved(1.0), moved(-1.0));
+            for (i, o) in out.iter_mut().enumerate() {
+                let dv = (fp[i] - fq[i]) / (2.0 * h);
+                let share = if j == k { dv } else { dv / 2.0 };
+                o[(j, k)] = share;
+                o[(k, j)] = share;
+            }
+        }
+    }
+    out
+}
+
+fn with_mode(seed: u64, mode: PropagationMode, term: ErrorTerm) -> StochasticNn {
+    let mut nn = trained_nn(seed, SpecialFns::Precise);
+    nn.set_propagation(mode);
+    nn.set_error_term(term);
+    nn
+}
+
+fn max_rel(a: &[DMatrix<f64>], b: &[DMatrix<f64>]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| rel_err(x, y))
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn every_mode_s_reverse_pass_matches_finite_differences() {
+    let mut rng = StdRng::seed_from_u64(41);
+    let n = 4;
+    let mu = DMatrix::from_fn(3, n, |_, _| rng.random_range(-1.0..3.0));
+    let g = randn(&mut rng, 2, n);
+    let gs: Vec<DMatrix<f64>> = (0..n).map(|_| randn(&mut rng, 2, 2)).collect();
+    let sigma: Vec<DMatrix<f64>> = (0..n).map(|_| rand_cov(&mut rng, 3, 0.3)).collect();
+    let var = DMatrix::from_fn(3, n, |_, _| rng.random_range(0.02..0.5));
+    for mode in PropagationMode::ALL {
+        for term in ErrorTerm::ALL {
+            let nn = with_mode(3, mode, term);
+            let full = BatchCov::Full(sigma.clone());
+            let (_, tape) = nn
+                .predict_with_tape(&GaussianBatch {
+                    mean: mu.clone(),
+                    cov: full.clone(),
+                })
+                .unwrap();
+            let adj = nn.vjp_moments(&tape, &g, Some(&gs)).unwrap();
+            let e_mean = rel_err(&adj.mean, &fd_mean(&nn, &mu, &full, &g, &gs, 1e-5));
+            let e_cov = max_rel(&adj.cov, &fd_cov(&nn, &mu, &sigma, &g, &gs, 1e-5));
+            // Mean only: vjp_mean, and the Σ adjoint of gᵀE[y] alone.
+            let zero = vec![DMatrix::zeros(2, 2); n];
+            let only = nn.vjp_moments(&tape, &g, None).unwrap();
+            let e_only = rel_err(&nn.vjp_mean(&tape, &g).unwrap(), &only.mean).max(rel_err(
+                &only.mean,
+                &fd_mean(&nn, &mu, &full, &g, &zero, 1e-5),
+            ));
+            let fd_only = fd_cov(&nn, &mu, &sigma, &g, &zero, 1e-5);
+            // The linearisation's mean does not depend on Σ at all.
+            let e_only_cov = if mode == PropagationMode::Linearized {
+                only.cov.iter().map(|c| c.amax()).fold(0.0, f64::max)
+            } else {
+                max_rel(&only.cov, &fd_only)
+            };
+            println!(
+                "{mode} / {term}: ∂/∂μ {e_mean:.1e}, ∂/∂Σ {e_cov:.1e}, mean only {e_only:.1e} / {e_only_cov:.1e}"
+            );
+            for (what, e) in [
+                ("mean", e_mean),
+                ("cov", e_cov),
+                ("mean only", e_only),
+                ("mean only ∂/∂Σ", e_only_cov),
+            ] {
+                assert!(e < 1e-5, "{mode} / {term} {what}: relative error {e:e}");
+            }
+            // Diagonal input covariances: the adjoint's diagonal is ∂f/∂variances.
+            let diag = BatchCov::Diagonal(var.clone());
+            let (_, tape) = nn
+                .predict_with_tape(&GaussianBatch {
+                    mean: mu.clone(),
+                    cov: diag.clone(),
+                })
+                .unwrap();
+            let adj = nn.vjp_moments(&tape, &g, Some(&gs)).unwrap();
+            let as_full: Vec<DMatrix<f64>> = var
+                .column_iter()
+                .map(|c| DMatrix::from_diagonal(&c.into_owned()))
+                .collect();
+            let fd = fd_cov(&nn, &mu, &as_full, &g, &gs, 1e-5);
+            let diag_of = |m: &DMatrix<f64>| DMatrix::from_fn(3, 1, |j, _| m[(j, j)]);
+            for (i, (a, f)) in adj.cov.iter().zip(&fd).enumerate() {
+                let e = rel_err(&diag_of(a), &diag_of(f));
+                assert!(e < 1e-5, "{mode} / {term} diagonal input {i}: {e:e}");
+            }
+            let e = rel_err(&adj.mean, &fd_mean(&nn, &mu, &diag, &g, &gs, 1e-5));
+            assert!(e < 1e-5, "{mode} / {term} diagonal input mean: {e:e}");
+        }
+    }
+}
+
+#[test]
+fn deterministic_inputs_give_the_same_prediction_in_every_mode() {
+    let mut rng = StdRng::seed_from_u64(42);
+    let mu = DMatrix::from_fn(3, 5, |_, _| rng.random_range(-1.0..3.0));
+    let batch = GaussianBatch::deterministic(mu.clone());
+    let reference = with_mode(4, PropagationMode::Diagonal, ErrorTerm::AtMean)
+        .predict(&batch)
+        .unwrap();
+    let g = randn(&mut rng, 2, 5);
+    let gs: Vec<DMatrix<f64>> = (0..5).map(|_| randn(&mut rng, 2, 2)).collect();
+    for term in ErrorTerm::ALL {
+        let lin = with_mode(4, PropagationMode::Linearized, term);
+        let (_, t) = lin.predict_with_tape(&batch).unwrap();
+        let lin_adj = lin.vjp_moments(&t, &g, Some(&gs)).unwrap();
+        for mode in PropagationMode::ALL {
+            let nn = with_mode(4, mode, term);
+            let p = nn.predict(&batch).unwrap();
+            assert!(rel_err(&p.mean, &reference.mean) < 1e-12, "{mode} / {term}");
+            assert!(max_rel(&p.cov, &reference.cov) < 1e-12, "{mode} / {term}");
+            // Every mode that is exact to first order in Σ has the linearisation's
+            // covariance adjoint Jᵀ G J at Σ = 0; the diagonal one does not.
+            let (_, t) = nn.predict_with_tape(&batch).unwrap();
+            let adj = nn.vjp_moments(&t, &g, Some(&gs)).unwrap();
+            let e = max_rel(&adj.cov, &lin_adj.cov);
+            if mode == PropagationMode::Diagonal {
+                assert!(e > 1e-3, "{mode} / {term}: {e:e}");
+            } else {
+                assert!(e < 1e-10, "{mode} / {term}: {e:e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn unsupported_moment_gradients_are_errors() {
+    let mut nn = trained_nn(5, SpecialFns::Fast);
+    nn.set_gradient_mode(crate::GradientMode::MeanPathOnly);
+    let batch = GaussianBatch {
+        mean: DMatrix::from_element(3, 1, 0.5),
+        cov: BatchCov::Diagonal(DMatrix::from_element(3, 1, 0.1)),
+    };
+    let (_, t) = nn.predict_with_tape(&batch).unwrap();
+    let g = DMatrix::from_element(2, 1, 1.0);
+    assert!(matches!(
+        nn.vjp_moments(&t, &g, None),
+        Err(ModelError::Unsupported(_))
+    ));
+    let mut lwr = crate::Lwr::new(3, 2, crate::LwrConfig::default()).unwrap();
+    for i in 0..10 {
+        let x = i as f64 / 10.0;
+        crate::OnlineModel::add_sample(&mut lwr, &[x, 1.0 - x, x * x], &[x, 2.0 * x]).unwrap();
+    }
+    crate::OnlineModel::retrain(&mut lwr).unwrap();
+    let (_, t) = lwr.predict_with_tape(&batch).unwrap();
+    assert!(matches!(
+        lwr.vjp_moments(&t, &g, None),
+        Err(ModelError::Unsupported(_))
+    ));
+    // A wrongly shaped covariance gradient is a dimension error.
+    nn.set_gradient_mode(crate::GradientMode::Exact);
+    let (_, t) = nn.predict_with_tape(&batch).unwrap();
+    let bad = vec![DMatrix::zeros(3, 3)];
+    assert!(matches!(
+        nn.vjp_moments(&t, &g, Some(&bad)),
+        Err(ModelError::Dimension { .. })
+    ));
+}
