@@ -8,7 +8,7 @@
 //! Files: `special` (fast erfc/exp, ReLU moments), `gemm` (strided matrix products),
 //! `mlp` (the network: training step, the paper's diagonal moment propagation, VJP),
 //! `propagation` (the propagation modes, their reverse passes, bivariate integrals),
-//! `train` (optimisers,
+//! `monte_carlo` (reference moments to measure the modes against), `train` (optimisers,
 //! schedules, stopping rule), `error_model` (what the error net is trained on), `nn`
 //! (the stochastic NN), `lwr` (the LWR baseline), `io`
 //! (the checked file format), `calibration` (coverage of predicted intervals).
@@ -39,6 +39,7 @@ pub mod gemm;
 pub mod io;
 pub mod lwr;
 pub mod mlp;
+pub mod monte_carlo;
 pub mod nn;
 pub mod propagation;
 pub mod simd;

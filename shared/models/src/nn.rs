@@ -369,6 +369,24 @@ impl StochasticNn {
         Ok(self.denormalise_mean(&y))
     }
 
+    /// Deterministic error-net prediction ΔF(x) for raw inputs (`in × n`; raw output
+    /// units, the predicted standard deviation of the noise around F(x)).
+    pub fn predict_error_deterministic(
+        &self,
+        x: &DMatrix<f64>,
+    ) -> Result<DMatrix<f64>, ModelError> {
+        self.ensure_ready()?;
+        let g = GaussianBatch::deterministic(x.clone());
+        let (mu, _) = self.normalise_inputs(&g)?;
+        let mut e = self.err_net.forward(&mu);
+        for mut col in e.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] *= self.norm_y.std[j];
+            }
+        }
+        Ok(e)
+    }
+
     /// Serialises the model with its samples (for the learner's checkpoints).
     pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
         io::encode(ModelKind::Nn, self.in_dim, self.out_dim, self)

@@ -3,6 +3,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use crate::monte_carlo::{mean_error_in_sd, monte_carlo, rel_frobenius};
 use crate::special::SpecialFns;
 use crate::tests::{rand_cov, randn, rel_err, trained_nn};
 use crate::{
@@ -245,4 +246,40 @@ fn unsupported_moment_gradients_are_errors() {
         nn.vjp_moments(&t, &g, Some(&bad)),
         Err(ModelError::Dimension { .. })
     ));
+}
+
+/// The CI part of the accuracy table (README, "Propagation modes"): fresh nets, 2·10⁵
+/// samples, bounds with a margin over what `examples/propagation_table` measures.
+#[test]
+fn modes_are_as_accurate_as_the_table_says() {
+    let cases: [(&[usize], f64, [f64; 4]); 4] = [
+        // hidden, input sd (× data spread), largest cov error: diagonal, linearized,
+        // low rank, full
+        (&[64], 0.01, [3.0, 0.02, 0.02, 0.02]),
+        (&[64], 0.3, [3.0, 0.4, 0.03, 0.02]),
+        (&[64, 64, 64], 0.01, [3.0, 0.02, 0.02, 0.02]),
+        (&[64, 64, 64], 0.3, [3.0, 0.5, 0.06, 0.05]),
+    ];
+    for (hidden, scale, bounds) in cases {
+        let (mut nn, data) = crate::monte_carlo::fresh_nn(5, 4, hidden, 7).unwrap();
+        let mu: Vec<f64> = data.column(0).iter().copied().collect();
+        let sd = crate::monte_carlo::spread(&data);
+        let sigma = DMatrix::from_diagonal(&sd.map(|s| (s * scale).powi(2)));
+        let mc = monte_carlo(&nn, &mu, &sigma, 200_000, 11).unwrap();
+        for (mode, bound) in PropagationMode::ALL.into_iter().zip(bounds) {
+            nn.set_propagation(mode);
+            let (m, c) = nn.predict_one(&mu, Some(&sigma)).unwrap();
+            let e = rel_frobenius(
+                &(c - DMatrix::from_diagonal(&mc.err_sq_at_mean)),
+                &mc.cov_mean_net,
+            );
+            let em = mean_error_in_sd(&m, &mc);
+            println!("{hidden:?} scale {scale}: {mode}: cov {e:.3}, mean {em:.3} sd");
+            assert!(e < bound, "{hidden:?} scale {scale} {mode}: cov error {e}");
+            assert!(
+                em < 0.5,
+                "{hidden:?} scale {scale} {mode}: mean error {em} sd"
+            );
+        }
+    }
 }
