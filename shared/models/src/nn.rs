@@ -402,6 +402,16 @@ impl StochasticNn {
         io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
     }
 
+    /// Serialises the model with its samples but without the optimisers' moving averages
+    /// (two thirds of an Adam checkpoint): it predicts identically, and its next retrain
+    /// starts the optimisers afresh (so it trains differently from the full checkpoint).
+    pub fn to_bytes_without_optimizer_state(&self) -> Result<Vec<u8>, ModelError> {
+        let mut c = self.clone();
+        c.opt_mean = OptimizerState::empty(c.opt_mean.config);
+        c.opt_err = OptimizerState::empty(c.opt_err.config);
+        io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
+    }
+
     /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
         let (h, mut m): (io::Header, Self) = io::decode(bytes, ModelKind::Nn)?;
@@ -479,9 +489,8 @@ impl StochasticNn {
         {
             return Err(c("standardisation statistics are malformed".into()));
         }
-        if !self.opt_mean.fits(&self.mean_net.param_lens())
-            || !self.opt_err.fits(&self.err_net.param_lens())
-        {
+        let fits = |o: &OptimizerState, net: &Mlp| o.is_empty() || o.fits(&net.param_lens());
+        if !fits(&self.opt_mean, &self.mean_net) || !fits(&self.opt_err, &self.err_net) {
             return Err(c("optimiser state does not fit the networks".into()));
         }
         Ok(())

@@ -1110,3 +1110,26 @@ fn configs_without_the_propagation_keys_keep_the_paper_s_propagation() {
     }
     assert!("full".parse::<PropagationMode>().is_err());
 }
+
+#[test]
+fn files_keep_the_propagation_mode_and_slim_files_predict_identically() {
+    let mut nn = trained_nn(9, SpecialFns::Fast);
+    nn.set_propagation(PropagationMode::LowRank);
+    nn.set_error_term(ErrorTerm::Expected);
+    let batch = GaussianBatch {
+        mean: DMatrix::from_element(3, 2, 0.7),
+        cov: BatchCov::Diagonal(DMatrix::from_element(3, 2, 0.05)),
+    };
+    let p = nn.predict(&batch).unwrap();
+    let back = StochasticNn::from_bytes(&nn.to_bytes().unwrap()).unwrap();
+    assert_eq!(back.config(), nn.config());
+    assert_eq!(back.predict(&batch).unwrap(), p);
+    let slim_bytes = nn.to_bytes_without_optimizer_state().unwrap();
+    assert!(slim_bytes.len() < nn.to_bytes().unwrap().len() * 2 / 3);
+    let mut slim = StochasticNn::from_bytes(&slim_bytes).unwrap();
+    assert_eq!(slim.predict(&batch).unwrap(), p);
+    assert_eq!(slim.num_samples(), nn.num_samples());
+    // Its next retrain starts the optimisers afresh.
+    assert!(slim.update(&[0.1, 0.2, 0.3], &[0.5, 0.6]).unwrap().trained);
+    StochasticNn::from_bytes(&slim.to_bytes().unwrap()).unwrap();
+}

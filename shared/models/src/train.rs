@@ -59,6 +59,22 @@ impl OptimizerState {
         }
     }
 
+    /// No state at all (a model saved without it); the next training starts from
+    /// [`new`](Self::new).
+    pub fn empty(config: OptimizerConfig) -> Self {
+        Self {
+            config,
+            steps: 0,
+            s1: Vec::new(),
+            s2: Vec::new(),
+        }
+    }
+
+    /// Whether this is an [`empty`](Self::empty) state.
+    pub fn is_empty(&self) -> bool {
+        self.s1.is_empty() && self.s2.is_empty()
+    }
+
     /// Whether the state fits tensors of these lengths.
     pub fn fits(&self, lens: &[usize]) -> bool {
         self.s1.len() == lens.len()

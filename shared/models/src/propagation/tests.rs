@@ -283,3 +283,69 @@ fn modes_are_as_accurate_as_the_table_says() {
         }
     }
 }
+
+/// The learned checkpoints of tests/data/study-checkpoints (README there).
+fn checkpoints() -> Vec<(String, StochasticNn)> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/study-checkpoints");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "model"))
+        .collect();
+    files.sort();
+    files
+        .into_iter()
+        .map(|p| {
+            let name = p.file_stem().unwrap().to_string_lossy().into_owned();
+            (name, StochasticNn::load(&p).unwrap())
+        })
+        .collect()
+}
+
+/// The CI part of the table's checkpoint rows: one training input per checkpoint, 10⁵
+/// samples, input sd 1 % and 10 % of the data spread.
+#[test]
+fn modes_on_learned_checkpoints_are_as_accurate_as_the_table_says() {
+    let cps = checkpoints();
+    assert!(cps.len() >= 3, "fixtures missing");
+    for (name, mut nn) in cps {
+        assert_eq!(crate::OnlineModel::num_samples(&nn), 60, "{name}");
+        let (x, _) = nn.samples();
+        let mu: Vec<f64> = x.column(5).iter().copied().collect();
+        let sd = crate::monte_carlo::spread(&x);
+        for scale in [0.01, 0.1] {
+            let sigma = DMatrix::from_diagonal(&sd.map(|s| (s * scale).powi(2)));
+            let mc = monte_carlo(&nn, &mu, &sigma, 100_000, 12).unwrap();
+            for mode in PropagationMode::ALL {
+                nn.set_propagation(mode);
+                let (m, c) = nn.predict_one(&mu, Some(&sigma)).unwrap();
+                let c = c - DMatrix::from_diagonal(&mc.err_sq_at_mean);
+                let e = rel_frobenius(&c, &mc.cov_mean_net);
+                let em = mean_error_in_sd(&m, &mc);
+                println!("{name} scale {scale}: {mode}: cov {e:.3}, mean {em:.3} sd");
+                let (cov_bound, mean_bound) = checkpoint_bounds(&nn, mode, scale);
+                assert!(e < cov_bound, "{name} scale {scale} {mode}: cov error {e}");
+                assert!(
+                    em < mean_bound,
+                    "{name} scale {scale} {mode}: mean error {em}"
+                );
+            }
+        }
+    }
+}
+
+/// Largest (covariance, mean) errors the checkpoint test accepts, with a margin over
+/// what it measures. The 3×200 net has ReLU kinks within 1 % of the data spread of its
+/// inputs: at 10 % no mode is accurate there (README), only sanity is checked.
+fn checkpoint_bounds(nn: &StochasticNn, mode: PropagationMode, scale: f64) -> (f64, f64) {
+    let deep = nn.config().hidden.len() > 2;
+    match (mode, scale < 0.05, deep) {
+        (PropagationMode::Diagonal, _, _) => (1.5, 1.5),
+        (PropagationMode::Linearized, true, _) => (0.6, 0.2),
+        (PropagationMode::Linearized, false, _) => (0.6, 1.5),
+        (PropagationMode::LowRank, true, _) => (0.03, 0.02),
+        (PropagationMode::FullCovariance, true, _) => (0.08, 0.02),
+        (_, false, false) => (0.15, 0.05),
+        (_, false, true) => (10.0, 0.5),
+    }
+}
