@@ -2,7 +2,8 @@
 //! thread): one training step (batch 10 and 64), propagation (mean, variance, output
 //! covariance, error net) + exact VJP for a batch of 32, and propagation of one input.
 //! After criterion's report each figure is printed again as a median with its FLOP count
-//! (matrix products only) and GFLOP/s.
+//! (matrix products only) and GFLOP/s. `NN_BENCH_FILTER=mode` times the propagation
+//! modes (one input, batch 32, batch 32 with each VJP) on the accuracy table's nets.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -14,9 +15,11 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 use tasklevel_models::gemm::{Op, gemm};
 use tasklevel_models::mlp::{Loss, Mlp, TrainScratch};
+use tasklevel_models::monte_carlo::fresh_nn;
 use tasklevel_models::train::{OptimizerConfig, OptimizerState};
 use tasklevel_models::{
-    BatchCov, GaussianBatch, NnConfig, OnlineModel, StochasticModel, StochasticNn, TrainConfig,
+    BatchCov, GaussianBatch, NnConfig, OnlineModel, PropagationMode, StochasticModel, StochasticNn,
+    TrainConfig,
 };
 
 const SIZES: [usize; 5] = [8, 200, 200, 200, 5];
@@ -78,11 +81,11 @@ fn trained_model() -> StochasticNn {
     m
 }
 
-fn batch(n: usize, seed: u64) -> GaussianBatch {
+fn batch(d: usize, n: usize, seed: u64) -> GaussianBatch {
     let mut rng = StdRng::seed_from_u64(seed);
     GaussianBatch {
-        mean: DMatrix::from_fn(8, n, |_, _| rng.random_range(-1.0..1.0)),
-        cov: BatchCov::Diagonal(DMatrix::from_fn(8, n, |_, _| rng.random_range(0.001..0.05))),
+        mean: DMatrix::from_fn(d, n, |_, _| rng.random_range(-1.0..1.0)),
+        cov: BatchCov::Diagonal(DMatrix::from_fn(d, n, |_, _| rng.random_range(0.001..0.05))),
     }
 }
 
@@ -136,7 +139,7 @@ fn cases() -> Vec<Case> {
     let model = std::sync::Arc::new(trained_model());
     {
         let m = model.clone();
-        let b = batch(32, 5);
+        let b = batch(8, 32, 5);
         let g = DMatrix::from_element(5, 32, 1.0);
         v.push(Case {
             name: "propagate + exact VJP b32",
@@ -151,7 +154,7 @@ fn cases() -> Vec<Case> {
     }
     {
         let m = model.clone();
-        let b = batch(1, 6);
+        let b = batch(8, 1, 6);
         v.push(Case {
             name: "propagate one input",
             flops: prop_flops(1, false),
@@ -163,7 +166,7 @@ fn cases() -> Vec<Case> {
     }
     {
         let m = model.clone();
-        let b = batch(1, 7);
+        let b = batch(8, 1, 7);
         let g = DMatrix::from_element(5, 1, 1.0);
         v.push(Case {
             name: "propagate + exact VJP one input",
@@ -248,6 +251,64 @@ fn cases() -> Vec<Case> {
     v
 }
 
+/// Each propagation mode on fresh 5 → 4 nets: one input, a batch of 32, and a batch of
+/// 32 followed by `vjp_mean` and by `vjp_moments` (mean and covariance adjoints).
+fn mode_cases() -> Vec<Case> {
+    let mut v = Vec::new();
+    for (label, hidden) in [
+        ("1×64", &[64][..]),
+        ("3×64", &[64, 64, 64]),
+        ("3×200", &[200, 200, 200]),
+    ] {
+        let (fresh, _) = fresh_nn(5, 4, hidden, 7).unwrap();
+        for mode in PropagationMode::ALL {
+            let mut m = fresh.clone();
+            m.set_propagation(mode);
+            let m = std::sync::Arc::new(m);
+            let (one, b32) = (batch(5, 1, 8), batch(5, 32, 9));
+            let g = DMatrix::from_element(4, 32, 1.0);
+            let gs = vec![DMatrix::from_element(4, 4, 0.1); 32];
+            let name = |what: &str| -> &'static str {
+                Box::leak(format!("mode {mode} {label}: {what}").into_boxed_str())
+            };
+            let mut add = |what: &str, run: Box<dyn FnMut()>| {
+                v.push(Case {
+                    name: name(what),
+                    flops: f64::NAN,
+                    target_us: f64::NAN,
+                    run,
+                })
+            };
+            let mm = m.clone();
+            add(
+                "one input",
+                Box::new(move || drop(black_box(mm.predict(&one).unwrap()))),
+            );
+            let (mm, bb) = (m.clone(), b32.clone());
+            add(
+                "b32",
+                Box::new(move || drop(black_box(mm.predict(&bb).unwrap()))),
+            );
+            let (mm, bb, gg) = (m.clone(), b32.clone(), g.clone());
+            add(
+                "b32 + vjp_mean",
+                Box::new(move || {
+                    let (_, t) = mm.predict_with_tape(&bb).unwrap();
+                    black_box(mm.vjp_mean(&t, &gg).unwrap());
+                }),
+            );
+            add(
+                "b32 + vjp_moments",
+                Box::new(move || {
+                    let (_, t) = m.predict_with_tape(&b32).unwrap();
+                    black_box(m.vjp_moments(&t, &g, Some(&gs)).unwrap());
+                }),
+            );
+        }
+    }
+    v
+}
+
 fn bench(c: &mut Criterion) {
     for mut case in cases() {
         c.bench_function(case.name, |b| b.iter(&mut case.run));
@@ -287,17 +348,18 @@ fn cpu_ns() -> Option<u64> {
 /// FLOPs and GFLOP/s.
 fn summary() {
     println!(
-        "\nsummary (31 blocks of ~20 ms; wall = elapsed, cpu = this thread on a CPU; FLOPs = matrix products only; GFLOP/s at the cpu median):"
+        "\nsummary (31 blocks of ~20 ms, 7 blocks of one call for calls over 100 ms; wall = elapsed, cpu = this thread on a CPU; FLOPs = matrix products only; GFLOP/s at the cpu median):"
     );
     println!(
-        "{:<42} {:>9} {:>8} {:>9} {:>8} {:>8} {:>8} {:>12}",
+        "{:<48} {:>9} {:>8} {:>9} {:>8} {:>8} {:>8} {:>12}",
         "case", "wall med", "wall min", "cpu med", "cpu min", "MFLOP", "GFLOP/s", "target (cpu)"
     );
     let filter = std::env::var("NN_BENCH_FILTER").unwrap_or_default();
-    for mut case in cases()
-        .into_iter()
-        .filter(|c| c.name.contains(filter.as_str()))
-    {
+    let mut all = cases();
+    if filter.is_empty() || filter.contains("mode") {
+        all.extend(mode_cases());
+    }
+    for mut case in all.into_iter().filter(|c| c.name.contains(filter.as_str())) {
         // Warm up and size a block to ~20 ms.
         let t0 = Instant::now();
         let mut reps = 0u32;
@@ -306,9 +368,12 @@ fn summary() {
             reps += 1;
         }
         let per_block = (reps / 5).max(1);
+        // Calls slower than the warm-up get 7 blocks of one call (the full-covariance
+        // mode on 3×200 takes seconds per batch).
+        let blocks = if reps == 1 { 7 } else { 31 };
         let mut wall = Vec::new();
         let mut cpu = Vec::new();
-        for _ in 0..31 {
+        for _ in 0..blocks {
             let c0 = cpu_ns();
             let t = Instant::now();
             for _ in 0..per_block {
@@ -341,7 +406,7 @@ fn summary() {
             )
         };
         println!(
-            "{:<42} {:>9.1} {:>8.1} {:>9.1} {:>8.1} {:>8.2} {:>8.2} {:>12}",
+            "{:<48} {:>9.1} {:>8.1} {:>9.1} {:>8.1} {:>8.2} {:>8.2} {:>12}",
             case.name,
             wmed * 1e6,
             wall[0] * 1e6,
