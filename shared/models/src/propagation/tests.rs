@@ -181,6 +181,30 @@ fn every_mode_s_reverse_pass_matches_finite_differences() {
 }
 
 #[test]
+fn reverse_passes_with_the_fast_special_functions_stay_close_to_finite_differences() {
+    // As for the diagonal mode (tests::vjp_with_fast_erfc_is_close_to_finite_differences):
+    // the 1.2e-7 erfc makes the moments a slightly different function.
+    let mut rng = StdRng::seed_from_u64(43);
+    let mu = DMatrix::from_fn(3, 3, |_, _| rng.random_range(-1.0..3.0));
+    let g = randn(&mut rng, 2, 3);
+    let gs: Vec<DMatrix<f64>> = (0..3).map(|_| randn(&mut rng, 2, 2)).collect();
+    let cov = BatchCov::Full((0..3).map(|_| rand_cov(&mut rng, 3, 0.3)).collect());
+    for mode in PropagationMode::ALL {
+        let mut nn = trained_nn(6, SpecialFns::Fast);
+        nn.set_propagation(mode);
+        let batch = GaussianBatch {
+            mean: mu.clone(),
+            cov: cov.clone(),
+        };
+        let (_, tape) = nn.predict_with_tape(&batch).unwrap();
+        let adj = nn.vjp_moments(&tape, &g, Some(&gs)).unwrap();
+        let e = rel_err(&adj.mean, &fd_mean(&nn, &mu, &cov, &g, &gs, 1e-4));
+        println!("{mode}, fast erfc: ∂/∂μ relative error {e:.1e}");
+        assert!(e < 2e-5, "{mode}: {e:e}");
+    }
+}
+
+#[test]
 fn deterministic_inputs_give_the_same_prediction_in_every_mode() {
     let mut rng = StdRng::seed_from_u64(42);
     let mu = DMatrix::from_fn(3, 5, |_, _| rng.random_range(-1.0..3.0));
