@@ -1,7 +1,6 @@
 //! What the error net ΔF is trained on: the paper's in-sample residuals of the freshly
 //! trained mean net, or out-of-sample (prequential) residuals recorded as samples arrive.
 
-use crate::ModelError;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
@@ -39,27 +38,7 @@ impl ErrorTargets {
     }
 }
 
-impl std::fmt::Display for ErrorTargets {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for ErrorTargets {
-    type Err = ModelError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| ModelError::Invalid {
-                what: "error targets",
-                why: format!(
-                    "{s:?} is none of {}",
-                    Self::ALL.map(|m| m.name()).join(", ")
-                ),
-            })
-    }
-}
+named_enum_parsing!(ErrorTargets, "error targets");
 
 /// Fills the residuals of samples that had no trained mean net to predict them (NaN,
 /// raw units, `out × N` column-major like `data_y`) with the leave-one-out residual of

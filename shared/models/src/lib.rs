@@ -33,6 +33,34 @@
 use nalgebra::{DMatrix, DVector};
 use std::any::Any;
 
+/// `Display` and `FromStr` for a config enum by its `name()` and `ALL` (the names used in
+/// configs and on command lines).
+macro_rules! named_enum_parsing {
+    ($t:ty, $what:literal) => {
+        impl std::fmt::Display for $t {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+
+        impl std::str::FromStr for $t {
+            type Err = $crate::ModelError;
+            fn from_str(s: &str) -> Result<Self, Self::Err> {
+                Self::ALL
+                    .into_iter()
+                    .find(|m| m.name() == s)
+                    .ok_or_else(|| $crate::ModelError::Invalid {
+                        what: $what,
+                        why: format!(
+                            "{s:?} is none of {}",
+                            Self::ALL.map(|m| m.name()).join(", ")
+                        ),
+                    })
+            }
+        }
+    };
+}
+
 pub mod calibration;
 pub mod error_model;
 pub mod gemm;

@@ -145,15 +145,13 @@ fn orthant_strong(h: f64, k: f64, r: f64, x: &[f64], w: &[f64]) -> f64 {
 
 /// Moments of standard normals (U, V) with correlation ρ over the quadrant
 /// {U > −a, V > −b}: p = P(quadrant), eu = E[U; ·], ev = E[V; ·], euv = E[UV; ·]
-/// (Rosenbaum 1961), and E[(V + b)⁺ | U = −a], E[(U + a)⁺ | V = −b].
+/// (Rosenbaum 1961).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QuadrantMoments {
     pub p: f64,
     pub eu: f64,
     pub ev: f64,
     pub euv: f64,
-    pub v_given_u: f64,
-    pub u_given_v: f64,
 }
 
 impl QuadrantMoments {
@@ -167,6 +165,16 @@ impl QuadrantMoments {
 fn rectified_mean(c: f64, r: f64) -> f64 {
     let z = c / r;
     c * norm_cdf(z) + r * norm_pdf(z)
+}
+
+/// E[(V + b)⁺ | U = −a] and E[(U + a)⁺ | V = −b] for the pair of [`quadrant_moments`].
+pub fn conditional_rectified_means(a: f64, b: f64, rho: f64) -> (f64, f64) {
+    let rho = rho.clamp(-RHO_MAX, RHO_MAX);
+    let r = ((1.0 - rho) * (1.0 + rho)).sqrt();
+    (
+        rectified_mean(b - rho * a, r),
+        rectified_mean(a - rho * b, r),
+    )
 }
 
 /// [`QuadrantMoments`] for thresholds −a, −b and correlation `rho` (clamped to
@@ -187,8 +195,6 @@ pub fn quadrant_moments(a: f64, b: f64, rho: f64) -> QuadrantMoments {
         eu: ph * ck + rho * pk * ch,
         ev: pk * ch + rho * ph * ck,
         euv: rho * p + rho * h * ph * ck + rho * k * pk * ch + r * (-0.5 * quad).exp() / (2.0 * PI),
-        v_given_u: rectified_mean(b - rho * a, r),
-        u_given_v: rectified_mean(a - rho * b, r),
     }
 }
 

@@ -5,7 +5,9 @@
 use crate::gemm::{Op, matmul};
 use crate::mlp::Mlp;
 use crate::propagation::InputAdjoint;
-use crate::propagation::bivariate::{QuadrantMoments, quadrant_moments};
+use crate::propagation::bivariate::{
+    QuadrantMoments, conditional_rectified_means, quadrant_moments,
+};
 use crate::special::{ReluMoments, SpecialFns, relu_moments_fast, relu_moments_precise};
 use nalgebra::DMatrix;
 
@@ -107,13 +109,15 @@ fn pair_cov_grad(u: &Unit, w: &Unit, cov: f64) -> [f64; 5] {
         }
         (Class::Kink, Class::Kink) => {
             let q = kink_pair(u, w, cov);
+            let (w_given_u, u_given_w) =
+                conditional_rectified_means(u.alpha, w.alpha, cov / (u.s * w.s));
             // Stein for the means, Price for the covariances: ∂E[f]/∂S_uw = E[∂²f/∂p_u∂p_w],
             // ∂E[f]/∂S_uu = ½E[∂²f/∂p_u²] = ½·pdf_u(0)·E[ReLU(p_w) | p_u = 0].
             [
                 w.s * (q.ev + w.alpha * q.p) - u.r.dmean_dm * w.r.mean,
                 u.s * (q.eu + u.alpha * q.p) - w.r.dmean_dm * u.r.mean,
-                u.r.dmean_dv * (w.s * q.v_given_u - w.r.mean),
-                w.r.dmean_dv * (u.s * q.u_given_v - u.r.mean),
+                u.r.dmean_dv * (w.s * w_given_u - w.r.mean),
+                w.r.dmean_dv * (u.s * u_given_w - u.r.mean),
                 q.p,
             ]
         }

@@ -89,32 +89,6 @@ impl ErrorTerm {
     }
 }
 
-macro_rules! named_enum_parsing {
-    ($t:ty, $what:literal) => {
-        impl std::fmt::Display for $t {
-            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str(self.name())
-            }
-        }
-
-        impl std::str::FromStr for $t {
-            type Err = ModelError;
-            fn from_str(s: &str) -> Result<Self, Self::Err> {
-                Self::ALL
-                    .into_iter()
-                    .find(|m| m.name() == s)
-                    .ok_or_else(|| ModelError::Invalid {
-                        what: $what,
-                        why: format!(
-                            "{s:?} is none of {}",
-                            Self::ALL.map(|m| m.name()).join(", ")
-                        ),
-                    })
-            }
-        }
-    };
-}
-
 named_enum_parsing!(PropagationMode, "propagation mode");
 named_enum_parsing!(ErrorTerm, "error term");
 

@@ -101,6 +101,22 @@ fn with_mode(seed: u64, mode: PropagationMode, term: ErrorTerm) -> StochasticNn 
     nn
 }
 
+/// Predicts with a tape and returns the moment adjoints for (g, gs).
+fn adjoints(
+    nn: &StochasticNn,
+    mu: &DMatrix<f64>,
+    cov: &BatchCov,
+    g: &DMatrix<f64>,
+    gs: &[DMatrix<f64>],
+) -> (crate::InputAdjoint, crate::ModelTape) {
+    let batch = GaussianBatch {
+        mean: mu.clone(),
+        cov: cov.clone(),
+    };
+    let (_, tape) = nn.predict_with_tape(&batch).unwrap();
+    (nn.vjp_moments(&tape, g, Some(gs)).unwrap(), tape)
+}
+
 fn max_rel(a: &[DMatrix<f64>], b: &[DMatrix<f64>]) -> f64 {
     a.iter()
         .zip(b)
@@ -121,13 +137,7 @@ fn every_mode_s_reverse_pass_matches_finite_differences() {
         for term in ErrorTerm::ALL {
             let nn = with_mode(3, mode, term);
             let full = BatchCov::Full(sigma.clone());
-            let (_, tape) = nn
-                .predict_with_tape(&GaussianBatch {
-                    mean: mu.clone(),
-                    cov: full.clone(),
-                })
-                .unwrap();
-            let adj = nn.vjp_moments(&tape, &g, Some(&gs)).unwrap();
+            let (adj, tape) = adjoints(&nn, &mu, &full, &g, &gs);
             let e_mean = rel_err(&adj.mean, &fd_mean(&nn, &mu, &full, &g, &gs, 1e-5));
             let e_cov = max_rel(&adj.cov, &fd_cov(&nn, &mu, &sigma, &g, &gs, 1e-5));
             // Mean only: vjp_mean, and the Σ adjoint of gᵀE[y] alone.
@@ -157,13 +167,7 @@ fn every_mode_s_reverse_pass_matches_finite_differences() {
             }
             // Diagonal input covariances: the adjoint's diagonal is ∂f/∂variances.
             let diag = BatchCov::Diagonal(var.clone());
-            let (_, tape) = nn
-                .predict_with_tape(&GaussianBatch {
-                    mean: mu.clone(),
-                    cov: diag.clone(),
-                })
-                .unwrap();
-            let adj = nn.vjp_moments(&tape, &g, Some(&gs)).unwrap();
+            let (adj, _) = adjoints(&nn, &mu, &diag, &g, &gs);
             let as_full: Vec<DMatrix<f64>> = var
                 .column_iter()
                 .map(|c| DMatrix::from_diagonal(&c.into_owned()))
@@ -192,12 +196,7 @@ fn reverse_passes_with_the_fast_special_functions_stay_close_to_finite_differenc
     for mode in PropagationMode::ALL {
         let mut nn = trained_nn(6, SpecialFns::Fast);
         nn.set_propagation(mode);
-        let batch = GaussianBatch {
-            mean: mu.clone(),
-            cov: cov.clone(),
-        };
-        let (_, tape) = nn.predict_with_tape(&batch).unwrap();
-        let adj = nn.vjp_moments(&tape, &g, Some(&gs)).unwrap();
+        let (adj, _) = adjoints(&nn, &mu, &cov, &g, &gs);
         let e = rel_err(&adj.mean, &fd_mean(&nn, &mu, &cov, &g, &gs, 1e-4));
         println!("{mode}, fast erfc: ∂/∂μ relative error {e:.1e}");
         assert!(e < 2e-5, "{mode}: {e:e}");
