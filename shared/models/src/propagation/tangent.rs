@@ -64,14 +64,21 @@ fn step(z: f64) -> f64 {
 
 /// out[k, i·d + c] = g[k, i]·t[k, i·d + c].
 fn scale_blocks(t: &DMatrix<f64>, g: &DMatrix<f64>, d: usize) -> DMatrix<f64> {
-    DMatrix::from_fn(t.nrows(), t.ncols(), |k, c| g[(k, c / d)] * t[(k, c)])
+    let mut out = t.clone();
+    for (c, mut col) in out.column_iter_mut().enumerate() {
+        col.component_mul_assign(&g.column(c / d));
+    }
+    out
 }
 
 /// out[k, i] = Σ_c x[k, i·d + c]·y[k, i·d + c].
 fn dot_blocks(x: &DMatrix<f64>, y: &DMatrix<f64>, d: usize, n: usize) -> DMatrix<f64> {
-    DMatrix::from_fn(x.nrows(), n, |k, i| {
-        (i * d..(i + 1) * d).map(|c| x[(k, c)] * y[(k, c)]).sum()
-    })
+    let mut out = DMatrix::zeros(x.nrows(), n);
+    for c in 0..x.ncols() {
+        let mut o = out.column_mut(c / d);
+        o += x.column(c).component_mul(&y.column(c));
+    }
+    out
 }
 
 /// bᵢ·Σᵢ for every input, `h × d·n`.
