@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use tasklevel_models::{ErrorTargets, LwrConfig, NnConfig};
+use tasklevel_models::{ErrorTargets, ErrorTerm, LwrConfig, NnConfig, PropagationMode};
 use tasklevel_task::FeatureSet;
 
 /// Every key with its default, as shown by `--help` (kept next to the struct so the two
@@ -22,6 +22,10 @@ Config keys (TOML, all optional):
                            just trained on x, the paper), \"prequential\" (|F(x)-y| of the mean
                            net before x joined: out-of-sample), \"blend\" (the mean of the two),
                            \"cross_validated\" (|F_j(x)-y| of one of 4 fold nets never trained on x)
+  propagation = \"diagonal\"  how a Gaussian input goes through the NN: \"diagonal\" (the paper),
+                           \"linearized\" (J S J^T), \"low_rank\", \"full_covariance\"
+  error_term = \"at_mean\"   the error net's variance: \"at_mean\" (dF(mu)^2, the paper) or
+                           \"expected\" (its mean over the input distribution)
   hidden = [32, 32]        override the preset's hidden layer sizes (default: the preset's)
   max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
@@ -123,6 +127,13 @@ pub struct LearnerConfig {
     /// paper), `"prequential"`, `"blend"` or `"cross_validated"` (default `"in_sample"`; see
     /// [`ErrorTargets`]).
     pub error_targets: ErrorTargets,
+    /// How a Gaussian input is pushed through the NN: `"diagonal"` (the paper),
+    /// `"linearized"`, `"low_rank"` or `"full_covariance"` (default `"diagonal"`; see
+    /// [`PropagationMode`]).
+    pub propagation: PropagationMode,
+    /// The error net's part of the predicted covariance: `"at_mean"` (ΔF(μ)², the paper)
+    /// or `"expected"` (default `"at_mean"`; see [`ErrorTerm`]).
+    pub error_term: ErrorTerm,
     /// Hidden layer sizes overriding the preset's (default: the preset's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub hidden: Option<Vec<usize>>,
@@ -152,6 +163,8 @@ impl Default for LearnerConfig {
             model: ModelChoice::Nn,
             nn_preset: NnPreset::Fast,
             error_targets: DEFAULT_ERROR_TARGETS,
+            propagation: PropagationMode::Diagonal,
+            error_term: ErrorTerm::AtMean,
             hidden: None,
             max_updates: None,
             min_samples: 3,
@@ -222,6 +235,8 @@ impl LearnerConfig {
             NnPreset::Online => NnConfig::online(seed),
         };
         c.error_targets = self.error_targets;
+        c.propagation = self.propagation;
+        c.error_term = self.error_term;
         if let Some(h) = &self.hidden {
             c.hidden = h.clone();
         }
@@ -248,11 +263,13 @@ impl LearnerConfig {
             ModelChoice::Nn => {
                 let c = self.nn_config(0);
                 format!(
-                    "nn preset {} hidden {:?} error targets {} max_updates {} min_samples {} \
-                     seed {}·1000+n",
+                    "nn preset {} hidden {:?} error targets {} propagation {:?} error term {:?} \
+                     max_updates {} min_samples {} seed {}·1000+n",
                     self.nn_preset.name(),
                     c.hidden,
                     c.error_targets,
+                    c.propagation,
+                    c.error_term,
                     c.train_mean.max_updates,
                     self.min_samples,
                     self.seed

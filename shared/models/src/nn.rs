@@ -5,7 +5,8 @@
 
 use crate::error_model::{self, ErrorTargets};
 use crate::io::{self, ModelKind};
-use crate::mlp::{GradientMode, Loss, Mlp, PropTape};
+use crate::mlp::{GradientMode, Loss, Mlp};
+use crate::propagation::{self, ErrorTerm, InputAdjoint, NetTape, PropagationMode};
 use crate::special::SpecialFns;
 use crate::train::{NetTrainStats, OptimizerState, TrainConfig};
 use crate::{
@@ -51,7 +52,8 @@ pub struct NnConfig {
     /// barely varies in the data is not blown up, so an unusual value of it at query
     /// time does not become a huge normalised input.
     pub std_floor: f64,
-    /// Gradient of E[y]: exact or the original's mean path only.
+    /// Gradient of E[y] in the diagonal mode: exact or the original's mean path only (the
+    /// other modes' gradients are exact).
     pub gradient: GradientMode,
     /// Fast (vectorised, erfc ~1e-7) or precise (libm) special functions.
     pub special: SpecialFns,
@@ -59,6 +61,14 @@ pub struct NnConfig {
     pub min_samples: usize,
     /// Seed of every random choice (initialisation, shuffling, dropout).
     pub seed: u64,
+    /// How a Gaussian input is pushed through the nets (every preset: the paper's
+    /// diagonal propagation, until a study picks the default).
+    #[serde(default)]
+    pub propagation: PropagationMode,
+    /// Which error-net term enters the predicted covariance: ΔF(μ)² (the paper, every
+    /// preset) or E[ΔF(x)²] under the input distribution.
+    #[serde(default)]
+    pub error_term: ErrorTerm,
 }
 
 impl NnConfig {
@@ -80,6 +90,8 @@ impl NnConfig {
             special: SpecialFns::Fast,
             min_samples: 3,
             seed,
+            propagation: PropagationMode::Diagonal,
+            error_term: ErrorTerm::AtMean,
         }
     }
 
@@ -192,7 +204,22 @@ impl Affine {
 struct NnTape {
     uid: u64,
     version: u64,
-    tape: PropTape,
+    n: usize,
+    mean: NetTape,
+    err: ErrorPart,
+}
+
+/// The error net's part of a prediction (normalised units).
+#[derive(Debug)]
+struct ErrorPart {
+    /// The normalised input means (the error net's input for [`ErrorTerm::AtMean`]).
+    mu: DMatrix<f64>,
+    /// ΔF(μ) or E[ΔF(x)], `out × n`.
+    mean: DMatrix<f64>,
+    /// What enters the covariance's diagonal, `out × n`.
+    var: DMatrix<f64>,
+    /// The error net's propagation tape ([`ErrorTerm::Expected`] with a tape only).
+    tape: Option<NetTape>,
 }
 
 /// The stochastic neural network (mean net + error net).
@@ -294,6 +321,16 @@ impl StochasticNn {
         self.config.special = fns;
     }
 
+    /// Chooses how later predictions propagate their input distribution.
+    pub fn set_propagation(&mut self, mode: PropagationMode) {
+        self.config.propagation = mode;
+    }
+
+    /// Chooses the error-net term of later predictions.
+    pub fn set_error_term(&mut self, term: ErrorTerm) {
+        self.config.error_term = term;
+    }
+
     /// The mean net (normalised units when standardising).
     pub fn mean_net(&self) -> &Mlp {
         &self.mean_net
@@ -355,6 +392,24 @@ impl StochasticNn {
         Ok(self.denormalise_mean(&y))
     }
 
+    /// Deterministic error-net prediction ΔF(x) for raw inputs (`in × n`; raw output
+    /// units, the predicted standard deviation of the noise around F(x)).
+    pub fn predict_error_deterministic(
+        &self,
+        x: &DMatrix<f64>,
+    ) -> Result<DMatrix<f64>, ModelError> {
+        self.ensure_ready()?;
+        let g = GaussianBatch::deterministic(x.clone());
+        let (mu, _) = self.normalise_inputs(&g)?;
+        let mut e = self.err_net.forward(&mu);
+        for mut col in e.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] *= self.norm_y.std[j];
+            }
+        }
+        Ok(e)
+    }
+
     /// Serialises the model with its samples (for the learner's checkpoints).
     pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
         io::encode(ModelKind::Nn, self.in_dim, self.out_dim, self)
@@ -370,12 +425,28 @@ impl StochasticNn {
         io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
     }
 
+    /// Serialises the model with its samples but without the optimisers' moving averages
+    /// (two thirds of an Adam checkpoint): it predicts identically, and its next retrain
+    /// starts the optimisers afresh (so it trains differently from the full checkpoint).
+    pub fn to_bytes_without_optimizer_state(&self) -> Result<Vec<u8>, ModelError> {
+        let mut c = self.clone();
+        c.opt_mean = OptimizerState::empty(c.opt_mean.config);
+        c.opt_err = OptimizerState::empty(c.opt_err.config);
+        for o in &mut c.fold_opts {
+            *o = OptimizerState::empty(o.config);
+        }
+        io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
+    }
+
     /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
         let (h, mut m): (io::Header, Self) = io::decode(bytes, ModelKind::Nn)?;
         m.check_decoded(h)?;
         m.mean_net.refresh();
         m.err_net.refresh();
+        for net in &mut m.fold_nets {
+            net.refresh();
+        }
         m.uid = new_uid();
         Ok(m)
     }
@@ -461,7 +532,7 @@ impl StochasticNn {
                 .any(|(net, opt)| {
                     net.validate().is_err()
                         || net.sizes() != self.mean_net.sizes()
-                        || !opt.fits(&net.param_lens())
+                        || !(opt.is_empty() || opt.fits(&net.param_lens()))
                 })
         {
             return Err(c(format!(
@@ -470,9 +541,8 @@ impl StochasticNn {
                 self.config.error_targets
             )));
         }
-        if !self.opt_mean.fits(&self.mean_net.param_lens())
-            || !self.opt_err.fits(&self.err_net.param_lens())
-        {
+        let fits = |o: &OptimizerState, net: &Mlp| o.is_empty() || o.fits(&net.param_lens());
+        if !fits(&self.opt_mean, &self.mean_net) || !fits(&self.opt_err, &self.err_net) {
             return Err(c("optimiser state does not fit the networks".into()));
         }
         Ok(())
@@ -544,23 +614,21 @@ impl StochasticNn {
     ) -> Result<(PredictionBatch, Option<NnTape>), ModelError> {
         self.ensure_ready()?;
         let (mu, cov) = self.normalise_inputs(inputs)?;
-        let prop = self.mean_net.propagate(
+        let prop = propagation::propagate(
+            &self.mean_net,
+            self.config.propagation,
             &mu,
             &cov,
             self.config.special,
             record.then_some(self.config.gradient),
         );
-        let err = self.err_net.forward(&mu);
+        let err = self.error_part(mu, &cov, record);
         let mean = self.denormalise_mean(&prop.mean);
         let ys = &self.norm_y.std;
-        let n = mu.ncols();
-        let mut covs = match &prop.last_var {
-            Some(u) => self.mean_net.output_covs(u),
-            None => vec![DMatrix::zeros(self.out_dim, self.out_dim); n],
-        };
+        let mut covs = prop.cov;
         for (i, c) in covs.iter_mut().enumerate() {
             for j in 0..self.out_dim {
-                c[(j, j)] += err[(j, i)] * err[(j, i)];
+                c[(j, j)] += err.var[(j, i)];
             }
             for j in 0..self.out_dim {
                 for k in 0..self.out_dim {
@@ -573,12 +641,95 @@ impl StochasticNn {
         {
             return Err(ModelError::Numerical("NN prediction is not finite".into()));
         }
-        let tape = prop.tape.map(|tape| NnTape {
+        let tape = prop.tape.map(|mean| NnTape {
             uid: self.uid,
             version: self.num_train,
-            tape,
+            n: err.mu.ncols(),
+            mean,
+            err,
         });
         Ok((PredictionBatch { mean, cov: covs }, tape))
+    }
+
+    /// The error net's contribution to the covariance for normalised inputs.
+    fn error_part(&self, mu: DMatrix<f64>, cov: &BatchCov, record: bool) -> ErrorPart {
+        match self.config.error_term {
+            ErrorTerm::AtMean => {
+                let e = self.err_net.forward(&mu);
+                ErrorPart {
+                    var: e.map(|x| x * x),
+                    mean: e,
+                    mu,
+                    tape: None,
+                }
+            }
+            ErrorTerm::Expected => {
+                let p = propagation::propagate(
+                    &self.err_net,
+                    self.config.propagation,
+                    &mu,
+                    cov,
+                    self.config.special,
+                    record.then_some(GradientMode::Exact),
+                );
+                let var = DMatrix::from_fn(self.out_dim, mu.ncols(), |j, i| {
+                    p.mean[(j, i)] * p.mean[(j, i)] + p.cov[i][(j, j)]
+                });
+                ErrorPart {
+                    var,
+                    mean: p.mean,
+                    mu,
+                    tape: p.tape,
+                }
+            }
+        }
+    }
+
+    /// The NN tape behind `tape`, if it was recorded by this model as it is now.
+    fn own_tape<'a>(&self, tape: &'a ModelTape) -> Result<&'a NnTape, ModelError> {
+        let t = tape
+            .0
+            .downcast_ref::<NnTape>()
+            .ok_or(ModelError::ForeignTape)?;
+        if t.uid != self.uid || t.version != self.num_train {
+            return Err(ModelError::ForeignTape);
+        }
+        Ok(t)
+    }
+
+    /// The error term's adjoints: ∂f/∂(normalised μ, Σ) from the adjoints of the
+    /// covariance's diagonal, `diag` (`out × n`, normalised units).
+    fn error_backward(
+        &self,
+        err: &ErrorPart,
+        diag: &DMatrix<f64>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let e_bar = err.mean.component_mul(diag) * 2.0;
+        match &err.tape {
+            None => {
+                let det = self.err_net.propagate(
+                    &err.mu,
+                    &BatchCov::Zero,
+                    self.config.special,
+                    Some(GradientMode::Exact),
+                );
+                let t = det
+                    .tape
+                    .ok_or_else(|| ModelError::Numerical("no error-net tape".into()))?;
+                let d = self.in_dim;
+                Ok(InputAdjoint {
+                    mean: self.err_net.vjp(&t, &e_bar),
+                    cov: vec![DMatrix::zeros(d, d); diag.ncols()],
+                })
+            }
+            Some(t) => {
+                let g: Vec<DMatrix<f64>> = diag
+                    .column_iter()
+                    .map(|c| DMatrix::from_diagonal(&c.into_owned()))
+                    .collect();
+                propagation::backward(&self.err_net, t, &e_bar, Some(&g))
+            }
+        }
     }
 
     /// The error net's targets (normalised) given the in-sample residuals (normalised);
@@ -898,34 +1049,13 @@ impl StochasticModel for StochasticNn {
         tape: &ModelTape,
         out_grad: &DMatrix<f64>,
     ) -> Result<DMatrix<f64>, ModelError> {
-        let t = tape
-            .0
-            .downcast_ref::<NnTape>()
-            .ok_or(ModelError::ForeignTape)?;
-        if t.uid != self.uid || t.version != self.num_train {
-            return Err(ModelError::ForeignTape);
-        }
-        if out_grad.nrows() != self.out_dim {
-            return Err(ModelError::Dimension {
-                what: "output gradient rows",
-                expected: self.out_dim,
-                got: out_grad.nrows(),
-            });
-        }
-        if out_grad.ncols() != t.tape.n {
-            return Err(ModelError::Dimension {
-                what: "output gradient columns",
-                expected: t.tape.n,
-                got: out_grad.ncols(),
-            });
-        }
-        let mut g = out_grad.clone();
-        for mut col in g.column_iter_mut() {
-            for j in 0..self.out_dim {
-                col[j] *= self.norm_y.std[j];
-            }
-        }
-        let mut r = self.mean_net.vjp(&t.tape, &g);
+        let t = self.own_tape(tape)?;
+        check_grad("output gradient", self.out_dim, t.n, out_grad)?;
+        let g = self.output_grad_to_normalised(out_grad);
+        let mut r = match &t.mean {
+            NetTape::Diagonal(pt) => self.mean_net.vjp(pt, &g),
+            other => propagation::backward(&self.mean_net, other, &g, None)?.mean,
+        };
         for mut col in r.column_iter_mut() {
             for j in 0..self.in_dim {
                 col[j] /= self.norm_x.std[j];
@@ -936,6 +1066,121 @@ impl StochasticModel for StochasticNn {
         }
         Ok(r)
     }
+
+    fn vjp_moments(
+        &self,
+        tape: &ModelTape,
+        mean_grad: &DMatrix<f64>,
+        cov_grad: Option<&[DMatrix<f64>]>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let t = self.own_tape(tape)?;
+        check_grad("output mean gradient", self.out_dim, t.n, mean_grad)?;
+        let g = self.output_grad_to_normalised(mean_grad);
+        let gs = match cov_grad {
+            Some(list) => Some(self.cov_grads_to_normalised(list, t.n)?),
+            None => None,
+        };
+        let mut adj = propagation::backward(&self.mean_net, &t.mean, &g, gs.as_deref())?;
+        if let Some(gs) = &gs {
+            let diag = DMatrix::from_fn(self.out_dim, t.n, |j, i| gs[i][(j, j)]);
+            let e = self.error_backward(&t.err, &diag)?;
+            adj.mean += e.mean;
+            for (a, b) in adj.cov.iter_mut().zip(e.cov) {
+                *a += b;
+            }
+        }
+        let xs = &self.norm_x.std;
+        for mut col in adj.mean.column_iter_mut() {
+            for j in 0..self.in_dim {
+                col[j] /= xs[j];
+            }
+        }
+        for c in &mut adj.cov {
+            for j in 0..self.in_dim {
+                for k in 0..self.in_dim {
+                    c[(j, k)] /= xs[j] * xs[k];
+                }
+            }
+        }
+        if adj
+            .mean
+            .iter()
+            .chain(adj.cov.iter().flatten())
+            .any(|x| !x.is_finite())
+        {
+            return Err(ModelError::Numerical(
+                "NN moment gradient is not finite".into(),
+            ));
+        }
+        Ok(adj)
+    }
+}
+
+impl StochasticNn {
+    /// ∂f/∂E[y] in raw units → normalised output units.
+    fn output_grad_to_normalised(&self, g: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut g = g.clone();
+        for mut col in g.column_iter_mut() {
+            for j in 0..self.out_dim {
+                col[j] *= self.norm_y.std[j];
+            }
+        }
+        g
+    }
+
+    /// ∂f/∂Cov[y] in raw units → normalised, symmetrised.
+    fn cov_grads_to_normalised(
+        &self,
+        list: &[DMatrix<f64>],
+        n: usize,
+    ) -> Result<Vec<DMatrix<f64>>, ModelError> {
+        if list.len() != n {
+            return Err(ModelError::Dimension {
+                what: "number of output covariance gradients",
+                expected: n,
+                got: list.len(),
+            });
+        }
+        let ys = &self.norm_y.std;
+        list.iter()
+            .map(|g| {
+                if g.shape() != (self.out_dim, self.out_dim) {
+                    return Err(ModelError::Dimension {
+                        what: "output covariance gradient size",
+                        expected: self.out_dim,
+                        got: g.nrows(),
+                    });
+                }
+                Ok(DMatrix::from_fn(self.out_dim, self.out_dim, |j, k| {
+                    0.5 * (g[(j, k)] + g[(k, j)]) * ys[j] * ys[k]
+                }))
+            })
+            .collect()
+    }
+}
+
+/// Checks the shape of an output gradient (`rows × cols`).
+fn check_grad(
+    what: &'static str,
+    rows: usize,
+    cols: usize,
+    g: &DMatrix<f64>,
+) -> Result<(), ModelError> {
+    if g.nrows() != rows {
+        return Err(ModelError::Dimension {
+            what,
+            expected: rows,
+            got: g.nrows(),
+        });
+    }
+    if g.ncols() != cols {
+        return Err(ModelError::Dimension {
+            what,
+            expected: cols,
+            got: g.ncols(),
+        });
+    }
+    Ok(())
 }
 
 impl OnlineModel for StochasticNn {
