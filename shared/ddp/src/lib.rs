@@ -11,7 +11,8 @@
 //! - [`DdpPlanner`]: multi-start projected gradient ascent with gradients from a backward
 //!   pass of vector-Jacobian products; every start is one column of one model batch;
 //! - [`GridSearch`], [`RandomSearch`], [`Cem`]: derivative-free baselines over the same
-//!   [`Evaluator`].
+//!   [`Evaluator`]; [`RefinedGrid`] (a dense grid refined around its best local maxima)
+//!   is the oracle on real models.
 //!
 //! ```no_run
 //! # use std::sync::Arc;
@@ -36,6 +37,7 @@ mod eval;
 pub mod expectation;
 mod linear;
 mod planner;
+mod refined;
 mod reward;
 mod search;
 
@@ -45,5 +47,6 @@ pub use eval::{BatchEvaluation, CovPropagation, EvalConfig, Evaluator, StateBatc
 pub use expectation::{ExpectationMethod, RewardMoments};
 pub use linear::LinearGaussianModel;
 pub use planner::{DdpConfig, DdpPlanner, Plan, PlanStats, StateDistribution, StepRule};
+pub use refined::{GridSurvey, RefinedGrid};
 pub use reward::{FnReward, QuadraticReward, Reward};
 pub use search::{Cem, GridSearch, RandomSearch};

@@ -67,6 +67,21 @@ impl GridSearch {
     /// Searches the grid with a prepared evaluator.
     pub fn search(&self, evaluator: &Evaluator<'_>) -> Result<Plan, DdpError> {
         let started = Instant::now();
+        let values = self.values(evaluator)?;
+        let (best, _) = best_of(&values)
+            .ok_or_else(|| DdpError::Numerical("no grid plan has a finite value".into()))?;
+        let stats = PlanStats {
+            starts: values.len(),
+            evaluations: values.len(),
+            batches: values.len().div_ceil(self.batch_size),
+            best_start: best,
+            ..PlanStats::default()
+        };
+        finish_plan(evaluator, &self.point(evaluator, best), stats, started)
+    }
+
+    /// Number of grid plans for `n_params` parameters, if within `max_plans`.
+    pub fn size(&self, n_params: usize) -> Result<usize, DdpError> {
         let g = self.points_per_dim;
         if g == 0 || self.batch_size == 0 {
             return Err(DdpError::Invalid {
@@ -74,53 +89,68 @@ impl GridSearch {
                 why: "points_per_dim and batch_size must be positive".into(),
             });
         }
-        let p = evaluator.n_params();
-        let total = u32::try_from(p)
+        u32::try_from(n_params)
             .ok()
             .and_then(|p| g.checked_pow(p))
             .filter(|t| *t <= self.max_plans)
             .ok_or_else(|| DdpError::Invalid {
                 what: "grid search",
-                why: format!("{g}^{p} plans exceed the limit of {}", self.max_plans),
-            })?;
+                why: format!(
+                    "{g}^{n_params} plans exceed the limit of {}",
+                    self.max_plans
+                ),
+            })
+    }
+
+    /// The grid coordinates of plan `index`: its mixed-radix digits, parameter 0
+    /// fastest.
+    pub fn digits(&self, n_params: usize, index: usize) -> Vec<usize> {
+        let g = self.points_per_dim.max(1);
+        let mut idx = index;
+        (0..n_params)
+            .map(|_| {
+                let d = idx % g;
+                idx /= g;
+                d
+            })
+            .collect()
+    }
+
+    /// The parameters of grid plan `index` (limits included; one point is the centre).
+    pub fn point(&self, evaluator: &Evaluator<'_>, index: usize) -> DVector<f64> {
         let (lo, hi) = evaluator.param_bounds();
-        let coord = |i: usize, k: usize| {
-            if g == 1 {
+        self.point_in(&lo, &hi, index)
+    }
+
+    fn point_in(&self, lo: &DVector<f64>, hi: &DVector<f64>, index: usize) -> DVector<f64> {
+        let g = self.points_per_dim;
+        let digits = self.digits(lo.len(), index);
+        DVector::from_fn(digits.len(), |i, _| {
+            if g <= 1 {
                 0.5 * (lo[i] + hi[i])
             } else {
-                lo[i] + (hi[i] - lo[i]) * (k as f64) / ((g - 1) as f64)
+                lo[i] + (hi[i] - lo[i]) * (digits[i] as f64) / ((g - 1) as f64)
             }
-        };
-        let mut stats = PlanStats {
-            starts: total,
-            ..PlanStats::default()
-        };
-        let mut best: Option<(f64, DVector<f64>)> = None;
+        })
+    }
+
+    /// `J` of every grid plan, by plan index (`-∞` where not finite).
+    pub fn values(&self, evaluator: &Evaluator<'_>) -> Result<Vec<f64>, DdpError> {
+        let p = evaluator.n_params();
+        let total = self.size(p)?;
+        let (lo, hi) = evaluator.param_bounds();
+        let mut values = Vec::with_capacity(total);
         let mut first = 0;
         while first < total {
             let n = self.batch_size.min(total - first);
-            let batch = DMatrix::from_fn(p, n, |i, j| {
-                // Mixed-radix digits of the plan index, parameter 0 fastest.
-                let mut idx = first + j;
-                for _ in 0..i {
-                    idx /= g;
-                }
-                coord(i, idx % g)
-            });
-            let eval = evaluator.evaluate(&batch)?;
-            stats.evaluations += n;
-            stats.batches += 1;
-            if let Some((j, v)) = best_of(&eval.value)
-                && best.as_ref().is_none_or(|(b, _)| v > *b)
-            {
-                best = Some((v, batch.column(j).into_owned()));
-                stats.best_start = first + j;
+            let mut batch = DMatrix::zeros(p, n);
+            for j in 0..n {
+                batch.set_column(j, &self.point_in(&lo, &hi, first + j));
             }
+            values.extend(evaluator.evaluate(&batch)?.value);
             first += n;
         }
-        let (_, params) =
-            best.ok_or_else(|| DdpError::Numerical("no grid plan has a finite value".into()))?;
-        finish_plan(evaluator, &params, stats, started)
+        Ok(values)
     }
 }
 

@@ -472,6 +472,49 @@ fn baselines_agree_on_two_peaks() {
 }
 
 #[test]
+fn refined_grid_reaches_the_analytic_optimum() {
+    // The coarse 11³ grid is 0.4 apart; its refinement (3 levels of 9³ grids shrinking
+    // 4× each) reaches the concave optimum to a 64th of that, and never does worse.
+    let p = analytic(0);
+    let coarse = GridSearch::new(11)
+        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
+        .unwrap();
+    let oracle = RefinedGrid {
+        grid: GridSearch::new(11),
+        cells: 4,
+        ..RefinedGrid::default()
+    };
+    let (plan, survey) = oracle
+        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
+        .unwrap();
+    let a = DVector::from_vec(vec![
+        plan.action(0).unwrap()[0],
+        plan.action(1).unwrap()[0],
+        plan.action(1).unwrap()[1],
+    ]);
+    let err = (&a - &p.a_star).amax();
+    println!(
+        "coarse J {:.8}, refined J {:.8}, J* {:.8}, |a − a*|∞ {err:.2e}",
+        coarse.value, plan.value, p.j_star
+    );
+    assert_eq!(survey.grid_best, coarse.value);
+    assert_eq!(survey.strict_maxima, 1);
+    assert!(plan.value >= coarse.value);
+    assert!(err <= 0.4 / 64.0, "{err}");
+    // One local maximum: one refined cell.
+    assert_eq!(plan.stats.evaluations, 11 * 11 * 11 + 3 * 9 * 9 * 9 + 1);
+    // On two peaks the refined narrow peak wins.
+    let (two, survey) = RefinedGrid {
+        grid: GridSearch::new(21),
+        ..RefinedGrid::default()
+    }
+    .plan(&two_peaks(), 0, &[0.0], EvalConfig::default())
+    .unwrap();
+    assert_eq!(survey.strict_maxima, 2);
+    assert!((two.action(0).unwrap()[0] - 0.8).abs() < 1e-3);
+}
+
+#[test]
 fn errors_are_returned() {
     let chain = two_peaks();
     let planner = DdpPlanner::default();
