@@ -2,6 +2,8 @@
 //! two-peak rewards and chains of trained stochastic NNs with the pouring dimensions.
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
+pub mod real;
+
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
