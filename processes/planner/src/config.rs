@@ -22,10 +22,18 @@ pub struct PlannerConfig {
     /// A stage is plannable once its model holds at least this many samples; until then
     /// actions are random in bounds (exploratory). Default 3 (the paper).
     pub min_samples: u64,
-    /// Uniform random starting points per plan. Default 16.
+    /// Starts of the gradient ascent taken from the screen (its best distinct plans;
+    /// uniform random ones when `screening` ≤ `random_starts`). Default 8
+    /// (`DdpConfig::default()`).
     pub random_starts: usize,
-    /// Candidates screened (one forward batch) to pick the random starts. Default 128.
+    /// Plans of the screen's regular grid over the action box (`⌊screening^(1/P)⌋` per
+    /// parameter). Default 4096.
     pub screening: usize,
+    /// Levels of the beam refinement of the screen (the step halves at each; 0: none).
+    /// Default 5.
+    pub refine_levels: usize,
+    /// Plans of the screen refined per level. Default 96.
+    pub refine_width: usize,
     /// Iteration cap of DDP. Default 100.
     pub max_iterations: usize,
     /// Best past episodes whose actions are added as starting points. Default 4.
@@ -42,15 +50,18 @@ pub struct PlannerConfig {
 
 impl Default for PlannerConfig {
     fn default() -> Self {
+        let ddp = tasklevel_ddp::DdpConfig::default();
         Self {
             seed: 1,
             feature_set: "compact".into(),
             lock_step: true,
             lock_step_timeout_ms: 120_000,
             min_samples: 3,
-            random_starts: 16,
-            screening: 128,
-            max_iterations: 100,
+            random_starts: ddp.random_starts,
+            screening: ddp.screening,
+            refine_levels: ddp.refine.levels,
+            refine_width: ddp.refine.width,
+            max_iterations: ddp.max_iterations,
             past_starts: 4,
             kappa: 0.0,
             bounds: ActionBounds::default(),
@@ -80,6 +91,9 @@ impl PlannerConfig {
         if self.max_iterations == 0 {
             anyhow::bail!("planner config max_iterations must be at least 1");
         }
+        if self.refine_levels > 30 {
+            anyhow::bail!("planner config refine_levels must be at most 30");
+        }
         self.bounds
             .validate()
             .map_err(|e| anyhow::anyhow!("planner config {e}"))?;
@@ -90,6 +104,30 @@ impl PlannerConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn search_defaults_follow_the_ddp_planner() -> anyhow::Result<()> {
+        let (c, d) = (
+            PlannerConfig::default(),
+            tasklevel_ddp::DdpConfig::default(),
+        );
+        assert_eq!(
+            (c.random_starts, c.screening),
+            (d.random_starts, d.screening)
+        );
+        assert_eq!(
+            (c.refine_levels, c.refine_width),
+            (d.refine.levels, d.refine.width)
+        );
+        assert_eq!(c.max_iterations, d.max_iterations);
+        let c: PlannerConfig = toml::from_str("refine_levels = 0\nrefine_width = 10\n")?;
+        c.validate()?;
+        assert_eq!((c.refine_levels, c.refine_width), (0, 10));
+        let c: PlannerConfig = toml::from_str("refine_levels = 31\n")?;
+        let e = c.validate().expect_err("too many levels");
+        assert!(e.to_string().contains("refine_levels"), "{e}");
+        Ok(())
+    }
 
     #[test]
     fn bounds_are_read_from_a_table_and_checked() -> anyhow::Result<()> {

@@ -9,7 +9,9 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use tasklevel_ddp::{Actions, Bounds, Chain, DdpConfig, DdpPlanner, EvalConfig, QuadraticReward};
+use tasklevel_ddp::{
+    Actions, Bounds, Chain, DdpConfig, DdpPlanner, EvalConfig, QuadraticReward, Refinement,
+};
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
     ActionVec, EpisodeSummary, Header, MAX_STAGES, ModelUpdate, PLAN_FLAG_EXPLORE,
@@ -307,6 +309,10 @@ impl PlannerCore {
             },
             random_starts: self.config.random_starts,
             screening: self.config.screening,
+            refine: Refinement {
+                levels: self.config.refine_levels,
+                width: self.config.refine_width,
+            },
             max_iterations: self.config.max_iterations,
             seed: req.seed as u64,
             ..DdpConfig::default()

@@ -3,12 +3,13 @@
 //! hit) and the time per plan, summarised per net size and stage.
 //!
 //! ```text
-//! real_planner [--rebuilt] [--only SUBSTRING] [--seeds N] [--quiet] [KEY=VALUE ...]
+//! real_planner [--rebuilt] [--only SUBSTRING] [--seeds N] [--quiet] [--baseline] [KEY=VALUE ...]
 //! ```
 //!
 //! `--rebuilt` also loads the fixtures whose models are rebuilt by training (the 3×200
-//! chain: slow); `--seeds N` plans with planner seeds 0..N; KEY=VALUE sets a
-//! `DdpConfig` field (see `set` below).
+//! chain: slow); `--seeds N` plans with planner seeds 0..N; `--baseline` starts from the
+//! configuration the planner had before the global screen (16 starts screened from
+//! 128); KEY=VALUE sets a `DdpConfig` field (see `set` below).
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 #[path = "../tests/common/mod.rs"]
@@ -18,7 +19,7 @@ use common::real::*;
 use common::relative_gap;
 use std::collections::BTreeMap;
 use std::time::Duration;
-use tasklevel_ddp::{DdpConfig, DdpPlanner};
+use tasklevel_ddp::{DdpConfig, DdpPlanner, Refinement};
 
 fn set(cfg: &mut DdpConfig, key: &str, value: &str) -> Result<(), Error> {
     match key {
@@ -28,6 +29,8 @@ fn set(cfg: &mut DdpConfig, key: &str, value: &str) -> Result<(), Error> {
         "fd_starts" => cfg.fd_starts = value.parse()?,
         "fd_step" => cfg.fd_step = value.parse()?,
         "threads" => cfg.eval.threads = value.parse()?,
+        "refine_levels" => cfg.refine.levels = value.parse()?,
+        "refine_width" => cfg.refine.width = value.parse()?,
         "screening_distance" => cfg.screening_distance = value.parse()?,
         _ => return Err(format!("unknown key {key}").into()),
     }
@@ -52,6 +55,12 @@ fn main() -> Result<(), Error> {
             .and_then(|i| args.get(i + 1))
     };
     let mut cfg = DdpConfig::default();
+    if flag("--baseline") {
+        cfg.random_starts = 16;
+        cfg.screening = 128;
+        cfg.screening_distance = 0.1;
+        cfg.refine = Refinement::none();
+    }
     for kv in args.iter().filter(|a| a.contains('=')) {
         let (k, v) = kv.split_once('=').ok_or("KEY=VALUE")?;
         set(&mut cfg, k, v)?;

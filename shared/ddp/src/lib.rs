@@ -8,7 +8,8 @@
 //! observed state, the planners maximise
 //! `J = Σ_{k>n} E[R_k(x_k)] + κ·Σ_{k>n} std R_k(x_k)` over the remaining actions:
 //!
-//! - [`DdpPlanner`]: multi-start projected gradient ascent with gradients from a backward
+//! - [`DdpPlanner`]: a batched screen of the action box (a grid refined by a beam
+//!   search), then multi-start projected gradient ascent with gradients from a backward
 //!   pass of vector-Jacobian products; every start is one column of one model batch;
 //! - [`GridSearch`], [`RandomSearch`], [`Cem`]: derivative-free baselines over the same
 //!   [`Evaluator`]; [`RefinedGrid`] (a dense grid refined around its best local maxima)
@@ -46,7 +47,9 @@ pub use error::DdpError;
 pub use eval::{BatchEvaluation, CovPropagation, EvalConfig, Evaluator, StateBatch};
 pub use expectation::{ExpectationMethod, RewardMoments};
 pub use linear::LinearGaussianModel;
-pub use planner::{DdpConfig, DdpPlanner, Plan, PlanStats, StateDistribution, StepRule};
+pub use planner::{
+    DdpConfig, DdpPlanner, Plan, PlanStats, Refinement, StateDistribution, StepRule,
+};
 pub use refined::{GridSurvey, RefinedGrid};
 pub use reward::{FnReward, QuadraticReward, Reward};
 pub use search::{Cem, GridSearch, RandomSearch};

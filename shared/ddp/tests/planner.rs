@@ -253,7 +253,7 @@ fn multistart_finds_narrow_higher_peak() {
     // quarter of the seeds, k starts in about 1 − 0.73^k (8: ~0.9, 16: ~0.99).
     let single = rate(1);
     let multi = rate(16);
-    // The default configuration (16 starts screened from 128 candidates).
+    // The default configuration (a screen of 4096 grid plans refined by a beam search).
     let mut hits = 0;
     for seed in 0..seeds {
         let cfg = DdpConfig {

@@ -1,5 +1,5 @@
-//! The planner's settings: the update rule of the gradient ascent, the screen of
-//! starting points, the stopping rules.
+//! The planner's settings: the update rule of the gradient ascent, the global screen
+//! and its refinement, the stopping rules.
 
 use crate::error::DdpError;
 use crate::eval::EvalConfig;
@@ -83,15 +83,19 @@ pub struct DdpConfig {
     pub eval: EvalConfig,
     /// The update rule. Default: [`StepRule::quasi_newton`].
     pub step: StepRule,
-    /// Uniform random starts added to the caller's warm starts. Default 16.
+    /// Starts added to the caller's warm starts: the screen's best plans, or uniform
+    /// random points without a screen. Default 8.
     pub random_starts: usize,
-    /// When larger than `random_starts`: draw this many uniform candidates, evaluate
-    /// them in one forward batch and start from the best `random_starts` of them.
-    /// Default 128.
+    /// When larger than `random_starts`: screen a regular grid of at most this many
+    /// plans over the action box (`⌊screening^(1/P)⌋` points per parameter, limits
+    /// included) in forward batches, refine it (`refine`), and start from the best
+    /// `random_starts` plans it evaluated. Default 4096.
     pub screening: usize,
-    /// Screened starts are kept at least this far apart (∞-norm in normalised units)
-    /// while enough candidates allow. Default 0.1.
+    /// Starts taken from the screen are at least this far apart (∞-norm, normalised
+    /// units) while enough plans allow. Default 0.02.
     pub screening_distance: f64,
+    /// The beam refinement of the screen. Default: 5 levels of width 96.
+    pub refine: Refinement,
     /// Iteration cap (each iteration is one batched forward and backward pass).
     /// Default 100.
     pub max_iterations: usize,
@@ -133,9 +137,13 @@ impl Default for DdpConfig {
         Self {
             eval: EvalConfig::default(),
             step: StepRule::quasi_newton(),
-            random_starts: 16,
-            screening: 128,
-            screening_distance: 0.1,
+            random_starts: 8,
+            screening: 4096,
+            screening_distance: 0.02,
+            refine: Refinement {
+                levels: 5,
+                width: 96,
+            },
             max_iterations: 100,
             step_tolerance: 1e-9,
             gradient_tolerance: 1e-12,
@@ -156,6 +164,7 @@ impl DdpConfig {
     pub fn fixed_work(mut self, starts: usize, iterations: usize) -> Self {
         self.random_starts = starts;
         self.screening = 0;
+        self.refine = Refinement::none();
         self.max_iterations = iterations;
         self.step_tolerance = 0.0;
         self.gradient_tolerance = 0.0;
@@ -163,6 +172,31 @@ impl DdpConfig {
         self.fd_step = 0.0;
         self.fixed_work = true;
         self
+    }
+}
+
+/// The beam refinement of the screen: on each of `levels` levels the step halves and
+/// the `width` best plans evaluated so far get their grid neighbours at the new step
+/// evaluated (the `3^P − 1` surrounding points up to 4 parameters, the `2P` along the
+/// axes beyond). On learned models `J` has many narrow local maxima (hundreds on a 41³
+/// grid, basins a few hundredths of the range wide), and which one a gradient ascent
+/// climbs depends on where it starts to within a fraction of the screen's step; the
+/// beam spends the evaluations of a dense grid only where the plans are good.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Refinement {
+    /// Levels (0: the starts come from the screen's grid itself; at most 30).
+    pub levels: usize,
+    /// Plans refined per level.
+    pub width: usize,
+}
+
+impl Refinement {
+    /// No refinement.
+    pub fn none() -> Self {
+        Self {
+            levels: 0,
+            width: 0,
+        }
     }
 }
 
@@ -217,6 +251,9 @@ pub(crate) fn validate(cfg: &DdpConfig) -> Result<(), DdpError> {
     }
     if !(cfg.fd_step >= 0.0 && cfg.fd_step < 0.5) {
         return bad("fd_step must be in [0, 0.5)");
+    }
+    if cfg.refine.levels > 30 {
+        return bad("the refinement has at most 30 levels");
     }
     if !(cfg.screening_distance >= 0.0 && cfg.screening_distance.is_finite()) {
         return bad("screening_distance must be finite and ≥ 0");

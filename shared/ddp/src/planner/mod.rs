@@ -1,11 +1,14 @@
-//! The stochastic DDP planner (DESIGN §3.4): multi-start projected gradient ascent over
-//! the actions of the remaining stages, every start one column of a single model batch.
+//! The stochastic DDP planner (DESIGN §3.4): a batched screen of the whole action box
+//! (a regular grid refined by a beam search), then multi-start projected gradient
+//! ascent from its best plans with gradients from the backward pass, every start one
+//! column of a single model batch.
 //!
 //! Actions are optimised in normalised coordinates `u = (a − lower)/(upper − lower)`
 //! in `[0, 1]`, so that step sizes and tolerances do not depend on action units. Each
 //! iteration evaluates one trial point per active start (one batched forward pass with
 //! tape and one batched backward pass) and lets each start accept or reject its trial.
 
+mod beam;
 mod config;
 mod fd;
 mod local;
@@ -15,7 +18,7 @@ mod starts;
 mod step;
 mod unit;
 
-pub use config::{DdpConfig, StepRule};
+pub use config::{DdpConfig, Refinement, StepRule};
 pub(crate) use plan::finish_plan;
 pub use plan::{Plan, PlanStats, StateDistribution};
 pub(crate) use starts::initial_points;
@@ -48,7 +51,8 @@ impl DdpPlanner {
 
     /// Plans the actions of stages `stage..N` from the observed `x` (the state
     /// `x_stage`), starting from the caller's `warm_starts` (e.g. the best past
-    /// episodes' actions, indexed by absolute stage) and `random_starts` uniform ones.
+    /// episodes' actions, indexed by absolute stage) and the screen's `random_starts`
+    /// best plans.
     pub fn plan(
         &self,
         chain: &Chain,

@@ -133,9 +133,13 @@ pub struct RealFixture {
     pub chain: Chain,
 }
 
-/// `tests/data/real` of this crate.
+/// `tests/data/real` of this crate, or the directory `TASKLEVEL_DDP_FIXTURES` names
+/// (fixtures kept outside the repository, e.g. a held-out set).
 pub fn fixtures_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/real")
+    match std::env::var_os("TASKLEVEL_DDP_FIXTURES") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/real"),
+    }
 }
 
 /// The fixture directories (every subdirectory holding a `chain.toml`), sorted.
