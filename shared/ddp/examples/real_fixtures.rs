@@ -169,8 +169,35 @@ fn make(args: &[String]) -> Result<(), Error> {
     };
     file.write(&dir, HEADER)?;
     let mut file = FixtureFile::read(&dir)?;
+    if file.is_rebuilt() {
+        compare_rebuilt(&dir, &file, Path::new(models))?;
+    }
     file.states = oracle(&dir, &file, states)?;
     file.write(&dir, HEADER)
+}
+
+/// Checks that the models rebuilt from the stored transitions are the run's own: the
+/// same bytes as the checkpoints in `models`.
+fn compare_rebuilt(dir: &Path, file: &FixtureFile, models: &Path) -> Result<(), Error> {
+    let t = Instant::now();
+    let rebuilt = rebuilt_models(dir, file)?;
+    for (n, m) in rebuilt.iter().enumerate() {
+        let path = models.join(format!("stage-{n}.model"));
+        let want = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        if tasklevel_models::OnlineModel::to_bytes(m)? != want {
+            return Err(format!(
+                "the rebuilt stage {n} model differs from {}",
+                path.display()
+            )
+            .into());
+        }
+    }
+    println!(
+        "{}: rebuilt models identical to the checkpoints ({:.1?})",
+        file.name,
+        t.elapsed()
+    );
+    Ok(())
 }
 
 /// The oracle's answer for every state.

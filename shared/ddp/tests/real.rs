@@ -86,3 +86,16 @@ fn plans_on_real_models_are_deterministic() {
         assert_eq!(a.stats.evaluations, p.stats.evaluations);
     }
 }
+
+/// Every fixture, the 3×200 chain among them: its models are rebuilt by online
+/// training on the run's transitions (its checkpoints are 4 MB each), which takes a
+/// minute or more on two loaded cores.
+#[test]
+#[ignore = "rebuilds a 3×200 chain by training (~1 min) and plans with it; run with --ignored"]
+fn default_planner_on_every_fixture_with_the_rebuilt_3x200_chain() {
+    let fixtures = load_all(true).unwrap();
+    assert!(fixtures.iter().any(|f| f.file.is_rebuilt()));
+    let [s0, s1] = hit_rates(&fixtures, &DdpConfig::default());
+    let (hits, n) = (s0.0 + s1.0, s0.1 + s1.1);
+    assert!(hits as f64 >= 0.95 * n as f64, "{hits} of {n}");
+}

@@ -26,10 +26,10 @@ pub struct FixtureFile {
     /// The end reward `−Σ weight_i (x_i − target_i)²`.
     pub reward: RewardSpec,
     /// Stage model files in this directory (`stage-<n>.model`), or empty with `rebuild`.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub model_files: Vec<String>,
     /// Rebuild the models by online training on recorded transitions instead.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rebuild: Option<Rebuild>,
     /// The oracle's settings.
     pub oracle: OracleSpec,
@@ -180,7 +180,10 @@ impl RealFixture {
     pub fn load(dir: &Path) -> Result<Self, Error> {
         let file = FixtureFile::read(dir)?;
         let models = match &file.rebuild {
-            Some(r) => rebuild_models(dir, &file, r)?,
+            Some(_) => rebuilt_models(dir, &file)?
+                .into_iter()
+                .map(|m| Arc::new(m) as Arc<dyn StochasticModel>)
+                .collect(),
             None => file
                 .model_files
                 .iter()
@@ -324,25 +327,23 @@ pub fn read_transitions(path: &Path) -> Result<Vec<(u64, Sample)>, Error> {
     Ok(out)
 }
 
-fn rebuild_models(
-    dir: &Path,
-    file: &FixtureFile,
-    r: &Rebuild,
-) -> Result<Vec<Arc<dyn StochasticModel>>, Error> {
+/// The stage models of a `rebuild` fixture, trained as the learner trains them (one
+/// thread per stage: the trainings are independent).
+pub fn rebuilt_models(dir: &Path, file: &FixtureFile) -> Result<Vec<StochasticNn>, Error> {
+    let r = file.rebuild.as_ref().ok_or("the fixture has model files")?;
     let samples = read_transitions(&dir.join(&r.transitions))?;
-    let n_stages = file.state_dims.len() - 1;
-    let mut out: Vec<Arc<dyn StochasticModel>> = Vec::with_capacity(n_stages);
-    for n in 0..n_stages {
+    let train = |n: usize| -> Result<StochasticNn, Error> {
         let da = file
             .actions
             .iter()
             .find(|a| a.stage == n)
             .map_or(0, |a| a.lower.len());
         let (din, dout) = (file.state_dims[n] + da, file.state_dims[n + 1]);
+        let seed = r.seed * 1000 + n as u64;
         let cfg = nn_config(
             &file.source.preset,
             &file.source.error_targets,
-            r.seed * 1000 + n as u64,
+            seed,
             r.min_samples,
         )?;
         let mut nn = StochasticNn::new(din, dout, cfg)?;
@@ -351,9 +352,21 @@ fn rebuild_models(
                 nn.update(x, y)?;
             }
         }
-        out.push(Arc::new(nn));
-    }
-    Ok(out)
+        Ok(nn)
+    };
+    let train = &train;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..file.state_dims.len() - 1)
+            .map(|n| scope.spawn(move || train(n)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| Error::from("a training thread panicked"))?
+            })
+            .collect()
+    })
 }
 
 /// The flat plan of `s` as a column.

@@ -41,6 +41,7 @@ fixture fast-blend-s1-e60 "$RUNS/fast-blend-seed1" 60 50:6
 fixture fast-in-sample-s2-e60 "$RUNS/fast-in-sample-seed2" 60 50:6
 fixture fast-in-sample-s3-e15 "$RUNS/fast-in-sample-seed3" 15 15:6
 fixture fast-prequential-s4-e15 "$RUNS/fast-prequential-seed4" 15 15:6
+fixture online-in-sample-s1-e60 "$RUNS/online-in-sample-seed1" 60 54:6 --rebuild
 if [ -n "$REDUNDANT" ]; then
     fixture redundant-fast-in-sample-s1-e60 "$REDUNDANT" 60 50:4
 fi
