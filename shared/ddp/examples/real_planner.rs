@@ -3,13 +3,13 @@
 //! hit) and the time per plan, summarised per net size and stage.
 //!
 //! ```text
-//! real_planner [--rebuilt] [--only SUBSTRING] [--seeds N] [--quiet] [--baseline] [KEY=VALUE ...]
+//! real_planner [--rebuilt] [--only SUBSTRING] [--seeds N] [--quiet] [KEY=VALUE ...]
 //! ```
 //!
 //! `--rebuilt` also loads the fixtures whose models are rebuilt by training (the 3×200
-//! chain: slow); `--seeds N` plans with planner seeds 0..N; `--baseline` starts from the
-//! configuration the planner had before the global screen (16 starts screened from
-//! 128); KEY=VALUE sets a `DdpConfig` field (see `set` below).
+//! chain: slow); `--seeds N` plans with planner seeds 0..N; KEY=VALUE sets a
+//! `DdpConfig` field (see `set` below). `TASKLEVEL_DDP_FIXTURES=DIR` reads the
+//! fixtures of another directory.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 #[path = "../tests/common/mod.rs"]
@@ -19,7 +19,7 @@ use common::real::*;
 use common::relative_gap;
 use std::collections::BTreeMap;
 use std::time::Duration;
-use tasklevel_ddp::{DdpConfig, DdpPlanner, Refinement};
+use tasklevel_ddp::{DdpConfig, DdpPlanner};
 
 fn set(cfg: &mut DdpConfig, key: &str, value: &str) -> Result<(), Error> {
     match key {
@@ -55,12 +55,6 @@ fn main() -> Result<(), Error> {
             .and_then(|i| args.get(i + 1))
     };
     let mut cfg = DdpConfig::default();
-    if flag("--baseline") {
-        cfg.random_starts = 16;
-        cfg.screening = 128;
-        cfg.screening_distance = 0.1;
-        cfg.refine = Refinement::none();
-    }
     for kv in args.iter().filter(|a| a.contains('=')) {
         let (k, v) = kv.split_once('=').ok_or("KEY=VALUE")?;
         set(&mut cfg, k, v)?;

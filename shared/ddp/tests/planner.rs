@@ -114,6 +114,15 @@ fn analytic(seed: u64) -> Analytic {
     }
 }
 
+/// The plan's actions (a0, a1) of the analytic chain as one vector.
+fn flat(plan: &Plan) -> DVector<f64> {
+    DVector::from_vec(vec![
+        plan.action(0).unwrap()[0],
+        plan.action(1).unwrap()[0],
+        plan.action(1).unwrap()[1],
+    ])
+}
+
 #[test]
 fn analytic_chain_optimum_found() {
     for seed in 0..5 {
@@ -121,11 +130,7 @@ fn analytic_chain_optimum_found() {
         let plan = DdpPlanner::default()
             .plan(&p.chain, 0, p.x0.as_slice(), &[])
             .unwrap();
-        let a = DVector::from_vec(vec![
-            plan.action(0).unwrap()[0],
-            plan.action(1).unwrap()[0],
-            plan.action(1).unwrap()[1],
-        ]);
+        let a = flat(&plan);
         let err = (&a - &p.a_star).amax();
         println!(
             "seed {seed}: |a − a*|∞ = {err:.2e}, J = {:.10}, J* = {:.10}, iterations {}",
@@ -487,11 +492,7 @@ fn refined_grid_reaches_the_analytic_optimum() {
     let (plan, survey) = oracle
         .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
         .unwrap();
-    let a = DVector::from_vec(vec![
-        plan.action(0).unwrap()[0],
-        plan.action(1).unwrap()[0],
-        plan.action(1).unwrap()[1],
-    ]);
+    let a = flat(&plan);
     let err = (&a - &p.a_star).amax();
     println!(
         "coarse J {:.8}, refined J {:.8}, J* {:.8}, |a − a*|∞ {err:.2e}",

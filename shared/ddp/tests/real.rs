@@ -1,6 +1,6 @@
-//! The planner on real learned models (`tests/data/real`): stage checkpoints of real
-//! learning runs and real observed states, against the refined 41³ grid whose values
-//! the fixtures store. A plan hits when `J ≥ J_ref − 0.01·|J_ref|`.
+//! The planner on real learned models (`tests/data/real`: stage checkpoints and
+//! observed states of real learning runs) against the refined 41³ grid whose values the
+//! fixtures store; a plan hits when `J ≥ J_ref − 0.01·|J_ref|`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;

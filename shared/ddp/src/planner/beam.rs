@@ -1,8 +1,5 @@
 //! The screen's search: a regular grid over the action box, then a beam refinement that
 //! evaluates the grid neighbours of the best plans seen so far at halving steps.
-//!
-//! Points live on the finest lattice of the search (the coarse grid subdivided
-//! `levels` times), as integer coordinates, so that a plan is never evaluated twice.
 
 use super::plan::PlanStats;
 use super::unit::UnitBox;
@@ -30,8 +27,9 @@ pub(super) struct BeamSearch {
     pub(super) levels: usize,
 }
 
-/// Every plan the search evaluated: lattice points (unit coordinates times `scale`)
-/// and values.
+/// Every plan the search evaluated: lattice points and values. Points live on the
+/// finest lattice of the search (the coarse grid subdivided `levels` times) as integer
+/// coordinates (unit coordinates times `scale`), so that no plan is evaluated twice.
 #[derive(Debug, Clone, Default)]
 pub(super) struct Pool {
     lattice: Vec<Vec<i64>>,
