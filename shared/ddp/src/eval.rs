@@ -257,6 +257,19 @@ impl<'a> Evaluator<'a> {
         Ok(self.split(params, false)?.0)
     }
 
+    /// `J` of every column of `params`, evaluated in forward batches of at most
+    /// `batch_size` columns (memory stays bounded for large screens and grids).
+    pub fn values(&self, params: &DMatrix<f64>, batch_size: usize) -> Result<Vec<f64>, DdpError> {
+        let mut values = Vec::with_capacity(params.ncols());
+        let mut first = 0;
+        while first < params.ncols() {
+            let n = batch_size.max(1).min(params.ncols() - first);
+            values.extend(self.evaluate(&params.columns(first, n).into_owned())?.value);
+            first += n;
+        }
+        Ok(values)
+    }
+
     /// Evaluates a batch and returns `∂J/∂params` (`P × S`) from the backward pass.
     pub fn evaluate_with_gradient(
         &self,

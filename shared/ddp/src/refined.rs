@@ -102,7 +102,7 @@ impl RefinedGrid {
                     batch.set_column(k * offsets.len() + t, &q);
                 }
             }
-            let value = evaluate_in_batches(evaluator, &batch, self.grid.batch_size)?;
+            let value = evaluator.values(&batch, self.grid.batch_size)?;
             stats.evaluations += batch.ncols();
             stats.batches += batch.ncols().div_ceil(self.grid.batch_size);
             for (k, (c, v)) in centres.iter_mut().enumerate() {
@@ -141,26 +141,6 @@ impl RefinedGrid {
             })
             .collect()
     }
-}
-
-/// `J` of the columns of `batch`, evaluated `batch_size` columns at a time.
-fn evaluate_in_batches(
-    evaluator: &Evaluator<'_>,
-    batch: &DMatrix<f64>,
-    batch_size: usize,
-) -> Result<Vec<f64>, DdpError> {
-    let mut value = Vec::with_capacity(batch.ncols());
-    let mut first = 0;
-    while first < batch.ncols() {
-        let n = batch_size.max(1).min(batch.ncols() - first);
-        value.extend(
-            evaluator
-                .evaluate(&batch.columns(first, n).into_owned())?
-                .value,
-        );
-        first += n;
-    }
-    Ok(value)
 }
 
 /// The grid plans no neighbour (in the 3^P − 1 surrounding cells) beats, best first, as

@@ -139,18 +139,11 @@ impl GridSearch {
         let p = evaluator.n_params();
         let total = self.size(p)?;
         let (lo, hi) = evaluator.param_bounds();
-        let mut values = Vec::with_capacity(total);
-        let mut first = 0;
-        while first < total {
-            let n = self.batch_size.min(total - first);
-            let mut batch = DMatrix::zeros(p, n);
-            for j in 0..n {
-                batch.set_column(j, &self.point_in(&lo, &hi, first + j));
-            }
-            values.extend(evaluator.evaluate(&batch)?.value);
-            first += n;
+        let mut plans = DMatrix::zeros(p, total);
+        for j in 0..total {
+            plans.set_column(j, &self.point_in(&lo, &hi, j));
         }
-        Ok(values)
+        evaluator.values(&plans, self.batch_size)
     }
 }
 

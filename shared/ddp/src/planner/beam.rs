@@ -68,15 +68,11 @@ impl Pool {
     ) -> Result<(), DdpError> {
         let first = self.len();
         self.lattice.extend(lattice);
-        for start in (first..self.lattice.len()).step_by(BATCH) {
-            let end = (start + BATCH).min(self.lattice.len());
-            let us: Vec<DVector<f64>> = (start..end).map(|i| self.point(i)).collect();
-            let refs: Vec<&DVector<f64>> = us.iter().collect();
-            self.values
-                .extend(evaluator.evaluate(&unit.to_params(&refs))?.value);
-            stats.evaluations += end - start;
-            stats.batches += 1;
-        }
+        let us: Vec<DVector<f64>> = (first..self.lattice.len()).map(|i| self.point(i)).collect();
+        let params = unit.to_params(&us.iter().collect::<Vec<_>>());
+        self.values.extend(evaluator.values(&params, BATCH)?);
+        stats.evaluations += us.len();
+        stats.batches += us.len().div_ceil(BATCH);
         Ok(())
     }
 }

@@ -2,7 +2,7 @@
 //! learning run produced, real observed states, and the oracle's value for each state.
 #![allow(dead_code)]
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -367,9 +367,4 @@ pub fn rebuilt_models(dir: &Path, file: &FixtureFile) -> Result<Vec<StochasticNn
             })
             .collect()
     })
-}
-
-/// The flat plan of `s` as a column.
-pub fn column(p: &[f64]) -> DVector<f64> {
-    DVector::from_column_slice(p)
 }
