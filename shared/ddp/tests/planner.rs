@@ -114,6 +114,15 @@ fn analytic(seed: u64) -> Analytic {
     }
 }
 
+/// The plan's actions (a0, a1) of the analytic chain as one vector.
+fn flat(plan: &Plan) -> DVector<f64> {
+    DVector::from_vec(vec![
+        plan.action(0).unwrap()[0],
+        plan.action(1).unwrap()[0],
+        plan.action(1).unwrap()[1],
+    ])
+}
+
 #[test]
 fn analytic_chain_optimum_found() {
     for seed in 0..5 {
@@ -121,11 +130,7 @@ fn analytic_chain_optimum_found() {
         let plan = DdpPlanner::default()
             .plan(&p.chain, 0, p.x0.as_slice(), &[])
             .unwrap();
-        let a = DVector::from_vec(vec![
-            plan.action(0).unwrap()[0],
-            plan.action(1).unwrap()[0],
-            plan.action(1).unwrap()[1],
-        ]);
+        let a = flat(&plan);
         let err = (&a - &p.a_star).amax();
         println!(
             "seed {seed}: |a − a*|∞ = {err:.2e}, J = {:.10}, J* = {:.10}, iterations {}",
@@ -253,7 +258,7 @@ fn multistart_finds_narrow_higher_peak() {
     // quarter of the seeds, k starts in about 1 − 0.73^k (8: ~0.9, 16: ~0.99).
     let single = rate(1);
     let multi = rate(16);
-    // The default configuration (16 starts screened from 128 candidates).
+    // The default configuration (a screen of 4096 grid plans refined by a beam search).
     let mut hits = 0;
     for seed in 0..seeds {
         let cfg = DdpConfig {
@@ -469,6 +474,45 @@ fn baselines_agree_on_two_peaks() {
     .unwrap();
     assert!((ddp.action(0).unwrap()[0] - 0.8).abs() < 1e-6);
     assert_eq!(ddp.stats.starts, 1);
+}
+
+#[test]
+fn refined_grid_reaches_the_analytic_optimum() {
+    // The coarse 11³ grid is 0.4 apart; its refinement (3 levels of 9³ grids shrinking
+    // 4× each) reaches the concave optimum to a 64th of that, and never does worse.
+    let p = analytic(0);
+    let coarse = GridSearch::new(11)
+        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
+        .unwrap();
+    let oracle = RefinedGrid {
+        grid: GridSearch::new(11),
+        cells: 4,
+        ..RefinedGrid::default()
+    };
+    let (plan, survey) = oracle
+        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
+        .unwrap();
+    let a = flat(&plan);
+    let err = (&a - &p.a_star).amax();
+    println!(
+        "coarse J {:.8}, refined J {:.8}, J* {:.8}, |a − a*|∞ {err:.2e}",
+        coarse.value, plan.value, p.j_star
+    );
+    assert_eq!(survey.grid_best, coarse.value);
+    assert_eq!(survey.strict_maxima, 1);
+    assert!(plan.value >= coarse.value);
+    assert!(err <= 0.4 / 64.0, "{err}");
+    // One local maximum: one refined cell.
+    assert_eq!(plan.stats.evaluations, 11 * 11 * 11 + 3 * 9 * 9 * 9 + 1);
+    // On two peaks the refined narrow peak wins.
+    let (two, survey) = RefinedGrid {
+        grid: GridSearch::new(21),
+        ..RefinedGrid::default()
+    }
+    .plan(&two_peaks(), 0, &[0.0], EvalConfig::default())
+    .unwrap();
+    assert_eq!(survey.strict_maxima, 2);
+    assert!((two.action(0).unwrap()[0] - 0.8).abs() < 1e-3);
 }
 
 #[test]
