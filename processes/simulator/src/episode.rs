@@ -351,7 +351,9 @@ type RunOutput = (
     StopReason,
 );
 
-/// Minimum height of the source cup above the table while tipping, m.
+/// Minimum height of the source cup above the table, m: the controller's workspace
+/// limit. The cup is kinematic and the table fixed, so nothing else stops the cup from
+/// passing through the table and pressing spheres through it.
 const TABLE_CLEARANCE: f64 = 0.008;
 
 /// Stage labels in recordings.
@@ -585,7 +587,10 @@ impl<'c> Runner<'c> {
         }
         bounds.clamp(SubProcess::MoveToPour, &mut a1);
         let rim = self.scene.receiver_rim_center();
-        let lip_target = rim + Vec3::new(a1[0] as f32, 0.0, a1[1] as f32);
+        let mut lip_target = rim + Vec3::new(a1[0] as f32, 0.0, a1[1] as f32);
+        // A pouring point so low that the upright cup would reach into the table (the
+        // source cup is taller than the receiver) is raised to the workspace limit.
+        lip_target.z += self.scene.table_intrusion(lip_target, 0.0, TABLE_CLEARANCE);
         // Offset from the wrist to the lip in the upright cup.
         let lip_off = g.lip_local() - wrist_local;
         let wrist_target = lip_target - lip_off;
@@ -741,6 +746,9 @@ impl<'c> Runner<'c> {
             } else {
                 theta = (theta - sc.rotate_back_speed * self.dt).max(0.0);
             }
+            // Righting the cup about a low lip swings its bottom down: lift the lip
+            // rather than press the cup into the table.
+            pivot.z += self.scene.table_intrusion(pivot, theta, TABLE_CLEARANCE);
             self.tip_about_lip(theta, pivot);
             self.tick()?;
         }

@@ -455,6 +455,12 @@ impl Scene {
         lo as f64
     }
 
+    /// How far (m, ≥ 0) the pivot must rise so that the cup tipped by `theta` about it
+    /// keeps `clearance` above the table.
+    pub fn table_intrusion(&self, pivot: Vec3, theta: f64, clearance: f64) -> f32 {
+        (clearance - self.cup_min_z_tipped_about(pivot, theta)).max(0.0) as f32
+    }
+
     /// Tilt of the source cup about y (its pitch), rad; positive tips the lip side down.
     pub fn source_tilt(&self) -> f64 {
         pitch(&self.source_pose().rotation)

@@ -42,6 +42,8 @@ pub struct SweepResult {
     pub lip_deviation: f64,
     /// Why flow control stopped.
     pub stop: StopReason,
+    /// Every sphere accounted for at every stage boundary (none lost or tunnelled).
+    pub conserved: bool,
     /// End reward.
     pub ret: f64,
 }
@@ -59,6 +61,7 @@ impl SweepResult {
             collision: s.raw[2].collision,
             lip_deviation: s.lip_deviation,
             stop: s.stop_reason,
+            conserved: s.particles_conserved,
             ret: s.ret,
         }
     }
@@ -132,13 +135,13 @@ pub fn run_sweep(
 pub fn to_csv(results: &[SweepResult]) -> String {
     let mut out = String::from(
         "grasp,pour_x,pour_z,seed,poured,spilled,left_source,flow_cx,flow_cy,flow_spread,\
-         collision,lip_deviation,stop,return\n",
+         collision,lip_deviation,stop,conserved,return\n",
     );
     for r in results {
         let p = r.point;
         let _ = writeln!(
             out,
-            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:?},{:.4}",
+            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:?},{},{:.4}",
             p.grasp,
             p.pour_x,
             p.pour_z,
@@ -152,6 +155,7 @@ pub fn to_csv(results: &[SweepResult]) -> String {
             r.collision,
             r.lip_deviation,
             r.stop,
+            u8::from(r.conserved),
             r.ret
         );
     }
@@ -234,6 +238,7 @@ mod tests {
             collision: 0.0,
             lip_deviation: 0.001,
             stop: StopReason::Target,
+            conserved: true,
             ret: -1.0,
         }
     }

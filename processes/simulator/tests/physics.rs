@@ -69,6 +69,24 @@ fn conservation_and_no_tunnelling_for_several_actions() {
     }
 }
 
+/// The lowest pouring points beside the receiver: the source cup is taller than the
+/// receiver, so an upright cup with its lip at rim height reaches into the table, and
+/// righting it about a low lip swings its bottom down. Spheres pressed between the
+/// kinematic cup and the table used to go through it.
+#[test]
+fn low_pours_beside_the_receiver_keep_the_cup_above_the_table() {
+    let cfg = cfg100();
+    for (seed, a) in [
+        (5, [1.0, -0.1, 0.0]),
+        (6, [1.0, 0.15, 0.0]),
+        (8, [0.0, -0.15, 0.0]),
+        (8, [0.0, -0.1, 0.0]),
+    ] {
+        let (s, _) = episode(&cfg, seed, a[0], a[1], a[2]);
+        check_accounting(&s, cfg.particles);
+    }
+}
+
 #[test]
 fn deterministic_bit_for_bit() {
     let cfg = cfg100();
