@@ -28,6 +28,8 @@ Config keys (TOML, all optional):
                            \"expected\" (its mean over the input distribution)
   hidden = [32, 32]        override the preset's hidden layer sizes (default: the preset's)
   max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
+  error_neg_weight = 0.1   weight of over-predicted errors in the error net's loss, where an
+                           under-predicted error costs 1 (the paper's 0.1; 1 is a symmetric loss)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
   checkpoint_every = 1     checkpoint a stage's model after every k-th retrain (0 = only on clean exit)
   train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
@@ -141,6 +143,11 @@ pub struct LearnerConfig {
     /// preset's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_updates: Option<usize>,
+    /// Weight β of over-predicted errors in the error net's asymmetric loss, relative
+    /// to 1 for under-predicted ones (default: the preset's, 0.1 as in the paper; 1 is
+    /// a symmetric loss).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error_neg_weight: Option<f64>,
     /// A model is trained, and predictable, from this many samples on (default 3).
     pub min_samples: usize,
     /// Checkpoint a stage's model after every k-th retrain; 0 = only on a clean exit
@@ -167,6 +174,7 @@ impl Default for LearnerConfig {
             error_term: ErrorTerm::AtMean,
             hidden: None,
             max_updates: None,
+            error_neg_weight: None,
             min_samples: 3,
             checkpoint_every: 1,
             train_every_sample: true,
@@ -215,6 +223,11 @@ impl LearnerConfig {
         if self.max_updates == Some(0) {
             return bad("max_updates must be at least 1".into());
         }
+        if let Some(w) = self.error_neg_weight
+            && !(w.is_finite() && w > 0.0)
+        {
+            return bad(format!("error_neg_weight must be finite and > 0, got {w}"));
+        }
         self.nn_config(0)
             .validate()
             .map_err(|e| ConfigError::Invalid(e.to_string()))
@@ -243,6 +256,9 @@ impl LearnerConfig {
         if let Some(m) = self.max_updates {
             c.train_mean.max_updates = m;
             c.train_err.max_updates = m;
+        }
+        if let Some(w) = self.error_neg_weight {
+            c.error_neg_weight = w;
         }
         c.min_samples = self.min_samples;
         c
@@ -297,7 +313,7 @@ mod tests {
     fn launcher_keys_and_overrides_apply() {
         let c = LearnerConfig::parse(
             "seed = 7\nfeature_set = \"redundant\"\nmodel = \"lwr\"\nnn_preset = \"paper\"\n\
-             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\n",
+             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\nerror_neg_weight = 1.0\n",
             "t",
         )
         .expect("parses");
@@ -311,11 +327,16 @@ mod tests {
         assert_eq!(nn.train_mean.max_updates, 50);
         assert_eq!(nn.train_err.max_updates, 50);
         assert_eq!(nn.min_samples, 5);
+        assert_eq!(nn.error_neg_weight, 1.0);
         assert_eq!(c.lwr_config().min_samples, 5);
         // the preset's own values otherwise
         assert_eq!(
             LearnerConfig::default().nn_config(0).hidden,
             NnConfig::fast(0).hidden
+        );
+        assert_eq!(
+            LearnerConfig::default().nn_config(0).error_neg_weight,
+            NnConfig::fast(0).error_neg_weight
         );
     }
 
@@ -375,6 +396,9 @@ mod tests {
             "hidden = []",
             "hidden = [4, 0]",
             "max_updates = 0",
+            "error_neg_weight = 0.0",
+            "error_neg_weight = -1.0",
+            "error_neg_weight = nan",
         ] {
             let c = LearnerConfig::parse(text, "t").expect("parses");
             assert!(c.validate().is_err(), "{text} should be invalid");

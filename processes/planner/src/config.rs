@@ -17,6 +17,19 @@ pub enum Exploration {
     SpaceFilling,
 }
 
+/// What the plan's objective does with the models' predicted uncertainty.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Uncertainty {
+    /// Push each stage's predicted Gaussian through the next model (its diagonal, the
+    /// paper) and take the expected rewards under it.
+    #[default]
+    Propagated,
+    /// Plan on the mean models only: each model sees the previous one's predicted mean
+    /// and the rewards are taken at the predicted means.
+    MeanOnly,
+}
+
 /// Planner settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -64,6 +77,8 @@ pub struct PlannerConfig {
     pub past_starts: usize,
     /// κ: weight of the summed reward standard deviations (> 0 optimistic). Default 0.
     pub kappa: f64,
+    /// "propagated" (the paper) or "mean_only". Default "propagated".
+    pub uncertainty: Uncertainty,
     /// Box bounds of the planned actions, table `[bounds]`: `grasp` (ratio, within
     /// [0, 1]), `pour_x` and `pour_z` (m), each `[lo, hi]` with lo < hi. Default
     /// grasp [0, 1], pour_x [-0.15, 0.15], pour_z [0, 0.16] (`ActionBounds::default`).
@@ -91,6 +106,7 @@ impl Default for PlannerConfig {
             max_iterations: ddp.max_iterations,
             past_starts: 4,
             kappa: 0.0,
+            uncertainty: Uncertainty::Propagated,
             bounds: ActionBounds::default(),
         }
     }
@@ -156,6 +172,20 @@ mod tests {
         let c: PlannerConfig = toml::from_str("refine_levels = 31\n")?;
         let e = c.validate().expect_err("too many levels");
         assert!(e.to_string().contains("refine_levels"), "{e}");
+        Ok(())
+    }
+
+    #[test]
+    fn uncertainty_is_propagated_unless_mean_only_is_asked_for() -> anyhow::Result<()> {
+        assert_eq!(
+            PlannerConfig::default().uncertainty,
+            Uncertainty::Propagated
+        );
+        let c: PlannerConfig = toml::from_str("uncertainty = \"mean_only\"\n")?;
+        assert_eq!(c.uncertainty, Uncertainty::MeanOnly);
+        let e = toml::from_str::<PlannerConfig>("uncertainty = \"none\"\n")
+            .expect_err("unknown variant");
+        assert!(e.to_string().contains("mean_only"), "{e}");
         Ok(())
     }
 

@@ -2,7 +2,7 @@
 //! answers a plan request: exploratory random actions until every remaining stage is
 //! predictable, stochastic DDP over the chain of learned models after that.
 
-use crate::config::{Exploration, PlannerConfig};
+use crate::config::{Exploration, PlannerConfig, Uncertainty};
 use anyhow::{Context, Result, bail};
 use nalgebra::DVector;
 use rand::rngs::StdRng;
@@ -10,7 +10,8 @@ use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use tasklevel_ddp::{
-    Actions, Bounds, Chain, DdpConfig, DdpPlanner, EvalConfig, QuadraticReward, Refinement,
+    Actions, Bounds, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, QuadraticReward,
+    Refinement,
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
@@ -358,6 +359,10 @@ impl PlannerCore {
         let config = DdpConfig {
             eval: EvalConfig {
                 kappa: self.config.kappa,
+                covariance: match self.config.uncertainty {
+                    Uncertainty::Propagated => CovPropagation::Diagonal,
+                    Uncertainty::MeanOnly => CovPropagation::MeanOnly,
+                },
                 ..EvalConfig::default()
             },
             random_starts: self.config.random_starts,

@@ -27,6 +27,10 @@ pub enum CovPropagation {
     Diagonal,
     /// The full predicted covariance (for models that accept full input covariances).
     Full,
+    /// None: every predicted covariance is dropped, so each model sees the previous
+    /// model's mean and the rewards are taken at the predicted means (planning on the
+    /// mean models only, the reference for what the uncertainty changes).
+    MeanOnly,
 }
 
 /// Settings of the objective, shared by all planners.
@@ -410,7 +414,13 @@ impl<'a> Evaluator<'a> {
 
         let d0 = self.x.len();
         let mut mean = DMatrix::from_fn(d0, s, |i, _| self.x[i]);
-        let mut cov = vec![self.x_cov.clone(); s];
+        let mean_only = self.config.covariance == CovPropagation::MeanOnly;
+        let x_cov = if mean_only {
+            DMatrix::zeros(d0, d0)
+        } else {
+            self.x_cov.clone()
+        };
+        let mut cov = vec![x_cov; s];
         let mut states = vec![StateBatch {
             mean: mean.clone(),
             cov: cov.clone(),
@@ -446,7 +456,7 @@ impl<'a> Evaluator<'a> {
                         }
                         BatchCov::Diagonal(v)
                     }
-                    CovPropagation::Full => BatchCov::Full(
+                    CovPropagation::Full | CovPropagation::MeanOnly => BatchCov::Full(
                         in_cov
                             .iter()
                             .map(|c| {
@@ -496,6 +506,11 @@ impl<'a> Evaluator<'a> {
             }
             mean = pred.mean;
             cov = pred.cov;
+            if mean_only {
+                for c in cov.iter_mut() {
+                    c.fill(0.0);
+                }
+            }
             // Columns with non-finite predictions are invalid; sanitise them so that the
             // rest of the batch can still flow through the next models.
             for j in 0..s {

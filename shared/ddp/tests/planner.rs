@@ -406,6 +406,60 @@ fn full_covariance_propagation_and_uncertain_observation() {
 }
 
 #[test]
+fn mean_only_plans_on_the_chain_of_model_means() {
+    // Linear stages with noise and an uncertain observation: mean-only evaluation is the
+    // reward at A1 (A0 [x; a] + b0) + b1, with no variance term and zero covariances.
+    let mut rng = StdRng::seed_from_u64(6);
+    let m0 = linear(&mut rng, 3, 2, 0.05);
+    let m1 = linear(&mut rng, 2, 2, 0.05);
+    let r = QuadraticReward::target(vec![0.1, 0.2], vec![1.0, 2.0]).unwrap();
+    let chain = Chain::builder(vec![2, 2, 2])
+        .model(0, Arc::new(m0.clone()))
+        .model(1, Arc::new(m1.clone()))
+        .action(0, Bounds::unit(1).unwrap())
+        .reward(2, Arc::new(r.clone()))
+        .build()
+        .unwrap();
+    let cfg = EvalConfig {
+        covariance: CovPropagation::MeanOnly,
+        ..EvalConfig::default()
+    };
+    let x0 = [0.2, -0.1];
+    let ev = Evaluator::new(&chain, 0, &x0, cfg)
+        .unwrap()
+        .with_state_cov(DMatrix::from_diagonal_element(2, 2, 0.03))
+        .unwrap();
+    let params = DMatrix::from_row_slice(1, 3, &[0.0, 0.3, 0.9]);
+    let e = ev.evaluate(&params).unwrap();
+    for j in 0..3 {
+        let x1 = m0.a() * DVector::from_vec(vec![x0[0], x0[1], params[(0, j)]]) + m0.b();
+        let x2 = m1.a() * &x1 + m1.b();
+        assert!((e.states[2].mean.column(j) - &x2).amax() < 1e-14);
+        for k in 0..3 {
+            assert_eq!(e.states[k].cov[j].amax(), 0.0, "state {k} plan {j}");
+        }
+        let want = r.value(x2.as_slice());
+        assert!(
+            (e.value[j] - want).abs() < 1e-12,
+            "{} vs {want}",
+            e.value[j]
+        );
+    }
+    // Its gradient is the gradient of that deterministic value (finite differences).
+    let (_, g) = ev.evaluate_with_gradient(&params).unwrap();
+    for j in 0..3 {
+        let h = 1e-6;
+        let mut p = params.clone();
+        p[(0, j)] += h;
+        let up = ev.evaluate(&p).unwrap().value[j];
+        p[(0, j)] -= 2.0 * h;
+        let down = ev.evaluate(&p).unwrap().value[j];
+        let fd = (up - down) / (2.0 * h);
+        assert!((g[(0, j)] - fd).abs() < 1e-7, "{} vs {fd}", g[(0, j)]);
+    }
+}
+
+#[test]
 fn deterministic_for_a_seed() {
     let p = analytic(3);
     let chain = two_peaks();
