@@ -4,11 +4,12 @@
 //! grid of pour_x × pour_z. For looking at why a plan went where it went.
 //!
 //! `cargo run --release -p tasklevel-planner --example landscape -- RUN_DIR X0,Y0 [A0] [TARGET]`
+//! (`LANDSCAPE_UNCERTAINTY=mean_only|own_error` evaluates as the planner key `uncertainty`)
 
 use anyhow::{Context, Result, bail};
 use nalgebra::DMatrix;
 use std::sync::Arc;
-use tasklevel_ddp::{Bounds, Chain, EvalConfig, Evaluator};
+use tasklevel_ddp::{Bounds, Chain, CovPropagation, EvalConfig, Evaluator};
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_planner::planning::end_reward;
 use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
@@ -46,7 +47,18 @@ fn main() -> Result<()> {
     let chain = b
         .reward(spec.reward_stage, Arc::new(end_reward(target)?))
         .build()?;
-    let eval = Evaluator::new(&chain, 0, &x0, EvalConfig::default())?;
+    // LANDSCAPE_UNCERTAINTY: "propagated" (default), "mean_only" or "own_error".
+    let covariance = match std::env::var("LANDSCAPE_UNCERTAINTY").as_deref() {
+        Ok("mean_only") => CovPropagation::MeanOnly,
+        Ok("own_error") => CovPropagation::OwnError,
+        Ok("propagated") | Err(_) => CovPropagation::Diagonal,
+        Ok(other) => bail!("LANDSCAPE_UNCERTAINTY {other:?}: propagated, mean_only or own_error"),
+    };
+    let config = EvalConfig {
+        covariance,
+        ..EvalConfig::default()
+    };
+    let eval = Evaluator::new(&chain, 0, &x0, config)?;
     let xs: Vec<f64> = (0..=30).map(|i| -0.15 + 0.01 * i as f64).collect();
     let zs = [0.02, 0.06, 0.1, 0.14];
     println!("J (predicted poured mean±sd) at a0 = {a0}, x0 = {x0:?}, target {target}");

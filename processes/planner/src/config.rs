@@ -28,6 +28,9 @@ pub enum Uncertainty {
     /// Plan on the mean models only: each model sees the previous one's predicted mean
     /// and the rewards are taken at the predicted means.
     MeanOnly,
+    /// Each model sees the previous one's predicted mean; the expected reward takes the
+    /// error its own stage's model predicts there.
+    OwnError,
 }
 
 /// Planner settings.
@@ -77,7 +80,7 @@ pub struct PlannerConfig {
     pub past_starts: usize,
     /// κ: weight of the summed reward standard deviations (> 0 optimistic). Default 0.
     pub kappa: f64,
-    /// "propagated" (the paper) or "mean_only". Default "propagated".
+    /// "propagated" (the paper), "mean_only" or "own_error". Default "propagated".
     pub uncertainty: Uncertainty,
     /// Box bounds of the planned actions, table `[bounds]`: `grasp` (ratio, within
     /// [0, 1]), `pour_x` and `pour_z` (m), each `[lo, hi]` with lo < hi. Default

@@ -362,6 +362,7 @@ impl PlannerCore {
                 covariance: match self.config.uncertainty {
                     Uncertainty::Propagated => CovPropagation::Diagonal,
                     Uncertainty::MeanOnly => CovPropagation::MeanOnly,
+                    Uncertainty::OwnError => CovPropagation::OwnError,
                 },
                 ..EvalConfig::default()
             },

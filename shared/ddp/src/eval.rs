@@ -31,6 +31,10 @@ pub enum CovPropagation {
     /// model's mean and the rewards are taken at the predicted means (planning on the
     /// mean models only, the reference for what the uncertainty changes).
     MeanOnly,
+    /// Each model sees the previous model's mean, and a reward's expectation uses the
+    /// covariance its own stage's model predicts there: the model's error at the mean
+    /// chain, without what the earlier stages' errors would add through it.
+    OwnError,
 }
 
 /// Settings of the objective, shared by all planners.
@@ -415,7 +419,8 @@ impl<'a> Evaluator<'a> {
         let d0 = self.x.len();
         let mut mean = DMatrix::from_fn(d0, s, |i, _| self.x[i]);
         let mean_only = self.config.covariance == CovPropagation::MeanOnly;
-        let x_cov = if mean_only {
+        let means_in = mean_only || self.config.covariance == CovPropagation::OwnError;
+        let x_cov = if means_in {
             DMatrix::zeros(d0, d0)
         } else {
             self.x_cov.clone()
@@ -447,6 +452,7 @@ impl<'a> Evaluator<'a> {
                 BatchCov::Zero
             } else {
                 match self.config.covariance {
+                    CovPropagation::MeanOnly | CovPropagation::OwnError => BatchCov::Zero,
                     CovPropagation::Diagonal => {
                         let mut v = DMatrix::zeros(din, s);
                         for (j, c) in in_cov.iter().enumerate() {
@@ -456,7 +462,7 @@ impl<'a> Evaluator<'a> {
                         }
                         BatchCov::Diagonal(v)
                     }
-                    CovPropagation::Full | CovPropagation::MeanOnly => BatchCov::Full(
+                    CovPropagation::Full => BatchCov::Full(
                         in_cov
                             .iter()
                             .map(|c| {

@@ -445,6 +445,34 @@ fn mean_only_plans_on_the_chain_of_model_means() {
             e.value[j]
         );
     }
+    // Own error: the same means, and the reward's expectation takes the last model's
+    // own noise Q1 (for this reward E[R] = R(μ) − Q1₀₀ − 2·Q1₁₁), nothing inherited.
+    let own = Evaluator::new(
+        &chain,
+        0,
+        &x0,
+        EvalConfig {
+            covariance: CovPropagation::OwnError,
+            ..EvalConfig::default()
+        },
+    )
+    .unwrap()
+    .with_state_cov(DMatrix::from_diagonal_element(2, 2, 0.03))
+    .unwrap()
+    .evaluate(&params)
+    .unwrap();
+    for j in 0..3 {
+        assert_eq!(own.states[2].mean.column(j), e.states[2].mean.column(j));
+        assert!((&own.states[2].cov[j] - m1.q()).amax() < 1e-15);
+        assert!((&own.states[1].cov[j] - m0.q()).amax() < 1e-15);
+        let q = m1.q();
+        let want = e.value[j] - q[(0, 0)] - 2.0 * q[(1, 1)];
+        assert!(
+            (own.value[j] - want).abs() < 1e-12,
+            "{} vs {want}",
+            own.value[j]
+        );
+    }
     // Its gradient is the gradient of that deterministic value (finite differences).
     let (_, g) = ev.evaluate_with_gradient(&params).unwrap();
     for j in 0..3 {
