@@ -30,6 +30,9 @@ Config keys (TOML, all optional):
   max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
   error_neg_weight = 0.1   weight of over-predicted errors in the error net's loss, where an
                            under-predicted error costs 1 (the paper's 0.1; 1 is a symmetric loss)
+  linear_ridge = 1.0       NN only: a linear part under the mean net, refit by ridge regression
+                           with this penalty (standardised units) at every retrain; the nets
+                           learn what it leaves (default: none, the paper)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
   checkpoint_every = 1     checkpoint a stage's model after every k-th retrain (0 = only on clean exit)
   train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
@@ -148,6 +151,10 @@ pub struct LearnerConfig {
     /// a symmetric loss).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error_neg_weight: Option<f64>,
+    /// A linear part under the NN's mean net, refit by ridge regression with this
+    /// penalty (standardised units) at every retrain (default: none, the paper).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub linear_ridge: Option<f64>,
     /// A model is trained, and predictable, from this many samples on (default 3).
     pub min_samples: usize,
     /// Checkpoint a stage's model after every k-th retrain; 0 = only on a clean exit
@@ -175,6 +182,7 @@ impl Default for LearnerConfig {
             hidden: None,
             max_updates: None,
             error_neg_weight: None,
+            linear_ridge: None,
             min_samples: 3,
             checkpoint_every: 1,
             train_every_sample: true,
@@ -260,6 +268,9 @@ impl LearnerConfig {
         if let Some(w) = self.error_neg_weight {
             c.error_neg_weight = w;
         }
+        if self.linear_ridge.is_some() {
+            c.linear_ridge = self.linear_ridge;
+        }
         c.min_samples = self.min_samples;
         c
     }
@@ -313,7 +324,7 @@ mod tests {
     fn launcher_keys_and_overrides_apply() {
         let c = LearnerConfig::parse(
             "seed = 7\nfeature_set = \"redundant\"\nmodel = \"lwr\"\nnn_preset = \"paper\"\n\
-             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\nerror_neg_weight = 1.0\n",
+             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\nerror_neg_weight = 1.0\nlinear_ridge = 0.5\n",
             "t",
         )
         .expect("parses");
@@ -328,6 +339,7 @@ mod tests {
         assert_eq!(nn.train_err.max_updates, 50);
         assert_eq!(nn.min_samples, 5);
         assert_eq!(nn.error_neg_weight, 1.0);
+        assert_eq!(nn.linear_ridge, Some(0.5));
         assert_eq!(c.lwr_config().min_samples, 5);
         // the preset's own values otherwise
         assert_eq!(
@@ -399,6 +411,7 @@ mod tests {
             "error_neg_weight = 0.0",
             "error_neg_weight = -1.0",
             "error_neg_weight = nan",
+            "linear_ridge = -1.0",
         ] {
             let c = LearnerConfig::parse(text, "t").expect("parses");
             assert!(c.validate().is_err(), "{text} should be invalid");

@@ -13,8 +13,12 @@ pub const MAGIC: [u8; 8] = *b"TLMODEL\0";
 /// Version of the payload layout; bump on any change of the serialized structs.
 /// 2: the NN config names its error targets and the NN stores each sample's prequential
 /// residual. 3: the NN config names its propagation mode and error term. 4: the NN
-/// stores the fold nets of cross-validated error targets.
-pub const FORMAT_VERSION: u16 = 4;
+/// stores the fold nets of cross-validated error targets. 5: the NN config names its
+/// linear part and the NN stores it.
+pub const FORMAT_VERSION: u16 = 5;
+/// The oldest version this build still reads (an NN of format 4 loads as one without a
+/// linear part; LWR payloads are the same in both).
+pub const OLDEST_READABLE: u16 = 4;
 /// Header length in bytes.
 pub const HEADER_LEN: usize = 32;
 /// Largest payload accepted (guards allocations while decoding).
@@ -125,16 +129,17 @@ pub fn read_header(bytes: &[u8]) -> Result<Header, ModelError> {
         return Err(c("not a tasklevel model file (bad magic)".into()));
     }
     let version = u16::from_le_bytes([bytes[8], bytes[9]]);
-    if version != FORMAT_VERSION {
+    if !(OLDEST_READABLE..=FORMAT_VERSION).contains(&version) {
         let age = if version < FORMAT_VERSION {
             "an older"
         } else {
             "a newer"
         };
         return Err(c(format!(
-            "format version {version} is not supported (this build reads version \
-             {FORMAT_VERSION}): the file was written by {age} build; rebuild the model from \
-             its samples (the learner retrains from its transition log)"
+            "format version {version} is not supported (this build reads versions \
+             {OLDEST_READABLE} to {FORMAT_VERSION}): the file was written by {age} build; \
+             rebuild the model from its samples (the learner retrains from its transition \
+             log)"
         )));
     }
     let in_dim = le_u32(&bytes[12..16]) as usize;

@@ -65,6 +65,7 @@ pub mod calibration;
 pub mod error_model;
 pub mod gemm;
 pub mod io;
+pub mod linear;
 pub mod lwr;
 pub mod mlp;
 pub mod monte_carlo;

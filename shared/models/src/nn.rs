@@ -5,6 +5,7 @@
 
 use crate::error_model::{self, ErrorTargets};
 use crate::io::{self, ModelKind};
+use crate::linear;
 use crate::mlp::{GradientMode, Loss, Mlp};
 use crate::propagation::{self, ErrorTerm, InputAdjoint, NetTape, PropagationMode};
 use crate::special::SpecialFns;
@@ -69,6 +70,11 @@ pub struct NnConfig {
     /// preset) or E[ΔF(x)²] under the input distribution.
     #[serde(default)]
     pub error_term: ErrorTerm,
+    /// A linear part under the mean net, refit by ridge regression (this penalty, in
+    /// standardised units) at every retrain; the mean net learns what it leaves. None:
+    /// no linear part (the paper, every preset).
+    #[serde(default)]
+    pub linear_ridge: Option<f64>,
 }
 
 impl NnConfig {
@@ -92,6 +98,7 @@ impl NnConfig {
             seed,
             propagation: PropagationMode::Diagonal,
             error_term: ErrorTerm::AtMean,
+            linear_ridge: None,
         }
     }
 
@@ -160,6 +167,11 @@ impl NnConfig {
         }
         if !(self.error_neg_weight >= 0.0 && self.error_neg_weight.is_finite()) {
             return Err(bad(format!("error_neg_weight {}", self.error_neg_weight)));
+        }
+        if let Some(r) = self.linear_ridge
+            && !(r >= 0.0 && r.is_finite())
+        {
+            return Err(bad(format!("linear_ridge {r} must be finite and >= 0")));
         }
         Ok(())
     }
@@ -250,6 +262,9 @@ pub struct StochasticNn {
     num_train: u64,
     /// Samples the last retrain used.
     trained_on: usize,
+    /// The linear part `[A b]` (`out × (in + 1)`, column-major, standardised units) when
+    /// the config asks for one and it has been fit; empty otherwise.
+    linear: Vec<f64>,
     #[serde(skip, default = "new_uid")]
     uid: u64,
 }
@@ -301,6 +316,7 @@ impl StochasticNn {
             norm_y: Affine::identity(out_dim),
             num_train: 0,
             trained_on: 0,
+            linear: Vec::new(),
             uid: new_uid(),
             config,
         })
@@ -388,7 +404,10 @@ impl StochasticNn {
         self.ensure_ready()?;
         let g = GaussianBatch::deterministic(x.clone());
         let (mu, _) = self.normalise_inputs(&g)?;
-        let y = self.mean_net.forward(&mu);
+        let mut y = self.mean_net.forward(&mu);
+        if let Some(w) = self.linear_part() {
+            y += linear::apply(&w, &mu);
+        }
         Ok(self.denormalise_mean(&y))
     }
 
@@ -438,9 +457,15 @@ impl StochasticNn {
         io::encode(ModelKind::Nn, self.in_dim, self.out_dim, &c)
     }
 
-    /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes).
+    /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes) (of this
+    /// format or of format 4).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
-        let (h, mut m): (io::Header, Self) = io::decode(bytes, ModelKind::Nn)?;
+        let (h, mut m): (io::Header, Self) = if io::read_header(bytes)?.version == 4 {
+            let (h, v4): (io::Header, compat::StochasticNnV4) = io::decode(bytes, ModelKind::Nn)?;
+            (h, v4.into())
+        } else {
+            io::decode(bytes, ModelKind::Nn)?
+        };
         m.check_decoded(h)?;
         m.mean_net.refresh();
         m.err_net.refresh();
@@ -541,11 +566,28 @@ impl StochasticNn {
                 self.config.error_targets
             )));
         }
+        let want_linear = if self.config.linear_ridge.is_some() && self.num_train > 0 {
+            self.out_dim * (self.in_dim + 1)
+        } else {
+            0
+        };
+        if self.linear.len() != want_linear || self.linear.iter().any(|v| !v.is_finite()) {
+            return Err(c(format!(
+                "linear part of {} values, {want_linear} expected, or not finite",
+                self.linear.len()
+            )));
+        }
         let fits = |o: &OptimizerState, net: &Mlp| o.is_empty() || o.fits(&net.param_lens());
         if !fits(&self.opt_mean, &self.mean_net) || !fits(&self.opt_err, &self.err_net) {
             return Err(c("optimiser state does not fit the networks".into()));
         }
         Ok(())
+    }
+
+    /// The fitted linear part `[A b]`, if the model has one.
+    fn linear_part(&self) -> Option<DMatrix<f64>> {
+        (!self.linear.is_empty())
+            .then(|| DMatrix::from_column_slice(self.out_dim, self.in_dim + 1, &self.linear))
     }
 
     fn ensure_ready(&self) -> Result<(), ModelError> {
@@ -622,10 +664,18 @@ impl StochasticNn {
             self.config.special,
             record.then_some(self.config.gradient),
         );
-        let err = self.error_part(mu, &cov, record);
-        let mean = self.denormalise_mean(&prop.mean);
-        let ys = &self.norm_y.std;
+        let mut prop_mean = prop.mean;
         let mut covs = prop.cov;
+        if let Some(w) = self.linear_part() {
+            // The mean net fits what the least-squares line leaves, which is uncorrelated
+            // with linear functions of the input over the data: the two parts' covariances
+            // add.
+            prop_mean += linear::apply(&w, &mu);
+            linear::add_covariance(&w, &cov, &mut covs);
+        }
+        let err = self.error_part(mu, &cov, record);
+        let mean = self.denormalise_mean(&prop_mean);
+        let ys = &self.norm_y.std;
         for (i, c) in covs.iter_mut().enumerate() {
             for j in 0..self.out_dim {
                 c[(j, j)] += err.var[(j, i)];
@@ -810,7 +860,15 @@ impl StochasticNn {
             if held.is_empty() || train.is_empty() {
                 continue;
             }
-            let (xt, yt) = (x.select_columns(&train), y.select_columns(&train));
+            let (xt, mut yt) = (x.select_columns(&train), y.select_columns(&train));
+            let w = match self.config.linear_ridge {
+                Some(l) => {
+                    let w = linear::fit(&xt, &yt, l)?;
+                    yt -= linear::apply(&w, &xt);
+                    Some(w)
+                }
+                None => None,
+            };
             self.fold_nets[j].train(
                 &xt,
                 &yt,
@@ -820,7 +878,11 @@ impl StochasticNn {
                 &mut rng,
             )?;
             let xh = x.select_columns(&held);
-            let r = (self.fold_nets[j].forward(&xh) - y.select_columns(&held)).abs();
+            let mut pred = self.fold_nets[j].forward(&xh);
+            if let Some(w) = &w {
+                pred += linear::apply(w, &xh);
+            }
+            let r = (pred - y.select_columns(&held)).abs();
             for (c, &i) in held.iter().enumerate() {
                 target.set_column(i, &r.column(c));
             }
@@ -887,15 +949,26 @@ impl StochasticNn {
                 .seed
                 .wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(self.num_train + 1)),
         );
+        // With a linear part, the nets learn what the ridge line of their training
+        // samples leaves.
+        let ridge = self.config.linear_ridge;
+        let (y_res, w) = match ridge {
+            Some(l) => {
+                let w = linear::fit(&x, &y, l)?;
+                (&y - linear::apply(&w, &x), Some(w))
+            }
+            None => (y.clone(), None),
+        };
         let mean_stats: NetTrainStats = self.mean_net.train(
             &x,
-            &y,
+            &y_res,
             &self.config.train_mean,
             Loss::Squared,
             &mut self.opt_mean,
             &mut rng,
         )?;
-        let in_sample = (self.mean_net.forward(&x) - &y).abs();
+        self.linear = w.map(|w| w.as_slice().to_vec()).unwrap_or_default();
+        let in_sample = (self.mean_net.forward(&x) - &y_res).abs();
         let mut target = self.error_targets(in_sample);
         if self.config.error_targets == ErrorTargets::CrossValidated {
             self.fold_residuals(&x, &y, &mut target)?;
@@ -1056,6 +1129,9 @@ impl StochasticModel for StochasticNn {
             NetTape::Diagonal(pt) => self.mean_net.vjp(pt, &g),
             other => propagation::backward(&self.mean_net, other, &g, None)?.mean,
         };
+        if let Some(w) = self.linear_part() {
+            r += linear::a(&w).transpose() * &g;
+        }
         for mut col in r.column_iter_mut() {
             for j in 0..self.in_dim {
                 col[j] /= self.norm_x.std[j];
@@ -1081,6 +1157,15 @@ impl StochasticModel for StochasticNn {
             None => None,
         };
         let mut adj = propagation::backward(&self.mean_net, &t.mean, &g, gs.as_deref())?;
+        if let Some(w) = self.linear_part() {
+            let a = linear::a(&w);
+            adj.mean += a.transpose() * &g;
+            if let Some(gs) = &gs {
+                for (c, gc) in adj.cov.iter_mut().zip(gs) {
+                    *c += a.transpose() * gc * &a;
+                }
+            }
+        }
         if let Some(gs) = &gs {
             let diag = DMatrix::from_fn(self.out_dim, t.n, |j, i| gs[i][(j, j)]);
             let e = self.error_backward(&t.err, &diag)?;
@@ -1201,5 +1286,92 @@ impl OnlineModel for StochasticNn {
 
     fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
         StochasticNn::to_bytes(self)
+    }
+}
+
+/// Format 4 payloads: the same fields without the linear part.
+mod compat {
+    use super::*;
+
+    #[derive(Deserialize)]
+    pub(super) struct NnConfigV4 {
+        hidden: Vec<usize>,
+        train_mean: TrainConfig,
+        train_err: TrainConfig,
+        error_neg_weight: f64,
+        error_targets: ErrorTargets,
+        bias_init_mean: (f64, f64),
+        bias_init_err: (f64, f64),
+        standardize: bool,
+        std_floor: f64,
+        gradient: GradientMode,
+        special: SpecialFns,
+        min_samples: usize,
+        seed: u64,
+        propagation: PropagationMode,
+        error_term: ErrorTerm,
+    }
+
+    #[derive(Deserialize)]
+    pub(super) struct StochasticNnV4 {
+        config: NnConfigV4,
+        in_dim: usize,
+        out_dim: usize,
+        mean_net: Mlp,
+        err_net: Mlp,
+        opt_mean: OptimizerState,
+        opt_err: OptimizerState,
+        data_x: Vec<f64>,
+        data_y: Vec<f64>,
+        preq_resid: Vec<f64>,
+        fold_nets: Vec<Mlp>,
+        fold_opts: Vec<OptimizerState>,
+        norm_x: Affine,
+        norm_y: Affine,
+        num_train: u64,
+        trained_on: usize,
+    }
+
+    impl From<StochasticNnV4> for StochasticNn {
+        fn from(v: StochasticNnV4) -> Self {
+            let c = v.config;
+            Self {
+                config: NnConfig {
+                    hidden: c.hidden,
+                    train_mean: c.train_mean,
+                    train_err: c.train_err,
+                    error_neg_weight: c.error_neg_weight,
+                    error_targets: c.error_targets,
+                    bias_init_mean: c.bias_init_mean,
+                    bias_init_err: c.bias_init_err,
+                    standardize: c.standardize,
+                    std_floor: c.std_floor,
+                    gradient: c.gradient,
+                    special: c.special,
+                    min_samples: c.min_samples,
+                    seed: c.seed,
+                    propagation: c.propagation,
+                    error_term: c.error_term,
+                    linear_ridge: None,
+                },
+                in_dim: v.in_dim,
+                out_dim: v.out_dim,
+                mean_net: v.mean_net,
+                err_net: v.err_net,
+                opt_mean: v.opt_mean,
+                opt_err: v.opt_err,
+                data_x: v.data_x,
+                data_y: v.data_y,
+                preq_resid: v.preq_resid,
+                fold_nets: v.fold_nets,
+                fold_opts: v.fold_opts,
+                norm_x: v.norm_x,
+                norm_y: v.norm_y,
+                num_train: v.num_train,
+                trained_on: v.trained_on,
+                linear: Vec::new(),
+                uid: new_uid(),
+            }
+        }
     }
 }

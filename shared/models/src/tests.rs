@@ -1056,9 +1056,9 @@ fn fused_train_step_is_bit_identical_to_gradient_then_update() {
 }
 
 #[test]
-fn a_file_of_the_previous_format_version_is_refused_with_a_clear_error() {
+fn a_file_older_than_the_oldest_readable_format_is_refused_with_a_clear_error() {
     let mut b = trained_nn(8, SpecialFns::Fast).to_bytes().unwrap();
-    let previous = crate::io::FORMAT_VERSION - 1;
+    let previous = crate::io::OLDEST_READABLE - 1;
     b[8..10].copy_from_slice(&previous.to_le_bytes());
     let mut h = crc32fast::Hasher::new();
     h.update(&b[..28]);
@@ -1068,7 +1068,11 @@ fn a_file_of_the_previous_format_version_is_refused_with_a_clear_error() {
     let m = corrupt_msg(StochasticNn::from_bytes(&b));
     assert!(
         m.contains(&format!("format version {previous} is not supported"))
-            && m.contains(&format!("reads version {}", crate::io::FORMAT_VERSION))
+            && m.contains(&format!(
+                "reads versions {} to {}",
+                crate::io::OLDEST_READABLE,
+                crate::io::FORMAT_VERSION
+            ))
             && m.contains("older build"),
         "{m}"
     );
@@ -1133,4 +1137,117 @@ fn files_keep_the_propagation_mode_and_slim_files_predict_identically() {
     // Its next retrain starts the optimisers afresh.
     assert!(slim.update(&[0.1, 0.2, 0.3], &[0.5, 0.6]).unwrap().trained);
     StochasticNn::from_bytes(&slim.to_bytes().unwrap()).unwrap();
+}
+
+/// A small NN with a linear part, trained on `y = L x + 0.2 sin(…)` (3 → 2).
+fn trained_linear_nn(seed: u64, n: usize, ridge: Option<f64>) -> (StochasticNn, DMatrix<f64>) {
+    let mut cfg = NnConfig::fast(seed);
+    cfg.hidden = vec![24, 24];
+    cfg.special = SpecialFns::Precise;
+    cfg.linear_ridge = ridge;
+    let l = DMatrix::from_row_slice(2, 3, &[1.0, -0.5, 0.3, 0.2, 0.8, -1.2]);
+    let mut nn = StochasticNn::new(3, 2, cfg).unwrap();
+    let mut rng = StdRng::seed_from_u64(seed + 7);
+    let x: DMatrix<f64> = DMatrix::from_fn(3, n, |_, _| rng.random_range(-1.0..1.0));
+    let y = linear_truth(&l, &x);
+    nn.add_samples(&x, &y).unwrap();
+    assert!(nn.retrain().unwrap().trained);
+    (nn, l)
+}
+
+fn linear_truth(l: &DMatrix<f64>, x: &DMatrix<f64>) -> DMatrix<f64> {
+    let mut y = l * x;
+    for (i, mut col) in y.column_iter_mut().enumerate() {
+        col[0] += 0.2 * (2.0 * x[(1, i)]).sin();
+    }
+    y
+}
+
+#[test]
+fn a_linear_part_generalises_a_near_linear_map_from_few_samples() {
+    // 20 samples of a nearly linear 3 → 2 map; error on 400 fresh inputs.
+    let mut rng = StdRng::seed_from_u64(3);
+    let xt: DMatrix<f64> = DMatrix::from_fn(3, 400, |_, _| rng.random_range(-1.0..1.0));
+    let rmse = |ridge| {
+        let (nn, l) = trained_linear_nn(4, 20, ridge);
+        let p = nn.predict_mean_deterministic(&xt).unwrap();
+        (p - linear_truth(&l, &xt)).norm() / (xt.ncols() as f64 * 2.0).sqrt()
+    };
+    let (with, without) = (rmse(Some(1.0)), rmse(None));
+    println!("held-out RMSE with a linear part {with:.4}, without {without:.4}");
+    assert!(with < 0.5 * without, "with {with}, without {without}");
+    // A file keeps the linear part.
+    let (nn, _) = trained_linear_nn(4, 20, Some(1.0));
+    let back = StochasticNn::from_bytes(&nn.to_bytes().unwrap()).unwrap();
+    assert_eq!(
+        back.predict_mean_deterministic(&xt).unwrap(),
+        nn.predict_mean_deterministic(&xt).unwrap()
+    );
+}
+
+#[test]
+fn a_linear_part_keeps_the_vjps_exact_and_the_moments_close_to_monte_carlo() {
+    let (nn, _) = trained_linear_nn(5, 40, Some(1.0));
+    let mut rng = StdRng::seed_from_u64(9);
+    let n = 4;
+    let mu = DMatrix::from_fn(3, n, |_, _| rng.random_range(-0.8..0.8));
+    let g = randn(&mut rng, 2, n);
+    let diag = BatchCov::Diagonal(DMatrix::from_fn(3, n, |_, _| rng.random_range(0.01..0.05)));
+    let full = BatchCov::Full((0..n).map(|_| rand_cov(&mut rng, 3, 0.15)).collect());
+    for mode in PropagationMode::ALL {
+        let mut m = nn.clone();
+        m.set_propagation(mode);
+        for (name, cov) in [
+            ("diagonal", &diag),
+            ("full", &full),
+            ("zero", &BatchCov::Zero),
+        ] {
+            let batch = GaussianBatch {
+                mean: mu.clone(),
+                cov: cov.clone(),
+            };
+            let (_, tape) = m.predict_with_tape(&batch).unwrap();
+            let vjp = m.vjp_mean(&tape, &g).unwrap();
+            let fd = fd_vjp(&m, &mu, cov, &g, 1e-5);
+            let e = rel_err(&vjp, &fd);
+            assert!(e <= 1e-5, "{mode:?} {name}: VJP relative error {e:e}");
+            // vjp_moments' mean adjoint is the same product.
+            let adj = m.vjp_moments(&tape, &g, None).unwrap();
+            assert!(rel_err(&adj.mean, &vjp) <= 1e-12, "{mode:?} {name}");
+        }
+    }
+    // Mean and variance of the deterministic mean model under N(μ, Σ) against 2·10⁵
+    // Monte Carlo samples (the error net's term removed from the prediction).
+    let sigma = rand_cov(&mut rng, 3, 0.15);
+    let mu0 = [0.1, -0.2, 0.3];
+    let l = sigma.clone().cholesky().unwrap().l();
+    let samples = 200_000;
+    let mut x = &l * randn(&mut rng, 3, samples);
+    for mut c in x.column_iter_mut() {
+        for j in 0..3 {
+            c[j] += mu0[j];
+        }
+    }
+    let y = nn.predict_mean_deterministic(&x).unwrap();
+    let (mc_mean, mc_var, _) = mean_var_rows(&y);
+    let p = nn
+        .predict(&GaussianBatch {
+            mean: DMatrix::from_column_slice(3, 1, &mu0),
+            cov: BatchCov::Full(vec![sigma.clone()]),
+        })
+        .unwrap();
+    let e = nn
+        .predict_error_deterministic(&DMatrix::from_column_slice(3, 1, &mu0))
+        .unwrap();
+    for j in 0..2 {
+        let var = p.cov[0][(j, j)] - e[(j, 0)] * e[(j, 0)];
+        println!(
+            "output {j}: mean {:.4} (MC {:.4}), var {var:.4} (MC {:.4})",
+            p.mean[(j, 0)],
+            mc_mean[j],
+            mc_var[j]
+        );
+        assert!((p.mean[(j, 0)] - mc_mean[j]).abs() < 0.02, "mean {j}");
+        assert!((var - mc_var[j]).abs() < 0.1 * mc_var[j], "variance {j}");
+    }
 }
