@@ -49,10 +49,10 @@ pub const DEFAULT_ERROR_TARGETS: ErrorTargets = ErrorTargets::InSample;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ModelChoice {
-    /// The stochastic neural network (DESIGN §3.1).
+    /// The stochastic neural network (ARCHITECTURE.md, “Stochastic network”).
     #[default]
     Nn,
-    /// Locally weighted regression (DESIGN §3.2).
+    /// Locally weighted regression (ARCHITECTURE.md, “Locally weighted regression”).
     Lwr,
 }
 

@@ -1,5 +1,5 @@
 //! The learner process: keeps every transition durably, trains one model per stage and
-//! publishes each new version, and acknowledges what it has stored (DESIGN §1).
+//! publishes each new version, and acknowledges what it has stored (ARCHITECTURE.md, “Bird's-eye view”).
 //!
 //! - [`config`]: the TOML configuration and its defaults.
 //! - [`log`]: the durable transition log (`transitions.log`).

@@ -1,4 +1,4 @@
-//! The simulator process: a rapier3d pouring scene (DESIGN §4) run episode by episode
+//! The simulator process: a rapier3d pouring scene (ARCHITECTURE.md, “The pouring task”) run episode by episode
 //! as the paper's state machine.
 //!
 //! - [`config`]: TOML + CLI configuration.

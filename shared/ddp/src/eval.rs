@@ -1,6 +1,6 @@
 //! Evaluation of plans: the Gaussian forward pass through the chain from an observed
 //! state, the objective `J = Σ E[R_k] + κ Σ std R_k`, and the backward pass of
-//! vector-Jacobian products that gives `∂J/∂a` (DESIGN §3.4).
+//! vector-Jacobian products that gives `∂J/∂a` (ARCHITECTURE.md, “Stochastic DDP over the chain”).
 //!
 //! A batch of plans is a `P × S` matrix: the `P` action parameters of stages
 //! `stage..N` stacked in stage order, one plan per column. The whole batch goes through

@@ -1,4 +1,4 @@
-//! Expected reward of a Gaussian state (DESIGN §3.3): the second-order approximation
+//! Expected reward of a Gaussian state (ARCHITECTURE.md, “Expected reward”): the second-order approximation
 //! `E[R] ≈ R(μ) + ½ tr(HΣ)`, `Var[R] ≈ ∇Rᵀ Σ ∇R + ½ tr(HΣHΣ)`, the unscented
 //! transform, and closed forms supplied by the reward (exact for quadratics).
 //!

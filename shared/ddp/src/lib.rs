@@ -1,5 +1,5 @@
 //! Stochastic differential dynamic programming over a chain of learned sub-task models
-//! (DESIGN §3.3, §3.4; Yamaguchi & Atkeson §4).
+//! (ARCHITECTURE.md, “Expected reward” and “Stochastic DDP over the chain”; Yamaguchi & Atkeson §4).
 //!
 //! A [`Chain`] describes a hierarchical task: states `x_0 … x_N`, one
 //! [`StochasticModel`](tasklevel_models::StochasticModel) per stage mapping

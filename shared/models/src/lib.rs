@@ -1,6 +1,6 @@
 //! Stochastic models of sub-task dynamics: the `StochasticModel` trait that the planner
-//! speaks, the stochastic neural network with an error model (DESIGN §3.1) and the
-//! locally weighted regression baseline (DESIGN §3.2).
+//! speaks, the stochastic neural network with an error model (ARCHITECTURE.md, “Stochastic network”) and the
+//! locally weighted regression baseline (ARCHITECTURE.md, “Locally weighted regression”).
 //!
 //! Batches are column-major: a batch of `n` inputs of dimension `d` is a `d × n` matrix,
 //! one input per column, so that a layer is a single `W · X` product.

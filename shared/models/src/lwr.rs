@@ -1,4 +1,4 @@
-//! Locally weighted regression, the paper's baseline (DESIGN §3.2), behind the same
+//! Locally weighted regression, the paper's baseline (ARCHITECTURE.md, “Locally weighted regression”), behind the same
 //! trait: Gaussian kernels with per-sample widths c_n = clip(0.7·nearest-neighbour
 //! distance, c_min, c_max) widened by the input variance, weighted ridge regression with
 //! a constant term, gradient = the local linear coefficients, and predictive covariance

@@ -1,6 +1,6 @@
 //! A ReLU multilayer perceptron (linear output) on column-major batches: deterministic
 //! forward, one training step (forward, dropout, backward, optimiser), a whole retrain
-//! with the original's stopping rule, Gaussian moment propagation (DESIGN §3.1) with a
+//! with the original's stopping rule, Gaussian moment propagation (ARCHITECTURE.md, “Stochastic network”) with a
 //! tape, and the vector-Jacobian product of the propagated mean.
 
 use crate::gemm::{Op, gemm, matmul};

@@ -1,4 +1,4 @@
-//! The stochastic neural network of DESIGN §3.1: a mean net F and an error net ΔF of the
+//! The stochastic neural network of ARCHITECTURE.md (“Stochastic network”): a mean net F and an error net ΔF of the
 //! same shape, online training on all samples (warm started), optional standardisation
 //! kept inside the model so that the API speaks raw units, moment propagation, VJP and
 //! serialisation.

@@ -1,7 +1,7 @@
 //! Special functions for the ReLU moment formulas: a branch-free `exp` and `erfc` that
 //! the compiler can vectorise (erfc to ~1.2e-7 relative), the precise libm versions,
 //! and the moments of ReLU(p) for p ~ N(m, s²) with their partial derivatives
-//! (DESIGN §3.1).
+//! (ARCHITECTURE.md, “Stochastic network”).
 //!
 //! The moment kernel runs over whole slices; on x86-64 with AVX2 it is dispatched at run
 //! time to a copy compiled for AVX2 (the workspace builds for baseline x86-64).

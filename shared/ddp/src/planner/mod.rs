@@ -1,4 +1,4 @@
-//! The stochastic DDP planner (DESIGN §3.4): a batched screen of the whole action box
+//! The stochastic DDP planner (ARCHITECTURE.md, “Stochastic DDP over the chain”): a batched screen of the whole action box
 //! (a regular grid refined by a beam search), then multi-start projected gradient
 //! ascent from its best plans with gradients from the backward pass, every start one
 //! column of a single model batch.

@@ -1,4 +1,4 @@
-//! How a Gaussian input N(μ, Σ) is pushed through an MLP (DESIGN §3.1): the selectable
+//! How a Gaussian input N(μ, Σ) is pushed through an MLP (ARCHITECTURE.md, “Stochastic network”): the selectable
 //! modes, the moments each gives, and each mode's reverse pass (adjoints of the input
 //! mean and covariance from adjoints of the output mean and covariance).
 
