@@ -60,7 +60,8 @@ pub struct PlannerConfig {
     /// where the task succeeds, and planning on them only repeats the failures.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub explore_until_return: Option<f64>,
-    /// Upper bound on the episodes `explore_until_return` keeps exploring. Default 20.
+    /// Upper bound on the episodes `explore_until_return` keeps exploring (0 switches
+    /// it off). Default 20.
     pub max_exploration_episodes: u64,
     /// Starts of the gradient ascent taken from the screen (its best distinct plans;
     /// uniform random ones when `screening` ≤ `random_starts`). Default 8
