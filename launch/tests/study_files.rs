@@ -230,3 +230,26 @@ fn the_smoke_study_is_small() {
         );
     }
 }
+
+#[test]
+fn every_shipped_study_resolves() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies");
+    let mut names: Vec<String> = std::fs::read_dir(&dir)
+        .expect("launch/studies")
+        .filter_map(|e| e.ok()?.path().file_stem()?.to_str().map(String::from))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 8, "{names:?}");
+    for name in &names {
+        let s = shipped(name);
+        assert!(!s.configs.is_empty(), "{name}");
+    }
+}
+
+#[test]
+fn the_exploration_study_s_paper_config_explores_as_the_paper() {
+    let s = shipped("exploration");
+    let p = table(&s, "nn-paper", "planner");
+    assert_eq!(p["exploration"].as_str(), Some("uniform"));
+    assert_eq!(p["max_exploration_episodes"].as_integer(), Some(0));
+}
