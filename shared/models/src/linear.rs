@@ -34,6 +34,22 @@ pub fn fit(x: &DMatrix<f64>, y: &DMatrix<f64>, ridge: f64) -> Result<DMatrix<f64
     Ok(w)
 }
 
+/// What the nets train on: with a ridge penalty, the line fit to `(x, y)` and what it
+/// leaves of `y`; without, `y` itself.
+pub fn split(
+    x: &DMatrix<f64>,
+    y: DMatrix<f64>,
+    ridge: Option<f64>,
+) -> Result<(DMatrix<f64>, Option<DMatrix<f64>>), ModelError> {
+    match ridge {
+        Some(l) => {
+            let w = fit(x, &y, l)?;
+            Ok((y - apply(&w, x), Some(w)))
+        }
+        None => Ok((y, None)),
+    }
+}
+
 /// `A` of `[A b]`.
 pub fn a(w: &DMatrix<f64>) -> DMatrix<f64> {
     w.columns(0, w.ncols() - 1).into_owned()

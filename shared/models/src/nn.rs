@@ -860,15 +860,8 @@ impl StochasticNn {
             if held.is_empty() || train.is_empty() {
                 continue;
             }
-            let (xt, mut yt) = (x.select_columns(&train), y.select_columns(&train));
-            let w = match self.config.linear_ridge {
-                Some(l) => {
-                    let w = linear::fit(&xt, &yt, l)?;
-                    yt -= linear::apply(&w, &xt);
-                    Some(w)
-                }
-                None => None,
-            };
+            let xt = x.select_columns(&train);
+            let (yt, w) = linear::split(&xt, y.select_columns(&train), self.config.linear_ridge)?;
             self.fold_nets[j].train(
                 &xt,
                 &yt,
@@ -951,14 +944,7 @@ impl StochasticNn {
         );
         // With a linear part, the nets learn what the ridge line of their training
         // samples leaves.
-        let ridge = self.config.linear_ridge;
-        let (y_res, w) = match ridge {
-            Some(l) => {
-                let w = linear::fit(&x, &y, l)?;
-                (&y - linear::apply(&w, &x), Some(w))
-            }
-            None => (y.clone(), None),
-        };
+        let (y_res, w) = linear::split(&x, y.clone(), self.config.linear_ridge)?;
         let mean_stats: NetTrainStats = self.mean_net.train(
             &x,
             &y_res,
