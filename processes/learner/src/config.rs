@@ -33,6 +33,10 @@ Config keys (TOML, all optional):
   linear_ridge = 1.0       NN only: a linear part under the mean net, refit by ridge regression
                            with this penalty (standardised units) at every retrain; the nets
                            learn what it leaves (default: none, the paper)
+  disagreement = 1.0       NN with cross_validated error targets only: add w times the fold
+                           nets' spread at the input ((K-1)/K sum_j (F_j - mean)^2, the
+                           jackknife variance of the fit) to the predicted variance, so it
+                           grows where no sample was (default 0, the paper)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
   checkpoint_every = 1     checkpoint a stage's model after every k-th retrain (0 = only on clean exit)
   train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
@@ -155,6 +159,10 @@ pub struct LearnerConfig {
     /// penalty (standardised units) at every retrain (default: none, the paper).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub linear_ridge: Option<f64>,
+    /// Weight of the fold nets' disagreement (the jackknife variance of the fit) in the
+    /// NN's predicted covariance; needs cross-validated error targets (default 0: off,
+    /// the paper).
+    pub disagreement: f64,
     /// A model is trained, and predictable, from this many samples on (default 3).
     pub min_samples: usize,
     /// Checkpoint a stage's model after every k-th retrain; 0 = only on a clean exit
@@ -183,6 +191,7 @@ impl Default for LearnerConfig {
             max_updates: None,
             error_neg_weight: None,
             linear_ridge: None,
+            disagreement: 0.0,
             min_samples: 3,
             checkpoint_every: 1,
             train_every_sample: true,
@@ -271,6 +280,7 @@ impl LearnerConfig {
         if self.linear_ridge.is_some() {
             c.linear_ridge = self.linear_ridge;
         }
+        c.disagreement = self.disagreement;
         c.min_samples = self.min_samples;
         c
     }
@@ -290,11 +300,12 @@ impl LearnerConfig {
             ModelChoice::Nn => {
                 let c = self.nn_config(0);
                 format!(
-                    "nn preset {} hidden {:?} error targets {} propagation {:?} error term {:?} \
-                     max_updates {} min_samples {} seed {}·1000+n",
+                    "nn preset {} hidden {:?} error targets {} disagreement {} propagation {:?} \
+                     error term {:?} max_updates {} min_samples {} seed {}·1000+n",
                     self.nn_preset.name(),
                     c.hidden,
                     c.error_targets,
+                    c.disagreement,
                     c.propagation,
                     c.error_term,
                     c.train_mean.max_updates,
@@ -324,7 +335,8 @@ mod tests {
     fn launcher_keys_and_overrides_apply() {
         let c = LearnerConfig::parse(
             "seed = 7\nfeature_set = \"redundant\"\nmodel = \"lwr\"\nnn_preset = \"paper\"\n\
-             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\nerror_neg_weight = 1.0\nlinear_ridge = 0.5\n",
+             hidden = [8, 4]\nmax_updates = 50\nmin_samples = 5\nerror_neg_weight = 1.0\nlinear_ridge = 0.5\n\
+             error_targets = \"cross_validated\"\ndisagreement = 2.0\n",
             "t",
         )
         .expect("parses");
@@ -340,6 +352,16 @@ mod tests {
         assert_eq!(nn.min_samples, 5);
         assert_eq!(nn.error_neg_weight, 1.0);
         assert_eq!(nn.linear_ridge, Some(0.5));
+        assert_eq!(nn.disagreement, 2.0);
+        let as_nn = LearnerConfig {
+            model: ModelChoice::Nn,
+            ..c.clone()
+        };
+        assert!(
+            as_nn.describe_model().contains("disagreement 2"),
+            "{}",
+            as_nn.describe_model()
+        );
         assert_eq!(c.lwr_config().min_samples, 5);
         // the preset's own values otherwise
         assert_eq!(
@@ -412,6 +434,10 @@ mod tests {
             "error_neg_weight = -1.0",
             "error_neg_weight = nan",
             "linear_ridge = -1.0",
+            "disagreement = -1.0",
+            "error_targets = \"cross_validated\"\ndisagreement = inf",
+            // the fold nets exist only with cross-validated error targets
+            "disagreement = 1.0",
         ] {
             let c = LearnerConfig::parse(text, "t").expect("parses");
             assert!(c.validate().is_err(), "{text} should be invalid");

@@ -75,6 +75,14 @@ pub struct NnConfig {
     /// no linear part (the paper, every preset).
     #[serde(default)]
     pub linear_ridge: Option<f64>,
+    /// Weight of the fold nets' disagreement in the predicted covariance (cross-validated
+    /// error targets only): `w · (K−1)/K · Σⱼ (fⱼ(μ) − f̄(μ))²` over the K trained fold
+    /// nets, the delete-a-group jackknife estimate of the variance of the fit itself.
+    /// The error net learns how far the fit was off where there were samples; the spread
+    /// of fits on different subsets grows where there were none. 0: off (the paper,
+    /// every preset).
+    #[serde(default)]
+    pub disagreement: f64,
 }
 
 impl NnConfig {
@@ -99,6 +107,7 @@ impl NnConfig {
             propagation: PropagationMode::Diagonal,
             error_term: ErrorTerm::AtMean,
             linear_ridge: None,
+            disagreement: 0.0,
         }
     }
 
@@ -173,6 +182,20 @@ impl NnConfig {
         {
             return Err(bad(format!("linear_ridge {r} must be finite and >= 0")));
         }
+        if !(self.disagreement >= 0.0 && self.disagreement.is_finite()) {
+            return Err(bad(format!(
+                "disagreement {} must be finite and >= 0",
+                self.disagreement
+            )));
+        }
+        if self.disagreement > 0.0 && self.error_targets != ErrorTargets::CrossValidated {
+            return Err(bad(format!(
+                "disagreement {} needs the fold nets of error targets {}, not {}",
+                self.disagreement,
+                ErrorTargets::CrossValidated,
+                self.error_targets
+            )));
+        }
         Ok(())
     }
 }
@@ -232,6 +255,8 @@ struct ErrorPart {
     var: DMatrix<f64>,
     /// The error net's propagation tape ([`ErrorTerm::Expected`] with a tape only).
     tape: Option<NetTape>,
+    /// Per trained fold net j, fⱼ(μ) − f̄(μ) (`out × n`), when the disagreement term is on.
+    spread: Vec<(usize, DMatrix<f64>)>,
 }
 
 /// The stochastic neural network (mean net + error net).
@@ -256,6 +281,9 @@ pub struct StochasticNn {
     /// in the other modes).
     fold_nets: Vec<Mlp>,
     fold_opts: Vec<OptimizerState>,
+    /// Per fold net: `None` until it was first trained, then its linear part `[A b]` as
+    /// [`linear`](Self::linear) (empty without one).
+    pub(crate) fold_fits: Vec<Option<Vec<f64>>>,
     norm_x: Affine,
     norm_y: Affine,
     /// Number of retrains done; 0 = never trained.
@@ -310,6 +338,7 @@ impl StochasticNn {
             data_x: Vec::new(),
             data_y: Vec::new(),
             preq_resid: Vec::new(),
+            fold_fits: vec![None; fold_nets.len()],
             fold_nets,
             fold_opts,
             norm_x: Affine::identity(in_dim),
@@ -458,13 +487,18 @@ impl StochasticNn {
     }
 
     /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes) (of this
-    /// format or of format 4).
+    /// format or of formats 4 and 5).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
-        let (h, mut m): (io::Header, Self) = if io::read_header(bytes)?.version == 4 {
-            let (h, v4): (io::Header, compat::StochasticNnV4) = io::decode(bytes, ModelKind::Nn)?;
-            (h, v4.into())
-        } else {
-            io::decode(bytes, ModelKind::Nn)?
+        let (h, mut m): (io::Header, Self) = match io::read_header(bytes)?.version {
+            4 => {
+                let (h, v): (_, compat::StochasticNnV4) = io::decode(bytes, ModelKind::Nn)?;
+                (h, v.into())
+            }
+            5 => {
+                let (h, v): (_, compat::StochasticNnV5) = io::decode(bytes, ModelKind::Nn)?;
+                (h, v.into())
+            }
+            _ => io::decode(bytes, ModelKind::Nn)?,
         };
         m.check_decoded(h)?;
         m.mean_net.refresh();
@@ -564,6 +598,22 @@ impl StochasticNn {
                 "{} fold nets for error targets {}, or one is malformed",
                 self.fold_nets.len(),
                 self.config.error_targets
+            )));
+        }
+        let fold_linear = if self.config.linear_ridge.is_some() {
+            self.out_dim * (self.in_dim + 1)
+        } else {
+            0
+        };
+        if self.fold_fits.len() != self.fold_nets.len()
+            || self.fold_fits.iter().flatten().any(|w| {
+                !(w.len() == fold_linear || w.is_empty()) || w.iter().any(|v| !v.is_finite())
+            })
+        {
+            return Err(c(format!(
+                "{} fold fits for {} fold nets, or one is malformed",
+                self.fold_fits.len(),
+                self.fold_nets.len()
             )));
         }
         let want_linear = if self.config.linear_ridge.is_some() && self.num_train > 0 {
@@ -703,7 +753,7 @@ impl StochasticNn {
 
     /// The error net's contribution to the covariance for normalised inputs.
     fn error_part(&self, mu: DMatrix<f64>, cov: &BatchCov, record: bool) -> ErrorPart {
-        match self.config.error_term {
+        let mut part = match self.config.error_term {
             ErrorTerm::AtMean => {
                 let e = self.err_net.forward(&mu);
                 ErrorPart {
@@ -711,6 +761,7 @@ impl StochasticNn {
                     mean: e,
                     mu,
                     tape: None,
+                    spread: Vec::new(),
                 }
             }
             ErrorTerm::Expected => {
@@ -730,9 +781,86 @@ impl StochasticNn {
                     mean: p.mean,
                     mu,
                     tape: p.tape,
+                    spread: Vec::new(),
                 }
             }
+        };
+        if self.config.disagreement > 0.0 {
+            self.add_disagreement(&mut part);
         }
+        part
+    }
+
+    /// Each trained fold net's prediction at the normalised input means, with its
+    /// linear part.
+    fn fold_predictions(&self, mu: &DMatrix<f64>) -> Vec<(usize, DMatrix<f64>)> {
+        self.fold_fits
+            .iter()
+            .enumerate()
+            .filter_map(|(j, fit)| {
+                let w = fit.as_ref()?;
+                let mut f = self.fold_nets[j].forward(mu);
+                if !w.is_empty() {
+                    let w = DMatrix::from_column_slice(self.out_dim, self.in_dim + 1, w);
+                    f += linear::apply(&w, mu);
+                }
+                Some((j, f))
+            })
+            .collect()
+    }
+
+    /// `(K−1)/K` of the delete-a-group jackknife, times the configured weight.
+    fn disagreement_scale(&self, k: usize) -> f64 {
+        self.config.disagreement * (k as f64 - 1.0) / k as f64
+    }
+
+    /// Adds the fold nets' disagreement to the variance (with fewer than two trained
+    /// fold nets there is nothing to compare, and nothing is added).
+    fn add_disagreement(&self, part: &mut ErrorPart) {
+        let preds = self.fold_predictions(&part.mu);
+        let k = preds.len();
+        if k < 2 {
+            return;
+        }
+        let mut centre = DMatrix::zeros(self.out_dim, part.mu.ncols());
+        for (_, f) in &preds {
+            centre += f;
+        }
+        centre /= k as f64;
+        let scale = self.disagreement_scale(k);
+        part.spread = preds
+            .into_iter()
+            .map(|(j, f)| {
+                let d = f - &centre;
+                part.var += d.map(|x| scale * x * x);
+                (j, d)
+            })
+            .collect();
+    }
+
+    /// ∂f/∂(normalised μ) of the disagreement term from the adjoints of the covariance's
+    /// diagonal (`out × n`): Σⱼ 2c (∂fⱼ/∂μ)ᵀ (diag ⊙ dⱼ), as Σⱼ dⱼ = 0 drops f̄'s part.
+    fn disagreement_backward(&self, err: &ErrorPart, diag: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut g = DMatrix::zeros(self.in_dim, diag.ncols());
+        let scale = 2.0 * self.disagreement_scale(err.spread.len());
+        for (j, d) in &err.spread {
+            let seed = d.component_mul(diag) * scale;
+            let net = &self.fold_nets[*j];
+            let det = net.propagate(
+                &err.mu,
+                &BatchCov::Zero,
+                self.config.special,
+                Some(GradientMode::Exact),
+            );
+            if let Some(t) = det.tape {
+                g += net.vjp(&t, &seed);
+            }
+            if let Some(w) = self.fold_fits[*j].as_ref().filter(|w| !w.is_empty()) {
+                let w = DMatrix::from_column_slice(self.out_dim, self.in_dim + 1, w);
+                g += linear::a(&w).transpose() * &seed;
+            }
+        }
+        g
     }
 
     /// The NN tape behind `tape`, if it was recorded by this model as it is now.
@@ -750,6 +878,19 @@ impl StochasticNn {
     /// The error term's adjoints: ∂f/∂(normalised μ, Σ) from the adjoints of the
     /// covariance's diagonal, `diag` (`out × n`, normalised units).
     fn error_backward(
+        &self,
+        err: &ErrorPart,
+        diag: &DMatrix<f64>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let mut adj = self.error_net_backward(err, diag)?;
+        if !err.spread.is_empty() {
+            adj.mean += self.disagreement_backward(err, diag);
+        }
+        Ok(adj)
+    }
+
+    /// The error net's share of [`error_backward`](Self::error_backward).
+    fn error_net_backward(
         &self,
         err: &ErrorPart,
         diag: &DMatrix<f64>,
@@ -875,6 +1016,7 @@ impl StochasticNn {
             if let Some(w) = &w {
                 pred += linear::apply(w, &xh);
             }
+            self.fold_fits[j] = Some(w.map(|w| w.as_slice().to_vec()).unwrap_or_default());
             let r = (pred - y.select_columns(&held)).abs();
             for (c, &i) in held.iter().enumerate() {
                 target.set_column(i, &r.column(c));
@@ -1275,7 +1417,8 @@ impl OnlineModel for StochasticNn {
     }
 }
 
-/// Format 4 payloads: the same fields without the linear part.
+/// Payloads of formats 4 (no linear part) and 5 (no disagreement weight, no fold fits).
+/// Both load with the disagreement off and no fold fits: the next retrain fits them.
 mod compat {
     use super::*;
 
@@ -1298,9 +1441,19 @@ mod compat {
         error_term: ErrorTerm,
     }
 
+    /// Format 5's config: format 4's and the linear part's ridge (bincode lays a nested
+    /// struct out as its fields).
     #[derive(Deserialize)]
-    pub(super) struct StochasticNnV4 {
-        config: NnConfigV4,
+    pub(super) struct NnConfigV5 {
+        v4: NnConfigV4,
+        linear_ridge: Option<f64>,
+    }
+
+    /// The fields of an older model; `C` is its config, `L` its linear part (`()` in
+    /// format 4).
+    #[derive(Deserialize)]
+    pub(super) struct StochasticNnOld<C, L> {
+        config: C,
         in_dim: usize,
         out_dim: usize,
         mean_net: Mlp,
@@ -1316,30 +1469,66 @@ mod compat {
         norm_y: Affine,
         num_train: u64,
         trained_on: usize,
+        linear: L,
     }
 
-    impl From<StochasticNnV4> for StochasticNn {
-        fn from(v: StochasticNnV4) -> Self {
-            let c = v.config;
+    pub(super) type StochasticNnV4 = StochasticNnOld<NnConfigV4, ()>;
+    pub(super) type StochasticNnV5 = StochasticNnOld<NnConfigV5, Vec<f64>>;
+
+    impl From<NnConfigV4> for NnConfig {
+        fn from(c: NnConfigV4) -> Self {
+            NnConfig {
+                hidden: c.hidden,
+                train_mean: c.train_mean,
+                train_err: c.train_err,
+                error_neg_weight: c.error_neg_weight,
+                error_targets: c.error_targets,
+                bias_init_mean: c.bias_init_mean,
+                bias_init_err: c.bias_init_err,
+                standardize: c.standardize,
+                std_floor: c.std_floor,
+                gradient: c.gradient,
+                special: c.special,
+                min_samples: c.min_samples,
+                seed: c.seed,
+                propagation: c.propagation,
+                error_term: c.error_term,
+                linear_ridge: None,
+                disagreement: 0.0,
+            }
+        }
+    }
+
+    impl From<NnConfigV5> for NnConfig {
+        fn from(c: NnConfigV5) -> Self {
+            NnConfig {
+                linear_ridge: c.linear_ridge,
+                ..c.v4.into()
+            }
+        }
+    }
+
+    /// An older payload's linear part.
+    pub(super) trait OldLinear {
+        fn into_values(self) -> Vec<f64>;
+    }
+
+    impl OldLinear for () {
+        fn into_values(self) -> Vec<f64> {
+            Vec::new()
+        }
+    }
+
+    impl OldLinear for Vec<f64> {
+        fn into_values(self) -> Vec<f64> {
+            self
+        }
+    }
+
+    impl<C: Into<NnConfig>, L: OldLinear> From<StochasticNnOld<C, L>> for StochasticNn {
+        fn from(v: StochasticNnOld<C, L>) -> Self {
             Self {
-                config: NnConfig {
-                    hidden: c.hidden,
-                    train_mean: c.train_mean,
-                    train_err: c.train_err,
-                    error_neg_weight: c.error_neg_weight,
-                    error_targets: c.error_targets,
-                    bias_init_mean: c.bias_init_mean,
-                    bias_init_err: c.bias_init_err,
-                    standardize: c.standardize,
-                    std_floor: c.std_floor,
-                    gradient: c.gradient,
-                    special: c.special,
-                    min_samples: c.min_samples,
-                    seed: c.seed,
-                    propagation: c.propagation,
-                    error_term: c.error_term,
-                    linear_ridge: None,
-                },
+                config: v.config.into(),
                 in_dim: v.in_dim,
                 out_dim: v.out_dim,
                 mean_net: v.mean_net,
@@ -1349,13 +1538,14 @@ mod compat {
                 data_x: v.data_x,
                 data_y: v.data_y,
                 preq_resid: v.preq_resid,
+                fold_fits: vec![None; v.fold_nets.len()],
                 fold_nets: v.fold_nets,
                 fold_opts: v.fold_opts,
                 norm_x: v.norm_x,
                 norm_y: v.norm_y,
                 num_train: v.num_train,
                 trained_on: v.trained_on,
-                linear: Vec::new(),
+                linear: v.linear.into_values(),
                 uid: new_uid(),
             }
         }

@@ -1142,13 +1142,24 @@ fn files_keep_the_propagation_mode_and_slim_files_predict_identically() {
 /// A small NN with a linear part, trained on `y = L x + 0.2 sin(…)` (3 → 2).
 fn trained_linear_nn(seed: u64, n: usize, ridge: Option<f64>) -> (StochasticNn, DMatrix<f64>) {
     let mut cfg = NnConfig::fast(seed);
+    cfg.linear_ridge = ridge;
+    trained_near_linear(cfg, n, -1.0..1.0)
+}
+
+/// The NN of `cfg` (its hidden layers 24, 24, precise special functions) trained on n
+/// samples of `y = L x + 0.2 sin(…)` (3 → 2), inputs uniform over `range`.
+pub(crate) fn trained_near_linear(
+    mut cfg: NnConfig,
+    n: usize,
+    range: std::ops::Range<f64>,
+) -> (StochasticNn, DMatrix<f64>) {
+    let seed = cfg.seed;
     cfg.hidden = vec![24, 24];
     cfg.special = SpecialFns::Precise;
-    cfg.linear_ridge = ridge;
     let l = DMatrix::from_row_slice(2, 3, &[1.0, -0.5, 0.3, 0.2, 0.8, -1.2]);
     let mut nn = StochasticNn::new(3, 2, cfg).unwrap();
     let mut rng = StdRng::seed_from_u64(seed + 7);
-    let x: DMatrix<f64> = DMatrix::from_fn(3, n, |_, _| rng.random_range(-1.0..1.0));
+    let x: DMatrix<f64> = DMatrix::from_fn(3, n, |_, _| rng.random_range(range.clone()));
     let y = linear_truth(&l, &x);
     nn.add_samples(&x, &y).unwrap();
     assert!(nn.retrain().unwrap().trained);
@@ -1250,4 +1261,91 @@ fn a_linear_part_keeps_the_vjps_exact_and_the_moments_close_to_monte_carlo() {
         assert!((p.mean[(j, 0)] - mc_mean[j]).abs() < 0.02, "mean {j}");
         assert!((var - mc_var[j]).abs() < 0.1 * mc_var[j], "variance {j}");
     }
+}
+
+/// Cross-validated error targets, a linear part, and the fold nets' disagreement on.
+pub(crate) fn committee_config(seed: u64, weight: f64) -> NnConfig {
+    let mut cfg = NnConfig::fast(seed);
+    cfg.error_targets = crate::ErrorTargets::CrossValidated;
+    cfg.error_neg_weight = 1.0;
+    cfg.linear_ridge = Some(1.0);
+    cfg.disagreement = weight;
+    cfg
+}
+
+#[test]
+fn the_fold_nets_disagreement_grows_away_from_the_samples() {
+    // Samples in [−1, 1]³ only; queries inside, at the edge and well outside.
+    let (with, _) = trained_near_linear(committee_config(6, 1.0), 40, -1.0..1.0);
+    let (without, _) = trained_near_linear(committee_config(6, 0.0), 40, -1.0..1.0);
+    let sd = |nn: &StochasticNn, r: f64| {
+        let p = nn.predict_one(&[r, -r, r], None).unwrap();
+        (p.1[(0, 0)] + p.1[(1, 1)]).sqrt()
+    };
+    let (inside, outside) = (sd(&with, 0.2), sd(&with, 4.0));
+    let (inside0, outside0) = (sd(&without, 0.2), sd(&without, 4.0));
+    println!(
+        "predicted sd inside / outside the data: with the disagreement {inside:.3} / \
+         {outside:.3}, error net only {inside0:.3} / {outside0:.3}"
+    );
+    // The term only adds variance, and it adds far more where no sample was.
+    assert!(inside >= inside0 && outside >= outside0);
+    assert!(outside - outside0 > 5.0 * (inside - inside0).max(1e-3));
+    assert!(outside > 2.0 * outside0, "{outside} vs {outside0}");
+    // A file keeps the fold fits: identical predictions after a round trip.
+    let back = StochasticNn::from_bytes(&with.to_bytes().unwrap()).unwrap();
+    let q = [0.5, 2.0, -1.5];
+    assert_eq!(
+        back.predict_one(&q, None).unwrap(),
+        with.predict_one(&q, None).unwrap()
+    );
+    // Without the fold nets there is nothing to disagree.
+    let mut bad = NnConfig::fast(1);
+    bad.disagreement = 1.0;
+    let e = StochasticNn::new(3, 2, bad).unwrap_err().to_string();
+    assert!(
+        e.contains("disagreement") && e.contains("cross_validated"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_format_5_file_loads_with_the_disagreement_off() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/format-5/baseline-nn-seed1-stage-1.model");
+    let bytes = std::fs::read(&path).unwrap();
+    assert_eq!(crate::io::read_header(&bytes).unwrap().version, 5);
+    let nn = StochasticNn::from_bytes(&bytes).unwrap();
+    let c = nn.config();
+    assert_eq!(c.linear_ridge, Some(1.0));
+    assert_eq!(c.error_targets, crate::ErrorTargets::CrossValidated);
+    assert_eq!(c.disagreement, 0.0);
+    // Decoded right: the model fits its own 60 samples to a small part of their spread.
+    let (x, y) = nn.samples();
+    assert_eq!(x.ncols(), 60);
+    let fit = nn.predict_mean_deterministic(&x).unwrap();
+    for j in 0..y.nrows() {
+        let row = y.row(j);
+        let m = row.mean();
+        let spread = (row.iter().map(|v| (v - m).powi(2)).sum::<f64>() / 60.0).sqrt();
+        let rmse = ((fit.row(j) - row).norm_squared() / 60.0).sqrt();
+        assert!(
+            rmse <= 0.25 * spread + 1e-6,
+            "output {j}: rmse {rmse}, spread {spread}"
+        );
+    }
+    // Written again it is format 6 and predicts the same.
+    let back = StochasticNn::from_bytes(&nn.to_bytes().unwrap()).unwrap();
+    assert_eq!(
+        back.predict_mean_deterministic(&x).unwrap(),
+        fit,
+        "round trip through format 6"
+    );
+    // Its next retrain fits the fold nets' linear parts; a file of format 6 keeps them.
+    let mut next = back;
+    next.update(x.column(0).as_slice(), y.column(0).as_slice())
+        .unwrap();
+    assert!(next.fold_fits.iter().all(Option::is_some));
+    let again = StochasticNn::from_bytes(&next.to_bytes().unwrap()).unwrap();
+    assert_eq!(again.fold_fits, next.fold_fits);
 }

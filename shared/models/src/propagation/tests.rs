@@ -5,7 +5,7 @@
 
 use crate::monte_carlo::{mean_error_in_sd, monte_carlo, rel_frobenius};
 use crate::special::SpecialFns;
-use crate::tests::{rand_cov, randn, rel_err, trained_nn};
+use crate::tests::{committee_config, rand_cov, randn, rel_err, trained_near_linear, trained_nn};
 use crate::{
     BatchCov, ErrorTerm, GaussianBatch, ModelError, PropagationMode, StochasticModel, StochasticNn,
 };
@@ -370,5 +370,37 @@ fn checkpoint_bounds(nn: &StochasticNn, mode: PropagationMode, scale: f64) -> (f
         (PropagationMode::FullCovariance, true, _) => (0.08, 0.02),
         (_, false, false) => (0.15, 0.05),
         (_, false, true) => (10.0, 0.5),
+    }
+}
+
+#[test]
+fn the_disagreement_term_s_reverse_pass_matches_finite_differences() {
+    // Inputs partly outside the samples' box, where the fold nets disagree most.
+    let (base, _) = trained_near_linear(committee_config(8, 1.0), 30, -1.0..1.0);
+    let mut rng = StdRng::seed_from_u64(47);
+    let n = 3;
+    let mu = DMatrix::from_fn(3, n, |_, _| rng.random_range(-2.0..2.0));
+    let g = randn(&mut rng, 2, n);
+    let gs: Vec<DMatrix<f64>> = (0..n).map(|_| randn(&mut rng, 2, 2)).collect();
+    let sigma: Vec<DMatrix<f64>> = (0..n).map(|_| rand_cov(&mut rng, 3, 0.3)).collect();
+    let full = BatchCov::Full(sigma.clone());
+    for mode in PropagationMode::ALL {
+        for term in ErrorTerm::ALL {
+            let mut nn = base.clone();
+            nn.set_propagation(mode);
+            nn.set_error_term(term);
+            let (adj, _) = adjoints(&nn, &mu, &full, &g, &gs);
+            let e_mean = rel_err(&adj.mean, &fd_mean(&nn, &mu, &full, &g, &gs, 1e-5));
+            let e_cov = max_rel(&adj.cov, &fd_cov(&nn, &mu, &sigma, &g, &gs, 1e-5));
+            println!("{mode} / {term} with disagreement: ∂/∂μ {e_mean:.1e}, ∂/∂Σ {e_cov:.1e}");
+            assert!(
+                e_mean < 1e-5,
+                "{mode} / {term}: ∂/∂μ relative error {e_mean:e}"
+            );
+            assert!(
+                e_cov < 1e-5,
+                "{mode} / {term}: ∂/∂Σ relative error {e_cov:e}"
+            );
+        }
     }
 }
