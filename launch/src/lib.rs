@@ -90,18 +90,6 @@ pub struct RunArgs {
     pub bin_dir: Option<PathBuf>,
 }
 
-pub(crate) fn init_logging(quiet: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new(if quiet { "warn" } else { "info" })
-    });
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_target(false)
-        .try_init();
-}
-
 pub(crate) fn unix_time() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -120,11 +108,11 @@ pub struct RunOutcome {
 pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
     if let Some(Command::Study(args)) = &cli.command {
-        init_logging(args.quiet);
+        tasklevel_process::init_logging(args.quiet);
         return study::run_study(args).map(drop);
     }
     let cli = cli.run;
-    init_logging(cli.quiet);
+    tasklevel_process::init_logging(cli.quiet);
     let outcome = run(&cli)?;
     if outcome.interrupted {
         bail!(
@@ -189,10 +177,14 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
             .unwrap_or(tasklevel_task::FeatureSet::Compact),
         &tasklevel_task::ActionBounds::default(),
     );
-    let decision = spec.decision_stages();
+    let decision: Vec<(usize, usize)> = spec
+        .decision_stages()
+        .into_iter()
+        .map(|n| (n, spec.stages[n].action_dim))
+        .collect();
     let action_names: Vec<String> = decision
         .iter()
-        .flat_map(|&n| spec.stages[n].action_names.clone())
+        .flat_map(|&(n, _)| spec.stages[n].action_names.clone())
         .collect();
     let mut csv = CsvWriter::create(&run_dir.join("episodes.csv"), &action_names)?;
 
@@ -218,6 +210,7 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
     let mut rows: Vec<EpisodeRow> = Vec::new();
     let mut interrupted = false;
     let mut source_done_at: Option<Instant> = None;
+    let mut all_in_at: Option<Instant> = None;
     let result: Result<()> = (|| {
         loop {
             match bus.wait_any(&[episodes_sub.listener()], Duration::from_millis(200)) {
@@ -254,7 +247,16 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
                 rows.push(row);
             }
             if rows.len() as u64 >= run.episodes {
-                return Ok(());
+                // Every summary is in; the source exits once the learner has acked its
+                // last transitions (stopping everyone now could lose them).
+                if source_done_at.is_some() {
+                    return Ok(());
+                }
+                let t = all_in_at.get_or_insert_with(Instant::now);
+                if t.elapsed() > Duration::from_secs(30) {
+                    tracing::warn!(%source, "still running 30 s after the last episode; stopping it");
+                    return Ok(());
+                }
             }
             for exit in sup.poll_exits()? {
                 match exit {

@@ -26,17 +26,23 @@ pub struct EpisodeRow {
     pub particles_conserved: bool,
     pub sim_time_s: f64,
     pub wall_time_s: f64,
+    /// The episode was broken off (e.g. the robot disconnected mid-episode).
+    pub aborted: bool,
 }
 
 impl EpisodeRow {
-    pub fn from_summary(s: &EpisodeSummary, decision_stages: &[usize]) -> Self {
+    /// The row of summary `s`; `decision_stages` lists (stage, action dimension). A stage
+    /// an aborted episode never ran gets NaN actions, so every row has every column.
+    pub fn from_summary(s: &EpisodeSummary, decision_stages: &[(usize, usize)]) -> Self {
         let actions = decision_stages
             .iter()
-            .flat_map(|&n| {
-                s.actions
-                    .get(n)
-                    .map(|a| a.as_slice().to_vec())
-                    .unwrap_or_default()
+            .flat_map(|&(n, dim)| {
+                let a = s.actions.get(n).map(|a| a.as_slice()).unwrap_or_default();
+                if a.len() == dim {
+                    a.to_vec()
+                } else {
+                    vec![f64::NAN; dim]
+                }
             })
             .collect();
         Self {
@@ -58,6 +64,7 @@ impl EpisodeRow {
             particles_conserved: s.particles_conserved == 1,
             sim_time_s: s.duration,
             wall_time_s: s.wall_time,
+            aborted: s.aborted != 0,
         }
     }
 
@@ -86,6 +93,7 @@ pub fn csv_header(action_names: &[String]) -> String {
             "particles_conserved",
             "sim_time_s",
             "wall_time_s",
+            "aborted",
         ]
         .map(String::from),
     );
@@ -115,6 +123,7 @@ pub fn csv_line(r: &EpisodeRow) -> String {
     f.push(u8::from(r.particles_conserved).to_string());
     f.push(format!("{:?}", r.sim_time_s));
     f.push(format!("{:.3}", r.wall_time_s));
+    f.push(u8::from(r.aborted).to_string());
     f.join(",")
 }
 
@@ -372,6 +381,7 @@ mod tests {
             particles_conserved: true,
             sim_time_s: 4.0,
             wall_time_s: 0.5,
+            aborted: false,
         };
         let header = csv_header(&names);
         assert_eq!(header.split(',').count(), csv_line(&row).split(',').count());

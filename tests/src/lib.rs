@@ -32,7 +32,8 @@ fn newest_source(dir: &Path) -> Option<std::time::SystemTime> {
             let path = entry.path();
             if path.is_dir() {
                 stack.push(path);
-            } else if path.extension().is_some_and(|e| e == "rs" || e == "toml")
+            } else if (path.extension().is_some_and(|e| e == "rs")
+                || path.file_name().is_some_and(|n| n == "Cargo.toml"))
                 && let Ok(t) = entry.metadata().and_then(|m| m.modified())
             {
                 newest = Some(newest.map_or(t, |n: std::time::SystemTime| n.max(t)));
@@ -54,12 +55,23 @@ fn crate_dir(name: &str) -> Option<PathBuf> {
     Some(root.join(rel))
 }
 
-/// Directories besides its own crate whose sources a binary is built from.
+/// Directories besides its own crate whose sources a binary is built from (its
+/// workspace dependencies; a change elsewhere does not rebuild it).
 fn linked_dirs(name: &str) -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut dirs = vec![root.join("shared")];
+    let shared: &[&str] = match name {
+        "learner" => &["msgs", "bus", "models", "task"],
+        "planner" => &["msgs", "bus", "models", "ddp", "task"],
+        "simulator" | "bridge" => &["msgs", "bus", "task", "episode"],
+        "bus-probe" => &["msgs", "bus", "task"],
+        _ => &["."],
+    };
+    let mut dirs: Vec<PathBuf> = shared.iter().map(|d| root.join("shared").join(d)).collect();
     if name == "launcher" {
-        dirs.push(root.join("processes"));
+        // It links the process crates whose configs it checks.
+        for p in ["simulator", "learner", "planner"] {
+            dirs.push(root.join("processes").join(p));
+        }
     }
     dirs
 }
@@ -398,4 +410,103 @@ pub fn replay_sample_counts(out: &str) -> Result<Vec<u64>> {
         counts.push(n);
     }
     Ok(counts)
+}
+
+/// Columns of episodes.csv that depend on timing, not on the seed.
+pub const TIMING_COLUMNS: [&str; 2] = ["plan_time_ms", "wall_time_s"];
+
+/// A CSV file read by its header.
+#[derive(Debug)]
+pub struct Csv {
+    pub header: Vec<String>,
+    pub rows: Vec<std::collections::BTreeMap<String, String>>,
+}
+
+/// Reads a CSV file with a header line.
+pub fn read_csv(path: &Path) -> Result<Csv> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .context("empty csv")?
+        .split(',')
+        .map(String::from)
+        .collect();
+    let rows = lines
+        .map(|l| {
+            header
+                .iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
+        .collect();
+    Ok(Csv { header, rows })
+}
+
+/// Column `key` of `row` as a number.
+pub fn num(row: &std::collections::BTreeMap<String, String>, key: &str) -> Result<f64> {
+    row.get(key)
+        .with_context(|| format!("no column {key}"))?
+        .parse()
+        .with_context(|| format!("column {key}"))
+}
+
+/// Starts the launcher on `file` into `run_dir` (quiet).
+pub fn spawn_launcher(h: &Harness, file: &Path, run_dir: &Path) -> Result<Proc> {
+    h.spawn_path(
+        &bin_path("launcher")?,
+        "launcher",
+        &[
+            &file.to_string_lossy(),
+            "--run-dir",
+            &run_dir.to_string_lossy(),
+            "--quiet",
+        ],
+    )
+}
+
+/// Runs the launcher on `file` into `run_dir` and waits for it to succeed.
+pub fn run_launcher(h: &Harness, file: &Path, run_dir: &Path) -> Result<Proc> {
+    let mut p = spawn_launcher(h, file, run_dir)?;
+    let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
+    if !status.success() {
+        bail!("launcher failed ({status}):\n{}", p.output());
+    }
+    Ok(p)
+}
+
+/// Replays a run's transition log with `learner --replay` (output under `h.dir/out`) and
+/// returns the samples per stage it holds.
+pub fn replay_counts(h: &Harness, run_dir: &Path, out: &str) -> Result<Vec<u64>> {
+    let replay = Command::new(bin_path("learner")?)
+        .arg("--replay")
+        .arg(run_dir)
+        .arg("--out")
+        .arg(h.dir.join(out))
+        .output()?;
+    let text = String::from_utf8_lossy(&replay.stdout).into_owned();
+    if !replay.status.success() {
+        bail!(
+            "replay failed: {text}\n{}",
+            String::from_utf8_lossy(&replay.stderr)
+        );
+    }
+    replay_sample_counts(&text)
+}
+
+/// Checks that two episodes.csv files hold the same episodes in every column but the
+/// timing ones; `what` names the two in the message.
+pub fn assert_same_episodes(a: &Csv, b: &Csv, what: &str) {
+    assert_eq!(a.header, b.header, "{what}: other columns");
+    assert_eq!(a.rows.len(), b.rows.len(), "{what}: other episode counts");
+    for (e, (ra, rb)) in a.rows.iter().zip(&b.rows).enumerate() {
+        for col in a
+            .header
+            .iter()
+            .filter(|c| !TIMING_COLUMNS.contains(&c.as_str()))
+        {
+            assert_eq!(ra[col], rb[col], "episode {e} column {col}: {what}");
+        }
+    }
 }

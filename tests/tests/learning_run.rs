@@ -3,13 +3,10 @@
 //! transition exactly once, plan with models of the requested versions and be
 //! reproducible from the seed.
 
-use anyhow::{Context, Result, bail};
-use std::collections::BTreeMap;
+use anyhow::Result;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
-use tasklevel_system_tests::{Harness, bin_path};
-
-const TIMING_COLUMNS: [&str; 2] = ["plan_time_ms", "wall_time_s"];
+use tasklevel_system_tests::{Harness, assert_same_episodes, num, read_csv, run_launcher};
 
 fn launch_file(dir: &Path, episodes: u64, seed: u64) -> Result<PathBuf> {
     let path = dir.join(format!("short-{seed}-{episodes}.toml"));
@@ -17,64 +14,13 @@ fn launch_file(dir: &Path, episodes: u64, seed: u64) -> Result<PathBuf> {
         &path,
         format!(
             "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = {seed}\nepisodes = {episodes}\n\
-             max_restarts = 0\n\n[simulator]\nparticles = 100\n\n[learner]\nnn_preset = \"fast\"\nerror_targets = \"cross_validated\"\nerror_neg_weight = 1.0\nlinear_ridge = 1.0\n\n\
+             max_restarts = 0\n\n[simulator]\nparticles = 100\n\n[learner]\nnn_preset = \"fast\"\nerror_targets = \"cross_validated\"\nerror_neg_weight = 1.0\nlinear_ridge = 1.0\ndisagreement = 0.1\n\n\
              [planner]\nrandom_starts = 8\nscreening = 64\nrefine_levels = 0\nmax_iterations = 40\n\
              exploration = \"space_filling\"\nexplore_until_return = -5.0\n",
             dir.join("runs").display()
         ),
     )?;
     Ok(path)
-}
-
-struct Csv {
-    header: Vec<String>,
-    rows: Vec<BTreeMap<String, String>>,
-}
-
-fn read_csv(path: &Path) -> Result<Csv> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<String> = lines
-        .next()
-        .context("empty csv")?
-        .split(',')
-        .map(String::from)
-        .collect();
-    let rows = lines
-        .map(|l| {
-            header
-                .iter()
-                .cloned()
-                .zip(l.split(',').map(String::from))
-                .collect()
-        })
-        .collect();
-    Ok(Csv { header, rows })
-}
-
-fn num(row: &BTreeMap<String, String>, key: &str) -> Result<f64> {
-    row.get(key)
-        .with_context(|| format!("no column {key}"))?
-        .parse()
-        .with_context(|| format!("column {key}"))
-}
-
-fn run_launcher(h: &Harness, file: &Path, run_dir: &Path) -> Result<tasklevel_system_tests::Proc> {
-    let mut p = h.spawn_path(
-        &bin_path("launcher")?,
-        "launcher",
-        &[
-            &file.to_string_lossy(),
-            "--run-dir",
-            &run_dir.to_string_lossy(),
-            "--quiet",
-        ],
-    )?;
-    let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
-    if !status.success() {
-        bail!("launcher failed ({status}):\n{}", p.output());
-    }
-    Ok(p)
 }
 
 #[test]
@@ -132,24 +78,8 @@ fn short_lock_step_run_completes_and_keeps_every_transition() -> Result<()> {
     );
 
     // Every transition is in the learner's log exactly once.
-    let replay = std::process::Command::new(bin_path("learner")?)
-        .arg("--replay")
-        .arg(&run_dir)
-        .arg("--out")
-        .arg(h.dir.join("replay"))
-        .output()?;
-    let out = String::from_utf8_lossy(&replay.stdout);
-    assert!(
-        replay.status.success(),
-        "replay failed: {out}\n{}",
-        String::from_utf8_lossy(&replay.stderr)
-    );
-    let counts = tasklevel_system_tests::replay_sample_counts(&out)?;
-    assert_eq!(
-        counts,
-        vec![episodes; 4],
-        "samples per stage in the log:\n{out}"
-    );
+    let counts = tasklevel_system_tests::replay_counts(&h, &run_dir, "replay")?;
+    assert_eq!(counts, vec![episodes; 4], "samples per stage in the log");
 
     // Planned episodes carry the planner's prediction and stay in the action bounds.
     // (How well a run learns is measured by studies over seeds, `launcher study`, not
@@ -190,18 +120,7 @@ fn the_same_seed_gives_the_same_episodes() -> Result<()> {
         read_csv(&a.join("episodes.csv"))?,
         read_csv(&b.join("episodes.csv"))?,
     );
-    assert_eq!(ca.header, cb.header);
     assert_eq!(ca.rows.len(), 5);
-    for (i, (ra, rb)) in ca.rows.iter().zip(&cb.rows).enumerate() {
-        for col in &ca.header {
-            if TIMING_COLUMNS.contains(&col.as_str()) {
-                continue;
-            }
-            assert_eq!(
-                ra[col], rb[col],
-                "episode {i} column {col} differs between runs"
-            );
-        }
-    }
+    assert_same_episodes(&ca, &cb, "two runs of one seed");
     Ok(())
 }

@@ -1,6 +1,135 @@
-//! The bridge process (not yet implemented; see the issues).
+//! The hardware bridge: a real robot takes the simulator's place. On the bus the bridge
+//! is indistinguishable from the simulator (it drives its episodes through the same
+//! [`tasklevel_episode::BusEpisodeIo`]); on the other side it serves one robot at a time
+//! over TCP, newline-delimited JSON ([`tasklevel_episode::robot`]).
+//!
+//! - [`config`]: the TOML config.
+//! - [`session`]: the protocol's state machine and every check of a robot's message.
+//! - [`server`]: the TCP listener and the connection loop.
 
-/// Runs the bridge process.
-pub fn run() -> anyhow::Result<()> {
-    anyhow::bail!("the bridge process is not implemented yet")
+pub mod config;
+pub mod server;
+pub mod session;
+#[cfg(test)]
+mod tests;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use config::BridgeConfig;
+use session::{RunSettings, Session};
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use tasklevel_bus::Bus;
+use tasklevel_episode::{BusEpisodeIo, BusOptions};
+
+/// Command line of the bridge.
+#[derive(Debug, Parser)]
+#[command(
+    name = "bridge",
+    about = "Hardware bridge: serve a robot over TCP (newline-delimited JSON) in the simulator's place on the bus",
+    long_about = "Joins the bus named by TASKLEVEL_BUS_PREFIX exactly as the simulator does \
+                  (plan requests, reliable transitions, episode summaries) and serves one \
+                  robot at a time on the configured TCP address. The protocol is in \
+                  README.md, \"Running on a robot\". Stops cleanly on SIGTERM/SIGINT and when \
+                  the configured episodes are done."
+)]
+pub struct Cli {
+    /// Configuration file (TOML; `bridge --print-config` shows every key).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory: the bridge writes the address it listens on to bridge.addr there.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// First episode index (a restarted bridge continues the run).
+    #[arg(long, default_value_t = 0)]
+    pub start_episode: u64,
+    /// Overrides `listen` of the config (HOST:PORT; port 0 picks a free one).
+    #[arg(long, value_name = "HOST:PORT")]
+    pub listen: Option<String>,
+    /// Print the configuration (defaults and the file's values) as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// Only warnings and errors.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Parses the command line and runs.
+pub fn main_with_args() -> Result<()> {
+    run(Cli::parse())
+}
+
+/// Runs the bridge until its episodes are done or it is stopped.
+pub fn run(cli: Cli) -> Result<()> {
+    tasklevel_process::init_logging(cli.quiet);
+    let mut config = match &cli.config {
+        Some(p) => BridgeConfig::load(p)?,
+        None => BridgeConfig::default(),
+    };
+    if let Some(l) = cli.listen {
+        config.listen = l;
+        config.validate()?;
+    }
+    if cli.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    let listener = bind(&config, cli.run_dir.as_deref())?;
+    let bus = Bus::from_env("bridge").context("joining the bus")?;
+    let opts = BusOptions {
+        source: config.source,
+        lock_step: true,
+        plan_timeout: Duration::from_secs_f64(config.plan_timeout_s),
+        start_episode: cli.start_episode,
+        seed: config.seed,
+        target: config.target,
+    };
+    let mut io = BusEpisodeIo::connect(bus, opts)?;
+    let mut session = Session::new(
+        RunSettings {
+            feature_set: config.feature_set,
+            bounds: config.bounds.clone(),
+            target: config.target,
+            episodes: config.episodes,
+        },
+        cli.start_episode,
+    );
+    if config.episodes > 0 && cli.start_episode >= config.episodes {
+        tracing::info!("every episode of the run is done already");
+        return Ok(());
+    }
+    server::serve(
+        &listener,
+        &mut session,
+        &mut io,
+        Duration::from_secs_f64(config.robot_timeout_s),
+    )?;
+    io.flush(Duration::from_secs(60))?;
+    tracing::info!(next_episode = session.next_episode(), "bridge done");
+    Ok(())
+}
+
+/// Binds the robot's listener, warns when it is reachable from the network, and writes
+/// the bound address to `run_dir/bridge.addr`.
+fn bind(config: &BridgeConfig, run_dir: Option<&Path>) -> Result<TcpListener> {
+    let addr = config.listen_addr()?;
+    let listener =
+        TcpListener::bind(addr).with_context(|| format!("listening on {addr} for the robot"))?;
+    let bound = listener.local_addr()?;
+    if !bound.ip().is_loopback() {
+        tracing::warn!(
+            %bound,
+            "listening on a non-loopback address: anyone who can reach it can drive the run (the protocol has no authentication)"
+        );
+    }
+    tracing::info!(%bound, "waiting for a robot");
+    if let Some(dir) = run_dir {
+        let path = dir.join("bridge.addr");
+        let tmp = dir.join("bridge.addr.tmp");
+        std::fs::write(&tmp, format!("{bound}\n"))
+            .and_then(|()| std::fs::rename(&tmp, &path))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(listener)
 }

@@ -1,3 +1,3 @@
 fn main() -> anyhow::Result<()> {
-    tasklevel_bridge::run()
+    tasklevel_bridge::main_with_args()
 }

@@ -67,6 +67,10 @@ pub struct Cli {
     /// a…, y…) to --out or stdout, and exit.
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["run_dir", "replay"])]
     pub export: Option<PathBuf>,
+    /// Replay only the transitions of the first N episodes: the models as the planner had
+    /// them when it planned episode N.
+    #[arg(long, value_name = "N", requires = "replay")]
+    pub episodes: Option<u64>,
     /// Print the configuration (defaults, file and flags applied) as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
@@ -143,20 +147,9 @@ impl Cli {
     }
 }
 
-fn init_logging(quiet: bool) {
-    let level = if quiet { "warn" } else { "info" };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
-}
-
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> Result<()> {
-    init_logging(cli.quiet);
+    tasklevel_process::init_logging(cli.quiet);
     if let Some(run_dir) = &cli.export {
         let records = export::read_records(run_dir)
             .with_context(|| format!("reading the transitions of {}", run_dir.display()))?;
@@ -175,8 +168,14 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", config.to_toml());
             return Ok(());
         }
-        let report = replay::replay(run_dir, cli.out.as_deref(), &config, !cli.quiet)
-            .with_context(|| format!("replaying {}", run_dir.display()))?;
+        let report = replay::replay(
+            run_dir,
+            cli.out.as_deref(),
+            &config,
+            cli.episodes,
+            !cli.quiet,
+        )
+        .with_context(|| format!("replaying {}", run_dir.display()))?;
         let table = report.table();
         print!("{table}");
         let (dir, _) = replay::out_paths(run_dir, cli.out.as_deref());

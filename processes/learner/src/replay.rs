@@ -277,6 +277,7 @@ pub fn replay(
     run_dir: &Path,
     out: Option<&Path>,
     config: &LearnerConfig,
+    episodes: Option<u64>,
     progress: bool,
 ) -> Result<ReplayReport, ReplayError> {
     config.validate()?;
@@ -291,7 +292,10 @@ pub fn replay(
             "the log ends in a torn record; it is ignored (the file is not changed)"
         );
     }
-    let records = parsed.records;
+    let mut records = parsed.records;
+    if let Some(n) = episodes {
+        records.retain(|r| r.episode < n);
+    }
     for (index, r) in records.iter().enumerate() {
         check_dims(
             &spec,
@@ -480,7 +484,7 @@ mod tests {
         }
         drop(l);
         let out = s.0.join("out");
-        let rep = replay(&s.0, Some(&out), &cfg, false).expect("replay");
+        let rep = replay(&s.0, Some(&out), &cfg, None, false).expect("replay");
         assert_eq!(rep.records, 24);
         assert_eq!(rep.episodes, 6);
         for r in &rep.stages {
@@ -500,12 +504,19 @@ mod tests {
             table.contains("preq_rmse") && table.contains("identical"),
             "{table}"
         );
+        // the models as they were after the first 4 episodes: 4 samples per stage, and
+        // no longer the final checkpoints
+        let early = replay(&s.0, Some(&s.0.join("early")), &cfg, Some(4), false).expect("replay 4");
+        for r in &early.stages {
+            assert_eq!(r.samples, 4, "stage {}", r.stage);
+            assert_eq!(r.same_as_checkpoint, Some(false), "stage {}", r.stage);
+        }
         // another model kind on the same log: differs from the checkpoints
         let lwr = LearnerConfig {
             model: crate::config::ModelChoice::Lwr,
             ..cfg
         };
-        let rep = replay(&s.0, None, &lwr, false).expect("replay lwr");
+        let rep = replay(&s.0, None, &lwr, None, false).expect("replay lwr");
         assert!(
             rep.stages
                 .iter()
@@ -527,7 +538,8 @@ mod tests {
                 error_targets: mode,
                 ..LearnerConfig::default()
             };
-            let rep = replay(&run, Some(&s.0.join(mode.name())), &cfg, false).expect("replay");
+            let rep =
+                replay(&run, Some(&s.0.join(mode.name())), &cfg, None, false).expect("replay");
             assert_eq!((rep.records, rep.episodes), (120, 30));
             let table = rep.table();
             println!("error targets {mode}:");

@@ -41,22 +41,10 @@ pub struct Cli {
     pub quiet: bool,
 }
 
-fn init_logging(quiet: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new(if quiet { "warn" } else { "info" })
-    });
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_target(false)
-        .try_init();
-}
-
 /// Parses the command line and runs until terminated.
 pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
-    init_logging(cli.quiet);
+    tasklevel_process::init_logging(cli.quiet);
     let mut config = match &cli.config {
         Some(p) => PlannerConfig::load(p)?,
         None => PlannerConfig::default(),

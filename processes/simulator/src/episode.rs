@@ -71,6 +71,19 @@ pub trait EpisodeIo {
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError>;
     /// See [`TransitionSink::episode_end`].
     fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError>;
+    /// The raw observation at boundary `stage` (x_stage), before the transition that
+    /// ends there and the action request that starts from it (e.g. for a client that
+    /// plays a robot and sends raw observations). Default: nothing.
+    fn observed(
+        &mut self,
+        episode: u64,
+        stage: usize,
+        raw: &RawObservation,
+        time: f64,
+    ) -> Result<(), BoxError> {
+        let _ = (episode, stage, raw, time);
+        Ok(())
+    }
 }
 
 impl<T: ActionSource + TransitionSink> EpisodeIo for T {
@@ -103,22 +116,7 @@ impl EpisodeIo for Split<'_> {
     }
 }
 
-/// One transition of the chain.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Transition {
-    /// Episode index.
-    pub episode: u64,
-    /// Sub-process index n (0..4).
-    pub stage: usize,
-    /// x_n.
-    pub x: Vec<f64>,
-    /// a_n (empty for stages without an action).
-    pub a: Vec<f64>,
-    /// x_{n+1}.
-    pub y: Vec<f64>,
-    /// Simulated time at the end of the sub-process, s.
-    pub sim_time: f64,
-}
+pub use tasklevel_episode::Transition;
 
 /// What an episode produced.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -521,6 +519,8 @@ impl<'c> Runner<'c> {
         self.rim_start = self.scene.receiver_rim_center();
         self.observe_receiver();
         let x0 = features(set, 0, &self.obs)?;
+        io.observed(episode, 0, &self.obs, self.scene.time)
+            .map_err(SimError::Sink)?;
         counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
         states.push(x0);
@@ -566,6 +566,8 @@ impl<'c> Runner<'c> {
         self.obs.grasp_height = wrist_local.z as f64 / g.src_height;
         self.observe_receiver();
         let x1 = features(set, 1, &self.obs)?;
+        io.observed(episode, 1, &self.obs, self.scene.time)
+            .map_err(SimError::Sink)?;
         self.emit(io, episode, 0, &states[0], &a0, &x1)?;
         counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
@@ -619,6 +621,8 @@ impl<'c> Runner<'c> {
         self.obs.collision = self.contact_time;
         self.observe_receiver();
         let x2 = features(set, 2, &self.obs)?;
+        io.observed(episode, 2, &self.obs, self.scene.time)
+            .map_err(SimError::Sink)?;
         self.emit(io, episode, 1, &states[1], &a1, &x2)?;
         counts.push(self.scene.boundary_counts());
         raws.push(self.obs);
@@ -640,6 +644,8 @@ impl<'c> Runner<'c> {
         );
         self.observe_receiver();
         let x3 = features(set, 3, &self.obs)?;
+        io.observed(episode, 3, &self.obs, self.scene.time)
+            .map_err(SimError::Sink)?;
         self.emit(io, episode, 2, &states[2], &[], &x3)?;
         counts.push(c);
         raws.push(self.obs);
@@ -654,6 +660,8 @@ impl<'c> Runner<'c> {
         self.obs.spilled = spilled;
         self.observe_receiver();
         let x4 = features(set, 4, &self.obs)?;
+        io.observed(episode, 4, &self.obs, self.scene.time)
+            .map_err(SimError::Sink)?;
         self.emit(io, episode, 3, &states[3], &[], &x4)?;
         counts.push(c);
         raws.push(self.obs);

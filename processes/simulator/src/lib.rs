@@ -18,6 +18,7 @@ pub mod episode;
 pub mod flow;
 pub mod record;
 pub mod render;
+pub mod robot;
 pub mod scene;
 pub mod sweep;
 
@@ -165,6 +166,11 @@ pub struct RunArgs {
     /// Bus mode: first episode index (a restarted simulator continues the run).
     #[arg(long, default_value_t = 0)]
     pub start_episode: u64,
+    /// Play a robot instead of joining the bus: connect to the hardware bridge at
+    /// HOST:PORT and speak the robot side of its protocol (raw observations), with real
+    /// physics. The bridge says which episode to start at.
+    #[arg(long, value_name = "HOST:PORT", conflicts_with = "standalone")]
+    pub robot: Option<String>,
     /// Bus mode: sender id in message headers.
     #[arg(long, default_value_t = 1)]
     pub source: u32,
@@ -340,14 +346,7 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
 
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    let level = if cli.run.quiet { "warn" } else { "info" };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
+    tasklevel_process::init_logging(cli.run.quiet);
     match cli.command {
         Some(Command::PrintConfig) => {
             print!("{}", SimConfig::default().to_toml());
@@ -373,15 +372,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             if !(cli.run.plan_timeout.is_finite() && cli.run.plan_timeout > 0.0) {
                 anyhow::bail!("--plan-timeout must be a positive number of seconds");
             }
-            bus_mode::run_on_bus(
+            let opts = bus_mode::bus_options(
                 &cfg,
-                bus_mode::BusOptions {
-                    source: cli.run.source,
-                    lock_step: !cli.run.free_running,
-                    plan_timeout: std::time::Duration::from_secs_f64(cli.run.plan_timeout),
-                    start_episode: cli.run.start_episode,
-                },
-            )
+                cli.run.source,
+                !cli.run.free_running,
+                std::time::Duration::from_secs_f64(cli.run.plan_timeout),
+                cli.run.start_episode,
+            );
+            match &cli.run.robot {
+                Some(addr) => robot::run_as_robot(&cfg, addr, opts.plan_timeout),
+                None => bus_mode::run_on_bus(&cfg, opts),
+            }
         }
     }
 }

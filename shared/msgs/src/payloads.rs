@@ -270,7 +270,11 @@ pub struct EpisodeSummary {
     pub particles_conserved: u8,
     /// Bit n set: stage n's action was exploratory.
     pub exploratory_stages: u8,
-    pub reserved: [u8; 6],
+    /// 1 when the episode was broken off (e.g. the robot disconnected): the stages it
+    /// completed were sent as transitions, the rest never happened, and the amounts are
+    /// what was measured when it stopped (0 when nothing was).
+    pub aborted: u8,
+    pub reserved: [u8; 5],
     /// Actions executed per stage.
     pub actions: [ActionVec; MAX_STAGES],
     /// Planner's predicted return at the first decision stage.

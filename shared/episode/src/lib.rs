@@ -1,0 +1,312 @@
+//! One episode on the bus, whoever runs it: plan requests at decision stages (with the
+//! lock-step sample counts), transitions through the reliable sender (kept until the
+//! learner acks them) and the episode summary at the end. The simulator (rapier physics)
+//! and the hardware bridge (a robot over TCP) both drive their episodes through
+//! [`BusEpisodeIo`], so on the bus the two cannot be told apart.
+//!
+//! Lock-step: each plan request carries how many transitions of each stage this sender
+//! has sent, so the planner answers with models trained on all of them; with the seeds
+//! of [`request_seed`] a run is reproducible whatever the process timing.
+
+pub mod robot;
+
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+use std::time::Duration;
+use tasklevel_bus::{Bus, PlanClient, Publisher, ReliableSender, WaitMode};
+use tasklevel_msgs as msgs;
+use tasklevel_msgs::{
+    ACKS, ActionVec, EPISODES, FixedVec, Header, MAX_STAGES, PLAN_FLAG_LOCK_STEP,
+    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PlanRequest, StateVec, TRANSITIONS,
+};
+
+/// One transition of the chain, `(x_n, a_n) → x_{n+1}`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Transition {
+    /// Episode index.
+    pub episode: u64,
+    /// Sub-process index n (0..4).
+    pub stage: usize,
+    /// x_n.
+    pub x: Vec<f64>,
+    /// a_n (empty for stages without an action).
+    pub a: Vec<f64>,
+    /// x_{n+1}.
+    pub y: Vec<f64>,
+    /// Time since the episode started at the end of the sub-process, s.
+    pub sim_time: f64,
+}
+
+/// What the bus learns of a finished (or broken-off) episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRecord {
+    /// Episode index.
+    pub episode: u64,
+    /// End reward R(x4) (of the measured amounts when aborted).
+    pub ret: f64,
+    /// Fraction of the material in the receiver.
+    pub poured: f64,
+    /// Fraction spilled.
+    pub spilled: f64,
+    /// Target amount of the reward.
+    pub target: f64,
+    /// Duration of the episode (simulated or robot time), s.
+    pub duration: f64,
+    /// Wall time, s.
+    pub wall_time: f64,
+    /// Particle accounting held (a robot reports true: it has no particles to lose).
+    pub particles_conserved: bool,
+    /// The executed actions per stage (empty for stages without one or not reached).
+    pub actions: Vec<Vec<f64>>,
+    /// The episode was broken off before its end.
+    pub aborted: bool,
+}
+
+/// The planner's answer for one decision stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// Action of the asked stage.
+    pub action: Vec<f64>,
+    /// Predicted expected return (0 for an exploratory answer).
+    pub predicted_return: f64,
+    /// Predicted spread of the return.
+    pub return_sd: f64,
+    /// The action is exploratory (random in bounds).
+    pub exploratory: bool,
+}
+
+/// What drives an episode needs from the rest of the system: [`BusEpisodeIo`] on the
+/// bus, a recording double in tests.
+pub trait EpisodePeer {
+    /// The plan for decision stage `stage` of `episode` from the observed state.
+    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan>;
+    /// Sends one transition.
+    fn transition(&mut self, t: &Transition) -> Result<()>;
+    /// Sends the episode's summary.
+    fn episode_end(&mut self, r: &EpisodeRecord) -> Result<()>;
+    /// Housekeeping while nothing else happens (acks, re-sends); false once the process
+    /// was asked to stop (SIGTERM/SIGINT). Default: nothing to do, never stopped.
+    fn idle(&mut self) -> Result<bool> {
+        Ok(true)
+    }
+}
+
+/// Settings of an episode sender on the bus.
+#[derive(Debug, Clone)]
+pub struct BusOptions {
+    /// Sender id in message headers (several senders can feed one learner).
+    pub source: u32,
+    /// Ask the planner for lock-step answers.
+    pub lock_step: bool,
+    /// Longest wait for one plan, and for the learner at start-up.
+    pub plan_timeout: Duration,
+    /// First episode index (a restarted sender continues where the run was).
+    pub start_episode: u64,
+    /// Run seed (mixed into each plan request's seed).
+    pub seed: u64,
+    /// Target amount of the reward, sent with every plan request and summary.
+    pub target: f64,
+}
+
+impl Default for BusOptions {
+    fn default() -> Self {
+        Self {
+            source: 1,
+            lock_step: true,
+            plan_timeout: Duration::from_secs(180),
+            start_episode: 0,
+            seed: 1,
+            target: 0.5,
+        }
+    }
+}
+
+/// Seed of a plan request: a mix of the run seed, the episode and the stage (so the
+/// planner's random starts and exploration are reproducible).
+pub fn request_seed(run_seed: u64, episode: u64, stage: usize) -> u32 {
+    let mut z = run_seed ^ episode.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((stage as u64) << 56);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (z ^ (z >> 31)) as u32
+}
+
+/// The episode's plan bookkeeping.
+#[derive(Debug, Default, Clone)]
+struct EpisodePlans {
+    exploratory: u8,
+    predicted_return: Option<f64>,
+    plan_time_us: u64,
+    model_versions: [u64; MAX_STAGES],
+}
+
+/// Plans, transitions and summaries over the bus.
+pub struct BusEpisodeIo {
+    bus: Bus,
+    client: PlanClient,
+    sender: ReliableSender<msgs::Transition>,
+    episodes: Publisher<msgs::EpisodeSummary>,
+    samples_sent: [u64; MAX_STAGES],
+    opts: BusOptions,
+    plans: EpisodePlans,
+}
+
+impl std::fmt::Debug for BusEpisodeIo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BusEpisodeIo")
+            .field("samples_sent", &self.samples_sent)
+            .field("sender", &self.sender)
+            .finish()
+    }
+}
+
+impl BusEpisodeIo {
+    /// Joins the bus, resumes numbering from the learner's ack, and waits for the learner
+    /// (the ready handshake) so the first transition is not lost.
+    pub fn connect(bus: Bus, opts: BusOptions) -> Result<Self> {
+        let mut sender = ReliableSender::create(&bus, TRANSITIONS, ACKS, opts.source)?;
+        let episodes = bus.lossless_publisher(EPISODES, opts.source)?;
+        let client = bus.plan_client(opts.source)?;
+        let next = sender.resume(&bus, Duration::from_secs(2))?;
+        tracing::info!(next_seq = next, "waiting for the learner");
+        sender
+            .wait_for_receiver(&bus, opts.plan_timeout)
+            .context("no learner on the bus")?;
+        Ok(Self {
+            bus,
+            client,
+            sender,
+            episodes,
+            samples_sent: [0; MAX_STAGES],
+            opts,
+            plans: EpisodePlans::default(),
+        })
+    }
+
+    /// The settings it was connected with.
+    pub fn options(&self) -> &BusOptions {
+        &self.opts
+    }
+
+    /// Waits until the learner has acknowledged every transition sent.
+    pub fn flush(&mut self, timeout: Duration) -> Result<()> {
+        self.sender
+            .wait_all_acked(&self.bus, timeout)
+            .context("waiting for the learner's acks")
+    }
+}
+
+impl EpisodePeer for BusEpisodeIo {
+    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan> {
+        let req = PlanRequest {
+            header: Header::new(self.opts.source, 0, episode, stage as u32, 0.0),
+            state: StateVec::from_slice(state).context("state longer than the message allows")?,
+            num_stages: tasklevel_task::NUM_SUBPROCESSES as u32,
+            flags: if self.opts.lock_step {
+                PLAN_FLAG_LOCK_STEP
+            } else {
+                0
+            },
+            samples_sent: self.samples_sent,
+            reward_params: FixedVec::from_slice(&[self.opts.target]).context("reward params")?,
+            deadline_ms: self.opts.plan_timeout.as_millis().min(u32::MAX as u128) as u32,
+            seed: request_seed(self.opts.seed, episode, stage),
+            ..Default::default()
+        };
+        let resp = self
+            .client
+            .request(&self.bus, req, self.opts.plan_timeout, WaitMode::Blocking)
+            .with_context(|| format!("plan for episode {episode} stage {stage}"))?;
+        if resp.flags & PLAN_RESP_INVALID_REQUEST != 0 {
+            bail!(
+                "the planner refused the request of episode {episode} stage {stage} (see its log)"
+            );
+        }
+        if resp.flags & PLAN_RESP_TIMED_OUT != 0 {
+            tracing::warn!(
+                episode,
+                stage,
+                "planner answered after its lock-step timeout"
+            );
+        }
+        let action = resp
+            .actions
+            .get(stage)
+            .map(|a: &ActionVec| a.as_slice().to_vec())
+            .unwrap_or_default();
+        if action.is_empty() {
+            bail!("the plan for episode {episode} has no action for stage {stage}");
+        }
+        self.plans.exploratory |= resp.exploratory_stages & (1 << stage);
+        self.plans.plan_time_us += resp.stats.plan_time_us;
+        if self.plans.predicted_return.is_none() {
+            self.plans.predicted_return = Some(resp.expected_return);
+            self.plans.model_versions = resp.model_versions;
+        }
+        Ok(Plan {
+            action,
+            predicted_return: resp.expected_return,
+            return_sd: resp.return_std,
+            exploratory: resp.exploratory_stages & (1 << stage) != 0,
+        })
+    }
+
+    fn transition(&mut self, t: &Transition) -> Result<()> {
+        let msg = msgs::Transition {
+            header: Header::new(self.opts.source, 0, t.episode, t.stage as u32, t.sim_time),
+            state: StateVec::from_slice(&t.x).context("state too long")?,
+            action: ActionVec::from_slice(&t.a).context("action too long")?,
+            next_state: StateVec::from_slice(&t.y).context("next state too long")?,
+        };
+        self.sender.send(msg)?;
+        if let Some(n) = self.samples_sent.get_mut(t.stage) {
+            *n += 1;
+        }
+        Ok(())
+    }
+
+    fn idle(&mut self) -> Result<bool> {
+        self.sender.poll()?;
+        Ok(self.bus.sleep(Duration::ZERO).is_ok())
+    }
+
+    fn episode_end(&mut self, r: &EpisodeRecord) -> Result<()> {
+        let plans = std::mem::take(&mut self.plans);
+        let mut actions = [ActionVec::default(); MAX_STAGES];
+        for (slot, a) in actions.iter_mut().zip(&r.actions) {
+            *slot = ActionVec::from_slice(a).context("action too long")?;
+        }
+        let msg = msgs::EpisodeSummary {
+            header: Header::new(self.opts.source, 0, r.episode, 0, r.duration),
+            episode_return: r.ret,
+            poured: r.poured,
+            spilled: r.spilled,
+            duration: r.duration,
+            wall_time: r.wall_time,
+            particles_conserved: u8::from(r.particles_conserved),
+            exploratory_stages: plans.exploratory,
+            aborted: u8::from(r.aborted),
+            actions,
+            predicted_return: plans.predicted_return.unwrap_or(0.0),
+            plan_time_us: plans.plan_time_us,
+            model_versions: plans.model_versions,
+            reward_params: FixedVec::from_slice(&[r.target]).context("reward params")?,
+            ..Default::default()
+        };
+        self.episodes.send(msg)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn request_seeds_differ_by_episode_and_stage() {
+        let a = request_seed(1, 0, 0);
+        assert_ne!(a, request_seed(1, 0, 1));
+        assert_ne!(a, request_seed(1, 1, 0));
+        assert_ne!(a, request_seed(2, 0, 0));
+        assert_eq!(a, request_seed(1, 0, 0));
+    }
+}
