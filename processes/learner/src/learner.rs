@@ -8,6 +8,7 @@
 
 use crate::config::LearnerConfig;
 use crate::log::{LogError, LogRecord, TransitionLog};
+use crate::rejections::{Rejection, RejectionJournal};
 use crate::stage::{
     CheckpointUse, DimError, StageModel, check_dims, checkpoint_path, judge_checkpoint, model_dims,
     write_atomic,
@@ -62,8 +63,9 @@ pub enum Ingest {
     Stored(Arrival),
     /// Seen before: ignored.
     Duplicate,
-    /// Does not fit the chain: not stored, not acked (logged once per source and seq).
-    Rejected { why: DimError, first_time: bool },
+    /// Does not fit the chain: not stored, recorded in the rejection journal, and
+    /// acked as rejected (the sender drops it); a re-send of it is a duplicate.
+    Rejected { why: DimError },
 }
 
 /// Counters since start.
@@ -131,10 +133,10 @@ pub struct Learner {
     config: LearnerConfig,
     spec: ChainSpec,
     log: TransitionLog,
+    rejections: RejectionJournal,
     tracker: AckTracker,
     stages: Vec<Stage>,
     pending: VecDeque<LogRecord>,
-    rejected: BTreeSet<(u32, u64)>,
     counters: Counters,
 }
 
@@ -177,7 +179,18 @@ impl Learner {
             })?;
         }
         let headers: Vec<_> = records.iter().map(LogRecord::header).collect();
-        let tracker = AckTracker::from_stored(headers.iter());
+        let mut tracker = AckTracker::from_stored(headers.iter());
+        let (rejections, refused, torn) = RejectionJournal::open(run_dir)?;
+        if torn > 0 {
+            tracing::warn!(
+                file = %rejections.path().display(),
+                bytes = torn,
+                "cut a torn line off the end of the rejection journal (a crash mid-write)"
+            );
+        }
+        for r in &refused {
+            tracker.mark_rejected(&r.header(), &r.reason);
+        }
         let mut stages = Vec::with_capacity(spec.stages.len());
         let mut uses = Vec::with_capacity(spec.stages.len());
         let mut have = Vec::with_capacity(spec.stages.len());
@@ -250,10 +263,10 @@ impl Learner {
                 config,
                 spec,
                 log: opened.log,
+                rejections,
                 tracker,
                 stages,
                 pending,
-                rejected: BTreeSet::new(),
                 counters: Counters::default(),
             },
             startup,
@@ -274,6 +287,11 @@ impl Learner {
     /// training. Not durable until [`commit`](Self::commit).
     pub fn ingest(&mut self, t: &Transition) -> Result<Ingest, LearnerError> {
         let h = &t.header;
+        let arrival = self.tracker.accept(h);
+        if arrival == Arrival::Duplicate {
+            self.counters.duplicates += 1;
+            return Ok(Ingest::Duplicate);
+        }
         if let Err(why) = check_dims(
             &self.spec,
             h.stage,
@@ -281,14 +299,11 @@ impl Learner {
             t.action.as_slice().len(),
             t.next_state.as_slice().len(),
         ) {
+            let reason = why.to_string();
+            self.rejections.append(&Rejection::new(h, &reason))?;
+            self.tracker.mark_rejected(h, &reason);
             self.counters.rejected += 1;
-            let first_time = self.rejected.insert((h.source, h.seq));
-            return Ok(Ingest::Rejected { why, first_time });
-        }
-        let arrival = self.tracker.accept(h);
-        if arrival == Arrival::Duplicate {
-            self.counters.duplicates += 1;
-            return Ok(Ingest::Duplicate);
+            return Ok(Ingest::Rejected { why });
         }
         let rec = LogRecord::from_transition(t);
         self.log.append(&rec)?;
@@ -305,7 +320,8 @@ impl Learner {
 
     /// Makes every appended record durable. Call before publishing [`ack`](Self::ack).
     pub fn commit(&mut self) -> Result<(), LearnerError> {
-        Ok(self.log.sync()?)
+        self.log.sync()?;
+        Ok(self.rejections.sync()?)
     }
 
     /// The ack covering what is stored (durable once [`commit`](Self::commit) returned).
@@ -529,32 +545,44 @@ mod tests {
         assert_eq!(l.ingest(&t0).expect("i"), Ingest::Duplicate);
         let mut bad = synthetic::transition(&spec, 1, 1);
         bad.action.len = 1; // stage 1 takes two actions
-        assert!(matches!(
-            l.ingest(&bad).expect("i"),
-            Ingest::Rejected {
-                first_time: true,
-                ..
-            }
-        ));
-        assert!(matches!(
-            l.ingest(&bad).expect("i"),
-            Ingest::Rejected {
-                first_time: false,
-                ..
-            }
-        ));
         let t2 = synthetic::transition(&spec, 1, 2);
         assert_eq!(
             l.ingest(&t2).expect("i"),
             Ingest::Stored(Arrival::Gap { expected: 1 })
         );
         l.commit().expect("commit");
-        let ack = l.ack();
-        let a = ack.for_source(1).expect("source 1");
+        let a = l.ack().for_source(1).copied().expect("source 1");
         assert_eq!((a.durable_seq, a.stored), (0, 2), "seq 1 is missing");
+        assert!(matches!(
+            l.ingest(&bad).expect("i"),
+            Ingest::Rejected { .. }
+        ));
+        assert_eq!(
+            l.ingest(&bad).expect("i"),
+            Ingest::Duplicate,
+            "answered once"
+        );
+        l.commit().expect("commit");
+        let a = l.ack().for_source(1).copied().expect("source 1");
+        assert_eq!(
+            (a.durable_seq, a.stored, a.rejected, a.last_rejected_seq),
+            (2, 2, 1, 1),
+            "the refusal settles seq 1"
+        );
+        assert!(
+            a.rejected_reason().contains("action"),
+            "{}",
+            a.rejected_reason()
+        );
         assert_eq!(l.logged(), 2);
         let c = l.counters();
-        assert_eq!((c.duplicates, c.rejected, c.gaps), (1, 2, 1));
+        assert_eq!((c.duplicates, c.rejected, c.gaps), (2, 1, 1));
+        drop(l);
+        // After a restart the refusal still answers seq 1, and nothing else changed.
+        let (mut l, st) = Learner::open(&s.0, tiny()).expect("reopen");
+        assert_eq!(st.records, 2);
+        assert_eq!(l.ack().for_source(1).copied(), Some(a));
+        assert_eq!(l.ingest(&bad).expect("i"), Ingest::Duplicate);
     }
 
     #[test]

@@ -16,6 +16,7 @@ pub mod config;
 pub mod export;
 pub mod learner;
 pub mod log;
+pub mod rejections;
 pub mod replay;
 pub mod service;
 pub mod stage;

@@ -48,7 +48,7 @@ fn fmt_losses(l: &[Option<f64>]) -> String {
     format!("[{}]", parts.join(", "))
 }
 
-/// Receives everything queued; returns (stored, duplicates seen).
+/// Receives everything queued; returns (answered: stored or rejected, duplicates seen).
 fn drain(ports: &mut Ports, learner: &mut Learner) -> Result<(u64, u64)> {
     let (mut stored, mut dups) = (0, 0);
     while let Some(t) = ports.transitions.try_recv()? {
@@ -76,22 +76,18 @@ fn drain(ports: &mut Ports, learner: &mut Learner) -> Result<(u64, u64)> {
                 dups += 1;
                 tracing::debug!(source = h.source, seq = h.seq, "duplicate ignored");
             }
-            Ingest::Rejected { why, first_time } => {
-                if first_time {
-                    tracing::warn!(
-                        source = h.source,
-                        seq = h.seq,
-                        episode = h.episode,
-                        error = %why,
-                        "transition rejected: not stored, not acked"
-                    );
-                } else {
-                    tracing::debug!(
-                        source = h.source,
-                        seq = h.seq,
-                        "rejected transition re-sent"
-                    );
-                }
+            Ingest::Rejected { why } => {
+                // Answered: recorded in the rejection journal and acked as rejected, so
+                // the sender drops it; a re-send of it is a duplicate from now on.
+                stored += 1;
+                tracing::warn!(
+                    source = h.source,
+                    seq = h.seq,
+                    episode = h.episode,
+                    stage = h.stage,
+                    error = %why,
+                    "transition rejected: not stored; acked as rejected"
+                );
             }
         }
     }

@@ -137,16 +137,24 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
         .unwrap();
     raw.send_raw(sent[0]).unwrap();
     // A transition of wrong dimensions (stage 1 takes two actions) from source 2: it
-    // passes the contract checks but not the chain's; it is neither stored nor acked.
+    // passes the contract checks but not the chain's. It is not stored, and the ack
+    // answers it as rejected, so its reliable sender drops it instead of re-sending it.
     let mut bad = synthetic::transition(&spec, 2, 1);
-    bad.header.seq = 0;
     bad.action.len = 1;
-    let raw2 = bus
-        .lossless_publisher::<Transition>(TRANSITIONS, 2)
+    let mut bad_sender = ReliableSender::<Transition>::create(&bus, TRANSITIONS, ACKS, 2).unwrap();
+    bad_sender
+        .wait_for_receiver(&bus, Duration::from_secs(20))
         .unwrap();
-    raw2.wait_for_subscribers(&bus, 1, Duration::from_secs(10))
+    assert_eq!(bad_sender.send(bad).unwrap(), 0);
+    bad_sender
+        .wait_all_acked(&bus, Duration::from_secs(20))
         .unwrap();
-    raw2.send_raw(bad).unwrap();
+    assert_eq!(
+        (bad_sender.durable_seq(), bad_sender.rejected()),
+        (Some(0), 1)
+    );
+    assert_eq!(bad_sender.resent(), 0, "answered at once, never re-sent");
+    drop(bad_sender);
     sender
         .wait_all_acked(&bus, Duration::from_secs(20))
         .unwrap();
@@ -211,6 +219,13 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     assert!(text.contains("no retrain needed"), "{text}");
     let mut again = ReliableSender::<Transition>::create(&bus, TRANSITIONS, ACKS, 1).unwrap();
     assert_eq!(again.resume(&bus, Duration::from_secs(10)).unwrap(), 12);
+    // The refusal is durable: source 2's seq 0 stays answered.
+    let mut bad_again = ReliableSender::<Transition>::create(&bus, TRANSITIONS, ACKS, 2).unwrap();
+    assert_eq!(bad_again.resume(&bus, Duration::from_secs(10)).unwrap(), 1);
+    drop(bad_again);
+    let journal = std::fs::read_to_string(run_dir.join("rejected.log")).unwrap();
+    assert_eq!(journal.lines().count(), 1, "{journal}");
+    assert!(journal.starts_with("2\t0\t"), "{journal}");
     let mut models = bus.blob_subscriber(&model_service(3)).unwrap();
     let v = models
         .recv_with_timeout(&bus, Duration::from_secs(10), |h, _| h.version)

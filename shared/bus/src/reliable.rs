@@ -17,6 +17,8 @@ pub struct ReliableSender<T: Message + ZeroCopySend> {
     unacked: VecDeque<T>,
     source: u32,
     durable_seq: Option<u64>,
+    /// Rejections the receiver reported for this source (each logged once).
+    rejected: u64,
     resent: u64,
     /// When the oldest unacked message last made progress (sent, acked or re-sent).
     last_progress: Instant,
@@ -50,6 +52,7 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
             unacked: VecDeque::new(),
             source,
             durable_seq: None,
+            rejected: 0,
             resent: 0,
             last_progress: Instant::now(),
         })
@@ -102,6 +105,16 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
                     self.durable_seq
                         .map_or(s.durable_seq, |d| d.max(s.durable_seq)),
                 );
+                if s.rejected > self.rejected {
+                    tracing::warn!(
+                        source = self.source,
+                        seq = s.last_rejected_seq,
+                        rejected = s.rejected,
+                        reason = s.rejected_reason(),
+                        "the receiver rejected a message: it is dropped, not re-sent"
+                    );
+                    self.rejected = s.rejected;
+                }
             }
         }
         if let Some(d) = self.durable_seq {
@@ -168,6 +181,11 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
         self.durable_seq
     }
 
+    /// Messages of this source the receiver reported rejected (dropped, not re-sent).
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
     /// Messages re-sent so far (after a stall or a receiver restart).
     pub fn resent(&self) -> u64 {
         self.resent
@@ -204,9 +222,12 @@ pub enum Arrival {
 struct SourceProgress {
     /// All seqs ≤ this are stored (None: not even seq 0).
     durable: Option<u64>,
-    /// Stored seqs beyond `durable` (arrived after a gap).
+    /// Settled (stored or rejected) seqs beyond `durable` (arrived after a gap).
     ahead: BTreeSet<u64>,
     stored: u64,
+    rejected: u64,
+    /// The latest rejection: seq and reason.
+    last_rejected: Option<(u64, String)>,
 }
 
 impl SourceProgress {
@@ -263,14 +284,41 @@ impl AckTracker {
 
     /// Records that the message with header `h` is durably stored.
     pub fn mark_stored(&mut self, h: &Header) {
+        if let Some(p) = self.settle(h) {
+            p.stored += 1;
+        }
+    }
+
+    /// Records that the message with header `h` was refused for `why` (and that the
+    /// refusal is durably recorded): the ack covers it like a stored one, so the sender
+    /// drops it, and reports the rejection.
+    pub fn mark_rejected(&mut self, h: &Header, why: &str) {
+        if let Some(p) = self.settle(h) {
+            p.rejected += 1;
+            if p.last_rejected
+                .as_ref()
+                .is_none_or(|(seq, _)| h.seq >= *seq)
+            {
+                p.last_rejected = Some((h.seq, why.to_string()));
+            }
+        }
+    }
+
+    /// Marks `h.seq` settled; `None` when it already was.
+    fn settle(&mut self, h: &Header) -> Option<&mut SourceProgress> {
         let p = self.sources.entry(h.source).or_default();
         if h.seq < p.next_expected() || !p.ahead.insert(h.seq) {
-            return;
+            return None;
         }
-        p.stored += 1;
         while p.ahead.remove(&p.next_expected()) {
             p.durable = Some(p.next_expected());
         }
+        Some(p)
+    }
+
+    /// Transitions rejected of `source`.
+    pub fn rejected(&self, source: u32) -> u64 {
+        self.sources.get(&source).map_or(0, |p| p.rejected)
     }
 
     /// Transitions stored of `source`.
@@ -278,7 +326,7 @@ impl AckTracker {
         self.sources.get(&source).map_or(0, |p| p.stored)
     }
 
-    /// Highest seq of `source` below which everything is stored.
+    /// Highest seq of `source` up to which everything is settled (stored or rejected).
     pub fn durable(&self, source: u32) -> Option<u64> {
         self.sources.get(&source).and_then(|p| p.durable)
     }
@@ -291,10 +339,15 @@ impl AckTracker {
                 *slot = SourceAck {
                     source: *source,
                     used: 1,
-                    reserved: [0; 3],
                     durable_seq: d,
                     stored: p.stored,
+                    rejected: p.rejected,
+                    ..SourceAck::default()
                 };
+                if let Some((seq, why)) = &p.last_rejected {
+                    slot.last_rejected_seq = *seq;
+                    slot.set_rejected_reason(why);
+                }
             }
         }
         ack
@@ -346,5 +399,39 @@ mod tests {
         let ack = t.ack();
         assert_eq!(ack.for_source(2).map(|s| s.stored), Some(2));
         assert!(ack.for_source(3).is_none());
+    }
+
+    #[test]
+    fn a_rejection_settles_its_seq_and_the_ack_says_why() {
+        let mut t = AckTracker::new();
+        t.mark_stored(&h(1, 0));
+        t.mark_stored(&h(1, 2));
+        assert_eq!(t.durable(1), Some(0));
+        let why = "stage 2 state has 5 values, the chain needs 6 — ".repeat(3);
+        t.mark_rejected(&h(1, 1), &why);
+        assert_eq!(
+            t.durable(1),
+            Some(2),
+            "the rejected seq no longer holds the ack back"
+        );
+        assert_eq!((t.stored(1), t.rejected(1)), (2, 1));
+        assert_eq!(
+            t.accept(&h(1, 1)),
+            Arrival::Duplicate,
+            "a re-send of it is ignored"
+        );
+        // Settled once: marking it again changes nothing.
+        t.mark_rejected(&h(1, 1), "again");
+        t.mark_stored(&h(1, 1));
+        assert_eq!((t.stored(1), t.rejected(1)), (2, 1));
+        let ack = t.ack();
+        let s = ack.for_source(1).expect("source 1");
+        assert_eq!((s.durable_seq, s.stored, s.rejected), (2, 2, 1));
+        assert_eq!(s.last_rejected_seq, 1);
+        // Cut to the field at a character boundary (the dash is 3 bytes).
+        assert!(why.starts_with(s.rejected_reason()));
+        assert!(s.rejected_reason().len() <= tasklevel_msgs::REJECT_REASON_LEN);
+        assert!(s.rejected_reason().len() > 80, "{}", s.rejected_reason());
+        tasklevel_msgs::Message::validate(&ack).expect("a valid ack");
     }
 }

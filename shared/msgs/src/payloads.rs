@@ -219,17 +219,50 @@ pub struct ModelUpdate {
 
 /// Progress of one sender as an [`Ack`] reports it.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("tasklevel::SourceAck")]
 pub struct SourceAck {
     pub source: u32,
     /// 1 when this entry is used.
     pub used: u8,
     pub reserved: [u8; 3],
-    /// Every transition of `source` with seq ≤ this is durably stored.
+    /// Every transition of `source` with seq ≤ this is settled: durably stored, or
+    /// rejected (and the rejection durably recorded). The sender drops what it covers.
     pub durable_seq: u64,
     /// Number of transitions of `source` stored.
     pub stored: u64,
+    /// Number of transitions of `source` the receiver refused (never stored, never to
+    /// be re-sent).
+    pub rejected: u64,
+    /// Seq of the latest of those (meaningful when `rejected > 0`).
+    pub last_rejected_seq: u64,
+    /// Why it was refused: UTF-8, NUL-padded (cut at a character boundary).
+    pub last_rejected_reason: [u8; REJECT_REASON_LEN],
+}
+
+/// Bytes of [`SourceAck::last_rejected_reason`].
+pub const REJECT_REASON_LEN: usize = 96;
+
+impl SourceAck {
+    /// The reason text of the latest rejection (empty without one).
+    pub fn rejected_reason(&self) -> &str {
+        let end = self
+            .last_rejected_reason
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(REJECT_REASON_LEN);
+        std::str::from_utf8(&self.last_rejected_reason[..end]).unwrap_or("(not UTF-8)")
+    }
+
+    /// Sets the reason text, cut to fit at a character boundary.
+    pub fn set_rejected_reason(&mut self, why: &str) {
+        let mut end = why.len().min(REJECT_REASON_LEN);
+        while !why.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.last_rejected_reason = [0; REJECT_REASON_LEN];
+        self.last_rejected_reason[..end].copy_from_slice(&why.as_bytes()[..end]);
+    }
 }
 
 /// The learner's acknowledgement of what it has durably stored.
@@ -239,6 +272,21 @@ pub struct SourceAck {
 pub struct Ack {
     pub header: Header,
     pub sources: [SourceAck; MAX_ACK_SOURCES],
+}
+
+impl Default for SourceAck {
+    fn default() -> Self {
+        Self {
+            source: 0,
+            used: 0,
+            reserved: [0; 3],
+            durable_seq: 0,
+            stored: 0,
+            rejected: 0,
+            last_rejected_seq: 0,
+            last_rejected_reason: [0; REJECT_REASON_LEN],
+        }
+    }
 }
 
 impl Ack {

@@ -256,6 +256,17 @@ impl Message for Ack {
                     why: format!("flag byte {}", s.used),
                 });
             }
+            let end = s
+                .last_rejected_reason
+                .iter()
+                .position(|&b| b == 0)
+                .unwrap_or(s.last_rejected_reason.len());
+            if std::str::from_utf8(&s.last_rejected_reason[..end]).is_err() {
+                return Err(ValidationError::Invalid {
+                    field: "sources.last_rejected_reason",
+                    why: "not UTF-8".into(),
+                });
+            }
         }
         Ok(())
     }
