@@ -13,7 +13,7 @@ use crate::stage::{
     CheckpointUse, DimError, StageModel, check_dims, checkpoint_path, judge_checkpoint, model_dims,
     write_atomic,
 };
-use std::collections::{BTreeSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tasklevel_bus::{AckTracker, Arrival};
@@ -66,6 +66,9 @@ pub enum Ingest {
     /// Does not fit the chain: not stored, recorded in the rejection journal, and
     /// acked as rejected (the sender drops it); a re-send of it is a duplicate.
     Rejected { why: DimError },
+    /// Its source, episode and stage are stored already (under `stored_seq`): a re-run
+    /// of an episode by a restarted sender. Not stored again; answered like a rejection.
+    Repeated { stored_seq: u64 },
 }
 
 /// Counters since start.
@@ -75,6 +78,7 @@ pub struct Counters {
     pub gaps: u64,
     pub duplicates: u64,
     pub rejected: u64,
+    pub repeated: u64,
     pub retrains: u64,
     pub train_failures: u64,
     pub checkpoints: u64,
@@ -135,6 +139,8 @@ pub struct Learner {
     log: TransitionLog,
     rejections: RejectionJournal,
     tracker: AckTracker,
+    /// (source, episode, stage) → seq of every stored transition.
+    stored_stages: BTreeMap<(u32, u64, u32), u64>,
     stages: Vec<Stage>,
     pending: VecDeque<LogRecord>,
     counters: Counters,
@@ -251,6 +257,10 @@ impl Learner {
             seen[n] += 1;
         }
         let episodes: BTreeSet<u64> = records.iter().map(|r| r.episode).collect();
+        let stored_stages = records
+            .iter()
+            .map(|r| ((r.source, r.episode, r.stage), r.seq))
+            .collect();
         let startup = Startup {
             records: records.len(),
             episodes: episodes.len(),
@@ -265,6 +275,7 @@ impl Learner {
                 log: opened.log,
                 rejections,
                 tracker,
+                stored_stages,
                 stages,
                 pending,
                 counters: Counters::default(),
@@ -292,6 +303,16 @@ impl Learner {
             self.counters.duplicates += 1;
             return Ok(Ingest::Duplicate);
         }
+        if let Some(&stored_seq) = self.stored_stages.get(&(h.source, h.episode, h.stage)) {
+            let reason = format!(
+                "episode {} stage {} of source {} is stored already (seq {stored_seq})",
+                h.episode, h.stage, h.source
+            );
+            self.rejections.append(&Rejection::new(h, &reason))?;
+            self.tracker.mark_rejected(h, &reason);
+            self.counters.repeated += 1;
+            return Ok(Ingest::Repeated { stored_seq });
+        }
         if let Err(why) = check_dims(
             &self.spec,
             h.stage,
@@ -310,6 +331,8 @@ impl Learner {
         // Marked now so that a re-delivery in the same batch is a duplicate; the ack that
         // reports it is only built after `commit`.
         self.tracker.mark_stored(h);
+        self.stored_stages
+            .insert((h.source, h.episode, h.stage), h.seq);
         self.counters.stored += 1;
         if matches!(arrival, Arrival::Gap { .. }) {
             self.counters.gaps += 1;
@@ -583,6 +606,40 @@ mod tests {
         assert_eq!(st.records, 2);
         assert_eq!(l.ack().for_source(1).copied(), Some(a));
         assert_eq!(l.ingest(&bad).expect("i"), Ingest::Duplicate);
+    }
+
+    #[test]
+    fn a_re_run_stage_is_answered_but_not_stored_again_even_after_a_restart() {
+        let s = Scratch::new("repeat");
+        let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
+        let spec = l.spec().clone();
+        for seq in 0..3 {
+            let t = synthetic::transition(&spec, 1, seq);
+            assert_eq!(l.ingest(&t).expect("i"), Ingest::Stored(Arrival::New));
+        }
+        // A restarted sender re-runs the episode of seq 1 and sends that stage again
+        // under a new seq.
+        let mut again = synthetic::transition(&spec, 1, 1);
+        again.header.seq = 3;
+        assert_eq!(
+            l.ingest(&again).expect("i"),
+            Ingest::Repeated { stored_seq: 1 }
+        );
+        l.commit().expect("commit");
+        let a = l.ack().for_source(1).copied().expect("source 1");
+        assert_eq!((a.durable_seq, a.stored, a.rejected), (3, 3, 1));
+        assert!(a.rejected_reason().contains("stored already (seq 1)"));
+        assert_eq!((l.logged(), l.counters().repeated), (3, 1));
+        drop(l);
+        let (mut l, _) = Learner::open(&s.0, tiny()).expect("reopen");
+        assert_eq!(l.ack().for_source(1).copied(), Some(a));
+        again.header.seq = 4;
+        assert_eq!(
+            l.ingest(&again).expect("i"),
+            Ingest::Repeated { stored_seq: 1 },
+            "known from the log after a restart"
+        );
+        assert_eq!(l.logged(), 3);
     }
 
     #[test]

@@ -76,6 +76,17 @@ fn drain(ports: &mut Ports, learner: &mut Learner) -> Result<(u64, u64)> {
                 dups += 1;
                 tracing::debug!(source = h.source, seq = h.seq, "duplicate ignored");
             }
+            Ingest::Repeated { stored_seq } => {
+                stored += 1;
+                tracing::info!(
+                    source = h.source,
+                    seq = h.seq,
+                    episode = h.episode,
+                    stage = h.stage,
+                    stored_seq,
+                    "stage of a re-run episode is stored already: not stored again"
+                );
+            }
             Ingest::Rejected { why } => {
                 // Answered: recorded in the rejection journal and acked as rejected, so
                 // the sender drops it; a re-send of it is a duplicate from now on.
@@ -167,6 +178,7 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
         stored = c.stored,
         duplicates = c.duplicates,
         rejected = c.rejected,
+        repeated = c.repeated,
         rejected_by_bus = ports.transitions.stats().rejected,
         retrains = c.retrains,
         train_failures = c.train_failures,

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::{Duration, Instant};
 #[allow(unused_imports)] // named in docs
 use tasklevel_msgs::MAX_ACK_SOURCES;
-use tasklevel_msgs::{Ack, Header, Message, SourceAck};
+use tasklevel_msgs::{Ack, Header, MAX_STAGES, Message, SourceAck};
 
 /// Sends `T` on a lossless service and keeps each message until it is acknowledged.
 pub struct ReliableSender<T: Message + ZeroCopySend> {
@@ -19,6 +19,8 @@ pub struct ReliableSender<T: Message + ZeroCopySend> {
     durable_seq: Option<u64>,
     /// Rejections the receiver reported for this source (each logged once).
     rejected: u64,
+    /// What the receiver had of this source when [`resume`](Self::resume) asked.
+    resumed: Option<SourceAck>,
     resent: u64,
     /// When the oldest unacked message last made progress (sent, acked or re-sent).
     last_progress: Instant,
@@ -53,6 +55,7 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
             source,
             durable_seq: None,
             rejected: 0,
+            resumed: None,
             resent: 0,
             last_progress: Instant::now(),
         })
@@ -71,11 +74,19 @@ impl<T: Message + ZeroCopySend> ReliableSender<T> {
             };
             if let Some(s) = ack.for_source(self.source) {
                 self.durable_seq = Some(s.durable_seq);
+                self.rejected = s.rejected;
+                self.resumed = Some(*s);
                 self.publisher.set_next_seq(s.durable_seq + 1);
                 break;
             }
         }
         Ok(self.publisher.next_seq())
+    }
+
+    /// The receiver's progress with this source as [`resume`](Self::resume) found it
+    /// (`None`: it had nothing of this source, or no ack came).
+    pub fn resumed(&self) -> Option<&SourceAck> {
+        self.resumed.as_ref()
     }
 
     /// The ready handshake with the receiver (see [`Publisher::wait_for_subscribers`]).
@@ -225,6 +236,9 @@ struct SourceProgress {
     /// Settled (stored or rejected) seqs beyond `durable` (arrived after a gap).
     ahead: BTreeSet<u64>,
     stored: u64,
+    stored_per_stage: [u64; MAX_STAGES],
+    /// (episode, stage) of the latest stored message.
+    last_stored: Option<(u64, u32)>,
     rejected: u64,
     /// The latest rejection: seq and reason.
     last_rejected: Option<(u64, String)>,
@@ -286,6 +300,13 @@ impl AckTracker {
     pub fn mark_stored(&mut self, h: &Header) {
         if let Some(p) = self.settle(h) {
             p.stored += 1;
+            if let Some(c) = p.stored_per_stage.get_mut(h.stage as usize) {
+                *c += 1;
+            }
+            let at = (h.episode, h.stage);
+            if p.last_stored.is_none_or(|l| at > l) {
+                p.last_stored = Some(at);
+            }
         }
     }
 
@@ -341,6 +362,9 @@ impl AckTracker {
                     used: 1,
                     durable_seq: d,
                     stored: p.stored,
+                    stored_per_stage: p.stored_per_stage,
+                    last_episode: p.last_stored.map_or(0, |l| l.0),
+                    last_stage: p.last_stored.map_or(0, |l| l.1),
                     rejected: p.rejected,
                     ..SourceAck::default()
                 };
@@ -399,6 +423,29 @@ mod tests {
         let ack = t.ack();
         assert_eq!(ack.for_source(2).map(|s| s.stored), Some(2));
         assert!(ack.for_source(3).is_none());
+    }
+
+    #[test]
+    fn the_ack_reports_stored_counts_per_stage_and_the_latest_stage() {
+        let mut t = AckTracker::new();
+        // Episode 0 complete (stages 0..3), episode 1 up to stage 1; seq 6 arrives late.
+        let at = |seq: u64, episode: u64, stage: u32| Header::new(1, seq, episode, stage, 0.0);
+        for h in [
+            at(0, 0, 0),
+            at(1, 0, 1),
+            at(2, 0, 2),
+            at(3, 0, 3),
+            at(4, 1, 0),
+            at(6, 1, 2),
+        ] {
+            t.mark_stored(&h);
+        }
+        t.mark_stored(&at(5, 1, 1));
+        let ack = t.ack();
+        let s = ack.for_source(1).expect("source 1");
+        assert_eq!(s.stored, 7);
+        assert_eq!(&s.stored_per_stage[..4], &[2, 2, 2, 1]);
+        assert_eq!((s.last_episode, s.last_stage), (1, 2));
     }
 
     #[test]

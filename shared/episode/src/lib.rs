@@ -7,6 +7,10 @@
 //! Lock-step: each plan request carries how many transitions of each stage this sender
 //! has sent, so the planner answers with models trained on all of them; with the seeds
 //! of [`request_seed`] a run is reproducible whatever the process timing.
+//!
+//! A restarted sender resumes from the learner's ack ([`Resume`]): its counts continue
+//! from what the learner stored, and when it re-runs the interrupted episode it does not
+//! send the stages the learner already has (they would be the same samples again).
 
 pub mod robot;
 
@@ -17,7 +21,7 @@ use tasklevel_bus::{Bus, PlanClient, Publisher, ReliableSender, WaitMode};
 use tasklevel_msgs as msgs;
 use tasklevel_msgs::{
     ACKS, ActionVec, EPISODES, FixedVec, Header, MAX_STAGES, PLAN_FLAG_LOCK_STEP,
-    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PlanRequest, StateVec, TRANSITIONS,
+    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PlanRequest, SourceAck, StateVec, TRANSITIONS,
 };
 
 /// One transition of the chain, `(x_n, a_n) → x_{n+1}`.
@@ -130,6 +134,51 @@ pub fn request_seed(run_seed: u64, episode: u64, stage: usize) -> u32 {
     (z ^ (z >> 31)) as u32
 }
 
+/// Where a restarted sender stands, from the learner's ack of its source.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Resume {
+    /// Lock-step counts at the start of the first episode to run.
+    pub samples_sent: [u64; MAX_STAGES],
+    /// (episode, stage) up to which the learner has everything: transitions up to here
+    /// are not sent again (only counted).
+    pub stored_until: Option<(u64, u32)>,
+}
+
+impl Resume {
+    /// The resume point for running episodes from `start_episode` on, given what the
+    /// learner has of this source (`None`: nothing).
+    pub fn from_ack(ack: Option<&SourceAck>, start_episode: u64) -> Self {
+        let Some(a) = ack.filter(|a| a.stored > 0) else {
+            return Self::default();
+        };
+        let mut samples_sent = a.stored_per_stage;
+        let last = (a.last_episode, a.last_stage);
+        if a.last_episode == start_episode {
+            // The episode is run again from its start: its stored stages count only once
+            // they are reached, as they did the first time.
+            for n in samples_sent.iter_mut().take(a.last_stage as usize + 1) {
+                *n = n.saturating_sub(1);
+            }
+        } else if a.last_episode > start_episode {
+            tracing::warn!(
+                start_episode,
+                stored_until_episode = a.last_episode,
+                "the learner has episodes past the start episode; lock-step counts may be off"
+            );
+        }
+        Self {
+            samples_sent,
+            stored_until: (a.last_episode >= start_episode).then_some(last),
+        }
+    }
+
+    /// Whether the learner has the transition of `episode`, `stage` already.
+    pub fn is_stored(&self, episode: u64, stage: usize) -> bool {
+        self.stored_until
+            .is_some_and(|until| (episode, stage as u32) <= until)
+    }
+}
+
 /// The episode's plan bookkeeping.
 #[derive(Debug, Default, Clone)]
 struct EpisodePlans {
@@ -146,6 +195,7 @@ pub struct BusEpisodeIo {
     sender: ReliableSender<msgs::Transition>,
     episodes: Publisher<msgs::EpisodeSummary>,
     samples_sent: [u64; MAX_STAGES],
+    resume: Resume,
     opts: BusOptions,
     plans: EpisodePlans,
 }
@@ -167,7 +217,13 @@ impl BusEpisodeIo {
         let episodes = bus.lossless_publisher(EPISODES, opts.source)?;
         let client = bus.plan_client(opts.source)?;
         let next = sender.resume(&bus, Duration::from_secs(2))?;
-        tracing::info!(next_seq = next, "waiting for the learner");
+        let resume = Resume::from_ack(sender.resumed(), opts.start_episode);
+        tracing::info!(
+            next_seq = next,
+            samples = ?&resume.samples_sent[..tasklevel_task::NUM_SUBPROCESSES],
+            stored_until = ?resume.stored_until,
+            "waiting for the learner"
+        );
         sender
             .wait_for_receiver(&bus, opts.plan_timeout)
             .context("no learner on the bus")?;
@@ -176,7 +232,8 @@ impl BusEpisodeIo {
             client,
             sender,
             episodes,
-            samples_sent: [0; MAX_STAGES],
+            samples_sent: resume.samples_sent,
+            resume,
             opts,
             plans: EpisodePlans::default(),
         })
@@ -185,6 +242,17 @@ impl BusEpisodeIo {
     /// The settings it was connected with.
     pub fn options(&self) -> &BusOptions {
         &self.opts
+    }
+
+    fn send_transition(&mut self, t: &Transition) -> Result<()> {
+        let msg = msgs::Transition {
+            header: Header::new(self.opts.source, 0, t.episode, t.stage as u32, t.sim_time),
+            state: StateVec::from_slice(&t.x).context("state too long")?,
+            action: ActionVec::from_slice(&t.a).context("action too long")?,
+            next_state: StateVec::from_slice(&t.y).context("next state too long")?,
+        };
+        self.sender.send(msg)?;
+        Ok(())
     }
 
     /// Waits until the learner has acknowledged every transition sent.
@@ -251,13 +319,15 @@ impl EpisodePeer for BusEpisodeIo {
     }
 
     fn transition(&mut self, t: &Transition) -> Result<()> {
-        let msg = msgs::Transition {
-            header: Header::new(self.opts.source, 0, t.episode, t.stage as u32, t.sim_time),
-            state: StateVec::from_slice(&t.x).context("state too long")?,
-            action: ActionVec::from_slice(&t.a).context("action too long")?,
-            next_state: StateVec::from_slice(&t.y).context("next state too long")?,
-        };
-        self.sender.send(msg)?;
+        if self.resume.is_stored(t.episode, t.stage) {
+            tracing::info!(
+                episode = t.episode,
+                stage = t.stage,
+                "the learner has this stage of the re-run episode already: not sent again"
+            );
+        } else {
+            self.send_transition(t)?;
+        }
         if let Some(n) = self.samples_sent.get_mut(t.stage) {
             *n += 1;
         }
@@ -300,6 +370,40 @@ impl EpisodePeer for BusEpisodeIo {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn ack(per_stage: [u64; 4], last: (u64, u32)) -> SourceAck {
+        let mut a = SourceAck {
+            used: 1,
+            stored: per_stage.iter().sum(),
+            last_episode: last.0,
+            last_stage: last.1,
+            ..SourceAck::default()
+        };
+        a.stored_per_stage[..4].copy_from_slice(&per_stage);
+        a
+    }
+
+    #[test]
+    fn a_restarted_sender_counts_as_the_undisturbed_one_and_skips_what_is_stored() {
+        // Nothing stored: a fresh start.
+        assert_eq!(Resume::from_ack(None, 0), Resume::default());
+        // Episodes 0..2 complete, episode 3 stored up to stage 1, and the sender re-runs
+        // episode 3: at its start the undisturbed sender had sent 3 of every stage.
+        let r = Resume::from_ack(Some(&ack([4, 4, 3, 3], (3, 1))), 3);
+        assert_eq!(&r.samples_sent[..4], &[3, 3, 3, 3]);
+        assert!(r.is_stored(3, 0) && r.is_stored(3, 1) && r.is_stored(2, 3));
+        assert!(!r.is_stored(3, 2) && !r.is_stored(4, 0));
+        // The last summary arrived, so the run goes on with episode 4: no re-run.
+        let r = Resume::from_ack(Some(&ack([4, 4, 4, 4], (3, 3))), 4);
+        assert_eq!(
+            (&r.samples_sent[..4], r.stored_until),
+            (&[4, 4, 4, 4][..], None)
+        );
+        // Episode 3 complete but its summary lost: all four stages are re-run unsent.
+        let r = Resume::from_ack(Some(&ack([4, 4, 4, 4], (3, 3))), 3);
+        assert_eq!(&r.samples_sent[..4], &[3, 3, 3, 3]);
+        assert!((0..4).all(|n| r.is_stored(3, n)));
+    }
 
     #[test]
     fn request_seeds_differ_by_episode_and_stage() {

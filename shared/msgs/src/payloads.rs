@@ -231,6 +231,14 @@ pub struct SourceAck {
     pub durable_seq: u64,
     /// Number of transitions of `source` stored.
     pub stored: u64,
+    /// Of those, per stage (the lock-step sample counts a restarted sender resumes from).
+    pub stored_per_stage: [u64; MAX_STAGES],
+    /// Episode and stage of the latest transition of `source` stored (by episode, then
+    /// stage; meaningful when `stored > 0`): a restarted sender that re-runs that episode
+    /// does not send its stored stages again.
+    pub last_episode: u64,
+    pub last_stage: u32,
+    pub reserved2: [u8; 4],
     /// Number of transitions of `source` the receiver refused (never stored, never to
     /// be re-sent).
     pub rejected: u64,
@@ -282,6 +290,10 @@ impl Default for SourceAck {
             reserved: [0; 3],
             durable_seq: 0,
             stored: 0,
+            stored_per_stage: [0; MAX_STAGES],
+            last_episode: 0,
+            last_stage: 0,
+            reserved2: [0; 4],
             rejected: 0,
             last_rejected_seq: 0,
             last_rejected_reason: [0; REJECT_REASON_LEN],

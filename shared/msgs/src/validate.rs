@@ -256,6 +256,12 @@ impl Message for Ack {
                     why: format!("flag byte {}", s.used),
                 });
             }
+            if s.last_stage as usize >= crate::MAX_STAGES {
+                return Err(ValidationError::Invalid {
+                    field: "sources.last_stage",
+                    why: format!("{} (at most {} stages)", s.last_stage, crate::MAX_STAGES),
+                });
+            }
             let end = s
                 .last_rejected_reason
                 .iter()
