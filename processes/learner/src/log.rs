@@ -575,6 +575,40 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn a_crash_at_any_byte_keeps_every_whole_record_before_it() {
+        let s = Scratch::new("every");
+        let recs = write_records(&s.0, 4);
+        let path = s.0.join(LOG_FILE);
+        let full = std::fs::read(&path).expect("read");
+        // Record boundaries: after the header and after each record.
+        let mut ends = vec![HEADER_LEN];
+        for r in &recs {
+            ends.push(ends[ends.len() - 1] + r.encode().expect("enc").len());
+        }
+        assert_eq!(ends[recs.len()], full.len());
+        for cut in HEADER_LEN..=full.len() {
+            let whole = ends.iter().filter(|&&e| e <= cut).count() - 1;
+            let p = parse(&full[..cut], &path).expect("a torn tail is never an error");
+            assert_eq!(p.records, recs[..whole].to_vec(), "cut at byte {cut}");
+            assert_eq!(p.good_len as usize, ends[whole], "cut at byte {cut}");
+            assert_eq!(p.tail.is_some(), cut != ends[whole], "cut at byte {cut}");
+        }
+        // The same through open (which cuts the file and keeps the tail aside), at one
+        // offset inside each record.
+        for (i, w) in ends.windows(2).enumerate() {
+            let cut = (w[0] + w[1]) / 2;
+            std::fs::write(&path, &full[..cut]).expect("write");
+            let o = TransitionLog::open(&s.0).expect("open");
+            assert_eq!(o.records, recs[..i].to_vec());
+            let (_, kept) = o.cut.clone().expect("cut");
+            assert_eq!(std::fs::read(&kept).expect("kept"), full[w[0]..cut].to_vec());
+            assert_eq!(std::fs::metadata(&path).expect("md").len() as usize, w[0]);
+            drop(o);
+            std::fs::remove_file(&kept).expect("rm");
+        }
+    }
+
+    #[test]
     fn a_torn_last_record_with_bad_crc_or_zero_fill_is_cut() {
         let s = Scratch::new("torn");
         let recs = write_records(&s.0, 3);
