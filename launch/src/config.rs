@@ -138,6 +138,12 @@ impl LaunchFile {
     /// Checks the run settings (call again after changing them).
     pub fn validate(&self) -> Result<()> {
         let (origin, run) = (&self.origin, &self.run);
+        if !is_plain_name(&run.name) {
+            bail!(
+                "{origin}: [run] name {:?} must be letters, digits, '-', '_' or '.' (it names the run directory)",
+                run.name
+            );
+        }
         if run.processes.is_empty() {
             bail!("{origin}: [run] processes is empty");
         }
@@ -231,6 +237,15 @@ impl LaunchFile {
     }
 }
 
+/// A name that is safe as one path component: non-empty, letters, digits, '-', '_' or
+/// '.' only (so it can never reach outside the directory it is joined to with a suffix).
+pub(crate) fn is_plain_name(name: &str) -> bool {
+    !name.is_empty()
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -288,6 +303,10 @@ mod tests {
                 "set bounds in [run]",
             ),
             ("not toml [", "not valid TOML"),
+            // A run name cannot lead the run directory out of runs_dir.
+            ("[run]\nname = \"../../etc\"\n", "[run] name"),
+            ("[run]\nname = \"/tmp/x\"\n", "[run] name"),
+            ("[run]\nname = \"\"\n", "[run] name"),
         ];
         for (text, needle) in cases {
             let err = format!("{:#}", LaunchFile::parse(text, "f.toml").expect_err(text));

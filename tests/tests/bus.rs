@@ -142,3 +142,43 @@ fn malformed_payloads_are_rejected_counted_and_the_receiver_goes_on() -> Result<
     assert_eq!(field_u64(&rx_summary, "last")?, 2, "{rx_summary}");
     Ok(())
 }
+
+/// Every file of `prefix` under `dir` (recursively), with its permission bits.
+fn bus_files(dir: &std::path::Path, prefix: &str, out: &mut Vec<(std::path::PathBuf, u32)>) {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let Ok(md) = std::fs::symlink_metadata(e.path()) else {
+            continue;
+        };
+        if md.is_dir() {
+            bus_files(&e.path(), prefix, out);
+        } else if e.file_name().to_string_lossy().starts_with(prefix) {
+            out.push((e.path(), md.permissions().mode() & 0o777));
+        }
+    }
+}
+
+#[test]
+fn bus_files_are_readable_by_their_user_only() -> Result<()> {
+    let h = Harness::new("perm", Duration::from_secs(60))?;
+    let mut rx = h.spawn(PROBE, &["receive", "--expect", "100", "--timeout-s", "40"])?;
+    rx.expect_line(Duration::from_secs(20), |l| l == "ready")?;
+    let mut tx = h.spawn(PROBE, &["send", "--count", "100"])?;
+    tx.expect_line(Duration::from_secs(20), |l| l == "handshake-done")?;
+    let mut files = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
+        bus_files(std::path::Path::new(dir), &h.prefix, &mut files);
+    }
+    assert!(
+        files.len() >= 4,
+        "expected the bus's shared memory, service and event files: {files:?}"
+    );
+    let open: Vec<_> = files.iter().filter(|(_, mode)| mode & 0o077 != 0).collect();
+    assert!(open.is_empty(), "readable by others: {open:?}");
+    summary_of(&mut rx, Duration::from_secs(45))?;
+    summary_of(&mut tx, Duration::from_secs(20))?;
+    Ok(())
+}

@@ -151,11 +151,7 @@ fn config_spec(value: toml::Value, index: usize, origin: &str) -> Result<ConfigS
         None => bail!("{origin}: [[config]] #{} has no name", index + 1),
     };
     let what = format!("{origin}, config \"{name}\"");
-    if name.is_empty()
-        || !name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
-    {
+    if !crate::config::is_plain_name(&name) {
         bail!("{what}: name must be letters, digits, '-', '_' or '.' (it names run directories)");
     }
     let description = match t.remove("description") {
@@ -326,12 +322,7 @@ fn check_settings(s: &StudySettings, origin: &str) -> Result<()> {
     if s.parallel == 0 {
         bail!("{origin}: [study] parallel must be at least 1");
     }
-    if s.name.is_empty()
-        || !s
-            .name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
-    {
+    if !crate::config::is_plain_name(&s.name) {
         bail!(
             "{origin}: [study] name {:?} must be letters, digits, '-', '_' or '.'",
             s.name

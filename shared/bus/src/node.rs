@@ -102,6 +102,30 @@ impl std::fmt::Debug for Bus {
     }
 }
 
+/// iceoryx2 0.10 creates the bus's global management segment (a node counter) readable
+/// and writable by every user; every other bus file is the user's only. Bring it in line
+/// (its creator owns it; the user's other processes keep their access).
+fn restrict_global_segment(prefix: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with(prefix) && name.ends_with(".global_mgmt") {
+            let path = e.path();
+            if let Ok(md) = std::fs::metadata(&path)
+                && md.permissions().mode() & 0o077 != 0
+                && let Err(err) =
+                    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))
+            {
+                tracing::debug!(file = %path.display(), %err, "cannot restrict the bus's global segment");
+            }
+        }
+    }
+}
+
 impl Bus {
     /// Opens a node called `name` (the process's role, e.g. "learner") on the bus of
     /// `prefix`. Cleans up what dead peers left behind first, so that a restarted process
@@ -117,6 +141,7 @@ impl Bus {
             .create::<Svc>()
             .map_err(|e| BusError::ipc("node create", name, e))?;
         node.try_cleanup_dead_nodes();
+        restrict_global_segment(prefix);
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<Svc>()
