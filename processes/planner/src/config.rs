@@ -33,6 +33,47 @@ pub enum Uncertainty {
     OwnError,
 }
 
+/// How precisely the actions are carried out: standard deviations around the commanded
+/// values, by action (0: exactly, the default). Plans are judged by what they give under
+/// that spread (the evaluation pushes `N(a, sd²)` through the models), which keeps them
+/// away from the edge of a band of good actions that the models draw too sharply or too
+/// softly. Used by the propagated evaluation; `mean_only` and `own_error` ignore it.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActionNoise {
+    /// Grasp height ratio.
+    pub grasp: f64,
+    /// Pouring point x, m.
+    pub pour_x: f64,
+    /// Pouring point z, m.
+    pub pour_z: f64,
+}
+
+impl ActionNoise {
+    /// Standard deviations of sub-process `sub`'s action, in action order.
+    pub fn of(&self, sub: tasklevel_task::SubProcess) -> Vec<f64> {
+        use tasklevel_task::SubProcess as S;
+        match sub {
+            S::Grasp => vec![self.grasp],
+            S::MoveToPour => vec![self.pour_x, self.pour_z],
+            S::FlowControl | S::FlowToAmounts => vec![],
+        }
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        for (name, v) in [
+            ("grasp", self.grasp),
+            ("pour_x", self.pour_x),
+            ("pour_z", self.pour_z),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                anyhow::bail!("planner config action_noise.{name} = {v} must be finite and >= 0");
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Planner settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,6 +124,9 @@ pub struct PlannerConfig {
     pub kappa: f64,
     /// "propagated" (the paper), "mean_only" or "own_error". Default "propagated".
     pub uncertainty: Uncertainty,
+    /// Table `[action_noise]`: `grasp`, `pour_x`, `pour_z`, the standard deviations with
+    /// which actions are carried out (see [`ActionNoise`]). Default all 0.
+    pub action_noise: ActionNoise,
     /// Box bounds of the planned actions, table `[bounds]`: `grasp` (ratio, within
     /// [0, 1]), `pour_x` and `pour_z` (m), each `[lo, hi]` with lo < hi. Default
     /// grasp [0, 1], pour_x [-0.15, 0.15], pour_z [0, 0.16] (`ActionBounds::default`).
@@ -111,6 +155,7 @@ impl Default for PlannerConfig {
             past_starts: 4,
             kappa: 0.0,
             uncertainty: Uncertainty::Propagated,
+            action_noise: ActionNoise::default(),
             bounds: ActionBounds::default(),
         }
     }
@@ -147,6 +192,7 @@ impl PlannerConfig {
         self.bounds
             .validate()
             .map_err(|e| anyhow::anyhow!("planner config {e}"))?;
+        self.action_noise.validate()?;
         Ok(())
     }
 }
@@ -219,6 +265,26 @@ mod tests {
         }
         let e = toml::from_str::<PlannerConfig>("[bounds]\npour_y = [0.0, 0.1]").expect_err("key");
         assert!(e.to_string().contains("pour_y"), "{e}");
+        Ok(())
+    }
+
+    #[test]
+    fn action_noise_is_read_by_action_and_checked() -> anyhow::Result<()> {
+        let c: PlannerConfig = toml::from_str("[action_noise]\npour_x = 0.01\npour_z = 0.005\n")?;
+        c.validate()?;
+        use tasklevel_task::SubProcess as S;
+        assert_eq!(c.action_noise.of(S::MoveToPour), vec![0.01, 0.005]);
+        assert_eq!(c.action_noise.of(S::Grasp), vec![0.0]);
+        assert!(c.action_noise.of(S::FlowControl).is_empty());
+        for text in [
+            "[action_noise]\ngrasp = -0.1",
+            "[action_noise]\npour_x = nan",
+        ] {
+            let c: PlannerConfig = toml::from_str(text)?;
+            let e = c.validate().expect_err(text);
+            assert!(e.to_string().contains("action_noise."), "{text}: {e}");
+        }
+        assert!(toml::from_str::<PlannerConfig>("[action_noise]\npour_y = 0.1").is_err());
         Ok(())
     }
 }

@@ -211,6 +211,9 @@ impl PlannerCore {
             }
             if let Some(bounds) = self.bounds(n)? {
                 b = b.action(n, bounds);
+                if let Some(&sub) = tasklevel_task::SubProcess::ALL.get(n) {
+                    b = b.action_noise(n, self.config.action_noise.of(sub));
+                }
             }
         }
         b = b.reward(self.spec.reward_stage, Arc::new(end_reward(target)?));
@@ -412,6 +415,26 @@ mod tests {
             let got = r.value(&x);
             assert!((want - got).abs() < 1e-12, "{x:?}: {want} vs {got}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn the_configured_action_noise_reaches_the_chain() -> Result<()> {
+        let config = PlannerConfig {
+            action_noise: crate::config::ActionNoise {
+                grasp: 0.02,
+                pour_x: 0.01,
+                pour_z: 0.0,
+            },
+            ..PlannerConfig::default()
+        };
+        let chain = PlannerCore::new(config)?.chain(0.5)?;
+        let sd = |n: usize| chain.action_noise(n).map(|v| v.as_slice().to_vec());
+        assert_eq!(sd(0), Some(vec![0.02]));
+        assert_eq!(sd(1), Some(vec![0.01, 0.0]));
+        assert_eq!((sd(2), sd(3)), (None, None));
+        let exact = PlannerCore::new(PlannerConfig::default())?.chain(0.5)?;
+        assert!((0..4).all(|n| exact.action_noise(n).is_none()));
         Ok(())
     }
 

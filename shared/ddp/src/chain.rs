@@ -111,6 +111,9 @@ pub struct Chain {
     state_dims: Vec<usize>,
     models: Vec<Option<Arc<dyn StochasticModel>>>,
     actions: Vec<Option<Bounds>>,
+    /// Per stage: standard deviations of how the action is carried out around the
+    /// commanded one (none: exactly).
+    action_noise: Vec<Option<DVector<f64>>>,
     rewards: Vec<Option<Arc<dyn Reward>>>,
 }
 
@@ -123,6 +126,7 @@ impl std::fmt::Debug for Chain {
                 &self.models.iter().map(|m| m.is_some()).collect::<Vec<_>>(),
             )
             .field("actions", &self.actions)
+            .field("action_noise", &self.action_noise)
             .field(
                 "rewards",
                 &self.rewards.iter().map(|r| r.is_some()).collect::<Vec<_>>(),
@@ -139,6 +143,7 @@ impl Chain {
             state_dims,
             models: Vec::new(),
             actions: Vec::new(),
+            action_noise: Vec::new(),
             rewards: Vec::new(),
         }
     }
@@ -166,6 +171,12 @@ impl Chain {
     /// Action bounds of stage `n`, if it has an action.
     pub fn action_bounds(&self, n: usize) -> Option<&Bounds> {
         self.actions.get(n).and_then(Option::as_ref)
+    }
+
+    /// Standard deviations of how stage `n`'s action is executed around the commanded
+    /// one, if it is not exact: the evaluation treats the action as `N(a, diag(sd²))`.
+    pub fn action_noise(&self, n: usize) -> Option<&DVector<f64>> {
+        self.action_noise.get(n).and_then(Option::as_ref)
     }
 
     /// Model of stage `n`, if one has been set.
@@ -295,6 +306,7 @@ pub struct ChainBuilder {
     state_dims: Vec<usize>,
     models: Vec<(usize, Arc<dyn StochasticModel>)>,
     actions: Vec<(usize, Bounds)>,
+    action_noise: Vec<(usize, Vec<f64>)>,
     rewards: Vec<(usize, Arc<dyn Reward>)>,
 }
 
@@ -316,6 +328,14 @@ impl ChainBuilder {
     /// Gives stage `n` an action with these bounds.
     pub fn action(mut self, n: usize, bounds: Bounds) -> Self {
         self.actions.push((n, bounds));
+        self
+    }
+
+    /// Stage `n`'s action is carried out with these standard deviations around the
+    /// commanded one (e.g. a robot's positioning error): plans are judged by what they
+    /// give under that spread, which keeps them off cliffs of the reward.
+    pub fn action_noise(mut self, n: usize, sd: Vec<f64>) -> Self {
+        self.action_noise.push((n, sd));
         self
     }
 
@@ -342,6 +362,7 @@ impl ChainBuilder {
         let mut chain = Chain {
             models: vec![None; n_stages],
             actions: vec![None; n_stages],
+            action_noise: vec![None; n_stages],
             rewards: vec![None; n_stages + 1],
             state_dims: self.state_dims,
         };
@@ -351,6 +372,24 @@ impl ChainBuilder {
                 return Err(DdpError::InvalidChain(format!("stage {n} has two actions")));
             }
             chain.actions[n] = Some(b);
+        }
+        for (n, sd) in self.action_noise {
+            chain.check_stage(n)?;
+            let dim = chain.action_dim(n);
+            if sd.len() != dim {
+                return Err(DdpError::InvalidChain(format!(
+                    "stage {n}: {} action noise values for an action of dimension {dim}",
+                    sd.len()
+                )));
+            }
+            if !sd.iter().all(|v| v.is_finite() && *v >= 0.0) {
+                return Err(DdpError::InvalidChain(format!(
+                    "stage {n}: action noise {sd:?} must be finite and >= 0"
+                )));
+            }
+            if sd.iter().any(|v| *v > 0.0) {
+                chain.action_noise[n] = Some(DVector::from_vec(sd));
+            }
         }
         for (n, m) in self.models {
             chain.check_stage(n)?;

@@ -448,7 +448,10 @@ impl<'a> Evaluator<'a> {
                 Some(f) => &f.states[n - self.stage].cov,
                 None => &cov,
             };
-            let batch_cov = if in_cov.iter().all(|c| c.iter().all(|v| *v == 0.0)) {
+            // The action's execution spread (constant, so the frozen gradient stays exact).
+            let noise = self.chain.action_noise(n).filter(|_| offset.is_some());
+            let batch_cov = if noise.is_none() && in_cov.iter().all(|c| c.iter().all(|v| *v == 0.0))
+            {
                 BatchCov::Zero
             } else {
                 match self.config.covariance {
@@ -459,6 +462,11 @@ impl<'a> Evaluator<'a> {
                             for i in 0..dx {
                                 v[(i, j)] = c[(i, i)].max(0.0);
                             }
+                            if let Some(sd) = noise {
+                                for (i, sd) in sd.iter().enumerate() {
+                                    v[(dx + i, j)] = sd * sd;
+                                }
+                            }
                         }
                         BatchCov::Diagonal(v)
                     }
@@ -468,6 +476,11 @@ impl<'a> Evaluator<'a> {
                             .map(|c| {
                                 let mut m = DMatrix::zeros(din, din);
                                 m.view_mut((0, 0), (dx, dx)).copy_from(c);
+                                if let Some(sd) = noise {
+                                    for (i, sd) in sd.iter().enumerate() {
+                                        m[(dx + i, dx + i)] = sd * sd;
+                                    }
+                                }
                                 m
                             })
                             .collect(),
