@@ -601,7 +601,10 @@ pub(crate) mod tests {
             let o = TransitionLog::open(&s.0).expect("open");
             assert_eq!(o.records, recs[..i].to_vec());
             let (_, kept) = o.cut.clone().expect("cut");
-            assert_eq!(std::fs::read(&kept).expect("kept"), full[w[0]..cut].to_vec());
+            assert_eq!(
+                std::fs::read(&kept).expect("kept"),
+                full[w[0]..cut].to_vec()
+            );
             assert_eq!(std::fs::metadata(&path).expect("md").len() as usize, w[0]);
             drop(o);
             std::fs::remove_file(&kept).expect("rm");
