@@ -1,7 +1,8 @@
-//! A simulator killed in the middle of an episode: the launcher restarts it at that
-//! episode, the new one resumes from the learner's ack, re-runs the episode without
-//! sending the stages the learner already has, and the run completes with every
-//! (episode, stage) in the transition log exactly once.
+//! Processes killed in the middle of a run. A simulator killed mid-episode is restarted
+//! at that episode, resumes from the learner's ack, re-runs the episode without sending
+//! the stages the learner already has, and the run completes with every (episode, stage)
+//! in the transition log exactly once. A killed planner comes back with its memory of
+//! past episodes, so no lock-step request waits for a summary that was sent before.
 
 use anyhow::{Context, Result, bail};
 use std::collections::BTreeMap;
@@ -37,20 +38,33 @@ fn find_process(name: &str, run_dir: &Path) -> Result<Option<u32>> {
     Ok(None)
 }
 
-#[test]
-fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Result<()> {
-    let h = Harness::new("restart", Duration::from_secs(300))?;
-    let episodes = 6;
+fn launch_file(h: &Harness, episodes: u64) -> Result<std::path::PathBuf> {
     let file = h.dir.join("restart.toml");
     std::fs::write(
         &file,
         format!(
             "[run]\nname = \"restart\"\nruns_dir = \"{}\"\nseed = 3\nepisodes = {episodes}\n\
              model = \"lwr\"\nmax_restarts = 2\n\n[simulator]\nparticles = 100\n\n\
-             [planner]\nrandom_starts = 4\nscreening = 64\nrefine_levels = 0\nmax_iterations = 20\n",
+             [planner]\nrandom_starts = 4\nscreening = 64\nrefine_levels = 0\nmax_iterations = 20\n\
+             explore_until_return = -5.0\n",
             h.dir.join("runs").display()
         ),
     )?;
+    Ok(file)
+}
+
+fn kill(pid: u32) -> Result<()> {
+    std::process::Command::new("kill")
+        .args(["-KILL", &pid.to_string()])
+        .status()?;
+    Ok(())
+}
+
+#[test]
+fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Result<()> {
+    let h = Harness::new("restart", Duration::from_secs(300))?;
+    let episodes = 6;
+    let file = launch_file(&h, episodes)?;
     let run_dir = h.dir.join("run");
     let mut launcher = spawn_launcher(&h, &file, &run_dir)?;
 
@@ -73,10 +87,7 @@ fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Res
             Err(_) => Vec::new(),
         };
         if let Some(r) = stored.iter().find(|r| r.episode == 2 && r.stage >= 1) {
-            let pid = find_process("simulator", &run_dir)?.context("no simulator running")?;
-            std::process::Command::new("kill")
-                .args(["-KILL", &pid.to_string()])
-                .status()?;
+            kill(find_process("simulator", &run_dir)?.context("no simulator running")?)?;
             break (r.episode, r.stage);
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -108,5 +119,50 @@ fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Res
         !learner_log.contains("stored already"),
         "the learner had to refuse a re-sent stage:\n{learner_log}"
     );
+    Ok(())
+}
+
+#[test]
+fn a_killed_planner_comes_back_with_its_memory_of_past_episodes() -> Result<()> {
+    let h = Harness::new("replan", Duration::from_secs(300))?;
+    let episodes = 6;
+    let file = launch_file(&h, episodes)?;
+    let run_dir = h.dir.join("run");
+    let mut launcher = spawn_launcher(&h, &file, &run_dir)?;
+    // Kill the planner once three episodes are done.
+    let memory = run_dir.join("planner-episodes.jsonl");
+    let until = Instant::now() + Duration::from_secs(180);
+    loop {
+        if Instant::now() > until {
+            bail!("three episodes never finished:\n{}", launcher.output());
+        }
+        if let Ok(status) = launcher.wait_exit(Duration::ZERO) {
+            bail!(
+                "the launcher exited ({status}) before the kill:\n{}",
+                launcher.output()
+            );
+        }
+        let done = std::fs::read_to_string(&memory).map_or(0, |t| t.lines().count());
+        if done >= 3 {
+            kill(find_process("planner", &run_dir)?.context("no planner running")?)?;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let status = launcher.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
+    let out = launcher.output();
+    assert!(status.success(), "launcher failed ({status}):\n{out}");
+    assert_eq!(
+        read_csv(&run_dir.join("episodes.csv"))?.rows.len() as u64,
+        episodes
+    );
+    let log = std::fs::read_to_string(run_dir.join("logs/planner.log"))?;
+    assert!(log.contains("remembered past episodes"), "{log}");
+    assert!(
+        !log.contains("timed out"),
+        "a request waited for a lost summary:\n{log}"
+    );
+    let remembered = std::fs::read_to_string(&memory)?;
+    assert_eq!(remembered.lines().count() as u64, episodes, "{remembered}");
     Ok(())
 }

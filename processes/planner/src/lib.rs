@@ -6,13 +6,15 @@
 //! bounds, flagged exploratory.
 
 pub mod config;
+pub mod memory;
 pub mod planning;
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use config::PlannerConfig;
+use memory::EpisodeMemory;
 use planning::PlannerCore;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tasklevel_bus::{BlobSubscriber, Bus, BusError, PendingPlan};
 use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_service};
@@ -30,7 +32,8 @@ pub struct Cli {
     /// Configuration file (TOML; see `PlannerConfig` for keys and defaults).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Run directory (the planner writes nothing there yet; accepted for the launcher).
+    /// Run directory: the planner remembers finished episodes in
+    /// `planner-episodes.jsonl` there, and a restarted planner reads them back.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Overrides `lock_step` of the config.
@@ -53,7 +56,7 @@ pub fn main_with_args() -> Result<()> {
         config.lock_step = v;
     }
     let bus = Bus::from_env("planner").context("joining the bus")?;
-    run(&bus, config, None)
+    run(&bus, config, cli.run_dir.as_deref(), None)
 }
 
 struct Waiting {
@@ -61,9 +64,28 @@ struct Waiting {
     since: Instant,
 }
 
-/// Serves until SIGTERM/SIGINT (Ok) or until `max_requests` are answered (tests).
-pub fn run(bus: &Bus, config: PlannerConfig, max_requests: Option<u64>) -> Result<()> {
+/// Serves until SIGTERM/SIGINT (Ok) or until `max_requests` are answered (tests). With
+/// `run_dir`, finished episodes are remembered there across restarts.
+pub fn run(
+    bus: &Bus,
+    config: PlannerConfig,
+    run_dir: Option<&Path>,
+    max_requests: Option<u64>,
+) -> Result<()> {
     let mut core = PlannerCore::new(config)?;
+    let mut memory = match run_dir {
+        Some(dir) => {
+            let (memory, past) = EpisodeMemory::open(dir)?;
+            for e in &past {
+                core.remember(e);
+            }
+            if !past.is_empty() {
+                tracing::info!(episodes = core.past_episodes(), "remembered past episodes");
+            }
+            Some(memory)
+        }
+        None => None,
+    };
     let stages = core.spec.stages.len();
     // Listeners first, then the server that announces us.
     let mut models: Vec<BlobSubscriber> = (0..stages)
@@ -103,7 +125,10 @@ pub fn run(bus: &Bus, config: PlannerConfig, max_requests: Option<u64>) -> Resul
             }
         }
         while let Some(s) = episodes.try_recv()? {
-            core.accept_episode(&s);
+            let e = core.accept_episode(&s);
+            if let Some(m) = memory.as_mut() {
+                m.append(&e)?;
+            }
         }
         while let Some(p) = server.try_recv()? {
             waiting.push(Waiting {

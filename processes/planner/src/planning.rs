@@ -3,6 +3,7 @@
 //! predictable, stochastic DDP over the chain of learned models after that.
 
 use crate::config::{Exploration, PlannerConfig, Uncertainty};
+use crate::memory::PastEpisode;
 use anyhow::{Context, Result, bail};
 use nalgebra::DVector;
 use rand::rngs::StdRng;
@@ -121,17 +122,30 @@ impl PlannerCore {
         Ok(true)
     }
 
-    /// Remembers a finished episode's return and actions (starting points later).
-    pub fn accept_episode(&mut self, s: &EpisodeSummary) {
+    /// Remembers a finished episode's return and actions (starting points later), and
+    /// returns it as the memory journal stores it.
+    pub fn accept_episode(&mut self, s: &EpisodeSummary) -> PastEpisode {
+        let e = PastEpisode {
+            episode: s.header.episode,
+            episode_return: s.episode_return,
+            actions: (0..self.spec.stages.len())
+                .map(|n| s.actions.get(n).map(|a| a.as_slice().to_vec()))
+                .collect(),
+        };
+        self.remember(&e);
+        e
+    }
+
+    /// Remembers a past episode (from a summary, or from the memory journal).
+    pub fn remember(&mut self, e: &PastEpisode) {
         let actions: Actions = (0..self.spec.stages.len())
             .map(|n| {
-                let a = s.actions.get(n).map(|a| a.as_slice()).unwrap_or(&[]);
+                let a = e.actions.get(n).and_then(|a| a.as_deref()).unwrap_or(&[]);
                 (self.spec.stages[n].action_dim > 0 && a.len() == self.spec.stages[n].action_dim)
                     .then(|| DVector::from_column_slice(a))
             })
             .collect();
-        self.past
-            .insert(s.header.episode, (s.episode_return, actions));
+        self.past.insert(e.episode, (e.episode_return, actions));
     }
 
     /// Episodes remembered.
@@ -415,6 +429,42 @@ mod tests {
             let got = r.value(&x);
             assert!((want - got).abs() < 1e-12, "{x:?}: {want} vs {got}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn a_planner_restored_from_its_memory_decides_as_before() -> Result<()> {
+        let config = PlannerConfig {
+            explore_until_return: Some(-5.0),
+            ..PlannerConfig::default()
+        };
+        let mut first = PlannerCore::new(config.clone())?;
+        let mut summary = EpisodeSummary {
+            header: Header::new(1, 0, 0, 0, 0.0),
+            episode_return: -0.5,
+            ..Default::default()
+        };
+        summary.actions[0] = ActionVec::from_slice(&[0.4]).context("fits")?;
+        summary.actions[1] = ActionVec::from_slice(&[-0.02, 0.09]).context("fits")?;
+        let remembered = first.accept_episode(&summary);
+        // Round trip through the journal's encoding.
+        let line = serde_json::to_string(&remembered)?;
+        let restored_episode: PastEpisode = serde_json::from_str(&line)?;
+        let mut restored = PlannerCore::new(config.clone())?;
+        restored.remember(&restored_episode);
+        let fresh = PlannerCore::new(config)?;
+        let req = PlanRequest {
+            header: Header::new(1, 0, 1, 0, 0.0),
+            flags: PLAN_FLAG_LOCK_STEP,
+            ..Default::default()
+        };
+        // Episode 1 waits for episode 0's summary: the restored planner has it.
+        assert!(first.ready(&req) && restored.ready(&req) && !fresh.ready(&req));
+        // A success was seen, so exploration is over; a planner without memory would
+        // explore again.
+        assert!(!first.no_success_yet(1) && !restored.no_success_yet(1));
+        assert!(fresh.no_success_yet(1));
+        assert_eq!(restored.warm_starts(), first.warm_starts());
         Ok(())
     }
 
