@@ -5,14 +5,14 @@
 use crate::config::{Exploration, PlannerConfig, Uncertainty};
 use crate::memory::PastEpisode;
 use anyhow::{Context, Result, bail};
-use nalgebra::DVector;
+use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use tasklevel_ddp::{
-    Actions, Bounds, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, QuadraticReward,
-    Refinement,
+    Actions, Bounds, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, Evaluator,
+    QuadraticReward, Refinement,
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
@@ -235,6 +235,45 @@ impl PlannerCore {
             .map_err(|e| anyhow::anyhow!("building the chain: {e}"))
     }
 
+    /// The best past episode's actions (highest observed return) with the models' J,
+    /// expected return and spread for them from `state` at stage `n`; `None` without a
+    /// past episode that has actions for every stage from `n` on.
+    #[allow(clippy::type_complexity)]
+    fn incumbent(
+        &self,
+        chain: &Chain,
+        n: usize,
+        state: &[f64],
+        eval: EvalConfig,
+    ) -> Result<Option<(Actions, f64, f64, f64)>> {
+        let Some((_, actions)) = self
+            .past
+            .values()
+            .filter(|(_, a)| {
+                (n..self.spec.stages.len()).all(|k| {
+                    self.spec.stages[k].action_dim == 0 || a.get(k).is_some_and(Option::is_some)
+                })
+            })
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+        else {
+            return Ok(None);
+        };
+        let ev = Evaluator::new(chain, n, state, eval).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let p = ev.pack(actions).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let e = ev
+            .evaluate(&DMatrix::from_column_slice(p.len(), 1, p.as_slice()))
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if !e.value[0].is_finite() {
+            return Ok(None);
+        }
+        Ok(Some((
+            actions.clone(),
+            e.value[0],
+            e.expected_return[0],
+            e.spread[0],
+        )))
+    }
+
     /// The best past episodes' actions (by return), as starting points.
     fn warm_starts(&self) -> Vec<Actions> {
         let mut v: Vec<&(f64, Actions)> = self.past.values().collect();
@@ -393,17 +432,38 @@ impl PlannerCore {
             seed: req.seed as u64,
             ..DdpConfig::default()
         };
+        let eval = config.eval;
         let planner = DdpPlanner::new(config);
         let plan = planner
             .plan(&chain, n, req.state.as_slice(), &self.warm_starts())
             .map_err(|e| anyhow::anyhow!("DDP: {e}"))?;
+        let mut answer: (Actions, f64, f64) = (
+            (0..self.spec.stages.len())
+                .map(|k| plan.action(k).cloned())
+                .collect(),
+            plan.expected_return,
+            plan.spread,
+        );
+        if let Some(margin) = self.config.keep_best_within
+            && let Some(best) = self.incumbent(&chain, n, req.state.as_slice(), eval)?
+            && best.1 >= plan.value - margin
+        {
+            tracing::debug!(
+                episode = req.header.episode,
+                stage = n,
+                planned = plan.value,
+                incumbent = best.1,
+                "keeping the best past actions: the models cannot tell them from the plan"
+            );
+            answer = (best.0, best.2, best.3);
+        }
         for k in n..self.spec.stages.len() {
-            if let Some(a) = plan.action(k) {
+            if let Some(a) = answer.0.get(k).and_then(Option::as_ref) {
                 resp.actions[k] = ActionVec::from_slice(a.as_slice()).context("action too long")?;
             }
         }
-        resp.expected_return = plan.expected_return;
-        resp.return_std = plan.spread;
+        resp.expected_return = answer.1;
+        resp.return_std = answer.2;
         resp.stats = PlannerStats {
             starts: plan.stats.starts as u32,
             iterations: plan.stats.iterations as u32,
@@ -616,6 +676,35 @@ mod tests {
             seed,
             ..Default::default()
         })
+    }
+
+    #[test]
+    fn the_best_past_actions_are_kept_when_the_models_cannot_tell_them_from_the_plan() -> Result<()>
+    {
+        // The linear chain's optimum is grasp 1, pour_x 0.1 (return 0.5 + spill 0): a past
+        // episode at grasp 0.9, pour_x 0.09 is predicted slightly worse.
+        let answer_with = |margin: Option<f64>| -> Result<PlanResponse> {
+            let mut core = PlannerCore::new(PlannerConfig {
+                keep_best_within: margin,
+                ..PlannerConfig::default()
+            })?;
+            feed_linear_chain(&mut core)?;
+            core.accept_episode(&past_episode(0, -3.0, 0.2, [-0.1, 0.05])?);
+            core.accept_episode(&past_episode(1, -0.1, 0.9, [0.09, 0.08])?);
+            Ok(core.answer(&request(2, 1)?, false))
+        };
+        let a = |r: &PlanResponse| (r.actions[0].as_slice()[0], r.actions[1].as_slice()[0]);
+        let planned = answer_with(None)?;
+        assert_eq!(planned.flags & PLAN_RESP_EXPLORATORY, 0);
+        let (g, x) = a(&planned);
+        assert!(g > 0.99 && x > 0.099, "the optimum: grasp {g}, pour_x {x}");
+        // A wide margin keeps the best past episode's actions (not the worse one's) ...
+        let kept = answer_with(Some(10.0))?;
+        assert_eq!(a(&kept), (0.9, 0.09));
+        assert!(kept.expected_return < planned.expected_return);
+        // ... and a margin below the predicted gain does not.
+        assert_eq!(a(&answer_with(Some(1e-9))?), (g, x));
+        Ok(())
     }
 
     #[test]
