@@ -124,14 +124,14 @@ pub struct PlannerConfig {
     pub kappa: f64,
     /// "propagated" (the paper), "mean_only" or "own_error". Default "propagated".
     pub uncertainty: Uncertainty,
-    /// Answer with the best past episode's actions (the highest observed return) when
-    /// the models' objective J for them, from the current state, is within this of the
-    /// optimised plan's J: the models cannot tell the two apart, and what worked before
-    /// is the safer choice. The actions are relative to the receiver, so a good pour
-    /// carries over to a new receiver position. Absent: always the optimised plan (the
-    /// paper).
+    /// Answer with the best past episode's actions (the highest observed return) unless
+    /// the optimised plan's objective J beats the models' J for them, from the current
+    /// state, by more than this many of the plan's predicted return standard deviations:
+    /// a gain the models are not sure of does not justify leaving what worked. The
+    /// actions are relative to the receiver, so a good pour carries over to a new
+    /// receiver position. Absent: always the optimised plan (the paper).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub keep_best_within: Option<f64>,
+    pub keep_best_within_sd: Option<f64>,
     /// Table `[action_noise]`: `grasp`, `pour_x`, `pour_z`, the standard deviations with
     /// which actions are carried out (see [`ActionNoise`]). Default all 0.
     pub action_noise: ActionNoise,
@@ -164,7 +164,7 @@ impl Default for PlannerConfig {
             kappa: 0.0,
             uncertainty: Uncertainty::Propagated,
             action_noise: ActionNoise::default(),
-            keep_best_within: None,
+            keep_best_within_sd: None,
             bounds: ActionBounds::default(),
         }
     }
@@ -190,10 +190,10 @@ impl PlannerConfig {
             anyhow::bail!("planner config explore_until_return must be finite");
         }
         if self
-            .keep_best_within
+            .keep_best_within_sd
             .is_some_and(|m| !(m.is_finite() && m >= 0.0))
         {
-            anyhow::bail!("planner config keep_best_within must be finite and >= 0");
+            anyhow::bail!("planner config keep_best_within_sd must be finite and >= 0");
         }
         if !self.kappa.is_finite() {
             anyhow::bail!("planner config kappa must be finite");

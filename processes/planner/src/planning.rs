@@ -444,9 +444,9 @@ impl PlannerCore {
             plan.expected_return,
             plan.spread,
         );
-        if let Some(margin) = self.config.keep_best_within
+        if let Some(z) = self.config.keep_best_within_sd
             && let Some(best) = self.incumbent(&chain, n, req.state.as_slice(), eval)?
-            && best.1 >= plan.value - margin
+            && plan.value - best.1 <= z * plan.spread
         {
             tracing::debug!(
                 episode = req.header.episode,
@@ -685,7 +685,7 @@ mod tests {
         // episode at grasp 0.9, pour_x 0.09 is predicted slightly worse.
         let answer_with = |margin: Option<f64>| -> Result<PlanResponse> {
             let mut core = PlannerCore::new(PlannerConfig {
-                keep_best_within: margin,
+                keep_best_within_sd: margin,
                 ..PlannerConfig::default()
             })?;
             feed_linear_chain(&mut core)?;
@@ -699,7 +699,7 @@ mod tests {
         let (g, x) = a(&planned);
         assert!(g > 0.99 && x > 0.099, "the optimum: grasp {g}, pour_x {x}");
         // A wide margin keeps the best past episode's actions (not the worse one's) ...
-        let kept = answer_with(Some(10.0))?;
+        let kept = answer_with(Some(1e6))?;
         assert_eq!(a(&kept), (0.9, 0.09));
         assert!(kept.expected_return < planned.expected_return);
         // ... and a margin below the predicted gain does not.
