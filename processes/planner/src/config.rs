@@ -129,7 +129,7 @@ pub struct PlannerConfig {
     /// state, by more than this many of the plan's predicted return standard deviations:
     /// a gain the models are not sure of does not justify leaving what worked. The
     /// actions are relative to the receiver, so a good pour carries over to a new
-    /// receiver position. Absent: always the optimised plan (the paper).
+    /// receiver position. Absent or 0: always the optimised plan (the paper).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub keep_best_within_sd: Option<f64>,
     /// Table `[action_noise]`: `grasp`, `pour_x`, `pour_z`, the standard deviations with

@@ -444,7 +444,7 @@ impl PlannerCore {
             plan.expected_return,
             plan.spread,
         );
-        if let Some(z) = self.config.keep_best_within_sd
+        if let Some(z) = self.config.keep_best_within_sd.filter(|z| *z > 0.0)
             && let Some(best) = self.incumbent(&chain, n, req.state.as_slice(), eval)?
             && plan.value - best.1 <= z * plan.spread
         {
@@ -702,8 +702,9 @@ mod tests {
         let kept = answer_with(Some(1e6))?;
         assert_eq!(a(&kept), (0.9, 0.09));
         assert!(kept.expected_return < planned.expected_return);
-        // ... and a margin below the predicted gain does not.
+        // ... and a margin below the predicted gain does not; 0 is off.
         assert_eq!(a(&answer_with(Some(1e-9))?), (g, x));
+        assert_eq!(a(&answer_with(Some(0.0))?), (g, x));
         Ok(())
     }
 
