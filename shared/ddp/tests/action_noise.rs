@@ -95,23 +95,7 @@ fn gradient_with_action_noise_matches_finite_differences() {
     let (chain, _) = one_stage(Some(vec![0.2, 0.5]));
     let ev = Evaluator::new(&chain, 0, &[0.4], EvalConfig::default()).unwrap();
     let params = DMatrix::from_column_slice(2, 3, &[0.3, -0.6, -1.0, 1.2, 1.5, 0.1]);
-    let (_, g) = ev.evaluate_with_gradient(&params).unwrap();
-    for j in 0..3 {
-        for i in 0..2 {
-            let h = 1e-6;
-            let mut pp = params.clone();
-            pp[(i, j)] += h;
-            let jp = ev.evaluate(&pp).unwrap().value[j];
-            pp[(i, j)] -= 2.0 * h;
-            let jm = ev.evaluate(&pp).unwrap().value[j];
-            let fd = (jp - jm) / (2.0 * h);
-            assert!(
-                (fd - g[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()),
-                "{i} {j}: {fd} vs {}",
-                g[(i, j)]
-            );
-        }
-    }
+    assert_gradient_matches_fd(&ev, &params, "with action noise");
 }
 
 #[test]

@@ -193,24 +193,8 @@ fn gradient_is_exact_for_linear_chain() {
         };
         let ev = Evaluator::new(&p.chain, 0, p.x0.as_slice(), cfg).unwrap();
         let params = DMatrix::from_column_slice(3, 2, &[0.1, -0.3, 0.7, -1.0, 0.2, 0.05]);
-        let (e, g) = ev.evaluate_with_gradient(&params).unwrap();
-        assert_eq!(e.value.len(), 2);
-        for j in 0..2 {
-            for i in 0..3 {
-                let h = 1e-6;
-                let mut pp = params.clone();
-                pp[(i, j)] += h;
-                let jp = ev.evaluate(&pp).unwrap().value[j];
-                pp[(i, j)] -= 2.0 * h;
-                let jm = ev.evaluate(&pp).unwrap().value[j];
-                let fd = (jp - jm) / (2.0 * h);
-                assert!(
-                    (fd - g[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()),
-                    "{method:?} {i} {j}: {fd} vs {}",
-                    g[(i, j)]
-                );
-            }
-        }
+        assert_eq!(ev.evaluate(&params).unwrap().value.len(), 2);
+        assert_gradient_matches_fd(&ev, &params, &format!("{method:?}"));
     }
 }
 

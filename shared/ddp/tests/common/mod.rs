@@ -8,7 +8,7 @@ use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
-use tasklevel_ddp::{Bounds, Chain, LinearGaussianModel, QuadraticReward, Reward};
+use tasklevel_ddp::{Bounds, Chain, Evaluator, LinearGaussianModel, QuadraticReward, Reward};
 use tasklevel_models::{NnConfig, OnlineModel, SpecialFns, StochasticModel, StochasticNn};
 
 /// Uniform matrix in [-s, s].
@@ -185,4 +185,27 @@ pub fn nn_chain(
 /// negative returns too (J ≥ best − 1%·|best|), unlike `j ≥ 0.99·best`.
 pub fn relative_gap(j: f64, best: f64) -> f64 {
     (best - j) / best.abs().max(1e-12)
+}
+
+/// Checks the backward pass's gradient of every column of `params` against central
+/// differences of J (relative tolerance 1e-6); `what` names the case in a failure.
+#[allow(dead_code)]
+pub fn assert_gradient_matches_fd(ev: &Evaluator, params: &DMatrix<f64>, what: &str) {
+    let (_, g) = ev.evaluate_with_gradient(params).expect("gradient");
+    for j in 0..params.ncols() {
+        for i in 0..params.nrows() {
+            let h = 1e-6;
+            let mut pp = params.clone();
+            pp[(i, j)] += h;
+            let jp = ev.evaluate(&pp).expect("evaluate").value[j];
+            pp[(i, j)] -= 2.0 * h;
+            let jm = ev.evaluate(&pp).expect("evaluate").value[j];
+            let fd = (jp - jm) / (2.0 * h);
+            assert!(
+                (fd - g[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "{what} {i} {j}: {fd} vs {}",
+                g[(i, j)]
+            );
+        }
+    }
 }
