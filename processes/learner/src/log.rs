@@ -147,7 +147,8 @@ pub enum LogError {
     Encode(String),
 }
 
-fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LogError {
+/// Maps an I/O error of `op` on `path` to [`LogError::Io`].
+pub(crate) fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LogError {
     let path = path.display().to_string();
     move |source| LogError::Io { op, path, source }
 }

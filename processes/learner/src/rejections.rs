@@ -8,7 +8,7 @@
 //! is cut off with a warning. Any other malformed line is an error naming it, and the
 //! file is left as it is.
 
-use crate::log::LogError;
+use crate::log::{LogError, io_err};
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -76,11 +76,6 @@ pub struct RejectionJournal {
     path: PathBuf,
     file: File,
     unsynced: bool,
-}
-
-fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LogError {
-    let path = path.display().to_string();
-    move |source| LogError::Io { op, path, source }
 }
 
 impl RejectionJournal {
