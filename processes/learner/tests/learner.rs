@@ -153,7 +153,13 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
         (bad_sender.durable_seq(), bad_sender.rejected()),
         (Some(0), 1)
     );
-    assert_eq!(bad_sender.resent(), 0, "answered at once, never re-sent");
+    // Answered: nothing is left to re-send, and the every-second re-send of an unacked
+    // message does not happen (a re-send when the receiver's join is noticed can).
+    assert_eq!(bad_sender.unacked(), 0);
+    let resent = bad_sender.resent();
+    std::thread::sleep(Duration::from_millis(1300));
+    bad_sender.poll().unwrap();
+    assert_eq!(bad_sender.resent(), resent, "never re-sent once answered");
     drop(bad_sender);
     sender
         .wait_all_acked(&bus, Duration::from_secs(20))
