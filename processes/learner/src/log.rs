@@ -135,13 +135,9 @@ pub enum LogError {
     /// Another process holds the log.
     #[error("{path} is locked by another learner (one learner per run directory)")]
     Locked { path: String },
-    /// A line of a text journal is malformed.
-    #[error("{path}, line {line}: {why}. The file was left unchanged; inspect or move it aside")]
-    BadLine {
-        path: String,
-        line: usize,
-        why: String,
-    },
+    /// A text journal beside the log (the refusals) is unreadable or malformed.
+    #[error(transparent)]
+    Journal(#[from] tasklevel_process::journal::JournalError),
     /// A record could not be encoded.
     #[error("cannot encode a log record: {0}")]
     Encode(String),

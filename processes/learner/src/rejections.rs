@@ -8,11 +8,10 @@
 //! is cut off with a warning. Any other malformed line is an error naming it, and the
 //! file is left as it is.
 
-use crate::log::{LogError, io_err};
-use std::fs::{File, OpenOptions};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use crate::log::LogError;
+use std::path::Path;
 use tasklevel_msgs::Header;
+use tasklevel_process::journal::LineJournal;
 
 /// File name of the journal inside the run directory.
 pub const REJECTED_FILE: &str = "rejected.log";
@@ -47,7 +46,7 @@ impl Rejection {
 
     fn line(&self) -> String {
         format!(
-            "{}\t{}\t{}\t{}\t{}\n",
+            "{}\t{}\t{}\t{}\t{}",
             self.source, self.seq, self.episode, self.stage, self.reason
         )
     }
@@ -72,88 +71,38 @@ impl Rejection {
 
 /// The open journal (append only).
 #[derive(Debug)]
-pub struct RejectionJournal {
-    path: PathBuf,
-    file: File,
-    unsynced: bool,
-}
+pub struct RejectionJournal(LineJournal);
 
 impl RejectionJournal {
     /// Opens (or creates) `<dir>/rejected.log` and reads every refusal recorded so far;
     /// the second value is the length of a torn last line that was cut off (0: none).
     pub fn open(dir: &Path) -> Result<(Self, Vec<Rejection>, usize), LogError> {
-        let path = dir.join(REJECTED_FILE);
-        let file = OpenOptions::new()
-            .read(true)
-            .append(true)
-            .create(true)
-            .open(&path)
-            .map_err(io_err("opening", &path))?;
-        let bytes = std::fs::read(&path).map_err(io_err("reading", &path))?;
-        let complete = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-        let text = std::str::from_utf8(&bytes[..complete]).map_err(|e| LogError::BadLine {
-            path: path.display().to_string(),
-            line: 1 + bytes[..e.valid_up_to()]
-                .iter()
-                .filter(|&&b| b == b'\n')
-                .count(),
-            why: "not UTF-8".into(),
-        })?;
-        let mut rejections = Vec::new();
-        for (i, line) in text.lines().enumerate() {
-            let r = Rejection::parse(line).map_err(|why| LogError::BadLine {
-                path: path.display().to_string(),
-                line: i + 1,
-                why,
-            })?;
-            rejections.push(r);
-        }
-        let torn = bytes.len() - complete;
-        if torn > 0 {
-            file.set_len(complete as u64)
-                .and_then(|_| file.sync_all())
-                .map_err(io_err("truncating", &path))?;
-        }
-        Ok((
-            Self {
-                path,
-                file,
-                unsynced: false,
-            },
-            rejections,
-            torn,
-        ))
+        let o = LineJournal::open(&dir.join(REJECTED_FILE), Rejection::parse)?;
+        Ok((Self(o.journal), o.records, o.torn))
     }
 
     /// Appends one refusal (durable after [`sync`](Self::sync)).
     pub fn append(&mut self, r: &Rejection) -> Result<(), LogError> {
-        self.file
-            .write_all(r.line().as_bytes())
-            .map_err(io_err("appending to", &self.path))?;
-        self.unsynced = true;
-        Ok(())
+        Ok(self.0.append(&r.line())?)
     }
 
     /// Makes every appended refusal durable.
     pub fn sync(&mut self) -> Result<(), LogError> {
-        if self.unsynced {
-            self.file
-                .sync_data()
-                .map_err(io_err("syncing", &self.path))?;
-            self.unsynced = false;
-        }
-        Ok(())
+        Ok(self.0.sync()?)
     }
 
     /// Path of the journal.
     pub fn path(&self) -> &Path {
-        &self.path
+        self.0.path()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs::OpenOptions;
+    use std::io::Write;
+    use std::path::PathBuf;
 
     fn dir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("tl-rejections-{name}-{}", std::process::id()));

@@ -7,11 +7,10 @@
 //! A last line without its newline is a torn write and is dropped; any other malformed
 //! line is an error naming it, and the file is left as it is.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
-use std::fs::{File, OpenOptions};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+use tasklevel_process::journal::JsonJournal;
 
 /// File name inside the run directory.
 pub const MEMORY_FILE: &str = "planner-episodes.jsonl";
@@ -29,55 +28,46 @@ pub struct PastEpisode {
 
 /// The journal, open for appending.
 #[derive(Debug)]
-pub struct EpisodeMemory {
-    path: PathBuf,
-    file: File,
-}
+pub struct EpisodeMemory(JsonJournal<PastEpisode>);
 
 impl EpisodeMemory {
     /// Opens (or creates) the journal in `dir` and returns what it remembers, in order.
     pub fn open(dir: &Path) -> Result<(Self, Vec<PastEpisode>)> {
-        let path = dir.join(MEMORY_FILE);
-        let file = OpenOptions::new()
-            .read(true)
-            .append(true)
-            .create(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
-        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        let complete = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-        let text = std::str::from_utf8(&bytes[..complete])
-            .with_context(|| format!("{}: not UTF-8", path.display()))?;
-        let mut past = Vec::new();
-        for (i, line) in text.lines().enumerate() {
-            let e: PastEpisode = serde_json::from_str(line)
-                .with_context(|| format!("{}, line {}", path.display(), i + 1))?;
-            if !e.episode_return.is_finite() {
-                bail!("{}, line {}: return is not finite", path.display(), i + 1);
-            }
-            past.push(e);
+        let o = JsonJournal::<PastEpisode>::open(&dir.join(MEMORY_FILE))?;
+        if o.torn > 0 {
+            tracing::warn!(
+                file = %o.journal.path().display(),
+                bytes = o.torn,
+                "dropped a torn last line (a crash mid-write)"
+            );
         }
-        if complete < bytes.len() {
-            tracing::warn!(file = %path.display(), "dropped a torn last line (a crash mid-write)");
-            file.set_len(complete as u64)
-                .with_context(|| format!("truncating {}", path.display()))?;
+        if let Some((i, _)) = o
+            .records
+            .iter()
+            .enumerate()
+            .find(|(_, e)| !e.episode_return.is_finite())
+        {
+            bail!(
+                "{}, line {}: return is not finite",
+                o.journal.path().display(),
+                i + 1
+            );
         }
-        Ok((Self { path, file }, past))
+        Ok((Self(o.journal), o.records))
     }
 
     /// Appends one episode.
     pub fn append(&mut self, e: &PastEpisode) -> Result<()> {
-        let mut line = serde_json::to_string(e).context("encoding a past episode")?;
-        line.push('\n');
-        self.file
-            .write_all(line.as_bytes())
-            .with_context(|| format!("appending to {}", self.path.display()))
+        Ok(self.0.append(e)?)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs::OpenOptions;
+    use std::io::Write;
+    use std::path::PathBuf;
 
     fn dir(name: &str) -> PathBuf {
         let d =

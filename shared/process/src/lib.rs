@@ -1,5 +1,8 @@
 //! What every process binary (simulator, learner, planner, bridge, launcher) sets up the
-//! same way, so their logs look alike and obey the same switches.
+//! same way, so their logs look alike and obey the same switches, and the line journals
+//! they keep in the run directory.
+
+pub mod journal;
 
 /// Logs to stderr at `info` (`warn` when `quiet`), overridden by `RUST_LOG`; colour only
 /// on a terminal; no module paths (the launcher already names the process in each log).
