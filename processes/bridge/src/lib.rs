@@ -84,6 +84,10 @@ pub fn run(cli: Cli) -> Result<()> {
         start_episode: cli.start_episode,
         seed: config.seed,
         target: config.target,
+        journal: cli
+            .run_dir
+            .as_deref()
+            .map(|d| tasklevel_episode::sender_journal_path(d, config.source)),
     };
     let mut io = BusEpisodeIo::connect(bus, opts)?;
     let mut session = Session::new(

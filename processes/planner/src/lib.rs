@@ -91,7 +91,7 @@ pub fn run(
     let mut models: Vec<BlobSubscriber> = (0..stages)
         .map(|n| bus.blob_subscriber(&model_service(n)))
         .collect::<Result<_, _>>()?;
-    let mut episodes = bus.lossless_subscriber::<EpisodeSummary>(EPISODES)?;
+    let mut episodes = bus.replaying_subscriber::<EpisodeSummary>(EPISODES)?;
     let mut server = bus.plan_server()?;
     let timeout = Duration::from_millis(core.config.lock_step_timeout_ms);
     let mut waiting: Vec<Waiting> = Vec::new();
@@ -125,6 +125,11 @@ pub fn run(
             }
         }
         while let Some(s) = episodes.try_recv()? {
+            if core.remembers(s.header.episode) {
+                // Replayed to a restarted planner, or re-sent by a restarted sender.
+                tracing::debug!(episode = s.header.episode, "summary known already");
+                continue;
+            }
             let e = core.accept_episode(&s);
             if let Some(m) = memory.as_mut() {
                 m.append(&e)?;

@@ -148,6 +148,11 @@ impl PlannerCore {
         self.past.insert(e.episode, (e.episode_return, actions));
     }
 
+    /// Whether the summary of `episode` was taken in.
+    pub fn remembers(&self, episode: u64) -> bool {
+        self.past.contains_key(&episode)
+    }
+
     /// Episodes remembered.
     pub fn past_episodes(&self) -> usize {
         self.past.len()

@@ -7,9 +7,10 @@ use crate::episode::{
     BoxError, EpisodeIo, EpisodeOptions, EpisodeSummary, Transition, run_episode_io,
 };
 use anyhow::{Context, Result};
+use std::path::Path;
 use std::time::Duration;
 use tasklevel_bus::Bus;
-pub use tasklevel_episode::{BusEpisodeIo, BusOptions, request_seed};
+pub use tasklevel_episode::{BusEpisodeIo, BusOptions, request_seed, sender_journal_path};
 use tasklevel_episode::{EpisodePeer, EpisodeRecord};
 
 impl EpisodeSummary {
@@ -48,13 +49,15 @@ impl EpisodeIo for SimulatorOnBus {
     }
 }
 
-/// Bus options of a simulator with this config.
+/// Bus options of a simulator with this config; with a run directory its plan journal
+/// is kept there.
 pub fn bus_options(
     cfg: &SimConfig,
     source: u32,
     lock_step: bool,
     plan_timeout: Duration,
     start_episode: u64,
+    run_dir: Option<&Path>,
 ) -> BusOptions {
     BusOptions {
         source,
@@ -63,6 +66,7 @@ pub fn bus_options(
         start_episode,
         seed: cfg.seed,
         target: cfg.target,
+        journal: run_dir.map(|d| sender_journal_path(d, source)),
     }
 }
 

@@ -160,7 +160,8 @@ pub struct RunArgs {
     /// Only warnings and errors.
     #[arg(long, short)]
     pub quiet: bool,
-    /// Bus mode: run directory of the run (given by the launcher; unused so far).
+    /// Bus mode: run directory of the run (given by the launcher): the plans answered are
+    /// journaled there, so a restarted simulator re-runs its episode with the same actions.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Bus mode: first episode index (a restarted simulator continues the run).
@@ -378,6 +379,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 !cli.run.free_running,
                 std::time::Duration::from_secs_f64(cli.run.plan_timeout),
                 cli.run.start_episode,
+                cli.run.run_dir.as_deref(),
             );
             match &cli.run.robot {
                 Some(addr) => robot::run_as_robot(&cfg, addr, opts.plan_timeout),

@@ -15,13 +15,17 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::time::Duration;
-use tasklevel_msgs::{LATEST_BUFFER, LATEST_HISTORY, LOSSLESS_BUFFER, MAX_PORTS, Message};
+use tasklevel_msgs::{
+    LATEST_BUFFER, LATEST_HISTORY, LOSSLESS_BUFFER, MAX_PORTS, Message, REPLAY_HISTORY,
+};
 
 /// Delivery guarantee of a stream.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Qos {
     /// Never overwrite: a publisher waits while a subscriber's buffer is full.
     Lossless,
+    /// Lossless, and late joiners get the last [`REPLAY_HISTORY`] samples.
+    Replaying,
     /// Keep the newest: overwrite the oldest when full; late joiners get the last value.
     Latest,
 }
@@ -47,6 +51,10 @@ fn open_service<T: Message + ZeroCopySend>(
             .enable_safe_overflow(false)
             .subscriber_max_buffer_size(LOSSLESS_BUFFER)
             .history_size(0),
+        Qos::Replaying => builder
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(LOSSLESS_BUFFER)
+            .history_size(REPLAY_HISTORY),
         Qos::Latest => builder
             .enable_safe_overflow(true)
             .subscriber_max_buffer_size(LATEST_BUFFER)
@@ -99,7 +107,7 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
         let service = open_service::<T>(bus, name, qos)?;
         let builder = service.publisher_builder().max_loaned_samples(4);
         let port = match qos {
-            Qos::Lossless => builder
+            Qos::Lossless | Qos::Replaying => builder
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
                 .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
                     if info.elapsed_time > BLOCKED_SUBSCRIBER_GIVE_UP {
@@ -178,7 +186,7 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
             .port
             .send_copy(msg)
             .map_err(|e| BusError::ipc("send", &self.name, e))?;
-        if self.qos == Qos::Lossless {
+        if self.qos != Qos::Latest {
             let mut tries = 0;
             while delivered < self.subscriber_count() && tries < SHORT_DELIVERY_RETRIES {
                 // Receivers drop the duplicate this makes for those that did get it.
@@ -389,7 +397,26 @@ impl Bus {
         Subscriber::create(self, service, Qos::Lossless)
     }
 
-    /// A publisher of a latest-value stream (acks, episode summaries, stage states).
+    /// A publisher of a lossless stream whose last few samples late joiners get
+    /// (episode summaries). Call [`Publisher::serve_joiners`] while idle.
+    pub fn replaying_publisher<T: Message + ZeroCopySend>(
+        &self,
+        service: &str,
+        source: u32,
+    ) -> Result<Publisher<T>, BusError> {
+        Publisher::create(self, service, Qos::Replaying, source)
+    }
+
+    /// A subscriber of a replaying lossless stream: on joining it gets the last few
+    /// samples of every live publisher.
+    pub fn replaying_subscriber<T: Message + ZeroCopySend>(
+        &self,
+        service: &str,
+    ) -> Result<Subscriber<T>, BusError> {
+        Subscriber::create(self, service, Qos::Replaying)
+    }
+
+    /// A publisher of a latest-value stream (acks, stage states).
     pub fn latest_publisher<T: Message + ZeroCopySend>(
         &self,
         service: &str,

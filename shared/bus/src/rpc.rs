@@ -58,6 +58,9 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> std::fmt::Debug
     }
 }
 
+/// How often a waiting [`Client::request_while`] calls its `meanwhile`.
+pub const MEANWHILE_EVERY: Duration = Duration::from_millis(50);
+
 impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp> {
     fn create(bus: &Bus, name: &str, source: u32) -> Result<Self, BusError> {
         let service = open_service::<Req, Resp>(bus, name)?;
@@ -104,11 +107,34 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
     pub fn request(
         &mut self,
         bus: &Bus,
-        mut req: Req,
+        req: Req,
         timeout: Duration,
         mode: WaitMode,
     ) -> Result<Resp, BusError> {
+        self.request_while(bus, req, timeout, mode, || Ok(()))
+    }
+
+    /// [`request`](Self::request), calling `meanwhile` about every
+    /// [`MEANWHILE_EVERY`] while it waits (for a server or for the answer): a sender
+    /// that blocks on a plan keeps re-sending what a restarted learner has not acked.
+    pub fn request_while(
+        &mut self,
+        bus: &Bus,
+        mut req: Req,
+        timeout: Duration,
+        mode: WaitMode,
+        mut meanwhile: impl FnMut() -> Result<(), BusError>,
+    ) -> Result<Resp, BusError> {
         let start = Instant::now();
+        let mut last_meanwhile = start;
+        let mut meanwhile = move || {
+            if last_meanwhile.elapsed() >= MEANWHILE_EVERY {
+                last_meanwhile = Instant::now();
+                meanwhile()
+            } else {
+                Ok(())
+            }
+        };
         let seq = self.next_seq;
         self.next_seq += 1;
         {
@@ -132,6 +158,7 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
                 Duration::from_millis(5),
                 &format!("a {} server", self.name),
                 || {
+                    meanwhile()?;
                     if self.server_count() == 0 {
                         return Ok(None);
                     }
@@ -185,13 +212,11 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
                         format!("{} response", self.name),
                     ));
                 }
+                meanwhile()?;
                 match mode {
                     WaitMode::BusyPoll => std::hint::spin_loop(),
                     WaitMode::Blocking => {
-                        bus.wait_on(
-                            &[&self.response_event],
-                            left.min(Duration::from_millis(100)),
-                        )?;
+                        bus.wait_on(&[&self.response_event], left.min(MEANWHILE_EVERY))?;
                         drain(&self.response_event);
                     }
                 }

@@ -10,12 +10,21 @@
 //!
 //! A restarted sender resumes from the learner's ack ([`Resume`]): its counts continue
 //! from what the learner stored, and when it re-runs the interrupted episode it does not
-//! send the stages the learner already has (they would be the same samples again).
+//! send the stages the learner already has (they would be the same samples again). Every
+//! plan it was answered and every summary it sent is kept in a journal in the run
+//! directory ([`SENDER_JOURNAL`]): a re-run episode that reaches a decision stage in the
+//! same state executes the same action as before the crash (although the planner's
+//! models have since learned from the episode's first stages), so in lock-step mode the
+//! re-run continues exactly as the undisturbed episode would have; and the last summary
+//! is published again at start-up, so a planner that was down when it was first sent
+//! still gets it (summaries are replayed to late joiners).
 
 pub mod robot;
 
 use anyhow::{Context, Result, bail};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tasklevel_bus::{Bus, PlanClient, Publisher, ReliableSender, WaitMode};
 use tasklevel_msgs as msgs;
@@ -23,6 +32,7 @@ use tasklevel_msgs::{
     ACKS, ActionVec, EPISODES, FixedVec, Header, MAX_STAGES, PLAN_FLAG_LOCK_STEP,
     PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PlanRequest, SourceAck, StateVec, TRANSITIONS,
 };
+use tasklevel_process::journal::JsonJournal;
 
 /// One transition of the chain, `(x_n, a_n) → x_{n+1}`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -42,7 +52,8 @@ pub struct Transition {
 }
 
 /// What the bus learns of a finished (or broken-off) episode.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EpisodeRecord {
     /// Episode index.
     pub episode: u64,
@@ -110,6 +121,46 @@ pub struct BusOptions {
     pub seed: u64,
     /// Target amount of the reward, sent with every plan request and summary.
     pub target: f64,
+    /// Journal of the plans answered and summaries sent (see [`sender_journal_path`]);
+    /// `None`: not kept, a re-run episode asks the planner again.
+    pub journal: Option<PathBuf>,
+}
+
+/// File name of a sender's journal in the run directory (`{source}`: its id).
+pub const SENDER_JOURNAL: &str = "sender-source{source}.jsonl";
+
+/// Path of the journal of sender `source` in `run_dir`.
+pub fn sender_journal_path(run_dir: &Path, source: u32) -> PathBuf {
+    run_dir.join(SENDER_JOURNAL.replace("{source}", &source.to_string()))
+}
+
+/// A line of the sender's journal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+enum Journaled {
+    /// A plan request was answered.
+    Plan(AnsweredPlan),
+    /// An episode's summary was sent.
+    Summary {
+        record: EpisodeRecord,
+        plans: EpisodePlans,
+    },
+}
+
+/// One answered plan request, as journaled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AnsweredPlan {
+    episode: u64,
+    stage: usize,
+    /// The state the request was made in: the answer is used again only in this state.
+    state: Vec<f64>,
+    action: Vec<f64>,
+    expected_return: f64,
+    return_sd: f64,
+    exploratory_stages: u8,
+    plan_time_us: u64,
+    model_versions: [u64; MAX_STAGES],
 }
 
 impl Default for BusOptions {
@@ -121,6 +172,7 @@ impl Default for BusOptions {
             start_episode: 0,
             seed: 1,
             target: 0.5,
+            journal: None,
         }
     }
 }
@@ -180,7 +232,8 @@ impl Resume {
 }
 
 /// The episode's plan bookkeeping.
-#[derive(Debug, Default, Clone)]
+#[derive(Debug, Default, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 struct EpisodePlans {
     exploratory: u8,
     predicted_return: Option<f64>,
@@ -198,6 +251,13 @@ pub struct BusEpisodeIo {
     resume: Resume,
     opts: BusOptions,
     plans: EpisodePlans,
+    journal: Option<JsonJournal<Journaled>>,
+    /// Answers of the journal for episodes from the start episode on.
+    answered: BTreeMap<(u64, usize), AnsweredPlan>,
+}
+
+fn all_finite(values: &[f64]) -> bool {
+    values.iter().all(|v| v.is_finite())
 }
 
 impl std::fmt::Debug for BusEpisodeIo {
@@ -214,7 +274,7 @@ impl BusEpisodeIo {
     /// (the ready handshake) so the first transition is not lost.
     pub fn connect(bus: Bus, opts: BusOptions) -> Result<Self> {
         let mut sender = ReliableSender::create(&bus, TRANSITIONS, ACKS, opts.source)?;
-        let episodes = bus.lossless_publisher(EPISODES, opts.source)?;
+        let episodes = bus.replaying_publisher(EPISODES, opts.source)?;
         let client = bus.plan_client(opts.source)?;
         let next = sender.resume(&bus, Duration::from_secs(2))?;
         let resume = Resume::from_ack(sender.resumed(), opts.start_episode);
@@ -227,6 +287,35 @@ impl BusEpisodeIo {
         sender
             .wait_for_receiver(&bus, opts.plan_timeout)
             .context("no learner on the bus")?;
+        let (journal, answered, last_summary) = match &opts.journal {
+            None => (None, BTreeMap::new(), None),
+            Some(path) => {
+                let o = JsonJournal::<Journaled>::open(path)?;
+                if o.torn > 0 {
+                    tracing::warn!(
+                        file = %path.display(),
+                        bytes = o.torn,
+                        "cut a torn last line off the sender journal (a crash mid-write)"
+                    );
+                }
+                let mut answered = BTreeMap::new();
+                let mut last_summary = None;
+                for entry in o.records {
+                    match entry {
+                        Journaled::Plan(p) if p.episode >= opts.start_episode => {
+                            answered.insert((p.episode, p.stage), p);
+                        }
+                        Journaled::Summary { record, plans }
+                            if record.episode < opts.start_episode =>
+                        {
+                            last_summary = Some((record, plans));
+                        }
+                        _ => {}
+                    }
+                }
+                (Some(o.journal), answered, last_summary)
+            }
+        };
         Ok(Self {
             bus,
             client,
@@ -236,111 +325,72 @@ impl BusEpisodeIo {
             resume,
             opts,
             plans: EpisodePlans::default(),
+            journal,
+            answered,
+        })
+        .and_then(|mut io| {
+            if let Some((record, plans)) = last_summary {
+                // For a planner that was down when it went out: summaries are replayed to
+                // late joiners, and this new publisher has no history yet.
+                tracing::info!(episode = record.episode, "last summary published again");
+                io.send_summary(&record, plans)?;
+            }
+            Ok(io)
         })
     }
 
-    /// The settings it was connected with.
-    pub fn options(&self) -> &BusOptions {
-        &self.opts
-    }
-
-    fn send_transition(&mut self, t: &Transition) -> Result<()> {
-        let msg = msgs::Transition {
-            header: Header::new(self.opts.source, 0, t.episode, t.stage as u32, t.sim_time),
-            state: StateVec::from_slice(&t.x).context("state too long")?,
-            action: ActionVec::from_slice(&t.a).context("action too long")?,
-            next_state: StateVec::from_slice(&t.y).context("next state too long")?,
-        };
-        self.sender.send(msg)?;
-        Ok(())
-    }
-
-    /// Waits until the learner has acknowledged every transition sent.
-    pub fn flush(&mut self, timeout: Duration) -> Result<()> {
-        self.sender
-            .wait_all_acked(&self.bus, timeout)
-            .context("waiting for the learner's acks")
-    }
-}
-
-impl EpisodePeer for BusEpisodeIo {
-    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan> {
-        let req = PlanRequest {
-            header: Header::new(self.opts.source, 0, episode, stage as u32, 0.0),
-            state: StateVec::from_slice(state).context("state longer than the message allows")?,
-            num_stages: tasklevel_task::NUM_SUBPROCESSES as u32,
-            flags: if self.opts.lock_step {
-                PLAN_FLAG_LOCK_STEP
-            } else {
-                0
-            },
-            samples_sent: self.samples_sent,
-            reward_params: FixedVec::from_slice(&[self.opts.target]).context("reward params")?,
-            deadline_ms: self.opts.plan_timeout.as_millis().min(u32::MAX as u128) as u32,
-            seed: request_seed(self.opts.seed, episode, stage),
-            ..Default::default()
-        };
-        let resp = self
-            .client
-            .request(&self.bus, req, self.opts.plan_timeout, WaitMode::Blocking)
-            .with_context(|| format!("plan for episode {episode} stage {stage}"))?;
-        if resp.flags & PLAN_RESP_INVALID_REQUEST != 0 {
-            bail!(
-                "the planner refused the request of episode {episode} stage {stage} (see its log)"
+    /// The answer journaled before a restart for this request, if it was made in the
+    /// same state.
+    fn answered_before(&self, episode: u64, stage: usize, state: &[f64]) -> Option<AnsweredPlan> {
+        let p = self.answered.get(&(episode, stage))?;
+        if p.state == state {
+            tracing::info!(
+                episode,
+                stage,
+                "re-run episode: the plan answered before the restart is executed again"
             );
-        }
-        if resp.flags & PLAN_RESP_TIMED_OUT != 0 {
+            Some(p.clone())
+        } else {
             tracing::warn!(
                 episode,
                 stage,
-                "planner answered after its lock-step timeout"
+                "re-run episode reached the stage in another state than before the restart; \
+                 asking the planner again"
             );
+            None
         }
-        let action = resp
-            .actions
-            .get(stage)
-            .map(|a: &ActionVec| a.as_slice().to_vec())
-            .unwrap_or_default();
-        if action.is_empty() {
-            bail!("the plan for episode {episode} has no action for stage {stage}");
-        }
-        self.plans.exploratory |= resp.exploratory_stages & (1 << stage);
-        self.plans.plan_time_us += resp.stats.plan_time_us;
-        if self.plans.predicted_return.is_none() {
-            self.plans.predicted_return = Some(resp.expected_return);
-            self.plans.model_versions = resp.model_versions;
-        }
-        Ok(Plan {
-            action,
-            predicted_return: resp.expected_return,
-            return_sd: resp.return_std,
-            exploratory: resp.exploratory_stages & (1 << stage) != 0,
-        })
     }
 
-    fn transition(&mut self, t: &Transition) -> Result<()> {
-        if self.resume.is_stored(t.episode, t.stage) {
-            tracing::info!(
-                episode = t.episode,
-                stage = t.stage,
-                "the learner has this stage of the re-run episode already: not sent again"
-            );
+    /// Makes `entry` durable (an entry with non-finite numbers, which JSON cannot
+    /// hold, is left out with a warning).
+    fn journal(&mut self, entry: &Journaled, finite: bool) -> Result<()> {
+        let Some(j) = &mut self.journal else {
+            return Ok(());
+        };
+        if finite {
+            j.append(entry)?;
+            j.sync()?;
         } else {
-            self.send_transition(t)?;
-        }
-        if let Some(n) = self.samples_sent.get_mut(t.stage) {
-            *n += 1;
+            tracing::warn!(?entry, "an entry with non-finite numbers is not journaled");
         }
         Ok(())
     }
 
-    fn idle(&mut self) -> Result<bool> {
-        self.sender.poll()?;
-        Ok(self.bus.sleep(Duration::ZERO).is_ok())
+    /// Makes the answer durable before it is acted on.
+    fn journal_answer(&mut self, p: AnsweredPlan) -> Result<()> {
+        let finite = all_finite(&p.state)
+            && all_finite(&p.action)
+            && all_finite(&[p.expected_return, p.return_sd]);
+        let entry = Journaled::Plan(p);
+        self.journal(&entry, finite)?;
+        if let Journaled::Plan(p) = entry {
+            self.answered.insert((p.episode, p.stage), p);
+        }
+        Ok(())
     }
 
-    fn episode_end(&mut self, r: &EpisodeRecord) -> Result<()> {
-        let plans = std::mem::take(&mut self.plans);
+    /// Sends the summary of `r` with its plan bookkeeping.
+    fn send_summary(&mut self, r: &EpisodeRecord, plans: EpisodePlans) -> Result<()> {
         let mut actions = [ActionVec::default(); MAX_STAGES];
         for (slot, a) in actions.iter_mut().zip(&r.actions) {
             *slot = ActionVec::from_slice(a).context("action too long")?;
@@ -364,6 +414,162 @@ impl EpisodePeer for BusEpisodeIo {
         };
         self.episodes.send(msg)?;
         Ok(())
+    }
+
+    /// The settings it was connected with.
+    pub fn options(&self) -> &BusOptions {
+        &self.opts
+    }
+
+    fn send_transition(&mut self, t: &Transition) -> Result<()> {
+        let msg = msgs::Transition {
+            header: Header::new(self.opts.source, 0, t.episode, t.stage as u32, t.sim_time),
+            state: StateVec::from_slice(&t.x).context("state too long")?,
+            action: ActionVec::from_slice(&t.a).context("action too long")?,
+            next_state: StateVec::from_slice(&t.y).context("next state too long")?,
+        };
+        self.sender.send(msg)?;
+        Ok(())
+    }
+
+    /// Asks the planner (blocking) for the action of `stage`.
+    fn ask_planner(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<AnsweredPlan> {
+        let req = PlanRequest {
+            header: Header::new(self.opts.source, 0, episode, stage as u32, 0.0),
+            state: StateVec::from_slice(state).context("state longer than the message allows")?,
+            num_stages: tasklevel_task::NUM_SUBPROCESSES as u32,
+            flags: if self.opts.lock_step {
+                PLAN_FLAG_LOCK_STEP
+            } else {
+                0
+            },
+            samples_sent: self.samples_sent,
+            reward_params: FixedVec::from_slice(&[self.opts.target]).context("reward params")?,
+            deadline_ms: self.opts.plan_timeout.as_millis().min(u32::MAX as u128) as u32,
+            seed: request_seed(self.opts.seed, episode, stage),
+            ..Default::default()
+        };
+        // While it waits, acks are taken and unacked transitions re-sent: a learner that
+        // restarted meanwhile must get them, or a lock-step planner waits for it forever.
+        let (sender, episodes) = (&mut self.sender, &self.episodes);
+        let resp = self
+            .client
+            .request_while(
+                &self.bus,
+                req,
+                self.opts.plan_timeout,
+                WaitMode::Blocking,
+                || {
+                    sender.poll()?;
+                    episodes.serve_joiners().map(drop)
+                },
+            )
+            .with_context(|| format!("plan for episode {episode} stage {stage}"))?;
+        if resp.flags & PLAN_RESP_INVALID_REQUEST != 0 {
+            bail!(
+                "the planner refused the request of episode {episode} stage {stage} (see its log)"
+            );
+        }
+        if resp.flags & PLAN_RESP_TIMED_OUT != 0 {
+            tracing::warn!(
+                episode,
+                stage,
+                "planner answered after its lock-step timeout"
+            );
+        }
+        let action = resp
+            .actions
+            .get(stage)
+            .map(|a: &ActionVec| a.as_slice().to_vec())
+            .unwrap_or_default();
+        if action.is_empty() {
+            bail!("the plan for episode {episode} has no action for stage {stage}");
+        }
+        Ok(AnsweredPlan {
+            episode,
+            stage,
+            state: state.to_vec(),
+            action,
+            expected_return: resp.expected_return,
+            return_sd: resp.return_std,
+            exploratory_stages: resp.exploratory_stages,
+            plan_time_us: resp.stats.plan_time_us,
+            model_versions: resp.model_versions,
+        })
+    }
+
+    /// Waits until the learner has acknowledged every transition sent.
+    pub fn flush(&mut self, timeout: Duration) -> Result<()> {
+        self.sender
+            .wait_all_acked(&self.bus, timeout)
+            .context("waiting for the learner's acks")
+    }
+}
+
+impl EpisodePeer for BusEpisodeIo {
+    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan> {
+        let answer = match self.answered_before(episode, stage, state) {
+            Some(p) => p,
+            None => {
+                let p = self.ask_planner(episode, stage, state)?;
+                self.journal_answer(p.clone())?;
+                p
+            }
+        };
+        let exploratory = answer.exploratory_stages & (1 << stage);
+        self.plans.exploratory |= exploratory;
+        self.plans.plan_time_us += answer.plan_time_us;
+        if self.plans.predicted_return.is_none() {
+            self.plans.predicted_return = Some(answer.expected_return);
+            self.plans.model_versions = answer.model_versions;
+        }
+        Ok(Plan {
+            action: answer.action,
+            predicted_return: answer.expected_return,
+            return_sd: answer.return_sd,
+            exploratory: exploratory != 0,
+        })
+    }
+
+    fn transition(&mut self, t: &Transition) -> Result<()> {
+        if self.resume.is_stored(t.episode, t.stage) {
+            tracing::info!(
+                episode = t.episode,
+                stage = t.stage,
+                "the learner has this stage of the re-run episode already: not sent again"
+            );
+        } else {
+            self.send_transition(t)?;
+        }
+        if let Some(n) = self.samples_sent.get_mut(t.stage) {
+            *n += 1;
+        }
+        Ok(())
+    }
+
+    fn idle(&mut self) -> Result<bool> {
+        self.sender.poll()?;
+        self.episodes.serve_joiners()?;
+        Ok(self.bus.sleep(Duration::ZERO).is_ok())
+    }
+
+    fn episode_end(&mut self, r: &EpisodeRecord) -> Result<()> {
+        let plans = std::mem::take(&mut self.plans);
+        let finite = all_finite(&[
+            r.ret,
+            r.poured,
+            r.spilled,
+            r.target,
+            r.duration,
+            r.wall_time,
+        ]) && r.actions.iter().all(|a| all_finite(a))
+            && all_finite(&plans.predicted_return.into_iter().collect::<Vec<_>>());
+        let entry = Journaled::Summary {
+            record: r.clone(),
+            plans: plans.clone(),
+        };
+        self.journal(&entry, finite)?;
+        self.send_summary(r, plans)
     }
 }
 

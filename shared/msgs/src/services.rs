@@ -26,5 +26,8 @@ pub const LOSSLESS_BUFFER: usize = 256;
 pub const LATEST_BUFFER: usize = 64;
 /// History kept for late subscribers of latest-value streams (acks, models).
 pub const LATEST_HISTORY: usize = 1;
+/// History kept for late subscribers of replaying lossless streams (episode summaries):
+/// a restarted planner gets the summaries sent while it was down.
+pub const REPLAY_HISTORY: usize = 8;
 /// Max publishers/subscribers/nodes per service (room for restarts and monitors).
 pub const MAX_PORTS: usize = 16;
