@@ -5,6 +5,7 @@
 //! learning curve and a summary table. `launcher study` runs many such runs (see
 //! [`study`]).
 
+pub mod chaos;
 pub mod config;
 pub mod results;
 pub mod study;
@@ -31,7 +32,9 @@ use tasklevel_msgs::{EPISODES, EpisodeSummary};
                   on a fresh iceoryx2 prefix, shows progress, and writes episodes.csv, \
                   learning_curve.png/.svg and a summary when the episodes are done. \
                   Flags override the launch file's [run] table. \
-                  `launcher study NAME` runs a study instead (see `launcher study --help`).",
+                  `launcher study NAME` runs a study instead (see `launcher study --help`), \
+                  `launcher chaos` a run with processes killed at random against the \
+                  undisturbed one (see `launcher chaos --help`).",
     args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
@@ -53,6 +56,19 @@ pub enum Command {
                       curves.png/.svg. Flags override the file's [study] table."
     )]
     Study(study::StudyArgs),
+    /// Run a launch file twice with one seed, once with processes killed at random, and
+    /// compare.
+    #[command(
+        long_about = "Runs the launch file undisturbed, then again with the same seed while a \
+                      seeded schedule SIGKILLs the learner, the planner and the simulator \
+                      (KILLS in all, each after a random episode and delay). Prints the kills, \
+                      the restarts, the transitions lost and stored twice, and whether \
+                      episodes.csv (timing and restart columns aside), the transition log and \
+                      the model checkpoints equal the undisturbed run's; exits non-zero \
+                      unless all hold. Writes both runs, schedule.csv, kills.csv and \
+                      chaos.txt to the report directory."
+    )]
+    Chaos(chaos::ChaosArgs),
 }
 
 /// The flags of one run.
@@ -88,6 +104,10 @@ pub struct RunArgs {
     /// Directory of the process binaries (default: next to the launcher).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    /// Restarts allowed per process before the run is aborted (default: the launch
+    /// file's `max_restarts`).
+    #[arg(long)]
+    pub max_restarts: Option<u32>,
 }
 
 pub(crate) fn unix_time() -> u64 {
@@ -102,14 +122,71 @@ pub struct RunOutcome {
     pub run_dir: PathBuf,
     pub rows: Vec<EpisodeRow>,
     pub interrupted: bool,
+    /// Restarts by process.
+    pub restarts: std::collections::BTreeMap<String, u32>,
+}
+
+/// The episode summaries arriving on the bus, turned into rows of episodes.csv.
+struct Summaries<'a> {
+    sub: &'a mut tasklevel_bus::Subscriber<EpisodeSummary>,
+    decision: &'a [(usize, usize)],
+    csv: &'a mut CsvWriter,
+    bar: &'a ProgressBar,
+}
+
+impl Summaries<'_> {
+    /// Takes every summary waiting; a summary of an episode already in `rows` (sent
+    /// again by a restarted source) is dropped.
+    fn take(&mut self, rows: &mut Vec<EpisodeRow>, restarts: u32) -> Result<()> {
+        while let Some(s) = self.sub.try_recv()? {
+            if s.header.episode < rows.len() as u64 {
+                tracing::debug!(
+                    episode = s.header.episode,
+                    "a summary of an episode already in episodes.csv arrived again; dropped"
+                );
+                continue;
+            }
+            let mut row = EpisodeRow::from_summary(&s, self.decision);
+            row.restarts = restarts;
+            self.csv.append(&row)?;
+            let kind = if row.exploratory != 0 {
+                "explore"
+            } else {
+                "planned"
+            };
+            self.bar.set_message(format!(
+                "last return {:.3} (poured {:.3}, spilled {:.3}, {kind})",
+                row.episode_return, row.poured, row.spilled
+            ));
+            self.bar.inc(1);
+            tracing::info!(
+                episode = row.episode,
+                ret = format!("{:.4}", row.episode_return),
+                poured = format!("{:.3}", row.poured),
+                spilled = format!("{:.3}", row.spilled),
+                predicted = format!("{:.4}", row.predicted_return),
+                kind,
+                "episode"
+            );
+            rows.push(row);
+        }
+        Ok(())
+    }
 }
 
 /// Parses the command line and runs.
 pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
-    if let Some(Command::Study(args)) = &cli.command {
-        tasklevel_process::init_logging(args.quiet);
-        return study::run_study(args).map(drop);
+    match &cli.command {
+        Some(Command::Study(args)) => {
+            tasklevel_process::init_logging(args.quiet);
+            return study::run_study(args).map(drop);
+        }
+        Some(Command::Chaos(args)) => {
+            tasklevel_process::init_logging(args.quiet);
+            return chaos::run_chaos(args).map(drop);
+        }
+        None => {}
     }
     let cli = cli.run;
     tasklevel_process::init_logging(cli.quiet);
@@ -125,6 +202,11 @@ pub fn main_with_args() -> Result<()> {
 
 /// Runs the launch file of `cli` to the end.
 pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
+    run_with(cli, None)
+}
+
+/// Runs the launch file of `cli` to the end, killing processes on `chaos`'s schedule.
+pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Result<RunOutcome> {
     let mut launch = LaunchFile::load(&cli.launch_file)?;
     let r = &mut launch.run;
     if let Some(v) = cli.seed {
@@ -169,7 +251,7 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
     tracing::info!(run_dir = %run_dir.display(), prefix = %prefix, episodes = run.episodes, "starting run");
 
     let bus = Bus::open(&prefix, "launcher")?;
-    let mut episodes_sub = bus.lossless_subscriber::<EpisodeSummary>(EPISODES)?;
+    let mut episodes_sub = bus.replaying_subscriber::<EpisodeSummary>(EPISODES)?;
 
     let spec = tasklevel_task::chain_spec(
         run.feature_set
@@ -211,10 +293,25 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
     let mut interrupted = false;
     let mut source_done_at: Option<Instant> = None;
     let mut all_in_at: Option<Instant> = None;
+    // Processes that died, with the time their restart is due.
+    let mut restarts_due: Vec<(Instant, String)> = Vec::new();
+    let mut chaos = chaos;
+    let max_restarts = cli.max_restarts.unwrap_or(run.max_restarts);
+    let mut summaries = Summaries {
+        sub: &mut episodes_sub,
+        decision: &decision,
+        csv: &mut csv,
+        bar: &bar,
+    };
     let result: Result<()> = (|| {
         loop {
-            match bus.wait_any(&[episodes_sub.listener()], Duration::from_millis(200)) {
-                Ok(_) => episodes_sub.clear_events(),
+            let wait = if chaos.is_some() || !restarts_due.is_empty() {
+                Duration::from_millis(10)
+            } else {
+                Duration::from_millis(200)
+            };
+            match bus.wait_any(&[summaries.sub.listener()], wait) {
+                Ok(_) => summaries.sub.clear_events(),
                 Err(BusError::Terminated) => {
                     interrupted = true;
                     supervise::say(&bar, "interrupted: stopping all processes");
@@ -222,30 +319,7 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
                 }
                 Err(e) => return Err(e.into()),
             }
-            while let Some(s) = episodes_sub.try_recv()? {
-                let row = EpisodeRow::from_summary(&s, &decision);
-                csv.append(&row)?;
-                let kind = if row.exploratory != 0 {
-                    "explore"
-                } else {
-                    "planned"
-                };
-                bar.set_message(format!(
-                    "last return {:.3} (poured {:.3}, spilled {:.3}, {kind})",
-                    row.episode_return, row.poured, row.spilled
-                ));
-                bar.inc(1);
-                tracing::info!(
-                    episode = row.episode,
-                    ret = format!("{:.4}", row.episode_return),
-                    poured = format!("{:.3}", row.poured),
-                    spilled = format!("{:.3}", row.spilled),
-                    predicted = format!("{:.4}", row.predicted_return),
-                    kind,
-                    "episode"
-                );
-                rows.push(row);
-            }
+            summaries.take(&mut rows, sup.total_restarts())?;
             if rows.len() as u64 >= run.episodes {
                 // Every summary is in; the source exits once the learner has acked its
                 // last transitions (stopping everyone now could lose them).
@@ -258,6 +332,9 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
                     return Ok(());
                 }
             }
+            if let Some(plan) = chaos.as_deref_mut() {
+                plan.kill_due(&mut sup, rows.len(), &bar);
+            }
             for exit in sup.poll_exits()? {
                 match exit {
                     Exit::Clean(name) if name == source => {
@@ -269,25 +346,42 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
                             run_dir.display()
                         )
                     }
-                    Exit::Failed(name, why) => {
-                        let start_episode = rows.len().to_string();
-                        let extra: Vec<&str> = if name == source {
-                            vec!["--start-episode", start_episode.as_str()]
-                        } else {
-                            vec![]
-                        };
-                        if sup.restarts(&name) >= run.max_restarts {
+                    Exit::Failed(name, why, lived) => {
+                        if sup.restarts(&name) >= max_restarts {
                             bail!(
-                                "{name} failed ({why}) and was restarted {} times already; see {}/logs/{name}.log",
-                                run.max_restarts,
+                                "{name} failed ({why}) and was restarted {max_restarts} times \
+                                 already; see {}/logs/{name}.log",
                                 run_dir.display()
                             );
                         }
-                        supervise::say(&bar, format!("{name} failed ({why}); restarting"));
-                        tracing::warn!(process = %name, %why, "restarting");
-                        sup.start(&name, &extra)?;
+                        let delay = sup.restart_delay(&name, lived);
+                        supervise::say(
+                            &bar,
+                            format!(
+                                "{name} failed ({why}); restarting in {:.1} s",
+                                delay.as_secs_f64()
+                            ),
+                        );
+                        tracing::warn!(process = %name, %why, delay_s = delay.as_secs_f64(), "restarting");
+                        restarts_due.push((Instant::now() + delay, name));
                     }
                 }
+            }
+            let now = Instant::now();
+            let (due, later): (Vec<_>, Vec<_>) =
+                restarts_due.drain(..).partition(|(t, _)| *t <= now);
+            restarts_due = later;
+            for (_, name) in due {
+                let extra: Vec<String> = if name == source {
+                    // Every summary the source sent before it died is in the subscriber's
+                    // queue: take them, so it restarts at the first episode not finished.
+                    summaries.take(&mut rows, sup.total_restarts())?;
+                    vec!["--start-episode".into(), rows.len().to_string()]
+                } else {
+                    vec![]
+                };
+                let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+                sup.start(&name, &extra)?;
             }
             if let Some(t) = source_done_at {
                 // The source is done; give the last summaries a moment to arrive.
@@ -301,6 +395,7 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
             }
         }
     })();
+    let restarts = sup.all_restarts();
     bar.finish_and_clear();
     sup.stop_all(Duration::from_secs(10));
     drop(episodes_sub);
@@ -321,6 +416,7 @@ pub fn run(cli: &RunArgs) -> Result<RunOutcome> {
         run_dir,
         rows,
         interrupted,
+        restarts,
     })
 }
 

@@ -28,6 +28,8 @@ pub struct EpisodeRow {
     pub wall_time_s: f64,
     /// The episode was broken off (e.g. the robot disconnected mid-episode).
     pub aborted: bool,
+    /// Process restarts in the run before this row was written.
+    pub restarts: u32,
 }
 
 impl EpisodeRow {
@@ -65,6 +67,7 @@ impl EpisodeRow {
             sim_time_s: s.duration,
             wall_time_s: s.wall_time,
             aborted: s.aborted != 0,
+            restarts: 0,
         }
     }
 
@@ -74,8 +77,9 @@ impl EpisodeRow {
     }
 }
 
-/// Columns that depend on timing, not on the seed (left out when comparing runs).
-pub const TIMING_COLUMNS: [&str; 2] = ["plan_time_ms", "wall_time_s"];
+/// Columns that depend on timing or on crashes, not on the seed (left out when comparing
+/// runs).
+pub const NOT_SEED_COLUMNS: [&str; 3] = ["plan_time_ms", "wall_time_s", "restarts"];
 
 /// The CSV header for `action_names`.
 pub fn csv_header(action_names: &[String]) -> String {
@@ -94,6 +98,7 @@ pub fn csv_header(action_names: &[String]) -> String {
             "sim_time_s",
             "wall_time_s",
             "aborted",
+            "restarts",
         ]
         .map(String::from),
     );
@@ -124,6 +129,7 @@ pub fn csv_line(r: &EpisodeRow) -> String {
     f.push(format!("{:?}", r.sim_time_s));
     f.push(format!("{:.3}", r.wall_time_s));
     f.push(u8::from(r.aborted).to_string());
+    f.push(r.restarts.to_string());
     f.join(",")
 }
 
@@ -382,6 +388,7 @@ mod tests {
             sim_time_s: 4.0,
             wall_time_s: 0.5,
             aborted: false,
+            restarts: 0,
         };
         let header = csv_header(&names);
         assert_eq!(header.split(',').count(), csv_line(&row).split(',').count());

@@ -25,14 +25,22 @@ pub fn say(bar: &ProgressBar, line: impl AsRef<str>) {
 pub enum Exit {
     /// Exit status 0.
     Clean(String),
-    /// Non-zero status or a signal, with a description.
-    Failed(String, String),
+    /// Non-zero status or a signal: name, a description, how long it had run.
+    Failed(String, String, Duration),
 }
 
 #[derive(Debug)]
 struct Running {
     child: Child,
+    started: Instant,
 }
+
+/// First wait before restarting a process that died.
+const FIRST_BACKOFF: Duration = Duration::from_millis(100);
+/// Longest wait before a restart.
+const MAX_BACKOFF: Duration = Duration::from_secs(5);
+/// A process that dies sooner than this after its start doubles its next wait.
+const QUICK_DEATH: Duration = Duration::from_secs(5);
 
 /// The run's children.
 #[derive(Debug)]
@@ -44,6 +52,8 @@ pub struct Supervisor {
     quiet: bool,
     children: BTreeMap<String, Running>,
     starts: BTreeMap<String, u32>,
+    /// Per process: the wait before its next restart.
+    backoff: BTreeMap<String, Duration>,
 }
 
 impl Supervisor {
@@ -62,12 +72,55 @@ impl Supervisor {
             quiet,
             children: BTreeMap::new(),
             starts: BTreeMap::new(),
+            backoff: BTreeMap::new(),
         }
     }
 
     /// Times `name` has been restarted.
     pub fn restarts(&self, name: &str) -> u32 {
         self.starts.get(name).map_or(0, |s| s.saturating_sub(1))
+    }
+
+    /// Restarts of every process, by name.
+    pub fn all_restarts(&self) -> BTreeMap<String, u32> {
+        self.starts
+            .keys()
+            .map(|n| (n.clone(), self.restarts(n)))
+            .collect()
+    }
+
+    /// Restarts of all processes together.
+    pub fn total_restarts(&self) -> u32 {
+        self.starts.keys().map(|n| self.restarts(n)).sum()
+    }
+
+    /// Whether `name` is running.
+    pub fn is_running(&self, name: &str) -> bool {
+        self.children.contains_key(name)
+    }
+
+    /// SIGKILLs `name` (its exit is then seen by [`poll_exits`](Self::poll_exits));
+    /// the pid it had, or `None` when it was not running.
+    pub fn kill(&mut self, name: &str) -> Option<u32> {
+        let r = self.children.get_mut(name)?;
+        let pid = r.child.id();
+        r.child.kill().ok().map(|_| pid)
+    }
+
+    /// How long to wait before restarting `name`, which ran for `lived`: doubling from
+    /// 0.1 s while it keeps dying within 5 s of its start, at most 5 s; back to 0.1 s
+    /// after a longer life.
+    pub fn restart_delay(&mut self, name: &str, lived: Duration) -> Duration {
+        let b = self
+            .backoff
+            .entry(name.to_string())
+            .or_insert(FIRST_BACKOFF);
+        if lived >= QUICK_DEATH {
+            *b = FIRST_BACKOFF;
+        }
+        let delay = *b;
+        *b = (delay * 2).min(MAX_BACKOFF);
+        delay
     }
 
     /// Starts (or restarts) `name` with `--config <run>/<name>.toml --run-dir <run>` and
@@ -135,7 +188,13 @@ impl Supervisor {
             });
         }
         tracing::debug!(process = name, pid = child.id(), restarts, "started");
-        self.children.insert(name.to_string(), Running { child });
+        self.children.insert(
+            name.to_string(),
+            Running {
+                child,
+                started: Instant::now(),
+            },
+        );
         Ok(())
     }
 
@@ -149,7 +208,11 @@ impl Supervisor {
                 if status.success() {
                     exits.push(Exit::Clean(name.clone()));
                 } else {
-                    exits.push(Exit::Failed(name.clone(), status.to_string()));
+                    exits.push(Exit::Failed(
+                        name.clone(),
+                        status.to_string(),
+                        r.started.elapsed(),
+                    ));
                 }
             }
         }

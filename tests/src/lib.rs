@@ -412,8 +412,8 @@ pub fn replay_sample_counts(out: &str) -> Result<Vec<u64>> {
     Ok(counts)
 }
 
-/// Columns of episodes.csv that depend on timing, not on the seed.
-pub const TIMING_COLUMNS: [&str; 2] = ["plan_time_ms", "wall_time_s"];
+/// Columns of episodes.csv that depend on timing or crashes, not on the seed.
+pub use tasklevel_launch::results::NOT_SEED_COLUMNS;
 
 /// A CSV file read by its header.
 #[derive(Debug)]
@@ -496,7 +496,7 @@ pub fn replay_counts(h: &Harness, run_dir: &Path, out: &str) -> Result<Vec<u64>>
 }
 
 /// Checks that two episodes.csv files hold the same episodes in every column but the
-/// timing ones; `what` names the two in the message.
+/// timing and restart ones; `what` names the two in the message.
 pub fn assert_same_episodes(a: &Csv, b: &Csv, what: &str) {
     assert_eq!(a.header, b.header, "{what}: other columns");
     assert_eq!(a.rows.len(), b.rows.len(), "{what}: other episode counts");
@@ -504,7 +504,7 @@ pub fn assert_same_episodes(a: &Csv, b: &Csv, what: &str) {
         for col in a
             .header
             .iter()
-            .filter(|c| !TIMING_COLUMNS.contains(&c.as_str()))
+            .filter(|c| !NOT_SEED_COLUMNS.contains(&c.as_str()))
         {
             assert_eq!(ra[col], rb[col], "episode {e} column {col}: {what}");
         }
