@@ -27,7 +27,8 @@ pub struct ChaosArgs {
     #[arg(long, default_value_t = 60)]
     pub episodes: u64,
     /// SIGKILLs during the disturbed run, shared out evenly over learner, planner and
-    /// the episode source.
+    /// the episode source; about one in three is followed by a second kill of the
+    /// restarted process within 0.4 s of its start (counted on top).
     #[arg(long, default_value_t = 20)]
     pub kills: usize,
     /// Seed of both runs (default: the launch file's).
@@ -48,13 +49,18 @@ pub struct ChaosArgs {
 }
 
 /// One scheduled kill: `delay` after the `after_episodes`-th summary arrived (0: after
-/// the run started).
+/// the run started); with `then_in_startup`, the restarted process is killed once more
+/// that long after its start (while it opens its files and creates its bus services).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Kill {
     pub after_episodes: usize,
     pub delay: Duration,
     pub process: String,
+    pub then_in_startup: Option<Duration>,
 }
+
+/// Longest delay of a kill in a process's start-up.
+pub const STARTUP_KILL_WITHIN: Duration = Duration::from_millis(400);
 
 /// A kill that happened.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,12 +71,19 @@ pub struct KillDone {
     pub pid: u32,
     /// Episode summaries in at the time.
     pub episodes_done: usize,
+    /// How long the process had been running, s.
+    pub uptime_s: f64,
+    /// It was a follow-up kill in the restarted process's start-up.
+    pub in_startup: bool,
 }
 
 /// The kill schedule of a disturbed run, and what it did.
 #[derive(Debug)]
 pub struct KillPlan {
     pending: VecDeque<Kill>,
+    /// Follow-up kills: process, when it was killed before, uptime at which to kill the
+    /// process started after that.
+    startup: Vec<(String, Instant, Duration)>,
     /// When the n-th summary arrived (index 0: the start).
     reached: Vec<Instant>,
     start: Instant,
@@ -79,7 +92,9 @@ pub struct KillPlan {
 
 impl KillPlan {
     /// `kills` kills shared out evenly over `processes` (in shuffled order), each after a
-    /// uniformly drawn episode count in `0..episodes` and a delay in `0..max_delay`.
+    /// uniformly drawn episode count in `0..episodes` and a delay in `0..max_delay`; one
+    /// in three is followed by a kill in the restarted process's start-up (uniform in
+    /// `0..STARTUP_KILL_WITHIN` after its start).
     pub fn seeded(
         seed: u64,
         kills: usize,
@@ -92,27 +107,31 @@ impl KillPlan {
             .map(|i| processes[i % processes.len()].clone())
             .collect();
         who.shuffle(&mut rng);
-        let mut when: Vec<(usize, Duration)> = (0..kills)
+        let mut when: Vec<(usize, Duration, Option<Duration>)> = (0..kills)
             .map(|_| {
-                (
-                    rng.random_range(0..episodes.max(1)) as usize,
-                    max_delay.mul_f64(rng.random::<f64>()),
-                )
+                let after = rng.random_range(0..episodes.max(1)) as usize;
+                let delay = max_delay.mul_f64(rng.random::<f64>());
+                let startup = rng
+                    .random_bool(1.0 / 3.0)
+                    .then(|| STARTUP_KILL_WITHIN.mul_f64(rng.random::<f64>()));
+                (after, delay, startup)
             })
             .collect();
         when.sort();
         let pending = when
             .into_iter()
             .zip(who)
-            .map(|((after_episodes, delay), process)| Kill {
+            .map(|((after_episodes, delay, then_in_startup), process)| Kill {
                 after_episodes,
                 delay,
                 process,
+                then_in_startup,
             })
             .collect();
         let now = Instant::now();
         Self {
             pending,
+            startup: Vec::new(),
             reached: vec![now],
             start: now,
             done: Vec::new(),
@@ -142,6 +161,15 @@ impl KillPlan {
         while self.reached.len() <= episodes_done {
             self.reached.push(now);
         }
+        let startup = std::mem::take(&mut self.startup);
+        for (process, killed, at) in startup {
+            match sup.started_at(&process) {
+                Some(t) if t > killed && t.elapsed() >= at => {
+                    self.kill(sup, &process, episodes_done, true, bar)
+                }
+                _ => self.startup.push((process, killed, at)),
+            }
+        }
         while let Some(k) = self.pending.front() {
             let Some(&t) = self.reached.get(k.after_episodes) else {
                 return;
@@ -149,24 +177,48 @@ impl KillPlan {
             if now < t + k.delay || !sup.is_running(&k.process) {
                 return;
             }
-            if let Some(pid) = sup.kill(&k.process) {
-                supervise::say(
-                    bar,
-                    format!(
-                        "chaos: SIGKILL {} (pid {pid}) with {episodes_done} episodes done",
-                        k.process
-                    ),
-                );
-                tracing::info!(process = %k.process, pid, episodes_done, "chaos: killed");
-                self.done.push(KillDone {
-                    at_s: now.duration_since(self.start).as_secs_f64(),
-                    process: k.process.clone(),
-                    pid,
-                    episodes_done,
-                });
+            let k = self.pending.pop_front().expect("a front kill");
+            self.kill(sup, &k.process, episodes_done, false, bar);
+            if let Some(at) = k.then_in_startup {
+                self.startup.push((k.process, now, at));
             }
-            self.pending.pop_front();
         }
+    }
+
+    fn kill(
+        &mut self,
+        sup: &mut Supervisor,
+        process: &str,
+        episodes_done: usize,
+        in_startup: bool,
+        bar: &ProgressBar,
+    ) {
+        let uptime = sup
+            .started_at(process)
+            .map_or(Duration::ZERO, |t| t.elapsed());
+        let Some(pid) = sup.kill(process) else {
+            return;
+        };
+        let when = if in_startup {
+            format!(" {:.0} ms into its start-up", uptime.as_secs_f64() * 1e3)
+        } else {
+            String::new()
+        };
+        supervise::say(
+            bar,
+            format!(
+                "chaos: SIGKILL {process} (pid {pid}){when} with {episodes_done} episodes done"
+            ),
+        );
+        tracing::info!(process, pid, episodes_done, in_startup, "chaos: killed");
+        self.done.push(KillDone {
+            at_s: self.start.elapsed().as_secs_f64(),
+            process: process.to_string(),
+            pid,
+            episodes_done,
+            uptime_s: uptime.as_secs_f64(),
+            in_startup,
+        });
     }
 }
 
@@ -232,9 +284,10 @@ impl ChaosReport {
         let _ = writeln!(t, "episodes           {} per run", self.episodes);
         let _ = writeln!(
             t,
-            "kills              {} ({})",
+            "kills              {} ({}; {} of them in a start-up)",
             self.kills.len(),
-            by_process(&killed)
+            by_process(&killed),
+            self.kills.iter().filter(|k| k.in_startup).count()
         );
         let _ = writeln!(
             t,
@@ -337,7 +390,8 @@ pub fn run_chaos(args: &ChaosArgs) -> Result<ChaosReport> {
     let stormy = run_with(
         &RunArgs {
             run_dir: Some(out.join("disturbed")),
-            max_restarts: Some(args.kills as u32 + 3),
+            // A process can be killed twice per scheduled kill (once in its start-up).
+            max_restarts: Some(2 * args.kills as u32 + 3),
             ..base
         },
         Some(&mut plan),
@@ -375,26 +429,33 @@ pub fn run_chaos(args: &ChaosArgs) -> Result<ChaosReport> {
 }
 
 fn write_schedule<'a>(path: &Path, kills: impl Iterator<Item = &'a Kill>) -> Result<()> {
-    let mut text = String::from("after_episodes,delay_s,process\n");
+    let mut text = String::from("after_episodes,delay_s,process,then_in_startup_s\n");
     for k in kills {
         let _ = writeln!(
             text,
-            "{},{:.3},{}",
+            "{},{:.3},{},{}",
             k.after_episodes,
             k.delay.as_secs_f64(),
-            k.process
+            k.process,
+            k.then_in_startup
+                .map_or(String::new(), |d| format!("{:.3}", d.as_secs_f64()))
         );
     }
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 fn write_kills(path: &Path, kills: &[KillDone]) -> Result<()> {
-    let mut text = String::from("at_s,process,pid,episodes_done\n");
+    let mut text = String::from("at_s,process,pid,episodes_done,uptime_s,in_startup\n");
     for k in kills {
         let _ = writeln!(
             text,
-            "{:.3},{},{},{}",
-            k.at_s, k.process, k.pid, k.episodes_done
+            "{:.3},{},{},{},{:.3},{}",
+            k.at_s,
+            k.process,
+            k.pid,
+            k.episodes_done,
+            k.uptime_s,
+            u8::from(k.in_startup)
         );
     }
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
@@ -530,6 +591,16 @@ mod tests {
         assert!(
             ka.iter()
                 .all(|k| k.after_episodes < 60 && k.delay < Duration::from_secs(2))
+        );
+        let startup = ka.iter().filter(|k| k.then_in_startup.is_some()).count();
+        assert!(
+            (2..=12).contains(&startup),
+            "{startup} start-up kills of 20"
+        );
+        assert!(
+            ka.iter()
+                .filter_map(|k| k.then_in_startup)
+                .all(|d| d < STARTUP_KILL_WITHIN)
         );
         let c = KillPlan::seeded(8, 20, 60, &procs, Duration::from_secs(2));
         assert_ne!(ka, c.pending().cloned().collect::<Vec<_>>());

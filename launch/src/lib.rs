@@ -354,7 +354,7 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
                                 run_dir.display()
                             );
                         }
-                        let delay = sup.restart_delay(&name, lived);
+                        let delay = sup.restart_delay(&name, &why, lived);
                         supervise::say(
                             &bar,
                             format!(

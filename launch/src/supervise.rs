@@ -35,6 +35,9 @@ struct Running {
     started: Instant,
 }
 
+/// The restart log in the run directory.
+pub const RESTARTS_FILE: &str = "restarts.csv";
+
 /// First wait before restarting a process that died.
 const FIRST_BACKOFF: Duration = Duration::from_millis(100);
 /// Longest wait before a restart.
@@ -99,6 +102,11 @@ impl Supervisor {
         self.children.contains_key(name)
     }
 
+    /// When the running `name` was started (`None`: it is not running).
+    pub fn started_at(&self, name: &str) -> Option<Instant> {
+        self.children.get(name).map(|r| r.started)
+    }
+
     /// SIGKILLs `name` (its exit is then seen by [`poll_exits`](Self::poll_exits));
     /// the pid it had, or `None` when it was not running.
     pub fn kill(&mut self, name: &str) -> Option<u32> {
@@ -107,10 +115,11 @@ impl Supervisor {
         r.child.kill().ok().map(|_| pid)
     }
 
-    /// How long to wait before restarting `name`, which ran for `lived`: doubling from
-    /// 0.1 s while it keeps dying within 5 s of its start, at most 5 s; back to 0.1 s
-    /// after a longer life.
-    pub fn restart_delay(&mut self, name: &str, lived: Duration) -> Duration {
+    /// How long to wait before restarting `name`, which failed (`why`) after running for
+    /// `lived`: doubling from 0.1 s while it keeps dying within 5 s of its start, at most
+    /// 5 s; back to 0.1 s after a longer life. Each failure is a line of
+    /// `<run>/restarts.csv`.
+    pub fn restart_delay(&mut self, name: &str, why: &str, lived: Duration) -> Duration {
         let b = self
             .backoff
             .entry(name.to_string())
@@ -120,6 +129,30 @@ impl Supervisor {
         }
         let delay = *b;
         *b = (delay * 2).min(MAX_BACKOFF);
+        let path = self.run_dir.join(RESTARTS_FILE);
+        let line = format!(
+            "{:.3},{name},{},{:.3},{:.3}\n",
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64()),
+            why.replace(',', ";"),
+            lived.as_secs_f64(),
+            delay.as_secs_f64()
+        );
+        let written = (|| -> std::io::Result<()> {
+            let new = !path.exists();
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)?;
+            if new {
+                f.write_all(b"unix_time_s,process,why,lived_s,delay_s\n")?;
+            }
+            f.write_all(line.as_bytes())
+        })();
+        if let Err(e) = written {
+            tracing::warn!(file = %path.display(), error = %e, "restart not logged");
+        }
         delay
     }
 

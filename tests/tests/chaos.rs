@@ -1,6 +1,6 @@
 //! Chaos: `launcher chaos` runs a 20-episode lock-step run twice with one seed, the second
 //! time while a seeded schedule SIGKILLs learner, planner and simulator (twice each, at
-//! random moments of random episodes). Checked here from the files, not from the
+//! random moments of random episodes, some once more in the restarted process's start-up). Checked here from the files, not from the
 //! command's own verdict: every transition is in the log exactly once, and episodes.csv
 //! (timing and restart columns aside), the transition log and the final model
 //! checkpoints equal the undisturbed run's.
@@ -81,9 +81,20 @@ fn a_run_with_processes_killed_at_random_equals_the_undisturbed_one() -> Result<
         let n = killed.get(name).copied().unwrap_or(0);
         assert!(n >= 2, "{name} killed {n} times: {killed:?}\n{text}");
     }
+    // Some kills land in a restarted process's start-up (files, bus services).
+    let in_startup = kills.rows.iter().filter(|k| k["in_startup"] == "1").count();
+    assert!(in_startup >= 1, "no kill in a start-up:\n{text}");
 
     let calm = out.join("undisturbed");
     let stormy = out.join("disturbed");
+    // Each kill is a restart in the run directory's restart log.
+    let restarted = read_csv(&stormy.join("restarts.csv"))?;
+    assert_eq!(
+        restarted.rows.len(),
+        kills.rows.len(),
+        "{:?}",
+        restarted.rows
+    );
     // Every transition exactly once: by (source, stage, seq) and by (episode, stage).
     let records = log::read(&stormy.join(log::LOG_FILE))?.records;
     let by_seq: BTreeSet<_> = records.iter().map(|r| (r.source, r.stage, r.seq)).collect();
