@@ -343,6 +343,9 @@ pub fn run_chaos(args: &ChaosArgs) -> Result<ChaosReport> {
             out.display()
         );
     }
+    let launch = crate::config::LaunchFile::load(&args.launch_file)?;
+    launch.validate()?;
+    launch.check_process_tables()?;
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let base = RunArgs {
         launch_file: args.launch_file.clone(),
@@ -357,7 +360,6 @@ pub fn run_chaos(args: &ChaosArgs) -> Result<ChaosReport> {
         bin_dir: args.bin_dir.clone(),
         max_restarts: None,
     };
-    let launch = crate::config::LaunchFile::load(&args.launch_file)?;
     let processes: Vec<String> = launch
         .process_tables()
         .into_iter()

@@ -194,6 +194,34 @@ impl LaunchFile {
         Ok(())
     }
 
+    /// Parses and validates every process table (with the run-level keys filled in) as
+    /// the process itself will, so a misspelt key, a wrong type or a value out of range
+    /// fails before a run directory exists or a process starts.
+    pub fn check_process_tables(&self) -> Result<()> {
+        let origin = &self.origin;
+        for (name, table) in self.process_tables() {
+            let text = toml::to_string(&table).with_context(|| format!("{origin}: [{name}]"))?;
+            let table_name = format!("[{name}]");
+            let checked: Result<()> = match name.as_str() {
+                "simulator" => tasklevel_simulator::SimConfig::from_toml(&text)
+                    .map(drop)
+                    .map_err(Into::into),
+                "learner" => tasklevel_learner::LearnerConfig::parse(&text, &table_name)
+                    .and_then(|c| c.validate())
+                    .map_err(Into::into),
+                "planner" => toml::from_str::<tasklevel_planner::config::PlannerConfig>(&text)
+                    .map_err(anyhow::Error::from)
+                    .and_then(|c| c.validate()),
+                "bridge" => {
+                    tasklevel_bridge::config::BridgeConfig::parse(&text, &table_name).map(drop)
+                }
+                other => bail!("{origin}: no config rules for process {other:?}"),
+            };
+            checked.with_context(|| format!("{origin}: in [{name}]"))?;
+        }
+        Ok(())
+    }
+
     /// The config table of each process to start, in start order, with the run-level
     /// keys filled in.
     pub fn process_tables(&self) -> Vec<(String, toml::Table)> {

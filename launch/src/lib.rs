@@ -228,6 +228,7 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
         r.lock_step = v;
     }
     launch.validate()?;
+    launch.check_process_tables()?;
     let run = launch.run.clone();
 
     let run_dir = cli.run_dir.clone().unwrap_or_else(|| {

@@ -6,7 +6,6 @@
 //! - [`metrics`]: the learning metrics of a run and their spread over seeds.
 //! - [`report`], [`curves`], [`table`]: the report's CSV files, table and plots.
 
-mod check;
 pub mod curves;
 pub mod metrics;
 pub mod report;

@@ -1,5 +1,5 @@
-//! The launcher binary's command line: help of both forms, and a bad launch file or study
-//! refused with the key named before any process starts.
+//! The launcher binary's command line: help of both forms, and bad launch files, flags and
+//! studies refused with the key named before a run directory exists or a process starts.
 
 use std::process::Command;
 
@@ -25,28 +25,76 @@ fn help_lists_the_overrides() {
     }
 }
 
+/// Bad launch files and flags, each with the word its error must name. Every one is
+/// refused before a run directory exists or a process starts.
+const BAD_LAUNCHES: &[(&str, &str, &[&str])] = &[
+    ("[run]\nepisods = 3\n", "episods", &[]),
+    ("[run]\nepisodes = \"three\"\n", "episodes", &[]),
+    ("[run]\nepisodes = 0\n", "episodes", &[]),
+    ("[run]\ntarget = 1.5\n", "target", &[]),
+    ("[run]\nmodel = \"gp\"\n", "model", &[]),
+    ("[run]\nname = \"../escape\"\n", "name", &[]),
+    (
+        "[run]\nprocesses = [\"learner\", \"planner\"]\n",
+        "simulator",
+        &[],
+    ),
+    ("[learner]\nnn_presett = \"fast\"\n", "nn_presett", &[]),
+    ("[learner]\nhidden = \"wide\"\n", "hidden", &[]),
+    ("[learner]\nseed = 4\n", "seed", &[]),
+    (
+        "[planner]\nkeep_best_within_sd = -3\n",
+        "keep_best_within_sd",
+        &[],
+    ),
+    (
+        "[planner]\nrandom_starts = \"many\"\n",
+        "random_starts",
+        &[],
+    ),
+    ("[planner]\nscreeening = 64\n", "screeening", &[]),
+    ("[simulator]\nparticles = \"many\"\n", "particles", &[]),
+    ("[simulator]\nparticle = 100\n", "particle", &[]),
+    ("[run]\n", "target", &["--target", "2"]),
+    ("[run]\n", "episodes", &["--episodes=-3"]),
+    ("[run]\n", "feature_set", &["--feature-set", "tiny"]),
+];
+
 #[test]
-fn a_bad_launch_file_is_refused_by_name() {
+fn bad_launch_files_and_flags_are_refused_by_name_before_anything_starts() {
     let dir = std::env::temp_dir().join(format!("launcher-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
-    let file = dir.join("bad.toml");
-    std::fs::write(&file, "[run]\nepisods = 3\n").expect("write");
-    let out = Command::new(BIN)
-        .arg(&file)
-        .arg("--run-dir")
-        .arg(dir.join("run"))
-        .output()
-        .expect("run launcher");
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("episods"),
-        "error does not name the key:\n{err}"
-    );
-    assert!(
-        !dir.join("run").exists(),
-        "a run directory was created for a bad file"
-    );
+    for (i, (text, key, flags)) in BAD_LAUNCHES.iter().enumerate() {
+        let file = dir.join(format!("bad-{i}.toml"));
+        std::fs::write(&file, text).expect("write");
+        let run_dir = dir.join(format!("run-{i}"));
+        let out = Command::new(BIN)
+            .arg(&file)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .arg("--quiet")
+            .args(*flags)
+            .env("RUST_BACKTRACE", "0")
+            .output()
+            .expect("run launcher");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success(),
+            "{text:?} {flags:?} was accepted:\n{err}"
+        );
+        assert!(
+            err.contains(key),
+            "{text:?} {flags:?}: the error does not name {key}:\n{err}"
+        );
+        assert!(
+            !run_dir.exists(),
+            "{text:?} {flags:?}: a run directory was created"
+        );
+        assert!(
+            !err.contains("restarting"),
+            "{text:?} {flags:?}: a process was started:\n{err}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

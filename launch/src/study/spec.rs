@@ -363,7 +363,7 @@ fn resolve(
     run.insert("episodes".into(), toml::Value::Integer(episodes as i64));
     let launch_text = toml::to_string_pretty(&merged).with_context(|| what.to_string())?;
     let launch = LaunchFile::parse(&launch_text, what)?;
-    super::check::process_tables(&launch, what)?;
+    launch.check_process_tables()?;
     Ok(ResolvedConfig {
         spec,
         launch_text,
