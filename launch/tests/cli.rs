@@ -34,6 +34,7 @@ const BAD_LAUNCHES: &[(&str, &str, &[&str])] = &[
     ("[run]\ntarget = 1.5\n", "target", &[]),
     ("[run]\nmodel = \"gp\"\n", "model", &[]),
     ("[run]\nname = \"../escape\"\n", "name", &[]),
+    ("[run]\nname = \"/tmp/absolute\"\n", "name", &[]),
     (
         "[run]\nprocesses = [\"learner\", \"planner\"]\n",
         "simulator",
