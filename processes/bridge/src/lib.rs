@@ -84,6 +84,7 @@ pub fn run(cli: Cli) -> Result<()> {
         start_episode: cli.start_episode,
         seed: config.seed,
         target: config.target,
+        target_changes: Vec::new(),
         journal: cli
             .run_dir
             .as_deref()

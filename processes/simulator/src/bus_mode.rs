@@ -66,6 +66,7 @@ pub fn bus_options(
         start_episode,
         seed: cfg.seed,
         target: cfg.target,
+        target_changes: cfg.target_changes.clone(),
         journal: run_dir.map(|d| sender_journal_path(d, source)),
     }
 }
@@ -89,7 +90,7 @@ pub fn run_episodes(cfg: &SimConfig, start: u64, io: &mut dyn EpisodeIo) -> Resu
             index: k,
             record_dir: None,
         };
-        let s = run_episode_io(cfg, cfg.seed.wrapping_add(k), &opts, io)
+        let s = run_episode_io(&cfg.for_episode(k), cfg.seed.wrapping_add(k), &opts, io)
             .with_context(|| format!("episode {k}"))?;
         tracing::info!(
             episode = k,

@@ -160,6 +160,9 @@ pub struct SimConfig {
     pub solver_iterations: usize,
     /// Target amount a_trg, fraction of the material (default 0.5).
     pub target: f64,
+    /// Changes of the target during the run (`[[target_changes]]` with `from_episode`
+    /// and `target`; default none).
+    pub target_changes: Vec<tasklevel_task::TargetChange>,
     /// Receiver centre x range relative to the source start, m (default [0.22, 0.30]).
     pub receiver_x: [f64; 2],
     /// Receiver centre y range, m (default [-0.05, 0.05]).
@@ -200,6 +203,7 @@ impl Default for SimConfig {
             length_unit: 0.03,
             solver_iterations: 4,
             target: tasklevel_task::DEFAULT_TARGET,
+            target_changes: Vec::new(),
             receiver_x: [0.22, 0.30],
             receiver_y: [-0.05, 0.05],
             spill_limit: 0.03,
@@ -218,6 +222,19 @@ impl Default for SimConfig {
 }
 
 impl SimConfig {
+    /// The target amount of episode `episode` (after the target changes up to it).
+    pub fn target_at(&self, episode: u64) -> f64 {
+        tasklevel_task::target_at(self.target, &self.target_changes, episode)
+    }
+
+    /// This config as episode `episode` runs it (its target in `target`).
+    pub fn for_episode(&self, episode: u64) -> SimConfig {
+        SimConfig {
+            target: self.target_at(episode),
+            ..self.clone()
+        }
+    }
+
     /// Loads a TOML file (missing keys take their defaults).
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let p = path.display().to_string();
@@ -274,6 +291,7 @@ impl SimConfig {
         if !(0.0..=1.0).contains(&self.target) {
             return bad(format!("target = {} (0..=1)", self.target));
         }
+        tasklevel_task::validate_target_changes(&self.target_changes).or_else(bad)?;
         if !(0.0..=1.0).contains(&self.spill_limit) {
             return bad(format!("spill_limit = {} (0..=1)", self.spill_limit));
         }

@@ -269,7 +269,7 @@ pub fn run_standalone(
             record_dir: dir.as_deref(),
         };
         let s = run_episode_with(
-            cfg,
+            &cfg.for_episode(k),
             cfg.seed.wrapping_add(k),
             &opts,
             source.as_mut(),

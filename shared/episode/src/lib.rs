@@ -121,6 +121,8 @@ pub struct BusOptions {
     pub seed: u64,
     /// Target amount of the reward, sent with every plan request and summary.
     pub target: f64,
+    /// Changes of the target from given episodes on.
+    pub target_changes: Vec<tasklevel_task::TargetChange>,
     /// Journal of the plans answered and summaries sent (see [`sender_journal_path`]);
     /// `None`: not kept, a re-run episode asks the planner again.
     pub journal: Option<PathBuf>,
@@ -163,6 +165,13 @@ struct AnsweredPlan {
     model_versions: [u64; MAX_STAGES],
 }
 
+impl BusOptions {
+    /// The target amount of episode `episode`.
+    pub fn target_at(&self, episode: u64) -> f64 {
+        tasklevel_task::target_at(self.target, &self.target_changes, episode)
+    }
+}
+
 impl Default for BusOptions {
     fn default() -> Self {
         Self {
@@ -172,6 +181,7 @@ impl Default for BusOptions {
             start_episode: 0,
             seed: 1,
             target: 0.5,
+            target_changes: Vec::new(),
             journal: None,
         }
     }
@@ -444,7 +454,8 @@ impl BusEpisodeIo {
                 0
             },
             samples_sent: self.samples_sent,
-            reward_params: FixedVec::from_slice(&[self.opts.target]).context("reward params")?,
+            reward_params: FixedVec::from_slice(&[self.opts.target_at(episode)])
+                .context("reward params")?,
             deadline_ms: self.opts.plan_timeout.as_millis().min(u32::MAX as u128) as u32,
             seed: request_seed(self.opts.seed, episode, stage),
             ..Default::default()

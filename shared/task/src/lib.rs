@@ -45,6 +45,48 @@ pub const TARGET_WEIGHT: f64 = 100.0;
 /// Default target amount (fraction of the material).
 pub const DEFAULT_TARGET: f64 = 0.5;
 
+/// From episode `from_episode` on, the reward's target amount is `target` (a run can
+/// change what it asks for without relearning its models).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetChange {
+    /// First episode with the new target.
+    pub from_episode: u64,
+    /// Target amount (fraction of the material).
+    pub target: f64,
+}
+
+/// The target of episode `episode`: that of the last change at or before it, else
+/// `initial`.
+pub fn target_at(initial: f64, changes: &[TargetChange], episode: u64) -> f64 {
+    changes
+        .iter()
+        .filter(|c| c.from_episode <= episode)
+        .max_by_key(|c| c.from_episode)
+        .map_or(initial, |c| c.target)
+}
+
+/// Checks target changes: each target a fraction in [0, 1], episodes strictly
+/// increasing. The error names the first bad change.
+pub fn validate_target_changes(changes: &[TargetChange]) -> Result<(), String> {
+    for (i, c) in changes.iter().enumerate() {
+        if !(c.target.is_finite() && (0.0..=1.0).contains(&c.target)) {
+            return Err(format!(
+                "target_changes[{i}]: target {} is not a fraction in [0, 1]",
+                c.target
+            ));
+        }
+        if i > 0 && c.from_episode <= changes[i - 1].from_episode {
+            return Err(format!(
+                "target_changes[{i}]: from_episode {} does not come after {}",
+                c.from_episode,
+                changes[i - 1].from_episode
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Errors of the task crate.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum TaskError {
@@ -651,6 +693,34 @@ mod tests {
             assert_eq!(c.decision_stages(), vec![0, 1]);
             assert_eq!(c.stages[1].action_dim, 2);
         }
+    }
+
+    #[test]
+    fn the_target_of_an_episode_is_the_last_change_before_it() {
+        let changes = [
+            TargetChange {
+                from_episode: 40,
+                target: 0.3,
+            },
+            TargetChange {
+                from_episode: 50,
+                target: 0.7,
+            },
+        ];
+        assert_eq!(target_at(0.5, &changes, 0), 0.5);
+        assert_eq!(target_at(0.5, &changes, 39), 0.5);
+        assert_eq!(target_at(0.5, &changes, 40), 0.3);
+        assert_eq!(target_at(0.5, &changes, 49), 0.3);
+        assert_eq!(target_at(0.5, &changes, 50), 0.7);
+        assert_eq!(target_at(0.5, &[], 9), 0.5);
+        assert!(validate_target_changes(&changes).is_ok());
+        let back = [changes[1], changes[0]];
+        assert!(validate_target_changes(&back).unwrap_err().contains("[1]"));
+        let bad = [TargetChange {
+            from_episode: 1,
+            target: 1.5,
+        }];
+        assert!(validate_target_changes(&bad).unwrap_err().contains("1.5"));
     }
 
     #[test]
