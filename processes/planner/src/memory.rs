@@ -24,6 +24,30 @@ pub struct PastEpisode {
     pub episode_return: f64,
     /// Actions by stage (`null` for a stage without action).
     pub actions: Vec<Option<Vec<f64>>>,
+    /// The outcome, so the episode can be scored again under another target; absent in
+    /// journals written before it was kept.
+    #[serde(default)]
+    pub outcome: Option<Outcome>,
+}
+
+/// What an episode poured and spilled, and the target its return was computed for.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Outcome {
+    pub poured: f64,
+    pub spilled: f64,
+    pub target: f64,
+}
+
+impl Outcome {
+    /// The return of this outcome under `target` (`own`: the return it was given, used
+    /// as it is under its own target).
+    pub fn score(&self, own: f64, target: f64) -> f64 {
+        if target == self.target {
+            return own;
+        }
+        tasklevel_task::reward_from_amounts(self.poured, self.spilled, target).unwrap_or(own)
+    }
 }
 
 /// The journal, open for appending.
@@ -84,6 +108,11 @@ mod tests {
             episode: 0,
             episode_return: -0.25,
             actions: vec![Some(vec![0.3]), Some(vec![-0.01, 0.08]), None, None],
+            outcome: Some(Outcome {
+                poured: 0.45,
+                spilled: 0.002,
+                target: 0.5,
+            }),
         };
         let b = PastEpisode {
             episode: 1,

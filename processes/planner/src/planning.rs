@@ -3,7 +3,7 @@
 //! predictable, stochastic DDP over the chain of learned models after that.
 
 use crate::config::{Exploration, PlannerConfig, Uncertainty};
-use crate::memory::PastEpisode;
+use crate::memory::{Outcome, PastEpisode};
 use anyhow::{Context, Result, bail};
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
@@ -44,8 +44,26 @@ pub struct PlannerCore {
     pub spec: ChainSpec,
     pub config: PlannerConfig,
     models: Vec<Option<StageModel>>,
-    /// Episode → (return, actions by stage).
-    past: BTreeMap<u64, (f64, Actions)>,
+    /// Episode → what the planner keeps of it.
+    past: BTreeMap<u64, Past>,
+}
+
+/// A past episode as the planner uses it.
+#[derive(Debug, Clone)]
+struct Past {
+    /// The return it was given (under its own target).
+    ret: f64,
+    /// To score it under another target.
+    outcome: Option<Outcome>,
+    actions: Actions,
+}
+
+impl Past {
+    /// Its return under `target`: the reward is a function of the outcome, so a run that
+    /// changes its target still ranks its past episodes by what it asks for now.
+    fn score(&self, target: f64) -> f64 {
+        self.outcome.map_or(self.ret, |o| o.score(self.ret, target))
+    }
 }
 
 /// The pouring task's end reward as the planner's quadratic:
@@ -128,6 +146,11 @@ impl PlannerCore {
         let e = PastEpisode {
             episode: s.header.episode,
             episode_return: s.episode_return,
+            outcome: s.reward_params.as_slice().first().map(|&target| Outcome {
+                poured: s.poured,
+                spilled: s.spilled,
+                target,
+            }),
             actions: (0..self.spec.stages.len())
                 .map(|n| s.actions.get(n).map(|a| a.as_slice().to_vec()))
                 .collect(),
@@ -145,7 +168,14 @@ impl PlannerCore {
                     .then(|| DVector::from_column_slice(a))
             })
             .collect();
-        self.past.insert(e.episode, (e.episode_return, actions));
+        self.past.insert(
+            e.episode,
+            Past {
+                ret: e.episode_return,
+                outcome: e.outcome,
+                actions,
+            },
+        );
     }
 
     /// Whether the summary of `episode` was taken in.
@@ -250,16 +280,18 @@ impl PlannerCore {
         n: usize,
         state: &[f64],
         eval: EvalConfig,
+        target: f64,
     ) -> Result<Option<(Actions, f64, f64, f64)>> {
-        let Some((_, actions)) = self
+        let Some(Past { actions, .. }) = self
             .past
             .values()
-            .filter(|(_, a)| {
+            .filter(|p| {
                 (n..self.spec.stages.len()).all(|k| {
-                    self.spec.stages[k].action_dim == 0 || a.get(k).is_some_and(Option::is_some)
+                    self.spec.stages[k].action_dim == 0
+                        || p.actions.get(k).is_some_and(Option::is_some)
                 })
             })
-            .max_by(|a, b| a.0.total_cmp(&b.0))
+            .max_by(|a, b| a.score(target).total_cmp(&b.score(target)))
         else {
             return Ok(None);
         };
@@ -279,13 +311,13 @@ impl PlannerCore {
         )))
     }
 
-    /// The best past episodes' actions (by return), as starting points.
-    fn warm_starts(&self) -> Vec<Actions> {
-        let mut v: Vec<&(f64, Actions)> = self.past.values().collect();
+    /// The best past episodes' actions (by return under `target`), as starting points.
+    fn warm_starts(&self, target: f64) -> Vec<Actions> {
+        let mut v: Vec<(f64, &Past)> = self.past.values().map(|p| (p.score(target), p)).collect();
         v.sort_by(|a, b| b.0.total_cmp(&a.0));
         v.into_iter()
             .take(self.config.past_starts)
-            .map(|(_, a)| a.clone())
+            .map(|(_, p)| p.actions.clone())
             .collect()
     }
 
@@ -322,7 +354,7 @@ impl PlannerCore {
         }
         let explore = req.flags & PLAN_FLAG_EXPLORE != 0
             || !self.predictable_from(n)
-            || self.no_success_yet(req.header.episode);
+            || self.no_success_yet(req.header.episode, Self::target(req));
         let result = if explore {
             self.explore(req, &mut resp)
         } else {
@@ -342,12 +374,12 @@ impl PlannerCore {
 
     /// With `explore_until_return` set: is episode `episode` still within the
     /// exploration budget with no past episode at or above the threshold?
-    pub fn no_success_yet(&self, episode: u64) -> bool {
+    pub fn no_success_yet(&self, episode: u64, target: f64) -> bool {
         let Some(threshold) = self.config.explore_until_return else {
             return false;
         };
         episode < self.config.max_exploration_episodes
-            && self.past.values().all(|(ret, _)| *ret < threshold)
+            && self.past.values().all(|p| p.score(target) < threshold)
     }
 
     /// Uniform actions in bounds for the stages from `n` on, as absolute-stage slots.
@@ -370,7 +402,7 @@ impl PlannerCore {
     /// actions of any past episode; infinite without past episodes.
     fn distance_to_past(&self, n: usize, cand: &[Option<Vec<f64>>]) -> f64 {
         let mut best = f64::INFINITY;
-        for (_, past) in self.past.values() {
+        for Past { actions: past, .. } in self.past.values() {
             let mut d2 = 0.0;
             for (k, a) in cand.iter().enumerate().skip(n) {
                 let (Some(a), Some(Some(p))) = (a, past.get(k)) else {
@@ -440,7 +472,12 @@ impl PlannerCore {
         let eval = config.eval;
         let planner = DdpPlanner::new(config);
         let plan = planner
-            .plan(&chain, n, req.state.as_slice(), &self.warm_starts())
+            .plan(
+                &chain,
+                n,
+                req.state.as_slice(),
+                &self.warm_starts(Self::target(req)),
+            )
             .map_err(|e| anyhow::anyhow!("DDP: {e}"))?;
         let mut answer: (Actions, f64, f64) = (
             (0..self.spec.stages.len())
@@ -450,7 +487,8 @@ impl PlannerCore {
             plan.spread,
         );
         if let Some(z) = self.config.keep_best_within_sd.filter(|z| *z > 0.0)
-            && let Some(best) = self.incumbent(&chain, n, req.state.as_slice(), eval)?
+            && let Some(best) =
+                self.incumbent(&chain, n, req.state.as_slice(), eval, Self::target(req))?
             && plan.value - best.1 <= z * plan.spread
         {
             tracing::debug!(
@@ -527,9 +565,9 @@ mod tests {
         assert!(first.ready(&req) && restored.ready(&req) && !fresh.ready(&req));
         // A success was seen, so exploration is over; a planner without memory would
         // explore again.
-        assert!(!first.no_success_yet(1) && !restored.no_success_yet(1));
-        assert!(fresh.no_success_yet(1));
-        assert_eq!(restored.warm_starts(), first.warm_starts());
+        assert!(!first.no_success_yet(1, 0.5) && !restored.no_success_yet(1, 0.5));
+        assert!(fresh.no_success_yet(1, 0.5));
+        assert_eq!(restored.warm_starts(0.5), first.warm_starts(0.5));
         Ok(())
     }
 
@@ -681,6 +719,35 @@ mod tests {
             seed,
             ..Default::default()
         })
+    }
+
+    #[test]
+    fn past_episodes_are_ranked_by_their_outcome_under_the_asked_target() -> Result<()> {
+        let mut core = PlannerCore::new(PlannerConfig {
+            past_starts: 1,
+            explore_until_return: Some(-1.0),
+            ..PlannerConfig::default()
+        })?;
+        // Episode 0 poured 0.5 (return 0 for target 0.5), episode 1 poured 0.3 (-4).
+        for (e, ret, poured, a0) in [(0, 0.0, 0.5, 0.2), (1, -4.0, 0.3, 0.9)] {
+            let mut s = past_episode(e, ret, a0, [0.0, 0.08])?;
+            s.poured = poured;
+            s.reward_params = tasklevel_msgs::FixedVec::from_slice(&[0.5]).context("target")?;
+            core.accept_episode(&s);
+        }
+        let first_grasp = |target: f64| -> Option<f64> {
+            core.warm_starts(target)
+                .first()
+                .and_then(|a| a[0].as_ref())
+                .map(|a| a[0])
+        };
+        assert_eq!(first_grasp(0.5), Some(0.2));
+        // Asked for 0.3, the episode that poured 0.3 is the best one (return 0, not -4).
+        assert_eq!(first_grasp(0.3), Some(0.9));
+        // The exploration rule too: under 0.7 neither is within 1 of the best return.
+        assert!(!core.no_success_yet(2, 0.5) && !core.no_success_yet(2, 0.3));
+        assert!(core.no_success_yet(2, 0.7));
+        Ok(())
     }
 
     #[test]
