@@ -9,6 +9,8 @@
 //! feature_set = "compact" # "compact" (2,3,6,4,2) or "redundant" (12,13,16,4,2)
 //! model = "nn"           # "nn" or "lwr"
 //! target = 0.5           # target poured fraction
+//! target_changes = [{ from_episode = 40, target = 0.3 }]
+//!                        # the target from given episodes on (default none; simulator only)
 //! lock_step = true       # planner waits for models trained on every sample sent
 //! bounds = { grasp = [0.0, 1.0], pour_x = [-0.15, 0.15], pour_z = [0.0, 0.16] }
 //!                        # action bounds (the task's defaults), for simulator and planner
@@ -22,7 +24,8 @@
 //! ```
 //!
 //! The launcher writes each process table to `<run dir>/<process>.toml` with the run-level
-//! keys it owns (seed, episodes, feature_set, model, target, lock_step, bounds) filled in, and
+//! keys it owns (seed, episodes, feature_set, model, target, target_changes, lock_step, bounds)
+//! filled in, and
 //! starts the process with `--config` on that file. A run-level key repeated in a process
 //! table is an error (one place decides it).
 
@@ -45,6 +48,9 @@ pub struct RunSettings {
     pub feature_set: String,
     pub model: String,
     pub target: f64,
+    /// The target from given episodes on (the models are not reset: the reward changes,
+    /// the sub-processes do not).
+    pub target_changes: Vec<tasklevel_task::TargetChange>,
     pub lock_step: bool,
     /// Action bounds: the simulator clamps to them, the planner plans inside them.
     pub bounds: tasklevel_task::ActionBounds,
@@ -62,6 +68,7 @@ impl Default for RunSettings {
             feature_set: "compact".into(),
             model: "nn".into(),
             target: 0.5,
+            target_changes: Vec::new(),
             lock_step: true,
             bounds: tasklevel_task::ActionBounds::default(),
             max_restarts: 3,
@@ -93,11 +100,36 @@ fn bounds_table(b: &tasklevel_task::ActionBounds) -> toml::Value {
 /// Which run-level keys go to which process.
 fn owned_keys(process: &str) -> &'static [&'static str] {
     match process {
-        "simulator" | "bridge" => &["seed", "episodes", "feature_set", "target", "bounds"],
+        "simulator" => &[
+            "seed",
+            "episodes",
+            "feature_set",
+            "target",
+            "target_changes",
+            "bounds",
+        ],
+        "bridge" => &["seed", "episodes", "feature_set", "target", "bounds"],
         "learner" => &["seed", "feature_set", "model"],
         "planner" => &["seed", "feature_set", "lock_step", "bounds"],
         _ => &[],
     }
+}
+
+fn target_changes_value(changes: &[tasklevel_task::TargetChange]) -> toml::Value {
+    toml::Value::Array(
+        changes
+            .iter()
+            .map(|c| {
+                let mut t = toml::Table::new();
+                t.insert(
+                    "from_episode".into(),
+                    toml::Value::Integer(c.from_episode as i64),
+                );
+                t.insert("target".into(), toml::Value::Float(c.target));
+                toml::Value::Table(t)
+            })
+            .collect(),
+    )
 }
 
 impl LaunchFile {
@@ -181,6 +213,11 @@ impl LaunchFile {
         if run.episodes == 0 {
             bail!("{origin}: [run] episodes must be at least 1");
         }
+        tasklevel_task::validate_target_changes(&run.target_changes)
+            .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
+        if !run.target_changes.is_empty() && run.processes.iter().any(|p| p == "bridge") {
+            bail!("{origin}: [run] target_changes works with the simulator only");
+        }
         run.bounds
             .validate()
             .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
@@ -237,6 +274,7 @@ impl LaunchFile {
                         "feature_set" => toml::Value::String(run.feature_set.clone()),
                         "model" => toml::Value::String(run.model.clone()),
                         "target" => toml::Value::Float(run.target),
+                        "target_changes" => target_changes_value(&run.target_changes),
                         "lock_step" => toml::Value::Boolean(run.lock_step),
                         "bounds" => bounds_table(&run.bounds),
                         _ => continue,

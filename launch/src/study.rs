@@ -126,6 +126,7 @@ fn prepare(study: &Study, dir: &Path) -> Result<Vec<RunSpec>> {
                 config,
                 seed,
                 episodes: study.episodes(),
+                last: study.last(),
             }
         })
         .collect())
@@ -138,7 +139,7 @@ fn completed_runs(results: &[RunResult]) -> Result<Vec<CompletedRun>> {
         .filter(|r| r.status == RunStatus::Completed)
         .map(|r| {
             let episodes = CsvTable::read(&r.spec.run_dir.join("episodes.csv"))?;
-            let metrics = metrics::run_metrics(&episodes.outcomes()?);
+            let metrics = metrics::run_metrics_last(&episodes.outcomes()?, r.spec.last);
             Ok(CompletedRun {
                 config: r.spec.config.clone(),
                 seed: r.spec.seed,
@@ -180,11 +181,12 @@ fn write_report(
         })
         .collect();
     let episodes = study.episodes();
-    report::write_summary_csv(&dir.join("summary.csv"), episodes, &configs)?;
+    report::write_summary_csv(&dir.join("summary.csv"), episodes, study.last(), &configs)?;
     let text = report::summary_text(
         &study.settings.name,
         &study.settings.seeds,
         episodes,
+        study.last(),
         &configs,
     );
     std::fs::write(dir.join("summary.txt"), &text)?;

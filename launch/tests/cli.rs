@@ -32,6 +32,17 @@ const BAD_LAUNCHES: &[(&str, &str, &[&str])] = &[
     ("[run]\nepisodes = \"three\"\n", "episodes", &[]),
     ("[run]\nepisodes = 0\n", "episodes", &[]),
     ("[run]\ntarget = 1.5\n", "target", &[]),
+    (
+        "[run]\ntarget_changes = [{ from_episode = 4, target = 2.0 }]\n",
+        "target_changes",
+        &[],
+    ),
+    (
+        "[run]\ntarget_changes = [{ from_episode = 4, target = 0.3 }, { from_episode = 2, target = 0.4 }]\n",
+        "target_changes",
+        &[],
+    ),
+    ("[simulator]\ntarget_changes = []\n", "target_changes", &[]),
     ("[run]\nmodel = \"gp\"\n", "model", &[]),
     ("[run]\nname = \"../escape\"\n", "name", &[]),
     ("[run]\nname = \"/tmp/absolute\"\n", "name", &[]),

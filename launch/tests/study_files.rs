@@ -253,3 +253,34 @@ fn the_exploration_study_s_paper_config_explores_as_the_paper() {
     assert_eq!(p["exploration"].as_str(), Some("uniform"));
     assert_eq!(p["max_exploration_episodes"].as_integer(), Some(0));
 }
+
+#[test]
+fn the_reward_change_study_switches_at_40_and_measures_the_10_after() {
+    let s = shipped("reward-change");
+    let names: Vec<&str> = s.configs.iter().map(|c| c.spec.name.as_str()).collect();
+    assert_eq!(
+        names,
+        ["switch-0.3", "switch-0.7", "scratch-0.3", "scratch-0.7"]
+    );
+    assert_eq!((s.episodes(), s.last()), (50, 10));
+    for (name, first, then) in [
+        ("switch-0.3", 0.5, Some(0.3)),
+        ("switch-0.7", 0.5, Some(0.7)),
+        ("scratch-0.3", 0.3, None),
+        ("scratch-0.7", 0.7, None),
+    ] {
+        let run = &s
+            .configs
+            .iter()
+            .find(|c| c.spec.name == name)
+            .expect(name)
+            .launch
+            .run;
+        assert_eq!(run.target, first, "{name}");
+        let change = run
+            .target_changes
+            .first()
+            .map(|c| (c.from_episode, c.target));
+        assert_eq!(change, then.map(|t| (40, t)), "{name}");
+    }
+}

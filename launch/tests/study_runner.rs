@@ -41,6 +41,7 @@ fn runs_go_k_at_a_time_and_a_failed_run_does_not_stop_the_rest() {
             launch_file: launch_file.clone(),
             run_dir: dir.join(format!("runs/c-seed{seed}")),
             episodes: 1,
+            last: 1,
         })
         .collect();
     let (results, interrupted) = run_all(&specs, 2, &exe, false).expect("run_all");

@@ -68,8 +68,13 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 
 /// The metrics of a run with these episodes (means of an empty run are NaN).
 pub fn run_metrics(episodes: &[Outcome]) -> RunMetrics {
+    run_metrics_last(episodes, LAST)
+}
+
+/// [`run_metrics`] with the "last" metrics over the last `last` episodes.
+pub fn run_metrics_last(episodes: &[Outcome], last: usize) -> RunMetrics {
     let n = episodes.len();
-    let last_n = LAST.min(n);
+    let last_n = last.min(n);
     let last = &episodes[n - last_n..];
     let errors: Vec<f64> = episodes.iter().map(Outcome::target_error).collect();
     let ma = moving_average(&errors, WINDOW);

@@ -129,7 +129,12 @@ pub fn write_runs(
 
 /// `summary.csv`: per config, runs summarised and failed, then mean, sd, min and max of
 /// every metric over seeds, and how many runs never settled.
-pub fn write_summary_csv(path: &Path, episodes: u64, configs: &[ConfigReport]) -> Result<()> {
+pub fn write_summary_csv(
+    path: &Path,
+    episodes: u64,
+    last: usize,
+    configs: &[ConfigReport],
+) -> Result<()> {
     let mut out = String::from("config,runs,not_completed,episodes,last_n,");
     for m in METRICS {
         for s in ["mean", "sd", "min", "max"] {
@@ -144,7 +149,7 @@ pub fn write_summary_csv(path: &Path, episodes: u64, configs: &[ConfigReport]) -
             c.config,
             c.summary.runs,
             c.not_completed.len(),
-            last_n(episodes)
+            last
         )?;
         for s in &c.summary.spreads {
             write!(
@@ -161,10 +166,6 @@ pub fn write_summary_csv(path: &Path, episodes: u64, configs: &[ConfigReport]) -
     write(path, &out)
 }
 
-fn last_n(episodes: u64) -> usize {
-    super::metrics::LAST.min(episodes as usize)
-}
-
 fn num(v: f64) -> String {
     if v.is_nan() {
         "–".into()
@@ -174,8 +175,14 @@ fn num(v: f64) -> String {
 }
 
 /// The printed summary (also `summary.txt`).
-pub fn summary_text(name: &str, seeds: &[u64], episodes: u64, configs: &[ConfigReport]) -> String {
-    let n = last_n(episodes);
+pub fn summary_text(
+    name: &str,
+    seeds: &[u64],
+    episodes: u64,
+    last: usize,
+    configs: &[ConfigReport],
+) -> String {
+    let n = last;
     let mut out = String::new();
     let _ = writeln!(
         out,

@@ -1,7 +1,7 @@
 //! Runs a study's (config, seed) runs as child launchers, K at a time, each in its own
 //! process group; shows progress; stops them all cleanly on SIGINT/SIGTERM.
 
-use super::metrics::run_metrics;
+use super::metrics::run_metrics_last;
 use super::table::CsvTable;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -25,6 +25,8 @@ pub struct RunSpec {
     pub launch_file: PathBuf,
     pub run_dir: PathBuf,
     pub episodes: u64,
+    /// Episodes the "last" metrics average over.
+    pub last: usize,
 }
 
 impl RunSpec {
@@ -202,7 +204,7 @@ impl Progress {
             RunStatus::Completed => {
                 let metrics = CsvTable::read(&r.spec.episodes_csv())
                     .and_then(|t| t.outcomes())
-                    .map(|o| run_metrics(&o));
+                    .map(|o| run_metrics_last(&o, r.spec.last));
                 let Ok(m) = metrics else {
                     self.say(format!("{name}: completed in {wall} s"));
                     return;

@@ -9,6 +9,7 @@
 //!                            # (default "../default.toml")
 //! seeds = [1, 2, 3, 4, 5]    # one run per config and seed (default [1, 2, 3])
 //! episodes = 60              # episodes per run (default: the base file's [run] episodes)
+//! last = 20                  # the "last" metrics average over the last N episodes (default 20)
 //! parallel = 2               # runs at a time (default 2)
 //! out_dir = "studies"        # where report directories go, relative to the current
 //!                            # directory (default "studies")
@@ -50,6 +51,10 @@ pub struct StudySettings {
     pub seeds: Vec<u64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub episodes: Option<u64>,
+    /// The "last" metrics average over the last `last` episodes of a run (default 20;
+    /// fewer if the run is shorter).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last: Option<usize>,
     pub parallel: usize,
     pub out_dir: PathBuf,
 }
@@ -62,6 +67,7 @@ impl Default for StudySettings {
             base: "../default.toml".into(),
             seeds: vec![1, 2, 3],
             episodes: None,
+            last: None,
             parallel: 2,
             out_dir: "studies".into(),
         }
@@ -281,6 +287,14 @@ impl Study {
         self.settings.episodes.unwrap_or(1)
     }
 
+    /// Episodes at the end of each run that the "last" metrics average over.
+    pub fn last(&self) -> usize {
+        self.settings
+            .last
+            .unwrap_or(super::metrics::LAST)
+            .min(self.episodes() as usize)
+    }
+
     /// The resolved study as TOML: settings after overrides, absolute base, and the
     /// configs as written (the report's `study.toml`; it can be run again as it is).
     pub fn to_toml(&self) -> Result<String> {
@@ -321,6 +335,9 @@ fn check_settings(s: &StudySettings, origin: &str) -> Result<()> {
     }
     if s.parallel == 0 {
         bail!("{origin}: [study] parallel must be at least 1");
+    }
+    if s.last == Some(0) {
+        bail!("{origin}: [study] last must be at least 1");
     }
     if !crate::config::is_plain_name(&s.name) {
         bail!(
