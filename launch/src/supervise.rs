@@ -111,6 +111,11 @@ impl Supervisor {
     /// the pid it had, or `None` when it was not running.
     pub fn kill(&mut self, name: &str) -> Option<u32> {
         let r = self.children.get_mut(name)?;
+        // One that has exited already (its exit not yet polled) is not killed: its clean
+        // exit must not count as a kill.
+        if !matches!(r.child.try_wait(), Ok(None)) {
+            return None;
+        }
         let pid = r.child.id();
         r.child.kill().ok().map(|_| pid)
     }
