@@ -17,6 +17,21 @@ pub enum Exploration {
     SpaceFilling,
 }
 
+/// How the actions are optimised over the chain of models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanMethod {
+    /// Stochastic DDP from many starts (grid screen, beam refinement, past episodes).
+    #[default]
+    Ddp,
+    /// The best point of a regular grid of about `search_budget` plans.
+    Grid,
+    /// The best of `search_budget` uniform random plans (and the past episodes').
+    Random,
+    /// The cross-entropy method, 64 plans per iteration, `search_budget` in all.
+    Cem,
+}
+
 /// What the plan's objective does with the models' predicted uncertainty.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -118,6 +133,12 @@ pub struct PlannerConfig {
     pub refine_width: usize,
     /// Iteration cap of DDP. Default 100.
     pub max_iterations: usize,
+    /// "ddp" (the paper's stochastic DDP), or a baseline: "grid", "random", "cem"
+    /// (each judging plans by the same J). Default "ddp".
+    pub method: PlanMethod,
+    /// Plans a baseline method evaluates per request (about what DDP evaluates with the
+    /// defaults). Default 10000.
+    pub search_budget: usize,
     /// Best past episodes whose actions are added as starting points. Default 4.
     pub past_starts: usize,
     /// κ: weight of the summed reward standard deviations (> 0 optimistic). Default 0.
@@ -160,6 +181,8 @@ impl Default for PlannerConfig {
             refine_levels: ddp.refine.levels,
             refine_width: ddp.refine.width,
             max_iterations: ddp.max_iterations,
+            method: PlanMethod::Ddp,
+            search_budget: 10_000,
             past_starts: 4,
             kappa: 0.0,
             uncertainty: Uncertainty::Propagated,
@@ -183,6 +206,9 @@ impl PlannerConfig {
 
     /// Checks values.
     pub fn validate(&self) -> anyhow::Result<()> {
+        if self.search_budget == 0 {
+            anyhow::bail!("planner config search_budget must be at least 1");
+        }
         self.feature_set
             .parse::<tasklevel_task::FeatureSet>()
             .map_err(|e| anyhow::anyhow!("planner config feature_set: {e}"))?;

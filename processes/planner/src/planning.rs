@@ -2,7 +2,7 @@
 //! answers a plan request: exploratory random actions until every remaining stage is
 //! predictable, stochastic DDP over the chain of learned models after that.
 
-use crate::config::{Exploration, PlannerConfig, Uncertainty};
+use crate::config::{Exploration, PlanMethod, PlannerConfig, Uncertainty};
 use crate::memory::{Outcome, PastEpisode};
 use anyhow::{Context, Result, bail};
 use nalgebra::{DMatrix, DVector};
@@ -11,8 +11,8 @@ use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use tasklevel_ddp::{
-    Actions, Bounds, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, Evaluator,
-    QuadraticReward, Refinement,
+    Actions, Bounds, Cem, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, Evaluator,
+    GridSearch, QuadraticReward, RandomSearch, Refinement,
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
@@ -470,15 +470,36 @@ impl PlannerCore {
             ..DdpConfig::default()
         };
         let eval = config.eval;
-        let planner = DdpPlanner::new(config);
-        let plan = planner
-            .plan(
-                &chain,
-                n,
-                req.state.as_slice(),
-                &self.warm_starts(Self::target(req)),
-            )
-            .map_err(|e| anyhow::anyhow!("DDP: {e}"))?;
+        let warm = self.warm_starts(Self::target(req));
+        let state = req.state.as_slice();
+        let budget = self.config.search_budget;
+        let plan = match self.config.method {
+            PlanMethod::Ddp => DdpPlanner::new(config).plan(&chain, n, state, &warm),
+            PlanMethod::Grid => {
+                let params: usize = self.spec.stages[n..].iter().map(|s| s.action_dim).sum();
+                let per_dim = (budget as f64)
+                    .powf(1.0 / params.max(1) as f64)
+                    .floor()
+                    .max(1.0) as usize;
+                GridSearch::new(per_dim).plan(&chain, n, state, eval)
+            }
+            PlanMethod::Random => RandomSearch {
+                samples: budget,
+                seed: req.seed as u64,
+                ..RandomSearch::default()
+            }
+            .plan(&chain, n, state, eval, &warm),
+            PlanMethod::Cem => {
+                let cem = Cem::default();
+                Cem {
+                    iterations: budget.div_ceil(cem.population),
+                    seed: req.seed as u64,
+                    ..cem
+                }
+                .plan(&chain, n, state, eval, &warm)
+            }
+        }
+        .map_err(|e| anyhow::anyhow!("{:?}: {e}", self.config.method))?;
         let mut answer: (Actions, f64, f64) = (
             (0..self.spec.stages.len())
                 .map(|k| plan.action(k).cloned())
@@ -696,6 +717,33 @@ mod tests {
             let free = wide.answer(&req(seed), false);
             assert_eq!(free.flags & PLAN_RESP_EXPLORATORY, 0);
             assert!(!inside(&narrow, &free), "default bounds {:?}", free.actions);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn every_plan_method_finds_the_linear_chains_optimum_inside_the_bounds() -> Result<()> {
+        // The linear chain's optimum is grasp 1, pour_x 0.1 (see the test of kept actions).
+        for method in [
+            PlanMethod::Ddp,
+            PlanMethod::Grid,
+            PlanMethod::Random,
+            PlanMethod::Cem,
+        ] {
+            let mut core = PlannerCore::new(PlannerConfig {
+                method,
+                ..PlannerConfig::default()
+            })?;
+            feed_linear_chain(&mut core)?;
+            let resp = core.answer(&request(0, 7)?, false);
+            assert_eq!(resp.flags & PLAN_RESP_EXPLORATORY, 0, "{method:?} planned");
+            assert!(
+                inside(&ActionBounds::default(), &resp),
+                "{method:?}: {:?}",
+                resp.actions
+            );
+            let (g, x) = (resp.actions[0].as_slice()[0], resp.actions[1].as_slice()[0]);
+            assert!(g > 0.9 && x > 0.08, "{method:?}: grasp {g}, pour_x {x}");
         }
         Ok(())
     }
