@@ -326,7 +326,7 @@ impl BusEpisodeIo {
                 (Some(o.journal), answered, last_summary)
             }
         };
-        Ok(Self {
+        let mut io = Self {
             bus,
             client,
             sender,
@@ -337,16 +337,14 @@ impl BusEpisodeIo {
             plans: EpisodePlans::default(),
             journal,
             answered,
-        })
-        .and_then(|mut io| {
-            if let Some((record, plans)) = last_summary {
-                // For a planner that was down when it went out: summaries are replayed to
-                // late joiners, and this new publisher has no history yet.
-                tracing::info!(episode = record.episode, "last summary published again");
-                io.send_summary(&record, plans)?;
-            }
-            Ok(io)
-        })
+        };
+        if let Some((record, plans)) = last_summary {
+            // For a planner that was down when it went out: summaries are replayed to late
+            // joiners, and this new publisher has no history yet.
+            tracing::info!(episode = record.episode, "last summary published again");
+            io.send_summary(&record, plans)?;
+        }
+        Ok(io)
     }
 
     /// The answer journaled before a restart for this request, if it was made in the
