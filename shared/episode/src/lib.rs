@@ -4,6 +4,9 @@
 //! and the hardware bridge (a robot over TCP) both drive their episodes through
 //! [`BusEpisodeIo`], so on the bus the two cannot be told apart.
 //!
+//! An episode's summary goes out only once the learner has acknowledged all of the
+//! episode's transitions, so a summary marks an episode whose data is durable.
+//!
 //! Lock-step: each plan request carries how many transitions of each stage this sender
 //! has sent, so the planner answers with models trained on all of them; with the seeds
 //! of [`request_seed`] a run is reproducible whatever the process timing.
@@ -563,6 +566,18 @@ impl EpisodePeer for BusEpisodeIo {
     }
 
     fn episode_end(&mut self, r: &EpisodeRecord) -> Result<()> {
+        // The summary says the episode is done: only once the learner holds every one of
+        // its transitions. Unacked transitions live in this process's memory only; a
+        // sender that died after the summary would be restarted at the next episode and
+        // they would be lost. Before the summary, a restart re-runs the episode instead.
+        self.sender
+            .wait_all_acked(&self.bus, self.opts.plan_timeout)
+            .with_context(|| {
+                format!(
+                    "waiting for the learner to store episode {} before its summary",
+                    r.episode
+                )
+            })?;
         let plans = std::mem::take(&mut self.plans);
         let finite = all_finite(&[
             r.ret,
