@@ -6,6 +6,8 @@
 //! the `ZeroCopySend` derive. Flags are `u8` (never `bool`: a peer can write any byte into
 //! shared memory and an invalid `bool` is undefined behaviour).
 
+#![warn(missing_docs)]
+
 // The `ZeroCopySend` derive expands to `unsafe impl`; the layouts it vouches for are
 // plain `repr(C)` data with no pointers.
 #[allow(unsafe_code)]

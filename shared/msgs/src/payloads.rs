@@ -103,7 +103,9 @@ pub type ActionVec = FixedVec<MAX_ACTION_DIM>;
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("tasklevel::StageState")]
 pub struct StageState {
+    /// `header.stage` is n, the stage whose boundary was reached.
     pub header: Header,
+    /// The feature vector x_n observed there.
     pub state: StateVec,
 }
 
@@ -112,10 +114,13 @@ pub struct StageState {
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("tasklevel::Transition")]
 pub struct Transition {
+    /// `header.stage` is n; `header.seq` is what the learner's [`Ack`] settles.
     pub header: Header,
+    /// x_n, the sub-process's input state.
     pub state: StateVec,
     /// Empty for a stage without action.
     pub action: ActionVec,
+    /// x_{n+1}, the state the sub-process ended in.
     pub next_state: StateVec,
 }
 
@@ -129,6 +134,8 @@ pub const PLAN_FLAG_EXPLORE: u8 = 2;
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("tasklevel::PlanRequest")]
 pub struct PlanRequest {
+    /// `header.stage` is the first stage to plan for; `header.seq` is echoed by the
+    /// response.
     pub header: Header,
     /// Observed state of stage `header.stage`.
     pub state: StateVec,
@@ -136,6 +143,7 @@ pub struct PlanRequest {
     pub num_stages: u32,
     /// Bit set of `PLAN_FLAG_*`.
     pub flags: u8,
+    /// Reserved, zero.
     pub reserved: [u8; 3],
     /// Per stage: how many transitions of that stage the requester has sent so far.
     pub samples_sent: [u64; MAX_STAGES],
@@ -152,8 +160,11 @@ pub struct PlanRequest {
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("tasklevel::PlannerStats")]
 pub struct PlannerStats {
+    /// Starting points of the optimisation (warm + random), or candidates of a search.
     pub starts: u32,
+    /// Optimisation iterations after the initial evaluation (0 for a search).
     pub iterations: u32,
+    /// Candidate plans evaluated through the chain, all passes counted.
     pub evaluations: u64,
     /// Time spent optimising, microseconds.
     pub plan_time_us: u64,
@@ -176,20 +187,27 @@ pub const PLAN_RESP_INVALID_REQUEST: u8 = 4;
 pub struct PlanResponse {
     /// `header.seq` echoes the request's seq.
     pub header: Header,
+    /// First stage planned for (the request's `header.stage`).
     pub first_stage: u32,
+    /// Number of stages of the chain.
     pub num_stages: u32,
     /// Actions per stage (empty vectors for stages without action or before `first_stage`).
     pub actions: [ActionVec; MAX_STAGES],
-    /// Predicted expected return and its spread (0 for an exploratory answer).
+    /// Predicted expected return `Σ_{k>first_stage} E[R_k]` (0 for an exploratory
+    /// answer).
     pub expected_return: f64,
+    /// Predicted spread of the return, `Σ_{k>first_stage} std R_k` (0 for an exploratory
+    /// answer).
     pub return_std: f64,
     /// Bit set of `PLAN_RESP_*`.
     pub flags: u8,
     /// Bit n set: stage n's action was exploratory.
     pub exploratory_stages: u8,
+    /// Reserved, zero.
     pub reserved: [u8; 6],
     /// Model version (samples included) used per stage, 0 when none.
     pub model_versions: [u64; MAX_STAGES],
+    /// What the optimisation did (all zero for an exploratory answer).
     pub stats: PlannerStats,
 }
 
@@ -209,7 +227,9 @@ pub struct ModelUpdate {
     pub version: u64,
     /// `MODEL_KIND_*`.
     pub kind: u32,
+    /// Input dimension of the model: state dimension plus action dimension of the stage.
     pub input_dim: u32,
+    /// Output dimension of the model: the next state's dimension.
     pub output_dim: u32,
     /// CRC-32 (IEEE) of the payload bytes.
     pub checksum: u32,
@@ -222,9 +242,11 @@ pub struct ModelUpdate {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("tasklevel::SourceAck")]
 pub struct SourceAck {
+    /// The sender this entry is about (its `header.source`).
     pub source: u32,
     /// 1 when this entry is used.
     pub used: u8,
+    /// Reserved, zero.
     pub reserved: [u8; 3],
     /// Every transition of `source` with seq ≤ this is settled: durably stored, or
     /// rejected (and the rejection durably recorded). The sender drops what it covers.
@@ -237,7 +259,9 @@ pub struct SourceAck {
     /// stage; meaningful when `stored > 0`): a restarted sender that re-runs that episode
     /// does not send its stored stages again.
     pub last_episode: u64,
+    /// Stage of that transition (below [`MAX_STAGES`]); see `last_episode`.
     pub last_stage: u32,
+    /// Reserved, zero.
     pub reserved2: [u8; 4],
     /// Number of transitions of `source` the receiver refused (never stored, never to
     /// be re-sent).
@@ -278,7 +302,10 @@ impl SourceAck {
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("tasklevel::Ack")]
 pub struct Ack {
+    /// Header of the learner's ack stream.
     pub header: Header,
+    /// One entry per sender (at most [`MAX_ACK_SOURCES`], by source id); an entry with
+    /// `used == 0` is empty. Find a sender's entry with [`Ack::for_source`].
     pub sources: [SourceAck; MAX_ACK_SOURCES],
 }
 
@@ -315,6 +342,7 @@ impl Ack {
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("tasklevel::EpisodeSummary")]
 pub struct EpisodeSummary {
+    /// `header.episode` is the episode reported on.
     pub header: Header,
     /// Reward of the final state.
     pub episode_return: f64,
@@ -334,6 +362,7 @@ pub struct EpisodeSummary {
     /// completed were sent as transitions, the rest never happened, and the amounts are
     /// what was measured when it stopped (0 when nothing was).
     pub aborted: u8,
+    /// Reserved, zero.
     pub reserved: [u8; 5],
     /// Actions executed per stage.
     pub actions: [ActionVec; MAX_STAGES],

@@ -11,22 +11,43 @@ use crate::{
 /// Why a payload was rejected. Each variant names the offending field.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ValidationError {
+    /// `header.protocol` is not this build's [`PROTOCOL_VERSION`].
     #[error("protocol version {got}, expected {expected}")]
-    Protocol { got: u32, expected: u32 },
+    Protocol {
+        /// The version the payload carries.
+        got: u32,
+        /// [`PROTOCOL_VERSION`].
+        expected: u32,
+    },
+    /// A length or index is beyond what the field can hold.
     #[error("{field}: length {len} exceeds capacity {capacity}")]
     Length {
+        /// The offending field, e.g. `"action"` or `"header.stage"`.
         field: &'static str,
+        /// The length (or index) the payload carries.
         len: usize,
+        /// The largest value allowed.
         capacity: usize,
     },
+    /// A number is NaN or infinite.
     #[error("{field}[{index}] is not finite ({value})")]
     NotFinite {
+        /// The offending field (or group of fields).
         field: &'static str,
+        /// Position of the first non-finite entry in the field.
         index: usize,
+        /// That entry.
         value: f64,
     },
+    /// Any other inconsistency: unknown flag bits or model kind, a stage beyond the
+    /// chain, a payload that does not match its header.
     #[error("{field}: {why}")]
-    Invalid { field: &'static str, why: String },
+    Invalid {
+        /// The offending field.
+        field: &'static str,
+        /// What is wrong with it.
+        why: String,
+    },
 }
 
 /// A payload type of the contract.
