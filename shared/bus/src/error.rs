@@ -9,15 +9,23 @@ use tasklevel_msgs::ValidationError;
 pub enum BusError {
     /// The run prefix is not usable as an iceoryx2 file-name prefix.
     #[error("invalid bus prefix {prefix:?}: {why}")]
-    Prefix { prefix: String, why: String },
+    Prefix {
+        /// The prefix as given.
+        prefix: String,
+        /// What is wrong with it (empty, too long, a character not allowed).
+        why: String,
+    },
     /// No prefix was given and the environment variable is not set.
     #[error("no bus prefix: set {0} or pass one")]
     NoPrefix(&'static str),
     /// An iceoryx2 call failed.
     #[error("iceoryx2 {op} failed on {service}: {detail}")]
     Ipc {
+        /// The operation that failed, e.g. `"node list"`.
         op: &'static str,
+        /// The service it was on (the run prefix for node-level operations).
         service: String,
+        /// iceoryx2's error, debug-formatted.
         detail: String,
     },
     /// Nothing arrived before the deadline.
@@ -29,7 +37,9 @@ pub enum BusError {
     /// A peer sent a payload that failed validation.
     #[error("rejected {message} from a peer: {source}")]
     Rejected {
+        /// The payload type's [`Message::NAME`](tasklevel_msgs::Message::NAME).
         message: &'static str,
+        /// The check it failed.
         #[source]
         source: ValidationError,
     },
@@ -38,7 +48,12 @@ pub enum BusError {
     NoServer(String),
     /// A local value does not fit the contract (caller error).
     #[error("cannot send {message}: {why}")]
-    Unsendable { message: &'static str, why: String },
+    Unsendable {
+        /// The payload type's [`Message::NAME`](tasklevel_msgs::Message::NAME).
+        message: &'static str,
+        /// The check it failed or the capacity it exceeds.
+        why: String,
+    },
 }
 
 impl BusError {

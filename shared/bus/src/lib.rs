@@ -10,6 +10,8 @@
 //!
 //! iceoryx2 ports are not `Send`: keep every port on the thread that created it.
 
+#![warn(missing_docs)]
+
 mod blob;
 mod error;
 mod node;

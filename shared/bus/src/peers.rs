@@ -26,6 +26,7 @@ pub struct PeerInfo {
     pub name: String,
     /// Process id, when readable.
     pub pid: Option<i32>,
+    /// Whether its process still runs, as seen when the list was taken.
     pub state: PeerState,
 }
 

@@ -226,7 +226,10 @@ pub enum Arrival {
     /// Seen before (a re-send): ignore it.
     Duplicate,
     /// Newer than expected: messages in between are missing (store it; they may come).
-    Gap { expected: u64 },
+    Gap {
+        /// The seq that was due next from this source (the first one missing).
+        expected: u64,
+    },
 }
 
 #[derive(Debug, Clone, Default)]
