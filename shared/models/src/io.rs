@@ -64,10 +64,15 @@ impl std::fmt::Display for ModelKind {
 /// The decoded header of a model file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Header {
+    /// Payload format version, within `OLDEST_READABLE..=FORMAT_VERSION`.
     pub version: u16,
+    /// Which model the payload holds.
     pub kind: ModelKind,
+    /// The model's input dimension (state and action concatenated).
     pub in_dim: usize,
+    /// The model's output dimension.
     pub out_dim: usize,
+    /// Payload bytes after the header (at most [`MAX_PAYLOAD`]).
     pub payload_len: usize,
 }
 

@@ -30,6 +30,8 @@
 //! assert_eq!(back.predict(&input).unwrap(), nn.predict(&input).unwrap());
 //! ```
 
+#![warn(missing_docs)]
+
 use nalgebra::{DMatrix, DVector};
 use std::any::Any;
 
@@ -158,8 +160,11 @@ pub enum ModelError {
     /// An input or gradient had the wrong shape.
     #[error("dimension mismatch in {what}: expected {expected}, got {got}")]
     Dimension {
+        /// Which value had the wrong shape, e.g. `"output gradient rows"`.
         what: &'static str,
+        /// The size the model needs.
         expected: usize,
+        /// The size given.
         got: usize,
     },
     /// A computation produced NaN or infinity.
@@ -173,7 +178,12 @@ pub enum ModelError {
     ForeignTape,
     /// Invalid configuration or training data.
     #[error("invalid {what}: {why}")]
-    Invalid { what: &'static str, why: String },
+    Invalid {
+        /// What was refused, e.g. `"model dimension"`.
+        what: &'static str,
+        /// Why it was refused.
+        why: String,
+    },
     /// The model (or the mode it predicted in) does not offer this operation.
     #[error("not supported: {0}")]
     Unsupported(String),
@@ -183,7 +193,9 @@ pub enum ModelError {
     /// Reading or writing a model file failed.
     #[error("i/o error on {path}: {source}")]
     Io {
+        /// The file (displayed path).
         path: String,
+        /// The operating system's error.
         #[source]
         source: std::io::Error,
     },
@@ -299,7 +311,9 @@ pub trait OnlineModel: StochasticModel {
 /// Either model, as decoded from a file of unknown kind.
 #[derive(Debug, Clone)]
 pub enum AnyModel {
+    /// A stochastic neural network ([`ModelKind::Nn`]).
     Nn(Box<StochasticNn>),
+    /// A locally weighted regression ([`ModelKind::Lwr`]).
     Lwr(Lwr),
 }
 

@@ -21,7 +21,11 @@ pub enum Loss {
     /// Σ (y − t)² / (n·out).
     Squared,
     /// (Σ max(0,d)² + β Σ min(0,d)²) / (n·out), d = t − y: under-prediction costs 1/β more.
-    Asymmetric { neg_weight: f64 },
+    Asymmetric {
+        /// β ≥ 0: weight of the squared error where the output exceeds the target
+        /// (d < 0); where it falls short the weight is 1.
+        neg_weight: f64,
+    },
 }
 
 /// Weights and biases of an MLP. `w[l]` is `sizes[l+1] × sizes[l]`.
@@ -61,6 +65,8 @@ pub struct PropTape {
     pub n: usize,
     /// Inputs were deterministic: the variance path is identically zero.
     pub deterministic: bool,
+    /// The gradient the tape was recorded for; covariance adjoints need
+    /// [`GradientMode::Exact`].
     pub mode: GradientMode,
     /// Per hidden layer: [∂mean/∂m, ∂mean/∂v, ∂var/∂m, ∂var/∂v] (only the first when
     /// the variance path is not needed).
@@ -74,6 +80,7 @@ pub struct Propagated {
     pub mean: DMatrix<f64>,
     /// Variances of the last hidden layer, `h × n` (`None` for deterministic inputs).
     pub last_var: Option<DMatrix<f64>>,
+    /// What the VJP needs (`None` when the propagation was asked to record nothing).
     pub tape: Option<PropTape>,
 }
 
@@ -158,10 +165,12 @@ impl Mlp {
         &self.sizes
     }
 
+    /// Input dimension (size of the first layer).
     pub fn input_dim(&self) -> usize {
         self.sizes[0]
     }
 
+    /// Output dimension (size of the last layer).
     pub fn output_dim(&self) -> usize {
         self.sizes[self.sizes.len() - 1]
     }

@@ -180,9 +180,12 @@ pub fn relu_moments_precise(m: f64, v: f64) -> ReluMoments {
 /// Output slices of the moment kernel; all have the length of the inputs.
 #[derive(Debug)]
 pub struct MomentOut<'a> {
+    /// Receives E[ReLU(p)] per input ([`ReluMoments::mean`]).
     pub mean: &'a mut [f64],
+    /// Receives Var[ReLU(p)] per input ([`ReluMoments::var`]).
     pub var: &'a mut [f64],
-    /// The four partial derivatives, or `None` when no tape is wanted.
+    /// The four partial derivatives, in the order `dmean_dm`, `dmean_dv`, `dvar_dm`,
+    /// `dvar_dv` of [`ReluMoments`], or `None` when no tape is wanted.
     pub derivs: Option<[&'a mut [f64]; 4]>,
 }
 

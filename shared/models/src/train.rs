@@ -8,12 +8,21 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum OptimizerConfig {
     /// AdaDelta (Zeiler 2012), as in the original: ρ 0.9, ε 1e-6.
-    AdaDelta { rho: f64, eps: f64 },
+    AdaDelta {
+        /// Decay of the running averages of g² and Δ², in [0, 1).
+        rho: f64,
+        /// Added to both averages in the step `√((E[Δ²] + ε) / (E[g²] + ε))·g` (> 0).
+        eps: f64,
+    },
     /// Adam (Kingma & Ba 2015) with bias correction.
     Adam {
+        /// Learning rate (> 0).
         lr: f64,
+        /// Decay of the first-moment (mean gradient) average, in [0, 1).
         beta1: f64,
+        /// Decay of the second-moment (mean squared gradient) average, in [0, 1).
         beta2: f64,
+        /// Added to the root of the second moment (> 0).
         eps: f64,
     },
 }
@@ -41,6 +50,7 @@ impl OptimizerConfig {
 /// Per-parameter state of an optimiser; tensors are addressed by index in a fixed order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OptimizerState {
+    /// The optimiser the state belongs to.
     pub config: OptimizerConfig,
     /// Number of steps taken (Adam's bias correction).
     pub steps: u64,
@@ -149,6 +159,7 @@ fn adam_step(steps: u64, lr: f64, beta1: f64, beta2: f64, eps: f64) -> (f64, f64
 /// How one network is trained on all data (a retrain).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// The optimiser of the mini-batch updates.
     pub optimizer: OptimizerConfig,
     /// Mini-batch size (clipped to the number of samples).
     pub batch_size: usize,
@@ -256,6 +267,9 @@ pub struct LossMaf {
 }
 
 impl LossMaf {
+    /// An average that has seen nothing; `alpha` is the weight of each new value, in
+    /// (0, 1], and `init_sd` the standard deviation reported before the first value and
+    /// added to the first value's spread.
     pub fn new(alpha: f64, init_sd: f64) -> Self {
         Self {
             alpha,
@@ -265,6 +279,7 @@ impl LossMaf {
         }
     }
 
+    /// Feeds one loss value: the first one sets the mean, later ones move it by `alpha`.
     pub fn update(&mut self, value: f64) {
         match self.mean {
             None => {
@@ -278,10 +293,13 @@ impl LossMaf {
         }
     }
 
+    /// The moving mean (NaN before the first value).
     pub fn mean(&self) -> f64 {
         self.mean.unwrap_or(f64::NAN)
     }
 
+    /// The moving standard deviation, √(E[v²] − E[v]²) (`init_sd` before the first
+    /// value); the stopping rule compares it with `stop_stddev`.
     pub fn stddev(&self) -> f64 {
         match self.mean {
             None => self.init_sd,

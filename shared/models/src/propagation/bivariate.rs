@@ -148,9 +148,13 @@ fn orthant_strong(h: f64, k: f64, r: f64, x: &[f64], w: &[f64]) -> f64 {
 /// (Rosenbaum 1961).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QuadrantMoments {
+    /// P(U > −a, V > −b).
     pub p: f64,
+    /// E[U; U > −a, V > −b] (the integral of U over the quadrant, not conditional).
     pub eu: f64,
+    /// E[V; U > −a, V > −b].
     pub ev: f64,
+    /// E[UV; U > −a, V > −b].
     pub euv: f64,
 }
 

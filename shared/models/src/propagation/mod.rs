@@ -114,7 +114,9 @@ pub(crate) struct NetMoments {
 /// ∂f/∂Σᵢ (`n` symmetric `in × in`, every entry of Σᵢ taken as its own variable).
 #[derive(Debug, Clone, PartialEq)]
 pub struct InputAdjoint {
+    /// ∂f/∂μᵢ, one column per input: `in × n`.
     pub mean: DMatrix<f64>,
+    /// ∂f/∂Σᵢ, one symmetric `in × in` matrix per input.
     pub cov: Vec<DMatrix<f64>>,
 }
 
