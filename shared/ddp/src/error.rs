@@ -12,16 +12,29 @@ pub enum DdpError {
     /// A dimension did not match what the chain expects.
     #[error("dimension mismatch in {what}: expected {expected}, got {got}")]
     Dimension {
+        /// Which value had the wrong size, e.g. `"upper bounds"`.
         what: &'static str,
+        /// The size the chain needs.
         expected: usize,
+        /// The size given.
         got: usize,
     },
     /// An argument or configuration value is not usable.
     #[error("invalid {what}: {why}")]
-    Invalid { what: &'static str, why: String },
+    Invalid {
+        /// What was refused, e.g. `"bounds"`.
+        what: &'static str,
+        /// Why it was refused.
+        why: String,
+    },
     /// The stage to plan from does not exist.
     #[error("stage {stage} out of range: the chain has {n_stages} transitions")]
-    StageOutOfRange { stage: usize, n_stages: usize },
+    StageOutOfRange {
+        /// The stage index given.
+        stage: usize,
+        /// Number of transitions (sub-processes) of the chain.
+        n_stages: usize,
+    },
     /// No model has been set for a stage that the plan needs.
     #[error("stage {0} has no model")]
     MissingModel(usize),
@@ -31,7 +44,9 @@ pub enum DdpError {
     /// A model failed.
     #[error("model of stage {stage}: {source}")]
     Model {
+        /// The stage whose model failed.
         stage: usize,
+        /// The model's error.
         #[source]
         source: ModelError,
     },

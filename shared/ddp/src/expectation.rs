@@ -18,7 +18,15 @@ pub enum ExpectationMethod {
     /// Second-order Taylor expansion with the correct ½ factor.
     SecondOrder,
     /// Unscented transform with 2d+1 sigma points (scaling α, β, κ).
-    Unscented { alpha: f64, beta: f64, kappa: f64 },
+    Unscented {
+        /// Spread of the sigma points around the mean: λ = α²(d + κ) − d.
+        alpha: f64,
+        /// Prior knowledge of the distribution, added to the centre point's covariance
+        /// weight (2 is optimal for Gaussians).
+        beta: f64,
+        /// Secondary scaling in λ = α²(d + κ) − d.
+        kappa: f64,
+    },
     /// The reward's closed form; an error if it has none.
     ClosedForm,
 }

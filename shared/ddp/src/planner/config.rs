@@ -12,28 +12,47 @@ pub enum StepRule {
     /// step is the normalised gradient times `initial`; a rejected trial shrinks the step
     /// by `shrink`; no step is longer than `max_step` (∞-norm).
     QuasiNewton {
+        /// Length (2-norm) of the direction along the gradient: the first direction, and
+        /// the fallback whenever the BFGS direction is not an ascent.
         initial: f64,
+        /// Factor on the step after a rejected trial, in (0, 1).
         shrink: f64,
+        /// Cap on a direction's ∞-norm.
         max_step: f64,
     },
     /// Normalised projected gradient step of per-start length `step`, multiplied by
     /// `grow` after an improvement and by `shrink` after a failure (backtracking), at
     /// most `max_step`.
     Backtracking {
+        /// The first step length (2-norm).
         initial: f64,
+        /// Factor on the step after an improvement (≥ 1).
         grow: f64,
+        /// Factor on the step after a failed trial, in (0, 1).
         shrink: f64,
+        /// Cap on the step length after growing.
         max_step: f64,
     },
     /// Adam (every step is taken; the best point seen is kept).
     Adam {
+        /// Step size (normalised units).
         lr: f64,
+        /// Decay of the average projected gradient, in [0, 1).
         beta1: f64,
+        /// Decay of the average squared projected gradient, in [0, 1).
         beta2: f64,
+        /// Added to the root of the bias-corrected second moment.
         eps: f64,
     },
     /// AdaDelta as in the original code (ρ, ε), scaled by `lr` (1 is plain AdaDelta).
-    AdaDelta { rho: f64, eps: f64, lr: f64 },
+    AdaDelta {
+        /// Decay of the running averages of g² and Δ², in [0, 1).
+        rho: f64,
+        /// Added to both averages in the step `√((E[Δ²] + ε) / (E[g²] + ε))·g`.
+        eps: f64,
+        /// Factor on every step.
+        lr: f64,
+    },
 }
 
 impl StepRule {
