@@ -22,6 +22,8 @@
 //! is published again at start-up, so a planner that was down when it was first sent
 //! still gets it (summaries are replayed to late joiners).
 
+#![warn(missing_docs)]
+
 pub mod robot;
 
 use anyhow::{Context, Result, bail};

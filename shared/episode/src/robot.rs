@@ -39,7 +39,9 @@ pub enum RobotMessage {
     },
     /// The state at boundary `stage` (x_stage) of `episode`.
     Observe {
+        /// The episode under way (or the next one, at stage 0).
         episode: u64,
+        /// The boundary reached, 0..=4; boundaries come in order.
         stage: usize,
         /// Time since the episode started, s (default: the bridge's clock).
         #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -58,8 +60,11 @@ pub enum RobotMessage {
     },
     /// The episode is over: the measured amounts (fractions of the material).
     EpisodeEnd {
+        /// The episode that ended, after its observe at the last boundary.
         episode: u64,
+        /// Fraction of the material in the receiver, in [0, 1].
         poured: f64,
+        /// Fraction of the material spilled, in [0, 1].
         spilled: f64,
         /// Duration of the episode, s (default: the bridge's clock).
         #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -90,22 +95,31 @@ macro_rules! raw_fields {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawFields {
+    /// Receiver rim centre (x, y, z), m, relative to the source cup's start position.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub receiver_center: Option<[f64; 3]>,
+    /// The receiver's four rim corners (x, y, z), m, same frame as `receiver_center`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub receiver_corners: Option<[[f64; 3]; 4]>,
+    /// Achieved grasp height as a ratio of the source cup height.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grasp_height: Option<f64>,
+    /// Receiver displacement (x, y) since the start of the episode, m.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub receiver_displacement: Option<[f64; 2]>,
+    /// How long the source cup or the fingers touched the receiver during the move, s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub collision: Option<f64>,
+    /// Source lip (x, y, z), m, relative to the receiver rim centre.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lip: Option<[f64; 3]>,
+    /// Statistics of the flow out of the source.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flow: Option<FlowStats>,
+    /// Fraction of the material in the receiver, in [0, 1].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub poured: Option<f64>,
+    /// Fraction of the material spilled, in [0, 1].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub spilled: Option<f64>,
 }
@@ -187,6 +201,7 @@ impl RawFields {
 pub enum BridgeMessage {
     /// Answer to `hello`: what the run expects.
     Welcome {
+        /// The bridge's [`PROTOCOL_VERSION`].
         protocol: u32,
         /// The next episode to run (a restarted bridge continues the run).
         episode: u64,
@@ -205,20 +220,31 @@ pub enum BridgeMessage {
     },
     /// The action to run in stage `stage` (a decision stage), from the state just observed.
     Act {
+        /// The episode of the observation answered.
         episode: u64,
+        /// The stage whose action this is (the boundary just observed).
         stage: usize,
+        /// The action, within the bounds of [`BridgeMessage::Welcome`].
         action: Vec<f64>,
-        /// The planner's expected return and its spread (0 when exploratory).
+        /// The planner's expected return (0 when exploratory).
         predicted_return: f64,
+        /// The planner's predicted spread of the return (0 when exploratory).
         return_sd: f64,
         /// A random action in the bounds (the planner is still exploring).
         exploratory: bool,
     },
     /// The observation is stored; stage `stage` has no action.
-    Ack { episode: u64, stage: usize },
+    Ack {
+        /// The episode of the observation answered.
+        episode: u64,
+        /// The boundary observed.
+        stage: usize,
+    },
     /// The episode is stored, with its return.
     EpisodeDone {
+        /// The episode stored.
         episode: u64,
+        /// Its return: the reward of the measured amounts (JSON field `return`).
         #[serde(rename = "return")]
         ret: f64,
     },
@@ -229,6 +255,7 @@ pub enum BridgeMessage {
         /// The offending field (`raw.poured`, `executed`, …), when one is to blame.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         field: Option<String>,
+        /// What was wrong, for people.
         message: String,
     },
 }
@@ -270,8 +297,11 @@ pub enum ErrorCode {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{code:?}{}: {message}", field.as_ref().map(|f| format!(" ({f})")).unwrap_or_default())]
 pub struct Refusal {
+    /// Machine-readable kind.
     pub code: ErrorCode,
+    /// The offending field, when one is to blame (`None`: the whole line).
     pub field: Option<String>,
+    /// What was wrong, for people.
     pub message: String,
 }
 
