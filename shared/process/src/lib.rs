@@ -2,6 +2,8 @@
 //! same way, so their logs look alike and obey the same switches, and the line journals
 //! they keep in the run directory.
 
+#![warn(missing_docs)]
+
 pub mod journal;
 
 /// Logs to stderr at `info` (`warn` when `quiet`), overridden by `RUST_LOG`; colour only

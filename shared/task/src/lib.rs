@@ -30,6 +30,8 @@
 //! `R = −100 (a_trg − a_pour)² − s²` costs exactly 1 for missing the target by 0.1
 //! and 1 for spilling 10 % of the material.
 
+#![warn(missing_docs)]
+
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
