@@ -19,7 +19,10 @@ pub const MEMORY_FILE: &str = "planner-episodes.jsonl";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PastEpisode {
+    /// The episode index (from the summary's header).
     pub episode: u64,
+    /// The summary's return, the reward of its final state (JSON field `return`;
+    /// finite, or the journal is refused).
     #[serde(rename = "return")]
     pub episode_return: f64,
     /// Actions by stage (`null` for a stage without action).
@@ -34,8 +37,12 @@ pub struct PastEpisode {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Outcome {
+    /// Fraction of the material in the receiver.
     pub poured: f64,
+    /// Fraction of the material spilled.
     pub spilled: f64,
+    /// The target poured fraction the return was computed for (the summary's first
+    /// reward parameter).
     pub target: f64,
 }
 

@@ -27,6 +27,7 @@ use tasklevel_task::{ChainSpec, FeatureSet, TARGET_WEIGHT};
 pub struct StageModel {
     /// Samples it was trained on.
     pub version: u64,
+    /// The decoded model, its dimensions checked against the stage's.
     pub model: Arc<dyn StochasticModel>,
 }
 
@@ -41,7 +42,9 @@ impl std::fmt::Debug for StageModel {
 /// The planner's state, free of IPC.
 #[derive(Debug)]
 pub struct PlannerCore {
+    /// The task's chain (dimensions, bounds) for the configured feature set.
     pub spec: ChainSpec,
+    /// The validated configuration.
     pub config: PlannerConfig,
     models: Vec<Option<StageModel>>,
     /// Episode → what the planner keeps of it.
@@ -74,6 +77,8 @@ pub fn end_reward(target: f64) -> Result<QuadraticReward> {
 }
 
 impl PlannerCore {
+    /// A planner without models or past episodes; errors when `config` does not
+    /// validate.
     pub fn new(config: PlannerConfig) -> Result<Self> {
         let set: FeatureSet = config
             .feature_set
