@@ -4,6 +4,46 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tasklevel_task::ActionBounds;
 
+/// The config keys with their defaults, for `planner --help`. A unit test checks that
+/// every key of [`PlannerConfig`] is listed here with its default exactly as
+/// `--print-config` writes it.
+pub const KEYS_HELP: &str = "\
+Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
+  seed = 1                 run seed; each plan's random starts and exploration come from the
+                           request's own seed, derived from it by the simulator
+  feature_set = \"compact\"  state features: \"compact\" (2,3,6,4,2) or \"redundant\" (12,13,16,4,2)
+  lock_step = true         answer a request only once the models are trained on every sample
+                           it says were sent (reproducible, the paper's protocol)
+  lock_step_timeout_ms = 120000  longest lock-step wait, ms; then answer with the models at
+                           hand and flag the answer as timed out
+  min_samples = 3          a stage is planned once its model holds this many samples; until
+                           then its actions are random in bounds (exploratory)
+  exploration = \"uniform\"  exploratory actions: \"uniform\" in the bounds (the paper) or
+                           \"space_filling\" (the candidate farthest from past actions)
+  explore_until_return = -5.0  keep exploring after min_samples until a past episode returned
+                           at least this (default: absent, the paper)
+  max_exploration_episodes = 20  cap on the episodes explore_until_return explores (0: off)
+  random_starts = 8        gradient-ascent starts taken from the screen's best plans
+                           (uniform random ones when screening <= random_starts)
+  screening = 4096         plans of the screen's regular grid over the action box
+  refine_levels = 5        levels of the beam refinement of the screen (0: none, at most 30)
+  refine_width = 96        plans of the screen refined per level
+  max_iterations = 100     DDP iteration cap (at least 1)
+  method = \"ddp\"           \"ddp\" (stochastic DDP, the paper) or a baseline: \"grid\", \"random\", \"cem\"
+  search_budget = 10000    plans a baseline method evaluates per request (at least 1)
+  past_starts = 4          best past episodes whose actions are added as starting points
+  kappa = 0.0              weight of the summed reward standard deviations in J (> 0: optimistic)
+  uncertainty = \"propagated\"  \"propagated\" (the paper), \"mean_only\" or \"own_error\"
+  keep_best_within_sd = 1.0  answer with the best past episode's actions unless the plan's J
+                           beats theirs by more than this many predicted return standard
+                           deviations (default: absent, always the optimised plan)
+  action_noise.grasp = 0.0   standard deviation with which the grasp height ratio is carried out
+  action_noise.pour_x = 0.0  same for the pouring point x, m
+  action_noise.pour_z = 0.0  same for the pouring point z, m
+  bounds.grasp = [0.0, 1.0]  bounds [lo, hi] of the grasp height ratio, within [0, 1]
+  bounds.pour_x = [-0.15, 0.15]  bounds of the pouring point x, m (must match the simulator's)
+  bounds.pour_z = [0.0, 0.16]  bounds of the pouring point z, m (must match the simulator's)";
+
 /// How exploratory actions are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -89,7 +129,7 @@ impl ActionNoise {
     }
 }
 
-/// Planner settings.
+/// Planner settings (the keys and defaults in one table: [`KEYS_HELP`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlannerConfig {
@@ -194,6 +234,12 @@ impl Default for PlannerConfig {
 }
 
 impl PlannerConfig {
+    /// The configuration as TOML (what `planner --print-config` writes; [`load`](Self::load)
+    /// reads it back to the same value).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
+    }
+
     /// Reads `path`; unknown keys and bad values are errors naming the key.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
@@ -204,7 +250,9 @@ impl PlannerConfig {
         Ok(c)
     }
 
-    /// Checks values.
+    /// Checks values: a known feature set, finite numbers, at least one iteration and
+    /// one search plan, at most 30 refinement levels, valid bounds and action noise. The
+    /// error names the key.
     pub fn validate(&self) -> anyhow::Result<()> {
         if self.search_budget == 0 {
             anyhow::bail!("planner config search_budget must be at least 1");
@@ -241,6 +289,70 @@ impl PlannerConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `(key, value)` of every entry, tables flattened to dotted keys.
+    fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
+        for (k, v) in table {
+            let key = format!("{prefix}{k}");
+            match v {
+                toml::Value::Table(t) => flatten(&format!("{key}."), t, out),
+                v => out.push((key, v.to_string())),
+            }
+        }
+    }
+
+    #[test]
+    fn every_config_key_is_in_the_help_with_its_default() -> anyhow::Result<()> {
+        let mut keys = Vec::new();
+        flatten(
+            "",
+            &toml::from_str(&PlannerConfig::default().to_toml())?,
+            &mut keys,
+        );
+        assert!(keys.len() >= 20, "{keys:?}");
+        for (key, value) in &keys {
+            let line = format!("  {key} = {value} ");
+            assert!(KEYS_HELP.contains(&line), "KEYS_HELP lacks {line:?}");
+        }
+        // The keys that are absent by default are listed with an example value.
+        let c = PlannerConfig {
+            explore_until_return: Some(-5.0),
+            keep_best_within_sd: Some(1.0),
+            ..PlannerConfig::default()
+        };
+        let mut all = Vec::new();
+        flatten("", &toml::from_str(&c.to_toml())?, &mut all);
+        assert_eq!(all.len(), keys.len() + 2);
+        for (key, _) in &all {
+            assert!(
+                KEYS_HELP.contains(&format!("  {key} = ")),
+                "KEYS_HELP lacks {key}"
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn the_toml_written_reads_back_to_the_same_config() -> anyhow::Result<()> {
+        for c in [
+            PlannerConfig::default(),
+            PlannerConfig {
+                explore_until_return: Some(-5.0),
+                keep_best_within_sd: Some(0.5),
+                method: PlanMethod::Cem,
+                action_noise: ActionNoise {
+                    grasp: 0.01,
+                    ..ActionNoise::default()
+                },
+                ..PlannerConfig::default()
+            },
+        ] {
+            let back: PlannerConfig = toml::from_str(&c.to_toml())?;
+            back.validate()?;
+            assert_eq!(back, c);
+        }
+        Ok(())
+    }
 
     #[test]
     fn search_defaults_follow_the_ddp_planner() -> anyhow::Result<()> {

@@ -5,6 +5,8 @@
 //! flagged). Until a stage's model is predictable it answers with random actions in
 //! bounds, flagged exploratory.
 
+#![warn(missing_docs)]
+
 pub mod config;
 pub mod memory;
 pub mod planning;
@@ -26,34 +28,56 @@ use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_
     about = "Serve plan requests with stochastic DDP over the learned sub-task models",
     long_about = "Joins the bus named by TASKLEVEL_BUS_PREFIX, subscribes to the learner's \
                   model updates and the episode summaries, and answers plan requests. \
-                  Stops cleanly on SIGTERM/SIGINT."
+                  Stops cleanly on SIGTERM/SIGINT.",
+    after_help = config::KEYS_HELP
 )]
 pub struct Cli {
-    /// Configuration file (TOML; see `PlannerConfig` for keys and defaults).
-    #[arg(long)]
+    /// TOML config file: the keys and their defaults are listed below; an unknown key is
+    /// refused.
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Run directory: the planner remembers finished episodes in
     /// `planner-episodes.jsonl` there, and a restarted planner reads them back.
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
-    /// Overrides `lock_step` of the config.
-    #[arg(long)]
+    /// Override `lock_step`: wait for models trained on every sample a request says
+    /// was sent.
+    #[arg(long, value_name = "BOOL")]
     pub lock_step: Option<bool>,
-    /// Only warnings and errors.
+    /// Print the configuration (defaults, then the --config file, then the flags) as
+    /// TOML and exit.
     #[arg(long)]
+    pub print_config: bool,
+    /// Only warnings and errors (RUST_LOG overrides).
+    #[arg(long, short)]
     pub quiet: bool,
 }
 
-/// Parses the command line and runs until terminated.
+impl Cli {
+    /// The defaults, overridden by the `--config` file, overridden by the flags;
+    /// validated.
+    pub fn config(&self) -> Result<PlannerConfig> {
+        let mut config = match &self.config {
+            Some(p) => PlannerConfig::load(p)?,
+            None => PlannerConfig::default(),
+        };
+        if let Some(v) = self.lock_step {
+            config.lock_step = v;
+        }
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+/// Parses the command line and runs until terminated (or prints the configuration with
+/// `--print-config`).
 pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
     tasklevel_process::init_logging(cli.quiet);
-    let mut config = match &cli.config {
-        Some(p) => PlannerConfig::load(p)?,
-        None => PlannerConfig::default(),
-    };
-    if let Some(v) = cli.lock_step {
-        config.lock_step = v;
+    let config = cli.config()?;
+    if cli.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
     }
     let bus = Bus::from_env("planner").context("joining the bus")?;
     run(&bus, config, cli.run_dir.as_deref(), None)
@@ -190,5 +214,29 @@ pub fn run(
         if max_requests.is_some_and(|m| answered >= m) {
             return Ok(());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_override_the_defaults() -> Result<()> {
+        let c = Cli::try_parse_from(["planner", "-q", "--lock-step", "false", "--print-config"])?;
+        assert!(c.quiet && c.print_config);
+        let config = c.config()?;
+        assert!(!config.lock_step);
+        assert_eq!(
+            config,
+            PlannerConfig {
+                lock_step: false,
+                ..PlannerConfig::default()
+            }
+        );
+        let c = Cli::try_parse_from(["planner"])?;
+        assert!(!c.quiet && !c.print_config);
+        assert_eq!(c.config()?, PlannerConfig::default());
+        Ok(())
     }
 }
