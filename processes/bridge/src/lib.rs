@@ -7,6 +7,8 @@
 //! - [`session`]: the protocol's state machine and every check of a robot's message.
 //! - [`server`]: the TCP listener and the connection loop.
 
+#![warn(missing_docs)]
+
 pub mod config;
 pub mod server;
 pub mod session;

@@ -18,8 +18,12 @@ use tasklevel_task::{
 /// What the session needs to know of the run.
 #[derive(Debug, Clone)]
 pub struct RunSettings {
+    /// The features the run's models learn on: what `features` observations must be
+    /// and what raw observations are turned into.
     pub feature_set: FeatureSet,
+    /// The action bounds sent in `welcome`; an executed action outside them is refused.
     pub bounds: ActionBounds,
+    /// Target poured fraction: the reward's parameter, sent in `welcome`.
     pub target: f64,
     /// Episodes in all (0 = forever).
     pub episodes: u64,
