@@ -6,6 +6,7 @@
 //! [`study`]).
 
 pub mod chaos;
+pub mod compare;
 pub mod config;
 pub mod results;
 pub mod study;
@@ -69,6 +70,16 @@ pub enum Command {
                       chaos.txt to the report directory."
     )]
     Chaos(chaos::ChaosArgs),
+    /// Compare the plan methods (ddp, grid, random, cem) over one run's checkpoints.
+    #[command(
+        long_about = "Loads RUN_DIR's model checkpoints and configs, builds one planner per \
+                      method with exploration and the keep-best rule off and no past \
+                      episodes, runs the same simulated episodes with each (stage 1 planned \
+                      again from the observed x1), prints per method the mean |poured - \
+                      target|, spill, return, predicted J and the median time per plan, and \
+                      writes every (method, episode) row as CSV."
+    )]
+    ComparePlanners(compare::CompareArgs),
 }
 
 /// The flags of one run.
@@ -185,6 +196,10 @@ pub fn main_with_args() -> Result<()> {
         Some(Command::Chaos(args)) => {
             tasklevel_process::init_logging(args.quiet);
             return chaos::run_chaos(args).map(drop);
+        }
+        Some(Command::ComparePlanners(args)) => {
+            tasklevel_process::init_logging(args.quiet);
+            return compare::run_compare(args).map(drop);
         }
         None => {}
     }
