@@ -41,7 +41,11 @@ Config keys (TOML, all optional):
   checkpoint_every = 1     checkpoint a stage's model after every k-th retrain (0 = only on clean exit)
   train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
                            false: samples of a stage that wait together are added and trained once
-  source = 0               source id in the learner's acks and model updates";
+  source = 0               source id in the learner's acks and model updates
+  prior = { log = \"runs/x/transitions.log\", stages = [2, 3] }
+                           model reuse: the listed stages learn first from that earlier run's
+                           transitions (a log file or a run directory), then from this run's;
+                           the other stages start empty (default: none)";
 
 /// Default of `error_targets`: the paper's until a study over seeds picks another. On
 /// recorded runs the out-of-sample modes are far better calibrated, but with
@@ -175,6 +179,34 @@ pub struct LearnerConfig {
     pub train_every_sample: bool,
     /// Source id stamped on acks and model updates (default 0).
     pub source: u32,
+    /// Model reuse: stages that learn from an earlier run's transitions before this
+    /// run's own (default: none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prior: Option<PriorData>,
+}
+
+/// Transitions of an earlier run that chosen stages learn from before the run's own,
+/// so a run can start with the models of sub-processes that did not change (the
+/// material and the cups) and learn only the others.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PriorData {
+    /// The earlier run's `transitions.log`, or its run directory. Read only, never
+    /// changed.
+    pub log: std::path::PathBuf,
+    /// Stages (sub-process indices 0–3) whose models start from those transitions.
+    pub stages: Vec<usize>,
+}
+
+impl PriorData {
+    /// The log file: `log` itself, or `log/transitions.log` when `log` is a directory.
+    pub fn log_file(&self) -> std::path::PathBuf {
+        if self.log.is_dir() {
+            self.log.join(crate::log::LOG_FILE)
+        } else {
+            self.log.clone()
+        }
+    }
 }
 
 impl Default for LearnerConfig {
@@ -196,6 +228,7 @@ impl Default for LearnerConfig {
             checkpoint_every: 1,
             train_every_sample: true,
             source: 0,
+            prior: None,
         }
     }
 }
@@ -244,6 +277,28 @@ impl LearnerConfig {
             && !(w.is_finite() && w > 0.0)
         {
             return bad(format!("error_neg_weight must be finite and > 0, got {w}"));
+        }
+        if let Some(p) = &self.prior {
+            let n = tasklevel_task::NUM_SUBPROCESSES;
+            if p.stages.is_empty() {
+                return bad("prior.stages is empty (list the stages that reuse the data)".into());
+            }
+            if let Some(s) = p.stages.iter().find(|&&s| s >= n) {
+                return bad(format!("prior.stages: stage {s} does not exist (0..{n})"));
+            }
+            let mut sorted = p.stages.clone();
+            sorted.sort_unstable();
+            sorted.dedup();
+            if sorted.len() != p.stages.len() {
+                return bad(format!("prior.stages lists a stage twice: {:?}", p.stages));
+            }
+            let file = p.log_file();
+            if !file.is_file() {
+                return bad(format!(
+                    "prior.log: no transition log at {}",
+                    file.display()
+                ));
+            }
         }
         self.nn_config(0)
             .validate()

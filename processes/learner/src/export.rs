@@ -41,9 +41,15 @@ pub fn to_csv(records: &[LogRecord]) -> String {
     out
 }
 
-/// Reads `RUN_DIR/transitions.log` (a torn tail is left out, as a restart would).
+/// Reads `RUN_DIR/transitions.log`, or the log file itself when `run_dir` is a file (a
+/// torn tail is left out, as a restart would).
 pub fn read_records(run_dir: &Path) -> Result<Vec<LogRecord>, LogError> {
-    Ok(log::read(&run_dir.join("transitions.log"))?.records)
+    let file = if run_dir.is_file() {
+        run_dir.to_path_buf()
+    } else {
+        run_dir.join(log::LOG_FILE)
+    };
+    Ok(log::read(&file)?.records)
 }
 
 #[cfg(test)]

@@ -47,6 +47,9 @@ pub enum LearnerError {
         #[source]
         source: ModelError,
     },
+    /// The prior data (model reuse) could not be used.
+    #[error("prior data {path}: {why}")]
+    Prior { path: String, why: String },
     /// A directory could not be created.
     #[error("creating {path}: {source}")]
     Dir {
@@ -114,6 +117,59 @@ struct Stage {
     last_report: Option<TrainReport>,
     last_episode: u64,
     last_time: f64,
+    /// Samples of an earlier run (`prior` in the config) that come before this run's
+    /// own; model versions count this run's samples only.
+    prior: usize,
+}
+
+impl Stage {
+    /// Samples of this run in the model (its version); the prior ones not counted.
+    fn own_samples(&self) -> usize {
+        self.model.num_samples().saturating_sub(self.prior)
+    }
+}
+
+/// The prior records (model reuse) of the configured stages, in their log's order;
+/// empty without a `prior` key. The file is only read.
+fn read_prior(config: &LearnerConfig, spec: &ChainSpec) -> Result<Vec<LogRecord>, LearnerError> {
+    let Some(p) = &config.prior else {
+        return Ok(Vec::new());
+    };
+    let path = p.log_file();
+    let parsed = crate::log::read(&path)?;
+    if let Some(tail) = &parsed.tail {
+        tracing::warn!(
+            file = %path.display(),
+            bytes = tail.len,
+            "prior data ends in a torn record; its complete records are used"
+        );
+    }
+    let mut kept = Vec::new();
+    for (index, r) in parsed.records.into_iter().enumerate() {
+        if !p.stages.contains(&(r.stage as usize)) {
+            continue;
+        }
+        check_dims(
+            spec,
+            r.stage,
+            r.state.len(),
+            r.action.len(),
+            r.next_state.len(),
+        )
+        .map_err(|why| LearnerError::LogMismatch {
+            path: path.display().to_string(),
+            index,
+            why,
+        })?;
+        kept.push(r);
+    }
+    if kept.is_empty() {
+        return Err(LearnerError::Prior {
+            path: path.display().to_string(),
+            why: format!("it holds no transition of stages {:?}", p.stages),
+        });
+    }
+    Ok(kept)
 }
 
 /// How each stage was set up at start.
@@ -125,6 +181,8 @@ pub struct Startup {
     pub episodes: usize,
     /// Per stage: samples in the log and what its checkpoint was good for.
     pub stages: Vec<(usize, CheckpointUse)>,
+    /// Per stage: samples of an earlier run it learns from first (model reuse).
+    pub prior: Vec<usize>,
     /// Samples that must be (re)trained before the models are current.
     pub to_train: usize,
     /// Bytes of a torn tail that was cut off, and where they were saved.
@@ -184,6 +242,7 @@ impl Learner {
                 why,
             })?;
         }
+        let prior = read_prior(&config, &spec)?;
         let headers: Vec<_> = records.iter().map(LogRecord::header).collect();
         let mut tracker = AckTracker::from_stored(headers.iter());
         let (rejections, refused, torn) = RejectionJournal::open(run_dir)?;
@@ -200,10 +259,18 @@ impl Learner {
         let mut stages = Vec::with_capacity(spec.stages.len());
         let mut uses = Vec::with_capacity(spec.stages.len());
         let mut have = Vec::with_capacity(spec.stages.len());
+        let mut prior_counts = Vec::with_capacity(spec.stages.len());
         for n in 0..spec.stages.len() {
             let dims = model_dims(&spec, n);
             let logged: Vec<&LogRecord> =
                 records.iter().filter(|r| r.stage as usize == n).collect();
+            // What the model learns, in order: the earlier run's samples, then this run's.
+            let history: Vec<&LogRecord> = prior
+                .iter()
+                .filter(|r| r.stage as usize == n)
+                .chain(logged.iter().copied())
+                .collect();
+            let prior_n = history.len() - logged.len();
             let path = checkpoint_path(&models_dir, n);
             let (model, used) = match std::fs::read(&path) {
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -215,7 +282,7 @@ impl Learner {
                         why: format!("cannot read it: {e}"),
                     },
                 ),
-                Ok(bytes) => judge_checkpoint(&bytes, &config, n, dims, &logged),
+                Ok(bytes) => judge_checkpoint(&bytes, &config, n, dims, &history),
             };
             if let CheckpointUse::Rejected { why } = &used {
                 tracing::warn!(
@@ -235,7 +302,7 @@ impl Learner {
             have.push(model.num_samples());
             let last = logged.last();
             stages.push(Stage {
-                stale: model.num_samples() < logged.len(),
+                stale: model.num_samples() < history.len(),
                 model,
                 dims,
                 checkpoint: path,
@@ -243,13 +310,15 @@ impl Learner {
                 last_report: None,
                 last_episode: last.map_or(0, |r| r.episode),
                 last_time: last.map_or(0.0, |r| r.sim_time),
+                prior: prior_n,
             });
             uses.push((logged.len(), used));
+            prior_counts.push(prior_n);
         }
-        // Queue what each model lacks, in log order.
+        // Queue what each model lacks: the prior samples first, then the log in order.
         let mut seen = vec![0usize; spec.stages.len()];
         let mut pending = VecDeque::new();
-        for r in &records {
+        for r in prior.iter().chain(&records) {
             let n = r.stage as usize;
             if seen[n] >= have[n] {
                 pending.push_back(r.clone());
@@ -265,6 +334,7 @@ impl Learner {
             records: records.len(),
             episodes: episodes.len(),
             stages: uses,
+            prior: prior_counts,
             to_train: pending.len(),
             cut: opened.cut.map(|(t, p)| (t.len, p)),
         };
@@ -410,7 +480,7 @@ impl Learner {
             .map_err(|e| LearnerError::Model { stage, source: e })?;
         Ok(Some(Trained {
             stage,
-            version: s.model.num_samples() as u64,
+            version: s.own_samples() as u64,
             report: s.last_report.unwrap_or_default(),
             bytes,
             kind: s.model.kind_code(),
@@ -447,8 +517,13 @@ impl Learner {
         let start = Instant::now();
         let result = stage.model.learn(&refs);
         let train_time = start.elapsed();
-        stage.last_episode = last.episode;
-        stage.last_time = last.sim_time;
+        // Episode and time of the newest sample of this run (an earlier run's say nothing
+        // about this one).
+        let own = stage.own_samples() > 0;
+        if own {
+            stage.last_episode = last.episode;
+            stage.last_time = last.sim_time;
+        }
         stage.stale = true;
         let report = match result {
             Ok(r) => r,
@@ -476,15 +551,15 @@ impl Learner {
         }
         let trained = Trained {
             stage: n,
-            version: stage.model.num_samples() as u64,
+            version: stage.own_samples() as u64,
             report,
             bytes,
             kind: stage.model.kind_code(),
             dims: stage.dims,
-            episode: last.episode,
-            sim_time: last.sim_time,
+            episode: stage.last_episode,
+            sim_time: stage.last_time,
             train_time,
-            episode_done: n + 1 == self.spec.stages.len(),
+            episode_done: own && n + 1 == self.spec.stages.len(),
         };
         Ok(Some(trained))
     }
@@ -811,5 +886,116 @@ mod tests {
         );
         l.flush_checkpoints().expect("flush");
         assert!(s.0.join("models/stage-0.model").exists());
+    }
+
+    #[test]
+    fn prior_data_is_learned_first_bit_for_bit_and_left_out_of_the_versions() {
+        let donor = Scratch::new("prior-donor");
+        let (mut d, _) = Learner::open(&donor.0, tiny()).expect("open donor");
+        feed(&mut d, 0..24); // 6 episodes of 4 stages
+        let donor_stage2 = d.model(2).expect("stage").to_bytes().expect("bytes");
+        drop(d);
+        let donor_log = std::fs::read(donor.0.join(crate::log::LOG_FILE)).expect("log");
+
+        let run = Scratch::new("prior-run");
+        let config = LearnerConfig {
+            prior: Some(crate::config::PriorData {
+                log: donor.0.clone(),
+                stages: vec![2, 3],
+            }),
+            ..tiny()
+        };
+        let (mut l, st) = Learner::open(&run.0, config.clone()).expect("open");
+        assert_eq!((st.prior.clone(), st.to_train), (vec![0, 0, 6, 6], 12));
+        let mut updates = Vec::new();
+        while let Some(t) = l.train_next().expect("train") {
+            updates.push((t.stage, t.version, t.episode, t.episode_done));
+        }
+        assert_eq!(updates.len(), 12);
+        assert!(
+            updates
+                .iter()
+                .all(|&(n, v, e, done)| n >= 2 && v == 0 && e == 0 && !done),
+            "prior samples are no samples of this run: {updates:?}"
+        );
+        assert_eq!(l.samples(), vec![0, 0, 6, 6]);
+        // The same samples in the same order with the same seed: the donor's model.
+        assert_eq!(
+            l.model(2).expect("stage").to_bytes().expect("b"),
+            donor_stage2
+        );
+        assert!(l.current(0).expect("current").is_none());
+        assert_eq!(l.current(2).expect("current").map(|t| t.version), Some(0));
+
+        feed(&mut l, 0..8); // this run's first 2 episodes
+        assert_eq!(l.samples(), vec![2, 2, 8, 8]);
+        let v: Vec<_> = (0..4)
+            .map(|n| {
+                l.current(n)
+                    .expect("current")
+                    .map(|t| (t.version, t.episode))
+            })
+            .collect();
+        assert_eq!(
+            v,
+            vec![Some((2, 1)); 4],
+            "versions count this run's samples"
+        );
+        let before = bytes_of(&l);
+        drop(l);
+
+        // A restart reads the prior again and takes the checkpoints as current.
+        let (l, st) = Learner::open(&run.0, config.clone()).expect("reopen");
+        assert_eq!(st.to_train, 0);
+        assert!(matches!(
+            st.stages[2].1,
+            CheckpointUse::Current { samples: 8 }
+        ));
+        assert_eq!(bytes_of(&l), before);
+        drop(l);
+        // Without the prior those checkpoints hold samples the run never logged.
+        let (_, st) = Learner::open(&run.0, tiny()).expect("reopen without prior");
+        assert_rejected(&st.stages[2], "holds 8 samples");
+        assert_eq!(
+            std::fs::read(donor.0.join(crate::log::LOG_FILE)).expect("log"),
+            donor_log,
+            "the donor's log is only read"
+        );
+    }
+
+    #[test]
+    fn unusable_prior_data_is_refused_naming_the_problem() {
+        let donor = Scratch::new("prior-bad");
+        let (mut d, _) = Learner::open(&donor.0, tiny()).expect("open donor");
+        feed(&mut d, 0..2); // stages 0 and 1 only
+        drop(d);
+        let with = |log: PathBuf, stages: Vec<usize>| LearnerConfig {
+            prior: Some(crate::config::PriorData { log, stages }),
+            ..tiny()
+        };
+        let run = Scratch::new("prior-bad-run");
+        let cases = [
+            (
+                with(donor.0.clone(), vec![3]),
+                "no transition of stages [3]",
+            ),
+            (with(donor.0.clone(), vec![4]), "stage 4 does not exist"),
+            (with(donor.0.clone(), vec![]), "prior.stages is empty"),
+            (with(donor.0.clone(), vec![1, 1]), "twice"),
+            (
+                with(donor.0.join("nothing.log"), vec![1]),
+                "no transition log",
+            ),
+        ];
+        for (config, needle) in cases {
+            let err = Learner::open(&run.0, config.clone())
+                .expect_err(needle)
+                .to_string();
+            assert!(err.contains(needle), "{:?} gave {err}", config.prior);
+        }
+        // A log file given directly works as well as its directory.
+        let file = with(donor.0.join(crate::log::LOG_FILE), vec![0]);
+        let (_, st) = Learner::open(&run.0, file).expect("a log file");
+        assert_eq!(st.prior, vec![1, 0, 0, 0]);
     }
 }

@@ -64,8 +64,8 @@ pub struct Cli {
     /// models in RUN_DIR/replay-models). With --export: the CSV file (default stdout).
     #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
     pub out: Option<PathBuf>,
-    /// Write RUN_DIR's transitions as CSV (episode, stage, source, seq, sim_time, x…,
-    /// a…, y…) to --out or stdout, and exit.
+    /// Write RUN_DIR's transitions (or those of a transitions.log file) as CSV
+    /// (episode, stage, source, seq, sim_time, x…, a…, y…) to --out or stdout, and exit.
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["run_dir", "replay"])]
     pub export: Option<PathBuf>,
     /// Replay only the transitions of the first N episodes: the models as the planner had

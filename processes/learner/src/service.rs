@@ -150,6 +150,14 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
         }
     );
     tracing::info!(model = %described, feature_set = %learner.config().feature_set, "learner settings");
+    if let Some(p) = &learner.config().prior {
+        tracing::info!(
+            file = %p.log_file().display(),
+            samples = ?startup.prior,
+            "stages {:?} learn first from an earlier run's transitions",
+            p.stages
+        );
+    }
     let bus = Bus::from_env("learner").context("joining the bus")?;
     // Listener and ports first, then announce (the subscriber announces itself).
     let mut ports = Ports {
