@@ -116,6 +116,11 @@ pub struct SceneConfig {
     /// (default 2): a guarded move, as a robot's collision detection would. While the
     /// cup tips, a contact above it lifts the pouring point until the cup is free.
     pub guard_force: f64,
+    /// Finger centre height above the source cup's bottom at grasp ratio 0 and at 1, m
+    /// (default [0.012, 0.086]: from the bottom to a finger standing above the rim).
+    /// Another gripper, finger length or mounting maps the grasp action elsewhere;
+    /// the fingers must reach the cup (0.012 ≤ lo < hi ≤ 0.09).
+    pub grasp_range: [f64; 2],
 }
 
 impl Default for SceneConfig {
@@ -139,6 +144,7 @@ impl Default for SceneConfig {
             rotate_back_speed: 4.0,
             max_tilt_deg: 150.0,
             guard_force: 2.0,
+            grasp_range: crate::scene::Geometry::default().grasp_range,
         }
     }
 }
@@ -349,6 +355,13 @@ impl SimConfig {
         if s.grip_damping < 0.0 || s.particle_friction < 0.0 || s.particle_restitution < 0.0 {
             return bad("scene: damping, friction and restitution must be >= 0".into());
         }
+        let [lo, hi] = s.grasp_range;
+        if !((0.012..0.09).contains(&lo) && lo < hi && hi <= 0.09) {
+            return bad(format!(
+                "scene.grasp_range = [{lo}, {hi}] (0.012 <= lo < hi <= 0.09 m: the fingers \
+                 must grasp the 8 cm cup)"
+            ));
+        }
         Ok(())
     }
 }
@@ -369,6 +382,14 @@ mod tests {
         assert_eq!(c.particles, 1000);
         assert!((c.particle_radius() - 0.0025198).abs() < 1e-6);
         assert!(SimConfig::from_toml("target = 2.0").is_err());
+        let c = SimConfig::from_toml("[scene]\ngrasp_range = [0.03, 0.07]").unwrap();
+        assert_eq!(c.scene.grasp_range, [0.03, 0.07]);
+        for bad in ["[0.07, 0.03]", "[0.0, 0.05]", "[0.03, 0.2]"] {
+            let err = SimConfig::from_toml(&format!("[scene]\ngrasp_range = {bad}"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("grasp_range"), "{bad}: {err}");
+        }
     }
 
     #[test]

@@ -233,7 +233,10 @@ impl Scene {
     /// Builds the scene with the receiver centre at `(rx, ry)` and the spheres in a
     /// lattice (seeded jitter) inside the source cup.
     pub fn new(cfg: &SimConfig, rx: f64, ry: f64, seed: u64) -> Result<Self, SceneError> {
-        let geom = Geometry::default();
+        let geom = Geometry {
+            grasp_range: cfg.scene.grasp_range,
+            ..Geometry::default()
+        };
         let r = cfg.particle_radius();
         let mut world = PhysicsWorld::new();
         world.gravity = Vec3::new(0.0, 0.0, -9.81);
