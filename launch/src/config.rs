@@ -20,6 +20,8 @@
 //! [simulator]            # the simulator's own config keys (see its --help)
 //! particles = 100
 //! [learner]              # the learner's own config keys
+//! prior = { log = "runs/earlier/transitions.log", stages = [2, 3] }
+//!                        # model reuse (a path relative to this file)
 //! [planner]              # the planner's own config keys
 //! ```
 //!
@@ -95,6 +97,35 @@ fn bounds_table(b: &tasklevel_task::ActionBounds) -> toml::Value {
         ("pour_x".to_string(), pair(b.pour_x)),
         ("pour_z".to_string(), pair(b.pour_z)),
     ]))
+}
+
+/// Keys of process tables that hold a path, as (process, key path). A relative path is
+/// relative to the file that sets it, whatever the working directory of the process.
+const PATH_KEYS: &[(&str, &[&str])] = &[("learner", &["prior", "log"])];
+
+/// Makes the relative paths of `process`'s table (see [`PATH_KEYS`]) absolute against
+/// `dir`, the directory of the file the table was written in.
+pub fn absolutize_paths(process: &str, table: &mut toml::Table, dir: &Path) -> Result<()> {
+    for (_, keys) in PATH_KEYS.iter().filter(|(p, _)| *p == process) {
+        let Some((last, parents)) = keys.split_last() else {
+            continue;
+        };
+        let mut t = &mut *table;
+        for k in parents {
+            match t.get_mut(*k) {
+                Some(toml::Value::Table(inner)) => t = inner,
+                _ => return Ok(()),
+            }
+        }
+        if let Some(toml::Value::String(path)) = t.get_mut(*last)
+            && Path::new(path.as_str()).is_relative()
+        {
+            let joined = std::path::absolute(dir.join(path.as_str()))
+                .with_context(|| format!("[{process}] {}: resolving {path:?}", keys.join(".")))?;
+            *path = joined.display().to_string();
+        }
+    }
+    Ok(())
 }
 
 /// Which run-level keys go to which process.
@@ -286,11 +317,17 @@ impl LaunchFile {
             .collect()
     }
 
-    /// Reads and parses the file at `path`.
+    /// Reads and parses the file at `path`; relative paths in its process tables become
+    /// relative to its directory.
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading launch file {}", path.display()))?;
-        Self::parse(&text, &path.display().to_string())
+        let mut file = Self::parse(&text, &path.display().to_string())?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        for (process, table) in &mut file.raw {
+            absolutize_paths(process, table, dir).with_context(|| format!("{}", path.display()))?;
+        }
+        Ok(file)
     }
 
     /// The episode source (simulator or bridge).
@@ -378,5 +415,31 @@ mod tests {
             let err = format!("{:#}", LaunchFile::parse(text, "f.toml").expect_err(text));
             assert!(err.contains(needle), "{text:?} gave {err}");
         }
+    }
+
+    #[test]
+    fn relative_paths_in_process_tables_are_relative_to_the_launch_file() -> Result<()> {
+        let dir = std::env::temp_dir().join(format!("tl-launch-paths-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let file = dir.join("reuse.toml");
+        std::fs::write(
+            &file,
+            "[learner]\nprior = { log = \"data/old.log\", stages = [3] }\n",
+        )?;
+        let f = LaunchFile::load(&file)?;
+        let got = f.raw["learner"]["prior"]["log"].as_str().map(PathBuf::from);
+        std::fs::remove_dir_all(&dir)?;
+        assert_eq!(got, Some(std::path::absolute(dir.join("data/old.log"))?));
+        let mut t: toml::Table = toml::from_str("prior = { log = \"/abs/x.log\" }")?;
+        absolutize_paths("learner", &mut t, Path::new("/elsewhere"))?;
+        assert_eq!(t["prior"]["log"].as_str(), Some("/abs/x.log"));
+        let mut other: toml::Table = toml::from_str("prior = { log = \"x.log\" }")?;
+        absolutize_paths("planner", &mut other, Path::new("/elsewhere"))?;
+        assert_eq!(
+            other["prior"]["log"].as_str(),
+            Some("x.log"),
+            "no path key there"
+        );
+        Ok(())
     }
 }

@@ -28,7 +28,7 @@
 //! Tables merge key by key (nested tables recursively), the config's keys over the
 //! study-wide ones over the base file's. `seed` and `episodes` belong to `[study]`.
 
-use crate::config::{KNOWN_PROCESSES, LaunchFile};
+use crate::config::{KNOWN_PROCESSES, LaunchFile, absolutize_paths};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -215,11 +215,19 @@ impl Study {
                     .join(", ")
             );
         }
-        let specs = configs
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let mut common = common;
+        let mut specs = configs
             .into_iter()
             .enumerate()
             .map(|(i, v)| config_spec(v, i, &origin))
             .collect::<Result<Vec<_>>>()?;
+        // Paths a study file sets are relative to it, the base's to the base.
+        for o in std::iter::once(&mut common).chain(specs.iter_mut().map(|s| &mut s.overrides)) {
+            for (process, table) in o.iter_mut() {
+                absolutize_paths(process, table, dir).with_context(|| origin.clone())?;
+            }
+        }
         let mut names = BTreeSet::new();
         for s in &specs {
             if !names.insert(s.name.as_str()) {
@@ -243,7 +251,6 @@ impl Study {
         }
         check_settings(&settings, &origin)?;
 
-        let dir = path.parent().unwrap_or(Path::new("."));
         let base_path = dir.join(&settings.base);
         let base_text = std::fs::read_to_string(&base_path).with_context(|| {
             format!(
@@ -257,8 +264,14 @@ impl Study {
             .canonicalize()
             .with_context(|| format!("{}", base_path.display()))?;
         let episodes = *settings.episodes.get_or_insert(base.run.episodes);
-        let base_table: toml::Table =
+        let mut base_table: toml::Table =
             toml::from_str(&base_text).with_context(|| format!("{base_origin}: not valid TOML"))?;
+        let base_dir = base_path.parent().unwrap_or(Path::new("."));
+        for (process, value) in base_table.iter_mut() {
+            if let toml::Value::Table(t) = value {
+                absolutize_paths(process, t, base_dir).with_context(|| base_origin.clone())?;
+            }
+        }
 
         let configs = specs
             .into_iter()
