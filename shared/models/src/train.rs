@@ -268,8 +268,8 @@ pub struct LossMaf {
 
 impl LossMaf {
     /// An average that has seen nothing; `alpha` is the weight of each new value, in
-    /// (0, 1], and `init_sd` the standard deviation reported before the first value and
-    /// added to the first value's spread.
+    /// (0, 1], and `init_sd` the spread it starts from: the standard deviation reported
+    /// before and right after the first value.
     pub fn new(alpha: f64, init_sd: f64) -> Self {
         Self {
             alpha,
@@ -298,8 +298,8 @@ impl LossMaf {
         self.mean.unwrap_or(f64::NAN)
     }
 
-    /// The moving standard deviation, √(E[v²] − E[v]²) (`init_sd` before the first
-    /// value); the stopping rule compares it with `stop_stddev`.
+    /// The moving standard deviation, `√(E[v²] − E[v]²)` (`init_sd` until a second
+    /// value arrives); the stopping rule compares it with `stop_stddev`.
     pub fn stddev(&self) -> f64 {
         match self.mean {
             None => self.init_sd,

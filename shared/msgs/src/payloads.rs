@@ -162,7 +162,8 @@ pub struct PlanRequest {
 pub struct PlannerStats {
     /// Starting points of the optimisation (warm + random), or candidates of a search.
     pub starts: u32,
-    /// Optimisation iterations after the initial evaluation (0 for a search).
+    /// Optimisation iterations after the initial evaluation (0 for the grid and random
+    /// searches).
     pub iterations: u32,
     /// Candidate plans evaluated through the chain, all passes counted.
     pub evaluations: u64,
@@ -207,7 +208,8 @@ pub struct PlanResponse {
     pub reserved: [u8; 6],
     /// Model version (samples included) used per stage, 0 when none.
     pub model_versions: [u64; MAX_STAGES],
-    /// What the optimisation did (all zero for an exploratory answer).
+    /// What the planner did (the optimisation's counts and time are 0 for an exploratory
+    /// answer).
     pub stats: PlannerStats,
 }
 
