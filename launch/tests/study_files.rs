@@ -236,7 +236,11 @@ fn every_shipped_study_resolves() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies");
     let mut names: Vec<String> = std::fs::read_dir(&dir)
         .expect("launch/studies")
-        .filter_map(|e| e.ok()?.path().file_stem()?.to_str().map(String::from))
+        .filter_map(|e| {
+            let p = e.ok()?.path();
+            (p.extension()? == "toml").then_some(())?;
+            p.file_stem()?.to_str().map(String::from)
+        })
         .collect();
     names.sort();
     assert!(names.len() >= 8, "{names:?}");
@@ -282,5 +286,38 @@ fn the_reward_change_study_switches_at_40_and_measures_the_10_after() {
             .first()
             .map(|c| (c.from_episode, c.target));
         assert_eq!(change, then.map(|t| (40, t)), "{name}");
+    }
+}
+
+#[test]
+fn the_model_reuse_study_starts_the_flow_stages_from_the_shipped_run() {
+    let s = shipped("model-reuse");
+    let names: Vec<&str> = s.configs.iter().map(|c| c.spec.name.as_str()).collect();
+    assert_eq!(names, ["scratch", "reuse-amounts", "reuse-flow"]);
+    for c in &names {
+        let scene = table(&s, c, "simulator")["scene"]
+            .as_table()
+            .expect("scene");
+        let range: Vec<f64> = scene["grasp_range"]
+            .as_array()
+            .expect("grasp_range")
+            .iter()
+            .filter_map(toml::Value::as_float)
+            .collect();
+        assert_eq!(range, [0.03, 0.07], "{c}: the other gripper");
+    }
+    assert!(!table(&s, "scratch", "learner").contains_key("prior"));
+    for (c, want) in [("reuse-amounts", vec![3]), ("reuse-flow", vec![2, 3])] {
+        let prior = table(&s, c, "learner")["prior"].as_table().expect("prior");
+        let log = Path::new(prior["log"].as_str().expect("log"));
+        assert!(log.is_absolute() && log.is_file(), "{}", log.display());
+        assert!(log.ends_with("launch/studies/data/default-seed1.transitions.log"));
+        let stages: Vec<i64> = prior["stages"]
+            .as_array()
+            .expect("stages")
+            .iter()
+            .filter_map(toml::Value::as_integer)
+            .collect();
+        assert_eq!(stages, want, "{c}");
     }
 }
