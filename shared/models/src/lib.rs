@@ -138,9 +138,9 @@ impl GaussianBatch {
 /// Predicted output distributions of a batch.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PredictionBatch {
-    /// `out × n`, E[y_i] per column.
+    /// `out × n`, `E[y_i]` per column.
     pub mean: DMatrix<f64>,
-    /// `n` matrices of `out × out`, Cov[y_i].
+    /// `n` matrices of `out × out`, `Cov[y_i]`.
     pub cov: Vec<DMatrix<f64>>,
 }
 
@@ -213,7 +213,7 @@ pub trait StochasticModel: Send + Sync {
     /// Whether the model is trained enough to be used for planning.
     fn is_predictable(&self) -> bool;
 
-    /// Predicts E[y] and Cov[y] for each input of the batch.
+    /// Predicts `E[y]` and `Cov[y]` for each input of the batch.
     fn predict(&self, inputs: &GaussianBatch) -> Result<PredictionBatch, ModelError>;
 
     /// Like [`predict`](Self::predict), and also records what
@@ -233,11 +233,11 @@ pub trait StochasticModel: Send + Sync {
     ) -> Result<DMatrix<f64>, ModelError>;
 
     /// Reverse-mode derivatives of the predicted moments w.r.t. the input moments, for
-    /// each column i of a scalar f with ∂f/∂E[yᵢ] = column i of `mean_grad` (`out × n`)
-    /// and ∂f/∂Cov[yᵢ] = `cov_grad[i]` (`out × out`; `None`: f does not depend on the
+    /// each column i of a scalar f with `∂f/∂E[yᵢ]` = column i of `mean_grad` (`out × n`)
+    /// and `∂f/∂Cov[yᵢ]` = `cov_grad[i]` (`out × out`; `None`: f does not depend on the
     /// covariances): ∂f/∂μᵢ (`in × n`) and ∂f/∂Σᵢ (symmetric `in × in`, each entry its own
     /// variable; for diagonal input covariances the diagonal is ∂f/∂varianceᵢ). What the
-    /// planner needs for exact gradients of E[R] through predicted covariances. Models
+    /// planner needs for exact gradients of `E[R]` through predicted covariances. Models
     /// without it answer [`ModelError::Unsupported`].
     fn vjp_moments(
         &self,
@@ -251,7 +251,7 @@ pub trait StochasticModel: Send + Sync {
         ))
     }
 
-    /// Convenience for one input: E[y] and Cov[y] for N(mean, cov) (`cov`: `None` for a
+    /// Convenience for one input: `E[y]` and `Cov[y]` for N(mean, cov) (`cov`: `None` for a
     /// deterministic input, else the full `d × d` covariance).
     fn predict_one(
         &self,

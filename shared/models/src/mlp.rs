@@ -51,7 +51,7 @@ pub struct Mlp {
 /// How the variance path enters the gradient.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum GradientMode {
-    /// Exact gradient of E[y] through the mean and variance paths.
+    /// Exact gradient of `E[y]` through the mean and variance paths.
     #[default]
     Exact,
     /// The original code's gradient: mean path only, Wᵀ·diag(Φ)·…
@@ -76,7 +76,7 @@ pub struct PropTape {
 /// Result of a moment propagation.
 #[derive(Debug, Clone)]
 pub struct Propagated {
-    /// E[y], `out × n`.
+    /// `E[y]`, `out × n`.
     pub mean: DMatrix<f64>,
     /// Variances of the last hidden layer, `h × n` (`None` for deterministic inputs).
     pub last_var: Option<DMatrix<f64>>,
@@ -738,7 +738,7 @@ impl Mlp {
         }
     }
 
-    /// gᵢᵀ ∂E[yᵢ]/∂μᵢ for each column, following a tape of [`propagate`](Self::propagate).
+    /// `gᵢᵀ ∂E[yᵢ]/∂μᵢ` for each column, following a tape of [`propagate`](Self::propagate).
     pub fn vjp(&self, tape: &PropTape, g: &DMatrix<f64>) -> DMatrix<f64> {
         self.diag_backward(tape, g, None).0
     }

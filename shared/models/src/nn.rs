@@ -53,7 +53,7 @@ pub struct NnConfig {
     /// barely varies in the data is not blown up, so an unusual value of it at query
     /// time does not become a huge normalised input.
     pub std_floor: f64,
-    /// Gradient of E[y] in the diagonal mode: exact or the original's mean path only (the
+    /// Gradient of `E[y]` in the diagonal mode: exact or the original's mean path only (the
     /// other modes' gradients are exact).
     pub gradient: GradientMode,
     /// Fast (vectorised, erfc ~1e-7) or precise (libm) special functions.

@@ -105,7 +105,7 @@ fn flush(x: f64) -> f64 {
     if x.abs() < STATE_FLUSH { 0.0 } else { x }
 }
 
-/// AdaDelta update of one tensor (s1: E[g²], s2: E[Δx²]). With AVX-512 the square roots
+/// AdaDelta update of one tensor (s1: `E[g²]`, s2: `E[Δx²]`). With AVX-512 the square roots
 /// use `vrsqrt14pd` plus one Newton step (relative error < 1e-8), else exact.
 pub fn adadelta(p: &mut [f64], g: &[f64], s1: &mut [f64], s2: &mut [f64], rho: f64, eps: f64) {
     let n = p.len().min(g.len()).min(s1.len()).min(s2.len());

@@ -93,17 +93,17 @@ pub fn fast_norm_cdf(a: f64) -> f64 {
 /// Moments of r = ReLU(p), p ~ N(m, v), and their partial derivatives.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReluMoments {
-    /// E[r].
+    /// `E[r]`.
     pub mean: f64,
-    /// Var[r].
+    /// `Var[r]`.
     pub var: f64,
-    /// ∂E[r]/∂m = Φ(α).
+    /// `∂E[r]/∂m = Φ(α)`.
     pub dmean_dm: f64,
-    /// ∂E[r]/∂v = φ(α)/(2s) (0 when v = 0: then v cannot move with the mean).
+    /// `∂E[r]/∂v = φ(α)/(2s)` (0 when v = 0: then v cannot move with the mean).
     pub dmean_dv: f64,
-    /// ∂Var[r]/∂m = 2·E[r]·(1 − Φ).
+    /// `∂Var[r]/∂m = 2·E[r]·(1 − Φ)`.
     pub dvar_dm: f64,
-    /// ∂Var[r]/∂v = Φ − E[r]·φ/s.
+    /// `∂Var[r]/∂v = Φ − E[r]·φ/s`.
     pub dvar_dv: f64,
 }
 

@@ -27,7 +27,7 @@ pub enum PropagationMode {
     /// covariance at any input variance (README, "Propagation modes").
     #[default]
     Diagonal,
-    /// First order at the mean: E[y] = F(μ), Cov[y] = J Σ Jᵀ with J = ∂F/∂x at μ. Exact as
+    /// First order at the mean: `E[y] = F(μ)`, `Cov[y] = J Σ Jᵀ` with J = ∂F/∂x at μ. Exact as
     /// Σ → 0; ignores curvature (the ReLU kinks the input distribution straddles). Its
     /// covariance is piecewise constant in μ (a ReLU net is piecewise linear).
     Linearized,
@@ -71,7 +71,7 @@ pub enum ErrorTerm {
     /// diag(ΔF(μ)²): the error net at the input mean (the paper).
     #[default]
     AtMean,
-    /// diag(E[ΔF(x)²]) = E[ΔF]² + Var[ΔF] per output, x ~ N(μ, Σ), with the error net
+    /// `diag(E[ΔF(x)²]) = E[ΔF]² + Var[ΔF]` per output, x ~ N(μ, Σ), with the error net
     /// propagated in the same mode as the mean net (costs as much again).
     Expected,
 }
