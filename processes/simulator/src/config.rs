@@ -1,7 +1,8 @@
 //! Simulator configuration: a TOML file (serde, `deny_unknown_fields`) whose every key
 //! has a documented default; the CLI overrides single keys.
 //!
-//! `simulator print-config` writes the defaults as TOML; `simulator.example.toml` in the
+//! `simulator print-config` writes the defaults as TOML, `simulator --print-config` the
+//! configuration with `--config` and the flags applied; `simulator.example.toml` in the
 //! crate lists every key.
 
 use serde::{Deserialize, Serialize};

@@ -12,6 +12,8 @@
 //! fixed actions); bus mode (the default, [`bus_mode`]) plugs a bus client into the
 //! same episode runner: plans from the planner, transitions to the learner.
 
+#![warn(missing_docs)]
+
 pub mod bus_mode;
 pub mod config;
 pub mod episode;
@@ -112,6 +114,10 @@ pub struct RunArgs {
     /// Standalone mode: built-in action source, no bus.
     #[arg(long)]
     pub standalone: bool,
+    /// Print the configuration (defaults, then the --config file, then the flags) as
+    /// TOML and exit. The `print-config` subcommand prints the defaults only.
+    #[arg(long)]
+    pub print_config: bool,
     /// TOML config file (keys: see `simulator print-config`).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -124,10 +130,10 @@ pub struct RunArgs {
     /// Time step, s.
     #[arg(long)]
     pub dt: Option<f64>,
-    /// rapier length_unit.
+    /// rapier's `length_unit` (its tolerances scale with it): about the objects' size, m.
     #[arg(long)]
     pub length_unit: Option<f64>,
-    /// Target amount (fraction).
+    /// Target amount a_trg, fraction of the material.
     #[arg(long)]
     pub target: Option<f64>,
     /// Receiver x range "lo,hi", m.
@@ -136,13 +142,13 @@ pub struct RunArgs {
     /// Receiver y range "lo,hi", m.
     #[arg(long, value_parser = parse_range)]
     pub receiver_y: Option<[f64; 2]>,
-    /// Spill limit (fraction).
+    /// Flow control stops once this fraction of the material is spilled.
     #[arg(long)]
     pub spill_limit: Option<f64>,
-    /// Flow control timeout, s.
+    /// Flow control timeout, simulated s.
     #[arg(long)]
     pub timeout: Option<f64>,
-    /// Run seed.
+    /// Run seed; episode k uses seed + k.
     #[arg(long)]
     pub seed: Option<u64>,
     /// State features: compact or redundant.
@@ -348,6 +354,10 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     tasklevel_process::init_logging(cli.run.quiet);
+    if cli.run.print_config {
+        print!("{}", cli.run.config()?.to_toml());
+        return Ok(());
+    }
     match cli.command {
         Some(Command::PrintConfig) => {
             print!("{}", SimConfig::default().to_toml());
@@ -386,5 +396,22 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 None => bus_mode::run_on_bus(&cfg, opts),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn print_config_flag_applies_the_flags() -> anyhow::Result<()> {
+        let cli = Cli::try_parse_from(["simulator", "--print-config", "--particles", "50"])?;
+        assert!(cli.run.print_config && cli.command.is_none());
+        let printed: SimConfig = toml::from_str(&cli.run.config()?.to_toml())?;
+        assert_eq!(printed.particles, 50);
+        let cli = Cli::try_parse_from(["simulator", "print-config"])?;
+        assert!(!cli.run.print_config);
+        assert!(matches!(cli.command, Some(Command::PrintConfig)));
+        Ok(())
     }
 }

@@ -30,11 +30,11 @@ pub struct SweepResult {
     pub poured: f64,
     /// Fraction spilled at the end.
     pub spilled: f64,
-    /// Fraction that left the source (x3[0]).
+    /// Fraction that left the source (`x3[0]`).
     pub left_source: f64,
-    /// Flow centre relative to the receiver centre (x3[1], x3[2]), m.
+    /// Flow centre relative to the receiver centre (`x3[1]`, `x3[2]`), m.
     pub flow_center: [f64; 2],
-    /// Flow spread (x3[3]), m.
+    /// Flow spread (`x3[3]`), m.
     pub flow_spread: f64,
     /// Collision magnitude of the move (contact time, from the raw observation), s.
     pub collision: f64,
