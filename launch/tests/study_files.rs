@@ -293,7 +293,16 @@ fn the_reward_change_study_switches_at_40_and_measures_the_10_after() {
 fn the_model_reuse_study_starts_the_flow_stages_from_the_shipped_run() {
     let s = shipped("model-reuse");
     let names: Vec<&str> = s.configs.iter().map(|c| c.spec.name.as_str()).collect();
-    assert_eq!(names, ["scratch", "reuse-amounts", "reuse-flow"]);
+    assert_eq!(
+        names,
+        [
+            "scratch",
+            "reuse-amounts",
+            "reuse-flow",
+            "reuse-amounts-broad",
+            "reuse-flow-broad"
+        ]
+    );
     for c in &names {
         let scene = table(&s, c, "simulator")["scene"]
             .as_table()
@@ -307,11 +316,20 @@ fn the_model_reuse_study_starts_the_flow_stages_from_the_shipped_run() {
         assert_eq!(range, [0.03, 0.07], "{c}: the other gripper");
     }
     assert!(!table(&s, "scratch", "learner").contains_key("prior"));
-    for (c, want) in [("reuse-amounts", vec![3]), ("reuse-flow", vec![2, 3])] {
+    for (c, want, data) in [
+        ("reuse-amounts", vec![3], "default-seed1"),
+        ("reuse-flow", vec![2, 3], "default-seed1"),
+        ("reuse-amounts-broad", vec![3], "random-seed1"),
+        ("reuse-flow-broad", vec![2, 3], "random-seed1"),
+    ] {
         let prior = table(&s, c, "learner")["prior"].as_table().expect("prior");
         let log = Path::new(prior["log"].as_str().expect("log"));
         assert!(log.is_absolute() && log.is_file(), "{}", log.display());
-        assert!(log.ends_with("launch/studies/data/default-seed1.transitions.log"));
+        assert!(
+            log.ends_with(format!("launch/studies/data/{data}.transitions.log")),
+            "{c}: {}",
+            log.display()
+        );
         let stages: Vec<i64> = prior["stages"]
             .as_array()
             .expect("stages")
