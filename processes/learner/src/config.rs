@@ -108,14 +108,18 @@ pub enum ConfigError {
     /// The file could not be read.
     #[error("reading {path}: {source}")]
     Io {
+        /// The config file.
         path: String,
+        /// Why reading failed.
         #[source]
         source: std::io::Error,
     },
     /// The file is not valid TOML for this schema.
     #[error("parsing {path}: {source}")]
     Parse {
+        /// The config file.
         path: String,
+        /// The TOML error (unknown key, wrong type, syntax), with its position.
         #[source]
         source: Box<toml::de::Error>,
     },

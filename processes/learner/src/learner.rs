@@ -36,24 +36,36 @@ pub enum LearnerError {
          written with another feature set?"
     )]
     LogMismatch {
+        /// The log file (the run's own or the prior data).
         path: String,
+        /// 0-based index of the record in the file.
         index: usize,
+        /// How it does not fit.
         why: DimError,
     },
     /// A model could not be built or encoded.
     #[error("stage {stage} model: {source}")]
     Model {
+        /// Stage index of the model.
         stage: usize,
+        /// What the model reported.
         #[source]
         source: ModelError,
     },
     /// The prior data (model reuse) could not be used.
     #[error("prior data {path}: {why}")]
-    Prior { path: String, why: String },
+    Prior {
+        /// The prior transition log.
+        path: String,
+        /// Why it is unusable (e.g. it holds no transition of the chosen stages).
+        why: String,
+    },
     /// A directory could not be created.
     #[error("creating {path}: {source}")]
     Dir {
+        /// The directory.
         path: String,
+        /// Why creating it failed.
         #[source]
         source: std::io::Error,
     },
@@ -68,39 +80,61 @@ pub enum Ingest {
     Duplicate,
     /// Does not fit the chain: not stored, recorded in the rejection journal, and
     /// acked as rejected (the sender drops it); a re-send of it is a duplicate.
-    Rejected { why: DimError },
+    Rejected {
+        /// How it does not fit.
+        why: DimError,
+    },
     /// Its source, episode and stage are stored already (under `stored_seq`): a re-run
     /// of an episode by a restarted sender. Not stored again; answered like a rejection.
-    Repeated { stored_seq: u64 },
+    Repeated {
+        /// Sequence number under which that stage of the episode was stored.
+        stored_seq: u64,
+    },
 }
 
-/// Counters since start.
+/// Counters since this learner was opened (not restored from the log).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Counters {
+    /// Transitions appended to the log ([`Ingest::Stored`]).
     pub stored: u64,
+    /// Of the stored ones, those that arrived ahead of a missing seq of their sender.
     pub gaps: u64,
+    /// Re-sends of transitions already settled, ignored ([`Ingest::Duplicate`]).
     pub duplicates: u64,
+    /// Transitions refused for not fitting the chain ([`Ingest::Rejected`]).
     pub rejected: u64,
+    /// Transitions refused because their episode's stage was stored already
+    /// ([`Ingest::Repeated`]).
     pub repeated: u64,
+    /// Retrains that succeeded.
     pub retrains: u64,
+    /// Retrains that failed (their model was not published).
     pub train_failures: u64,
+    /// Checkpoint files written.
     pub checkpoints: u64,
 }
 
 /// A finished retrain, ready to be published.
 #[derive(Debug, Clone)]
 pub struct Trained {
+    /// Stage index of the model.
     pub stage: usize,
     /// Samples the model holds (the model-update version).
     pub version: u64,
+    /// The training report of the retrain (of the last one, for
+    /// [`Learner::current`]).
     pub report: TrainReport,
     /// The model file bytes (as checkpointed).
     pub bytes: Vec<u8>,
+    /// The `MODEL_KIND_*` code of the model-update header.
     pub kind: u32,
+    /// Model input and output dimensions: (`dim x_n + dim a_n`, `dim x_{n+1}`).
     pub dims: (usize, usize),
-    /// Episode and time of the newest sample.
+    /// Episode of the newest sample of this run (prior data does not count; 0 when there is none).
     pub episode: u64,
+    /// Simulated time of the newest sample of this run, s.
     pub sim_time: f64,
+    /// Wall time the retrain took (zero for [`Learner::current`]).
     pub train_time: Duration,
     /// True when the newest sample was the last stage of its episode.
     pub episode_done: bool,

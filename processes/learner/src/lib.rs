@@ -12,6 +12,8 @@
 //! `learner --config FILE --run-dir DIR` serves on the bus of `TASKLEVEL_BUS_PREFIX`;
 //! `learner --replay RUN_DIR [--config FILE] [--out DIR]` works offline.
 
+#![warn(missing_docs)]
+
 pub mod config;
 pub mod export;
 pub mod learner;
@@ -75,7 +77,7 @@ pub struct Cli {
     /// Print the configuration (defaults, file and flags applied) as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
-    /// Override `seed`.
+    /// Override `seed` (the run seed).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Override `feature_set` (compact or redundant).
@@ -90,13 +92,13 @@ pub struct Cli {
     /// Override `error_targets` (in_sample, prequential or blend).
     #[arg(long, value_name = "MODE")]
     pub error_targets: Option<ErrorTargets>,
-    /// Override `hidden`, e.g. "64,64".
+    /// Override `hidden` (hidden layer sizes), e.g. "64,64".
     #[arg(long, value_delimiter = ',')]
     pub hidden: Option<Vec<usize>>,
-    /// Override `max_updates`.
+    /// Override `max_updates` (mini-batch updates per retrain).
     #[arg(long)]
     pub max_updates: Option<usize>,
-    /// Override `min_samples`.
+    /// Override `min_samples` (samples from which a model is trained).
     #[arg(long)]
     pub min_samples: Option<usize>,
     /// Only warnings and errors (RUST_LOG overrides).

@@ -111,14 +111,22 @@ pub enum LogError {
     /// A file operation failed.
     #[error("{op} {path}: {source}")]
     Io {
+        /// What was being done (e.g. `"reading"`, `"locking"`).
         op: &'static str,
+        /// The file.
         path: String,
+        /// Why it failed.
         #[source]
         source: std::io::Error,
     },
     /// The file does not start with a valid header.
     #[error("{path} is not a transition log of this version: {why}")]
-    BadHeader { path: String, why: String },
+    BadHeader {
+        /// The log file.
+        path: String,
+        /// What is wrong with the header (too short, magic, version).
+        why: String,
+    },
     /// A record in the middle of the file is damaged.
     #[error(
         "{path}: record {index} at byte offset {offset} is corrupt ({why}); {index} good \
@@ -127,14 +135,21 @@ pub enum LogError {
          to start"
     )]
     Corrupt {
+        /// The log file.
         path: String,
+        /// 0-based index of the damaged record (= the number of good ones before it).
         index: u64,
+        /// Byte offset of the damaged record in the file.
         offset: u64,
+        /// What is wrong with it (length, checksum, decoding).
         why: String,
     },
     /// Another process holds the log.
     #[error("{path} is locked by another learner (one learner per run directory)")]
-    Locked { path: String },
+    Locked {
+        /// The log file.
+        path: String,
+    },
     /// A text journal beside the log (the refusals) is unreadable or malformed.
     #[error(transparent)]
     Journal(#[from] tasklevel_process::journal::JournalError),

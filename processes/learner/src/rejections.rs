@@ -19,9 +19,13 @@ pub const REJECTED_FILE: &str = "rejected.log";
 /// One refused transition.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Rejection {
+    /// Sender id of its header.
     pub source: u32,
+    /// The sender's sequence number of it.
     pub seq: u64,
+    /// Episode it belongs to.
     pub episode: u64,
+    /// Stage (sub-process) index it claims.
     pub stage: u32,
     /// Why it was refused (one line).
     pub reason: String,

@@ -33,18 +33,27 @@ pub enum ReplayError {
         "record {index} of the log does not fit the configured chain ({why}); pass a \
          --config (or --feature-set) matching the run"
     )]
-    Mismatch { index: usize, why: DimError },
+    Mismatch {
+        /// 0-based index of the record among those replayed (after `--episodes`).
+        index: usize,
+        /// How it does not fit.
+        why: DimError,
+    },
     /// A model failed.
     #[error("stage {stage}: {source}")]
     Model {
+        /// Stage index of the model.
         stage: usize,
+        /// What the model reported.
         #[source]
         source: ModelError,
     },
     /// Writing results failed.
     #[error("writing {path}: {source}")]
     Write {
+        /// The file or directory being written.
         path: String,
+        /// Why writing failed.
         #[source]
         source: std::io::Error,
     },
@@ -53,10 +62,13 @@ pub enum ReplayError {
 /// Replay results of one stage.
 #[derive(Debug, Clone)]
 pub struct StageReplay {
+    /// Stage index.
     pub stage: usize,
+    /// Stage name (from the chain spec).
     pub name: String,
     /// Names of the output dimensions (x_{n+1}).
     pub outputs: Vec<String>,
+    /// Samples of the stage replayed (= retrains).
     pub samples: usize,
     /// Samples predicted prequentially.
     pub evaluated: usize,
@@ -71,14 +83,18 @@ pub struct StageReplay {
     pub preq_pred_sd: f64,
     /// How often the observed output fell within ±1σ / ±2σ of those predictions.
     pub preq_coverage: Coverage,
-    /// Final model's RMSE on its own training samples, per output dimension.
+    /// Final model's RMSE on its own training samples, per output dimension (NaN when
+    /// there are none or the model cannot predict).
     pub train_rmse: Vec<f64>,
+    /// The same over all output dimensions.
     pub train_rmse_all: f64,
     /// The last retrain's report.
     pub last_report: TrainReport,
-    /// Retrains done, their total time and mini-batch updates (both nets).
+    /// Retrains done.
     pub retrains: usize,
+    /// Wall time of all retrains.
     pub train_time: Duration,
+    /// Mini-batch updates of all retrains (both nets).
     pub updates: usize,
     /// Whether the final model is bit-identical to the run's checkpoint (None: none).
     pub same_as_checkpoint: Option<bool>,
@@ -87,11 +103,17 @@ pub struct StageReplay {
 /// Replay results.
 #[derive(Debug, Clone)]
 pub struct ReplayReport {
+    /// The transition log read.
     pub log: PathBuf,
+    /// Transitions replayed (after the `--episodes` limit).
     pub records: usize,
+    /// Distinct episodes among them.
     pub episodes: usize,
+    /// One line: feature set and model settings used.
     pub settings: String,
+    /// Results per stage, in stage order.
     pub stages: Vec<StageReplay>,
+    /// Where the rebuilt models were written (`stage-<n>.model`).
     pub models_dir: PathBuf,
     /// A torn tail that was ignored (the file is not changed by a replay).
     pub ignored_tail: Option<log::Tail>,

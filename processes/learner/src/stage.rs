@@ -18,20 +18,30 @@ use tasklevel_task::ChainSpec;
 pub enum DimError {
     /// The stage index is beyond the chain.
     #[error("stage {stage} is not a stage of the chain (it has {stages})")]
-    Stage { stage: u32, stages: usize },
+    Stage {
+        /// The stage index claimed.
+        stage: u32,
+        /// Number of stages of the chain.
+        stages: usize,
+    },
     /// A vector has the wrong length.
     #[error("stage {stage}: {field} has dimension {got}, the {set} feature set needs {expected}")]
     Dim {
+        /// The stage index.
         stage: u32,
+        /// Which vector: `"state"`, `"action"` or `"next_state"`.
         field: &'static str,
+        /// Length the chain needs.
         expected: usize,
+        /// Length received.
         got: usize,
+        /// Name of the configured feature set.
         set: &'static str,
     },
 }
 
 /// Checks stage index and vector lengths against the chain of the configured feature
-/// set: state = dims[n], action = the stage's action dim, next state = dims[n+1].
+/// set: state = `dims[n]`, action = the stage's action dim, next state = `dims[n+1]`.
 pub fn check_dims(
     spec: &ChainSpec,
     stage: u32,
@@ -173,12 +183,23 @@ pub enum CheckpointUse {
     /// No checkpoint file: the model is built from the log.
     Missing,
     /// The checkpoint holds every logged sample of the stage: used as is.
-    Current { samples: usize },
+    Current {
+        /// Samples in it (all the stage has, prior data included).
+        samples: usize,
+    },
     /// The checkpoint holds the first `samples` of the `logged` ones: the rest is added.
-    Behind { samples: usize, logged: usize },
+    Behind {
+        /// Samples in it (the first ones of the stage's).
+        samples: usize,
+        /// Samples the stage has (prior data included).
+        logged: usize,
+    },
     /// Unusable (damaged, other kind, dims or settings, or other samples): rebuilt from
     /// the log.
-    Rejected { why: String },
+    Rejected {
+        /// Why it cannot be used.
+        why: String,
+    },
 }
 
 fn same_bits(a: &[f64], b: &[f64]) -> bool {
