@@ -37,7 +37,7 @@ pub struct ChaosArgs {
     /// Seed of the kill schedule (which process, after which episode, how long after).
     #[arg(long, default_value_t = 1)]
     pub chaos_seed: u64,
-    /// Report directory (must not exist; default: runs/chaos-<unix time>).
+    /// Report directory (must not exist; default: `runs/chaos-<unix time>`).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Do not echo the processes' logs.
@@ -53,9 +53,13 @@ pub struct ChaosArgs {
 /// that long after its start (while it opens its files and creates its bus services).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Kill {
+    /// Episode summaries that must be in before the delay starts.
     pub after_episodes: usize,
+    /// Wait after that many summaries arrived.
     pub delay: Duration,
+    /// Process name (its launch-file table).
     pub process: String,
+    /// Uptime of the restarted process at which it is killed once more.
     pub then_in_startup: Option<Duration>,
 }
 
@@ -67,7 +71,9 @@ pub const STARTUP_KILL_WITHIN: Duration = Duration::from_millis(400);
 pub struct KillDone {
     /// Seconds since the run started.
     pub at_s: f64,
+    /// Process name (its launch-file table).
     pub process: String,
+    /// Its process id.
     pub pid: u32,
     /// Episode summaries in at the time.
     pub episodes_done: usize,
@@ -225,9 +231,13 @@ impl KillPlan {
 /// What the comparison of the two runs found.
 #[derive(Debug)]
 pub struct ChaosReport {
+    /// The report directory (both runs, schedule.csv, kills.csv, chaos.txt).
     pub out: PathBuf,
+    /// Episodes of each run.
     pub episodes: u64,
+    /// The kills of the disturbed run, in order.
     pub kills: Vec<KillDone>,
+    /// Restarts of the disturbed run by process.
     pub restarts: BTreeMap<String, u32>,
     /// Transitions the undisturbed run stored.
     pub expected: usize,
@@ -241,9 +251,13 @@ pub struct ChaosReport {
     pub duplicated_seq: usize,
     /// `None`: equal; otherwise the first difference.
     pub episodes_diff: Option<String>,
+    /// The same for the transition logs (record by record).
     pub log_diff: Option<String>,
+    /// The same for the model checkpoints (`models/`).
     pub models_diff: Option<String>,
+    /// Wall time of the undisturbed run, s.
     pub undisturbed_s: f64,
+    /// Wall time of the disturbed run, s.
     pub disturbed_s: f64,
 }
 

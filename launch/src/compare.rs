@@ -56,7 +56,7 @@ pub struct CompareArgs {
     #[arg(long)]
     pub search_budget: Option<usize>,
     /// CSV of every (method, episode) row (default:
-    /// compare-planners-<run dir name>.csv in the current directory).
+    /// `compare-planners-<run dir name>.csv` in the current directory).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// No progress lines, only warnings and errors in the log.

@@ -5,8 +5,12 @@
 //! learning curve and a summary table. `launcher study` runs many such runs (see
 //! [`study`]).
 
+#![warn(missing_docs)]
+
 pub mod chaos;
 pub mod compare;
+// Its [run] and launch-file fields are not documented yet; remove once they are.
+#[allow(missing_docs)]
 pub mod config;
 pub mod results;
 pub mod study;
@@ -39,8 +43,10 @@ use tasklevel_msgs::{EPISODES, EpisodeSummary};
     args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
+    /// A subcommand; `None` runs the launch file of `run`.
     #[command(subcommand)]
     pub command: Option<Command>,
+    /// The flags of a run (used when there is no subcommand).
     #[command(flatten)]
     pub run: RunArgs,
 }
@@ -85,10 +91,10 @@ pub enum Command {
 /// The flags of one run.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
-    /// Launch file.
+    /// Launch file (TOML: a `[run]` table and one table per process).
     #[arg(default_value = "launch/default.toml")]
     pub launch_file: PathBuf,
-    /// Run directory (default: <runs_dir>/<name>-seed<seed>-<unix time>).
+    /// Run directory (default: `<runs_dir>/<name>-seed<seed>-<unix time>`).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Seed of the run: every random source derives from it.
@@ -97,19 +103,20 @@ pub struct RunArgs {
     /// Episodes to run.
     #[arg(long)]
     pub episodes: Option<u64>,
-    /// "nn" or "lwr".
+    /// Model of every stage: "nn" (stochastic neural network) or "lwr" (locally
+    /// weighted regression).
     #[arg(long)]
     pub model: Option<String>,
-    /// "compact" or "redundant".
+    /// State features: "compact" or "redundant".
     #[arg(long)]
     pub feature_set: Option<String>,
-    /// Target poured fraction.
+    /// Target amount, fraction of the material to pour.
     #[arg(long)]
     pub target: Option<f64>,
     /// Planner waits for up-to-date models (true) or uses what it has (false).
     #[arg(long)]
     pub lock_step: Option<bool>,
-    /// Do not echo the processes' logs (they still go to <run dir>/logs/).
+    /// Do not echo the processes' logs (they still go to `<run dir>/logs/`).
     #[arg(long)]
     pub quiet: bool,
     /// Directory of the process binaries (default: next to the launcher).
@@ -130,8 +137,11 @@ pub(crate) fn unix_time() -> u64 {
 /// What a finished run reports.
 #[derive(Debug, Clone)]
 pub struct RunOutcome {
+    /// The run directory (canonical path).
     pub run_dir: PathBuf,
+    /// The rows written to episodes.csv, in episode order.
     pub rows: Vec<EpisodeRow>,
+    /// The run was stopped by SIGINT/SIGTERM before all its episodes were in.
     pub interrupted: bool,
     /// Restarts by process.
     pub restarts: std::collections::BTreeMap<String, u32>,

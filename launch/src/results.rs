@@ -11,20 +11,31 @@ use tasklevel_msgs::EpisodeSummary;
 /// One row of `episodes.csv`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRow {
+    /// Episode index.
     pub episode: u64,
+    /// Reward of the final state (column `return`).
     pub episode_return: f64,
+    /// Fraction of the material in the receiver at the end.
     pub poured: f64,
+    /// Fraction of the material spilled.
     pub spilled: f64,
+    /// Target amount of the episode (NaN when the summary carried none).
     pub target: f64,
     /// Executed actions, flattened over the stages that have one.
     pub actions: Vec<f64>,
     /// Bit n: stage n's action was exploratory.
     pub exploratory: u8,
+    /// The planner's predicted return at the first decision stage.
     pub predicted_return: f64,
+    /// Total planning time of the episode, ms.
     pub plan_time_ms: f64,
+    /// Model versions (samples included; 0: no model) the first plan used, stages 0–3.
     pub model_versions: Vec<u64>,
+    /// Particle accounting held at every stage boundary.
     pub particles_conserved: bool,
+    /// Simulated duration of the episode, s.
     pub sim_time_s: f64,
+    /// Wall time of the episode, s.
     pub wall_time_s: f64,
     /// The episode was broken off (e.g. the robot disconnected mid-episode).
     pub aborted: bool,
@@ -140,6 +151,7 @@ pub struct CsvWriter {
 }
 
 impl CsvWriter {
+    /// Creates (truncates) `path` and writes the header for `action_names`.
     pub fn create(path: &Path, action_names: &[String]) -> Result<Self> {
         let mut file =
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
@@ -147,6 +159,7 @@ impl CsvWriter {
         Ok(Self { file })
     }
 
+    /// Appends `row` and flushes it.
     pub fn append(&mut self, row: &EpisodeRow) -> Result<()> {
         writeln!(self.file, "{}", csv_line(row))?;
         self.file.flush()?;

@@ -10,6 +10,8 @@ pub mod curves;
 pub mod metrics;
 pub mod report;
 pub mod runner;
+// Its study-file fields are not documented yet; remove once they are.
+#[allow(missing_docs)]
 pub mod spec;
 pub mod table;
 
@@ -29,16 +31,16 @@ pub struct StudyArgs {
     /// Study file, or the name of one in launch/studies/ (NAME means launch/studies/NAME.toml).
     #[arg(value_name = "NAME_OR_FILE")]
     pub study: String,
-    /// Seeds to run, comma-separated, e.g. 1,2,3 (overrides [study] seeds).
+    /// Seeds to run, comma-separated, e.g. 1,2,3 (overrides `[study]` seeds).
     #[arg(long, value_delimiter = ',')]
     pub seeds: Option<Vec<u64>>,
-    /// Episodes per run (overrides [study] episodes).
+    /// Episodes per run (overrides `[study]` episodes).
     #[arg(long)]
     pub episodes: Option<u64>,
-    /// Runs at a time (overrides [study] parallel).
+    /// Runs at a time (overrides `[study]` parallel).
     #[arg(long)]
     pub parallel: Option<usize>,
-    /// Report directory (default: <out_dir>/<name>-<unix time>); must not exist or be empty.
+    /// Report directory (default: `<out_dir>/<name>-<unix time>`); must not exist or be empty.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// No progress bar and no line per run; warnings, failures and the summary still print.
@@ -49,8 +51,11 @@ pub struct StudyArgs {
 /// What a study leaves behind.
 #[derive(Debug, Clone)]
 pub struct StudyOutcome {
+    /// The report directory (canonical path).
     pub report_dir: PathBuf,
+    /// Every run with how it ended: configs in file order, each over the seeds.
     pub results: Vec<RunResult>,
+    /// The study was stopped by SIGINT/SIGTERM.
     pub interrupted: bool,
 }
 

@@ -11,7 +11,9 @@ use std::path::Path;
 /// One config's runs, each a list of episode outcomes.
 #[derive(Debug, Clone)]
 pub struct ConfigCurves<'a> {
+    /// Config name (the legend label).
     pub config: &'a str,
+    /// One list per completed run, in episode order.
     pub runs: Vec<Vec<Outcome>>,
 }
 

@@ -16,9 +16,13 @@ pub const CLEAN_SPILL: f64 = 0.02;
 /// What the metrics need of one episode.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Outcome {
+    /// Reward of the final state.
     pub episode_return: f64,
+    /// Fraction of the material in the receiver.
     pub poured: f64,
+    /// Fraction of the material spilled.
     pub spilled: f64,
+    /// Target amount of the episode.
     pub target: f64,
 }
 
@@ -43,6 +47,7 @@ impl From<&EpisodeRow> for Outcome {
 /// The metrics of one run (episodes in order, the first is episode 0).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunMetrics {
+    /// Episodes of the run.
     pub episodes: usize,
     /// min(LAST, episodes).
     pub last_n: usize,
@@ -101,6 +106,7 @@ pub struct Metric {
     pub key: &'static str,
     /// Row label of the printed summary.
     pub label: &'static str,
+    /// The metric's value for a run.
     pub value: fn(&RunMetrics) -> f64,
 }
 
@@ -132,13 +138,18 @@ pub const METRICS: [Metric; 6] = [
 /// Mean, sample standard deviation (NaN below two values), minimum and maximum.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Spread {
+    /// Mean (NaN for no values).
     pub mean: f64,
+    /// Sample standard deviation (n − 1 in the denominator; NaN below two values).
     pub sd: f64,
+    /// Smallest value (NaN for no values).
     pub min: f64,
+    /// Largest value (NaN for no values).
     pub max: f64,
 }
 
 impl Spread {
+    /// The spread of `v` (NaN values take part as they are).
     pub fn of(v: &[f64]) -> Self {
         let m = mean(v.iter().copied());
         let sd = if v.len() < 2 {

@@ -11,16 +11,22 @@ use std::path::Path;
 /// A run that completed, with its episodes and metrics.
 #[derive(Debug, Clone)]
 pub struct CompletedRun {
+    /// Config name.
     pub config: String,
+    /// Seed of the run.
     pub seed: u64,
+    /// Its episodes.csv.
     pub episodes: CsvTable,
+    /// Its metrics (the "last" ones over the study's `last` episodes).
     pub metrics: RunMetrics,
 }
 
 /// A config's summary with the runs behind it.
 #[derive(Debug, Clone)]
 pub struct ConfigReport {
+    /// Config name.
     pub config: String,
+    /// The metrics of its completed runs, summarised over seeds.
     pub summary: ConfigSummary,
     /// Runs of this config that did not complete, with how they ended and their log.
     pub not_completed: Vec<RunResult>,

@@ -20,10 +20,15 @@ const TICK: Duration = Duration::from_millis(250);
 /// One run of the study.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunSpec {
+    /// Config name.
     pub config: String,
+    /// Seed of the run (`--seed` of the child launcher).
     pub seed: u64,
+    /// The config's generated launch file.
     pub launch_file: PathBuf,
+    /// Run directory (`--run-dir`); launcher.log goes there too.
     pub run_dir: PathBuf,
+    /// Episodes to run (`--episodes`).
     pub episodes: u64,
     /// Episodes the "last" metrics average over.
     pub last: usize,
@@ -53,6 +58,7 @@ pub fn run_name(config: &str, seed: u64) -> String {
 /// How a run ended.
 #[derive(Debug, Clone, PartialEq)]
 pub enum RunStatus {
+    /// The launcher exited successfully: every episode is in episodes.csv.
     Completed,
     /// The launcher exited with an error (the description says how).
     Failed(String),
@@ -65,8 +71,11 @@ pub enum RunStatus {
 /// A run after the study.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunResult {
+    /// The run.
     pub spec: RunSpec,
+    /// How it ended.
     pub status: RunStatus,
+    /// Wall time from its start to its end (zero when not started).
     pub wall: Duration,
 }
 

@@ -8,7 +8,9 @@ use std::path::Path;
 /// A CSV file: header and rows of cells.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CsvTable {
+    /// Column names.
     pub header: Vec<String>,
+    /// Rows of cells, each as wide as the header.
     pub rows: Vec<Vec<String>>,
     /// Where it came from, for errors.
     pub origin: String,
