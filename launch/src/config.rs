@@ -43,20 +43,32 @@ pub const KNOWN_PROCESSES: [&str; 4] = ["learner", "planner", "simulator", "brid
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunSettings {
+    /// Prefix of the run directory's name (letters, digits, '-', '_', '.'; default "run").
     pub name: String,
+    /// Where run directories are made (default "runs", relative to the working directory).
     pub runs_dir: PathBuf,
+    /// The run seed every random source derives from (default 1).
     pub seed: u64,
+    /// Episodes the episode source runs (default 60; at least 1).
     pub episodes: u64,
+    /// State features, "compact" or "redundant" (default "compact").
     pub feature_set: String,
+    /// Model of every stage, "nn" or "lwr" (default "nn").
     pub model: String,
+    /// Target poured fraction of the reward, in [0, 1] (default 0.5).
     pub target: f64,
     /// The target from given episodes on (the models are not reset: the reward changes,
     /// the sub-processes do not).
     pub target_changes: Vec<tasklevel_task::TargetChange>,
+    /// The planner answers only with models trained on every sample sent (default true:
+    /// runs are reproducible).
     pub lock_step: bool,
     /// Action bounds: the simulator clamps to them, the planner plans inside them.
     pub bounds: tasklevel_task::ActionBounds,
+    /// Restarts allowed per process before the run is aborted (default 3).
     pub max_restarts: u32,
+    /// Processes to start, in order; exactly one of simulator or bridge (default
+    /// learner, planner, simulator).
     pub processes: Vec<String>,
 }
 
@@ -82,6 +94,7 @@ impl Default for RunSettings {
 /// A parsed launch file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LaunchFile {
+    /// The `[run]` table.
     pub run: RunSettings,
     /// The process tables as written (run-level keys not yet filled in).
     pub raw: std::collections::BTreeMap<String, toml::Table>,
@@ -103,7 +116,7 @@ fn bounds_table(b: &tasklevel_task::ActionBounds) -> toml::Value {
 /// relative to the file that sets it, whatever the working directory of the process.
 const PATH_KEYS: &[(&str, &[&str])] = &[("learner", &["prior", "log"])];
 
-/// Makes the relative paths of `process`'s table (see [`PATH_KEYS`]) absolute against
+/// Makes the relative paths of `process`'s table (the learner's `prior.log`) absolute against
 /// `dir`, the directory of the file the table was written in.
 pub fn absolutize_paths(process: &str, table: &mut toml::Table, dir: &Path) -> Result<()> {
     for (_, keys) in PATH_KEYS.iter().filter(|(p, _)| *p == process) {

@@ -9,8 +9,6 @@
 
 pub mod chaos;
 pub mod compare;
-// Its [run] and launch-file fields are not documented yet; remove once they are.
-#[allow(missing_docs)]
 pub mod config;
 pub mod results;
 pub mod study;

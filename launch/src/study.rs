@@ -10,8 +10,6 @@ pub mod curves;
 pub mod metrics;
 pub mod report;
 pub mod runner;
-// Its study-file fields are not documented yet; remove once they are.
-#[allow(missing_docs)]
 pub mod spec;
 pub mod table;
 

@@ -45,17 +45,25 @@ pub fn override_tables() -> Vec<&'static str> {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StudySettings {
+    /// Report directory prefix and run-name prefix (default: the file name without .toml).
     pub name: String,
+    /// Free text shown in the report (default "").
     pub description: String,
+    /// Launch file the configs modify, relative to the study file (default
+    /// "../default.toml").
     pub base: PathBuf,
+    /// Seeds every config runs with (default [1, 2, 3]).
     pub seeds: Vec<u64>,
+    /// Episodes per run (default: the base file's `[run] episodes`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub episodes: Option<u64>,
     /// The "last" metrics average over the last `last` episodes of a run (default 20;
     /// fewer if the run is shorter).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub last: Option<usize>,
+    /// Runs at a time (default 2).
     pub parallel: usize,
+    /// Where report directories go (default "studies").
     pub out_dir: PathBuf,
 }
 
@@ -80,17 +88,22 @@ pub type Overrides = BTreeMap<String, toml::Table>;
 /// One `[[config]]` entry as written.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConfigSpec {
+    /// Unique name; its runs are `<name>-seed<seed>`.
     pub name: String,
+    /// Free text shown in the report.
     pub description: String,
+    /// The config's tables, merged over the study-wide ones.
     pub overrides: Overrides,
 }
 
 /// One config, resolved: its launch file, checked.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ResolvedConfig {
+    /// The config as written.
     pub spec: ConfigSpec,
     /// The merged launch file as TOML (what each of its runs is started with).
     pub launch_text: String,
+    /// The same, parsed and checked.
     pub launch: LaunchFile,
 }
 
@@ -102,15 +115,20 @@ pub struct Study {
     /// Settings with every default and command-line override applied; `base` is
     /// absolute and `episodes` is set.
     pub settings: StudySettings,
+    /// The study-wide tables (`[run]`, `[simulator]`, … outside `[[config]]`).
     pub common: Overrides,
+    /// Every config, resolved, in file order.
     pub configs: Vec<ResolvedConfig>,
 }
 
 /// Command-line values that override `[study]`.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SettingsOverride {
+    /// `--seeds`.
     pub seeds: Option<Vec<u64>>,
+    /// `--episodes`.
     pub episodes: Option<u64>,
+    /// `--parallel`.
     pub parallel: Option<usize>,
 }
 
