@@ -141,6 +141,24 @@ pub fn absolutize_paths(process: &str, table: &mut toml::Table, dir: &Path) -> R
     Ok(())
 }
 
+/// Parses and validates `text` as the config file of `process` with that process's own
+/// rules (`origin` names it in errors).
+pub fn check_process_config(process: &str, text: &str, origin: &str) -> Result<()> {
+    match process {
+        "simulator" => tasklevel_simulator::SimConfig::from_toml(text)
+            .map(drop)
+            .map_err(Into::into),
+        "learner" => tasklevel_learner::LearnerConfig::parse(text, origin)
+            .and_then(|c| c.validate())
+            .map_err(Into::into),
+        "planner" => toml::from_str::<tasklevel_planner::config::PlannerConfig>(text)
+            .map_err(anyhow::Error::from)
+            .and_then(|c| c.validate()),
+        "bridge" => tasklevel_bridge::config::BridgeConfig::parse(text, origin).map(drop),
+        other => bail!("no config rules for process {other:?}"),
+    }
+}
+
 /// Which run-level keys go to which process.
 fn owned_keys(process: &str) -> &'static [&'static str] {
     match process {
@@ -282,23 +300,8 @@ impl LaunchFile {
         let origin = &self.origin;
         for (name, table) in self.process_tables() {
             let text = toml::to_string(&table).with_context(|| format!("{origin}: [{name}]"))?;
-            let table_name = format!("[{name}]");
-            let checked: Result<()> = match name.as_str() {
-                "simulator" => tasklevel_simulator::SimConfig::from_toml(&text)
-                    .map(drop)
-                    .map_err(Into::into),
-                "learner" => tasklevel_learner::LearnerConfig::parse(&text, &table_name)
-                    .and_then(|c| c.validate())
-                    .map_err(Into::into),
-                "planner" => toml::from_str::<tasklevel_planner::config::PlannerConfig>(&text)
-                    .map_err(anyhow::Error::from)
-                    .and_then(|c| c.validate()),
-                "bridge" => {
-                    tasklevel_bridge::config::BridgeConfig::parse(&text, &table_name).map(drop)
-                }
-                other => bail!("{origin}: no config rules for process {other:?}"),
-            };
-            checked.with_context(|| format!("{origin}: in [{name}]"))?;
+            check_process_config(&name, &text, &format!("[{name}]"))
+                .with_context(|| format!("{origin}: in [{name}]"))?;
         }
         Ok(())
     }
