@@ -198,21 +198,21 @@ pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
     match &cli.command {
         Some(Command::Study(args)) => {
-            tasklevel_process::init_logging(args.quiet);
+            tasklevel_process::init_logging_with(args.quiet, None);
             return study::run_study(args).map(drop);
         }
         Some(Command::Chaos(args)) => {
-            tasklevel_process::init_logging(args.quiet);
+            tasklevel_process::init_logging_with(args.quiet, None);
             return chaos::run_chaos(args).map(drop);
         }
         Some(Command::ComparePlanners(args)) => {
-            tasklevel_process::init_logging(args.quiet);
+            tasklevel_process::init_logging_with(args.quiet, None);
             return compare::run_compare(args).map(drop);
         }
         None => {}
     }
     let cli = cli.run;
-    tasklevel_process::init_logging(cli.quiet);
+    tasklevel_process::init_logging_with(cli.quiet, None);
     let outcome = run(&cli)?;
     if outcome.interrupted {
         bail!(

@@ -20,10 +20,11 @@ use clap::Parser;
 use config::BridgeConfig;
 use session::{RunSettings, Session};
 use std::net::TcpListener;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 use tasklevel_bus::Bus;
 use tasklevel_episode::{BusEpisodeIo, BusOptions};
+use tasklevel_process::CommonArgs;
 
 /// Command line of the bridge.
 #[derive(Debug, Parser)]
@@ -34,15 +35,19 @@ use tasklevel_episode::{BusEpisodeIo, BusOptions};
                   (plan requests, reliable transitions, episode summaries) and serves one \
                   robot at a time on the configured TCP address. The protocol is in \
                   README.md, \"Running on a robot\". Stops cleanly on SIGTERM/SIGINT and when \
-                  the configured episodes are done."
+                  the configured episodes are done. Exit status: 0 done, 1 runtime error, \
+                  2 bad usage or config.",
+    mut_arg("config", |a| a.help(
+        "Configuration file (TOML; `bridge --print-config` shows every key)"
+    )),
+    mut_arg("run_dir", |a| a.help(
+        "Run directory: the bridge writes the address it listens on to bridge.addr there"
+    ))
 )]
 pub struct Cli {
-    /// Configuration file (TOML; `bridge --print-config` shows every key).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Run directory: the bridge writes the address it listens on to bridge.addr there.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
+    /// `--config`, `--run-dir`, `-q/--quiet`, `--log-level`.
+    #[command(flatten)]
+    pub common: CommonArgs,
     /// First episode index (a restarted bridge continues the run).
     #[arg(long, default_value_t = 0)]
     pub start_episode: u64,
@@ -52,9 +57,6 @@ pub struct Cli {
     /// Print the configuration (defaults and the file's values) as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
-    /// Only warnings and errors.
-    #[arg(long, short)]
-    pub quiet: bool,
 }
 
 /// Parses the command line and runs.
@@ -64,20 +66,21 @@ pub fn main_with_args() -> Result<()> {
 
 /// Runs the bridge until its episodes are done or it is stopped.
 pub fn run(cli: Cli) -> Result<()> {
-    tasklevel_process::init_logging(cli.quiet);
-    let mut config = match &cli.config {
-        Some(p) => BridgeConfig::load(p)?,
-        None => BridgeConfig::default(),
-    };
-    if let Some(l) = cli.listen {
-        config.listen = l;
-        config.validate()?;
-    }
+    tasklevel_process::init_logging(&cli.common);
+    let config = tasklevel_process::config::load(
+        cli.common.config.as_deref(),
+        |c: &mut BridgeConfig| {
+            if let Some(l) = &cli.listen {
+                c.listen.clone_from(l);
+            }
+        },
+        BridgeConfig::validate,
+    )?;
     if cli.print_config {
         print!("{}", config.to_toml());
         return Ok(());
     }
-    let listener = bind(&config, cli.run_dir.as_deref())?;
+    let listener = bind(&config, cli.common.run_dir.as_deref())?;
     let bus = Bus::from_env("bridge").context("joining the bus")?;
     let opts = BusOptions {
         source: config.source,
@@ -88,6 +91,7 @@ pub fn run(cli: Cli) -> Result<()> {
         target: config.target,
         target_changes: Vec::new(),
         journal: cli
+            .common
             .run_dir
             .as_deref()
             .map(|d| tasklevel_episode::sender_journal_path(d, config.source)),

@@ -1,3 +1,3 @@
-fn main() -> anyhow::Result<()> {
-    tasklevel_bridge::main_with_args()
+fn main() -> std::process::ExitCode {
+    tasklevel_process::exit_code(tasklevel_bridge::main_with_args())
 }

@@ -441,3 +441,16 @@ fn the_server_takes_one_robot_at_a_time_survives_bad_lines_and_resumes_after_a_d
         "episode 0 ended before its first stage did"
     );
 }
+
+#[test]
+fn a_bad_config_exits_2_before_the_bus() {
+    use clap::Parser;
+    let cli = crate::Cli::try_parse_from(["bridge", "--listen", "robot-arm", "-q"]).expect("parse");
+    assert!(cli.common.quiet);
+    let e = crate::run(cli).expect_err("not an address");
+    assert!(format!("{e:#}").contains("robot-arm"), "{e:#}");
+    assert_eq!(
+        tasklevel_process::error_exit_code(&e),
+        tasklevel_process::EXIT_BAD_USAGE
+    );
+}

@@ -31,6 +31,7 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use std::path::{Path, PathBuf};
 use tasklevel_models::ErrorTargets;
+use tasklevel_process::CommonArgs;
 use tasklevel_task::FeatureSet;
 
 /// Command line of the `learner` binary.
@@ -48,17 +49,25 @@ use tasklevel_task::FeatureSet;
                   prequential error, the calibration of the prequential predictions (outputs \
                   within ±1σ/±2σ) and the final training error (no bus). Replay once with \
                   --error-targets in_sample and once with prequential to compare the paper's \
-                  error model with the out-of-sample one.",
-    after_help = config::KEYS_HELP
+                  error model with the out-of-sample one.\n\n\
+                  Exit status: 0 done, 1 runtime error, 2 bad usage or config.",
+    after_help = config::KEYS_HELP,
+    mut_arg("config", |a| a.help(
+        "TOML config file (keys below). In replay mode the default is RUN_DIR/learner.toml \
+         when it exists"
+    )),
+    mut_arg("run_dir", |a| a
+        .help("Run directory: transitions.log and models/ live here (serve mode)")
+        .required_unless_present_any(["replay", "export", "print_config"])
+        .conflicts_with("replay")),
+    mut_arg("quiet", |a| a.help(
+        "Only warnings and errors, and no replay progress bar (RUST_LOG overrides)"
+    ))
 )]
 pub struct Cli {
-    /// TOML config file (keys below). In replay mode the default is RUN_DIR/learner.toml
-    /// when it exists.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// Run directory: transitions.log and models/ live here (serve mode).
-    #[arg(long, value_name = "DIR", required_unless_present_any = ["replay", "export", "print_config"], conflicts_with = "replay")]
-    pub run_dir: Option<PathBuf>,
+    /// `--config`, `--run-dir` (required in serve mode), `-q/--quiet`, `--log-level`.
+    #[command(flatten)]
+    pub common: CommonArgs,
     /// Rebuild the models of RUN_DIR's transition log offline and report their errors.
     #[arg(long, value_name = "RUN_DIR")]
     pub replay: Option<PathBuf>,
@@ -101,9 +110,6 @@ pub struct Cli {
     /// Override `min_samples` (samples from which a model is trained).
     #[arg(long)]
     pub min_samples: Option<usize>,
-    /// Only warnings and errors (RUST_LOG overrides).
-    #[arg(long, short)]
-    pub quiet: bool,
 }
 
 impl Cli {
@@ -111,38 +117,40 @@ impl Cli {
     /// read when no --config is given and it exists.
     pub fn config(&self, fallback: Option<&Path>) -> Result<LearnerConfig> {
         let path = self
+            .common
             .config
             .clone()
             .or_else(|| fallback.filter(|p| p.is_file()).map(Path::to_path_buf));
-        let mut c = match &path {
-            Some(p) => LearnerConfig::load(p)?,
-            None => LearnerConfig::default(),
-        };
-        if let Some(v) = self.seed {
-            c.seed = v;
-        }
-        if let Some(v) = self.feature_set {
-            c.feature_set = v;
-        }
-        if let Some(v) = self.model {
-            c.model = v;
-        }
-        if let Some(v) = self.nn_preset {
-            c.nn_preset = v;
-        }
-        if let Some(v) = self.error_targets {
-            c.error_targets = v;
-        }
-        if let Some(v) = &self.hidden {
-            c.hidden = Some(v.clone());
-        }
-        if let Some(v) = self.max_updates {
-            c.max_updates = Some(v);
-        }
-        if let Some(v) = self.min_samples {
-            c.min_samples = v;
-        }
-        c.validate()?;
+        let c = tasklevel_process::config::load(
+            path.as_deref(),
+            |c: &mut LearnerConfig| {
+                if let Some(v) = self.seed {
+                    c.seed = v;
+                }
+                if let Some(v) = self.feature_set {
+                    c.feature_set = v;
+                }
+                if let Some(v) = self.model {
+                    c.model = v;
+                }
+                if let Some(v) = self.nn_preset {
+                    c.nn_preset = v;
+                }
+                if let Some(v) = self.error_targets {
+                    c.error_targets = v;
+                }
+                if let Some(v) = &self.hidden {
+                    c.hidden = Some(v.clone());
+                }
+                if let Some(v) = self.max_updates {
+                    c.max_updates = Some(v);
+                }
+                if let Some(v) = self.min_samples {
+                    c.min_samples = v;
+                }
+            },
+            LearnerConfig::validate,
+        )?;
         if let Some(p) = path {
             tracing::debug!(file = %p.display(), "config read");
         }
@@ -152,7 +160,7 @@ impl Cli {
 
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> Result<()> {
-    tasklevel_process::init_logging(cli.quiet);
+    tasklevel_process::init_logging(&cli.common);
     if let Some(run_dir) = &cli.export {
         let records = export::read_records(run_dir)
             .with_context(|| format!("reading the transitions of {}", run_dir.display()))?;
@@ -176,7 +184,7 @@ pub fn run(cli: Cli) -> Result<()> {
             cli.out.as_deref(),
             &config,
             cli.episodes,
-            !cli.quiet,
+            !cli.common.quiet,
         )
         .with_context(|| format!("replaying {}", run_dir.display()))?;
         let table = report.table();
@@ -194,9 +202,10 @@ pub fn run(cli: Cli) -> Result<()> {
         return Ok(());
     }
     let run_dir = cli
+        .common
         .run_dir
         .as_deref()
-        .context("--run-dir is required in serve mode")?;
+        .ok_or_else(|| tasklevel_process::usage_error("--run-dir is required in serve mode"))?;
     service::serve(config, run_dir)
 }
 
@@ -208,7 +217,7 @@ mod tests {
     fn serve_and_replay_command_lines() {
         let c = Cli::try_parse_from(["learner", "--config", "c.toml", "--run-dir", "r", "-q"])
             .expect("serve");
-        assert!(c.quiet && c.replay.is_none());
+        assert!(c.common.quiet && c.replay.is_none());
         let c = Cli::try_parse_from([
             "learner",
             "--replay",
@@ -235,6 +244,30 @@ mod tests {
         assert!(Cli::try_parse_from(["learner", "--run-dir", "r", "--replay", "r"]).is_err());
         assert!(Cli::try_parse_from(["learner", "--run-dir", "r", "--out", "o"]).is_err());
         assert!(Cli::try_parse_from(["learner", "--print-config"]).is_ok());
+        assert!(Cli::try_parse_from(["learner", "--export", "r"]).is_ok());
+        assert!(Cli::try_parse_from(["learner", "--export", "r", "--run-dir", "r"]).is_err());
+        let c = Cli::try_parse_from(["learner", "--replay", "r", "--log-level", "trace"])
+            .expect("replay with a log level");
+        assert_eq!(c.common.log_level(), tasklevel_process::LogLevel::Trace);
+        assert!(c.common.run_dir.is_none());
+    }
+
+    #[test]
+    fn a_bad_config_file_exits_2() {
+        let c = Cli::try_parse_from([
+            "learner",
+            "--config",
+            "/nonexistent/l.toml",
+            "--run-dir",
+            "r",
+        ])
+        .expect("parse");
+        let e = c.config(None).expect_err("no such file");
+        assert!(format!("{e:#}").contains("/nonexistent/l.toml"), "{e:#}");
+        assert_eq!(
+            tasklevel_process::error_exit_code(&e),
+            tasklevel_process::EXIT_BAD_USAGE
+        );
     }
 
     #[test]

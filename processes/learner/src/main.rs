@@ -2,6 +2,6 @@
 
 use clap::Parser;
 
-fn main() -> anyhow::Result<()> {
-    tasklevel_learner::run(tasklevel_learner::Cli::parse())
+fn main() -> std::process::ExitCode {
+    tasklevel_process::exit_code(tasklevel_learner::run(tasklevel_learner::Cli::parse()))
 }

@@ -16,10 +16,11 @@ use clap::Parser;
 use config::PlannerConfig;
 use memory::EpisodeMemory;
 use planning::PlannerCore;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 use tasklevel_bus::{BlobSubscriber, Bus, BusError, PendingPlan};
 use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_service};
+use tasklevel_process::CommonArgs;
 
 /// Command line of the planner.
 #[derive(Debug, Parser)]
@@ -28,18 +29,21 @@ use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_
     about = "Serve plan requests with stochastic DDP over the learned sub-task models",
     long_about = "Joins the bus named by TASKLEVEL_BUS_PREFIX, subscribes to the learner's \
                   model updates and the episode summaries, and answers plan requests. \
-                  Stops cleanly on SIGTERM/SIGINT.",
-    after_help = config::KEYS_HELP
+                  Stops cleanly on SIGTERM/SIGINT. Exit status: 0 done, 1 runtime error, \
+                  2 bad usage or config.",
+    after_help = config::KEYS_HELP,
+    mut_arg("config", |a| a.help(
+        "TOML config file: the keys and their defaults are listed below; an unknown key is refused"
+    )),
+    mut_arg("run_dir", |a| a.help(
+        "Run directory: the planner remembers finished episodes in `planner-episodes.jsonl` \
+         there, and a restarted planner reads them back"
+    ))
 )]
 pub struct Cli {
-    /// TOML config file: the keys and their defaults are listed below; an unknown key is
-    /// refused.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// Run directory: the planner remembers finished episodes in
-    /// `planner-episodes.jsonl` there, and a restarted planner reads them back.
-    #[arg(long, value_name = "DIR")]
-    pub run_dir: Option<PathBuf>,
+    /// `--config`, `--run-dir`, `-q/--quiet`, `--log-level`.
+    #[command(flatten)]
+    pub common: CommonArgs,
     /// Override `lock_step`: wait for models trained on every sample a request says
     /// was sent.
     #[arg(long, value_name = "BOOL")]
@@ -48,23 +52,21 @@ pub struct Cli {
     /// TOML and exit.
     #[arg(long)]
     pub print_config: bool,
-    /// Only warnings and errors (RUST_LOG overrides).
-    #[arg(long, short)]
-    pub quiet: bool,
 }
 
 impl Cli {
     /// The defaults, overridden by the `--config` file, overridden by the flags;
     /// validated.
     pub fn config(&self) -> Result<PlannerConfig> {
-        let mut config = match &self.config {
-            Some(p) => PlannerConfig::load(p)?,
-            None => PlannerConfig::default(),
-        };
-        if let Some(v) = self.lock_step {
-            config.lock_step = v;
-        }
-        config.validate()?;
+        let config = tasklevel_process::config::load(
+            self.common.config.as_deref(),
+            |c: &mut PlannerConfig| {
+                if let Some(v) = self.lock_step {
+                    c.lock_step = v;
+                }
+            },
+            PlannerConfig::validate,
+        )?;
         Ok(config)
     }
 }
@@ -73,14 +75,14 @@ impl Cli {
 /// `--print-config`).
 pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
-    tasklevel_process::init_logging(cli.quiet);
+    tasklevel_process::init_logging(&cli.common);
     let config = cli.config()?;
     if cli.print_config {
         print!("{}", config.to_toml());
         return Ok(());
     }
     let bus = Bus::from_env("planner").context("joining the bus")?;
-    run(&bus, config, cli.run_dir.as_deref(), None)
+    run(&bus, config, cli.common.run_dir.as_deref(), None)
 }
 
 struct Waiting {
@@ -220,11 +222,12 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     #[test]
     fn flags_override_the_defaults() -> Result<()> {
         let c = Cli::try_parse_from(["planner", "-q", "--lock-step", "false", "--print-config"])?;
-        assert!(c.quiet && c.print_config);
+        assert!(c.common.quiet && c.print_config);
         let config = c.config()?;
         assert!(!config.lock_step);
         assert_eq!(
@@ -235,8 +238,28 @@ mod tests {
             }
         );
         let c = Cli::try_parse_from(["planner"])?;
-        assert!(!c.quiet && !c.print_config);
+        assert!(!c.common.quiet && !c.print_config);
         assert_eq!(c.config()?, PlannerConfig::default());
+        Ok(())
+    }
+
+    #[test]
+    fn the_common_flags_and_a_bad_config_exit_2() -> Result<()> {
+        let c = Cli::try_parse_from(["planner", "--run-dir", "r", "--log-level", "debug"])?;
+        assert_eq!(c.common.run_dir, Some(PathBuf::from("r")));
+        assert_eq!(c.common.log_level(), tasklevel_process::LogLevel::Debug);
+        let dir = std::env::temp_dir().join(format!("planner-exit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let file = dir.join("bad.toml");
+        std::fs::write(&file, "search_budget = 0\n")?;
+        let c = Cli::try_parse_from(["planner".as_ref(), "--config".as_ref(), file.as_os_str()])?;
+        let e = c.config().expect_err("search_budget = 0 is refused");
+        assert!(format!("{e:#}").contains("search_budget"), "{e:#}");
+        assert_eq!(
+            tasklevel_process::error_exit_code(&e),
+            tasklevel_process::EXIT_BAD_USAGE
+        );
+        let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
 }

@@ -38,7 +38,22 @@ use tasklevel_task::FeatureSet;
 
 /// Command line of the `simulator` binary.
 #[derive(Debug, Parser)]
-#[command(name = "simulator", about = "rapier3d pouring simulator (tasklevel)")]
+#[command(
+    name = "simulator",
+    about = "rapier3d pouring simulator (tasklevel)",
+    long_about = "rapier3d pouring simulator (tasklevel). Bus mode (the default) joins the bus \
+                  named by TASKLEVEL_BUS_PREFIX; --standalone runs episodes with a built-in \
+                  action source; --robot plays a robot for the hardware bridge. \
+                  Exit status: 0 done, 1 runtime error, 2 bad usage or config.",
+    mut_arg("config", |a| a.help("TOML config file (keys: see `simulator print-config`)")),
+    mut_arg("run_dir", |a| a.help(
+        "Bus mode: run directory of the run (given by the launcher): the plans answered are \
+         journaled there, so a restarted simulator re-runs its episode with the same actions"
+    )),
+    mut_arg("quiet", |a| a.help(
+        "Only warnings and errors; in standalone mode also nothing on stdout"
+    ))
+)]
 pub struct Cli {
     /// Subcommand (default: run episodes).
     #[command(subcommand)]
@@ -86,7 +101,9 @@ pub struct SweepArgs {
     /// Also write every episode as CSV to this file.
     #[arg(long)]
     pub csv: Option<PathBuf>,
-    /// TOML config file (keys: see `simulator print-config`).
+    /// TOML config file (keys: see `simulator print-config`). Not
+    /// [`CommonArgs`](tasklevel_process::CommonArgs): a sweep keeps no run directory and
+    /// its results are its stdout, so `--run-dir` and `--quiet` would mean nothing here.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Number of spheres.
@@ -111,6 +128,9 @@ pub struct RenderArgs {
 /// Options of a run (episodes).
 #[derive(Debug, Args)]
 pub struct RunArgs {
+    /// `--config`, `--run-dir` (bus mode), `-q/--quiet`, `--log-level`.
+    #[command(flatten)]
+    pub common: tasklevel_process::CommonArgs,
     /// Standalone mode: built-in action source, no bus.
     #[arg(long)]
     pub standalone: bool,
@@ -118,9 +138,6 @@ pub struct RunArgs {
     /// TOML and exit. The `print-config` subcommand prints the defaults only.
     #[arg(long)]
     pub print_config: bool,
-    /// TOML config file (keys: see `simulator print-config`).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
     /// Number of spheres.
     #[arg(long)]
     pub particles: Option<usize>,
@@ -163,13 +180,6 @@ pub struct RunArgs {
     /// Record every episode into DIR/episode_NNNN/.
     #[arg(long)]
     pub record: Option<PathBuf>,
-    /// Only warnings and errors.
-    #[arg(long, short)]
-    pub quiet: bool,
-    /// Bus mode: run directory of the run (given by the launcher): the plans answered are
-    /// journaled there, so a restarted simulator re-runs its episode with the same actions.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
     /// Bus mode: first episode index (a restarted simulator continues the run).
     #[arg(long, default_value_t = 0)]
     pub start_episode: u64,
@@ -205,12 +215,19 @@ fn parse_actions(s: &str) -> Result<[f64; 3], String> {
 }
 
 impl RunArgs {
-    /// The config file (or defaults) with the flags applied, validated.
+    /// The defaults, overridden by the `--config` file, overridden by the flags;
+    /// validated.
     pub fn config(&self) -> anyhow::Result<SimConfig> {
-        let mut c = match &self.config {
-            Some(p) => SimConfig::load(p)?,
-            None => SimConfig::default(),
-        };
+        let c = tasklevel_process::config::load(
+            self.common.config.as_deref(),
+            |c: &mut SimConfig| self.apply_flags(c),
+            SimConfig::validate,
+        )?;
+        Ok(c)
+    }
+
+    /// Sets the keys given as flags.
+    fn apply_flags(&self, c: &mut SimConfig) {
         macro_rules! set {
             ($($f:ident => $k:ident),*) => {$(if let Some(v) = self.$f { c.$k = v; })*};
         }
@@ -227,8 +244,6 @@ impl RunArgs {
             c.actions.pour_x = x;
             c.actions.pour_z = z;
         }
-        c.validate()?;
-        Ok(c)
     }
 }
 
@@ -326,14 +341,15 @@ pub fn run_standalone(
 }
 
 fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => SimConfig::load(p)?,
-        None => SimConfig::default(),
-    };
-    if let Some(n) = a.particles {
-        cfg.particles = n;
-    }
-    cfg.validate()?;
+    let cfg = tasklevel_process::config::load(
+        a.config.as_deref(),
+        |c: &mut SimConfig| {
+            if let Some(n) = a.particles {
+                c.particles = n;
+            }
+        },
+        SimConfig::validate,
+    )?;
     let points = sweep::grid(&a.grasp, &a.pour_x, &a.pour_z, &a.seeds);
     let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         indicatif::ProgressBar::new(points.len() as u64)
@@ -353,7 +369,7 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
 
 /// Entry point of the binary.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    tasklevel_process::init_logging(cli.run.quiet);
+    tasklevel_process::init_logging(&cli.run.common);
     if cli.run.print_config {
         print!("{}", cli.run.config()?.to_toml());
         return Ok(());
@@ -374,14 +390,18 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         None => {
             let cfg = cli.run.config()?;
             if cli.run.standalone {
-                run_standalone(&cfg, cli.run.record.as_deref(), cli.run.quiet)?;
+                run_standalone(&cfg, cli.run.record.as_deref(), cli.run.common.quiet)?;
                 return Ok(());
             }
             if cli.run.record.is_some() {
-                anyhow::bail!("--record works in --standalone mode only");
+                return Err(tasklevel_process::usage_error(
+                    "--record works in --standalone mode only",
+                ));
             }
             if !(cli.run.plan_timeout.is_finite() && cli.run.plan_timeout > 0.0) {
-                anyhow::bail!("--plan-timeout must be a positive number of seconds");
+                return Err(tasklevel_process::usage_error(
+                    "--plan-timeout must be a positive number of seconds",
+                ));
             }
             let opts = bus_mode::bus_options(
                 &cfg,
@@ -389,7 +409,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 !cli.run.free_running,
                 std::time::Duration::from_secs_f64(cli.run.plan_timeout),
                 cli.run.start_episode,
-                cli.run.run_dir.as_deref(),
+                cli.run.common.run_dir.as_deref(),
             );
             match &cli.run.robot {
                 Some(addr) => robot::run_as_robot(&cfg, addr, opts.plan_timeout),
@@ -412,6 +432,53 @@ mod tests {
         let cli = Cli::try_parse_from(["simulator", "print-config"])?;
         assert!(!cli.run.print_config);
         assert!(matches!(cli.command, Some(Command::PrintConfig)));
+        Ok(())
+    }
+
+    #[test]
+    fn the_common_flags_keep_their_spelling_and_bad_input_exits_2() -> anyhow::Result<()> {
+        let cli = Cli::try_parse_from([
+            "simulator",
+            "-q",
+            "--run-dir",
+            "r",
+            "--config",
+            "c.toml",
+            "--log-level",
+            "warn",
+        ])?;
+        assert!(cli.run.common.quiet);
+        assert_eq!(cli.run.common.run_dir, Some(PathBuf::from("r")));
+        assert_eq!(cli.run.common.config, Some(PathBuf::from("c.toml")));
+        let e = cli.run.config().expect_err("c.toml does not exist");
+        assert_eq!(
+            tasklevel_process::error_exit_code(&e),
+            tasklevel_process::EXIT_BAD_USAGE
+        );
+        // The sweep keeps its own --config.
+        let cli = Cli::try_parse_from(["simulator", "sweep", "--config", "s.toml"])?;
+        let Some(Command::Sweep(a)) = cli.command else {
+            panic!("not a sweep");
+        };
+        assert_eq!(a.config, Some(PathBuf::from("s.toml")));
+        let cli = Cli::try_parse_from(["simulator", "--particles", "0"])?;
+        let e = cli.run.config().expect_err("0 particles");
+        assert_eq!(
+            tasklevel_process::error_exit_code(&e),
+            tasklevel_process::EXIT_BAD_USAGE
+        );
+        let e = run(Cli::try_parse_from([
+            "simulator",
+            "--episodes",
+            "1",
+            "--record",
+            "/nonexistent",
+        ])?)
+        .expect_err("--record without --standalone");
+        assert_eq!(
+            tasklevel_process::error_exit_code(&e),
+            tasklevel_process::EXIT_BAD_USAGE
+        );
         Ok(())
     }
 }

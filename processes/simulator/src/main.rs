@@ -2,6 +2,6 @@
 
 use clap::Parser;
 
-fn main() -> anyhow::Result<()> {
-    tasklevel_simulator::run(tasklevel_simulator::Cli::parse())
+fn main() -> std::process::ExitCode {
+    tasklevel_process::exit_code(tasklevel_simulator::run(tasklevel_simulator::Cli::parse()))
 }
