@@ -44,6 +44,18 @@ pub struct Cli {
     /// A subcommand; `None` runs the launch file of `run`.
     #[command(subcommand)]
     pub command: Option<Command>,
+    /// The launcher's own log level: error, warn, info (default), debug or trace;
+    /// overrides --quiet, and `RUST_LOG`, when set, overrides both. With a subcommand it
+    /// goes after it (`launcher study NAME --log-level debug`). The processes log at
+    /// their default level, or as `RUST_LOG` says.
+    #[arg(
+        long,
+        value_name = "LEVEL",
+        value_enum,
+        global = true,
+        hide_possible_values = true
+    )]
+    pub log_level: Option<tasklevel_process::LogLevel>,
     /// The flags of a run (used when there is no subcommand).
     #[command(flatten)]
     pub run: RunArgs,
@@ -198,21 +210,21 @@ pub fn main_with_args() -> Result<()> {
     let cli = Cli::parse();
     match &cli.command {
         Some(Command::Study(args)) => {
-            tasklevel_process::init_logging_with(args.quiet, None);
+            tasklevel_process::init_logging_with(args.quiet, cli.log_level);
             return study::run_study(args).map(drop);
         }
         Some(Command::Chaos(args)) => {
-            tasklevel_process::init_logging_with(args.quiet, None);
+            tasklevel_process::init_logging_with(args.quiet, cli.log_level);
             return chaos::run_chaos(args).map(drop);
         }
         Some(Command::ComparePlanners(args)) => {
-            tasklevel_process::init_logging_with(args.quiet, None);
+            tasklevel_process::init_logging_with(args.quiet, cli.log_level);
             return compare::run_compare(args).map(drop);
         }
         None => {}
     }
+    tasklevel_process::init_logging_with(cli.run.quiet, cli.log_level);
     let cli = cli.run;
-    tasklevel_process::init_logging_with(cli.quiet, None);
     let outcome = run(&cli)?;
     if outcome.interrupted {
         bail!(
@@ -495,5 +507,22 @@ mod tests {
             ("smoke", Some(vec![1, 2]), Some(1))
         );
         assert!(Cli::try_parse_from(["launcher", "study", "smoke", "--seed", "1"]).is_err());
+    }
+
+    #[test]
+    fn log_level_goes_with_a_run_or_after_a_subcommand() {
+        use tasklevel_process::LogLevel;
+        let cli = Cli::try_parse_from(["launcher", "x.toml", "--log-level", "debug", "--quiet"])
+            .expect("run form");
+        assert_eq!(cli.log_level, Some(LogLevel::Debug));
+        assert!(cli.run.quiet);
+        let cli = Cli::try_parse_from(["launcher", "study", "smoke", "--log-level", "trace"])
+            .expect("after the subcommand");
+        assert_eq!(cli.log_level, Some(LogLevel::Trace));
+        assert_eq!(
+            Cli::try_parse_from(["launcher"]).expect("bare").log_level,
+            None
+        );
+        assert!(Cli::try_parse_from(["launcher", "--log-level", "loud"]).is_err());
     }
 }
