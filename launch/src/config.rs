@@ -52,9 +52,11 @@ pub struct RunSettings {
     /// Episodes the episode source runs (default 60; at least 1).
     pub episodes: u64,
     /// State features, "compact" or "redundant" (default "compact").
-    pub feature_set: String,
+    #[serde(deserialize_with = "feature_set_named")]
+    pub feature_set: tasklevel_task::FeatureSet,
     /// Model of every stage, "nn" or "lwr" (default "nn").
-    pub model: String,
+    #[serde(deserialize_with = "model_named")]
+    pub model: tasklevel_learner::ModelChoice,
     /// Target poured fraction of the reward, in [0, 1] (default 0.5).
     pub target: f64,
     /// The target from given episodes on (the models are not reset: the reward changes,
@@ -79,8 +81,8 @@ impl Default for RunSettings {
             runs_dir: "runs".into(),
             seed: 1,
             episodes: 60,
-            feature_set: "compact".into(),
-            model: "nn".into(),
+            feature_set: tasklevel_task::FeatureSet::Compact,
+            model: tasklevel_learner::ModelChoice::Nn,
             target: 0.5,
             target_changes: Vec::new(),
             lock_step: true,
@@ -89,6 +91,38 @@ impl Default for RunSettings {
             processes: vec!["learner".into(), "planner".into(), "simulator".into()],
         }
     }
+}
+
+/// Reads `s` as a value of a config-name enum (its lowercase serde names, the same rules
+/// as a process config), so `--feature-set` accepts exactly what `[run] feature_set` does.
+pub(crate) fn parse_name<T: serde::de::DeserializeOwned>(
+    s: &str,
+) -> Result<T, serde::de::value::Error> {
+    use serde::de::IntoDeserializer;
+    T::deserialize(s.into_deserializer())
+}
+
+/// Deserialises `key` of `[run]` as a config-name enum; a name it does not know is an
+/// error quoting it (`model "gp": unknown variant ...`).
+fn enum_named<'de, D, T>(d: D, key: &str) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::de::DeserializeOwned,
+{
+    let s = String::deserialize(d)?;
+    parse_name(&s).map_err(|e| serde::de::Error::custom(format!("{key} {s:?}: {e}")))
+}
+
+fn feature_set_named<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<tasklevel_task::FeatureSet, D::Error> {
+    enum_named(d, "feature_set")
+}
+
+fn model_named<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<tasklevel_learner::ModelChoice, D::Error> {
+    enum_named(d, "model")
 }
 
 /// A parsed launch file.
@@ -254,18 +288,6 @@ impl LaunchFile {
         if sources != 1 {
             bail!("{origin}: [run] processes must contain exactly one of simulator or bridge");
         }
-        if !["compact", "redundant"].contains(&run.feature_set.as_str()) {
-            bail!(
-                "{origin}: [run] feature_set {:?} is not \"compact\" or \"redundant\"",
-                run.feature_set
-            );
-        }
-        if !["nn", "lwr"].contains(&run.model.as_str()) {
-            bail!(
-                "{origin}: [run] model {:?} is not \"nn\" or \"lwr\"",
-                run.model
-            );
-        }
         if !(run.target.is_finite() && (0.0..=1.0).contains(&run.target)) {
             bail!(
                 "{origin}: [run] target {} is not a fraction in [0, 1]",
@@ -318,8 +340,8 @@ impl LaunchFile {
                     let v = match *key {
                         "seed" => toml::Value::Integer(run.seed as i64),
                         "episodes" => toml::Value::Integer(run.episodes as i64),
-                        "feature_set" => toml::Value::String(run.feature_set.clone()),
-                        "model" => toml::Value::String(run.model.clone()),
+                        "feature_set" => toml::Value::String(run.feature_set.name().to_string()),
+                        "model" => toml::Value::String(run.model.name().to_string()),
                         "target" => toml::Value::Float(run.target),
                         "target_changes" => target_changes_value(&run.target_changes),
                         "lock_step" => toml::Value::Boolean(run.lock_step),
@@ -409,6 +431,7 @@ mod tests {
         let cases = [
             ("[run]\nsed = 1\n", "sed"),
             ("[run]\nmodel = \"gp\"\n", "model"),
+            ("[run]\nfeature_set = \"tiny\"\n", "feature_set"),
             ("[simulatr]\n", "simulatr"),
             ("[simulator]\nseed = 3\n", "set seed in [run]"),
             ("[run]\nprocesses = [\"learner\"]\n", "exactly one"),

@@ -115,11 +115,11 @@ pub struct RunArgs {
     pub episodes: Option<u64>,
     /// Model of every stage: "nn" (stochastic neural network) or "lwr" (locally
     /// weighted regression).
-    #[arg(long)]
-    pub model: Option<String>,
+    #[arg(long, value_enum, hide_possible_values = true)]
+    pub model: Option<tasklevel_learner::ModelChoice>,
     /// State features: "compact" or "redundant".
-    #[arg(long)]
-    pub feature_set: Option<String>,
+    #[arg(long, value_parser = feature_set_arg)]
+    pub feature_set: Option<tasklevel_task::FeatureSet>,
     /// Target amount, fraction of the material to pour.
     #[arg(long)]
     pub target: Option<f64>,
@@ -136,6 +136,12 @@ pub struct RunArgs {
     /// file's `max_restarts`).
     #[arg(long)]
     pub max_restarts: Option<u32>,
+}
+
+/// `--feature-set`: the names of the launch file's `[run] feature_set`, read by the same
+/// serde rules (so the flag and the file accept exactly the same values).
+fn feature_set_arg(s: &str) -> Result<tasklevel_task::FeatureSet, String> {
+    config::parse_name(s).map_err(|e| e.to_string())
 }
 
 pub(crate) fn unix_time() -> u64 {
@@ -250,11 +256,11 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
     if let Some(v) = cli.episodes {
         r.episodes = v;
     }
-    if let Some(v) = &cli.model {
-        r.model = v.clone();
+    if let Some(v) = cli.model {
+        r.model = v;
     }
-    if let Some(v) = &cli.feature_set {
-        r.feature_set = v.clone();
+    if let Some(v) = cli.feature_set {
+        r.feature_set = v;
     }
     if let Some(v) = cli.target {
         r.target = v;
@@ -289,12 +295,8 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
     let bus = Bus::open(&prefix, "launcher")?;
     let mut episodes_sub = bus.replaying_subscriber::<EpisodeSummary>(EPISODES)?;
 
-    let spec = tasklevel_task::chain_spec(
-        run.feature_set
-            .parse()
-            .unwrap_or(tasklevel_task::FeatureSet::Compact),
-        &tasklevel_task::ActionBounds::default(),
-    );
+    let spec =
+        tasklevel_task::chain_spec(run.feature_set, &tasklevel_task::ActionBounds::default());
     let decision: Vec<(usize, usize)> = spec
         .decision_stages()
         .into_iter()

@@ -69,7 +69,10 @@ const BAD_LAUNCHES: &[(&str, &str, &[&str])] = &[
     ("[simulator]\nparticle = 100\n", "particle", &[]),
     ("[run]\n", "target", &["--target", "2"]),
     ("[run]\n", "episodes", &["--episodes=-3"]),
-    ("[run]\n", "feature_set", &["--feature-set", "tiny"]),
+    // A flag's value is refused by clap, which names the flag.
+    ("[run]\n", "--feature-set", &["--feature-set", "tiny"]),
+    ("[run]\n", "--feature-set", &["--feature-set", "Compact"]),
+    ("[run]\n", "--model", &["--model", "gp"]),
 ];
 
 #[test]
