@@ -15,7 +15,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use supervise::Supervisor;
-use tasklevel_learner::log;
+use tasklevel_learner::transitions_log;
 
 /// Flags of `launcher chaos`.
 #[derive(Debug, Clone, clap::Args)]
@@ -479,9 +479,9 @@ fn write_kills(path: &Path, kills: &[KillDone]) -> Result<()> {
 
 /// Fills the counts and differences of `report` from the two run directories.
 fn compare(calm: &Path, stormy: &Path, mut report: ChaosReport) -> Result<ChaosReport> {
-    let calm_log = log::read(&calm.join(log::LOG_FILE))?.records;
-    let stormy_log = log::read(&stormy.join(log::LOG_FILE))?.records;
-    let key = |r: &log::LogRecord| (r.source, r.episode, r.stage);
+    let calm_log = transitions_log::read(&calm.join(transitions_log::LOG_FILE))?.records;
+    let stormy_log = transitions_log::read(&stormy.join(transitions_log::LOG_FILE))?.records;
+    let key = |r: &transitions_log::LogRecord| (r.source, r.episode, r.stage);
     let expected: BTreeSet<_> = calm_log.iter().map(key).collect();
     let got: BTreeSet<_> = stormy_log.iter().map(key).collect();
     let seqs: BTreeSet<_> = stormy_log

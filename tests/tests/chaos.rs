@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::time::Duration;
-use tasklevel_learner::log;
+use tasklevel_learner::transitions_log;
 use tasklevel_system_tests::{Harness, assert_same_episodes, bin_path, num, read_csv};
 
 fn launch_file(h: &Harness) -> Result<std::path::PathBuf> {
@@ -96,13 +96,13 @@ fn a_run_with_processes_killed_at_random_equals_the_undisturbed_one() -> Result<
         restarted.rows
     );
     // Every transition exactly once: by (source, stage, seq) and by (episode, stage).
-    let records = log::read(&stormy.join(log::LOG_FILE))?.records;
+    let records = transitions_log::read(&stormy.join(transitions_log::LOG_FILE))?.records;
     let by_seq: BTreeSet<_> = records.iter().map(|r| (r.source, r.stage, r.seq)).collect();
     let by_stage: BTreeSet<_> = records.iter().map(|r| (r.episode, r.stage)).collect();
     assert_eq!(records.len(), 80, "20 episodes x 4 stages");
     assert_eq!(by_seq.len(), records.len(), "a (source, stage, seq) twice");
     assert_eq!(by_stage.len(), records.len(), "an (episode, stage) twice");
-    let calm_records = log::read(&calm.join(log::LOG_FILE))?.records;
+    let calm_records = transitions_log::read(&calm.join(transitions_log::LOG_FILE))?.records;
     assert_eq!(
         records, calm_records,
         "the transition log differs from the undisturbed run's"

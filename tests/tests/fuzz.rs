@@ -17,7 +17,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
-use tasklevel_learner::{Learner, LearnerConfig, ModelChoice, log, synthetic};
+use tasklevel_learner::{Learner, LearnerConfig, ModelChoice, synthetic, transitions_log};
 use tasklevel_models::AnyModel;
 use tasklevel_msgs as msgs;
 use tasklevel_msgs::Message;
@@ -127,14 +127,14 @@ fn learner_with_data(dir: &Path, model: ModelChoice, train: bool) -> Learner {
 fn the_transition_log_reader_survives_damaged_logs() {
     let dir = scratch("log");
     drop(learner_with_data(&dir, ModelChoice::Lwr, false));
-    let path = dir.join(log::LOG_FILE);
+    let path = dir.join(transitions_log::LOG_FILE);
     let valid = std::fs::read(&path).expect("log bytes");
     let mut rng = rng(1);
     let (mut ok, mut refused) = (0, 0);
     for i in 0..iters() {
         let bad = mutate(&mut rng, &valid);
         no_panic("transition log", i, &bad, || {
-            match log::parse(&bad, &path) {
+            match transitions_log::parse(&bad, &path) {
                 Ok(p) => {
                     ok += 1;
                     assert!(p.good_len as usize <= bad.len());
@@ -145,7 +145,8 @@ fn the_transition_log_reader_survives_damaged_logs() {
                         assert!(r.next_state.len() <= msgs::MAX_STATE_DIM);
                     }
                     // The good prefix alone reads back as the same records, with no tail.
-                    let again = log::parse(&bad[..p.good_len as usize], &path).expect("prefix");
+                    let again =
+                        transitions_log::parse(&bad[..p.good_len as usize], &path).expect("prefix");
                     assert_eq!(again.records, p.records);
                     assert!(again.tail.is_none());
                 }

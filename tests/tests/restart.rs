@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
-use tasklevel_learner::log;
+use tasklevel_learner::transitions_log;
 use tasklevel_system_tests::{Harness, bin_path, read_csv, spawn_launcher};
 
 /// Pid of the process running binary `name` with `run_dir` among its arguments.
@@ -70,7 +70,7 @@ fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Res
 
     // Kill the simulator once the learner holds stage 1 of episode 2 (and before it
     // holds stage 3): the episode is interrupted after some of its stages were stored.
-    let log_path = run_dir.join(log::LOG_FILE);
+    let log_path = run_dir.join(transitions_log::LOG_FILE);
     let until = Instant::now() + Duration::from_secs(180);
     let killed_after = loop {
         if Instant::now() > until {
@@ -82,7 +82,7 @@ fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Res
                 launcher.output()
             );
         }
-        let stored = match log::read(&log_path) {
+        let stored = match transitions_log::read(&log_path) {
             Ok(p) => p.records,
             Err(_) => Vec::new(),
         };
@@ -106,7 +106,7 @@ fn a_killed_simulator_re_runs_its_episode_without_storing_a_stage_twice() -> Res
     );
 
     // Exactly once per (episode, stage), and nothing else.
-    let records = log::read(&log_path)?.records;
+    let records = transitions_log::read(&log_path)?.records;
     let mut seen: BTreeMap<(u64, u32), usize> = BTreeMap::new();
     for r in &records {
         *seen.entry((r.episode, r.stage)).or_default() += 1;

@@ -4,7 +4,7 @@
 
 use anyhow::Result;
 use std::time::Duration;
-use tasklevel_learner::log;
+use tasklevel_learner::transitions_log;
 use tasklevel_system_tests::{Harness, num, read_csv, run_launcher};
 
 #[test]
@@ -36,7 +36,7 @@ fn a_target_change_rewards_each_episode_under_its_own_target() -> Result<()> {
             "episode {e}: the return is not the reward under its target"
         );
     }
-    let records = log::read(&run_dir.join(log::LOG_FILE))?.records;
+    let records = transitions_log::read(&run_dir.join(transitions_log::LOG_FILE))?.records;
     assert_eq!(records.len(), 4 * want.len(), "one learner, every episode");
     Ok(())
 }

@@ -9,9 +9,9 @@
 use std::time::{Duration, Instant};
 use tasklevel_learner::config::{LearnerConfig, ModelChoice, NnPreset};
 use tasklevel_learner::learner::Learner;
-use tasklevel_learner::log::LogRecord;
 use tasklevel_learner::stage::{StageModel, model_dims, write_atomic};
 use tasklevel_learner::synthetic;
+use tasklevel_learner::transitions_log::LogRecord;
 use tasklevel_models::ErrorTargets;
 use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
 

@@ -221,7 +221,7 @@ impl PriorData {
     /// The log file: `log` itself, or `log/transitions.log` when `log` is a directory.
     pub fn log_file(&self) -> std::path::PathBuf {
         if self.log.is_dir() {
-            self.log.join(crate::log::LOG_FILE)
+            self.log.join(crate::transitions_log::LOG_FILE)
         } else {
             self.log.clone()
         }

@@ -3,7 +3,7 @@
 //! spreadsheets. Columns are padded to the widest stage; a stage's unused cells are
 //! empty.
 
-use crate::log::{self, LogError, LogRecord};
+use crate::transitions_log::{self, LogError, LogRecord};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -47,9 +47,9 @@ pub fn read_records(run_dir: &Path) -> Result<Vec<LogRecord>, LogError> {
     let file = if run_dir.is_file() {
         run_dir.to_path_buf()
     } else {
-        run_dir.join(log::LOG_FILE)
+        run_dir.join(transitions_log::LOG_FILE)
     };
-    Ok(log::read(&file)?.records)
+    Ok(transitions_log::read(&file)?.records)
 }
 
 #[cfg(test)]

@@ -7,12 +7,12 @@
 //! Training is kept apart from storing so that acks never wait for training.
 
 use crate::config::LearnerConfig;
-use crate::log::{LogError, LogRecord, TransitionLog};
 use crate::rejections::{Rejection, RejectionJournal};
 use crate::stage::{
     CheckpointUse, DimError, StageModel, check_dims, checkpoint_path, judge_checkpoint, model_dims,
     write_atomic,
 };
+use crate::transitions_log::{LogError, LogRecord, TransitionLog};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -170,7 +170,7 @@ fn read_prior(config: &LearnerConfig, spec: &ChainSpec) -> Result<Vec<LogRecord>
         return Ok(Vec::new());
     };
     let path = p.log_file();
-    let parsed = crate::log::read(&path)?;
+    let parsed = crate::transitions_log::read(&path)?;
     if let Some(tail) = &parsed.tail {
         tracing::warn!(
             file = %path.display(),
@@ -631,8 +631,8 @@ impl Learner {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::log::tests::Scratch;
     use crate::synthetic;
+    use crate::transitions_log::tests::Scratch;
 
     fn tiny() -> LearnerConfig {
         LearnerConfig {
@@ -861,7 +861,7 @@ mod tests {
         feed(&mut l, 0..4);
         drop(l);
         // a log with different samples under the same checkpoints
-        std::fs::remove_file(s.0.join(crate::log::LOG_FILE)).expect("rm");
+        std::fs::remove_file(s.0.join(crate::transitions_log::LOG_FILE)).expect("rm");
         let (mut l, _) = Learner::open(&s.0, tiny()).expect("open");
         let spec = l.spec().clone();
         let mut t = synthetic::transition(&spec, 1, 0);
@@ -929,7 +929,7 @@ mod tests {
         feed(&mut d, 0..24); // 6 episodes of 4 stages
         let donor_stage2 = d.model(2).expect("stage").to_bytes().expect("bytes");
         drop(d);
-        let donor_log = std::fs::read(donor.0.join(crate::log::LOG_FILE)).expect("log");
+        let donor_log = std::fs::read(donor.0.join(crate::transitions_log::LOG_FILE)).expect("log");
 
         let run = Scratch::new("prior-run");
         let config = LearnerConfig {
@@ -991,7 +991,7 @@ mod tests {
         let (_, st) = Learner::open(&run.0, tiny()).expect("reopen without prior");
         assert_rejected(&st.stages[2], "holds 8 samples");
         assert_eq!(
-            std::fs::read(donor.0.join(crate::log::LOG_FILE)).expect("log"),
+            std::fs::read(donor.0.join(crate::transitions_log::LOG_FILE)).expect("log"),
             donor_log,
             "the donor's log is only read"
         );
@@ -1028,7 +1028,7 @@ mod tests {
             assert!(err.contains(needle), "{:?} gave {err}", config.prior);
         }
         // A log file given directly works as well as its directory.
-        let file = with(donor.0.join(crate::log::LOG_FILE), vec![0]);
+        let file = with(donor.0.join(crate::transitions_log::LOG_FILE), vec![0]);
         let (_, st) = Learner::open(&run.0, file).expect("a log file");
         assert_eq!(st.prior, vec![1, 0, 0, 0]);
     }

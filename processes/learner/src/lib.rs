@@ -2,7 +2,7 @@
 //! publishes each new version, and acknowledges what it has stored (ARCHITECTURE.md, “Bird's-eye view”).
 //!
 //! - [`config`]: the TOML configuration and its defaults.
-//! - [`log`]: the durable transition log (`transitions.log`).
+//! - [`transitions_log`]: the durable transition log (`transitions.log`).
 //! - [`stage`]: dims check, the model of a stage, checkpoints.
 //! - [`learner`]: the state without the bus (log, ack tracker, models, restart).
 //! - [`service`]: the bus loop.
@@ -17,12 +17,12 @@
 pub mod config;
 pub mod export;
 pub mod learner;
-pub mod log;
 pub mod rejections;
 pub mod replay;
 pub mod service;
 pub mod stage;
 pub mod synthetic;
+pub mod transitions_log;
 
 pub use config::{LearnerConfig, ModelChoice, NnPreset};
 pub use learner::{Learner, LearnerError};

@@ -8,7 +8,7 @@
 //! is cut off with a warning. Any other malformed line is an error naming it, and the
 //! file is left as it is.
 
-use crate::log::LogError;
+use crate::transitions_log::LogError;
 use std::path::Path;
 use tasklevel_msgs::Header;
 use tasklevel_process::journal::LineJournal;

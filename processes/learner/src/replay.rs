@@ -6,8 +6,8 @@
 //! error, per output dimension and overall. Writes `replay.txt` and the models.
 
 use crate::config::LearnerConfig;
-use crate::log::{self, LOG_FILE, LogError, LogRecord};
 use crate::stage::{DimError, StageModel, check_dims, checkpoint_path, model_dims, write_atomic};
+use crate::transitions_log::{self, LOG_FILE, LogError, LogRecord};
 use nalgebra::DMatrix;
 use std::fmt::Write as _;
 use std::io::IsTerminal;
@@ -116,7 +116,7 @@ pub struct ReplayReport {
     /// Where the rebuilt models were written (`stage-<n>.model`).
     pub models_dir: PathBuf,
     /// A torn tail that was ignored (the file is not changed by a replay).
-    pub ignored_tail: Option<log::Tail>,
+    pub ignored_tail: Option<transitions_log::Tail>,
 }
 
 fn rmse(sum_sq: f64, n: usize) -> f64 {
@@ -305,7 +305,7 @@ pub fn replay(
     config.validate()?;
     let spec = chain_spec(config.feature_set, &ActionBounds::default());
     let log_path = run_dir.join(LOG_FILE);
-    let parsed = log::read(&log_path)?;
+    let parsed = transitions_log::read(&log_path)?;
     if let Some(t) = &parsed.tail {
         tracing::warn!(
             offset = t.offset,
@@ -485,8 +485,8 @@ pub fn replay(
 mod tests {
     use super::*;
     use crate::learner::Learner;
-    use crate::log::tests::Scratch;
     use crate::synthetic;
+    use crate::transitions_log::tests::Scratch;
     use tasklevel_models::ErrorTargets;
 
     #[test]

@@ -141,7 +141,7 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
         "loaded {} transitions ({} episodes) from {}; {}; {}",
         startup.records,
         startup.episodes,
-        run_dir.join(crate::log::LOG_FILE).display(),
+        run_dir.join(crate::transitions_log::LOG_FILE).display(),
         describe_startup(&startup),
         if startup.to_train == 0 {
             "no retrain needed".to_string()

@@ -4,7 +4,7 @@
 //! decision whether a checkpoint found at start can be used.
 
 use crate::config::{LearnerConfig, ModelChoice};
-use crate::log::LogRecord;
+use crate::transitions_log::LogRecord;
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -323,7 +323,7 @@ mod tests {
 
     #[test]
     fn atomic_write_replaces_and_leaves_no_temporary() {
-        let s = crate::log::tests::Scratch::new("atomic");
+        let s = crate::transitions_log::tests::Scratch::new("atomic");
         let p = s.0.join("x.model");
         write_atomic(&p, b"one").expect("write");
         write_atomic(&p, b"two").expect("write");

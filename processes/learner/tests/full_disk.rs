@@ -9,7 +9,7 @@
 #![allow(unsafe_code)]
 
 use std::path::PathBuf;
-use tasklevel_learner::{Learner, LearnerConfig, ModelChoice, log, synthetic};
+use tasklevel_learner::{Learner, LearnerConfig, ModelChoice, synthetic, transitions_log};
 use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
 
 fn limit_file_size(bytes: u64) {
@@ -41,7 +41,11 @@ fn a_full_disk_is_an_error_and_nothing_unstored_is_acked() {
         .collect();
 
     let (mut learner, _) = Learner::open(&dir, config()).unwrap();
-    let log_len = |d: &PathBuf| std::fs::metadata(d.join(log::LOG_FILE)).unwrap().len();
+    let log_len = |d: &PathBuf| {
+        std::fs::metadata(d.join(transitions_log::LOG_FILE))
+            .unwrap()
+            .len()
+    };
     limit_file_size(log_len(&dir) + 2048);
     let mut stored = 0;
     let err = loop {
@@ -78,11 +82,11 @@ fn a_full_disk_is_an_error_and_nothing_unstored_is_acked() {
     limit_file_size(u64::MAX);
 
     // The log holds exactly what was acknowledged (the failed write was cut back).
-    let parsed = log::read(&dir.join(log::LOG_FILE)).unwrap();
+    let parsed = transitions_log::read(&dir.join(transitions_log::LOG_FILE)).unwrap();
     assert!(parsed.tail.is_none(), "a torn record was left behind");
     assert_eq!(parsed.records.len(), stored);
     for (r, t) in parsed.records.iter().zip(&sent) {
-        assert_eq!(r, &log::LogRecord::from_transition(t));
+        assert_eq!(r, &transitions_log::LogRecord::from_transition(t));
     }
     // With room again the rest goes in, each once.
     let (mut learner, startup) = Learner::open(&dir, config()).unwrap();
@@ -96,7 +100,10 @@ fn a_full_disk_is_an_error_and_nothing_unstored_is_acked() {
         Some(sent.len() as u64 - 1)
     );
     assert_eq!(
-        log::read(&dir.join(log::LOG_FILE)).unwrap().records.len(),
+        transitions_log::read(&dir.join(transitions_log::LOG_FILE))
+            .unwrap()
+            .records
+            .len(),
         sent.len()
     );
     let _ = std::fs::remove_dir_all(&dir);

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 use tasklevel_bus::{Bus, ReliableSender};
-use tasklevel_learner::{log, synthetic};
+use tasklevel_learner::{synthetic, transitions_log};
 use tasklevel_models::AnyModel;
 use tasklevel_msgs::{ACKS, MODEL_KIND_NN, TRANSITIONS, Transition, model_service};
 use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
@@ -208,11 +208,11 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
         !text.contains("duplicates=0"),
         "the re-sent seq 0 was seen: {text}"
     );
-    let stored = log::read(&run_dir.join(log::LOG_FILE)).unwrap();
+    let stored = transitions_log::read(&run_dir.join(transitions_log::LOG_FILE)).unwrap();
     assert!(stored.tail.is_none());
     assert_eq!(stored.records.len(), 12, "exactly once each");
     for (r, t) in stored.records.iter().zip(&sent) {
-        assert_eq!(r, &log::LogRecord::from_transition(t));
+        assert_eq!(r, &transitions_log::LogRecord::from_transition(t));
     }
     for n in 0..4 {
         assert!(run_dir.join(format!("models/stage-{n}.model")).is_file());
@@ -243,7 +243,7 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     assert!(status.success(), "exit {status:?}; log:\n{text}");
     assert!(text.contains("retrains=0"), "{text}");
     assert_eq!(
-        log::read(&run_dir.join(log::LOG_FILE))
+        transitions_log::read(&run_dir.join(transitions_log::LOG_FILE))
             .unwrap()
             .records
             .len(),
@@ -290,10 +290,10 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     let (status, text) = learner.terminate(Duration::from_secs(10));
     eprintln!("--- learner after a kill ---\n{text}");
     assert!(status.success(), "exit {status:?}; log:\n{text}");
-    let stored = log::read(&run_dir.join(log::LOG_FILE)).unwrap();
+    let stored = transitions_log::read(&run_dir.join(transitions_log::LOG_FILE)).unwrap();
     assert_eq!(stored.records.len(), 16);
     for (r, t) in stored.records.iter().zip(&sent) {
-        assert_eq!(r, &log::LogRecord::from_transition(t));
+        assert_eq!(r, &transitions_log::LogRecord::from_transition(t));
     }
 
     // Offline replay with the run's settings rebuilds identical models.
