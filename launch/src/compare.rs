@@ -288,7 +288,7 @@ impl CompareRow {
 
     /// |poured − target|.
     pub fn abs_error(&self) -> f64 {
-        (self.summary.poured - self.summary.target).abs()
+        (self.summary.record.poured - self.summary.record.target).abs()
     }
 
     /// Whether any of its answers was exploratory.
@@ -479,10 +479,10 @@ pub fn compare(run_dir: &Path, opts: &CompareOptions) -> Result<Comparison> {
                     k + 1,
                     opts.episodes,
                     method_name(method),
-                    row.summary.ret,
+                    row.summary.record.ret,
                     row.predicted_j(),
-                    row.summary.poured,
-                    row.summary.spilled,
+                    row.summary.record.poured,
+                    row.summary.record.spilled,
                     ms.join(" + "),
                     if row.exploratory() {
                         " (exploratory)"
@@ -560,8 +560,8 @@ impl Comparison {
                 rows.len(),
                 rows.iter().filter(|r| r.exploratory()).count(),
                 mean(rows.iter().map(|r| r.abs_error())),
-                mean(rows.iter().map(|r| r.summary.spilled)),
-                mean(rows.iter().map(|r| r.summary.ret)),
+                mean(rows.iter().map(|r| r.summary.record.spilled)),
+                mean(rows.iter().map(|r| r.summary.record.ret)),
                 mean(rows.iter().map(|r| r.predicted_j())),
                 median(times),
             );
@@ -599,7 +599,7 @@ impl Comparison {
                 method_name(r.method),
                 r.episode,
                 r.seed,
-                s.target
+                s.record.target
             );
             for (n, names) in &self.decision_stages {
                 let d = r.decisions.iter().find(|d| d.stage == *n);
@@ -629,9 +629,9 @@ impl Comparison {
                 out,
                 ",{},{},{},{},{},{:?}",
                 u8::from(r.exploratory()),
-                s.ret,
-                s.poured,
-                s.spilled,
+                s.record.ret,
+                s.record.poured,
+                s.record.spilled,
                 r.abs_error(),
                 s.stop_reason
             );

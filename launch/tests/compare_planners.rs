@@ -135,8 +135,12 @@ fn each_method_s_episode_is_the_simulator_s_with_its_actions_fixed() {
         )
         .expect("oracle episode");
         assert_eq!(
-            (want.ret, want.poured, want.spilled),
-            (r.summary.ret, r.summary.poured, r.summary.spilled),
+            (want.record.ret, want.record.poured, want.record.spilled),
+            (
+                r.summary.record.ret,
+                r.summary.record.poured,
+                r.summary.record.spilled
+            ),
             "{:?} episode {}",
             r.method,
             r.episode
@@ -147,7 +151,7 @@ fn each_method_s_episode_is_the_simulator_s_with_its_actions_fixed() {
             r.method,
             r.episode
         );
-        assert_eq!(r.abs_error(), (want.poured - 0.5).abs());
+        assert_eq!(r.abs_error(), (want.record.poured - 0.5).abs());
     }
 
     let csv = std::fs::read_to_string(&out).expect("csv written");

@@ -114,8 +114,8 @@ fn main() {
             let mut sink = CollectSink::default();
             match run_episode(&cfg, 100 + rep as u64, &mut src, &mut sink) {
                 Ok(s) => {
-                    t.push(s.wall_time / s.duration);
-                    c.push((cpu_time() - c0) / s.duration);
+                    t.push(s.record.wall_time / s.record.duration);
+                    c.push((cpu_time() - c0) / s.record.duration);
                 }
                 Err(e) => {
                     eprintln!("episode failed: {e}");
@@ -142,7 +142,7 @@ fn main() {
             Ok(s) => {
                 t.push(start.elapsed().as_secs_f64());
                 c.push(cpu_time() - c0);
-                d.push(s.duration);
+                d.push(s.record.duration);
             }
             Err(e) => {
                 eprintln!("episode failed: {e}");

@@ -10,26 +10,8 @@ use anyhow::{Context, Result};
 use std::path::Path;
 use std::time::Duration;
 use tasklevel_bus::Bus;
+use tasklevel_episode::EpisodePeer;
 pub use tasklevel_episode::{BusEpisodeIo, BusOptions, request_seed, sender_journal_path};
-use tasklevel_episode::{EpisodePeer, EpisodeRecord};
-
-impl EpisodeSummary {
-    /// What the bus carries of this episode.
-    pub fn record(&self) -> EpisodeRecord {
-        EpisodeRecord {
-            episode: self.episode,
-            ret: self.ret,
-            poured: self.poured,
-            spilled: self.spilled,
-            target: self.target,
-            duration: self.duration,
-            wall_time: self.wall_time,
-            particles_conserved: self.particles_conserved,
-            actions: self.actions.clone(),
-            aborted: false,
-        }
-    }
-}
 
 /// The simulator's episode runner talking to the bus.
 #[derive(Debug)]
@@ -45,7 +27,7 @@ impl EpisodeIo for SimulatorOnBus {
     }
 
     fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError> {
-        Ok(self.0.episode_end(&s.record())?)
+        Ok(self.0.episode_end(&s.record)?)
     }
 }
 
@@ -94,10 +76,10 @@ pub fn run_episodes(cfg: &SimConfig, start: u64, io: &mut dyn EpisodeIo) -> Resu
             .with_context(|| format!("episode {k}"))?;
         tracing::info!(
             episode = k,
-            ret = format!("{:.4}", s.ret),
-            poured = format!("{:.3}", s.poured),
-            spilled = format!("{:.3}", s.spilled),
-            wall = format!("{:.2}", s.wall_time),
+            ret = format!("{:.4}", s.record.ret),
+            poured = format!("{:.3}", s.record.poured),
+            spilled = format!("{:.3}", s.record.spilled),
+            wall = format!("{:.2}", s.record.wall_time),
             "episode"
         );
         k += 1;

@@ -307,30 +307,30 @@ pub fn run_standalone(
                     c.source, c.receiver, c.flight, c.spilled, c.lost
                 );
             }
-            for (n, a) in s.actions.iter().enumerate() {
+            for (n, a) in s.record.actions.iter().enumerate() {
                 println!("episode {k} a{n} = {}", fmt_vec(a));
             }
         }
         tracing::info!(
             episode = k,
-            ret = format!("{:.4}", s.ret),
-            poured = format!("{:.3}", s.poured),
-            spilled = format!("{:.3}", s.spilled),
-            duration = format!("{:.2}", s.duration),
-            wall = format!("{:.2}", s.wall_time),
-            conserved = s.particles_conserved,
+            ret = format!("{:.4}", s.record.ret),
+            poured = format!("{:.3}", s.record.poured),
+            spilled = format!("{:.3}", s.record.spilled),
+            duration = format!("{:.2}", s.record.duration),
+            wall = format!("{:.2}", s.record.wall_time),
+            conserved = s.record.particles_conserved,
             stop = ?s.stop_reason,
             "episode"
         );
         if !quiet {
             println!(
                 "episode {k} summary: return {:.4} poured {:.3} spilled {:.3} duration {:.2} s wall {:.2} s conserved {} stop {:?}",
-                s.ret,
-                s.poured,
-                s.spilled,
-                s.duration,
-                s.wall_time,
-                s.particles_conserved,
+                s.record.ret,
+                s.record.poured,
+                s.record.spilled,
+                s.record.duration,
+                s.record.wall_time,
+                s.record.particles_conserved,
                 s.stop_reason
             );
         }

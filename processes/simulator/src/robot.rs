@@ -156,13 +156,13 @@ impl EpisodeIo for RobotClient {
 
     fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError> {
         let reply = self.exchange(&RobotMessage::EpisodeEnd {
-            episode: s.episode,
-            poured: s.poured,
-            spilled: s.spilled,
-            time: Some(s.duration),
+            episode: s.record.episode,
+            poured: s.record.poured,
+            spilled: s.record.spilled,
+            time: Some(s.record.duration),
         })?;
         match reply {
-            BridgeMessage::EpisodeDone { episode, .. } if episode == s.episode => Ok(()),
+            BridgeMessage::EpisodeDone { episode, .. } if episode == s.record.episode => Ok(()),
             other => Err(format!("unexpected reply to episode_end: {other:?}").into()),
         }
     }

@@ -53,16 +53,16 @@ impl SweepResult {
         let x3 = &s.raw[3].flow;
         Self {
             point,
-            poured: s.poured,
-            spilled: s.spilled,
+            poured: s.record.poured,
+            spilled: s.record.spilled,
             left_source: x3.left_source,
             flow_center: x3.center,
             flow_spread: x3.spread,
             collision: s.raw[2].collision,
             lip_deviation: s.lip_deviation,
             stop: s.stop_reason,
-            conserved: s.particles_conserved,
-            ret: s.ret,
+            conserved: s.record.particles_conserved,
+            ret: s.record.ret,
         }
     }
 }

@@ -37,7 +37,7 @@ fn check_accounting(s: &EpisodeSummary, n: usize) {
             "boundary {k}: {c:?}"
         );
     }
-    assert!(s.particles_conserved);
+    assert!(s.record.particles_conserved);
 }
 
 #[test]
@@ -65,7 +65,7 @@ fn conservation_and_no_tunnelling_for_several_actions() {
         }
         // Initially everything is in the source.
         assert_eq!(s.counts[0].source, cfg.particles);
-        assert!((0.0..=1.0).contains(&s.poured) && (0.0..=1.0).contains(&s.spilled));
+        assert!((0.0..=1.0).contains(&s.record.poured) && (0.0..=1.0).contains(&s.record.spilled));
     }
 }
 
@@ -103,7 +103,7 @@ fn deterministic_bit_for_bit() {
         s.states.iter().flatten().map(|v| v.to_bits()).collect()
     };
     assert_eq!(bits(&a), bits(&b));
-    assert_eq!(a.ret.to_bits(), b.ret.to_bits());
+    assert_eq!(a.record.ret.to_bits(), b.record.ret.to_bits());
     assert_eq!(sa.transitions, sb.transitions);
 }
 
@@ -114,9 +114,9 @@ fn pour_over_centre_fills_and_beside_spills() {
     let left = good.states[3][0];
     assert!(left > 0.3, "little material left the source: {good:?}");
     assert!(
-        good.poured > 0.8 * left,
+        good.record.poured > 0.8 * left,
         "centre pour: poured {} of {} left",
-        good.poured,
+        good.record.poured,
         left
     );
     // 15 cm beside: the spill limit stops the pour early; what left is spilled.
@@ -124,13 +124,13 @@ fn pour_over_centre_fills_and_beside_spills() {
     let left = bad.states[3][0];
     assert!(left > 0.0);
     assert!(
-        bad.spilled > 0.8 * left && bad.poured < 0.02,
+        bad.record.spilled > 0.8 * left && bad.record.poured < 0.02,
         "15 cm beside: poured {} spilled {} of {} left",
-        bad.poured,
-        bad.spilled,
+        bad.record.poured,
+        bad.record.spilled,
         left
     );
-    assert!(good.ret > bad.ret);
+    assert!(good.record.ret > bad.record.ret);
 }
 
 #[test]
@@ -140,11 +140,11 @@ fn higher_target_pours_more() {
         let cfg = SimConfig { target, ..cfg100() };
         let (s, _) = episode(&cfg, 8, 0.5, 0.0, 0.11);
         assert!(
-            s.poured > last,
+            s.record.poured > last,
             "target {target}: poured {} after {last}",
-            s.poured
+            s.record.poured
         );
-        last = s.poured;
+        last = s.record.poured;
     }
 }
 
@@ -202,7 +202,12 @@ fn feature_dims_both_sets_and_random_receiver() {
         for (t, sub) in sink.transitions.iter().zip([1usize, 2, 0, 0]) {
             assert_eq!(t.a.len(), sub);
         }
-        for (a, b) in s.actions.iter().zip([cfg.bounds.grasp, cfg.bounds.pour_x]) {
+        for (a, b) in s
+            .record
+            .actions
+            .iter()
+            .zip([cfg.bounds.grasp, cfg.bounds.pour_x])
+        {
             assert!(a[0] >= b[0] && a[0] <= b[1]);
         }
     }
@@ -281,5 +286,5 @@ fn single_io_object_and_clamped_actions() {
     let s = tasklevel_simulator::run_episode_io(&cfg, 30, &opts, &mut io).unwrap();
     assert_eq!(io.requests, vec![(0, 2), (1, 3)]);
     assert_eq!((io.transitions, io.summaries), (4, 1));
-    assert_eq!(s.actions[0], vec![1.0]);
+    assert_eq!(s.record.actions[0], vec![1.0]);
 }

@@ -53,12 +53,16 @@ fn the_target_stop_lands_on_the_target() {
         let s = episode(&cfg, seed, 0.5, CENTRED[0], CENTRED[1]);
         assert_eq!(s.stop_reason, StopReason::Target, "seed {seed}");
         assert!(
-            (s.poured - cfg.target).abs() <= 0.03,
+            (s.record.poured - cfg.target).abs() <= 0.03,
             "seed {seed}: poured {:.3} for target {}",
-            s.poured,
+            s.record.poured,
             cfg.target
         );
-        assert!(s.spilled <= 0.01, "seed {seed}: spilled {:.3}", s.spilled);
+        assert!(
+            s.record.spilled <= 0.01,
+            "seed {seed}: spilled {:.3}",
+            s.record.spilled
+        );
     }
     for target in [0.3, 0.7] {
         let cfg = SimConfig {
@@ -67,9 +71,9 @@ fn the_target_stop_lands_on_the_target() {
         };
         let s = episode(&cfg, 6, 0.5, CENTRED[0], CENTRED[1]);
         assert!(
-            (s.poured - target).abs() <= 0.03,
+            (s.record.poured - target).abs() <= 0.03,
             "target {target}: poured {:.3}",
-            s.poured
+            s.record.poured
         );
     }
 }
@@ -87,10 +91,10 @@ fn an_off_target_pour_stops_on_the_spill_limit_early() {
         );
         // What was already falling and what comes out while rotating back lands too.
         assert!(
-            s.spilled <= 0.15 && s.poured < 0.05,
+            s.record.spilled <= 0.15 && s.record.poured < 0.05,
             "seed {seed} x {x}: poured {:.3} spilled {:.3}",
-            s.poured,
-            s.spilled
+            s.record.poured,
+            s.record.spilled
         );
     }
 }
@@ -169,10 +173,11 @@ fn x4_follows_from_x3_whatever_the_actions() {
             // x4 may differ by what x3 says left the source differently, and noise.
             let tol = 0.02 + d_left;
             assert!(
-                (a.poured - b.poured).abs() <= tol && (a.spilled - b.spilled).abs() <= tol,
+                (a.record.poured - b.record.poured).abs() <= tol
+                    && (a.record.spilled - b.record.spilled).abs() <= tol,
                 "same x3 {x3a:?} ~ {x3b:?}, actions {:?} vs {:?}: x4 {:?} vs {:?}",
-                a.actions,
-                b.actions,
+                a.record.actions,
+                b.record.actions,
                 a.states[4],
                 b.states[4]
             );

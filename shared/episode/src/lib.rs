@@ -56,7 +56,9 @@ pub struct Transition {
     pub sim_time: f64,
 }
 
-/// What the bus learns of a finished (or broken-off) episode.
+/// What the bus learns of a finished (or broken-off) episode. The simulator's
+/// `EpisodeSummary` holds one (as `record`) beside what only it knows (seed, states,
+/// particle counts, flow control's details); the bridge builds one from the robot's report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EpisodeRecord {

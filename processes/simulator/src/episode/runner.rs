@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rapier3d::prelude::*;
 use std::path::Path;
 use std::time::Instant;
+use tasklevel_episode::EpisodeRecord;
 use tasklevel_task::{
     FlowStats, NUM_STATES, RawObservation, SubProcess, TaskError, features, reward_from_amounts,
 };
@@ -98,17 +99,20 @@ pub fn run_episode_io(
         .iter()
         .all(|c| c.lost == 0 && c.in_walls == 0 && c.accounted() == total);
     let summary = EpisodeSummary {
-        episode: opts.index,
+        record: EpisodeRecord {
+            episode: opts.index,
+            ret,
+            poured: x4.poured,
+            spilled: x4.spilled,
+            target: cfg.target,
+            duration: ep.scene.time,
+            wall_time: wall.elapsed().as_secs_f64(),
+            particles_conserved: conserved,
+            actions,
+            aborted: false,
+        },
         seed,
-        ret,
-        poured: x4.poured,
-        spilled: x4.spilled,
-        target: cfg.target,
-        duration: ep.scene.time,
-        wall_time: wall.elapsed().as_secs_f64(),
-        particles_conserved: conserved,
         states,
-        actions,
         counts,
         raw,
         stop_reason,

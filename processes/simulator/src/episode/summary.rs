@@ -2,34 +2,21 @@
 
 use crate::scene::Counts;
 use serde::Serialize;
+use tasklevel_episode::EpisodeRecord;
 use tasklevel_task::RawObservation;
 
-/// What an episode produced.
+/// What an episode produced: the [`EpisodeRecord`] the bus carries of it (index, return,
+/// amounts, target, durations, conservation, actions; a simulated episode is never
+/// aborted) and what only the simulator knows (seed, states, counts, raw observations,
+/// flow control's details).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EpisodeSummary {
-    /// Episode index.
-    pub episode: u64,
+    /// What the bus carries of the episode (`aborted` is always false).
+    pub record: EpisodeRecord,
     /// Seed of the episode.
     pub seed: u64,
-    /// End reward R(x4).
-    pub ret: f64,
-    /// Fraction of the material in the receiver at the end.
-    pub poured: f64,
-    /// Fraction spilled at the end.
-    pub spilled: f64,
-    /// Target amount used.
-    pub target: f64,
-    /// Simulated duration, s.
-    pub duration: f64,
-    /// Wall time, s (not part of determinism).
-    pub wall_time: f64,
-    /// Whether source + flight + receiver + spilled = total at every boundary, no
-    /// sphere was lost and none sits inside a wall.
-    pub particles_conserved: bool,
     /// The stage states x0..x4.
     pub states: Vec<Vec<f64>>,
-    /// The actions a0, a1.
-    pub actions: Vec<Vec<f64>>,
     /// Particle counts at each boundary x0..x4.
     pub counts: Vec<Counts>,
     /// Raw observations at each boundary.
@@ -48,7 +35,7 @@ impl EpisodeSummary {
     /// Everything deterministic (wall time excluded), for comparisons.
     pub fn deterministic_eq(&self, o: &Self) -> bool {
         let mut a = self.clone();
-        a.wall_time = o.wall_time;
+        a.record.wall_time = o.record.wall_time;
         a == *o
     }
 }
