@@ -12,7 +12,7 @@ use crate::stage::{
     CheckpointUse, DimError, StageModel, check_dims, checkpoint_path, judge_checkpoint, model_dims,
     write_atomic,
 };
-use crate::transitions_log::{LogError, LogRecord, TransitionLog};
+use crate::transitions_log::{LogError, LogRecord, Opened, TransitionLog};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -206,6 +206,137 @@ fn read_prior(config: &LearnerConfig, spec: &ChainSpec) -> Result<Vec<LogRecord>
     Ok(kept)
 }
 
+/// Opens (and if torn, cuts) the run's transition log and checks that every record fits
+/// the chain.
+fn open_log(run_dir: &Path, spec: &ChainSpec) -> Result<Opened, LearnerError> {
+    let opened = TransitionLog::open(run_dir)?;
+    if let Some((tail, kept)) = &opened.cut {
+        tracing::warn!(
+            offset = tail.offset,
+            bytes = tail.len,
+            why = %tail.why,
+            kept = %kept.display(),
+            "cut a torn record off the end of the transition log (a crash mid-write); \
+             its bytes are kept aside"
+        );
+    }
+    for (index, r) in opened.records.iter().enumerate() {
+        check_dims(
+            spec,
+            r.stage,
+            r.state.len(),
+            r.action.len(),
+            r.next_state.len(),
+        )
+        .map_err(|why| LearnerError::LogMismatch {
+            path: opened.log.path().display().to_string(),
+            index,
+            why,
+        })?;
+    }
+    Ok(opened)
+}
+
+/// The ack tracker of the stored `records` and of the refused transitions of the
+/// rejection journal (opened, and if torn, cut).
+fn open_tracker(
+    run_dir: &Path,
+    records: &[LogRecord],
+) -> Result<(AckTracker, RejectionJournal), LearnerError> {
+    let headers: Vec<_> = records.iter().map(LogRecord::header).collect();
+    let mut tracker = AckTracker::from_stored(headers.iter());
+    let (rejections, refused, torn) = RejectionJournal::open(run_dir)?;
+    if torn > 0 {
+        tracing::warn!(
+            file = %rejections.path().display(),
+            bytes = torn,
+            "cut a torn line off the end of the rejection journal (a crash mid-write)"
+        );
+    }
+    for r in &refused {
+        tracker.mark_rejected(&r.header(), &r.reason);
+    }
+    Ok((tracker, rejections))
+}
+
+/// Stage `n` at start: its checkpoint if it fits the prior and logged samples (judged,
+/// a rejected one logged), else a new model; with the stage's logged samples and what
+/// its checkpoint was good for.
+fn open_stage(
+    config: &LearnerConfig,
+    spec: &ChainSpec,
+    models_dir: &Path,
+    n: usize,
+    records: &[LogRecord],
+    prior: &[LogRecord],
+) -> Result<(Stage, usize, CheckpointUse), LearnerError> {
+    let dims = model_dims(spec, n);
+    let logged: Vec<&LogRecord> = records.iter().filter(|r| r.stage as usize == n).collect();
+    // What the model learns, in order: the earlier run's samples, then this run's.
+    let history: Vec<&LogRecord> = prior
+        .iter()
+        .filter(|r| r.stage as usize == n)
+        .chain(logged.iter().copied())
+        .collect();
+    let prior_n = history.len() - logged.len();
+    let path = checkpoint_path(models_dir, n);
+    let (model, used) = match std::fs::read(&path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => (None, CheckpointUse::Missing),
+        Err(e) => (
+            None,
+            CheckpointUse::Rejected {
+                why: format!("cannot read it: {e}"),
+            },
+        ),
+        Ok(bytes) => judge_checkpoint(&bytes, config, n, dims, &history),
+    };
+    if let CheckpointUse::Rejected { why } = &used {
+        tracing::warn!(
+            file = %path.display(),
+            "checkpoint not used ({why}); stage {n} is retrained from the log"
+        );
+    }
+    let model = match model {
+        Some(m) => m,
+        None => StageModel::new(config, n, dims.0, dims.1).map_err(|e| LearnerError::Model {
+            stage: n,
+            source: e,
+        })?,
+    };
+    let last = logged.last();
+    let stage = Stage {
+        stale: model.num_samples() < history.len(),
+        model,
+        dims,
+        checkpoint: path,
+        retrains_since_checkpoint: 0,
+        last_report: None,
+        last_episode: last.map_or(0, |r| r.episode),
+        last_time: last.map_or(0.0, |r| r.sim_time),
+        prior: prior_n,
+    };
+    Ok((stage, logged.len(), used))
+}
+
+/// What each model lacks (`have[n]`: samples in stage n's model), in training order: the
+/// prior samples first, then the log in order.
+fn pending_queue(
+    prior: &[LogRecord],
+    records: &[LogRecord],
+    have: &[usize],
+) -> VecDeque<LogRecord> {
+    let mut seen = vec![0usize; have.len()];
+    let mut pending = VecDeque::new();
+    for r in prior.iter().chain(records) {
+        let n = r.stage as usize;
+        if seen[n] >= have[n] {
+            pending.push_back(r.clone());
+        }
+        seen[n] += 1;
+    }
+    pending
+}
+
 /// How each stage was set up at start.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Startup {
@@ -250,115 +381,23 @@ impl Learner {
             path: models_dir.display().to_string(),
             source: e,
         })?;
-        let opened = TransitionLog::open(run_dir)?;
-        if let Some((tail, kept)) = &opened.cut {
-            tracing::warn!(
-                offset = tail.offset,
-                bytes = tail.len,
-                why = %tail.why,
-                kept = %kept.display(),
-                "cut a torn record off the end of the transition log (a crash mid-write); \
-                 its bytes are kept aside"
-            );
-        }
-        let records = opened.records;
-        for (index, r) in records.iter().enumerate() {
-            check_dims(
-                &spec,
-                r.stage,
-                r.state.len(),
-                r.action.len(),
-                r.next_state.len(),
-            )
-            .map_err(|why| LearnerError::LogMismatch {
-                path: opened.log.path().display().to_string(),
-                index,
-                why,
-            })?;
-        }
+        let opened = open_log(run_dir, &spec)?;
+        let records = &opened.records;
         let prior = read_prior(&config, &spec)?;
-        let headers: Vec<_> = records.iter().map(LogRecord::header).collect();
-        let mut tracker = AckTracker::from_stored(headers.iter());
-        let (rejections, refused, torn) = RejectionJournal::open(run_dir)?;
-        if torn > 0 {
-            tracing::warn!(
-                file = %rejections.path().display(),
-                bytes = torn,
-                "cut a torn line off the end of the rejection journal (a crash mid-write)"
-            );
-        }
-        for r in &refused {
-            tracker.mark_rejected(&r.header(), &r.reason);
-        }
+        let (tracker, rejections) = open_tracker(run_dir, records)?;
         let mut stages = Vec::with_capacity(spec.stages.len());
         let mut uses = Vec::with_capacity(spec.stages.len());
         let mut have = Vec::with_capacity(spec.stages.len());
         let mut prior_counts = Vec::with_capacity(spec.stages.len());
         for n in 0..spec.stages.len() {
-            let dims = model_dims(&spec, n);
-            let logged: Vec<&LogRecord> =
-                records.iter().filter(|r| r.stage as usize == n).collect();
-            // What the model learns, in order: the earlier run's samples, then this run's.
-            let history: Vec<&LogRecord> = prior
-                .iter()
-                .filter(|r| r.stage as usize == n)
-                .chain(logged.iter().copied())
-                .collect();
-            let prior_n = history.len() - logged.len();
-            let path = checkpoint_path(&models_dir, n);
-            let (model, used) = match std::fs::read(&path) {
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                    (None, CheckpointUse::Missing)
-                }
-                Err(e) => (
-                    None,
-                    CheckpointUse::Rejected {
-                        why: format!("cannot read it: {e}"),
-                    },
-                ),
-                Ok(bytes) => judge_checkpoint(&bytes, &config, n, dims, &history),
-            };
-            if let CheckpointUse::Rejected { why } = &used {
-                tracing::warn!(
-                    file = %path.display(),
-                    "checkpoint not used ({why}); stage {n} is retrained from the log"
-                );
-            }
-            let model = match model {
-                Some(m) => m,
-                None => StageModel::new(&config, n, dims.0, dims.1).map_err(|e| {
-                    LearnerError::Model {
-                        stage: n,
-                        source: e,
-                    }
-                })?,
-            };
-            have.push(model.num_samples());
-            let last = logged.last();
-            stages.push(Stage {
-                stale: model.num_samples() < history.len(),
-                model,
-                dims,
-                checkpoint: path,
-                retrains_since_checkpoint: 0,
-                last_report: None,
-                last_episode: last.map_or(0, |r| r.episode),
-                last_time: last.map_or(0.0, |r| r.sim_time),
-                prior: prior_n,
-            });
-            uses.push((logged.len(), used));
-            prior_counts.push(prior_n);
+            let (stage, logged, used) =
+                open_stage(&config, &spec, &models_dir, n, records, &prior)?;
+            have.push(stage.model.num_samples());
+            prior_counts.push(stage.prior);
+            stages.push(stage);
+            uses.push((logged, used));
         }
-        // Queue what each model lacks: the prior samples first, then the log in order.
-        let mut seen = vec![0usize; spec.stages.len()];
-        let mut pending = VecDeque::new();
-        for r in prior.iter().chain(&records) {
-            let n = r.stage as usize;
-            if seen[n] >= have[n] {
-                pending.push_back(r.clone());
-            }
-            seen[n] += 1;
-        }
+        let pending = pending_queue(&prior, records, &have);
         let episodes: BTreeSet<u64> = records.iter().map(|r| r.episode).collect();
         let stored_stages = records
             .iter()
