@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use tasklevel_launch::study::spec::{SettingsOverride, Study};
+use tasklevel_learner::ModelChoice;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/studies")
@@ -92,7 +93,7 @@ fn defaults_fill_in_what_a_minimal_study_leaves_out() {
     assert_eq!(s.runs(), vec![(0, 1), (0, 2), (0, 3)]);
     let c = &s.configs[0];
     assert_eq!(c.launch.run.name, "valid-minimal-only");
-    assert_eq!(c.launch.run.model, "nn");
+    assert_eq!(c.launch.run.model, ModelChoice::Nn);
     assert_eq!(
         table(&s, "only", "simulator")["particles"].as_integer(),
         Some(250)
@@ -104,7 +105,7 @@ fn config_tables_merge_over_study_tables_over_the_base() {
     let s = load("valid-merge.toml", &SettingsOverride::default());
     assert_eq!((s.settings.name.as_str(), s.episodes()), ("merge", 3));
     let lwr = &s.configs[0].launch;
-    assert_eq!((lwr.run.model.as_str(), lwr.run.target), ("lwr", 0.3));
+    assert_eq!((lwr.run.model, lwr.run.target), (ModelChoice::Lwr, 0.3));
     assert_eq!(
         lwr.run.episodes, 3,
         "the study's episodes go into the launch file"
@@ -130,7 +131,7 @@ fn config_tables_merge_over_study_tables_over_the_base() {
         "nested: config"
     );
     let plain = &s.configs[1].launch;
-    assert_eq!(plain.run.model, "nn");
+    assert_eq!(plain.run.model, ModelChoice::Nn);
     assert_eq!(table(&s, "plain", "planner")["kappa"].as_float(), Some(0.5));
     let scene = table(&s, "plain", "simulator")["scene"]
         .as_table()
@@ -200,8 +201,8 @@ fn the_baseline_study_compares_nn_lwr_and_random_actions() {
     assert_eq!(s.settings.seeds, vec![1, 2, 3, 4, 5]);
     assert_eq!(s.episodes(), 60);
     assert!(s.settings.base.ends_with("launch/default.toml"));
-    assert_eq!(s.configs[0].launch.run.model, "nn");
-    assert_eq!(s.configs[1].launch.run.model, "lwr");
+    assert_eq!(s.configs[0].launch.run.model, ModelChoice::Nn);
+    assert_eq!(s.configs[1].launch.run.model, ModelChoice::Lwr);
     let random = table(&s, "random", "planner");
     assert_eq!(random["min_samples"].as_integer(), Some(1_000_000_000));
     for c in ["nn", "lwr"] {

@@ -72,21 +72,6 @@ impl ModelChoice {
             Self::Lwr => "lwr",
         }
     }
-
-    /// The same as [`ModelChoice::name`]; kept so code written when the launch file's
-    /// `[run] model` was a `String` (`run.model.as_str()`) still reads the same. New code
-    /// uses `name()` or compares with the enum.
-    pub fn as_str(self) -> &'static str {
-        self.name()
-    }
-}
-
-/// `choice == "nn"` compares the config name, as it did when the launch file's
-/// `[run] model` was a `String`; new code compares with the enum.
-impl PartialEq<&str> for ModelChoice {
-    fn eq(&self, other: &&str) -> bool {
-        self.name() == *other
-    }
 }
 
 /// Base settings of the stochastic NN.
