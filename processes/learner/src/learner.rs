@@ -183,18 +183,7 @@ fn read_prior(config: &LearnerConfig, spec: &ChainSpec) -> Result<Vec<LogRecord>
         if !p.stages.contains(&(r.stage as usize)) {
             continue;
         }
-        check_dims(
-            spec,
-            r.stage,
-            r.state.len(),
-            r.action.len(),
-            r.next_state.len(),
-        )
-        .map_err(|why| LearnerError::LogMismatch {
-            path: path.display().to_string(),
-            index,
-            why,
-        })?;
+        check_record(spec, &r, &path, index)?;
         kept.push(r);
     }
     if kept.is_empty() {
@@ -204,6 +193,27 @@ fn read_prior(config: &LearnerConfig, spec: &ChainSpec) -> Result<Vec<LogRecord>
         });
     }
     Ok(kept)
+}
+
+/// Checks that record `index` of the log at `path` fits the chain.
+fn check_record(
+    spec: &ChainSpec,
+    r: &LogRecord,
+    path: &Path,
+    index: usize,
+) -> Result<(), LearnerError> {
+    check_dims(
+        spec,
+        r.stage,
+        r.state.len(),
+        r.action.len(),
+        r.next_state.len(),
+    )
+    .map_err(|why| LearnerError::LogMismatch {
+        path: path.display().to_string(),
+        index,
+        why,
+    })
 }
 
 /// Opens (and if torn, cuts) the run's transition log and checks that every record fits
@@ -221,18 +231,7 @@ fn open_log(run_dir: &Path, spec: &ChainSpec) -> Result<Opened, LearnerError> {
         );
     }
     for (index, r) in opened.records.iter().enumerate() {
-        check_dims(
-            spec,
-            r.stage,
-            r.state.len(),
-            r.action.len(),
-            r.next_state.len(),
-        )
-        .map_err(|why| LearnerError::LogMismatch {
-            path: opened.log.path().display().to_string(),
-            index,
-            why,
-        })?;
+        check_record(spec, r, opened.log.path(), index)?;
     }
     Ok(opened)
 }

@@ -7,19 +7,6 @@ use tasklevel_planner::config::PlannerConfig;
 const BIN: &str = env!("CARGO_BIN_EXE_planner");
 
 #[test]
-fn help_lists_the_options() {
-    let out = Command::new(BIN)
-        .arg("--help")
-        .output()
-        .expect("run planner");
-    assert!(out.status.success());
-    let text = String::from_utf8_lossy(&out.stdout);
-    for opt in ["--config", "--run-dir", "--lock-step", "--quiet"] {
-        assert!(text.contains(opt), "--help lacks {opt}:\n{text}");
-    }
-}
-
-#[test]
 fn an_unknown_config_key_is_refused_by_name() {
     let dir = std::env::temp_dir().join(format!("planner-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
@@ -49,6 +36,9 @@ fn help_lists_the_config_keys_with_their_defaults() {
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     for want in [
+        "--config",
+        "--run-dir",
+        "--lock-step",
         "-q, --quiet",
         "--print-config",
         "lock_step_timeout_ms = 120000",
