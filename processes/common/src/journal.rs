@@ -46,6 +46,16 @@ pub enum JournalError {
     },
 }
 
+/// Makes the appends to an append-only `file` durable (`fdatasync`) when `unsynced`
+/// says some are not yet, and clears it: one system call per batch of appends.
+pub fn sync_appends(file: &File, unsynced: &mut bool) -> std::io::Result<()> {
+    if *unsynced {
+        file.sync_data()?;
+        *unsynced = false;
+    }
+    Ok(())
+}
+
 fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> JournalError {
     let path = path.display().to_string();
     move |source| JournalError::Io { op, path, source }
@@ -140,13 +150,7 @@ impl LineJournal {
 
     /// Makes every appended line durable.
     pub fn sync(&mut self) -> Result<(), JournalError> {
-        if self.unsynced {
-            self.file
-                .sync_data()
-                .map_err(io_err("syncing", &self.path))?;
-            self.unsynced = false;
-        }
-        Ok(())
+        sync_appends(&self.file, &mut self.unsynced).map_err(io_err("syncing", &self.path))
     }
 
     /// Path of the journal.

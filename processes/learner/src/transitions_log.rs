@@ -436,13 +436,8 @@ impl TransitionLog {
 
     /// Makes everything appended so far durable (`fdatasync`).
     pub fn sync(&mut self) -> Result<(), LogError> {
-        if self.unsynced {
-            self.file
-                .sync_data()
-                .map_err(io_err("syncing", &self.path))?;
-            self.unsynced = false;
-        }
-        Ok(())
+        tasklevel_process::journal::sync_appends(&self.file, &mut self.unsynced)
+            .map_err(io_err("syncing", &self.path))
     }
 
     /// Records in the log.
