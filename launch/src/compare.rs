@@ -26,14 +26,6 @@ use tasklevel_simulator::{
     run_episode_with,
 };
 
-/// Every plan method, in the order of the table.
-pub const ALL_METHODS: [PlanMethod; 4] = [
-    PlanMethod::Ddp,
-    PlanMethod::Grid,
-    PlanMethod::Random,
-    PlanMethod::Cem,
-];
-
 /// Flags of `launcher compare-planners`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CompareArgs {
@@ -48,9 +40,14 @@ pub struct CompareArgs {
     /// not learn from).
     #[arg(long)]
     pub first_seed: Option<u64>,
-    /// Plan methods, comma-separated: ddp, grid, random, cem.
-    #[arg(long, value_delimiter = ',', default_value = "ddp,grid,random,cem")]
-    pub methods: Vec<String>,
+    /// Plan methods, comma-separated.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "ddp,grid,random,cem"
+    )]
+    pub methods: Vec<PlanMethod>,
     /// Plans grid, random and cem evaluate per request (default: planner.toml's
     /// `search_budget`); DDP's effort is its own config's.
     #[arg(long)]
@@ -77,24 +74,6 @@ pub struct CompareOptions {
     pub search_budget: Option<usize>,
     /// Progress lines on stderr.
     pub progress: bool,
-}
-
-/// The name of `m` as in planner.toml and on the command line.
-pub fn method_name(m: PlanMethod) -> &'static str {
-    match m {
-        PlanMethod::Ddp => "ddp",
-        PlanMethod::Grid => "grid",
-        PlanMethod::Random => "random",
-        PlanMethod::Cem => "cem",
-    }
-}
-
-/// Parses a method name (`ddp`, `grid`, `random`, `cem`).
-pub fn parse_method(s: &str) -> Result<PlanMethod> {
-    ALL_METHODS
-        .into_iter()
-        .find(|&m| method_name(m) == s.trim())
-        .with_context(|| format!("unknown plan method {s:?} (ddp, grid, random or cem)"))
 }
 
 /// The configs and checkpoints of a run directory.
@@ -355,7 +334,7 @@ impl PlannerSource<'_> {
         let exploratory = resp.exploratory_stages != 0;
         if exploratory {
             tracing::warn!(
-                method = method_name(self.core.config.method),
+                method = self.core.config.method.name(),
                 episode,
                 stage,
                 "the answer is exploratory (planning failed?)"
@@ -429,7 +408,7 @@ pub fn compare(run_dir: &Path, opts: &CompareOptions) -> Result<Comparison> {
              seed {first_seed}, {} spheres",
             opts.methods
                 .iter()
-                .map(|&m| method_name(m))
+                .map(|&m| m.name())
                 .collect::<Vec<_>>()
                 .join(", "),
             run_dir.display(),
@@ -457,9 +436,7 @@ pub fn compare(run_dir: &Path, opts: &CompareOptions) -> Result<Comparison> {
                 record_dir: None,
             };
             let summary = run_episode_with(&cfg, seed, &opts_k, &mut source, &mut Discard)
-                .with_context(|| {
-                    format!("episode {k} (seed {seed}) with {}", method_name(method))
-                })?;
+                .with_context(|| format!("episode {k} (seed {seed}) with {}", method.name()))?;
             let row = CompareRow {
                 method,
                 episode: k,
@@ -478,7 +455,7 @@ pub fn compare(run_dir: &Path, opts: &CompareOptions) -> Result<Comparison> {
                      {:.3}, plans {} ms{}",
                     k + 1,
                     opts.episodes,
-                    method_name(method),
+                    method.name(),
                     row.summary.record.ret,
                     row.predicted_j(),
                     row.summary.record.poured,
@@ -556,7 +533,7 @@ impl Comparison {
             let _ = writeln!(
                 t,
                 "{:<7} {:>4} {:>5} {:>16.4} {:>10.4} {:>11.4} {:>12.4} {:>14.1}",
-                method_name(m),
+                m.name(),
                 rows.len(),
                 rows.iter().filter(|r| r.exploratory()).count(),
                 mean(rows.iter().map(|r| r.abs_error())),
@@ -596,7 +573,7 @@ impl Comparison {
             let _ = write!(
                 out,
                 "{},{},{},{}",
-                method_name(r.method),
+                r.method.name(),
                 r.episode,
                 r.seed,
                 s.record.target
@@ -642,15 +619,10 @@ impl Comparison {
 
 /// `launcher compare-planners`: runs the comparison, prints the table, writes the CSV.
 pub fn run_compare(args: &CompareArgs) -> Result<Comparison> {
-    let methods = args
-        .methods
-        .iter()
-        .map(|s| parse_method(s))
-        .collect::<Result<Vec<_>>>()?;
     let opts = CompareOptions {
         episodes: args.episodes,
         first_seed: args.first_seed,
-        methods,
+        methods: args.methods.clone(),
         search_budget: args.search_budget,
         progress: !args.quiet,
     };
@@ -685,10 +657,19 @@ mod tests {
 
     #[test]
     fn methods_parse_by_name_and_unknown_ones_are_named() {
-        for m in ALL_METHODS {
-            assert_eq!(parse_method(method_name(m)).ok(), Some(m));
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: CompareArgs,
         }
-        let e = parse_method("annealing").expect_err("unknown");
+        use clap::Parser;
+        let cli = Cli::try_parse_from(["x", "run", "--methods", "cem,ddp"]).expect("parses");
+        assert_eq!(cli.args.methods, [PlanMethod::Cem, PlanMethod::Ddp]);
+        let all = Cli::try_parse_from(["x", "run"]).expect("parses");
+        assert_eq!(all.args.methods, PlanMethod::ALL);
+        let e = Cli::try_parse_from(["x", "run", "--methods", "ddp,annealing"])
+            .err()
+            .expect("unknown method");
         assert!(e.to_string().contains("annealing"), "{e}");
     }
 

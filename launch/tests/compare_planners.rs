@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use tasklevel_launch::compare::{self, CompareArgs};
 use tasklevel_learner::{Learner, LearnerConfig};
 use tasklevel_msgs::{ActionVec, StateVec, Transition};
+use tasklevel_planner::config::PlanMethod;
 use tasklevel_simulator::{CollectSink, EpisodeOptions, FixedActions, SimConfig, run_episode_with};
 
 const DATA: &str = concat!(
@@ -75,7 +76,7 @@ fn each_method_s_episode_is_the_simulator_s_with_its_actions_fixed() {
         run_dir: dir.clone(),
         episodes: 2,
         first_seed: Some(5),
-        methods: vec!["ddp".into(), "random".into()],
+        methods: vec![PlanMethod::Ddp, PlanMethod::Random],
         search_budget: Some(500),
         out: Some(out.clone()),
         quiet: true,
@@ -85,7 +86,7 @@ fn each_method_s_episode_is_the_simulator_s_with_its_actions_fixed() {
     let names: Vec<(&str, u64, u64)> = c
         .rows
         .iter()
-        .map(|r| (compare::method_name(r.method), r.episode, r.seed))
+        .map(|r| (r.method.name(), r.episode, r.seed))
         .collect();
     assert_eq!(
         names,

@@ -58,8 +58,9 @@ pub enum Exploration {
 }
 
 /// How the actions are optimised over the chain of models.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum PlanMethod {
     /// Stochastic DDP from many starts (grid screen, beam refinement, past episodes).
     #[default]
@@ -70,6 +71,21 @@ pub enum PlanMethod {
     Random,
     /// The cross-entropy method, 64 plans per iteration, `search_budget` in all.
     Cem,
+}
+
+impl PlanMethod {
+    /// Every method, in the order of the comparison table.
+    pub const ALL: [PlanMethod; 4] = [Self::Ddp, Self::Grid, Self::Random, Self::Cem];
+
+    /// The name in planner.toml and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ddp => "ddp",
+            Self::Grid => "grid",
+            Self::Random => "random",
+            Self::Cem => "cem",
+        }
+    }
 }
 
 /// What the plan's objective does with the models' predicted uncertainty.
@@ -289,6 +305,17 @@ impl PlannerConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn plan_method_names_are_the_config_and_command_line_names() {
+        use clap::ValueEnum;
+        assert_eq!(PlanMethod::value_variants(), PlanMethod::ALL);
+        for m in PlanMethod::ALL {
+            let toml_name = toml::Value::try_from(m).expect("serialises");
+            assert_eq!(toml_name.as_str(), Some(m.name()));
+            assert_eq!(PlanMethod::from_str(m.name(), false), Ok(m));
+        }
+    }
 
     /// `(key, value)` of every entry, tables flattened to dotted keys.
     fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
