@@ -20,6 +20,7 @@ use tasklevel_msgs::{
 };
 use tasklevel_planner::config::{PlanMethod, PlannerConfig};
 use tasklevel_planner::planning::PlannerCore;
+use tasklevel_process::ProcessConfig;
 use tasklevel_simulator::bus_mode::request_seed;
 use tasklevel_simulator::{
     ActionSource, BoxError, EpisodeOptions, EpisodeSummary, SimConfig, Transition, TransitionSink,
@@ -113,8 +114,7 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
     let learner_path = file("learner.toml")?;
     let sim = SimConfig::load(&sim_path).with_context(|| format!("{}", sim_path.display()))?;
     let planner = PlannerConfig::load(&planner_path)?;
-    let learner = LearnerConfig::load(&learner_path)
-        .with_context(|| format!("{}", learner_path.display()))?;
+    let learner = LearnerConfig::load(&learner_path)?;
     let set = sim.feature_set;
     if planner.feature_set != set.name() || learner.feature_set != set {
         bail!(

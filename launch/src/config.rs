@@ -34,6 +34,7 @@
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use tasklevel_process::ProcessConfig;
 
 /// Processes the launcher knows how to start; the episode source is the one whose
 /// clean exit ends the run.
@@ -183,12 +184,14 @@ pub fn check_process_config(process: &str, text: &str, origin: &str) -> Result<(
             .map(drop)
             .map_err(Into::into),
         "learner" => tasklevel_learner::LearnerConfig::parse(text, origin)
-            .and_then(|c| c.validate())
+            .map(drop)
             .map_err(Into::into),
-        "planner" => toml::from_str::<tasklevel_planner::config::PlannerConfig>(text)
-            .map_err(anyhow::Error::from)
-            .and_then(|c| c.validate()),
-        "bridge" => tasklevel_bridge::config::BridgeConfig::parse(text, origin).map(drop),
+        "planner" => tasklevel_planner::config::PlannerConfig::parse(text, origin)
+            .map(drop)
+            .map_err(Into::into),
+        "bridge" => tasklevel_bridge::config::BridgeConfig::parse(text, origin)
+            .map(drop)
+            .map_err(Into::into),
         other => bail!("no config rules for process {other:?}"),
     }
 }

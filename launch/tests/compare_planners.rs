@@ -10,6 +10,7 @@ use tasklevel_launch::compare::{self, CompareArgs};
 use tasklevel_learner::{Learner, LearnerConfig};
 use tasklevel_msgs::{ActionVec, StateVec, Transition};
 use tasklevel_planner::config::PlanMethod;
+use tasklevel_process::ProcessConfig;
 use tasklevel_simulator::{CollectSink, EpisodeOptions, FixedActions, SimConfig, run_episode_with};
 
 const DATA: &str = concat!(

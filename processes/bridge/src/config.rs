@@ -5,7 +5,7 @@
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
-use std::path::Path;
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, FeatureSet};
 
 /// Every key of the bridge's config.
@@ -50,30 +50,11 @@ impl Default for BridgeConfig {
     }
 }
 
-impl BridgeConfig {
-    /// Parses TOML; `origin` names the text in errors.
-    pub fn parse(text: &str, origin: &str) -> Result<Self> {
-        let c: Self =
-            toml::from_str(text).with_context(|| format!("{origin}: bad bridge config"))?;
-        c.validate()
-            .with_context(|| format!("{origin}: bad bridge config"))?;
-        Ok(c)
-    }
-
-    /// Reads a config file.
-    pub fn load(path: &Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        Self::parse(&text, &path.display().to_string())
-    }
-
-    /// The config as TOML.
-    pub fn to_toml(&self) -> String {
-        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
-    }
+impl ProcessConfig for BridgeConfig {
+    type Invalid = anyhow::Error;
 
     /// Checks every value.
-    pub fn validate(&self) -> Result<()> {
+    fn validate(&self) -> Result<()> {
         if !(self.target.is_finite() && (0.0..=1.0).contains(&self.target)) {
             bail!("target {} is not a fraction in [0, 1]", self.target);
         }
@@ -89,7 +70,9 @@ impl BridgeConfig {
         }
         Ok(())
     }
+}
 
+impl BridgeConfig {
     /// `listen` as a socket address.
     pub fn listen_addr(&self) -> Result<SocketAddr> {
         self.listen.parse().with_context(|| {

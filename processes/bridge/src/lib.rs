@@ -25,6 +25,7 @@ use std::time::Duration;
 use tasklevel_bus::Bus;
 use tasklevel_episode::{BusEpisodeIo, BusOptions};
 use tasklevel_process::CommonArgs;
+use tasklevel_process::ProcessConfig;
 
 /// Command line of the bridge.
 #[derive(Debug, Parser)]

@@ -10,6 +10,7 @@
 //! Every [`ConfigError`] makes the process exit with [`EXIT_BAD_USAGE`](crate::EXIT_BAD_USAGE)
 //! (see [`exit_code`](crate::exit_code)).
 
+use serde::Serialize;
 use serde::de::DeserializeOwned;
 use std::fmt::Display;
 use std::ops::Range;
@@ -118,6 +119,39 @@ where
     flags(&mut config);
     validate(&config).map_err(|e| ConfigError::invalid(file, e))?;
     Ok(config)
+}
+
+/// A process's configuration: a TOML table whose missing keys take their defaults, with
+/// checks of the values. Loading, parsing and printing are the same for every process;
+/// each says only how its values are checked.
+pub trait ProcessConfig: DeserializeOwned + Serialize + Default {
+    /// What a failed check says (it names the key).
+    type Invalid: Display;
+
+    /// Checks the values.
+    fn validate(&self) -> Result<(), Self::Invalid>;
+
+    /// Reads `path` (keys it lacks take their defaults) and validates.
+    fn load(path: &Path) -> Result<Self, ConfigError> {
+        load(Some(path), |_: &mut Self| {}, Self::validate)
+    }
+
+    /// Parses TOML `text` and validates; `origin` (a file name, "launch file [learner]")
+    /// names it in errors.
+    fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let origin = Path::new(origin);
+        let config: Self = from_toml(text, origin)?;
+        config
+            .validate()
+            .map_err(|e| ConfigError::invalid(Some(origin), e))?;
+        Ok(config)
+    }
+
+    /// Every key as TOML (what `--print-config` prints; [`parse`](Self::parse) reads it
+    /// back to the same values).
+    fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
+    }
 }
 
 /// Reads and parses `path` (keys it lacks take their defaults); does not validate.

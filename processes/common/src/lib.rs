@@ -31,6 +31,7 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub use config::ProcessConfig;
 pub mod journal;
 
 use std::path::PathBuf;

@@ -5,8 +5,8 @@
 //! `learner --print-config` writes the defaults as TOML.
 
 use serde::{Deserialize, Serialize};
-use std::path::Path;
 use tasklevel_models::{ErrorTargets, ErrorTerm, LwrConfig, NnConfig, PropagationMode};
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::FeatureSet;
 
 /// Every key with its default, as shown by `--help` (kept next to the struct so the two
@@ -102,31 +102,10 @@ impl NnPreset {
     }
 }
 
-/// Errors while loading or validating a configuration.
+/// A value of the configuration is out of its valid range (the message names the key).
 #[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    #[error("reading {path}: {source}")]
-    Io {
-        /// The config file.
-        path: String,
-        /// Why reading failed.
-        #[source]
-        source: std::io::Error,
-    },
-    /// The file is not valid TOML for this schema.
-    #[error("parsing {path}: {source}")]
-    Parse {
-        /// The config file.
-        path: String,
-        /// The TOML error (unknown key, wrong type, syntax), with its position.
-        #[source]
-        source: Box<toml::de::Error>,
-    },
-    /// A value is out of its valid range.
-    #[error("invalid learner config: {0}")]
-    Invalid(String),
-}
+#[error("invalid learner config: {0}")]
+pub struct InvalidConfig(pub String);
 
 /// The learner's configuration (see [`KEYS_HELP`] for the keys and defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -237,33 +216,12 @@ impl Default for LearnerConfig {
     }
 }
 
-impl LearnerConfig {
-    /// Parses TOML text; `origin` names it in errors.
-    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let c: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: origin.to_string(),
-            source: Box::new(e),
-        })?;
-        Ok(c)
-    }
-
-    /// Reads a config file.
-    pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
-            path: path.display().to_string(),
-            source: e,
-        })?;
-        Self::parse(&text, &path.display().to_string())
-    }
-
-    /// The configuration as TOML.
-    pub fn to_toml(&self) -> String {
-        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
-    }
+impl ProcessConfig for LearnerConfig {
+    type Invalid = InvalidConfig;
 
     /// Checks the values, including that every stage's model can be built.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |s: String| Err(ConfigError::Invalid(s));
+    fn validate(&self) -> Result<(), InvalidConfig> {
+        let bad = |s: String| Err(InvalidConfig(s));
         if self.min_samples == 0 {
             return bad("min_samples must be at least 1".into());
         }
@@ -306,9 +264,11 @@ impl LearnerConfig {
         }
         self.nn_config(0)
             .validate()
-            .map_err(|e| ConfigError::Invalid(e.to_string()))
+            .map_err(|e| InvalidConfig(e.to_string()))
     }
+}
 
+impl LearnerConfig {
     /// Seed of the model of `stage`: `seed·1000 + stage` (wrapping).
     pub fn model_seed(&self, stage: usize) -> u64 {
         self.seed.wrapping_mul(1000).wrapping_add(stage as u64)
@@ -498,8 +458,13 @@ mod tests {
             // the fold nets exist only with cross-validated error targets
             "disagreement = 1.0",
         ] {
-            let c = LearnerConfig::parse(text, "t").expect("parses");
+            let c: LearnerConfig = toml::from_str(text).expect("parses");
             assert!(c.validate().is_err(), "{text} should be invalid");
+            let e = LearnerConfig::parse(text, "t").expect_err("parse validates");
+            assert!(
+                matches!(e, tasklevel_process::config::ConfigError::Invalid { .. }),
+                "{text}: {e}"
+            );
         }
         assert!(LearnerConfig::parse("model = \"gp\"", "t").is_err());
     }

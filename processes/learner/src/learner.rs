@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use tasklevel_bus::{AckTracker, Arrival};
 use tasklevel_models::{ModelError, TrainReport};
 use tasklevel_msgs::{Ack, Transition};
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, ChainSpec, chain_spec};
 
 /// Errors of the learner core.
@@ -26,7 +27,7 @@ use tasklevel_task::{ActionBounds, ChainSpec, chain_spec};
 pub enum LearnerError {
     /// The configuration is unusable.
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] crate::config::InvalidConfig),
     /// The transition log failed.
     #[error(transparent)]
     Log(#[from] LogError),

@@ -32,6 +32,7 @@ use clap::Parser;
 use std::path::{Path, PathBuf};
 use tasklevel_models::ErrorTargets;
 use tasklevel_process::CommonArgs;
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::FeatureSet;
 
 /// Command line of the `learner` binary.

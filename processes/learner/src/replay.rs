@@ -14,6 +14,7 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tasklevel_models::{Coverage, GaussianBatch, ModelError, TrainReport};
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, chain_spec};
 
 /// Prequential errors are counted from this many samples before the predicted one on.
@@ -24,7 +25,7 @@ pub const PREQUENTIAL_FROM: usize = 3;
 pub enum ReplayError {
     /// The configuration is unusable.
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] crate::config::InvalidConfig),
     /// The log cannot be read.
     #[error(transparent)]
     Log(#[from] LogError),

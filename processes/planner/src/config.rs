@@ -1,7 +1,7 @@
 //! The planner's configuration file (TOML). Every key is optional; defaults below.
 
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::ActionBounds;
 
 /// The config keys with their defaults, for `planner --help`. A unit test checks that
@@ -249,27 +249,13 @@ impl Default for PlannerConfig {
     }
 }
 
-impl PlannerConfig {
-    /// The configuration as TOML (what `planner --print-config` writes; [`load`](Self::load)
-    /// reads it back to the same value).
-    pub fn to_toml(&self) -> String {
-        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
-    }
-
-    /// Reads `path`; unknown keys and bad values are errors naming the key.
-    pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("reading planner config {}: {e}", path.display()))?;
-        let c: Self = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("planner config {}: {e}", path.display()))?;
-        c.validate()?;
-        Ok(c)
-    }
+impl ProcessConfig for PlannerConfig {
+    type Invalid = anyhow::Error;
 
     /// Checks values: a known feature set, finite numbers, at least one iteration and
     /// one search plan, at most 30 refinement levels, valid bounds and action noise. The
     /// error names the key.
-    pub fn validate(&self) -> anyhow::Result<()> {
+    fn validate(&self) -> anyhow::Result<()> {
         if self.search_budget == 0 {
             anyhow::bail!("planner config search_budget must be at least 1");
         }

@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 use tasklevel_bus::{BlobSubscriber, Bus, BusError, PendingPlan};
 use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_service};
 use tasklevel_process::CommonArgs;
+use tasklevel_process::ProcessConfig;
 
 /// Command line of the planner.
 #[derive(Debug, Parser)]

@@ -20,6 +20,7 @@ use tasklevel_msgs::{
     PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT,
     PlanRequest, PlanResponse, PlannerStats,
 };
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ChainSpec, FeatureSet, TARGET_WEIGHT};
 
 /// A stage's current model.

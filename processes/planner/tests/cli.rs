@@ -3,6 +3,7 @@
 
 use std::process::Command;
 use tasklevel_planner::config::PlannerConfig;
+use tasklevel_process::ProcessConfig;
 
 const BIN: &str = env!("CARGO_BIN_EXE_planner");
 
