@@ -12,20 +12,31 @@ use std::io::Write;
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
 
+/// A file operation that failed: what was being done, to which file, and why.
+#[derive(Debug, thiserror::Error)]
+#[error("{op} {path}: {source}")]
+pub struct FileError {
+    /// What was being done (`"reading"`, `"locking"`, `"appending to"`).
+    pub op: &'static str,
+    /// The file.
+    pub path: String,
+    /// The I/O error.
+    #[source]
+    pub source: std::io::Error,
+}
+
+/// Maps an I/O error of `op` on `path` to a [`FileError`]: `.map_err(file_error("reading", path))`.
+pub fn file_error(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> FileError {
+    let path = path.display().to_string();
+    move |source| FileError { op, path, source }
+}
+
 /// Errors of a line journal.
 #[derive(Debug, thiserror::Error)]
 pub enum JournalError {
     /// A file operation failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done.
-        op: &'static str,
-        /// The journal's path.
-        path: String,
-        /// The I/O error.
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] FileError),
     /// A complete line is malformed.
     #[error("{path}, line {line}: {why}. The file was left unchanged; inspect or move it aside")]
     BadLine {
@@ -54,11 +65,6 @@ pub fn sync_appends(file: &File, unsynced: &mut bool) -> std::io::Result<()> {
         *unsynced = false;
     }
     Ok(())
-}
-
-fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> JournalError {
-    let path = path.display().to_string();
-    move |source| JournalError::Io { op, path, source }
 }
 
 /// An append-only journal of text lines.
@@ -93,8 +99,8 @@ impl LineJournal {
             .append(true)
             .create(true)
             .open(path)
-            .map_err(io_err("opening", path))?;
-        let bytes = std::fs::read(path).map_err(io_err("reading", path))?;
+            .map_err(file_error("opening", path))?;
+        let bytes = std::fs::read(path).map_err(file_error("reading", path))?;
         let complete = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
         let bad = |line: usize, why: String| JournalError::BadLine {
             path: path.display().to_string(),
@@ -117,7 +123,7 @@ impl LineJournal {
         if torn > 0 {
             file.set_len(complete as u64)
                 .and_then(|_| file.sync_all())
-                .map_err(io_err("truncating", path))?;
+                .map_err(file_error("truncating", path))?;
         }
         Ok(Opened {
             journal: Self {
@@ -143,14 +149,15 @@ impl LineJournal {
         bytes.push(b'\n');
         self.file
             .write_all(&bytes)
-            .map_err(io_err("appending to", &self.path))?;
+            .map_err(file_error("appending to", &self.path))?;
         self.unsynced = true;
         Ok(())
     }
 
     /// Makes every appended line durable.
     pub fn sync(&mut self) -> Result<(), JournalError> {
-        sync_appends(&self.file, &mut self.unsynced).map_err(io_err("syncing", &self.path))
+        sync_appends(&self.file, &mut self.unsynced).map_err(file_error("syncing", &self.path))?;
+        Ok(())
     }
 
     /// Path of the journal.

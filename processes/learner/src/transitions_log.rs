@@ -17,6 +17,7 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use tasklevel_msgs::{Header, Transition};
+use tasklevel_process::journal::{FileError, file_error};
 
 /// File name of the log inside the run directory.
 pub const LOG_FILE: &str = "transitions.log";
@@ -109,16 +110,8 @@ impl LogRecord {
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
     /// A file operation failed.
-    #[error("{op} {path}: {source}")]
-    Io {
-        /// What was being done (e.g. `"reading"`, `"locking"`).
-        op: &'static str,
-        /// The file.
-        path: String,
-        /// Why it failed.
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] FileError),
     /// The file does not start with a valid header.
     #[error("{path} is not a transition log of this version: {why}")]
     BadHeader {
@@ -156,12 +149,6 @@ pub enum LogError {
     /// A record could not be encoded.
     #[error("cannot encode a log record: {0}")]
     Encode(String),
-}
-
-/// Maps an I/O error of `op` on `path` to [`LogError::Io`].
-pub(crate) fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LogError {
-    let path = path.display().to_string();
-    move |source| LogError::Io { op, path, source }
 }
 
 /// A torn tail found at the end of the file.
@@ -309,7 +296,7 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Parsed, LogError> {
 
 /// Reads and parses a log file without changing it (for replay and tests).
 pub fn read(path: &Path) -> Result<Parsed, LogError> {
-    let bytes = std::fs::read(path).map_err(io_err("reading", path))?;
+    let bytes = std::fs::read(path).map_err(file_error("reading", path))?;
     parse(&bytes, path)
 }
 
@@ -341,7 +328,8 @@ pub struct TransitionLog {
 fn sync_dir(dir: &Path) -> Result<(), LogError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
-        .map_err(io_err("syncing directory", dir))
+        .map_err(file_error("syncing directory", dir))?;
+    Ok(())
 }
 
 fn free_tail_path(path: &Path) -> PathBuf {
@@ -368,18 +356,18 @@ impl TransitionLog {
             // Create through a temporary file and a rename, so a crash never leaves a
             // log with a partial header.
             let tmp = dir.join(format!("{LOG_FILE}.new"));
-            let mut f = File::create(&tmp).map_err(io_err("creating", &tmp))?;
+            let mut f = File::create(&tmp).map_err(file_error("creating", &tmp))?;
             f.write_all(&file_header())
                 .and_then(|_| f.sync_all())
-                .map_err(io_err("writing", &tmp))?;
-            std::fs::rename(&tmp, &path).map_err(io_err("renaming", &tmp))?;
+                .map_err(file_error("writing", &tmp))?;
+            std::fs::rename(&tmp, &path).map_err(file_error("renaming", &tmp))?;
             sync_dir(dir)?;
         }
         let file = OpenOptions::new()
             .read(true)
             .append(true)
             .open(&path)
-            .map_err(io_err("opening", &path))?;
+            .map_err(file_error("opening", &path))?;
         match file.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
@@ -387,21 +375,23 @@ impl TransitionLog {
                     path: path.display().to_string(),
                 });
             }
-            Err(std::fs::TryLockError::Error(e)) => return Err(io_err("locking", &path)(e)),
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(file_error("locking", &path)(e).into());
+            }
         }
-        let bytes = std::fs::read(&path).map_err(io_err("reading", &path))?;
+        let bytes = std::fs::read(&path).map_err(file_error("reading", &path))?;
         let parsed = parse(&bytes, &path)?;
         let mut cut = None;
         if let Some(t) = &parsed.tail {
             let keep = free_tail_path(&path);
-            let mut f = File::create_new(&keep).map_err(io_err("creating", &keep))?;
+            let mut f = File::create_new(&keep).map_err(file_error("creating", &keep))?;
             f.write_all(&bytes[t.offset as usize..])
                 .and_then(|_| f.sync_all())
-                .map_err(io_err("writing", &keep))?;
+                .map_err(file_error("writing", &keep))?;
             sync_dir(dir)?;
             file.set_len(parsed.good_len)
                 .and_then(|_| file.sync_all())
-                .map_err(io_err("truncating", &path))?;
+                .map_err(file_error("truncating", &path))?;
             cut = Some((t.clone(), keep));
         }
         let records = parsed.records;
@@ -426,7 +416,7 @@ impl TransitionLog {
         let bytes = rec.encode()?;
         if let Err(e) = self.file.write_all(&bytes) {
             let _ = self.file.set_len(self.len);
-            return Err(io_err("appending to", &self.path)(e));
+            return Err(file_error("appending to", &self.path)(e).into());
         }
         self.len += bytes.len() as u64;
         self.records += 1;
@@ -437,7 +427,8 @@ impl TransitionLog {
     /// Makes everything appended so far durable (`fdatasync`).
     pub fn sync(&mut self) -> Result<(), LogError> {
         tasklevel_process::journal::sync_appends(&self.file, &mut self.unsynced)
-            .map_err(io_err("syncing", &self.path))
+            .map_err(file_error("syncing", &self.path))?;
+        Ok(())
     }
 
     /// Records in the log.
