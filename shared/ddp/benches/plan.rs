@@ -8,13 +8,17 @@
 //! - `time_to_quality`: the default configuration capped at the fewest iterations
 //!   whose plan is within 1% of the 21×21×21 grid optimum
 //!   ((J_grid − J)/|J_grid| ≤ 0.01, right for negative returns).
+//!
+//! `-- --peers [--reps N]` times only the figures `benches/peers.sh` sets beside the
+//! JAX peer (16 starts × 50 iterations, Adam steps as the peer's, one and two
+//! threads, and the quasi-Newton fixed work above), one `peer` line each.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 #[path = "../tests/common/mod.rs"]
 mod common;
 
 use common::*;
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::{Criterion, criterion_group};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 use tasklevel_ddp::*;
@@ -215,5 +219,94 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
+/// The figures `benches/peers.sh` compares with the JAX peer's `plan_k16_i50_f64`
+/// (`benches/peers/jax_anchor.py`: 16 starts × 50 iterations of projected Adam on the
+/// same 4-stage chain of [in, 200, 200, 200, out] nets), timed as the peer times them:
+/// after untimed warm-up plans, the median (and minimum) wall time of `reps` plans.
+///
+/// - `plan_k16_i50_f64`: fixed work 16 × 50 with Adam steps (`StepRule::adam`), one
+///   thread; `_t2`: the same with the batches split over two threads;
+/// - `plan_k16_i50_f64_qn`: the default quasi-Newton steps with backtracking (the
+///   fixed-work figure of the benchmark above), one thread.
+///
+/// Every iteration is one batched forward pass with tape and one backward pass over
+/// the 16 starts in all three. Unlike the peer's, each stage model also runs its error
+/// net at the mean (share printed), and the backward pass follows the means between
+/// stages only (the peer differentiates the stage covariances as well).
+fn peers(reps: usize) {
+    let t = Instant::now();
+    let chain = nn_chain(1, &[200, 200, 200], 40, 300, false);
+    let sizes: Vec<Vec<usize>> = (0..4)
+        .map(|n| {
+            let mut s = vec![DIMS[n] + ACTION_DIMS[n]];
+            s.extend([200, 200, 200]);
+            s.push(DIMS[n + 1]);
+            s
+        })
+        .collect();
+    let err_macs: f64 = sizes
+        .iter()
+        .map(|s| s.windows(2).map(|w| (w[0] * w[1]) as f64).sum::<f64>())
+        .sum();
+    println!(
+        "# tasklevel plan peers: chain of 4 trained stochastic NNs built in {:.1?}; median of \
+         {reps} plans after 2 warm-up plans, wall time; error net at the mean: {:.0}% of the \
+         matrix-product MACs of a column with backward pass",
+        t.elapsed(),
+        100.0 * err_macs / macs_per_column(&sizes, true)
+    );
+    let adam = DdpConfig {
+        step: StepRule::adam(),
+        ..DdpConfig::default()
+    }
+    .fixed_work(16, 50);
+    let mut adam2 = adam.clone();
+    adam2.eval.threads = 2;
+    let qn = DdpConfig::default().fixed_work(16, 50);
+    for (name, cfg) in [
+        ("plan_k16_i50_f64", adam),
+        ("plan_k16_i50_f64_t2", adam2),
+        ("plan_k16_i50_f64_qn", qn),
+    ] {
+        let threads = cfg.eval.threads;
+        let planner = DdpPlanner::new(cfg);
+        let p = planner.plan(&chain, 0, &X0, &[]).unwrap();
+        assert_eq!(p.stats.iterations, 50);
+        black_box(planner.plan(&chain, 0, &X0, &[]).unwrap());
+        let mut t: Vec<f64> = (0..reps)
+            .map(|_| {
+                let t0 = Instant::now();
+                black_box(planner.plan(&chain, 0, &X0, &[]).unwrap());
+                t0.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        println!(
+            "peer {name} {:.1} us min {:.1} us threads {threads} columns {} batches {} J {:.6}",
+            t[t.len() / 2],
+            t[0],
+            p.stats.evaluations,
+            p.stats.batches,
+            p.value
+        );
+    }
+}
+
 criterion_group!(benches, bench);
-criterion_main!(benches);
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if args.iter().any(|a| a == "--peers") {
+        let reps = args
+            .iter()
+            .position(|a| a == "--reps")
+            .and_then(|i| args.get(i + 1))
+            .map(|r| r.parse().expect("--reps takes a positive integer"))
+            .unwrap_or(50usize)
+            .max(1);
+        peers(reps);
+        return;
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

@@ -4,6 +4,8 @@
 //! After criterion's report each figure is printed again as a median with its FLOP count
 //! (matrix products only) and GFLOP/s. `NN_BENCH_FILTER=mode` times the propagation
 //! modes (one input, batch 32, batch 32 with each VJP) on the accuracy table's nets.
+//! `-- --peers [--reps N]` times only the figures `benches/peers.sh` sets beside the
+//! JAX peer (the same work as its figures, timed the same way), one `peer` line each.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -18,8 +20,8 @@ use tasklevel_models::mlp::{Loss, Mlp, TrainScratch};
 use tasklevel_models::monte_carlo::fresh_nn;
 use tasklevel_models::train::{OptimizerConfig, OptimizerState};
 use tasklevel_models::{
-    BatchCov, GaussianBatch, NnConfig, OnlineModel, PropagationMode, StochasticModel, StochasticNn,
-    TrainConfig,
+    BatchCov, GaussianBatch, GradientMode, NnConfig, OnlineModel, PropagationMode, SpecialFns,
+    StochasticModel, StochasticNn, TrainConfig,
 };
 
 const SIZES: [usize; 5] = [8, 200, 200, 200, 5];
@@ -502,6 +504,100 @@ fn retrain_group() {
     }
 }
 
+/// The figures `benches/peers.sh` compares with the JAX peer (`benches/peers/jax_anchor.py`),
+/// under the peer's names, timed as the peer times them: 10 untimed warm-up calls, then
+/// the median (and minimum) wall time of `reps` single calls. The net is the peer's
+/// [8, 200, 200, 200, 5], f64, one thread.
+///
+/// - `train_b{10,64}_f64`: one Adam (lr 1e-3) step of the MLP on squared error, no
+///   dropout (the peer: optax.adam via value_and_grad, MSE).
+/// - `prop_b{1,32}_f64`: the mean net alone, as the peer: mean and diagonal variance
+///   layer by layer from N(μ, diag(v)), then the output covariances
+///   W_L diag(v_L−1) W_Lᵀ. `propvjp_*`: the same recording a tape, then the exact VJP
+///   of sum(E[y]) w.r.t. μ (through the mean and the variance paths).
+/// - `*_precise`: the same with libm's erfc and std's exp instead of the default
+///   vectorised approximations (erfc to ~1.2e-7 relative).
+/// - `model_*`: what the planner calls, `StochasticNn` (trained, standardised), which
+///   also runs the error net at the input mean: more work than the peer's figure.
+fn peers(reps: usize) {
+    let mut v: Vec<(String, Box<dyn FnMut()>)> = Vec::new();
+    for n in [10, 64] {
+        let mut m = net(1);
+        let mut rng = StdRng::seed_from_u64(2);
+        let x = DMatrix::from_fn(8, n, |_, _| rng.random_range(-1.0..1.0));
+        let t = DMatrix::from_fn(5, n, |_, _| rng.random_range(-1.0..1.0));
+        let mut o = OptimizerState::new(OptimizerConfig::adam(1e-3), &m.param_lens());
+        let mut s = TrainScratch::default();
+        v.push((
+            format!("train_b{n}_f64"),
+            Box::new(move || {
+                black_box(m.train_step(&x, &t, Loss::Squared, 0.0, &mut o, &mut s, &mut rng));
+            }),
+        ));
+    }
+    let mlp = std::sync::Arc::new(net(4));
+    for (fns, tag) in [(SpecialFns::Fast, ""), (SpecialFns::Precise, "_precise")] {
+        for n in [1, 32] {
+            let b = batch(8, n, 10 + n as u64);
+            let (m, mu, cov) = (mlp.clone(), b.mean.clone(), b.cov.clone());
+            v.push((
+                format!("prop_b{n}_f64{tag}"),
+                Box::new(move || {
+                    let p = m.propagate(&mu, &cov, fns, None);
+                    black_box(m.output_covs(p.last_var.as_ref().expect("variances")));
+                    black_box(p.mean);
+                }),
+            ));
+            let (m, mu, cov) = (mlp.clone(), b.mean, b.cov);
+            let g = DMatrix::from_element(5, n, 1.0);
+            v.push((
+                format!("propvjp_b{n}_f64{tag}"),
+                Box::new(move || {
+                    let p = m.propagate(&mu, &cov, fns, Some(GradientMode::Exact));
+                    black_box(m.output_covs(p.last_var.as_ref().expect("variances")));
+                    black_box(m.vjp(p.tape.as_ref().expect("tape"), &g));
+                    black_box(p.mean);
+                }),
+            ));
+        }
+    }
+    let model = std::sync::Arc::new(trained_model());
+    for n in [1, 32] {
+        let (m, b) = (model.clone(), batch(8, n, 20 + n as u64));
+        v.push((
+            format!("model_prop_b{n}_f64"),
+            Box::new(move || drop(black_box(m.predict(&b).unwrap()))),
+        ));
+        let (m, b) = (model.clone(), batch(8, n, 20 + n as u64));
+        let g = DMatrix::from_element(5, n, 1.0);
+        v.push((
+            format!("model_propvjp_b{n}_f64"),
+            Box::new(move || {
+                let (p, tape) = m.predict_with_tape(&b).unwrap();
+                black_box(p);
+                black_box(m.vjp_mean(&tape, &g).unwrap());
+            }),
+        ));
+    }
+    println!(
+        "# tasklevel nn peers: median of {reps} single calls after 10 warm-up calls, wall time"
+    );
+    for (name, mut run) in v {
+        for _ in 0..10 {
+            run();
+        }
+        let mut t: Vec<f64> = (0..reps)
+            .map(|_| {
+                let t0 = Instant::now();
+                run();
+                t0.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        println!("peer {name} {:.1} us min {:.1} us", t[t.len() / 2], t[0]);
+    }
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(30).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(500));
@@ -509,6 +605,18 @@ criterion_group! {
 }
 
 fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if args.iter().any(|a| a == "--peers") {
+        let reps = args
+            .iter()
+            .position(|a| a == "--reps")
+            .and_then(|i| args.get(i + 1))
+            .map(|r| r.parse().expect("--reps takes a positive integer"))
+            .unwrap_or(1000usize)
+            .max(1);
+        peers(reps);
+        return;
+    }
     let quick = std::env::args().any(|a| a == "--summary-only");
     if !quick {
         benches();
