@@ -2,11 +2,10 @@
 //! power-of-two allocation (a bigger model makes the publisher grow its segment), and
 //! history 1 so that a restarted subscriber gets the latest model at once.
 
-use crate::node::{drain, recv_until};
+use crate::node::{drain, recv_until, serve_joiners, stamp};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use std::time::Duration;
 use tasklevel_msgs::{MAX_MODEL_BYTES, MAX_PORTS, Message, ModelUpdate, crc32};
@@ -58,18 +57,7 @@ impl BlobPublisher {
     /// (a restarted planner gets the current model at once). Call it from the owner's
     /// wait loop. Returns whether any joined.
     pub fn serve_joiners(&self) -> Result<bool, BusError> {
-        let mut any = false;
-        let _ = self.ready.try_wait(|_| any = true);
-        if any {
-            self.port
-                .update_connections()
-                .map_err(|e| BusError::ipc("update connections", &self.name, e))?;
-            // The history went out without a send: wake the joiner.
-            self.data
-                .notify()
-                .map_err(|e| BusError::ipc("notify", &self.name, e))?;
-        }
-        Ok(any)
+        serve_joiners(&self.name, &self.ready, &self.port, &self.data)
     }
 
     /// The ready listener, to wait on together with other events.
@@ -86,14 +74,9 @@ impl BlobPublisher {
             });
         }
         let seq = self.next_seq;
-        header.header.seq = seq;
-        header.header.source = self.source;
         header.payload_len = payload.len() as u64;
         header.checksum = crc32(payload);
-        header.validate().map_err(|e| BusError::Unsendable {
-            message: ModelUpdate::NAME,
-            why: e.to_string(),
-        })?;
+        stamp(&mut header, seq, self.source)?;
         self.send_raw(header, payload)?;
         self.next_seq += 1;
         Ok(seq)
@@ -210,16 +193,8 @@ impl Bus {
             .max_loaned_samples(2)
             .create()
             .map_err(|e| BusError::ipc("blob publisher create", service, e))?;
-        let data = self
-            .event_service(&format!("{service}/data"))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::ipc("notifier create", service, e))?;
-        let ready = self
-            .event_service(&format!("{service}/ready"))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::ipc("listener create", service, e))?;
+        let data = self.event_notifier(service, "data")?;
+        let ready = self.event_listener(service, "ready")?;
         Ok(BlobPublisher {
             name: service.to_string(),
             port,
@@ -237,19 +212,8 @@ impl Bus {
             .subscriber_builder()
             .create()
             .map_err(|e| BusError::ipc("blob subscriber create", service, e))?;
-        let data = self
-            .event_service(&format!("{service}/data"))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::ipc("listener create", service, e))?;
-        let announce = self
-            .event_service(&format!("{service}/ready"))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::ipc("notifier create", service, e))?;
-        announce
-            .notify()
-            .map_err(|e| BusError::ipc("notify", service, e))?;
+        let data = self.event_listener(service, "data")?;
+        let announce = self.announce(service)?;
         Ok(BlobSubscriber {
             name: service.to_string(),
             port,

@@ -2,6 +2,8 @@
 
 use crate::{BusError, Svc};
 use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use std::time::{Duration, Instant};
@@ -196,6 +198,40 @@ impl Bus {
             .map_err(|e| BusError::ipc("event open_or_create", name, e))
     }
 
+    /// A notifier on the event service `{name}/{event}` (errors name the port's `name`).
+    pub(crate) fn event_notifier(
+        &self,
+        name: &str,
+        event: &str,
+    ) -> Result<Notifier<Svc>, BusError> {
+        self.event_service(&format!("{name}/{event}"))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::ipc("notifier create", name, e))
+    }
+
+    /// A listener on the event service `{name}/{event}` (errors name the port's `name`).
+    pub(crate) fn event_listener(
+        &self,
+        name: &str,
+        event: &str,
+    ) -> Result<Listener<Svc>, BusError> {
+        self.event_service(&format!("{name}/{event}"))?
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::ipc("listener create", name, e))
+    }
+
+    /// A receiver's half of the ready handshake: once its port and listener exist, it
+    /// notifies `{name}/ready` (keep the notifier as long as the port).
+    pub(crate) fn announce(&self, name: &str) -> Result<Notifier<Svc>, BusError> {
+        let announce = self.event_notifier(name, "ready")?;
+        announce
+            .notify()
+            .map_err(|e| BusError::ipc("notify", name, e))?;
+        Ok(announce)
+    }
+
     /// Sleeps in a WaitSet until one of `listeners` is notified or `timeout` passes.
     /// Returns `Err(Terminated)` on SIGTERM/SIGINT. Does not drain the listeners: callers
     /// drain theirs after every wake-up (notifications coalesce).
@@ -296,6 +332,49 @@ pub(crate) fn recv_until<P, T>(
             }
         }
     }
+}
+
+/// Stamps `seq` and `source` on `msg` and checks it against the contract, as every send
+/// does before the message goes out.
+pub(crate) fn stamp<M: tasklevel_msgs::Message>(
+    msg: &mut M,
+    seq: u64,
+    source: u32,
+) -> Result<(), BusError> {
+    let h = msg.header_mut();
+    h.seq = seq;
+    h.source = source;
+    msg.validate().map_err(|e| BusError::Unsendable {
+        message: M::NAME,
+        why: e.to_string(),
+    })
+}
+
+/// True when a receiver announced itself on `ready` since the last call (consumes the
+/// announcements).
+pub(crate) fn take_joiners(ready: &Listener<Svc>) -> bool {
+    let mut any = false;
+    let _ = ready.try_wait(|_| any = true);
+    any
+}
+
+/// A publisher's half of the ready handshake: when a receiver announced itself on
+/// `ready`, connects `port` to it (which hands it the history) and wakes it on `data`,
+/// as the history went out without a send. Returns whether any joined.
+pub(crate) fn serve_joiners(
+    name: &str,
+    ready: &Listener<Svc>,
+    port: &impl UpdateConnections,
+    data: &Notifier<Svc>,
+) -> Result<bool, BusError> {
+    if !take_joiners(ready) {
+        return Ok(false);
+    }
+    port.update_connections()
+        .map_err(|e| BusError::ipc("update connections", name, e))?;
+    data.notify()
+        .map_err(|e| BusError::ipc("notify", name, e))?;
+    Ok(true)
 }
 
 /// Consumes every pending notification of `listener` (they coalesce; a stale one would

@@ -6,11 +6,10 @@
 //! announces itself once its port and listener exist, so a publisher can wait for it
 //! before its first real sample and re-send what was not acknowledged).
 
-use crate::node::{drain, recv_until};
+use crate::node::{drain, recv_until, serve_joiners, stamp, take_joiners};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
@@ -65,14 +64,6 @@ fn open_service<T: Message + ZeroCopySend>(
         .map_err(|e| BusError::ipc("publish_subscribe open_or_create", name, e))
 }
 
-fn data_event(name: &str) -> String {
-    format!("{name}/data")
-}
-
-fn ready_event(name: &str) -> String {
-    format!("{name}/ready")
-}
-
 /// Typed publisher of `T`. Stamps `header.seq` (strictly increasing) and `header.source`.
 pub struct Publisher<T: Message + ZeroCopySend> {
     name: String,
@@ -123,16 +114,8 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
                 .create(),
         }
         .map_err(|e| BusError::ipc("publisher create", name, e))?;
-        let data = bus
-            .event_service(&data_event(name))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::ipc("notifier create", name, e))?;
-        let ready = bus
-            .event_service(&ready_event(name))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::ipc("listener create", name, e))?;
+        let data = bus.event_notifier(name, "data")?;
+        let ready = bus.event_listener(name, "ready")?;
         Ok(Self {
             name: name.to_string(),
             service,
@@ -165,15 +148,7 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
     /// wakes the subscribers. Returns the seq used.
     pub fn send(&mut self, mut msg: T) -> Result<u64, BusError> {
         let seq = self.next_seq;
-        {
-            let h = msg.header_mut();
-            h.seq = seq;
-            h.source = self.source;
-        }
-        msg.validate().map_err(|e| BusError::Unsendable {
-            message: T::NAME,
-            why: e.to_string(),
-        })?;
+        stamp(&mut msg, seq, self.source)?;
         self.send_raw(msg)?;
         self.next_seq += 1;
         Ok(seq)
@@ -239,9 +214,7 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
     /// True when a subscriber announced itself since the last call (then, for example,
     /// re-send what it may have missed).
     pub fn take_new_subscribers(&self) -> bool {
-        let mut any = false;
-        let _ = self.ready.try_wait(|_| any = true);
-        any
+        take_joiners(&self.ready)
     }
 
     /// The ready listener, to wait on together with other events.
@@ -253,17 +226,7 @@ impl<T: Message + ZeroCopySend> Publisher<T> {
     /// the history (the last value of a latest-value stream) at once, instead of at the
     /// next send. Call it from the owner's wait loop. Returns whether any joined.
     pub fn serve_joiners(&self) -> Result<bool, BusError> {
-        if !self.take_new_subscribers() {
-            return Ok(false);
-        }
-        self.port
-            .update_connections()
-            .map_err(|e| BusError::ipc("update connections", &self.name, e))?;
-        // The history went out without a send: wake the joiner, which may be asleep.
-        self.data
-            .notify()
-            .map_err(|e| BusError::ipc("notify", &self.name, e))?;
-        Ok(true)
+        serve_joiners(&self.name, &self.ready, &self.port, &self.data)
     }
 }
 
@@ -303,20 +266,9 @@ impl<T: Message + ZeroCopySend> Subscriber<T> {
             .subscriber_builder()
             .create()
             .map_err(|e| BusError::ipc("subscriber create", name, e))?;
-        let data = bus
-            .event_service(&data_event(name))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::ipc("listener create", name, e))?;
+        let data = bus.event_listener(name, "data")?;
         // Port and listener exist: now announce, so nothing sent after this is missed.
-        let announce = bus
-            .event_service(&ready_event(name))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::ipc("notifier create", name, e))?;
-        announce
-            .notify()
-            .map_err(|e| BusError::ipc("notify", name, e))?;
+        let announce = bus.announce(name)?;
         Ok(Self {
             name: name.to_string(),
             port,

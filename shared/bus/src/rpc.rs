@@ -2,7 +2,7 @@
 //! client nor the server busy-loops: `S/request` wakes the server, `S/response` the
 //! client.
 
-use crate::node::{drain, recv_until};
+use crate::node::{drain, recv_until, stamp};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::listener::Listener;
@@ -68,16 +68,8 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
             .client_builder()
             .create()
             .map_err(|e| BusError::ipc("client create", name, e))?;
-        let response_event = bus
-            .event_service(&format!("{name}/response"))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::ipc("listener create", name, e))?;
-        let request_event = bus
-            .event_service(&format!("{name}/request"))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::ipc("notifier create", name, e))?;
+        let response_event = bus.event_listener(name, "response")?;
+        let request_event = bus.event_notifier(name, "request")?;
         Ok(Self {
             name: name.to_string(),
             service,
@@ -137,15 +129,7 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
         };
         let seq = self.next_seq;
         self.next_seq += 1;
-        {
-            let h = req.header_mut();
-            h.seq = seq;
-            h.source = self.source;
-        }
-        req.validate().map_err(|e| BusError::Unsendable {
-            message: Req::NAME,
-            why: e.to_string(),
-        })?;
+        stamp(&mut req, seq, self.source)?;
         // A server may exist yet not be connected to this client's port on the first
         // try, or a connection may lead to a server that just went away (a restarted
         // planner): re-send until a live connection answers or the deadline passes.
@@ -279,15 +263,8 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> PendingPlan<Req,
     /// Sends the answer; its header's seq is set to the request's so the client can match
     /// it.
     pub fn respond(self, server: &Server<Req, Resp>, mut resp: Resp) -> Result<(), BusError> {
-        {
-            let h = resp.header_mut();
-            h.seq = self.request.header().seq;
-            h.source = self.request.header().source;
-        }
-        resp.validate().map_err(|e| BusError::Unsendable {
-            message: Resp::NAME,
-            why: e.to_string(),
-        })?;
+        let h = self.request.header();
+        stamp(&mut resp, h.seq, h.source)?;
         self.active
             .send_copy(resp)
             .map_err(|e| BusError::ipc("response send", &server.name, e))?;
@@ -306,16 +283,8 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Server<Req, Resp
             .server_builder()
             .create()
             .map_err(|e| BusError::ipc("server create", name, e))?;
-        let request_event = bus
-            .event_service(&format!("{name}/request"))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::ipc("listener create", name, e))?;
-        let response_event = bus
-            .event_service(&format!("{name}/response"))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::ipc("notifier create", name, e))?;
+        let request_event = bus.event_listener(name, "request")?;
+        let response_event = bus.event_notifier(name, "response")?;
         Ok(Self {
             name: name.to_string(),
             port,
