@@ -97,7 +97,7 @@ missing = [lab for lab, j, t in main_rows if j is None or t is None]
 print(table(main_rows))
 if not has_t2:
     print("\n(no 2-thread plan line: " + (
-        "the 2-thread runs were skipped)" if not jax2 and "plan_k16_i50_f64_t2" not in tl
+        "the 2-thread JAX runs were skipped, --no-threads2 or a single CPU)" if not jax2
         else "one side's 2-thread figure is missing)"))
 print("\nMore figures (the JAX column of a variant ², ⁴, ⁵ is the plain JAX figure):\n")
 print(table(more_rows))
