@@ -5,7 +5,7 @@
 //! - [`transitions_log`]: the durable transition log (`transitions.log`).
 //! - [`stage`]: dims check, the model of a stage, checkpoints.
 //! - [`learner`]: the state without the bus (log, ack tracker, models, restart).
-//! - [`service`]: the bus loop.
+//! - [`node`]: the learner on the bus ([`run`]).
 //! - [`replay`]: offline relearning of a recorded run with other settings.
 //! - [`synthetic`]: deterministic transitions for tests and measurements.
 //!
@@ -17,19 +17,21 @@
 pub mod config;
 pub mod export;
 pub mod learner;
+pub mod node;
 pub mod rejections;
 pub mod replay;
-pub mod service;
 pub mod stage;
 pub mod synthetic;
 pub mod transitions_log;
 
 pub use config::{LearnerConfig, ModelChoice, NnPreset};
 pub use learner::{Learner, LearnerError};
+pub use node::run;
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use std::path::{Path, PathBuf};
+use tasklevel_bus::Bus;
 use tasklevel_models::ErrorTargets;
 use tasklevel_process::CommonArgs;
 use tasklevel_process::ProcessConfig;
@@ -159,8 +161,9 @@ impl Cli {
     }
 }
 
-/// Entry point of the binary.
-pub fn run(cli: Cli) -> Result<()> {
+/// What the `learner` binary does with its command line: `--export`, `--replay`,
+/// `--print-config`, or [`run`] on the bus until terminated.
+pub fn main(cli: Cli) -> Result<()> {
     tasklevel_process::init_logging(&cli.common);
     if let Some(run_dir) = &cli.export {
         let records = export::read_records(run_dir)
@@ -207,7 +210,8 @@ pub fn run(cli: Cli) -> Result<()> {
         .run_dir
         .as_deref()
         .ok_or_else(|| tasklevel_process::usage_error("--run-dir is required in serve mode"))?;
-    service::serve(config, run_dir)
+    let bus = Bus::from_env("learner").context("joining the bus")?;
+    run(config, &bus, run_dir)
 }
 
 #[cfg(test)]

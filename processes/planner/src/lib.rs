@@ -9,17 +9,15 @@
 
 pub mod config;
 pub mod memory;
+pub mod node;
 pub mod planning;
+
+pub use node::run;
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use config::PlannerConfig;
-use memory::EpisodeMemory;
-use planning::PlannerCore;
-use std::path::Path;
-use std::time::{Duration, Instant};
-use tasklevel_bus::{BlobSubscriber, Bus, BusError, PendingPlan};
-use tasklevel_msgs::{EPISODES, EpisodeSummary, PlanRequest, PlanResponse, model_service};
+use tasklevel_bus::Bus;
 use tasklevel_process::CommonArgs;
 use tasklevel_process::ProcessConfig;
 
@@ -72,10 +70,10 @@ impl Cli {
     }
 }
 
-/// Parses the command line and runs until terminated (or prints the configuration with
+/// What the `planner` binary does with its command line: logging, the configuration,
+/// then [`run`] on the bus until terminated (or print the configuration with
 /// `--print-config`).
-pub fn main_with_args() -> Result<()> {
-    let cli = Cli::parse();
+pub fn main(cli: Cli) -> Result<()> {
     tasklevel_process::init_logging(&cli.common);
     let config = cli.config()?;
     if cli.print_config {
@@ -83,141 +81,7 @@ pub fn main_with_args() -> Result<()> {
         return Ok(());
     }
     let bus = Bus::from_env("planner").context("joining the bus")?;
-    run(&bus, config, cli.common.run_dir.as_deref(), None)
-}
-
-struct Waiting {
-    plan: PendingPlan<PlanRequest, PlanResponse>,
-    since: Instant,
-}
-
-/// Serves until SIGTERM/SIGINT (Ok) or until `max_requests` are answered (tests). With
-/// `run_dir`, finished episodes are remembered there across restarts.
-pub fn run(
-    bus: &Bus,
-    config: PlannerConfig,
-    run_dir: Option<&Path>,
-    max_requests: Option<u64>,
-) -> Result<()> {
-    let mut core = PlannerCore::new(config)?;
-    let mut memory = match run_dir {
-        Some(dir) => {
-            let (memory, past) = EpisodeMemory::open(dir)?;
-            for e in &past {
-                core.remember(e);
-            }
-            if !past.is_empty() {
-                tracing::info!(episodes = core.past_episodes(), "remembered past episodes");
-            }
-            Some(memory)
-        }
-        None => None,
-    };
-    let stages = core.spec.stages.len();
-    // Listeners first, then the server that announces us.
-    let mut models: Vec<BlobSubscriber> = (0..stages)
-        .map(|n| bus.blob_subscriber(&model_service(n)))
-        .collect::<Result<_, _>>()?;
-    let mut episodes = bus.replaying_subscriber::<EpisodeSummary>(EPISODES)?;
-    let mut server = bus.plan_server()?;
-    let timeout = Duration::from_millis(core.config.lock_step_timeout_ms);
-    let mut waiting: Vec<Waiting> = Vec::new();
-    let mut answered = 0u64;
-    tracing::info!(feature_set = %core.spec.feature_set, lock_step = core.config.lock_step, "planner ready");
-    loop {
-        let mut listeners = vec![server.listener(), episodes.listener()];
-        listeners.extend(models.iter().map(|m| m.listener()));
-        match bus.wait_any(&listeners, Duration::from_millis(100)) {
-            Ok(_) => {}
-            Err(BusError::Terminated) => {
-                tracing::info!(answered, "terminated; stopping");
-                return Ok(());
-            }
-            Err(e) => return Err(e.into()),
-        }
-        server.clear_events();
-        episodes.clear_events();
-        for (n, sub) in models.iter_mut().enumerate() {
-            sub.clear_events();
-            while let Some(r) = sub
-                .try_recv_with(|h, bytes| core.accept_model(h, bytes).map(|new| (new, h.version)))?
-            {
-                match r {
-                    Ok((true, v)) => tracing::debug!(stage = n, version = v, "model updated"),
-                    Ok((false, _)) => {}
-                    Err(e) => {
-                        tracing::warn!(stage = n, error = %format!("{e:#}"), "model update refused")
-                    }
-                }
-            }
-        }
-        while let Some(s) = episodes.try_recv()? {
-            if core.remembers(s.header.episode) {
-                // Replayed to a restarted planner, or re-sent by a restarted sender.
-                tracing::debug!(episode = s.header.episode, "summary known already");
-                continue;
-            }
-            let e = core.accept_episode(&s);
-            if let Some(m) = memory.as_mut() {
-                m.append(&e)?;
-            }
-        }
-        while let Some(p) = server.try_recv()? {
-            waiting.push(Waiting {
-                plan: p,
-                since: Instant::now(),
-            });
-        }
-        let mut still = Vec::with_capacity(waiting.len());
-        for w in waiting.drain(..) {
-            let req = *w.plan.request();
-            let ready = core.ready(&req);
-            let late = w.since.elapsed()
-                >= timeout.min(Duration::from_millis(req.deadline_ms.max(1) as u64));
-            if !w.plan.client_waiting() {
-                tracing::warn!(
-                    episode = req.header.episode,
-                    stage = req.header.stage,
-                    "requester gave up; dropping request"
-                );
-                continue;
-            }
-            if !(ready || late) {
-                still.push(w);
-                continue;
-            }
-            if late && !ready {
-                tracing::warn!(
-                    episode = req.header.episode,
-                    stage = req.header.stage,
-                    "lock-step wait timed out; planning with the models at hand"
-                );
-            }
-            let mut resp = core.answer(&req, late && !ready);
-            resp.stats.wait_time_us = w.since.elapsed().as_micros() as u64;
-            let kind = if resp.exploratory_stages != 0 {
-                "exploratory"
-            } else {
-                "planned"
-            };
-            tracing::info!(
-                episode = req.header.episode,
-                stage = req.header.stage,
-                kind,
-                expected_return = format!("{:.4}", resp.expected_return),
-                plan_ms = format!("{:.1}", resp.stats.plan_time_us as f64 / 1e3),
-                "plan"
-            );
-            if let Err(e) = w.plan.respond(&server, resp) {
-                tracing::warn!(error = %e, "could not send the plan");
-            }
-            answered += 1;
-        }
-        waiting = still;
-        if max_requests.is_some_and(|m| answered >= m) {
-            return Ok(());
-        }
-    }
+    run(config, &bus, cli.common.run_dir.as_deref(), None)
 }
 
 #[cfg(test)]

@@ -1,3 +1,7 @@
+//! `planner`: thin wrapper over `tasklevel_planner::main`.
+
+use clap::Parser;
+
 fn main() -> std::process::ExitCode {
-    tasklevel_process::exit_code(tasklevel_planner::main_with_args())
+    tasklevel_process::exit_code(tasklevel_planner::main(tasklevel_planner::Cli::parse()))
 }

@@ -130,8 +130,9 @@ fn describe_startup(st: &crate::learner::Startup) -> String {
     parts.join("; ")
 }
 
-/// Runs the learner on the bus of `TASKLEVEL_BUS_PREFIX` until SIGTERM/SIGINT.
-pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
+/// Runs the learner on `bus` until SIGTERM/SIGINT: its transition log, checkpoints and
+/// rejection journal are in `run_dir` (created if missing).
+pub fn run(config: LearnerConfig, bus: &Bus, run_dir: &Path) -> Result<()> {
     std::fs::create_dir_all(run_dir)
         .with_context(|| format!("creating the run directory {}", run_dir.display()))?;
     let source = config.source;
@@ -158,7 +159,6 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
             p.stages
         );
     }
-    let bus = Bus::from_env("learner").context("joining the bus")?;
     // Listener and ports first, then announce (the subscriber announces itself).
     let mut ports = Ports {
         transitions: bus.lossless_subscriber::<Transition>(TRANSITIONS)?,
@@ -177,7 +177,7 @@ pub fn serve(config: LearnerConfig, run_dir: &Path) -> Result<()> {
         prefix = bus.prefix(),
         "serving: ports up, current ack and models published"
     );
-    let result = main_loop(&bus, &mut ports, &mut learner, source);
+    let result = main_loop(bus, &mut ports, &mut learner, source);
     // Checkpoint what lags (clean exit), even after an error of the loop.
     let flushed = learner.flush_checkpoints();
     let c = learner.counters();
