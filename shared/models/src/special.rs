@@ -375,39 +375,30 @@ mod tests {
         let a = m / s;
         let lo = (-a).max(-14.0);
         let hi = 14.0f64.max(lo + 1.0);
-        let n = 200_000;
-        let h = (hi - lo) / n as f64;
-        let mut e1 = 0.0;
-        for i in 0..=n {
-            let z = lo + h * i as f64;
-            let w = if i == 0 || i == n {
-                1.0
-            } else if i % 2 == 1 {
-                4.0
-            } else {
-                2.0
-            };
-            let r = (a + z).max(0.0);
-            let p = (-0.5 * z * z).exp() * INV_SQRT_2PI;
-            e1 += w * r * p;
-        }
-        e1 *= h / 3.0;
+        // Composite Simpson of Σ term(w, r, p) over the grid: weight w, r = max(0, α + z),
+        // p = φ(z).
+        let simpson = |term: &dyn Fn(f64, f64, f64) -> f64| {
+            let n = 200_000;
+            let h = (hi - lo) / n as f64;
+            let mut sum = 0.0;
+            for i in 0..=n {
+                let z = lo + h * i as f64;
+                let w = if i == 0 || i == n {
+                    1.0
+                } else if i % 2 == 1 {
+                    4.0
+                } else {
+                    2.0
+                };
+                let r = (a + z).max(0.0);
+                let p = (-0.5 * z * z).exp() * INV_SQRT_2PI;
+                sum += term(w, r, p);
+            }
+            sum * (h / 3.0)
+        };
+        let e1 = simpson(&|w, r, p| w * r * p);
         // Central second moment about the mean, in units of s.
-        let mut c2 = 0.0;
-        for i in 0..=n {
-            let z = lo + h * i as f64;
-            let w = if i == 0 || i == n {
-                1.0
-            } else if i % 2 == 1 {
-                4.0
-            } else {
-                2.0
-            };
-            let r = (a + z).max(0.0);
-            let p = (-0.5 * z * z).exp() * INV_SQRT_2PI;
-            c2 += w * (r - e1) * (r - e1) * p;
-        }
-        c2 *= h / 3.0;
+        let c2 = simpson(&|w, r, p| w * (r - e1) * (r - e1) * p);
         // Mass below the kink contributes (0 − e1)² Φ(−α).
         let below = 0.5 * libm::erfc(a * FRAC_1_SQRT_2);
         let c2 = c2 + e1 * e1 * below;

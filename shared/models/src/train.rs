@@ -103,18 +103,7 @@ impl OptimizerState {
         let (s1, s2) = (&mut self.s1[idx], &mut self.s2[idx]);
         let n = p.len().min(g.len()).min(s1.len()).min(s2.len());
         let (p, g, s1, s2) = (&mut p[..n], &g[..n], &mut s1[..n], &mut s2[..n]);
-        match self.config {
-            OptimizerConfig::AdaDelta { rho, eps } => crate::simd::adadelta(p, g, s1, s2, rho, eps),
-            OptimizerConfig::Adam {
-                lr,
-                beta1,
-                beta2,
-                eps,
-            } => {
-                let (step, eps_hat) = adam_step(self.steps, lr, beta1, beta2, eps);
-                crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
-            }
-        }
+        apply(&self.config, self.steps, p, g, s1, s2);
     }
 }
 
@@ -133,17 +122,30 @@ impl OptimizerState {
         let n = end - from;
         let (p, g) = (&mut p[..n], &g[..n]);
         let (s1, s2) = (&mut s1[from..end], &mut s2[from..end]);
-        match self.config {
-            OptimizerConfig::AdaDelta { rho, eps } => crate::simd::adadelta(p, g, s1, s2, rho, eps),
-            OptimizerConfig::Adam {
-                lr,
-                beta1,
-                beta2,
-                eps,
-            } => {
-                let (step, eps_hat) = adam_step(self.steps, lr, beta1, beta2, eps);
-                crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
-            }
+        apply(&self.config, self.steps, p, g, s1, s2);
+    }
+}
+
+/// One optimiser step of `config` at step `steps` on equally long slices (`p -= step(g)`,
+/// `s1`, `s2` its state).
+fn apply(
+    config: &OptimizerConfig,
+    steps: u64,
+    p: &mut [f64],
+    g: &[f64],
+    s1: &mut [f64],
+    s2: &mut [f64],
+) {
+    match *config {
+        OptimizerConfig::AdaDelta { rho, eps } => crate::simd::adadelta(p, g, s1, s2, rho, eps),
+        OptimizerConfig::Adam {
+            lr,
+            beta1,
+            beta2,
+            eps,
+        } => {
+            let (step, eps_hat) = adam_step(steps, lr, beta1, beta2, eps);
+            crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
         }
     }
 }
