@@ -148,10 +148,7 @@ impl StochasticModel for LinearGaussianModel {
         tape: &ModelTape,
         out_grad: &DMatrix<f64>,
     ) -> Result<DMatrix<f64>, ModelError> {
-        let t = tape
-            .0
-            .downcast_ref::<LinearTape>()
-            .ok_or(ModelError::ForeignTape)?;
+        let t = tape.downcast::<LinearTape>()?;
         if out_grad.nrows() != self.a.nrows() || out_grad.ncols() != t.n {
             return Err(ModelError::Dimension {
                 what: "linear model output gradient",

@@ -6,34 +6,13 @@
 //!
 //!     cargo run --release -p tasklevel-models --example upgrade_v2 -- IN OUT [--without-optimizer-state]
 
-use serde::Deserialize;
 use tasklevel_models::io::{HEADER_LEN, MAGIC};
 use tasklevel_models::mlp::Mlp;
+use tasklevel_models::nn::NnConfigV2;
 use tasklevel_models::train::OptimizerState;
-use tasklevel_models::{
-    ErrorTargets, ErrorTerm, GradientMode, PropagationMode, SpecialFns, StochasticNn, TrainConfig,
-};
+use tasklevel_models::{ErrorTerm, PropagationMode, StochasticNn};
 
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
-
-/// The format-2 `NnConfig`: the first field of a format-2 NN payload.
-#[derive(Deserialize)]
-#[allow(dead_code)]
-struct ConfigV2 {
-    hidden: Vec<usize>,
-    train_mean: TrainConfig,
-    train_err: TrainConfig,
-    error_neg_weight: f64,
-    error_targets: ErrorTargets,
-    bias_init_mean: (f64, f64),
-    bias_init_err: (f64, f64),
-    standardize: bool,
-    std_floor: f64,
-    gradient: GradientMode,
-    special: SpecialFns,
-    min_samples: usize,
-    seed: u64,
-}
 
 fn upgrade(bytes: &[u8]) -> Result<StochasticNn> {
     if bytes.len() < HEADER_LEN || bytes[..8] != MAGIC {
@@ -50,7 +29,7 @@ fn upgrade(bytes: &[u8]) -> Result<StochasticNn> {
     }
     let payload = &bytes[HEADER_LEN..];
     let cfg = bincode::config::standard();
-    let (_, used): (ConfigV2, usize) = bincode::serde::decode_from_slice(payload, cfg)?;
+    let (_, used): (NnConfigV2, usize) = bincode::serde::decode_from_slice(payload, cfg)?;
     // Format 3 appends the two new config fields to the config.
     let mut v3 = payload[..used].to_vec();
     v3.extend(bincode::serde::encode_to_vec(

@@ -76,6 +76,16 @@ pub struct Header {
     pub payload_len: usize,
 }
 
+impl Header {
+    /// The error of a payload whose model dims (`in_dim → out_dim`) are not the header's.
+    pub(crate) fn dims_error(&self, in_dim: usize, out_dim: usize) -> ModelError {
+        ModelError::Corrupt(format!(
+            "dims in the header ({} → {}) differ from the model's ({in_dim} → {out_dim})",
+            self.in_dim, self.out_dim
+        ))
+    }
+}
+
 fn crc(header28: &[u8], payload: &[u8]) -> u32 {
     let mut h = crc32fast::Hasher::new();
     h.update(header28);

@@ -63,6 +63,22 @@ macro_rules! named_enum_parsing {
     };
 }
 
+/// `save` and `load` for a model type with `to_bytes` and `from_bytes`: its bytes in a
+/// file, written atomically (via a temporary file) and read back through the checks.
+macro_rules! file_methods {
+    () => {
+        /// Writes [`to_bytes`](Self::to_bytes) to a file (atomically, via a temporary file).
+        pub fn save(&self, path: &std::path::Path) -> Result<(), $crate::ModelError> {
+            $crate::io::write_file(path, &self.to_bytes()?)
+        }
+
+        /// Reads a file written by [`save`](Self::save).
+        pub fn load(path: &std::path::Path) -> Result<Self, $crate::ModelError> {
+            Self::from_bytes(&$crate::io::read_file(path)?)
+        }
+    };
+}
+
 pub mod calibration;
 pub mod error_model;
 pub mod gemm;
@@ -147,6 +163,14 @@ pub struct PredictionBatch {
 /// What a forward pass recorded so that a vector-Jacobian product can follow it.
 /// Opaque to callers; each model stores its own intermediate values here.
 pub struct ModelTape(pub Box<dyn Any + Send + Sync>);
+
+impl ModelTape {
+    /// The model's own tape type behind this tape, or [`ModelError::ForeignTape`] when
+    /// another kind of model recorded it.
+    pub fn downcast<T: Any>(&self) -> Result<&T, ModelError> {
+        self.0.downcast_ref::<T>().ok_or(ModelError::ForeignTape)
+    }
+}
 
 impl std::fmt::Debug for ModelTape {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

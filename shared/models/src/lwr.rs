@@ -289,10 +289,7 @@ impl Lwr {
         let (h, mut m): (io::Header, Self) = io::decode(bytes, ModelKind::Lwr)?;
         let c = |s: String| ModelError::Corrupt(s);
         if (h.in_dim, h.out_dim) != (m.in_dim, m.out_dim) || m.in_dim == 0 || m.out_dim == 0 {
-            return Err(c(format!(
-                "dims in the header ({} → {}) differ from the model's ({} → {})",
-                h.in_dim, h.out_dim, m.in_dim, m.out_dim
-            )));
+            return Err(h.dims_error(m.in_dim, m.out_dim));
         }
         Self::validate_config(&m.config).map_err(|e| c(e.to_string()))?;
         let n = m.data_x.len() / m.in_dim;
@@ -307,15 +304,7 @@ impl Lwr {
         Ok(m)
     }
 
-    /// Writes [`to_bytes`](Self::to_bytes) to a file.
-    pub fn save(&self, path: &std::path::Path) -> Result<(), ModelError> {
-        io::write_file(path, &self.to_bytes()?)
-    }
-
-    /// Reads a file written by [`save`](Self::save).
-    pub fn load(path: &std::path::Path) -> Result<Self, ModelError> {
-        Self::from_bytes(&io::read_file(path)?)
-    }
+    file_methods!();
 }
 
 impl StochasticModel for Lwr {
@@ -355,10 +344,7 @@ impl StochasticModel for Lwr {
         tape: &ModelTape,
         out_grad: &DMatrix<f64>,
     ) -> Result<DMatrix<f64>, ModelError> {
-        let t = tape
-            .0
-            .downcast_ref::<LwrTape>()
-            .ok_or(ModelError::ForeignTape)?;
+        let t = tape.downcast::<LwrTape>()?;
         if t.uid != self.uid || t.version != self.version {
             return Err(ModelError::ForeignTape);
         }

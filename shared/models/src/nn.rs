@@ -510,23 +510,12 @@ impl StochasticNn {
         Ok(m)
     }
 
-    /// Writes [`to_bytes`](Self::to_bytes) to a file (atomically, via a temporary file).
-    pub fn save(&self, path: &std::path::Path) -> Result<(), ModelError> {
-        io::write_file(path, &self.to_bytes()?)
-    }
-
-    /// Reads a file written by [`save`](Self::save).
-    pub fn load(path: &std::path::Path) -> Result<Self, ModelError> {
-        Self::from_bytes(&io::read_file(path)?)
-    }
+    file_methods!();
 
     fn check_decoded(&self, h: io::Header) -> Result<(), ModelError> {
         let c = |s: String| ModelError::Corrupt(s);
         if (h.in_dim, h.out_dim) != (self.in_dim, self.out_dim) {
-            return Err(c(format!(
-                "dims in the header ({} → {}) differ from the model's ({} → {})",
-                h.in_dim, h.out_dim, self.in_dim, self.out_dim
-            )));
+            return Err(h.dims_error(self.in_dim, self.out_dim));
         }
         self.config
             .validate()
@@ -865,10 +854,7 @@ impl StochasticNn {
 
     /// The NN tape behind `tape`, if it was recorded by this model as it is now.
     fn own_tape<'a>(&self, tape: &'a ModelTape) -> Result<&'a NnTape, ModelError> {
-        let t = tape
-            .0
-            .downcast_ref::<NnTape>()
-            .ok_or(ModelError::ForeignTape)?;
+        let t = tape.downcast::<NnTape>()?;
         if t.uid != self.uid || t.version != self.num_train {
             return Err(ModelError::ForeignTape);
         }
@@ -1417,13 +1403,18 @@ impl OnlineModel for StochasticNn {
     }
 }
 
+#[doc(hidden)]
+pub use compat::NnConfigV2;
+
 /// Payloads of formats 4 (no linear part) and 5 (no disagreement weight, no fold fits).
 /// Both load with the disagreement off and no fold fits: the next retrain fits them.
 mod compat {
     use super::*;
 
-    #[derive(Deserialize)]
-    pub(super) struct NnConfigV4 {
+    /// The format-2 `NnConfig`, which formats 3 to 5 begin with (for the upgrade
+    /// tool; the library reads no format-2 file).
+    #[derive(Debug, Deserialize)]
+    pub struct NnConfigV2 {
         hidden: Vec<usize>,
         train_mean: TrainConfig,
         train_err: TrainConfig,
@@ -1437,6 +1428,13 @@ mod compat {
         special: SpecialFns,
         min_samples: usize,
         seed: u64,
+    }
+
+    /// Format 4's config: format 2's and the two fields format 3 appends (bincode lays a
+    /// nested struct out as its fields).
+    #[derive(Deserialize)]
+    pub(super) struct NnConfigV4 {
+        v2: NnConfigV2,
         propagation: PropagationMode,
         error_term: ErrorTerm,
     }
@@ -1477,20 +1475,21 @@ mod compat {
 
     impl From<NnConfigV4> for NnConfig {
         fn from(c: NnConfigV4) -> Self {
+            let v2 = c.v2;
             NnConfig {
-                hidden: c.hidden,
-                train_mean: c.train_mean,
-                train_err: c.train_err,
-                error_neg_weight: c.error_neg_weight,
-                error_targets: c.error_targets,
-                bias_init_mean: c.bias_init_mean,
-                bias_init_err: c.bias_init_err,
-                standardize: c.standardize,
-                std_floor: c.std_floor,
-                gradient: c.gradient,
-                special: c.special,
-                min_samples: c.min_samples,
-                seed: c.seed,
+                hidden: v2.hidden,
+                train_mean: v2.train_mean,
+                train_err: v2.train_err,
+                error_neg_weight: v2.error_neg_weight,
+                error_targets: v2.error_targets,
+                bias_init_mean: v2.bias_init_mean,
+                bias_init_err: v2.bias_init_err,
+                standardize: v2.standardize,
+                std_floor: v2.std_floor,
+                gradient: v2.gradient,
+                special: v2.special,
+                min_samples: v2.min_samples,
+                seed: v2.seed,
                 propagation: c.propagation,
                 error_term: c.error_term,
                 linear_ridge: None,
