@@ -54,3 +54,20 @@ pub enum DdpError {
     #[error("numerical failure: {0}")]
     Numerical(String),
 }
+
+impl DdpError {
+    /// Refuses the `values` of `what` as invalid unless every one is finite.
+    pub(crate) fn check_finite<'v>(
+        what: &'static str,
+        values: impl IntoIterator<Item = &'v f64>,
+    ) -> Result<(), DdpError> {
+        if values.into_iter().all(|v| v.is_finite()) {
+            Ok(())
+        } else {
+            Err(DdpError::Invalid {
+                what,
+                why: "non-finite value".into(),
+            })
+        }
+    }
+}

@@ -129,12 +129,7 @@ impl<'a> Evaluator<'a> {
                 got: x.len(),
             });
         }
-        if !x.iter().all(|v| v.is_finite()) {
-            return Err(DdpError::Invalid {
-                what: "observed state",
-                why: "non-finite value".into(),
-            });
-        }
+        DdpError::check_finite("observed state", x)?;
         if !config.kappa.is_finite() {
             return Err(DdpError::Invalid {
                 what: "kappa",
@@ -175,12 +170,7 @@ impl<'a> Evaluator<'a> {
                 got: cov.nrows(),
             });
         }
-        if !cov.iter().all(|v| v.is_finite()) {
-            return Err(DdpError::Invalid {
-                what: "observed state covariance",
-                why: "non-finite value".into(),
-            });
-        }
+        DdpError::check_finite("observed state covariance", cov.iter())?;
         self.x_cov = (&cov + cov.transpose()) * 0.5;
         Ok(self)
     }
@@ -381,13 +371,7 @@ impl<'a> Evaluator<'a> {
                 why: "empty".into(),
             });
         }
-        if !params.iter().all(|v| v.is_finite()) {
-            return Err(DdpError::Invalid {
-                what: "plan parameters",
-                why: "non-finite value".into(),
-            });
-        }
-        Ok(())
+        DdpError::check_finite("plan parameters", params.iter())
     }
 
     #[allow(clippy::type_complexity)]

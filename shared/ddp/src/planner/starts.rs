@@ -28,12 +28,7 @@ pub(crate) fn initial_points(
                         got: a.len(),
                     });
                 }
-                if !a.iter().all(|v| v.is_finite()) {
-                    return Err(DdpError::Invalid {
-                        what: "warm-start action",
-                        why: "non-finite value".into(),
-                    });
-                }
+                DdpError::check_finite("warm-start action", a.iter())?;
                 let mut a = a.clone();
                 if let Some(bounds) = chain.action_bounds(b.stage) {
                     bounds.clip(a.as_mut_slice());
