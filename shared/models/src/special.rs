@@ -132,23 +132,28 @@ fn moments_from(m: f64, v: f64, s: f64, alpha: f64, tail: f64, pdf: f64) -> Relu
     }
 }
 
-/// ReLU moments with the fast special functions.
+/// α of a ReLU input N(m, v): `ratio` (= m/s, used where v > 0) or, at v = 0, ±∞ (0 at
+/// m = 0), which the moment formulas turn into the limits (max(0, m), 0).
 #[inline(always)]
-pub fn relu_moments_fast(m: f64, v: f64) -> ReluMoments {
-    let v = v.max(0.0);
-    let s = v.sqrt();
-    let s_safe = s.max(1e-300);
-    let alpha_raw = m / s_safe;
-    // v = 0: α = ±∞ (or 0 at m = 0), which the formulas below turn into the limits.
-    let alpha = if v > 0.0 {
-        alpha_raw
+fn relu_alpha(m: f64, v: f64, ratio: f64) -> f64 {
+    if v > 0.0 {
+        ratio
     } else if m > 0.0 {
         f64::INFINITY
     } else if m < 0.0 {
         f64::NEG_INFINITY
     } else {
         0.0
-    };
+    }
+}
+
+/// ReLU moments with the fast special functions.
+#[inline(always)]
+pub fn relu_moments_fast(m: f64, v: f64) -> ReluMoments {
+    let v = v.max(0.0);
+    let s = v.sqrt();
+    let s_safe = s.max(1e-300);
+    let alpha = relu_alpha(m, v, m / s_safe);
     let a2 = alpha * alpha;
     let pdf = INV_SQRT_2PI * fast_exp(-0.5 * a2);
     let tail = half_erfc_abs(alpha * FRAC_1_SQRT_2);
@@ -159,15 +164,7 @@ pub fn relu_moments_fast(m: f64, v: f64) -> ReluMoments {
 pub fn relu_moments_precise(m: f64, v: f64) -> ReluMoments {
     let v = v.max(0.0);
     let s = v.sqrt();
-    let alpha = if v > 0.0 {
-        m / s
-    } else if m > 0.0 {
-        f64::INFINITY
-    } else if m < 0.0 {
-        f64::NEG_INFINITY
-    } else {
-        0.0
-    };
+    let alpha = relu_alpha(m, v, m / s);
     let pdf = if alpha.is_finite() {
         INV_SQRT_2PI * (-0.5 * alpha * alpha).exp()
     } else {
