@@ -5,25 +5,26 @@
 //!
 //! - [`config`]: the TOML config.
 //! - [`session`]: the protocol's state machine and every check of a robot's message.
+//! - [`node`]: the bridge on the bus ([`run`]).
 //! - [`server`]: the TCP listener and the connection loop.
 
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod node;
 pub mod server;
 pub mod session;
 #[cfg(test)]
 mod tests;
 
+pub use node::run;
+
 use anyhow::{Context, Result};
 use clap::Parser;
 use config::BridgeConfig;
-use session::{RunSettings, Session};
 use std::net::TcpListener;
 use std::path::Path;
-use std::time::Duration;
 use tasklevel_bus::Bus;
-use tasklevel_episode::{BusEpisodeIo, BusOptions};
 use tasklevel_process::CommonArgs;
 use tasklevel_process::ProcessConfig;
 
@@ -60,13 +61,10 @@ pub struct Cli {
     pub print_config: bool,
 }
 
-/// Parses the command line and runs.
-pub fn main_with_args() -> Result<()> {
-    run(Cli::parse())
-}
-
-/// Runs the bridge until its episodes are done or it is stopped.
-pub fn run(cli: Cli) -> Result<()> {
+/// What the `bridge` binary does with its command line: logging, the configuration, the
+/// robot's listener, then [`run`] on the bus (or print the configuration with
+/// `--print-config`).
+pub fn main(cli: Cli) -> Result<()> {
     tasklevel_process::init_logging(&cli.common);
     let config = tasklevel_process::config::load(
         cli.common.config.as_deref(),
@@ -81,45 +79,10 @@ pub fn run(cli: Cli) -> Result<()> {
         print!("{}", config.to_toml());
         return Ok(());
     }
-    let listener = bind(&config, cli.common.run_dir.as_deref())?;
+    let run_dir = cli.common.run_dir.as_deref();
+    let listener = bind(&config, run_dir)?;
     let bus = Bus::from_env("bridge").context("joining the bus")?;
-    let opts = BusOptions {
-        source: config.source,
-        lock_step: true,
-        plan_timeout: Duration::from_secs_f64(config.plan_timeout_s),
-        start_episode: cli.start_episode,
-        seed: config.seed,
-        target: config.target,
-        target_changes: Vec::new(),
-        journal: cli
-            .common
-            .run_dir
-            .as_deref()
-            .map(|d| tasklevel_episode::sender_journal_path(d, config.source)),
-    };
-    let mut io = BusEpisodeIo::connect(bus, opts)?;
-    let mut session = Session::new(
-        RunSettings {
-            feature_set: config.feature_set,
-            bounds: config.bounds.clone(),
-            target: config.target,
-            episodes: config.episodes,
-        },
-        cli.start_episode,
-    );
-    if config.episodes > 0 && cli.start_episode >= config.episodes {
-        tracing::info!("every episode of the run is done already");
-        return Ok(());
-    }
-    server::serve(
-        &listener,
-        &mut session,
-        &mut io,
-        Duration::from_secs_f64(config.robot_timeout_s),
-    )?;
-    io.flush(Duration::from_secs(60))?;
-    tracing::info!(next_episode = session.next_episode(), "bridge done");
-    Ok(())
+    run(&config, bus, &listener, cli.start_episode, run_dir)
 }
 
 /// Binds the robot's listener, warns when it is reachable from the network, and writes

@@ -447,7 +447,7 @@ fn a_bad_config_exits_2_before_the_bus() {
     use clap::Parser;
     let cli = crate::Cli::try_parse_from(["bridge", "--listen", "robot-arm", "-q"]).expect("parse");
     assert!(cli.common.quiet);
-    let e = crate::run(cli).expect_err("not an address");
+    let e = crate::main(cli).expect_err("not an address");
     assert!(format!("{e:#}").contains("robot-arm"), "{e:#}");
     assert_eq!(
         tasklevel_process::error_exit_code(&e),
