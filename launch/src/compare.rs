@@ -116,12 +116,12 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
     let planner = PlannerConfig::load(&planner_path)?;
     let learner = LearnerConfig::load(&learner_path)?;
     let set = sim.feature_set;
-    if planner.feature_set != set.name() || learner.feature_set != set {
+    if planner.feature_set != set || learner.feature_set != set {
         bail!(
             "{}: the feature sets differ (simulator {}, planner {}, learner {})",
             run_dir.display(),
             set.name(),
-            planner.feature_set,
+            planner.feature_set.name(),
             learner.feature_set.name()
         );
     }

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::ActionBounds;
+use tasklevel_task::{ActionBounds, FeatureSet};
 
 /// The config keys with their defaults, for `planner --help`. A unit test checks that
 /// every key of [`PlannerConfig`] is listed here with its default exactly as
@@ -153,7 +153,7 @@ pub struct PlannerConfig {
     /// exploration come from the request's own seed, which the simulator derives from it.
     pub seed: u64,
     /// "compact" (2,3,6,4,2) or "redundant" (12,13,16,4,2). Default "compact".
-    pub feature_set: String,
+    pub feature_set: FeatureSet,
     /// Wait for models trained on every sample the requester sent (reproducible, the
     /// paper's protocol). Default true. A request can also ask for it with its flag.
     pub lock_step: bool,
@@ -225,7 +225,7 @@ impl Default for PlannerConfig {
         let ddp = tasklevel_ddp::DdpConfig::default();
         Self {
             seed: 1,
-            feature_set: "compact".into(),
+            feature_set: FeatureSet::Compact,
             lock_step: true,
             lock_step_timeout_ms: 120_000,
             min_samples: 3,
@@ -259,9 +259,6 @@ impl ProcessConfig for PlannerConfig {
         if self.search_budget == 0 {
             anyhow::bail!("planner config search_budget must be at least 1");
         }
-        self.feature_set
-            .parse::<tasklevel_task::FeatureSet>()
-            .map_err(|e| anyhow::anyhow!("planner config feature_set: {e}"))?;
         if self.explore_until_return.is_some_and(|r| !r.is_finite()) {
             anyhow::bail!("planner config explore_until_return must be finite");
         }

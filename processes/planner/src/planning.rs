@@ -21,7 +21,7 @@ use tasklevel_msgs::{
     PlanRequest, PlanResponse, PlannerStats,
 };
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ChainSpec, FeatureSet, TARGET_WEIGHT};
+use tasklevel_task::{ChainSpec, TARGET_WEIGHT};
 
 /// A stage's current model.
 #[derive(Clone)]
@@ -81,12 +81,8 @@ impl PlannerCore {
     /// A planner without models or past episodes; errors when `config` does not
     /// validate.
     pub fn new(config: PlannerConfig) -> Result<Self> {
-        let set: FeatureSet = config
-            .feature_set
-            .parse()
-            .map_err(|e| anyhow::anyhow!("feature_set: {e}"))?;
         config.validate()?;
-        let spec = tasklevel_task::chain_spec(set, &config.bounds);
+        let spec = tasklevel_task::chain_spec(config.feature_set, &config.bounds);
         let n = spec.stages.len();
         Ok(Self {
             spec,
