@@ -13,10 +13,11 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tasklevel_learner::LearnerConfig;
-use tasklevel_models::{AnyModel, OnlineModel};
+use tasklevel_learner::stage::update_kind_code;
+use tasklevel_models::AnyModel;
 use tasklevel_msgs::{
-    FixedVec, Header, MAX_STAGES, MODEL_KIND_LWR, MODEL_KIND_NN, ModelUpdate,
-    PLAN_RESP_INVALID_REQUEST, PlanRequest, PlanResponse, StateVec,
+    FixedVec, Header, MAX_STAGES, ModelUpdate, PLAN_RESP_INVALID_REQUEST, PlanRequest,
+    PlanResponse, StateVec,
 };
 use tasklevel_planner::config::{PlanMethod, PlannerConfig};
 use tasklevel_planner::planning::PlannerCore;
@@ -144,10 +145,7 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let model =
             AnyModel::from_bytes(&bytes).with_context(|| format!("decoding {}", path.display()))?;
-        let (samples, kind) = match &model {
-            AnyModel::Nn(m) => (m.num_samples(), MODEL_KIND_NN),
-            AnyModel::Lwr(m) => (m.num_samples(), MODEL_KIND_LWR),
-        };
+        let (samples, kind) = (model.num_samples(), update_kind_code(model.kind()));
         let m = model.as_model();
         let header = ModelUpdate {
             header: Header::new(0, 0, 0, n as u32, 0.0),

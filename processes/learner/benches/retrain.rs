@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 use tasklevel_learner::config::{LearnerConfig, ModelChoice, NnPreset};
 use tasklevel_learner::learner::Learner;
-use tasklevel_learner::stage::{StageModel, model_dims, write_atomic};
+use tasklevel_learner::stage::{learn, model_dims, new_model, write_atomic};
 use tasklevel_learner::synthetic;
 use tasklevel_learner::transitions_log::LogRecord;
 use tasklevel_models::ErrorTargets;
@@ -76,9 +76,9 @@ fn main() {
         for n in [10usize, 50] {
             // Warm model: the paper protocol up to n-1 samples would take long with the
             // big presets; train once on n-1 (warm start), then time the n-th retrain.
-            let mut warm = StageModel::new(&config, stage, i, o).unwrap();
+            let mut warm = new_model(&config, stage, i, o).unwrap();
             let first: Vec<&LogRecord> = records[..n - 1].iter().collect();
-            warm.learn(&first).unwrap();
+            learn(&mut warm, &first).unwrap();
             let reps = if preset == NnPreset::Fast || kind == ModelChoice::Lwr {
                 9
             } else {
@@ -89,7 +89,7 @@ fn main() {
             for _ in 0..reps {
                 let mut m = warm.clone();
                 let t = Instant::now();
-                report = Some(m.learn(&[&records[n - 1]]).unwrap());
+                report = Some(learn(&mut m, &[&records[n - 1]]).unwrap());
                 times.push(t.elapsed());
             }
             let bytes = warm.to_bytes().unwrap();

@@ -9,15 +9,15 @@
 use crate::config::LearnerConfig;
 use crate::rejections::{Rejection, RejectionJournal};
 use crate::stage::{
-    CheckpointUse, DimError, StageModel, check_dims, checkpoint_path, judge_checkpoint, model_dims,
-    write_atomic,
+    CheckpointUse, DimError, check_dims, checkpoint_path, judge_checkpoint, learn, model_dims,
+    new_model, update_kind_code, write_atomic,
 };
 use crate::transitions_log::{LogError, LogRecord, Opened, TransitionLog};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tasklevel_bus::{AckTracker, Arrival};
-use tasklevel_models::{ModelError, TrainReport};
+use tasklevel_models::{AnyModel, ModelError, TrainReport};
 use tasklevel_msgs::{Ack, Transition};
 use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, ChainSpec, chain_spec};
@@ -143,7 +143,7 @@ pub struct Trained {
 
 #[derive(Debug)]
 struct Stage {
-    model: StageModel,
+    model: AnyModel,
     dims: (usize, usize),
     checkpoint: PathBuf,
     /// Checkpoint lags the model.
@@ -298,7 +298,7 @@ fn open_stage(
     }
     let model = match model {
         Some(m) => m,
-        None => StageModel::new(config, n, dims.0, dims.1).map_err(|e| LearnerError::Model {
+        None => new_model(config, n, dims.0, dims.1).map_err(|e| LearnerError::Model {
             stage: n,
             source: e,
         })?,
@@ -534,7 +534,7 @@ impl Learner {
     }
 
     /// The current model of `stage`.
-    pub fn model(&self, stage: usize) -> Option<&StageModel> {
+    pub fn model(&self, stage: usize) -> Option<&AnyModel> {
         self.stages.get(stage).map(|s| &s.model)
     }
 
@@ -556,7 +556,7 @@ impl Learner {
             version: s.own_samples() as u64,
             report: s.last_report.unwrap_or_default(),
             bytes,
-            kind: s.model.kind_code(),
+            kind: update_kind_code(s.model.kind()),
             dims: s.dims,
             episode: s.last_episode,
             sim_time: s.last_time,
@@ -588,7 +588,7 @@ impl Learner {
         let refs: Vec<&LogRecord> = batch.iter().collect();
         let stage = &mut self.stages[n];
         let start = Instant::now();
-        let result = stage.model.learn(&refs);
+        let result = learn(&mut stage.model, &refs);
         let train_time = start.elapsed();
         // Episode and time of the newest sample of this run (an earlier run's say nothing
         // about this one).
@@ -627,7 +627,7 @@ impl Learner {
             version: stage.own_samples() as u64,
             report,
             bytes,
-            kind: stage.model.kind_code(),
+            kind: update_kind_code(stage.model.kind()),
             dims: stage.dims,
             episode: stage.last_episode,
             sim_time: stage.last_time,

@@ -6,7 +6,9 @@
 //! error, per output dimension and overall. Writes `replay.txt` and the models.
 
 use crate::config::LearnerConfig;
-use crate::stage::{DimError, StageModel, check_dims, checkpoint_path, model_dims, write_atomic};
+use crate::stage::{
+    DimError, check_dims, checkpoint_path, learn, model_dims, new_model, write_atomic,
+};
 use crate::transitions_log::{self, LOG_FILE, LogError, LogRecord};
 use nalgebra::DMatrix;
 use std::fmt::Write as _;
@@ -333,12 +335,10 @@ pub fn replay(
     let mut models = Vec::with_capacity(n_stages);
     for n in 0..n_stages {
         let (i, o) = model_dims(&spec, n);
-        models.push(
-            StageModel::new(config, n, i, o).map_err(|e| ReplayError::Model {
-                stage: n,
-                source: e,
-            })?,
-        );
+        models.push(new_model(config, n, i, o).map_err(|e| ReplayError::Model {
+            stage: n,
+            source: e,
+        })?);
     }
     let mut reports: Vec<StageReplay> = (0..n_stages)
         .map(|n| StageReplay {
@@ -379,8 +379,8 @@ pub fn replay(
         let n = r.stage as usize;
         let (model, rep) = (&mut models[n], &mut reports[n]);
         let x = r.input();
-        if model.num_samples() >= PREQUENTIAL_FROM && model.model().is_predictable() {
-            match model.model().predict_one(&x, None) {
+        if model.num_samples() >= PREQUENTIAL_FROM && model.as_model().is_predictable() {
+            match model.as_model().predict_one(&x, None) {
                 Ok((mean, cov)) => {
                     rep.preq_coverage
                         .add(&mean, &cov, &r.next_state)
@@ -404,7 +404,7 @@ pub fn replay(
             }
         }
         let start = Instant::now();
-        rep.last_report = model.learn(&[r]).map_err(|e| ReplayError::Model {
+        rep.last_report = learn(model, &[r]).map_err(|e| ReplayError::Model {
             stage: n,
             source: e,
         })?;
@@ -433,13 +433,13 @@ pub fn replay(
             *v = rmse(*v, rep.evaluated);
         }
         let mine: Vec<&LogRecord> = records.iter().filter(|r| r.stage as usize == n).collect();
-        if !mine.is_empty() && model.model().is_predictable() {
+        if !mine.is_empty() && model.as_model().is_predictable() {
             let (i, _) = model_dims(&spec, n);
             let xs: Vec<f64> = mine.iter().flat_map(|r| r.input()).collect();
             let batch =
                 GaussianBatch::deterministic(DMatrix::from_column_slice(i, mine.len(), &xs));
             let p = model
-                .model()
+                .as_model()
                 .predict(&batch)
                 .map_err(|e| ReplayError::Model {
                     stage: n,

@@ -1,5 +1,5 @@
-//! One stage's model: the dimension check of incoming transitions, the model of either
-//! kind behind one type, and the checkpoint file `<run-dir>/models/stage-<n>.model`
+//! One stage's model: the dimension check of incoming transitions, a fresh model of the
+//! configured kind ([`AnyModel`]) and its training step, and the checkpoint file `<run-dir>/models/stage-<n>.model`
 //! (written atomically: temporary file, fsync, rename, directory fsync) with the
 //! decision whether a checkpoint found at start can be used.
 
@@ -9,7 +9,7 @@ use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use tasklevel_models::io::{self as model_io, ModelKind};
-use tasklevel_models::{Lwr, ModelError, OnlineModel, StochasticModel, StochasticNn, TrainReport};
+use tasklevel_models::{AnyModel, Lwr, ModelError, StochasticNn, TrainReport};
 use tasklevel_msgs::{MODEL_KIND_LWR, MODEL_KIND_NN};
 use tasklevel_task::ChainSpec;
 
@@ -78,81 +78,38 @@ pub fn model_dims(spec: &ChainSpec, stage: usize) -> (usize, usize) {
     (s.input_dim + s.action_dim, s.output_dim)
 }
 
-/// A stage's model, of the configured kind.
-#[derive(Debug, Clone)]
-pub enum StageModel {
-    /// Stochastic neural network.
-    Nn(Box<StochasticNn>),
-    /// Locally weighted regression.
-    Lwr(Lwr),
+/// A fresh model of `stage` as configured.
+pub fn new_model(
+    config: &LearnerConfig,
+    stage: usize,
+    in_dim: usize,
+    out_dim: usize,
+) -> Result<AnyModel, ModelError> {
+    Ok(match config.model {
+        ModelChoice::Nn => AnyModel::Nn(Box::new(StochasticNn::new(
+            in_dim,
+            out_dim,
+            config.nn_config(stage),
+        )?)),
+        ModelChoice::Lwr => AnyModel::Lwr(Lwr::new(in_dim, out_dim, config.lwr_config())?),
+    })
 }
 
-impl StageModel {
-    /// A fresh model of `stage` as configured.
-    pub fn new(
-        config: &LearnerConfig,
-        stage: usize,
-        in_dim: usize,
-        out_dim: usize,
-    ) -> Result<Self, ModelError> {
-        Ok(match config.model {
-            ModelChoice::Nn => Self::Nn(Box::new(StochasticNn::new(
-                in_dim,
-                out_dim,
-                config.nn_config(stage),
-            )?)),
-            ModelChoice::Lwr => Self::Lwr(Lwr::new(in_dim, out_dim, config.lwr_config())?),
-        })
+/// The `MODEL_KIND_*` code of the model-update header for a model of `kind`.
+pub fn update_kind_code(kind: ModelKind) -> u32 {
+    match kind {
+        ModelKind::Nn => MODEL_KIND_NN,
+        ModelKind::Lwr => MODEL_KIND_LWR,
     }
+}
 
-    /// The `MODEL_KIND_*` code of the model-update header.
-    pub fn kind_code(&self) -> u32 {
-        match self {
-            Self::Nn(_) => MODEL_KIND_NN,
-            Self::Lwr(_) => MODEL_KIND_LWR,
-        }
+/// Adds `samples` to `model` and retrains once.
+pub fn learn(model: &mut AnyModel, samples: &[&LogRecord]) -> Result<TrainReport, ModelError> {
+    let m = model.as_online_mut();
+    for r in samples {
+        m.add_sample(&r.input(), &r.next_state)?;
     }
-
-    /// The planner's view.
-    pub fn model(&self) -> &dyn StochasticModel {
-        match self {
-            Self::Nn(m) => m.as_ref(),
-            Self::Lwr(m) => m,
-        }
-    }
-
-    /// The learning view.
-    pub fn online(&mut self) -> &mut dyn OnlineModel {
-        match self {
-            Self::Nn(m) => m.as_mut(),
-            Self::Lwr(m) => m,
-        }
-    }
-
-    /// Samples stored in the model.
-    pub fn num_samples(&self) -> usize {
-        match self {
-            Self::Nn(m) => m.num_samples(),
-            Self::Lwr(m) => m.num_samples(),
-        }
-    }
-
-    /// The model file bytes (with samples): checkpoint and model update alike.
-    pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
-        match self {
-            Self::Nn(m) => m.to_bytes(),
-            Self::Lwr(m) => m.to_bytes(),
-        }
-    }
-
-    /// Adds samples and retrains once.
-    pub fn learn(&mut self, samples: &[&LogRecord]) -> Result<TrainReport, ModelError> {
-        let m = self.online();
-        for r in samples {
-            m.add_sample(&r.input(), &r.next_state)?;
-        }
-        m.retrain()
-    }
+    m.retrain()
 }
 
 /// Path of the checkpoint of `stage`.
@@ -215,7 +172,7 @@ pub fn judge_checkpoint(
     stage: usize,
     dims: (usize, usize),
     logged: &[&LogRecord],
-) -> (Option<StageModel>, CheckpointUse) {
+) -> (Option<AnyModel>, CheckpointUse) {
     let reject = |why: String| (None, CheckpointUse::Rejected { why });
     let header = match model_io::read_header(bytes) {
         Ok(h) => h,
@@ -259,12 +216,12 @@ pub fn judge_checkpoint(
                         "its sample {i} differs from the log's sample {i} of this stage"
                     ));
                 }
-                StageModel::Nn(Box::new(m))
+                AnyModel::Nn(Box::new(m))
             }
             Err(e) => return reject(e.to_string()),
         },
         ModelKind::Lwr => match Lwr::from_bytes(bytes) {
-            Ok(m) => StageModel::Lwr(m),
+            Ok(m) => AnyModel::Lwr(m),
             Err(e) => return reject(e.to_string()),
         },
     };

@@ -365,4 +365,29 @@ impl AnyModel {
             Self::Lwr(m) => m,
         }
     }
+
+    /// Which kind it is.
+    pub fn kind(&self) -> ModelKind {
+        match self {
+            Self::Nn(_) => ModelKind::Nn,
+            Self::Lwr(_) => ModelKind::Lwr,
+        }
+    }
+
+    /// Samples stored in the model.
+    pub fn num_samples(&self) -> usize {
+        match self {
+            Self::Nn(m) => m.num_samples(),
+            Self::Lwr(m) => m.num_samples(),
+        }
+    }
+
+    /// The model file bytes (with the samples), which [`from_bytes`](Self::from_bytes)
+    /// reads back.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
+        match self {
+            Self::Nn(m) => m.to_bytes(),
+            Self::Lwr(m) => m.to_bytes(),
+        }
+    }
 }
