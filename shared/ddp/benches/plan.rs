@@ -83,16 +83,21 @@ fn ms(d: Option<Duration>) -> String {
     d.map_or("n/a".into(), |d| format!("{:.1} ms", d.as_secs_f64() * 1e3))
 }
 
-fn bench(c: &mut Criterion) {
-    let chain = nn_chain(1, &[200, 200, 200], 40, 300, false);
-    let sizes: Vec<Vec<usize>> = (0..4)
+/// Layer sizes of the four stage nets (3×200 hidden).
+fn layer_sizes() -> Vec<Vec<usize>> {
+    (0..4)
         .map(|n| {
             let mut s = vec![DIMS[n] + ACTION_DIMS[n]];
             s.extend([200, 200, 200]);
             s.push(DIMS[n + 1]);
             s
         })
-        .collect();
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let chain = nn_chain(1, &[200, 200, 200], 40, 300, false);
+    let sizes = layer_sizes();
 
     let t = Instant::now();
     let grid = GridSearch::new(21)
@@ -236,14 +241,7 @@ fn bench(c: &mut Criterion) {
 fn peers(reps: usize) {
     let t = Instant::now();
     let chain = nn_chain(1, &[200, 200, 200], 40, 300, false);
-    let sizes: Vec<Vec<usize>> = (0..4)
-        .map(|n| {
-            let mut s = vec![DIMS[n] + ACTION_DIMS[n]];
-            s.extend([200, 200, 200]);
-            s.push(DIMS[n + 1]);
-            s
-        })
-        .collect();
+    let sizes = layer_sizes();
     let err_macs: f64 = sizes
         .iter()
         .map(|s| s.windows(2).map(|w| (w[0] * w[1]) as f64).sum::<f64>())
