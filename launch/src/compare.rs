@@ -22,7 +22,7 @@ use tasklevel_msgs::{
 use tasklevel_planner::config::{PlanMethod, PlannerConfig};
 use tasklevel_planner::planning::PlannerCore;
 use tasklevel_process::ProcessConfig;
-use tasklevel_simulator::bus_mode::request_seed;
+use tasklevel_simulator::node::request_seed;
 use tasklevel_simulator::{
     ActionSource, BoxError, EpisodeOptions, EpisodeSummary, SimConfig, Transition, TransitionSink,
     run_episode_with,
@@ -113,7 +113,7 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
     let sim_path = file("simulator.toml")?;
     let planner_path = file("planner.toml")?;
     let learner_path = file("learner.toml")?;
-    let sim = SimConfig::load(&sim_path).with_context(|| format!("{}", sim_path.display()))?;
+    let sim = SimConfig::load(&sim_path)?;
     let planner = PlannerConfig::load(&planner_path)?;
     let learner = LearnerConfig::load(&learner_path)?;
     let set = sim.feature_set;
@@ -377,7 +377,7 @@ pub fn episode_config(sim: &SimConfig, first_seed: u64, k: u64) -> (SimConfig, u
         seed: first_seed,
         ..sim.clone()
     };
-    (run.for_episode(k), first_seed.wrapping_add(k))
+    (run.for_episode(k), run.episode_seed(k))
 }
 
 /// Runs the comparison on the checkpoints of `run_dir`.
@@ -388,7 +388,7 @@ pub fn compare(run_dir: &Path, opts: &CompareOptions) -> Result<Comparison> {
     let files = load_run(run_dir)?;
     let first_seed = opts
         .first_seed
-        .unwrap_or_else(|| files.sim.seed.wrapping_add(files.sim.episodes));
+        .unwrap_or_else(|| files.sim.episode_seed(files.sim.episodes));
     let cores: Vec<PlannerCore> = opts
         .methods
         .iter()

@@ -180,7 +180,7 @@ pub fn absolutize_paths(process: &str, table: &mut toml::Table, dir: &Path) -> R
 /// rules (`origin` names it in errors).
 pub fn check_process_config(process: &str, text: &str, origin: &str) -> Result<()> {
     match process {
-        "simulator" => tasklevel_simulator::SimConfig::from_toml(text)
+        "simulator" => tasklevel_simulator::SimConfig::parse(text, origin)
             .map(drop)
             .map_err(Into::into),
         "learner" => tasklevel_learner::LearnerConfig::parse(text, origin)

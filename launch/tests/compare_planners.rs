@@ -100,7 +100,7 @@ fn each_method_s_episode_is_the_simulator_s_with_its_actions_fixed() {
     );
 
     // The oracle: the run's simulator config, seed 5 + k, the chosen actions fixed.
-    let sim = SimConfig::from_toml(SIMULATOR_TOML).expect("sim config");
+    let sim = SimConfig::parse(SIMULATOR_TOML, "simulator.toml").expect("sim config");
     for r in &c.rows {
         assert!(
             !r.exploratory(),

@@ -13,6 +13,7 @@
 //! runs one part; `BENCH_SIZES=100,1000` chooses the sphere counts.
 
 use std::time::Instant;
+use tasklevel_process::ProcessConfig;
 use tasklevel_simulator::scene::Scene;
 use tasklevel_simulator::{CollectSink, FixedActions, RandomActions, SimConfig, run_episode};
 

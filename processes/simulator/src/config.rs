@@ -6,32 +6,13 @@
 //! crate lists every key.
 
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, FeatureSet};
 
-/// Errors while loading or validating a configuration.
+/// A value of the configuration is out of its valid range (the message names the key).
 #[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    #[error("reading {path}: {source}")]
-    Io {
-        /// File path.
-        path: String,
-        /// Underlying error.
-        source: std::io::Error,
-    },
-    /// The file is not valid TOML for this schema.
-    #[error("parsing {path}: {source}")]
-    Parse {
-        /// File path.
-        path: String,
-        /// Underlying error.
-        source: Box<toml::de::Error>,
-    },
-    /// A value is out of its valid range.
-    #[error("invalid config: {0}")]
-    Invalid(String),
-}
+#[error("invalid config: {0}")]
+pub struct InvalidConfig(pub String);
 
 /// How the standalone action source chooses actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -242,32 +223,9 @@ impl SimConfig {
         }
     }
 
-    /// Loads a TOML file (missing keys take their defaults).
-    pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: p.clone(),
-            source,
-        })?;
-        Self::from_toml(&text).map_err(|e| match e {
-            ConfigError::Parse { source, .. } => ConfigError::Parse { path: p, source },
-            other => other,
-        })
-    }
-
-    /// Parses TOML text and validates it.
-    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let c: SimConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: "<text>".into(),
-            source: Box::new(e),
-        })?;
-        c.validate()?;
-        Ok(c)
-    }
-
-    /// The defaults as TOML.
-    pub fn to_toml(&self) -> String {
-        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialize: {e}\n"))
+    /// Seed of episode `episode` of a run: the run seed + the episode index (wrapping).
+    pub fn episode_seed(&self, episode: u64) -> u64 {
+        self.seed.wrapping_add(episode)
     }
 
     /// The sphere radius actually used.
@@ -275,10 +233,14 @@ impl SimConfig {
         self.radius
             .unwrap_or_else(|| 0.004 * (250.0 / self.particles.max(1) as f64).cbrt())
     }
+}
+
+impl ProcessConfig for SimConfig {
+    type Invalid = InvalidConfig;
 
     /// Checks ranges.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |m: String| Err(ConfigError::Invalid(m));
+    fn validate(&self) -> Result<(), InvalidConfig> {
+        let bad = |m: String| Err(InvalidConfig(m));
         if self.particles == 0 || self.particles > 20_000 {
             return bad(format!("particles = {} (1..=20000)", self.particles));
         }
@@ -324,7 +286,7 @@ impl SimConfig {
         }
         self.bounds
             .validate()
-            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+            .map_err(|e| InvalidConfig(e.to_string()))?;
         let s = &self.scene;
         for (name, v) in [
             ("material_mass", s.material_mass),
@@ -376,17 +338,17 @@ mod tests {
     fn defaults_round_trip_and_unknown_keys_fail() {
         let d = SimConfig::default();
         let t = d.to_toml();
-        assert_eq!(SimConfig::from_toml(&t).unwrap(), d);
-        assert!(SimConfig::from_toml("partikles = 3").is_err());
-        assert!(SimConfig::from_toml("[scene]\nfoo = 1").is_err());
-        let c = SimConfig::from_toml("particles = 1000\nfeature_set = \"redundant\"").unwrap();
+        assert_eq!(SimConfig::parse(&t, "t").unwrap(), d);
+        assert!(SimConfig::parse("partikles = 3", "t").is_err());
+        assert!(SimConfig::parse("[scene]\nfoo = 1", "t").is_err());
+        let c = SimConfig::parse("particles = 1000\nfeature_set = \"redundant\"", "t").unwrap();
         assert_eq!(c.particles, 1000);
         assert!((c.particle_radius() - 0.0025198).abs() < 1e-6);
-        assert!(SimConfig::from_toml("target = 2.0").is_err());
-        let c = SimConfig::from_toml("[scene]\ngrasp_range = [0.03, 0.07]").unwrap();
+        assert!(SimConfig::parse("target = 2.0", "t").is_err());
+        let c = SimConfig::parse("[scene]\ngrasp_range = [0.03, 0.07]", "t").unwrap();
         assert_eq!(c.scene.grasp_range, [0.03, 0.07]);
         for bad in ["[0.07, 0.03]", "[0.0, 0.05]", "[0.03, 0.2]"] {
-            let err = SimConfig::from_toml(&format!("[scene]\ngrasp_range = {bad}"))
+            let err = SimConfig::parse(&format!("[scene]\ngrasp_range = {bad}"), "t")
                 .unwrap_err()
                 .to_string();
             assert!(err.contains("grasp_range"), "{bad}: {err}");
@@ -396,6 +358,9 @@ mod tests {
     #[test]
     fn example_file_parses() {
         let text = include_str!("../simulator.example.toml");
-        assert_eq!(SimConfig::from_toml(text).unwrap(), SimConfig::default());
+        assert_eq!(
+            SimConfig::parse(text, "example").unwrap(),
+            SimConfig::default()
+        );
     }
 }

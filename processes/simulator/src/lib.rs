@@ -9,15 +9,15 @@
 //! - [`record`], [`render`]: per-frame recordings and PNG frames of them.
 //!
 //! Standalone mode (`simulator --standalone`) uses a built-in action source (random or
-//! fixed actions); bus mode (the default, [`bus_mode`]) plugs a bus client into the
+//! fixed actions); bus mode (the default, [`node`], [`run`]) plugs a bus client into the
 //! same episode runner: plans from the planner, transitions to the learner.
 
 #![warn(missing_docs)]
 
-pub mod bus_mode;
 pub mod config;
 pub mod episode;
 pub mod flow;
+pub mod node;
 pub mod record;
 pub mod render;
 pub mod robot;
@@ -30,10 +30,12 @@ pub use episode::{
     RandomActions, SimError, StopReason, Transition, TransitionSink, run_episode, run_episode_io,
     run_episode_with,
 };
+pub use node::run;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::FeatureSet;
 
 /// Command line of the `simulator` binary.
@@ -291,7 +293,7 @@ pub fn run_standalone(
         };
         let s = run_episode_with(
             &cfg.for_episode(k),
-            cfg.seed.wrapping_add(k),
+            cfg.episode_seed(k),
             &opts,
             source.as_mut(),
             &mut sink,
@@ -367,8 +369,9 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Entry point of the binary.
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+/// What the `simulator` binary does with its command line: `--print-config`, a sweep,
+/// standalone episodes, the robot stand-in, or [`run`] on the bus.
+pub fn main(cli: Cli) -> anyhow::Result<()> {
     tasklevel_process::init_logging(&cli.run.common);
     if cli.run.print_config {
         print!("{}", cli.run.config()?.to_toml());
@@ -403,7 +406,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                     "--plan-timeout must be a positive number of seconds",
                 ));
             }
-            let opts = bus_mode::bus_options(
+            let opts = node::bus_options(
                 &cfg,
                 cli.run.source,
                 !cli.run.free_running,
@@ -413,7 +416,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             );
             match &cli.run.robot {
                 Some(addr) => robot::run_as_robot(&cfg, addr, opts.plan_timeout),
-                None => bus_mode::run_on_bus(&cfg, opts),
+                None => {
+                    let bus =
+                        tasklevel_bus::Bus::from_env("simulator").context("joining the bus")?;
+                    run(&cfg, bus, opts)
+                }
             }
         }
     }
@@ -467,7 +474,7 @@ mod tests {
             tasklevel_process::error_exit_code(&e),
             tasklevel_process::EXIT_BAD_USAGE
         );
-        let e = run(Cli::try_parse_from([
+        let e = main(Cli::try_parse_from([
             "simulator",
             "--episodes",
             "1",

@@ -4,8 +4,8 @@
 //! as bus mode, so a run through the bridge matches a plain simulator run.
 
 use crate::SimConfig;
-use crate::bus_mode::run_episodes;
 use crate::episode::{BoxError, EpisodeIo, EpisodeSummary, Transition};
+use crate::node::run_episodes;
 use anyhow::{Context, Result, bail};
 use std::io::{BufRead, BufReader, Write};
 use std::net::TcpStream;

@@ -17,7 +17,8 @@ use std::path::Path;
 use std::time::Instant;
 use tasklevel_episode::EpisodeRecord;
 use tasklevel_task::{
-    FlowStats, NUM_STATES, RawObservation, SubProcess, TaskError, features, reward_from_amounts,
+    ActionBounds, FlowStats, NUM_STATES, RawObservation, SubProcess, TaskError, features,
+    reward_from_amounts,
 };
 
 /// Errors of an episode.
@@ -318,18 +319,7 @@ impl<'c> Runner<'c> {
 
         // Sub-process 0: grasp at height a0 and lift.
         self.stage_label = 1;
-        let mut a0 = io
-            .actions(episode, 0, &states[0])
-            .map_err(SimError::Action)?;
-        if a0.len() != 1 {
-            return Err(TaskError::Dim {
-                what: "a0",
-                expected: 1,
-                got: a0.len(),
-            }
-            .into());
-        }
-        bounds.clamp(SubProcess::Grasp, &mut a0);
+        let a0 = stage_actions(io, episode, &states[0], SubProcess::Grasp, bounds)?;
         let g = self.scene.geom;
         let zg = g.grasp_z(a0[0]);
         let src0 = self.scene.source_pose().translation;
@@ -367,18 +357,7 @@ impl<'c> Runner<'c> {
 
         // Sub-process 1: move the lip to the pouring point a1, approaching from above.
         self.stage_label = 2;
-        let mut a1 = io
-            .actions(episode, 1, &states[1])
-            .map_err(SimError::Action)?;
-        if a1.len() != 2 {
-            return Err(TaskError::Dim {
-                what: "a1",
-                expected: 2,
-                got: a1.len(),
-            }
-            .into());
-        }
-        bounds.clamp(SubProcess::MoveToPour, &mut a1);
+        let a1 = stage_actions(io, episode, &states[1], SubProcess::MoveToPour, bounds)?;
         let rim = self.scene.receiver_rim_center();
         let mut lip_target = rim + Vec3::new(a1[0] as f32, 0.0, a1[1] as f32);
         // A pouring point so low that the upright cup would reach into the table (the
@@ -570,6 +549,38 @@ impl<'c> Runner<'c> {
             None
         }
     }
+}
+
+/// The actions `io` chooses for decision stage `sub` from `state`, checked to be as many
+/// as the stage takes and clamped into the bounds.
+fn stage_actions(
+    io: &mut dyn EpisodeIo,
+    episode: u64,
+    state: &[f64],
+    sub: SubProcess,
+    bounds: &ActionBounds,
+) -> Result<Vec<f64>, SimError> {
+    let (stage, what) = match sub {
+        SubProcess::Grasp => (0, "a0"),
+        SubProcess::MoveToPour => (1, "a1"),
+        SubProcess::FlowControl | SubProcess::FlowToAmounts => {
+            unreachable!("{} takes no actions", sub.name())
+        }
+    };
+    let expected = bounds.of(sub).0.len();
+    let mut a = io
+        .actions(episode, stage, state)
+        .map_err(SimError::Action)?;
+    if a.len() != expected {
+        return Err(TaskError::Dim {
+            what,
+            expected,
+            got: a.len(),
+        }
+        .into());
+    }
+    bounds.clamp(sub, &mut a);
+    Ok(a)
 }
 
 /// Window over which the outflow rate is measured, s.

@@ -53,9 +53,9 @@ pub fn bus_options(
     }
 }
 
-/// Runs the configured episodes on the bus, starting at `opts.start_episode`.
-pub fn run_on_bus(cfg: &SimConfig, opts: BusOptions) -> Result<()> {
-    let bus = Bus::from_env("simulator").context("joining the bus")?;
+/// Runs the configured episodes on `bus`, starting at `opts.start_episode`, and returns
+/// once every transition of them is acknowledged (or after a minute of waiting).
+pub fn run(cfg: &SimConfig, bus: Bus, opts: BusOptions) -> Result<()> {
     let start = opts.start_episode;
     let mut io = SimulatorOnBus(BusEpisodeIo::connect(bus, opts)?);
     run_episodes(cfg, start, &mut io)?;
@@ -72,7 +72,7 @@ pub fn run_episodes(cfg: &SimConfig, start: u64, io: &mut dyn EpisodeIo) -> Resu
             index: k,
             record_dir: None,
         };
-        let s = run_episode_io(&cfg.for_episode(k), cfg.seed.wrapping_add(k), &opts, io)
+        let s = run_episode_io(&cfg.for_episode(k), cfg.episode_seed(k), &opts, io)
             .with_context(|| format!("episode {k}"))?;
         tracing::info!(
             episode = k,
