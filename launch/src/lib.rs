@@ -132,6 +132,10 @@ pub struct RunArgs {
     /// file's `max_restarts`).
     #[arg(long)]
     pub max_restarts: Option<u32>,
+    /// Print the launch file as the run would use it (the flags applied, every process
+    /// table with the run-level keys filled in, all checked) as TOML, and exit.
+    #[arg(long)]
+    pub print_config: bool,
 }
 
 /// `--feature-set`: the names of the launch file's `[run] feature_set`, read by the same
@@ -179,6 +183,14 @@ pub fn main_with_args() -> Result<()> {
     }
     tasklevel_process::init_logging_with(cli.run.quiet, cli.log_level);
     let cli = cli.run;
+    if cli.print_config {
+        let launch = run::setup::load_launch(&cli)?;
+        print!(
+            "{}",
+            run::setup::used_config_toml(&launch, &launch.process_tables())?
+        );
+        return Ok(());
+    }
     let outcome = run(&cli)?;
     if outcome.interrupted {
         bail!(

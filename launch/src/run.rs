@@ -2,7 +2,7 @@
 //! progress bar), the processes started and watched ([`watch`]), then teardown (every
 //! process stopped, the bus files removed) and the results (learning curve, summary).
 
-mod setup;
+pub(crate) mod setup;
 mod watch;
 
 use crate::supervise::Supervisor;

@@ -25,6 +25,38 @@ fn help_lists_the_overrides() {
     }
 }
 
+#[test]
+fn print_config_shows_the_launch_file_as_the_run_uses_it_and_starts_nothing() {
+    let dir = std::env::temp_dir().join(format!("launcher-print-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let file = dir.join("l.toml");
+    std::fs::write(
+        &file,
+        "[run]\nseed = 4\nepisodes = 7\n[learner]\nnn_preset = \"fast\"\n",
+    )
+    .expect("write");
+    let out = Command::new(BIN)
+        .arg(&file)
+        .args(["--seed", "9", "--print-config"])
+        .current_dir(&dir)
+        .output()
+        .expect("run launcher");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let printed: toml::Table = toml::from_str(&String::from_utf8_lossy(&out.stdout)).expect("TOML");
+    assert_eq!(printed["run"]["seed"].as_integer(), Some(9));
+    assert_eq!(printed["run"]["episodes"].as_integer(), Some(7));
+    // Run-level keys reach the process tables; the file's own keys stay.
+    assert_eq!(printed["learner"]["seed"].as_integer(), Some(9));
+    assert_eq!(printed["learner"]["nn_preset"].as_str(), Some("fast"));
+    assert_eq!(printed["simulator"]["episodes"].as_integer(), Some(7));
+    assert!(!dir.join("runs").exists(), "no run directory is created");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Bad launch files and flags, each with the word its error must name. Every one is
 /// refused before a run directory exists or a process starts.
 const BAD_LAUNCHES: &[(&str, &str, &[&str])] = &[

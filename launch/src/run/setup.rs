@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 /// The launch file of `cli` with its flags applied, validated, and every process table
 /// checked as its process will (before anything exists on disk).
-pub(super) fn load_launch(cli: &RunArgs) -> Result<LaunchFile> {
+pub(crate) fn load_launch(cli: &RunArgs) -> Result<LaunchFile> {
     let mut launch = LaunchFile::load(&cli.launch_file)?;
     let r = &mut launch.run;
     if let Some(v) = cli.seed {
@@ -52,13 +52,12 @@ pub(super) fn create_run_dir(cli: &RunArgs, run: &RunSettings) -> Result<PathBuf
     Ok(run_dir.canonicalize()?)
 }
 
-/// Writes `<process>.toml` for every process and `launch.toml` (the `[run]` table and
-/// every process table as used) to the run directory.
-pub(super) fn write_used_config(
-    run_dir: &Path,
+/// The launch file as a run uses it: the `[run]` table and every process table with the
+/// run-level keys filled in (what `launch.toml` of the run directory holds).
+pub(crate) fn used_config_toml(
     launch: &LaunchFile,
     tables: &[(String, toml::Table)],
-) -> Result<()> {
+) -> Result<String> {
     let mut all = toml::Table::new();
     all.insert(
         "run".into(),
@@ -66,12 +65,27 @@ pub(super) fn write_used_config(
     );
     for (name, t) in tables {
         all.insert(name.clone(), toml::Value::Table(t.clone()));
+    }
+    Ok(toml::to_string_pretty(&all)?)
+}
+
+/// Writes `<process>.toml` for every process and `launch.toml` (the `[run]` table and
+/// every process table as used) to the run directory.
+pub(super) fn write_used_config(
+    run_dir: &Path,
+    launch: &LaunchFile,
+    tables: &[(String, toml::Table)],
+) -> Result<()> {
+    for (name, t) in tables {
         std::fs::write(
             run_dir.join(format!("{name}.toml")),
             toml::to_string_pretty(t)?,
         )?;
     }
-    std::fs::write(run_dir.join("launch.toml"), toml::to_string_pretty(&all)?)?;
+    std::fs::write(
+        run_dir.join("launch.toml"),
+        used_config_toml(launch, tables)?,
+    )?;
     Ok(())
 }
 
