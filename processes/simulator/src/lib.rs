@@ -313,17 +313,7 @@ pub fn run_standalone(
                 println!("episode {k} a{n} = {}", fmt_vec(a));
             }
         }
-        tracing::info!(
-            episode = k,
-            ret = format!("{:.4}", s.record.ret),
-            poured = format!("{:.3}", s.record.poured),
-            spilled = format!("{:.3}", s.record.spilled),
-            duration = format!("{:.2}", s.record.duration),
-            wall = format!("{:.2}", s.record.wall_time),
-            conserved = s.record.particles_conserved,
-            stop = ?s.stop_reason,
-            "episode"
-        );
+        log_episode(k, &s);
         if !quiet {
             println!(
                 "episode {k} summary: return {:.4} poured {:.3} spilled {:.3} duration {:.2} s wall {:.2} s conserved {} stop {:?}",
@@ -367,6 +357,21 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
     }
     print!("{}", sweep::to_tables(&results));
     Ok(())
+}
+
+/// The log line of a finished episode (standalone and bus mode alike).
+pub(crate) fn log_episode(k: u64, s: &EpisodeSummary) {
+    tracing::info!(
+        episode = k,
+        ret = format!("{:.4}", s.record.ret),
+        poured = format!("{:.3}", s.record.poured),
+        spilled = format!("{:.3}", s.record.spilled),
+        duration = format!("{:.2}", s.record.duration),
+        wall = format!("{:.2}", s.record.wall_time),
+        conserved = s.record.particles_conserved,
+        stop = ?s.stop_reason,
+        "episode"
+    );
 }
 
 /// What the `simulator` binary does with its command line: `--print-config`, a sweep,

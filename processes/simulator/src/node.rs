@@ -74,14 +74,7 @@ pub fn run_episodes(cfg: &SimConfig, start: u64, io: &mut dyn EpisodeIo) -> Resu
         };
         let s = run_episode_io(&cfg.for_episode(k), cfg.episode_seed(k), &opts, io)
             .with_context(|| format!("episode {k}"))?;
-        tracing::info!(
-            episode = k,
-            ret = format!("{:.4}", s.record.ret),
-            poured = format!("{:.3}", s.record.poured),
-            spilled = format!("{:.3}", s.record.spilled),
-            wall = format!("{:.2}", s.record.wall_time),
-            "episode"
-        );
+        crate::log_episode(k, &s);
         k += 1;
     }
     Ok(())
