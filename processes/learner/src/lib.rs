@@ -210,8 +210,10 @@ pub fn main(cli: Cli) -> Result<()> {
         .run_dir
         .as_deref()
         .ok_or_else(|| tasklevel_process::usage_error("--run-dir is required in serve mode"))?;
+    // Load first, then join the bus (as `node::open` says).
+    let learner = node::open(config, run_dir)?;
     let bus = Bus::from_env("learner").context("joining the bus")?;
-    run(config, &bus, run_dir)
+    node::serve(learner, &bus)
 }
 
 #[cfg(test)]

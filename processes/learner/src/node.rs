@@ -131,13 +131,18 @@ fn describe_startup(st: &crate::learner::Startup) -> String {
 }
 
 /// Runs the learner on `bus` until SIGTERM/SIGINT: its transition log, checkpoints and
-/// rejection journal are in `run_dir` (created if missing).
+/// rejection journal are in `run_dir` (created if missing). [`open`], then [`serve`].
 pub fn run(config: LearnerConfig, bus: &Bus, run_dir: &Path) -> Result<()> {
+    serve(open(config, run_dir)?, bus)
+}
+
+/// Opens the run directory's log and checkpoints (retraining what they lack), before
+/// anything is on the bus: a learner killed while it loads leaves no half-made ports.
+pub fn open(config: LearnerConfig, run_dir: &Path) -> Result<Learner> {
     std::fs::create_dir_all(run_dir)
         .with_context(|| format!("creating the run directory {}", run_dir.display()))?;
-    let source = config.source;
     let described = config.describe_model();
-    let (mut learner, startup) = Learner::open(run_dir, config)?;
+    let (learner, startup) = Learner::open(run_dir, config)?;
     tracing::info!(
         "loaded {} transitions ({} episodes) from {}; {}; {}",
         startup.records,
@@ -159,6 +164,13 @@ pub fn run(config: LearnerConfig, bus: &Bus, run_dir: &Path) -> Result<()> {
             p.stages
         );
     }
+    Ok(learner)
+}
+
+/// Serves transitions and model updates on `bus` with an opened learner until
+/// SIGTERM/SIGINT.
+pub fn serve(mut learner: Learner, bus: &Bus) -> Result<()> {
+    let source = learner.config().source;
     // Listener and ports first, then announce (the subscriber announces itself).
     let mut ports = Ports {
         transitions: bus.lossless_subscriber::<Transition>(TRANSITIONS)?,
