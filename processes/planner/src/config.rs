@@ -34,6 +34,9 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   past_starts = 4          best past episodes whose actions are added as starting points
   kappa = 0.0              weight of the summed reward standard deviations in J (> 0: optimistic)
   uncertainty = \"propagated\"  \"propagated\" (the paper), \"mean_only\" or \"own_error\"
+  moment_gradients = false  true: DDP's gradient follows the predicted covariances too (the
+                           whole J's, for the NN); false: means only with covariances held,
+                           then finite differences (learns better here; the LWR always plans so)
   keep_best_within_sd = 1.0  answer with the best past episode's actions unless the plan's J
                            beats theirs by more than this many predicted return standard
                            deviations (default: absent, always the optimised plan)
@@ -201,6 +204,14 @@ pub struct PlannerConfig {
     pub kappa: f64,
     /// "propagated" (the paper), "mean_only" or "own_error". Default "propagated".
     pub uncertainty: Uncertainty,
+    /// True: DDP's backward pass follows the predicted covariances as well as the means,
+    /// so its gradient is the whole J's (for models with moment gradients: the NN).
+    /// False: the means only, with the covariances held, finished by finite differences
+    /// of J on the best starts (the design's original; models without moment gradients,
+    /// the LWR, always plan so). Default false: over 10 seeds the NN learned twice as
+    /// close to the target with it (README, "The planner's gradient"); the exact
+    /// gradient optimises the models' predicted variance more sharply than it deserves.
+    pub moment_gradients: bool,
     /// Answer with the best past episode's actions (the highest observed return) unless
     /// the optimised plan's objective J beats the models' J for them, from the current
     /// state, by more than this many of the plan's predicted return standard deviations:
@@ -242,6 +253,7 @@ impl Default for PlannerConfig {
             past_starts: 4,
             kappa: 0.0,
             uncertainty: Uncertainty::Propagated,
+            moment_gradients: false,
             action_noise: ActionNoise::default(),
             keep_best_within_sd: None,
             bounds: ActionBounds::default(),

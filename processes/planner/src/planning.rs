@@ -459,6 +459,7 @@ impl PlannerCore {
                     Uncertainty::MeanOnly => CovPropagation::MeanOnly,
                     Uncertainty::OwnError => CovPropagation::OwnError,
                 },
+                moment_gradients: self.config.moment_gradients,
                 ..EvalConfig::default()
             },
             random_starts: self.config.random_starts,

@@ -6,12 +6,17 @@
 //! `stage..N` stacked in stage order, one plan per column. The whole batch goes through
 //! each stage's model as one call.
 //!
-//! The gradient follows the design: `dJ/dx_k = ∇E[R_k] + (∂E[x_{k+1}]/∂x_k)ᵀ dJ/dx_{k+1}`
-//! and `dJ/da_k = (∂E[x_{k+1}]/∂a_k)ᵀ dJ/dx_{k+1}`. It treats the state covariances as
-//! constants (the model interface offers vector-Jacobian products of the mean only), so
-//! it is the exact gradient of [`Evaluator::evaluate_frozen`] at the reference point and
-//! an approximation of the gradient of the full `J` whose quality depends on how fast the
-//! predicted covariances change with the actions.
+//! The backward pass carries the adjoints of each state's mean and covariance,
+//! `(∂J/∂μ_k, ∂J/∂Σ_k)`: each reward adds its `∂/∂μ` and `∂/∂Σ`, and each model maps
+//! the adjoints of its output moments to those of its input moments
+//! ([`StochasticModel::vjp_moments`](tasklevel_models::StochasticModel::vjp_moments)), through the covariance the next stage was given
+//! (its diagonal, all of it, or none). When every model has exact moment gradients
+//! ([`Evaluator::exact_gradient`]) this is the gradient of the full `J`. A model without
+//! them gets the design's mean-only recursion `dJ/dx_k = ∇E[R_k] + (∂E[x_{k+1}]/∂x_k)ᵀ
+//! dJ/dx_{k+1}`, which treats the state covariances as constants: the exact gradient of
+//! [`Evaluator::evaluate_frozen`] at the reference point, and an approximation of the
+//! full `J`'s whose quality depends on how fast the predicted covariances change with
+//! the actions.
 
 use crate::chain::{Actions, Chain};
 use crate::error::DdpError;
@@ -51,6 +56,12 @@ pub struct EvalConfig {
     /// Threads a batch is split over (contiguous column blocks, each through the
     /// models on its own scoped thread). Results do not depend on it. Default 1.
     pub threads: usize,
+    /// The backward pass follows the predicted covariances too, through the models that
+    /// have exact moment gradients, so it gives the full `J`'s gradient. False: the
+    /// mean-only recursion with covariances held for every model (the design's
+    /// original, then finished by the planner's finite differences), for comparison.
+    /// Default true.
+    pub moment_gradients: bool,
 }
 
 impl Default for EvalConfig {
@@ -60,6 +71,7 @@ impl Default for EvalConfig {
             expectation: ExpectationMethod::Auto,
             covariance: CovPropagation::Diagonal,
             threads: 1,
+            moment_gradients: true,
         }
     }
 }
@@ -190,6 +202,18 @@ impl<'a> Evaluator<'a> {
         &self.config
     }
 
+    /// Whether [`evaluate_with_gradient`](Self::evaluate_with_gradient) gives the
+    /// gradient of the full `J`: every model planned through has exact moment gradients
+    /// ([`StochasticModel::exact_moment_gradients`](tasklevel_models::StochasticModel::exact_moment_gradients)).
+    pub fn exact_gradient(&self) -> bool {
+        self.config.moment_gradients
+            && (self.stage..self.chain.n_stages()).all(|n| {
+                self.chain
+                    .model(n)
+                    .is_some_and(|m| m.exact_moment_gradients())
+            })
+    }
+
     /// Number of action parameters `P` of a plan.
     pub fn n_params(&self) -> usize {
         self.n_params
@@ -268,7 +292,8 @@ impl<'a> Evaluator<'a> {
         Ok(values)
     }
 
-    /// Evaluates a batch and returns `∂J/∂params` (`P × S`) from the backward pass.
+    /// Evaluates a batch and returns `∂J/∂params` (`P × S`) from the backward pass (the
+    /// full `J`'s gradient when [`exact_gradient`](Self::exact_gradient) holds).
     pub fn evaluate_with_gradient(
         &self,
         params: &DMatrix<f64>,
@@ -339,8 +364,9 @@ impl<'a> Evaluator<'a> {
 
     /// Evaluates a batch with every state covariance (model inputs and rewards) held at
     /// the values in `reference` (an evaluation of a batch with the same number of
-    /// columns). The gradient of [`evaluate_with_gradient`](Self::evaluate_with_gradient)
-    /// is the exact gradient of this function at the reference plans.
+    /// columns). For models without exact moment gradients the gradient of
+    /// [`evaluate_with_gradient`](Self::evaluate_with_gradient) is the exact gradient of
+    /// this function at the reference plans.
     pub fn evaluate_frozen(
         &self,
         params: &DMatrix<f64>,
@@ -384,7 +410,7 @@ impl<'a> Evaluator<'a> {
         (
             BatchEvaluation,
             Vec<ModelTape>,
-            Vec<Vec<Option<DVector<f64>>>>,
+            Vec<Vec<Option<ObjectiveGrad>>>,
         ),
         DdpError,
     > {
@@ -397,7 +423,8 @@ impl<'a> Evaluator<'a> {
         let mut expected = vec![0.0; s];
         let mut spread = vec![0.0; s];
         let mut tapes = Vec::with_capacity(n_stages - self.stage);
-        // grads[k - stage - 1][col]: ∂(E[R_k] + κ std R_k)/∂μ_k, None without reward.
+        // grads[k - stage - 1][col]: ∂(E[R_k] + κ std R_k)/∂(μ_k, Σ_k), None without
+        // reward or tape.
         let mut reward_grads = Vec::with_capacity(n_stages - self.stage);
 
         let d0 = self.x.len();
@@ -548,7 +575,7 @@ impl<'a> Evaluator<'a> {
                         Ok(m) => {
                             r_mean[j] = m.mean;
                             r_std[j] = m.std();
-                            grads.push(Some(objective_grad(&m, kappa)));
+                            grads.push(with_tape.then(|| objective_grad(&m, kappa)));
                         }
                         Err(DdpError::Numerical(_)) => {
                             valid[j] = false;
@@ -597,48 +624,89 @@ impl<'a> Evaluator<'a> {
         s: usize,
         eval: &BatchEvaluation,
         tapes: &[ModelTape],
-        reward_grads: &[Vec<Option<DVector<f64>>>],
+        reward_grads: &[Vec<Option<ObjectiveGrad>>],
     ) -> Result<DMatrix<f64>, DdpError> {
         let mut out = DMatrix::zeros(self.n_params, s);
         let Some(first) = self.blocks.first().map(|b| b.stage) else {
             return Ok(out);
         };
         let n_stages = self.chain.n_stages();
-        let mut g = DMatrix::zeros(self.chain.state_dim(n_stages), s);
+        let covariance = self.config.covariance;
+        let dn = self.chain.state_dim(n_stages);
+        // Adjoints of state k's mean (one column per plan) and of its covariance as the
+        // model predicted it (one matrix per plan).
+        let mut g = DMatrix::zeros(dn, s);
+        let mut gc = vec![DMatrix::zeros(dn, dn); s];
         for k in (first + 1..=n_stages).rev() {
             let idx = k - self.stage - 1;
             for (j, rg) in reward_grads[idx].iter().enumerate() {
                 if let Some(rg) = rg {
                     let mut c = g.column_mut(j);
-                    c += rg;
+                    c += &rg.mean;
+                    if self.config.moment_gradients && covariance != CovPropagation::MeanOnly {
+                        gc[j] += &rg.cov;
+                    }
                 }
             }
             for (j, v) in eval.value.iter().enumerate() {
                 if !v.is_finite() {
                     g.column_mut(j).fill(0.0);
+                    gc[j].fill(0.0);
                 }
             }
             let n = k - 1;
             let model = self.chain.model(n).ok_or(DdpError::MissingModel(n))?;
-            let v = model
-                .vjp_mean(&tapes[n - self.stage], &g)
-                .map_err(|source| DdpError::Model { stage: n, source })?;
             let dx = self.chain.state_dim(n);
             let da = self.chain.action_dim(n);
+            let tape = &tapes[n - self.stage];
+            let moments = self.config.moment_gradients
+                && covariance != CovPropagation::MeanOnly
+                && model.exact_moment_gradients();
+            let (v, input_cov) = if moments {
+                let adj = model
+                    .vjp_moments(tape, &g, Some(&gc))
+                    .map_err(|source| DdpError::Model { stage: n, source })?;
+                if adj.cov.len() != s || adj.cov.iter().any(|c| c.shape() != (dx + da, dx + da)) {
+                    return Err(adjoint_shape_error(n, dx + da));
+                }
+                (adj.mean, Some(adj.cov))
+            } else {
+                let v = model
+                    .vjp_mean(tape, &g)
+                    .map_err(|source| DdpError::Model { stage: n, source })?;
+                (v, None)
+            };
             if v.nrows() != dx + da || v.ncols() != s {
-                return Err(DdpError::Model {
-                    stage: n,
-                    source: tasklevel_models::ModelError::Dimension {
-                        what: "vector-Jacobian product",
-                        expected: dx + da,
-                        got: v.nrows(),
-                    },
-                });
+                return Err(adjoint_shape_error(n, dx + da));
             }
             if let Some(b) = self.blocks.iter().find(|b| b.stage == n) {
                 out.rows_mut(b.offset, da).copy_from(&v.rows(dx, da));
             }
             g = v.rows(0, dx).into_owned();
+            // The adjoint of state n's predicted covariance, through what the forward pass
+            // made of it for this model's input (the action's spread is a constant).
+            let predicted = &eval.states[n - self.stage].cov;
+            gc = (0..s)
+                .map(|j| {
+                    let mut c = DMatrix::zeros(dx, dx);
+                    if let Some(adj) = &input_cov {
+                        match covariance {
+                            CovPropagation::Diagonal => {
+                                for i in 0..dx {
+                                    if predicted[j][(i, i)] >= 0.0 {
+                                        c[(i, i)] = adj[j][(i, i)];
+                                    }
+                                }
+                            }
+                            CovPropagation::Full => {
+                                c.copy_from(&adj[j].view((0, 0), (dx, dx)));
+                            }
+                            CovPropagation::MeanOnly | CovPropagation::OwnError => {}
+                        }
+                    }
+                    c
+                })
+                .collect();
         }
         for (j, v) in eval.value.iter().enumerate() {
             let col = out.column(j);
@@ -647,6 +715,17 @@ impl<'a> Evaluator<'a> {
             }
         }
         Ok(out)
+    }
+}
+
+fn adjoint_shape_error(stage: usize, expected: usize) -> DdpError {
+    DdpError::Model {
+        stage,
+        source: tasklevel_models::ModelError::Dimension {
+            what: "vector-Jacobian product",
+            expected,
+            got: 0,
+        },
     }
 }
 
@@ -698,10 +777,22 @@ fn join(parts: Vec<(BatchEvaluation, DMatrix<f64>)>, p: usize) -> (BatchEvaluati
     )
 }
 
-fn objective_grad(m: &RewardMoments, kappa: f64) -> DVector<f64> {
+/// `∂(E[R] + κ std R)` with respect to a state's mean and covariance.
+struct ObjectiveGrad {
+    mean: DVector<f64>,
+    cov: DMatrix<f64>,
+}
+
+fn objective_grad(m: &RewardMoments, kappa: f64) -> ObjectiveGrad {
     if kappa == 0.0 {
-        m.grad_mean.clone()
+        ObjectiveGrad {
+            mean: m.grad_mean.clone(),
+            cov: m.cov_grad_mean.clone(),
+        }
     } else {
-        &m.grad_mean + m.grad_std() * kappa
+        ObjectiveGrad {
+            mean: &m.grad_mean + m.grad_std() * kappa,
+            cov: &m.cov_grad_mean + m.cov_grad_std() * kappa,
+        }
     }
 }

@@ -3,7 +3,8 @@
 //! transform, and closed forms supplied by the reward (exact for quadratics).
 //!
 //! Every method also returns the gradients of the mean and variance with respect to the
-//! state mean μ at fixed Σ, which is what the backward pass of the planner needs.
+//! state mean μ (at fixed Σ) and to the covariance Σ (at fixed μ), which is what the
+//! backward pass of the planner needs.
 
 use crate::error::DdpError;
 use crate::reward::Reward;
@@ -43,7 +44,8 @@ impl ExpectationMethod {
 }
 
 /// Mean and variance of a reward under a Gaussian state and their gradients with
-/// respect to the state mean (covariance held fixed).
+/// respect to the state mean (covariance held fixed) and to the state covariance (mean
+/// held fixed; symmetric, each entry of Σ its own variable).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RewardMoments {
     /// `E[R]`.
@@ -54,6 +56,10 @@ pub struct RewardMoments {
     pub grad_mean: DVector<f64>,
     /// `∂Var[R]/∂μ`.
     pub grad_var: DVector<f64>,
+    /// `∂E[R]/∂Σ`.
+    pub cov_grad_mean: DMatrix<f64>,
+    /// `∂Var[R]/∂Σ`.
+    pub cov_grad_var: DMatrix<f64>,
 }
 
 impl RewardMoments {
@@ -69,6 +75,35 @@ impl RewardMoments {
             &self.grad_var / (2.0 * s)
         } else {
             DVector::zeros(self.grad_var.len())
+        }
+    }
+
+    /// `∂ std R / ∂Σ` (zero where the spread vanishes).
+    pub fn cov_grad_std(&self) -> DMatrix<f64> {
+        let s = self.std();
+        if s > 1e-12 {
+            &self.cov_grad_var / (2.0 * s)
+        } else {
+            DMatrix::zeros(self.cov_grad_var.nrows(), self.cov_grad_var.ncols())
+        }
+    }
+
+    /// The exact moments of a quadratic with gradient `g` and Hessian `h` at the mean and
+    /// value `r` there: `E = r + ½ tr(HΣ)`, `Var = gᵀΣg + ½ tr(HΣHΣ)`, with
+    /// `∂E/∂Σ = ½H` and `∂Var/∂Σ = ggᵀ + HΣH`. The `∂/∂μ` parts are those of a quadratic
+    /// (`g` and `2HΣg`); a caller whose `H` varies with μ adds the rest.
+    pub fn of_quadratic(r: f64, g: DVector<f64>, h: &DMatrix<f64>, cov: &DMatrix<f64>) -> Self {
+        let hs = h * cov;
+        let sg = cov * &g;
+        let var = g.dot(&sg) + 0.5 * (&hs * &hs).trace();
+        let cov_grad_var = &g * g.transpose() + &hs * h;
+        Self {
+            mean: r + 0.5 * hs.trace(),
+            var: var.max(0.0),
+            grad_var: h * sg * 2.0,
+            grad_mean: g,
+            cov_grad_mean: h * 0.5,
+            cov_grad_var,
         }
     }
 }
@@ -99,10 +134,15 @@ pub fn reward_moments(
         return Err(DdpError::Numerical("non-finite state distribution".into()));
     }
     let m = if cov.iter().all(|v| *v == 0.0) {
+        // At Σ = 0 every method reduces to the point value; the Σ-derivatives are those
+        // of the second-order expansion, which every method matches to first order.
+        let g = reward.gradient(mean);
         RewardMoments {
             mean: reward.value(mean),
             var: 0.0,
-            grad_mean: reward.gradient(mean),
+            cov_grad_mean: hessian_of(reward, mean) * 0.5,
+            cov_grad_var: &g * g.transpose(),
+            grad_mean: g,
             grad_var: DVector::zeros(d),
         }
     } else {
@@ -128,7 +168,9 @@ pub fn reward_moments(
     let finite = m.mean.is_finite()
         && m.var.is_finite()
         && m.grad_mean.iter().all(|v| v.is_finite())
-        && m.grad_var.iter().all(|v| v.is_finite());
+        && m.grad_var.iter().all(|v| v.is_finite())
+        && m.cov_grad_mean.iter().all(|v| v.is_finite())
+        && m.cov_grad_var.iter().all(|v| v.is_finite());
     if !finite {
         return Err(DdpError::Numerical("non-finite expected reward".into()));
     }
@@ -163,19 +205,13 @@ fn curvature_terms(reward: &dyn Reward, x: &[f64], cov: &DMatrix<f64>) -> (f64, 
     (0.5 * hs.trace(), 0.5 * (&hs * &hs).trace())
 }
 
-/// Second-order moments. The gradients include the third-derivative terms
+/// Second-order moments. The μ-gradients include the third-derivative terms
 /// `½ ∂tr(H(μ)Σ)/∂μ` and `½ ∂tr(HΣHΣ)/∂μ` by central differences of the Hessian, so
-/// they are the gradients of exactly the values returned.
+/// they are the gradients of exactly the values returned (the Σ-gradients are exact).
 pub fn second_order(reward: &dyn Reward, mean: &[f64], cov: &DMatrix<f64>) -> RewardMoments {
     let d = mean.len();
-    let g = reward.gradient(mean);
     let h = hessian_of(reward, mean);
-    let hs = &h * cov;
-    let sg = cov * &g;
-    let e = reward.value(mean) + 0.5 * hs.trace();
-    let var = g.dot(&sg) + 0.5 * (&hs * &hs).trace();
-    let mut grad_mean = g.clone();
-    let mut grad_var = &h * sg * 2.0;
+    let mut m = RewardMoments::of_quadratic(reward.value(mean), reward.gradient(mean), &h, cov);
     let mut xp = mean.to_vec();
     for j in 0..d {
         let step = 1e-4 * mean[j].abs().max(1.0);
@@ -184,19 +220,16 @@ pub fn second_order(reward: &dyn Reward, mean: &[f64], cov: &DMatrix<f64>) -> Re
         xp[j] = mean[j] - step;
         let (em, vm) = curvature_terms(reward, &xp, cov);
         xp[j] = mean[j];
-        grad_mean[j] += (ep - em) / (2.0 * step);
-        grad_var[j] += (vp - vm) / (2.0 * step);
+        m.grad_mean[j] += (ep - em) / (2.0 * step);
+        m.grad_var[j] += (vp - vm) / (2.0 * step);
     }
-    RewardMoments {
-        mean: e,
-        var: var.max(0.0),
-        grad_mean,
-        grad_var,
-    }
+    m
 }
 
 /// Unscented-transform moments with sigma points `μ ± √(d+λ)·L_i`, `λ = α²(d+κ) − d`,
-/// `L Lᵀ = Σ` (symmetric square root, so singular Σ is fine).
+/// `L Lᵀ = Σ` (symmetric square root, so singular Σ is fine). The Σ-gradients are
+/// central differences (relative step 1e-4 of the largest variance) of the transform, so
+/// they cost `d(d+1)` more transforms.
 pub fn unscented(
     reward: &dyn Reward,
     mean: &[f64],
@@ -205,6 +238,57 @@ pub fn unscented(
     beta: f64,
     kappa: f64,
 ) -> Result<RewardMoments, DdpError> {
+    let d = mean.len();
+    let transform = |c: &DMatrix<f64>| unscented_transform(reward, mean, c, alpha, beta, kappa);
+    let (e, var, grad_mean, grad_var) = transform(cov)?;
+    let step = 1e-4 * cov.diagonal().amax().max(1e-12);
+    let mut cov_grad_mean = DMatrix::zeros(d, d);
+    let mut cov_grad_var = DMatrix::zeros(d, d);
+    for i in 0..d {
+        for j in i..d {
+            // Σ ± step·(E_ij + E_ji)/2 moves f by ±step·G_ij for a symmetric G.
+            let mut moved = [cov.clone(), cov.clone()];
+            for (m, sign) in moved.iter_mut().zip([1.0, -1.0]) {
+                let delta = if i == j {
+                    sign * step
+                } else {
+                    sign * step * 0.5
+                };
+                m[(i, j)] += delta;
+                if i != j {
+                    m[(j, i)] += delta;
+                }
+            }
+            let (ep, vp, _, _) = transform(&moved[0])?;
+            let (em, vm, _, _) = transform(&moved[1])?;
+            for (g, (p, m)) in [
+                (&mut cov_grad_mean, (ep, em)),
+                (&mut cov_grad_var, (vp, vm)),
+            ] {
+                g[(i, j)] = (p - m) / (2.0 * step);
+                g[(j, i)] = g[(i, j)];
+            }
+        }
+    }
+    Ok(RewardMoments {
+        mean: e,
+        var,
+        grad_mean,
+        grad_var,
+        cov_grad_mean,
+        cov_grad_var,
+    })
+}
+
+/// `E[R]`, `Var[R]` and their μ-gradients by the unscented transform.
+fn unscented_transform(
+    reward: &dyn Reward,
+    mean: &[f64],
+    cov: &DMatrix<f64>,
+    alpha: f64,
+    beta: f64,
+    kappa: f64,
+) -> Result<(f64, f64, DVector<f64>, DVector<f64>), DdpError> {
     let d = mean.len();
     let df = d as f64;
     let lambda = alpha * alpha * (df + kappa) - df;
@@ -252,10 +336,5 @@ pub fn unscented(
         var = 0.0;
         gv.fill(0.0);
     }
-    Ok(RewardMoments {
-        mean: e,
-        var,
-        grad_mean: ge,
-        grad_var: gv,
-    })
+    Ok((e, var, ge, gv))
 }

@@ -3,7 +3,7 @@
 
 use nalgebra::{DMatrix, DVector};
 use tasklevel_models::{
-    BatchCov, GaussianBatch, ModelError, ModelTape, PredictionBatch, StochasticModel,
+    BatchCov, GaussianBatch, InputAdjoint, ModelError, ModelTape, PredictionBatch, StochasticModel,
 };
 
 /// `y = A x + b + ε` with `ε ~ N(0, Q)`. For `x ~ N(μ, Σ)`: `E[y] = Aμ + b`,
@@ -157,5 +157,43 @@ impl StochasticModel for LinearGaussianModel {
             });
         }
         Ok(self.a.transpose() * out_grad)
+    }
+
+    fn exact_moment_gradients(&self) -> bool {
+        true
+    }
+
+    /// `∂f/∂μ = Aᵀ g` and `∂f/∂Σ = Aᵀ G A` (`Cov[y] = AΣAᵀ + Q`).
+    fn vjp_moments(
+        &self,
+        tape: &ModelTape,
+        mean_grad: &DMatrix<f64>,
+        cov_grad: Option<&[DMatrix<f64>]>,
+    ) -> Result<InputAdjoint, ModelError> {
+        let mean = self.vjp_mean(tape, mean_grad)?;
+        let d = self.a.ncols();
+        let cov = match cov_grad {
+            None => vec![DMatrix::zeros(d, d); mean.ncols()],
+            Some(list) => {
+                if list.len() != mean.ncols()
+                    || list
+                        .iter()
+                        .any(|g| g.shape() != (self.a.nrows(), self.a.nrows()))
+                {
+                    return Err(ModelError::Dimension {
+                        what: "linear model covariance gradient",
+                        expected: self.a.nrows(),
+                        got: list.first().map_or(0, |g| g.nrows()),
+                    });
+                }
+                list.iter()
+                    .map(|g| {
+                        let g = (g + g.transpose()) * 0.5;
+                        self.a.transpose() * g * &self.a
+                    })
+                    .collect()
+            }
+        };
+        Ok(InputAdjoint { mean, cov })
     }
 }

@@ -28,7 +28,8 @@ pub trait Reward: Send + Sync {
     }
 
     /// Closed-form mean and variance of `R(x)` for `x ~ N(mean, cov)` and their
-    /// gradients with respect to `mean` (at fixed `cov`), where one exists.
+    /// gradients with respect to `mean` (at fixed `cov`) and `cov` (at fixed `mean`),
+    /// where one exists.
     fn gaussian_moments(&self, _mean: &[f64], _cov: &DMatrix<f64>) -> Option<RewardMoments> {
         None
     }
@@ -148,17 +149,12 @@ impl Reward for QuadraticReward {
     }
 
     fn gaussian_moments(&self, mean: &[f64], cov: &DMatrix<f64>) -> Option<RewardMoments> {
-        let g = self.gradient(mean);
-        let hs = &self.h * cov;
-        let sg = cov * &g;
-        let mean_v = self.value(mean) + 0.5 * hs.trace();
-        let var = g.dot(&sg) + 0.5 * (&hs * &hs).trace();
-        Some(RewardMoments {
-            mean: mean_v,
-            var: var.max(0.0),
-            grad_mean: g,
-            grad_var: &self.h * sg * 2.0,
-        })
+        Some(RewardMoments::of_quadratic(
+            self.value(mean),
+            self.gradient(mean),
+            &self.h,
+            cov,
+        ))
     }
 }
 

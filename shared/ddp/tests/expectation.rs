@@ -215,6 +215,42 @@ fn moment_gradients_match_finite_differences() {
                     "{name} {method:?} std {i}"
                 );
             }
+            // Σ-gradients: Σ ± h·(E_ij + E_ji)/2 moves each moment by ±h·G_ij.
+            for i in 0..3 {
+                for j in i..3 {
+                    let h = 1e-6;
+                    let moved = |sign: f64| {
+                        let mut c = cov.clone();
+                        let delta = if i == j { sign * h } else { 0.5 * sign * h };
+                        c[(i, j)] += delta;
+                        if i != j {
+                            c[(j, i)] += delta;
+                        }
+                        reward_moments(rew, &mean, &c, method).unwrap()
+                    };
+                    let (up, dn) = (moved(1.0), moved(-1.0));
+                    let cases = [
+                        (
+                            "mean",
+                            (up.mean - dn.mean) / (2.0 * h),
+                            m.cov_grad_mean[(i, j)],
+                        ),
+                        ("var", (up.var - dn.var) / (2.0 * h), m.cov_grad_var[(i, j)]),
+                        (
+                            "std",
+                            (up.std() - dn.std()) / (2.0 * h),
+                            m.cov_grad_std()[(i, j)],
+                        ),
+                    ];
+                    for (what, fd, got) in cases {
+                        assert!(
+                            (fd - got).abs() < 1e-4 * (1.0 + fd.abs()),
+                            "{name} {method:?} ∂{what}/∂Σ({i},{j}): {fd} vs {got}"
+                        );
+                    }
+                    assert_eq!(m.cov_grad_mean[(i, j)], m.cov_grad_mean[(j, i)]);
+                }
+            }
         }
     }
 }

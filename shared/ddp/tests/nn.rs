@@ -1,72 +1,130 @@
 //! Planning through chains of real stochastic NNs (tasklevel-models) with the pouring
 //! dimensions (2, 3, 5, 4, 2), actions of 1 and 2 dimensions at stages 0 and 1: the
-//! backward pass against finite differences, and DDP against a 21×21×21 grid.
+//! backward pass against finite differences of the full `J` (and of `J` at frozen
+//! covariances for models without moment gradients), and DDP against a 21×21×21 grid.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 
 use common::*;
 use nalgebra::DMatrix;
+use std::sync::Arc;
 use tasklevel_ddp::*;
+use tasklevel_models::{GaussianBatch, ModelError, ModelTape, PredictionBatch, StochasticModel};
+
+/// Central differences of `J` at every parameter of every column of `params`, and the
+/// worst relative error of the backward pass's gradient against them.
+fn worst_error_to_fd(ev: &Evaluator<'_>, params: &DMatrix<f64>, frozen: bool) -> f64 {
+    let (reference, g) = ev.evaluate_with_gradient(params).unwrap();
+    let value = |p: &DMatrix<f64>, j: usize| {
+        if frozen {
+            ev.evaluate_frozen(p, &reference).unwrap().value[j]
+        } else {
+            ev.evaluate(p).unwrap().value[j]
+        }
+    };
+    let mut worst: f64 = 0.0;
+    for j in 0..params.ncols() {
+        for i in 0..params.nrows() {
+            let h = 1e-6;
+            let mut pp = params.clone();
+            pp[(i, j)] += h;
+            let up = value(&pp, j);
+            pp[(i, j)] -= 2.0 * h;
+            let fd = (up - value(&pp, j)) / (2.0 * h);
+            worst = worst.max((fd - g[(i, j)]).abs() / (1.0 + fd.abs()));
+        }
+    }
+    worst
+}
+
+/// A model that keeps its moment gradients to itself, as the LWR has none: the planner
+/// must fall back to the mean-only backward pass for it.
+struct WithoutMomentGradients(Arc<dyn StochasticModel>);
+
+impl StochasticModel for WithoutMomentGradients {
+    fn input_dim(&self) -> usize {
+        self.0.input_dim()
+    }
+    fn output_dim(&self) -> usize {
+        self.0.output_dim()
+    }
+    fn is_predictable(&self) -> bool {
+        self.0.is_predictable()
+    }
+    fn predict(&self, inputs: &GaussianBatch) -> Result<PredictionBatch, ModelError> {
+        self.0.predict(inputs)
+    }
+    fn predict_with_tape(
+        &self,
+        inputs: &GaussianBatch,
+    ) -> Result<(PredictionBatch, ModelTape), ModelError> {
+        self.0.predict_with_tape(inputs)
+    }
+    fn vjp_mean(&self, tape: &ModelTape, g: &DMatrix<f64>) -> Result<DMatrix<f64>, ModelError> {
+        self.0.vjp_mean(tape, g)
+    }
+}
 
 #[test]
-fn gradient_matches_finite_differences_through_nns() {
+fn gradient_is_the_full_j_s_through_nns_in_every_covariance_mode() {
     // Precise special functions so that finite differences are meaningful.
     let chain = nn_chain(11, &[32, 32], 40, 600, true);
-    for (kappa, method) in [
-        (0.0, ExpectationMethod::Auto),
-        (0.5, ExpectationMethod::Auto),
-        (-0.5, ExpectationMethod::unscented()),
+    let params = DMatrix::from_column_slice(
+        3,
+        4,
+        &[
+            0.2, -0.3, 0.1, 0.7, 0.4, -0.1, 0.5, 0.0, 0.3, 0.9, -0.45, 0.35,
+        ],
+    );
+    let mut hidden = chain.clone();
+    for n in 0..4 {
+        let m = Arc::clone(chain.model(n).unwrap());
+        hidden
+            .set_model(n, Arc::new(WithoutMomentGradients(m)))
+            .unwrap();
+    }
+    for covariance in [
+        CovPropagation::Diagonal,
+        CovPropagation::Full,
+        CovPropagation::OwnError,
+        CovPropagation::MeanOnly,
     ] {
-        let cfg = EvalConfig {
-            kappa,
-            expectation: method,
-            ..EvalConfig::default()
-        };
-        let ev = Evaluator::new(&chain, 0, &[0.3, -0.6], cfg).unwrap();
-        let params = DMatrix::from_column_slice(
-            3,
-            4,
-            &[
-                0.2, -0.3, 0.1, 0.7, 0.4, -0.1, 0.5, 0.0, 0.3, 0.9, -0.45, 0.35,
-            ],
-        );
-        let (reference, g) = ev.evaluate_with_gradient(&params).unwrap();
-        let mut worst_frozen: f64 = 0.0;
-        let mut full_dot = 0.0;
-        let (mut full_n, mut g_n) = (0.0, 0.0);
-        for j in 0..params.ncols() {
-            for i in 0..3 {
-                let h = 1e-6;
-                let mut pp = params.clone();
-                pp[(i, j)] += h;
-                let fp = ev.evaluate_frozen(&pp, &reference).unwrap().value[j];
-                let jp = ev.evaluate(&pp).unwrap().value[j];
-                pp[(i, j)] -= 2.0 * h;
-                let fm = ev.evaluate_frozen(&pp, &reference).unwrap().value[j];
-                let jm = ev.evaluate(&pp).unwrap().value[j];
-                let fd_frozen = (fp - fm) / (2.0 * h);
-                let fd_full = (jp - jm) / (2.0 * h);
-                let err = (fd_frozen - g[(i, j)]).abs() / (1.0 + fd_frozen.abs());
-                worst_frozen = worst_frozen.max(err);
+        for (kappa, method) in [
+            (0.0, ExpectationMethod::Auto),
+            (0.5, ExpectationMethod::Auto),
+            (-0.5, ExpectationMethod::unscented()),
+        ] {
+            let cfg = EvalConfig {
+                kappa,
+                expectation: method,
+                covariance,
+                ..EvalConfig::default()
+            };
+            let ev = Evaluator::new(&chain, 0, &[0.3, -0.6], cfg).unwrap();
+            assert!(ev.exact_gradient());
+            let full = worst_error_to_fd(&ev, &params, false);
+            // Without moment gradients: exact at frozen covariances only.
+            let without = Evaluator::new(&hidden, 0, &[0.3, -0.6], cfg).unwrap();
+            assert!(!without.exact_gradient());
+            let frozen = worst_error_to_fd(&without, &params, true);
+            let unfrozen = worst_error_to_fd(&without, &params, false);
+            println!(
+                "{covariance:?} κ {kappa} {method:?}: relative error to FD of the full J \
+                 {full:.2e}; mean-only backward pass to FD at frozen covariances \
+                 {frozen:.2e}, to the full J {unfrozen:.2e}"
+            );
+            assert!(full < 1e-6, "{covariance:?} κ {kappa}: {full:e}");
+            assert!(frozen < 1e-5, "{covariance:?} κ {kappa}: frozen {frozen:e}");
+            // Where covariances reach the objective, ignoring how they move is visibly
+            // wrong (what the full gradient mends).
+            if covariance != CovPropagation::MeanOnly {
                 assert!(
-                    err < 1e-5,
-                    "κ {kappa} {method:?} ({i},{j}): FD {fd_frozen} vs backward {}",
-                    g[(i, j)]
+                    unfrozen > 10.0 * full,
+                    "{covariance:?} κ {kappa}: {unfrozen:e}"
                 );
-                full_dot += fd_full * g[(i, j)];
-                full_n += fd_full * fd_full;
-                g_n += g[(i, j)] * g[(i, j)];
             }
         }
-        let cosine = full_dot / (full_n.sqrt() * g_n.sqrt());
-        println!(
-            "κ {kappa} {method:?}: worst relative error vs FD at frozen covariances {worst_frozen:.2e}; \
-             cosine to FD of the full J (covariances moving) {cosine:.4}"
-        );
-        // The backward pass ignores how covariances move with the actions; it must
-        // still point the same way as the full gradient.
-        assert!(cosine > 0.9, "cosine {cosine}");
     }
 }
 

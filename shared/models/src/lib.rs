@@ -275,6 +275,14 @@ pub trait StochasticModel: Send + Sync {
         ))
     }
 
+    /// Whether [`vjp_moments`](Self::vjp_moments) answers and, with
+    /// [`vjp_mean`](Self::vjp_mean), gives the exact derivatives of what
+    /// [`predict`](Self::predict) returns (so that a planner needs no finite
+    /// differences). Default false.
+    fn exact_moment_gradients(&self) -> bool {
+        false
+    }
+
     /// Convenience for one input: `E[y]` and `Cov[y]` for N(mean, cov) (`cov`: `None` for a
     /// deterministic input, else the full `d × d` covariance).
     fn predict_one(

@@ -1257,6 +1257,12 @@ impl StochasticModel for StochasticNn {
         Ok(r)
     }
 
+    fn exact_moment_gradients(&self) -> bool {
+        // The mean-path-only gradient is an option of the diagonal mode alone.
+        self.config.gradient == GradientMode::Exact
+            || self.config.propagation != PropagationMode::Diagonal
+    }
+
     fn vjp_moments(
         &self,
         tape: &ModelTape,

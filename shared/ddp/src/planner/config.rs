@@ -129,13 +129,16 @@ pub struct DdpConfig {
     pub value_tolerance: f64,
     /// See `value_tolerance`. Default 2.
     pub patience: usize,
-    /// After a start's backward-pass phase stops, continue it with gradients of the
-    /// full `J` by central differences of step `fd_step` (normalised units; 2P extra
-    /// plans per start and iteration) until it stops again. The backward pass ignores
-    /// how the predicted covariances move with the actions (the model interface has
-    /// vector-Jacobian products of the mean only); near an optimum where the
+    /// For chains with a model that lacks exact moment gradients (the LWR): after a
+    /// start's backward-pass phase stops, continue it with gradients of the full `J` by
+    /// central differences of step `fd_step` (normalised units; 2P extra plans per start
+    /// and iteration) until it stops again. Such a model's backward pass ignores how the
+    /// predicted covariances move with the actions; near an optimum where the
     /// uncertainty terms dominate `J` its gradient can point the wrong way, and this
-    /// phase finds the true local optimum. 0 disables it. Default 1e-4.
+    /// phase finds the true local optimum. Chains whose every model has exact moment
+    /// gradients ([`Evaluator::exact_gradient`](crate::Evaluator::exact_gradient)) skip
+    /// it: their backward pass is the full `J`'s gradient (unless
+    /// [`EvalConfig::moment_gradients`] is off). 0 disables it. Default 1e-4.
     pub fd_step: f64,
     /// Only starts whose value ranks among the best `fd_starts` when their backward
     /// phase ends enter the finite-difference phase. Default 4.

@@ -1,6 +1,7 @@
 //! The local phase: multi-start projected gradient ascent in unit coordinates, each
 //! iteration one batched forward pass with tape and backward pass over every active
-//! start's trial (plus a forward batch of finite-difference neighbours).
+//! start's trial (plus, for models without exact moment gradients, a forward batch of
+//! finite-difference neighbours).
 
 use super::config::{DdpConfig, StepRule};
 use super::fd::{fd_gradient, fd_points, finish_start};
@@ -62,6 +63,17 @@ pub(super) fn ascend(
     stats: &mut PlanStats,
     started: Instant,
 ) -> Result<(usize, DVector<f64>), DdpError> {
+    // With exact moment gradients the backward pass is already the full J's gradient,
+    // so the finite-difference phase would only repeat it.
+    let exact = DdpConfig {
+        fd_step: 0.0,
+        ..cfg.clone()
+    };
+    let cfg = if evaluator.exact_gradient() {
+        &exact
+    } else {
+        cfg
+    };
     let mut starts = initial_starts(evaluator, unit, u0, cfg, stats)?;
     for _ in 0..cfg.max_iterations {
         if let Some(budget) = cfg.max_time
