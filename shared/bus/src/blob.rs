@@ -2,7 +2,7 @@
 //! power-of-two allocation (a bigger model makes the publisher grow its segment), and
 //! history 1 so that a restarted subscriber gets the latest model at once.
 
-use crate::node::{drain, recv_until, serve_joiners, stamp};
+use crate::node::{OwnedListener, drain, recv_until, serve_joiners, stamp};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -104,7 +104,7 @@ impl BlobPublisher {
 pub struct BlobSubscriber {
     name: String,
     port: iceoryx2::port::subscriber::Subscriber<Svc, [u8], ModelUpdate>,
-    data: Listener<Svc>,
+    data: OwnedListener,
     _announce: Notifier<Svc>,
     rejected: u64,
 }
@@ -173,12 +173,12 @@ impl BlobSubscriber {
 
     /// The data listener, to wait on together with other events.
     pub fn listener(&self) -> &Listener<Svc> {
-        &self.data
+        self.data.listener()
     }
 
     /// Drains the data listener.
     pub fn clear_events(&self) {
-        drain(&self.data);
+        drain(self.data.listener());
     }
 }
 
@@ -212,7 +212,7 @@ impl Bus {
             .subscriber_builder()
             .create()
             .map_err(|e| BusError::ipc("blob subscriber create", service, e))?;
-        let data = self.event_listener(service, "data")?;
+        let data = self.owned_listener(service, "data")?;
         let announce = self.announce(service)?;
         Ok(BlobSubscriber {
             name: service.to_string(),

@@ -222,6 +222,26 @@ impl Bus {
             .map_err(|e| BusError::ipc("listener create", name, e))
     }
 
+    /// A listener on `{name}/{event}` with a WaitSet of its own (see [`OwnedListener`]).
+    pub(crate) fn owned_listener(
+        &self,
+        name: &str,
+        event: &str,
+    ) -> Result<OwnedListener, BusError> {
+        let listener = self.event_listener(name, event)?;
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| BusError::ipc("waitset create", name, e))?;
+        let guard = waitset
+            .attach_notification(&listener)
+            .map_err(|e| BusError::ipc("waitset attach", name, e))?;
+        // The attachment lives as long as the WaitSet: the guard only detaches on drop,
+        // and the WaitSet keeps nothing of it but the file descriptor.
+        std::mem::forget(guard);
+        Ok(OwnedListener { waitset, listener })
+    }
+
     /// A receiver's half of the ready handshake: once its port and listener exist, it
     /// notifies `{name}/ready` (keep the notifier as long as the port).
     pub(crate) fn announce(&self, name: &str) -> Result<Notifier<Svc>, BusError> {
@@ -273,6 +293,34 @@ impl Bus {
         }
     }
 
+    /// [`wait_on`](Self::wait_on) for one listener, in the listener's own WaitSet (no
+    /// attach and detach per wait). Same results: `Err(Terminated)` on SIGTERM/SIGINT,
+    /// the listener is not drained.
+    pub(crate) fn wait_owned(
+        &self,
+        listener: &OwnedListener,
+        timeout: Duration,
+    ) -> Result<Wake, BusError> {
+        let mut woke = false;
+        let result = listener
+            .waitset
+            .wait_and_process_once_with_timeout(
+                |_| {
+                    woke = true;
+                    CallbackProgression::Continue
+                },
+                timeout,
+            )
+            .map_err(|e| BusError::ipc("waitset wait", &self.name, e))?;
+        match result {
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
+                Err(BusError::Terminated)
+            }
+            _ if woke => Ok(Wake::Event),
+            _ => Ok(Wake::Timeout),
+        }
+    }
+
     /// Sleeps for `d`, returning `Err(Terminated)` on SIGTERM/SIGINT.
     pub fn sleep(&self, d: Duration) -> Result<(), BusError> {
         self.node.wait(d).map_err(|_| BusError::Terminated)
@@ -305,6 +353,31 @@ impl Bus {
     }
 }
 
+/// An event listener with a WaitSet of its own that it is attached to once, when the port
+/// is made. Waiting on a single listener through the shared WaitSet attaches and detaches
+/// it on every wait: two `epoll_ctl` calls and, as iceoryx2 0.10 checks the capacity on
+/// every attach, an open, read and close of `/proc/sys/fs/epoll/max_user_watches`, as
+/// much time as the wake-up itself. Multi-listener waits ([`Bus::wait_any`]) still use
+/// the shared WaitSet (a file descriptor can be in several).
+pub(crate) struct OwnedListener {
+    // Declared before the listener: dropped (its epoll closed) first.
+    waitset: WaitSet<Svc>,
+    listener: Listener<Svc>,
+}
+
+impl std::fmt::Debug for OwnedListener {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OwnedListener").finish_non_exhaustive()
+    }
+}
+
+impl OwnedListener {
+    /// The listener, to wait on together with others or to drain.
+    pub(crate) fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+}
+
 /// The receive loop every port shares: `try_once` until it yields, sleeping on the
 /// port's listener (or spinning, in busy-poll mode) in between, up to `timeout`.
 pub(crate) fn recv_until<P, T>(
@@ -313,7 +386,7 @@ pub(crate) fn recv_until<P, T>(
     timeout: Duration,
     mode: WaitMode,
     mut try_once: impl FnMut(&mut P) -> Result<Option<T>, BusError>,
-    listener: impl Fn(&P) -> &Listener<Svc>,
+    listener: impl Fn(&P) -> &OwnedListener,
 ) -> Result<Option<T>, BusError> {
     let start = Instant::now();
     loop {
@@ -327,8 +400,8 @@ pub(crate) fn recv_until<P, T>(
         match mode {
             WaitMode::BusyPoll => std::hint::spin_loop(),
             WaitMode::Blocking => {
-                bus.wait_on(&[listener(port)], left)?;
-                drain(listener(port));
+                bus.wait_owned(listener(port), left)?;
+                drain(listener(port).listener());
             }
         }
     }

@@ -6,7 +6,7 @@
 //! announces itself once its port and listener exist, so a publisher can wait for it
 //! before its first real sample and re-send what was not acknowledged).
 
-use crate::node::{drain, recv_until, serve_joiners, stamp, take_joiners};
+use crate::node::{OwnedListener, drain, recv_until, serve_joiners, stamp, take_joiners};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -245,7 +245,7 @@ pub struct SubscriberStats {
 pub struct Subscriber<T: Message + ZeroCopySend> {
     name: String,
     port: iceoryx2::port::subscriber::Subscriber<Svc, T, ()>,
-    data: Listener<Svc>,
+    data: OwnedListener,
     _announce: Notifier<Svc>,
     stats: SubscriberStats,
 }
@@ -266,7 +266,7 @@ impl<T: Message + ZeroCopySend> Subscriber<T> {
             .subscriber_builder()
             .create()
             .map_err(|e| BusError::ipc("subscriber create", name, e))?;
-        let data = bus.event_listener(name, "data")?;
+        let data = bus.owned_listener(name, "data")?;
         // Port and listener exist: now announce, so nothing sent after this is missed.
         let announce = bus.announce(name)?;
         Ok(Self {
@@ -317,12 +317,12 @@ impl<T: Message + ZeroCopySend> Subscriber<T> {
 
     /// Drains the data listener (after a multi-listener wait woke on it).
     pub fn clear_events(&self) {
-        drain(&self.data);
+        drain(self.data.listener());
     }
 
     /// The data listener, to wait on together with other events ([`Bus::wait_any`]).
     pub fn listener(&self) -> &Listener<Svc> {
-        &self.data
+        self.data.listener()
     }
 
     /// Accepted / rejected counters.

@@ -2,7 +2,7 @@
 //! client nor the server busy-loops: `S/request` wakes the server, `S/response` the
 //! client.
 
-use crate::node::{drain, recv_until, stamp};
+use crate::node::{OwnedListener, drain, recv_until, stamp};
 use crate::{Bus, BusError, Svc, WaitMode};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::listener::Listener;
@@ -38,7 +38,7 @@ pub struct Client<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> {
     service: RrService<Req, Resp>,
     port: iceoryx2::port::client::Client<Svc, Req, (), Resp, ()>,
     request_event: Notifier<Svc>,
-    response_event: Listener<Svc>,
+    response_event: OwnedListener,
     next_seq: u64,
     source: u32,
     rejected: u64,
@@ -68,7 +68,7 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
             .client_builder()
             .create()
             .map_err(|e| BusError::ipc("client create", name, e))?;
-        let response_event = bus.event_listener(name, "response")?;
+        let response_event = bus.owned_listener(name, "response")?;
         let request_event = bus.event_notifier(name, "request")?;
         Ok(Self {
             name: name.to_string(),
@@ -200,8 +200,8 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
                 match mode {
                     WaitMode::BusyPoll => std::hint::spin_loop(),
                     WaitMode::Blocking => {
-                        bus.wait_on(&[&self.response_event], left.min(MEANWHILE_EVERY))?;
-                        drain(&self.response_event);
+                        bus.wait_owned(&self.response_event, left.min(MEANWHILE_EVERY))?;
+                        drain(self.response_event.listener());
                     }
                 }
             }
@@ -214,7 +214,7 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Client<Req, Resp
 pub struct Server<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> {
     name: String,
     port: iceoryx2::port::server::Server<Svc, Req, (), Resp, ()>,
-    request_event: Listener<Svc>,
+    request_event: OwnedListener,
     response_event: Notifier<Svc>,
     rejected: u64,
 }
@@ -283,7 +283,7 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Server<Req, Resp
             .server_builder()
             .create()
             .map_err(|e| BusError::ipc("server create", name, e))?;
-        let request_event = bus.event_listener(name, "request")?;
+        let request_event = bus.owned_listener(name, "request")?;
         let response_event = bus.event_notifier(name, "response")?;
         Ok(Self {
             name: name.to_string(),
@@ -335,12 +335,12 @@ impl<Req: Message + ZeroCopySend, Resp: Message + ZeroCopySend> Server<Req, Resp
 
     /// The request listener, to wait on together with other events.
     pub fn listener(&self) -> &Listener<Svc> {
-        &self.request_event
+        self.request_event.listener()
     }
 
     /// Drains the request listener (after a multi-listener wait woke on it).
     pub fn clear_events(&self) {
-        drain(&self.request_event);
+        drain(self.request_event.listener());
     }
 }
 
