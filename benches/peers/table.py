@@ -125,13 +125,13 @@ weights updated in place / donated).
   covariance from a cached W-by-W pair matrix, JAX squares W in every call (weights are
   call arguments) and forms the full einsum. tasklevel's erfc/exp are its default
   vectorised approximations (erfc to ~1.2e-7 relative); see ⁴.
-² Not the same work, in both directions. tasklevel runs more: every stage model is a
-  trained StochasticNn whose error net also runs at the mean ({share or "?"}% of the
+² Not quite the same work. tasklevel runs more: every stage model is a trained
+  StochasticNn whose error net also runs at the mean ({share or "?"}% of the
   matrix-product MACs of a column), and {cols.group(1) if cols else "?"} plan columns against JAX's 800
-  (its initial evaluation and a final forward-only pass come on top of 16 × 50). JAX
-  runs more: its gradient also differentiates the stage covariances, where tasklevel's
-  backward pass follows the means between stages (its within-stage VJP does take the
-  variance path). Same step rule in the table row (tasklevel StepRule::adam, every
+  (its initial evaluation and a final forward-only pass come on top of 16 × 50). Both
+  gradients are the whole J's, through the stage means and covariances (tasklevel's
+  EvalConfig::moment_gradients, the library's default; the planner process plans with
+  the means-only pass by default, which is cheaper). Same step rule in the table row (tasklevel StepRule::adam, every
   iteration one batched forward + backward pass over the 16 starts); XLA hoists
   loop-invariant terms (W**2 of every layer) out of its 50-iteration loop.
 ³ tasklevel: each batch split over 2 threads (EvalConfig::threads = 2); JAX:
