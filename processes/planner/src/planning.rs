@@ -16,9 +16,9 @@ use tasklevel_ddp::{
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
-    ActionVec, EpisodeSummary, Header, MAX_STAGES, ModelUpdate, PLAN_FLAG_EXPLORE,
-    PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT,
-    PlanRequest, PlanResponse, PlannerStats,
+    ActionVec, EpisodeSummary, MAX_STAGES, ModelUpdate, PLAN_FLAG_EXPLORE, PLAN_FLAG_LOCK_STEP,
+    PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PlanRequest,
+    PlanResponse, PlannerStats,
 };
 use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ChainSpec, TARGET_WEIGHT};
@@ -326,18 +326,7 @@ impl PlannerCore {
     /// Answers `req`. `timed_out`: lock-step waiting ran out.
     pub fn answer(&self, req: &PlanRequest, timed_out: bool) -> PlanResponse {
         let n = req.header.stage as usize;
-        let mut resp = PlanResponse {
-            header: Header::new(
-                0,
-                0,
-                req.header.episode,
-                req.header.stage,
-                req.header.sim_time,
-            ),
-            first_stage: req.header.stage,
-            num_stages: self.spec.stages.len() as u32,
-            ..Default::default()
-        };
+        let mut resp = PlanResponse::answering(req, self.spec.stages.len() as u32);
         for (k, v) in resp
             .model_versions
             .iter_mut()
@@ -546,6 +535,7 @@ impl PlannerCore {
 mod tests {
     use super::*;
     use tasklevel_ddp::Reward;
+    use tasklevel_msgs::Header;
     use tasklevel_task::ActionBounds;
 
     #[test]

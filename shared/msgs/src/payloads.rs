@@ -213,6 +213,20 @@ pub struct PlanResponse {
     pub stats: PlannerStats,
 }
 
+impl PlanResponse {
+    /// An empty answer to `req` (its episode, stage and sim time echoed, seq and source
+    /// left for the bus to stamp) for a chain of `num_stages` stages.
+    pub fn answering(req: &PlanRequest, num_stages: u32) -> Self {
+        let h = &req.header;
+        Self {
+            header: Header::new(0, 0, h.episode, h.stage, h.sim_time),
+            first_stage: h.stage,
+            num_stages,
+            ..Default::default()
+        }
+    }
+}
+
 /// Serialized model format carried after a [`ModelUpdate`] header.
 pub const MODEL_KIND_NN: u32 = 1;
 /// Locally weighted regression.

@@ -326,17 +326,8 @@ fn serve_plans(busy: bool, count: u64, fill_actions: bool) -> Result<()> {
             Ok(Some(pending)) => {
                 let req = *pending.request();
                 let mut resp = PlanResponse {
-                    header: Header::new(
-                        0,
-                        0,
-                        req.header.episode,
-                        req.header.stage,
-                        req.header.sim_time,
-                    ),
-                    first_stage: req.header.stage,
-                    num_stages: req.num_stages,
                     expected_return: req.state.as_slice().iter().sum(),
-                    ..Default::default()
+                    ..PlanResponse::answering(&req, req.num_stages)
                 };
                 if fill_actions {
                     let spec = tasklevel_task::chain_spec(
