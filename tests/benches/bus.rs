@@ -223,5 +223,13 @@ fn main() -> Result<()> {
     report("  of which publisher send call", &send, None);
     let unix = unix_round_trips(&h, n, std::mem::size_of::<PlanRequest>())?;
     report("plan-sized round trip, Unix socket", &unix, None);
+    // The same run's baseline is the fair yardstick: on a shared VM every figure here
+    // can move by 2-3x from one minute to the next.
+    println!(
+        "{:<44} median {:>9.2} ×    p90 {:>9.2} ×",
+        "blocking round trip / Unix socket",
+        blocking.median_us / unix.median_us,
+        blocking.p90_us / unix.p90_us
+    );
     Ok(())
 }
