@@ -387,8 +387,14 @@ fn read_blobs(count: u64, service: &str) -> Result<()> {
     let mut got = 0;
     while got < count {
         let r = sub.recv_with_timeout(&bus, Duration::from_secs(30), |h, bytes| {
-            // Validation already read every byte (crc); touch them once more like a decoder.
-            let sum: u64 = bytes.iter().map(|&b| b as u64).sum();
+            // Validation already read every byte (crc); touch them once more like a decoder,
+            // a word at a time (a byte-wise sum costs 170 µs per MiB, more than the bus).
+            let words = bytes.chunks_exact(8);
+            let tail: u64 = words.remainder().iter().map(|&b| u64::from(b)).sum();
+            let sum = words
+                .map(|w| w.try_into().map_or(0, u64::from_le_bytes))
+                .fold(tail, u64::wrapping_add);
+            let sum = std::hint::black_box(sum);
             (now_s() - h.header.sim_time, sum, h.header.seq)
         })?;
         let Some((latency, _sum, seq)) = r else {
