@@ -29,6 +29,8 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   refine_levels = 5        levels of the beam refinement of the screen (0: none, at most 30)
   refine_width = 96        plans of the screen refined per level
   max_iterations = 100     DDP iteration cap (at least 1)
+  threads = 2              threads each batch of plans is split over (1 to 64; the plans
+                           do not depend on it)
   method = \"ddp\"           \"ddp\" (stochastic DDP, the paper) or a baseline: \"grid\", \"random\", \"cem\"
   search_budget = 10000    plans a baseline method evaluates per request (at least 1)
   past_starts = 4          best past episodes whose actions are added as starting points
@@ -192,6 +194,10 @@ pub struct PlannerConfig {
     pub refine_width: usize,
     /// Iteration cap of DDP. Default 100.
     pub max_iterations: usize,
+    /// Threads each batch of plans is split over (contiguous column blocks); the plans do
+    /// not depend on it. In lock-step the other processes wait while the planner plans,
+    /// so both cores of this machine are free then. Default 2.
+    pub threads: usize,
     /// "ddp" (the paper's stochastic DDP), or a baseline: "grid", "random", "cem"
     /// (each judging plans by the same J). Default "ddp".
     pub method: PlanMethod,
@@ -248,6 +254,7 @@ impl Default for PlannerConfig {
             refine_levels: ddp.refine.levels,
             refine_width: ddp.refine.width,
             max_iterations: ddp.max_iterations,
+            threads: 2,
             method: PlanMethod::Ddp,
             search_budget: 10_000,
             past_starts: 4,
@@ -285,6 +292,12 @@ impl ProcessConfig for PlannerConfig {
         }
         if self.max_iterations == 0 {
             anyhow::bail!("planner config max_iterations must be at least 1");
+        }
+        if !(1..=64).contains(&self.threads) {
+            anyhow::bail!(
+                "planner config threads = {} must be in 1..=64",
+                self.threads
+            );
         }
         if self.refine_levels > 30 {
             anyhow::bail!("planner config refine_levels must be at most 30");

@@ -449,6 +449,7 @@ impl PlannerCore {
                     Uncertainty::OwnError => CovPropagation::OwnError,
                 },
                 moment_gradients: self.config.moment_gradients,
+                threads: self.config.threads,
                 ..EvalConfig::default()
             },
             random_starts: self.config.random_starts,
