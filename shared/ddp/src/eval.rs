@@ -20,7 +20,7 @@
 
 use crate::chain::{Actions, Chain};
 use crate::error::DdpError;
-use crate::expectation::{ExpectationMethod, RewardMoments, reward_moments};
+use crate::expectation::{ExpectationMethod, RewardMoments, moments};
 use nalgebra::{DMatrix, DVector};
 use tasklevel_models::{BatchCov, GaussianBatch, ModelTape, PredictionBatch};
 
@@ -570,8 +570,8 @@ impl<'a> Evaluator<'a> {
                         continue;
                     }
                     let col: Vec<f64> = mean.column(j).iter().copied().collect();
-                    match reward_moments(reward.as_ref(), &col, &r_cov[j], self.config.expectation)
-                    {
+                    let method = self.config.expectation;
+                    match moments(reward.as_ref(), &col, &r_cov[j], method, with_tape) {
                         Ok(m) => {
                             r_mean[j] = m.mean;
                             r_std[j] = m.std();
@@ -636,22 +636,30 @@ impl<'a> Evaluator<'a> {
         // Adjoints of state k's mean (one column per plan) and of its covariance as the
         // model predicted it (one matrix per plan).
         let mut g = DMatrix::zeros(dn, s);
-        let mut gc = vec![DMatrix::zeros(dn, dn); s];
+        // Covariance adjoints are carried only where some model can take them; empty else.
+        let track_cov = self.config.moment_gradients && covariance != CovPropagation::MeanOnly;
+        let mut gc = if track_cov {
+            vec![DMatrix::zeros(dn, dn); s]
+        } else {
+            Vec::new()
+        };
         for k in (first + 1..=n_stages).rev() {
             let idx = k - self.stage - 1;
             for (j, rg) in reward_grads[idx].iter().enumerate() {
                 if let Some(rg) = rg {
                     let mut c = g.column_mut(j);
                     c += &rg.mean;
-                    if self.config.moment_gradients && covariance != CovPropagation::MeanOnly {
-                        gc[j] += &rg.cov;
+                    if let Some(c) = gc.get_mut(j) {
+                        *c += &rg.cov;
                     }
                 }
             }
             for (j, v) in eval.value.iter().enumerate() {
                 if !v.is_finite() {
                     g.column_mut(j).fill(0.0);
-                    gc[j].fill(0.0);
+                    if let Some(c) = gc.get_mut(j) {
+                        c.fill(0.0);
+                    }
                 }
             }
             let n = k - 1;
@@ -659,9 +667,7 @@ impl<'a> Evaluator<'a> {
             let dx = self.chain.state_dim(n);
             let da = self.chain.action_dim(n);
             let tape = &tapes[n - self.stage];
-            let moments = self.config.moment_gradients
-                && covariance != CovPropagation::MeanOnly
-                && model.exact_moment_gradients();
+            let moments = track_cov && model.exact_moment_gradients();
             let (v, input_cov) = if moments {
                 let adj = model
                     .vjp_moments(tape, &g, Some(&gc))
@@ -685,6 +691,9 @@ impl<'a> Evaluator<'a> {
             g = v.rows(0, dx).into_owned();
             // The adjoint of state n's predicted covariance, through what the forward pass
             // made of it for this model's input (the action's spread is a constant).
+            if !track_cov {
+                continue;
+            }
             let predicted = &eval.states[n - self.stage].cov;
             gc = (0..s)
                 .map(|j| {

@@ -115,6 +115,19 @@ pub fn reward_moments(
     cov: &DMatrix<f64>,
     method: ExpectationMethod,
 ) -> Result<RewardMoments, DdpError> {
+    moments(reward, mean, cov, method, true)
+}
+
+/// [`reward_moments`]; with `cov_grads` false the Σ-gradients that cost extra reward
+/// evaluations (the unscented transform's differences, the Hessian at Σ = 0) are left
+/// zero: for forward-only evaluations, which use no gradient.
+pub(crate) fn moments(
+    reward: &dyn Reward,
+    mean: &[f64],
+    cov: &DMatrix<f64>,
+    method: ExpectationMethod,
+    cov_grads: bool,
+) -> Result<RewardMoments, DdpError> {
     let d = reward.dim();
     if mean.len() != d {
         return Err(DdpError::Dimension {
@@ -140,7 +153,11 @@ pub fn reward_moments(
         RewardMoments {
             mean: reward.value(mean),
             var: 0.0,
-            cov_grad_mean: hessian_of(reward, mean) * 0.5,
+            cov_grad_mean: if cov_grads {
+                hessian_of(reward, mean) * 0.5
+            } else {
+                DMatrix::zeros(d, d)
+            },
             cov_grad_var: &g * g.transpose(),
             grad_mean: g,
             grad_var: DVector::zeros(d),
@@ -160,8 +177,20 @@ pub fn reward_moments(
                     })?
             }
             ExpectationMethod::SecondOrder => second_order(reward, mean, cov),
-            ExpectationMethod::Unscented { alpha, beta, kappa } => {
+            ExpectationMethod::Unscented { alpha, beta, kappa } if cov_grads => {
                 unscented(reward, mean, cov, alpha, beta, kappa)?
+            }
+            ExpectationMethod::Unscented { alpha, beta, kappa } => {
+                let (mean, var, grad_mean, grad_var) =
+                    unscented_transform(reward, mean, cov, alpha, beta, kappa)?;
+                RewardMoments {
+                    mean,
+                    var,
+                    grad_mean,
+                    grad_var,
+                    cov_grad_mean: DMatrix::zeros(d, d),
+                    cov_grad_var: DMatrix::zeros(d, d),
+                }
             }
         }
     };
