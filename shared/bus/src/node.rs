@@ -268,22 +268,28 @@ impl Bus {
                     .map_err(|e| BusError::ipc("waitset attach", &self.name, e))?,
             );
         }
-        let mut woke = false;
-        let result = if guards.is_empty() {
+        if guards.is_empty() {
             self.sleep(timeout)?;
-            WaitSetRunResult::AllEventsHandled
-        } else {
-            self.waitset
-                .wait_and_process_once_with_timeout(
-                    |_| {
-                        woke = true;
-                        CallbackProgression::Continue
-                    },
-                    timeout,
-                )
-                .map_err(|e| BusError::ipc("waitset wait", &self.name, e))?
-        };
+            return Ok(Wake::Timeout);
+        }
+        let wake = self.wait_in(&self.waitset, timeout);
         drop(guards);
+        wake
+    }
+
+    /// One wait in `waitset` for its attached listeners: `Err(Terminated)` on
+    /// SIGTERM/SIGINT, the listeners not drained.
+    fn wait_in(&self, waitset: &WaitSet<Svc>, timeout: Duration) -> Result<Wake, BusError> {
+        let mut woke = false;
+        let result = waitset
+            .wait_and_process_once_with_timeout(
+                |_| {
+                    woke = true;
+                    CallbackProgression::Continue
+                },
+                timeout,
+            )
+            .map_err(|e| BusError::ipc("waitset wait", &self.name, e))?;
         match result {
             WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
                 Err(BusError::Terminated)
@@ -301,24 +307,7 @@ impl Bus {
         listener: &OwnedListener,
         timeout: Duration,
     ) -> Result<Wake, BusError> {
-        let mut woke = false;
-        let result = listener
-            .waitset
-            .wait_and_process_once_with_timeout(
-                |_| {
-                    woke = true;
-                    CallbackProgression::Continue
-                },
-                timeout,
-            )
-            .map_err(|e| BusError::ipc("waitset wait", &self.name, e))?;
-        match result {
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
-                Err(BusError::Terminated)
-            }
-            _ if woke => Ok(Wake::Event),
-            _ => Ok(Wake::Timeout),
-        }
+        self.wait_in(&listener.waitset, timeout)
     }
 
     /// Sleeps for `d`, returning `Err(Terminated)` on SIGTERM/SIGINT.
