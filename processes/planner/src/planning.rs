@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use tasklevel_ddp::{
     Actions, Bounds, Cem, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, Evaluator,
-    GridSearch, QuadraticReward, RandomSearch, Refinement,
+    GridSearch, QuadraticReward, RandomSearch, Refinement, Search,
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
@@ -474,7 +474,7 @@ impl PlannerCore {
                     .powf(1.0 / params.max(1) as f64)
                     .floor()
                     .max(1.0) as usize;
-                GridSearch::new(per_dim).plan(&chain, n, state, eval)
+                GridSearch::new(per_dim).plan(&chain, n, state, eval, &[])
             }
             PlanMethod::Random => RandomSearch {
                 samples: budget,

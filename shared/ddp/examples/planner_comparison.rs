@@ -18,7 +18,9 @@ use common::real::*;
 use common::relative_gap;
 use std::collections::BTreeMap;
 use std::time::Duration;
-use tasklevel_ddp::{Cem, DdpConfig, DdpPlanner, EvalConfig, GridSearch, Plan, RandomSearch};
+use tasklevel_ddp::{
+    Cem, DdpConfig, DdpPlanner, EvalConfig, GridSearch, Plan, RandomSearch, Search,
+};
 
 #[derive(Default)]
 struct Tally {
@@ -61,7 +63,7 @@ fn main() -> Result<(), Error> {
                 })
                 .plan(&fx.chain, s.stage, &s.x, &[])?;
                 let budget = ddp.stats.evaluations.max(1);
-                let grid = GridSearch::new(21).plan(&fx.chain, s.stage, &s.x, eval)?;
+                let grid = GridSearch::new(21).plan(&fx.chain, s.stage, &s.x, eval, &[])?;
                 let random = RandomSearch {
                     samples: budget,
                     seed,

@@ -12,7 +12,7 @@
 //!   search), then multi-start projected gradient ascent with gradients from a backward
 //!   pass of vector-Jacobian products; every start is one column of one model batch;
 //! - [`GridSearch`], [`RandomSearch`], [`Cem`]: derivative-free baselines over the same
-//!   [`Evaluator`]; [`RefinedGrid`] (a dense grid refined around its best local maxima)
+//!   [`Evaluator`], each a [`Search`]; [`RefinedGrid`] (a dense grid refined around its best local maxima)
 //!   is the oracle on real models.
 //!
 //! ```no_run
@@ -54,4 +54,4 @@ pub use planner::{
 };
 pub use refined::{GridSurvey, RefinedGrid};
 pub use reward::{FnReward, QuadraticReward, Reward};
-pub use search::{Cem, GridSearch, RandomSearch};
+pub use search::{Cem, GridSearch, RandomSearch, Search};

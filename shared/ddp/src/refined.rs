@@ -1,11 +1,11 @@
 //! The refined dense grid: a regular grid whose best local maxima are each refined by
 //! nested finer grids, the oracle the planner is measured against on real models.
 
-use crate::chain::Chain;
+use crate::chain::Actions;
 use crate::error::DdpError;
-use crate::eval::{EvalConfig, Evaluator};
+use crate::eval::Evaluator;
 use crate::planner::{Plan, PlanStats, finish_plan};
-use crate::search::GridSearch;
+use crate::search::{GridSearch, Search, no_warm_starts};
 use nalgebra::{DMatrix, DVector};
 use std::time::Instant;
 
@@ -45,20 +45,15 @@ pub struct GridSurvey {
     pub strict_maxima: usize,
 }
 
-impl RefinedGrid {
-    /// Searches from the observed `x` at `stage`.
-    pub fn plan(
-        &self,
-        chain: &Chain,
-        stage: usize,
-        x: &[f64],
-        eval: EvalConfig,
-    ) -> Result<(Plan, GridSurvey), DdpError> {
-        self.search(&Evaluator::new(chain, stage, x, eval)?)
-    }
+impl Search for RefinedGrid {
+    type Found = (Plan, GridSurvey);
 
-    /// Searches with a prepared evaluator.
-    pub fn search(&self, evaluator: &Evaluator<'_>) -> Result<(Plan, GridSurvey), DdpError> {
+    fn search(
+        &self,
+        evaluator: &Evaluator<'_>,
+        warm_starts: &[Actions],
+    ) -> Result<(Plan, GridSurvey), DdpError> {
+        no_warm_starts("refined grid", warm_starts)?;
         let started = Instant::now();
         if self.points_per_dim < 2 {
             return Err(DdpError::Invalid {
@@ -126,7 +121,9 @@ impl RefinedGrid {
         let plan = finish_plan(evaluator, &centres[best].0, stats, started)?;
         Ok((plan, survey))
     }
+}
 
+impl RefinedGrid {
     /// The offsets of one refinement grid spanning `± half` per parameter.
     fn offsets(&self, p: usize, half: &DVector<f64>) -> Vec<DVector<f64>> {
         let r = self.points_per_dim;

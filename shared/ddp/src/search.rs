@@ -11,6 +11,45 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
 
+/// A derivative-free planner: it searches a prepared [`Evaluator`], and [`plan`](Self::plan)
+/// prepares one from the chain, the stage and the observed state.
+pub trait Search {
+    /// What a search finds: a [`Plan`], or a plan and what the search saw on the way.
+    type Found;
+
+    /// Searches with a prepared evaluator, starting from `warm_starts` where the method
+    /// takes any (the grids take none: a non-empty list is an error).
+    fn search(
+        &self,
+        evaluator: &Evaluator<'_>,
+        warm_starts: &[Actions],
+    ) -> Result<Self::Found, DdpError>;
+
+    /// Searches for stages `stage..N` from the observed `x`.
+    fn plan(
+        &self,
+        chain: &Chain,
+        stage: usize,
+        x: &[f64],
+        eval: EvalConfig,
+        warm_starts: &[Actions],
+    ) -> Result<Self::Found, DdpError> {
+        self.search(&Evaluator::new(chain, stage, x, eval)?, warm_starts)
+    }
+}
+
+/// The error of a grid given warm starts: its points are fixed.
+pub(crate) fn no_warm_starts(what: &'static str, warm_starts: &[Actions]) -> Result<(), DdpError> {
+    if warm_starts.is_empty() {
+        Ok(())
+    } else {
+        Err(DdpError::Invalid {
+            what,
+            why: format!("takes no warm starts, got {}", warm_starts.len()),
+        })
+    }
+}
+
 /// Best column of a batch evaluation, first one on ties.
 fn best_of(values: &[f64]) -> Option<(usize, f64)> {
     let mut best: Option<(usize, f64)> = None;
@@ -53,19 +92,8 @@ impl GridSearch {
         }
     }
 
-    /// Searches the grid for stages `stage..N` from the observed `x`.
-    pub fn plan(
-        &self,
-        chain: &Chain,
-        stage: usize,
-        x: &[f64],
-        eval: EvalConfig,
-    ) -> Result<Plan, DdpError> {
-        self.search(&Evaluator::new(chain, stage, x, eval)?)
-    }
-
     /// Searches the grid with a prepared evaluator.
-    pub fn search(&self, evaluator: &Evaluator<'_>) -> Result<Plan, DdpError> {
+    fn search_grid(&self, evaluator: &Evaluator<'_>) -> Result<Plan, DdpError> {
         let started = Instant::now();
         let values = self.values(evaluator)?;
         let (best, _) = best_of(&values)
@@ -168,25 +196,19 @@ impl Default for RandomSearch {
     }
 }
 
-impl RandomSearch {
-    /// Searches from the observed `x` at `stage`.
-    pub fn plan(
-        &self,
-        chain: &Chain,
-        stage: usize,
-        x: &[f64],
-        eval: EvalConfig,
-        warm_starts: &[Actions],
-    ) -> Result<Plan, DdpError> {
-        self.search(&Evaluator::new(chain, stage, x, eval)?, warm_starts)
-    }
+impl Search for GridSearch {
+    type Found = Plan;
 
-    /// Searches with a prepared evaluator.
-    pub fn search(
-        &self,
-        evaluator: &Evaluator<'_>,
-        warm_starts: &[Actions],
-    ) -> Result<Plan, DdpError> {
+    fn search(&self, evaluator: &Evaluator<'_>, warm_starts: &[Actions]) -> Result<Plan, DdpError> {
+        no_warm_starts("grid search", warm_starts)?;
+        self.search_grid(evaluator)
+    }
+}
+
+impl Search for RandomSearch {
+    type Found = Plan;
+
+    fn search(&self, evaluator: &Evaluator<'_>, warm_starts: &[Actions]) -> Result<Plan, DdpError> {
         let started = Instant::now();
         if self.batch_size == 0 {
             return Err(DdpError::Invalid {
@@ -223,7 +245,8 @@ impl RandomSearch {
 }
 
 /// The cross-entropy method: a diagonal Gaussian over the (normalised) actions, refitted
-/// to the best `elites` of `population` samples each iteration.
+/// to the best `elites` of `population` samples each iteration; the first warm start (if
+/// any) is the initial mean.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Cem {
     /// Samples per iteration (one batch).
@@ -253,26 +276,10 @@ impl Default for Cem {
     }
 }
 
-impl Cem {
-    /// Plans from the observed `x` at `stage`; the first warm start (if any) is the
-    /// initial mean.
-    pub fn plan(
-        &self,
-        chain: &Chain,
-        stage: usize,
-        x: &[f64],
-        eval: EvalConfig,
-        warm_starts: &[Actions],
-    ) -> Result<Plan, DdpError> {
-        self.search(&Evaluator::new(chain, stage, x, eval)?, warm_starts)
-    }
+impl Search for Cem {
+    type Found = Plan;
 
-    /// Plans with a prepared evaluator.
-    pub fn search(
-        &self,
-        evaluator: &Evaluator<'_>,
-        warm_starts: &[Actions],
-    ) -> Result<Plan, DdpError> {
+    fn search(&self, evaluator: &Evaluator<'_>, warm_starts: &[Actions]) -> Result<Plan, DdpError> {
         let started = Instant::now();
         if self.population == 0 || self.elites == 0 || self.elites > self.population {
             return Err(DdpError::Invalid {

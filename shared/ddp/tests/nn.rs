@@ -139,7 +139,9 @@ fn ddp_within_one_percent_of_grid_on_nn_chains() {
     for seed in 0..12u64 {
         let chain = nn_chain(100 + seed, &[32, 32], 40, 600, false);
         for x0 in [[0.2, -0.4], [-0.7, 0.5]] {
-            let g = grid.plan(&chain, 0, &x0, EvalConfig::default()).unwrap();
+            let g = grid
+                .plan(&chain, 0, &x0, EvalConfig::default(), &[])
+                .unwrap();
             let d = planner.plan(&chain, 0, &x0, &[]).unwrap();
             let gap = relative_gap(d.value, g.value);
             worst = worst.max(gap);

@@ -287,7 +287,7 @@ fn stages_without_action_and_replanning() {
     assert!(plan.action(0).is_none() && plan.action(2).is_none());
     let a1 = plan.action(1).unwrap().clone();
     let grid = GridSearch::new(41)
-        .plan(&chain, 0, &x0, EvalConfig::default())
+        .plan(&chain, 0, &x0, EvalConfig::default(), &[])
         .unwrap();
     println!(
         "no-action chain: DDP J {} grid J {}",
@@ -507,10 +507,35 @@ fn deterministic_for_a_seed() {
 }
 
 #[test]
+fn grids_refuse_warm_starts_by_name() {
+    let chain = two_peaks();
+    let warm = vec![vec![Some(DVector::from_vec(vec![0.0]))]];
+    let ev = EvalConfig::default();
+    let grid = GridSearch::new(5).plan(&chain, 0, &[0.0], ev.clone(), &warm);
+    assert!(
+        matches!(&grid, Err(DdpError::Invalid { what: "grid search", why }) if why.contains("got 1")),
+        "{grid:?}"
+    );
+    let refined = RefinedGrid::default().plan(&chain, 0, &[0.0], ev, &warm);
+    assert!(
+        matches!(
+            &refined,
+            Err(DdpError::Invalid {
+                what: "refined grid",
+                ..
+            })
+        ),
+        "{refined:?}"
+    );
+}
+
+#[test]
 fn baselines_agree_on_two_peaks() {
     let chain = two_peaks();
     let ev = EvalConfig::default();
-    let grid = GridSearch::new(1001).plan(&chain, 0, &[0.0], ev).unwrap();
+    let grid = GridSearch::new(1001)
+        .plan(&chain, 0, &[0.0], ev, &[])
+        .unwrap();
     assert!((grid.action(0).unwrap()[0] - 0.8).abs() < 1e-9);
     assert_eq!(grid.stats.evaluations, 1002);
     let random = RandomSearch {
@@ -548,7 +573,7 @@ fn refined_grid_reaches_the_analytic_optimum() {
     // 4× each) reaches the concave optimum to a 64th of that, and never does worse.
     let p = analytic(0);
     let coarse = GridSearch::new(11)
-        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
+        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default(), &[])
         .unwrap();
     let oracle = RefinedGrid {
         grid: GridSearch::new(11),
@@ -556,7 +581,7 @@ fn refined_grid_reaches_the_analytic_optimum() {
         ..RefinedGrid::default()
     };
     let (plan, survey) = oracle
-        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default())
+        .plan(&p.chain, 0, p.x0.as_slice(), EvalConfig::default(), &[])
         .unwrap();
     let a = flat(&plan);
     let err = (&a - &p.a_star).amax();
@@ -575,7 +600,7 @@ fn refined_grid_reaches_the_analytic_optimum() {
         grid: GridSearch::new(21),
         ..RefinedGrid::default()
     }
-    .plan(&two_peaks(), 0, &[0.0], EvalConfig::default())
+    .plan(&two_peaks(), 0, &[0.0], EvalConfig::default(), &[])
     .unwrap();
     assert_eq!(survey.strict_maxima, 2);
     assert!((two.action(0).unwrap()[0] - 0.8).abs() < 1e-3);
@@ -672,7 +697,7 @@ proptest! {
             DdpPlanner::new(cfg).plan(&chain, 0, &[0.5, -0.5], std::slice::from_ref(&warm)).unwrap(),
             RandomSearch { samples: 20, ..RandomSearch::default() }.plan(&chain, 0, &[0.5, -0.5], EvalConfig::default(), std::slice::from_ref(&warm)).unwrap(),
             Cem { population: 10, elites: 3, iterations: 3, ..Cem::default() }.plan(&chain, 0, &[0.5, -0.5], EvalConfig::default(), &[warm]).unwrap(),
-            GridSearch::new(3).plan(&chain, 0, &[0.5, -0.5], EvalConfig::default()).unwrap(),
+            GridSearch::new(3).plan(&chain, 0, &[0.5, -0.5], EvalConfig::default(), &[]).unwrap(),
         ];
         for plan in &plans {
             prop_assert!(b0.contains(plan.action(0).unwrap().as_slice()));
