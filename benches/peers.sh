@@ -53,29 +53,19 @@ while [ $# -gt 0 ]; do
         usage
         exit 0
         ;;
-    --rounds)
-        [ $# -ge 2 ] || die "--rounds needs a number"
-        ROUNDS="$2"
-        shift 2
-        ;;
-    --reps)
-        [ $# -ge 2 ] || die "--reps needs a number"
-        REPS="$2"
+    --rounds | --reps | --venv | --keep)
+        [ $# -ge 2 ] || die "$1 needs a value"
+        case "$1" in
+        --rounds) ROUNDS="$2" ;;
+        --reps) REPS="$2" ;;
+        --venv) VENV="$2" ;;
+        --keep) KEEP="$2" ;;
+        esac
         shift 2
         ;;
     --no-threads2)
         THREADS2=0
         shift
-        ;;
-    --venv)
-        [ $# -ge 2 ] || die "--venv needs a directory"
-        VENV="$2"
-        shift 2
-        ;;
-    --keep)
-        [ $# -ge 2 ] || die "--keep needs a directory"
-        KEEP="$2"
-        shift 2
         ;;
     *) die "unknown argument '$1' (see --help)" ;;
     esac

@@ -42,6 +42,40 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Prints `part N: wall, cpu per simulated s` for each sphere count, medians of `reps`
+/// runs of `measure(config, rep) -> (wall, cpu)`; stops at the first failure.
+fn per_size(
+    part: &str,
+    sizes: &[usize],
+    reps: usize,
+    measure: impl Fn(&SimConfig, usize) -> Result<(f64, f64), String>,
+) {
+    for &n in sizes {
+        let cfg = SimConfig {
+            particles: n,
+            ..base()
+        };
+        let (mut t, mut c) = (Vec::new(), Vec::new());
+        for rep in 0..reps {
+            match measure(&cfg, rep) {
+                Ok((wall, cpu)) => {
+                    t.push(wall);
+                    c.push(cpu);
+                }
+                Err(e) => {
+                    eprintln!("{e}");
+                    return;
+                }
+            }
+        }
+        println!(
+            "{part} {n:5}: {:.3} s wall, {:.3} s cpu per simulated s",
+            median(t),
+            median(c)
+        );
+    }
+}
+
 fn base() -> SimConfig {
     match std::env::var("BENCH_CONFIG") {
         Ok(p) => match SimConfig::load(std::path::Path::new(&p)) {
@@ -66,20 +100,10 @@ fn main() {
     let quick = std::env::var("BENCH_QUICK").is_ok_and(|v| v == "1");
     let reps = if quick { 1 } else { 3 };
     println!("simulator benchmark: medians of {reps} runs");
-    for &n in &sizes {
-        if !run("pile") {
-            break;
-        }
-        let cfg = SimConfig {
-            particles: n,
-            ..base()
-        };
-        let (mut t, mut c) = (Vec::new(), Vec::new());
-        for rep in 0..reps {
-            let Ok(mut scene) = Scene::new(&cfg, 0.26, 0.0, rep as u64) else {
-                eprintln!("scene with {n} spheres failed");
-                return;
-            };
+    if run("pile") {
+        per_size("pile", &sizes, reps, |cfg, rep| {
+            let mut scene = Scene::new(cfg, 0.26, 0.0, rep as u64)
+                .map_err(|e| format!("scene with {} spheres failed: {e}", cfg.particles))?;
             for _ in 0..48 {
                 scene.step();
             }
@@ -88,47 +112,24 @@ fn main() {
             for _ in 0..steps {
                 scene.step();
             }
-            t.push(start.elapsed().as_secs_f64());
-            c.push(cpu_time() - c0);
-        }
-        println!(
-            "pile {n:5}: {:.3} s wall, {:.3} s cpu per simulated s",
-            median(t),
-            median(c)
-        );
+            Ok((start.elapsed().as_secs_f64(), cpu_time() - c0))
+        });
     }
-    for &n in &sizes {
-        if !run("pour") {
-            break;
-        }
-        let cfg = SimConfig {
-            particles: n,
-            ..base()
-        };
-        let (mut t, mut c) = (Vec::new(), Vec::new());
-        for rep in 0..reps {
+    if run("pour") {
+        per_size("pour", &sizes, reps, |cfg, rep| {
             let c0 = cpu_time();
             let mut src = FixedActions {
                 grasp: 0.5,
                 pour: [0.0, 0.11],
             };
             let mut sink = CollectSink::default();
-            match run_episode(&cfg, 100 + rep as u64, &mut src, &mut sink) {
-                Ok(s) => {
-                    t.push(s.record.wall_time / s.record.duration);
-                    c.push((cpu_time() - c0) / s.record.duration);
-                }
-                Err(e) => {
-                    eprintln!("episode failed: {e}");
-                    return;
-                }
-            }
-        }
-        println!(
-            "pour {n:5}: {:.3} s wall, {:.3} s cpu per simulated s",
-            median(t),
-            median(c)
-        );
+            let s = run_episode(cfg, 100 + rep as u64, &mut src, &mut sink)
+                .map_err(|e| format!("episode failed: {e}"))?;
+            Ok((
+                s.record.wall_time / s.record.duration,
+                (cpu_time() - c0) / s.record.duration,
+            ))
+        });
     }
     if !run("episode") {
         return;

@@ -14,6 +14,9 @@
 //! threads, and the quasi-Newton fixed work above), one `peer` line each.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
+#[path = "../../../benches/peers_flags.rs"]
+mod peers_flags;
+
 #[path = "../tests/common/mod.rs"]
 mod common;
 
@@ -101,7 +104,7 @@ fn bench(c: &mut Criterion) {
 
     let t = Instant::now();
     let grid = GridSearch::new(21)
-        .plan(&chain, 0, &X0, EvalConfig::default())
+        .plan(&chain, 0, &X0, EvalConfig::default(), &[])
         .unwrap();
     println!(
         "grid 21^3: J {:.6} at a0 {:.3?} a1 {:.3?} ({} plans, {:.2?})",
@@ -293,15 +296,7 @@ fn peers(reps: usize) {
 criterion_group!(benches, bench);
 
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    if args.iter().any(|a| a == "--peers") {
-        let reps = args
-            .iter()
-            .position(|a| a == "--reps")
-            .and_then(|i| args.get(i + 1))
-            .map(|r| r.parse().expect("--reps takes a positive integer"))
-            .unwrap_or(50usize)
-            .max(1);
+    if let Some(reps) = peers_flags::peers_reps(50) {
         peers(reps);
         return;
     }

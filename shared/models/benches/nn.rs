@@ -9,6 +9,9 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "../../../benches/peers_flags.rs"]
+mod peers_flags;
+
 use criterion::{Criterion, criterion_group};
 use nalgebra::DMatrix;
 use rand::rngs::StdRng;
@@ -605,15 +608,7 @@ criterion_group! {
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    if args.iter().any(|a| a == "--peers") {
-        let reps = args
-            .iter()
-            .position(|a| a == "--reps")
-            .and_then(|i| args.get(i + 1))
-            .map(|r| r.parse().expect("--reps takes a positive integer"))
-            .unwrap_or(1000usize)
-            .max(1);
+    if let Some(reps) = peers_flags::peers_reps(1000) {
         peers(reps);
         return;
     }
