@@ -53,36 +53,32 @@ fn drain(ports: &mut Ports, learner: &mut Learner) -> Result<(u64, u64)> {
     let (mut stored, mut dups) = (0, 0);
     while let Some(t) = ports.transitions.try_recv()? {
         let h = t.header;
+        let _transition = tracing::info_span!(
+            "transition",
+            source = h.source,
+            seq = h.seq,
+            episode = h.episode,
+            stage = h.stage
+        )
+        .entered();
         match learner.ingest(&t)? {
             Ingest::Stored(arrival) => {
                 stored += 1;
                 if let Arrival::Gap { expected } = arrival {
                     tracing::warn!(
-                        source = h.source,
-                        seq = h.seq,
                         expected,
                         "gap in the sequence: stored; the ack waits for the missing ones"
                     );
                 }
-                tracing::debug!(
-                    source = h.source,
-                    seq = h.seq,
-                    episode = h.episode,
-                    stage = h.stage,
-                    "transition stored"
-                );
+                tracing::debug!("transition stored");
             }
             Ingest::Duplicate => {
                 dups += 1;
-                tracing::debug!(source = h.source, seq = h.seq, "duplicate ignored");
+                tracing::debug!("duplicate ignored");
             }
             Ingest::Repeated { stored_seq } => {
                 stored += 1;
                 tracing::info!(
-                    source = h.source,
-                    seq = h.seq,
-                    episode = h.episode,
-                    stage = h.stage,
                     stored_seq,
                     "stage of a re-run episode is stored already: not stored again"
                 );
@@ -91,14 +87,7 @@ fn drain(ports: &mut Ports, learner: &mut Learner) -> Result<(u64, u64)> {
                 // Answered: recorded in the rejection journal and acked as rejected, so
                 // the sender drops it; a re-send of it is a duplicate from now on.
                 stored += 1;
-                tracing::warn!(
-                    source = h.source,
-                    seq = h.seq,
-                    episode = h.episode,
-                    stage = h.stage,
-                    error = %why,
-                    "transition rejected: not stored; acked as rejected"
-                );
+                tracing::warn!(error = %why, "transition rejected: not stored; acked as rejected");
             }
         }
     }
