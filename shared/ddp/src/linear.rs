@@ -66,17 +66,6 @@ impl LinearGaussianModel {
     pub fn q(&self) -> &DMatrix<f64> {
         &self.q
     }
-
-    fn check(&self, inputs: &GaussianBatch) -> Result<(), ModelError> {
-        if inputs.dim() != self.a.ncols() {
-            return Err(ModelError::Dimension {
-                what: "linear model input",
-                expected: self.a.ncols(),
-                got: inputs.dim(),
-            });
-        }
-        Ok(())
-    }
 }
 
 impl StochasticModel for LinearGaussianModel {
@@ -93,7 +82,7 @@ impl StochasticModel for LinearGaussianModel {
     }
 
     fn predict(&self, inputs: &GaussianBatch) -> Result<PredictionBatch, ModelError> {
-        self.check(inputs)?;
+        inputs.check(self.a.ncols())?;
         let n = inputs.len();
         let mut mean = &self.a * &inputs.mean;
         for mut c in mean.column_iter_mut() {
@@ -101,36 +90,19 @@ impl StochasticModel for LinearGaussianModel {
         }
         let cov = match &inputs.cov {
             BatchCov::Zero => vec![self.q.clone(); n],
-            BatchCov::Diagonal(v) => {
-                if v.nrows() != inputs.dim() || v.ncols() != n {
-                    return Err(ModelError::Dimension {
-                        what: "linear model input variances",
-                        expected: inputs.dim(),
-                        got: v.nrows(),
-                    });
-                }
-                (0..n)
-                    .map(|i| {
-                        let mut asd = self.a.clone();
-                        for (j, mut col) in asd.column_iter_mut().enumerate() {
-                            col *= v[(j, i)];
-                        }
-                        &asd * self.a.transpose() + &self.q
-                    })
-                    .collect()
-            }
-            BatchCov::Full(s) => {
-                if s.len() != n {
-                    return Err(ModelError::Dimension {
-                        what: "linear model input covariances",
-                        expected: n,
-                        got: s.len(),
-                    });
-                }
-                s.iter()
-                    .map(|s| &self.a * s * self.a.transpose() + &self.q)
-                    .collect()
-            }
+            BatchCov::Diagonal(v) => (0..n)
+                .map(|i| {
+                    let mut asd = self.a.clone();
+                    for (j, mut col) in asd.column_iter_mut().enumerate() {
+                        col *= v[(j, i)];
+                    }
+                    &asd * self.a.transpose() + &self.q
+                })
+                .collect(),
+            BatchCov::Full(s) => s
+                .iter()
+                .map(|s| &self.a * s * self.a.transpose() + &self.q)
+                .collect(),
         };
         Ok(PredictionBatch { mean, cov })
     }

@@ -127,6 +127,68 @@ pub struct GaussianBatch {
 }
 
 impl GaussianBatch {
+    /// Checks the batch against a model of `in_dim` inputs: shapes, finite means,
+    /// non-negative finite variances.
+    pub fn check(&self, in_dim: usize) -> Result<(), ModelError> {
+        if self.mean.nrows() != in_dim {
+            return Err(ModelError::Dimension {
+                what: "input mean",
+                expected: in_dim,
+                got: self.mean.nrows(),
+            });
+        }
+        if self.mean.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::Invalid {
+                what: "input mean",
+                why: "non-finite value".into(),
+            });
+        }
+        let n = self.mean.ncols();
+        match &self.cov {
+            BatchCov::Zero => {}
+            BatchCov::Diagonal(v) => {
+                if v.shape() != (in_dim, n) {
+                    return Err(ModelError::Dimension {
+                        what: "diagonal input variances (rows × cols)",
+                        expected: in_dim * n,
+                        got: v.nrows() * v.ncols(),
+                    });
+                }
+                if v.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+                    return Err(ModelError::Invalid {
+                        what: "input variance",
+                        why: "negative or non-finite".into(),
+                    });
+                }
+            }
+            BatchCov::Full(list) => {
+                if list.len() != n {
+                    return Err(ModelError::Dimension {
+                        what: "number of input covariances",
+                        expected: n,
+                        got: list.len(),
+                    });
+                }
+                for s in list {
+                    if s.shape() != (in_dim, in_dim) {
+                        return Err(ModelError::Dimension {
+                            what: "input covariance size",
+                            expected: in_dim,
+                            got: s.nrows(),
+                        });
+                    }
+                    if s.iter().any(|x| !x.is_finite()) || (0..in_dim).any(|j| s[(j, j)] < 0.0) {
+                        return Err(ModelError::Invalid {
+                            what: "input covariance",
+                            why: "non-finite value or negative variance".into(),
+                        });
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Deterministic inputs (zero covariance).
     pub fn deterministic(mean: DMatrix<f64>) -> Self {
         Self {

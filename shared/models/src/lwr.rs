@@ -5,7 +5,7 @@
 //! = weighted residual covariance / (tr(W)(1 − D/N)) + Gᵀ Σ_x G.
 
 use crate::io::{self, ModelKind};
-use crate::nn::{check_batch, check_samples};
+use crate::nn::check_samples;
 use crate::{
     BatchCov, GaussianBatch, ModelError, ModelTape, OnlineModel, PredictionBatch, StochasticModel,
     TrainReport,
@@ -259,7 +259,7 @@ impl Lwr {
                 self.fitted, self.config.min_samples
             )));
         }
-        check_batch(self.in_dim, inputs)?;
+        inputs.check(self.in_dim)?;
         let n = inputs.len();
         let mut mean = DMatrix::zeros(self.out_dim, n);
         let mut covs = Vec::with_capacity(n);
