@@ -492,11 +492,11 @@ impl StochasticNn {
         let (h, mut m): (io::Header, Self) = match io::read_header(bytes)?.version {
             4 => {
                 let (h, v): (_, compat::StochasticNnV4) = io::decode(bytes, ModelKind::Nn)?;
-                (h, v.into())
+                (h, compat::upgrade(v))
             }
             5 => {
                 let (h, v): (_, compat::StochasticNnV5) = io::decode(bytes, ModelKind::Nn)?;
-                (h, v.into())
+                (h, compat::upgrade(v))
             }
             _ => io::decode(bytes, ModelKind::Nn)?,
         };
@@ -645,7 +645,7 @@ impl StochasticNn {
         &self,
         inputs: &GaussianBatch,
     ) -> Result<(DMatrix<f64>, BatchCov), ModelError> {
-        check_batch(self.in_dim, inputs)?;
+        inputs.check(self.in_dim)?;
         let (xm, xs) = (&self.norm_x.mean, &self.norm_x.std);
         let mut mu = inputs.mean.clone();
         for mut col in mu.column_iter_mut() {
@@ -1144,67 +1144,6 @@ pub(crate) fn check_samples(
     Ok(())
 }
 
-/// Checks a batch's shapes and values.
-pub(crate) fn check_batch(in_dim: usize, b: &GaussianBatch) -> Result<(), ModelError> {
-    if b.mean.nrows() != in_dim {
-        return Err(ModelError::Dimension {
-            what: "input mean",
-            expected: in_dim,
-            got: b.mean.nrows(),
-        });
-    }
-    if b.mean.iter().any(|v| !v.is_finite()) {
-        return Err(ModelError::Invalid {
-            what: "input mean",
-            why: "non-finite value".into(),
-        });
-    }
-    let n = b.mean.ncols();
-    match &b.cov {
-        BatchCov::Zero => {}
-        BatchCov::Diagonal(v) => {
-            if v.shape() != (in_dim, n) {
-                return Err(ModelError::Dimension {
-                    what: "diagonal input variances (rows × cols)",
-                    expected: in_dim * n,
-                    got: v.nrows() * v.ncols(),
-                });
-            }
-            if v.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
-                return Err(ModelError::Invalid {
-                    what: "input variance",
-                    why: "negative or non-finite".into(),
-                });
-            }
-        }
-        BatchCov::Full(list) => {
-            if list.len() != n {
-                return Err(ModelError::Dimension {
-                    what: "number of input covariances",
-                    expected: n,
-                    got: list.len(),
-                });
-            }
-            for s in list {
-                if s.shape() != (in_dim, in_dim) {
-                    return Err(ModelError::Dimension {
-                        what: "input covariance size",
-                        expected: in_dim,
-                        got: s.nrows(),
-                    });
-                }
-                if s.iter().any(|x| !x.is_finite()) || (0..in_dim).any(|j| s[(j, j)] < 0.0) {
-                    return Err(ModelError::Invalid {
-                        what: "input covariance",
-                        why: "non-finite value or negative variance".into(),
-                    });
-                }
-            }
-        }
-    }
-    Ok(())
-}
-
 impl StochasticModel for StochasticNn {
     fn input_dim(&self) -> usize {
         self.in_dim
@@ -1453,28 +1392,19 @@ mod compat {
         linear_ridge: Option<f64>,
     }
 
-    /// The fields of an older model; `C` is its config, `L` its linear part (`()` in
-    /// format 4).
-    #[derive(Deserialize)]
-    pub(super) struct StochasticNnOld<C, L> {
-        config: C,
-        in_dim: usize,
-        out_dim: usize,
-        mean_net: Mlp,
-        err_net: Mlp,
-        opt_mean: OptimizerState,
-        opt_err: OptimizerState,
-        data_x: Vec<f64>,
-        data_y: Vec<f64>,
-        preq_resid: Vec<f64>,
-        fold_nets: Vec<Mlp>,
-        fold_opts: Vec<OptimizerState>,
-        norm_x: Affine,
-        norm_y: Affine,
-        num_train: u64,
-        trained_on: usize,
-        linear: L,
-    }
+    /// An older model as bincode laid it out: its config `C`, the fields formats 4 to 6
+    /// share (from `in_dim` to `trained_on`, in the order of [`StochasticNn`]'s, without
+    /// the fold fits format 6 added) and its linear part `L` (`()` in format 4). A tuple
+    /// is laid out as its elements, like a struct as its fields.
+    pub(super) type StochasticNnOld<C, L> = (C, SharedFields, L);
+
+    type SharedFields = (
+        (usize, usize),
+        (Mlp, Mlp, OptimizerState, OptimizerState),
+        (Vec<f64>, Vec<f64>, Vec<f64>),
+        (Vec<Mlp>, Vec<OptimizerState>),
+        (Affine, Affine, u64, usize),
+    );
 
     pub(super) type StochasticNnV4 = StochasticNnOld<NnConfigV4, ()>;
     pub(super) type StochasticNnV5 = StochasticNnOld<NnConfigV5, Vec<f64>>;
@@ -1530,29 +1460,35 @@ mod compat {
         }
     }
 
-    impl<C: Into<NnConfig>, L: OldLinear> From<StochasticNnOld<C, L>> for StochasticNn {
-        fn from(v: StochasticNnOld<C, L>) -> Self {
-            Self {
-                config: v.config.into(),
-                in_dim: v.in_dim,
-                out_dim: v.out_dim,
-                mean_net: v.mean_net,
-                err_net: v.err_net,
-                opt_mean: v.opt_mean,
-                opt_err: v.opt_err,
-                data_x: v.data_x,
-                data_y: v.data_y,
-                preq_resid: v.preq_resid,
-                fold_fits: vec![None; v.fold_nets.len()],
-                fold_nets: v.fold_nets,
-                fold_opts: v.fold_opts,
-                norm_x: v.norm_x,
-                norm_y: v.norm_y,
-                num_train: v.num_train,
-                trained_on: v.trained_on,
-                linear: v.linear.into_values(),
-                uid: new_uid(),
-            }
+    /// The current model of an older one's fields.
+    pub(super) fn upgrade<C: Into<NnConfig>, L: OldLinear>(
+        old: StochasticNnOld<C, L>,
+    ) -> StochasticNn {
+        let (config, shared, linear) = old;
+        let ((in_dim, out_dim), (mean_net, err_net, opt_mean, opt_err), data, folds, rest) = shared;
+        let (data_x, data_y, preq_resid) = data;
+        let (fold_nets, fold_opts) = folds;
+        let (norm_x, norm_y, num_train, trained_on) = rest;
+        StochasticNn {
+            config: config.into(),
+            in_dim,
+            out_dim,
+            mean_net,
+            err_net,
+            opt_mean,
+            opt_err,
+            data_x,
+            data_y,
+            preq_resid,
+            fold_fits: vec![None; fold_nets.len()],
+            fold_nets,
+            fold_opts,
+            norm_x,
+            norm_y,
+            num_train,
+            trained_on,
+            linear: linear.into_values(),
+            uid: new_uid(),
         }
     }
 }
