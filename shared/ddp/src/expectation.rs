@@ -178,11 +178,13 @@ pub(crate) fn moments(
             }
             ExpectationMethod::SecondOrder => second_order(reward, mean, cov),
             ExpectationMethod::Unscented { alpha, beta, kappa } if cov_grads => {
-                unscented(reward, mean, cov, alpha, beta, kappa)?
+                with_cov_differences(cov, |c| {
+                    unscented_transform(reward, mean, c, (alpha, beta, kappa))
+                })?
             }
             ExpectationMethod::Unscented { alpha, beta, kappa } => {
                 let (mean, var, grad_mean, grad_var) =
-                    unscented_transform(reward, mean, cov, alpha, beta, kappa)?;
+                    unscented_transform(reward, mean, cov, (alpha, beta, kappa))?;
                 RewardMoments {
                     mean,
                     var,
@@ -255,20 +257,14 @@ pub fn second_order(reward: &dyn Reward, mean: &[f64], cov: &DMatrix<f64>) -> Re
     m
 }
 
-/// Unscented-transform moments with sigma points `μ ± √(d+λ)·L_i`, `λ = α²(d+κ) − d`,
-/// `L Lᵀ = Σ` (symmetric square root, so singular Σ is fine). The Σ-gradients are
-/// central differences (relative step 1e-4 of the largest variance) of the transform, so
-/// they cost `d(d+1)` more transforms.
-pub fn unscented(
-    reward: &dyn Reward,
-    mean: &[f64],
+/// The moments of `transform` (`E[R]`, `Var[R]` and their μ-gradients as a function of
+/// Σ) with Σ-gradients by central differences (relative step 1e-4 of the largest
+/// variance), so they cost `d(d+1)` more transforms.
+fn with_cov_differences(
     cov: &DMatrix<f64>,
-    alpha: f64,
-    beta: f64,
-    kappa: f64,
+    transform: impl Fn(&DMatrix<f64>) -> Result<(f64, f64, DVector<f64>, DVector<f64>), DdpError>,
 ) -> Result<RewardMoments, DdpError> {
-    let d = mean.len();
-    let transform = |c: &DMatrix<f64>| unscented_transform(reward, mean, c, alpha, beta, kappa);
+    let d = cov.nrows();
     let (e, var, grad_mean, grad_var) = transform(cov)?;
     let step = 1e-4 * cov.diagonal().amax().max(1e-12);
     let mut cov_grad_mean = DMatrix::zeros(d, d);
@@ -309,14 +305,14 @@ pub fn unscented(
     })
 }
 
-/// `E[R]`, `Var[R]` and their μ-gradients by the unscented transform.
+/// `E[R]`, `Var[R]` and their μ-gradients by the unscented transform with sigma points
+/// `μ ± √(d+λ)·L_i`, `λ = α²(d+κ) − d`, `L Lᵀ = Σ` (symmetric square root, so singular Σ
+/// is fine); `scaling` is (α, β, κ).
 fn unscented_transform(
     reward: &dyn Reward,
     mean: &[f64],
     cov: &DMatrix<f64>,
-    alpha: f64,
-    beta: f64,
-    kappa: f64,
+    (alpha, beta, kappa): (f64, f64, f64),
 ) -> Result<(f64, f64, DVector<f64>, DVector<f64>), DdpError> {
     let d = mean.len();
     let df = d as f64;
