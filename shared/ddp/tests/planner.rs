@@ -511,7 +511,7 @@ fn grids_refuse_warm_starts_by_name() {
     let chain = two_peaks();
     let warm = vec![vec![Some(DVector::from_vec(vec![0.0]))]];
     let ev = EvalConfig::default();
-    let grid = GridSearch::new(5).plan(&chain, 0, &[0.0], ev.clone(), &warm);
+    let grid = GridSearch::new(5).plan(&chain, 0, &[0.0], ev, &warm);
     assert!(
         matches!(&grid, Err(DdpError::Invalid { what: "grid search", why }) if why.contains("got 1")),
         "{grid:?}"
