@@ -1464,29 +1464,25 @@ mod compat {
     pub(super) fn upgrade<C: Into<NnConfig>, L: OldLinear>(
         old: StochasticNnOld<C, L>,
     ) -> StochasticNn {
-        let (config, shared, linear) = old;
-        let ((in_dim, out_dim), (mean_net, err_net, opt_mean, opt_err), data, folds, rest) = shared;
-        let (data_x, data_y, preq_resid) = data;
-        let (fold_nets, fold_opts) = folds;
-        let (norm_x, norm_y, num_train, trained_on) = rest;
+        let (config, (dims, nets, data, folds, rest), linear) = old;
         StochasticNn {
             config: config.into(),
-            in_dim,
-            out_dim,
-            mean_net,
-            err_net,
-            opt_mean,
-            opt_err,
-            data_x,
-            data_y,
-            preq_resid,
-            fold_fits: vec![None; fold_nets.len()],
-            fold_nets,
-            fold_opts,
-            norm_x,
-            norm_y,
-            num_train,
-            trained_on,
+            in_dim: dims.0,
+            out_dim: dims.1,
+            mean_net: nets.0,
+            err_net: nets.1,
+            opt_mean: nets.2,
+            opt_err: nets.3,
+            data_x: data.0,
+            data_y: data.1,
+            preq_resid: data.2,
+            fold_fits: vec![None; folds.0.len()],
+            fold_nets: folds.0,
+            fold_opts: folds.1,
+            norm_x: rest.0,
+            norm_y: rest.1,
+            num_train: rest.2,
+            trained_on: rest.3,
             linear: linear.into_values(),
             uid: new_uid(),
         }
