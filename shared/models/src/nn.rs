@@ -868,21 +868,8 @@ impl StochasticNn {
         err: &ErrorPart,
         diag: &DMatrix<f64>,
     ) -> Result<InputAdjoint, ModelError> {
-        let mut adj = self.error_net_backward(err, diag)?;
-        if !err.spread.is_empty() {
-            adj.mean += self.disagreement_backward(err, diag);
-        }
-        Ok(adj)
-    }
-
-    /// The error net's share of [`error_backward`](Self::error_backward).
-    fn error_net_backward(
-        &self,
-        err: &ErrorPart,
-        diag: &DMatrix<f64>,
-    ) -> Result<InputAdjoint, ModelError> {
         let e_bar = err.mean.component_mul(diag) * 2.0;
-        match &err.tape {
+        let mut adj = match &err.tape {
             None => {
                 let det = self.err_net.propagate(
                     &err.mu,
@@ -894,19 +881,23 @@ impl StochasticNn {
                     .tape
                     .ok_or_else(|| ModelError::Numerical("no error-net tape".into()))?;
                 let d = self.in_dim;
-                Ok(InputAdjoint {
+                InputAdjoint {
                     mean: self.err_net.vjp(&t, &e_bar),
                     cov: vec![DMatrix::zeros(d, d); diag.ncols()],
-                })
+                }
             }
             Some(t) => {
                 let g: Vec<DMatrix<f64>> = diag
                     .column_iter()
                     .map(|c| DMatrix::from_diagonal(&c.into_owned()))
                     .collect();
-                propagation::backward(&self.err_net, t, &e_bar, Some(&g))
+                propagation::backward(&self.err_net, t, &e_bar, Some(&g))?
             }
+        };
+        if !err.spread.is_empty() {
+            adj.mean += self.disagreement_backward(err, diag);
         }
+        Ok(adj)
     }
 
     /// The error net's targets (normalised) given the in-sample residuals (normalised);
