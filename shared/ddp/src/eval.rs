@@ -22,7 +22,7 @@ use crate::chain::{Actions, Chain};
 use crate::error::DdpError;
 use crate::expectation::{ExpectationMethod, RewardMoments, moments};
 use nalgebra::{DMatrix, DVector};
-use tasklevel_models::{BatchCov, GaussianBatch, ModelTape, PredictionBatch};
+use tasklevel_models::{BatchCov, GaussianBatch, ModelTape, OutputAdjoint, PredictionBatch};
 
 /// What covariance is passed from one stage's output to the next stage's input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -670,7 +670,7 @@ impl<'a> Evaluator<'a> {
             let moments = track_cov && model.exact_moment_gradients();
             let (v, input_cov) = if moments {
                 let adj = model
-                    .vjp_moments(tape, &g, Some(&gc))
+                    .vjp_moments(tape, OutputAdjoint::of_moments(&g, &gc))
                     .map_err(|source| DdpError::Model { stage: n, source })?;
                 if adj.cov.len() != s || adj.cov.iter().any(|c| c.shape() != (dx + da, dx + da)) {
                     return Err(adjoint_shape_error(n, dx + da));

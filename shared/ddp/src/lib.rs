@@ -55,3 +55,5 @@ pub use planner::{
 pub use refined::{GridSurvey, RefinedGrid};
 pub use reward::{FnReward, QuadraticReward, Reward};
 pub use search::{Cem, GridSearch, RandomSearch, Search};
+/// The hyper-parameters of [`StepRule::Adam`].
+pub use tasklevel_models::Adam;

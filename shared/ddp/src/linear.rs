@@ -3,7 +3,8 @@
 
 use nalgebra::{DMatrix, DVector};
 use tasklevel_models::{
-    BatchCov, GaussianBatch, InputAdjoint, ModelError, ModelTape, PredictionBatch, StochasticModel,
+    BatchCov, GaussianBatch, InputAdjoint, ModelError, ModelTape, OutputAdjoint, PredictionBatch,
+    StochasticModel,
 };
 
 /// `y = A x + b + ε` with `ε ~ N(0, Q)`. For `x ~ N(μ, Σ)`: `E[y] = Aμ + b`,
@@ -139,12 +140,11 @@ impl StochasticModel for LinearGaussianModel {
     fn vjp_moments(
         &self,
         tape: &ModelTape,
-        mean_grad: &DMatrix<f64>,
-        cov_grad: Option<&[DMatrix<f64>]>,
+        output: OutputAdjoint<'_>,
     ) -> Result<InputAdjoint, ModelError> {
-        let mean = self.vjp_mean(tape, mean_grad)?;
+        let mean = self.vjp_mean(tape, output.mean)?;
         let d = self.a.ncols();
-        let cov = match cov_grad {
+        let cov = match output.cov {
             None => vec![DMatrix::zeros(d, d); mean.ncols()],
             Some(list) => {
                 if list.len() != mean.ncols()

@@ -18,8 +18,9 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
+use tasklevel_models::OutputAdjoint;
 use tasklevel_models::gemm::{Op, gemm};
-use tasklevel_models::mlp::{Loss, Mlp, TrainScratch};
+use tasklevel_models::mlp::{Loss, LossBatch, Mlp, TrainScratch};
 use tasklevel_models::monte_carlo::fresh_nn;
 use tasklevel_models::train::{OptimizerConfig, OptimizerState};
 use tasklevel_models::{
@@ -137,7 +138,13 @@ fn cases() -> Vec<Case> {
             flops: train_flops(n),
             target_us: target,
             run: Box::new(move || {
-                black_box(m.train_step(&x, &t, Loss::Squared, dropout, &mut o, &mut s, &mut rng));
+                let batch = LossBatch {
+                    x: &x,
+                    t: &t,
+                    loss: Loss::Squared,
+                    dropout,
+                };
+                black_box(m.train_step(batch, &mut o, &mut s, &mut rng));
             }),
         });
     }
@@ -306,7 +313,10 @@ fn mode_cases() -> Vec<Case> {
                 "b32 + vjp_moments",
                 Box::new(move || {
                     let (_, t) = m.predict_with_tape(&b32).unwrap();
-                    black_box(m.vjp_moments(&t, &g, Some(&gs)).unwrap());
+                    black_box(
+                        m.vjp_moments(&t, OutputAdjoint::of_moments(&g, &gs))
+                            .unwrap(),
+                    );
                 }),
             );
         }
@@ -534,7 +544,13 @@ fn peers(reps: usize) {
         v.push((
             format!("train_b{n}_f64"),
             Box::new(move || {
-                black_box(m.train_step(&x, &t, Loss::Squared, 0.0, &mut o, &mut s, &mut rng));
+                let batch = LossBatch {
+                    x: &x,
+                    t: &t,
+                    loss: Loss::Squared,
+                    dropout: 0.0,
+                };
+                black_box(m.train_step(batch, &mut o, &mut s, &mut rng));
             }),
         ));
     }

@@ -102,9 +102,9 @@ pub use io::{Header, ModelKind};
 pub use lwr::{Lwr, LwrConfig};
 pub use mlp::GradientMode;
 pub use nn::{NnConfig, StochasticNn};
-pub use propagation::{ErrorTerm, InputAdjoint, PropagationMode};
+pub use propagation::{ErrorTerm, InputAdjoint, OutputAdjoint, PropagationMode};
 pub use special::SpecialFns;
-pub use train::{NetTrainStats, OptimizerConfig, TrainConfig};
+pub use train::{Adam, NetTrainStats, OptimizerConfig, TrainConfig};
 
 /// Covariance of a batch of Gaussian inputs.
 #[derive(Debug, Clone, PartialEq)]
@@ -319,19 +319,17 @@ pub trait StochasticModel: Send + Sync {
     ) -> Result<DMatrix<f64>, ModelError>;
 
     /// Reverse-mode derivatives of the predicted moments w.r.t. the input moments, for
-    /// each column i of a scalar f with `∂f/∂E[yᵢ]` = column i of `mean_grad` (`out × n`)
-    /// and `∂f/∂Cov[yᵢ]` = `cov_grad[i]` (`out × out`; `None`: f does not depend on the
-    /// covariances): ∂f/∂μᵢ (`in × n`) and ∂f/∂Σᵢ (symmetric `in × in`, each entry its own
+    /// each column i of a scalar f with the given adjoints of the output moments:
+    /// ∂f/∂μᵢ (`in × n`) and ∂f/∂Σᵢ (symmetric `in × in`, each entry its own
     /// variable; for diagonal input covariances the diagonal is ∂f/∂varianceᵢ). What the
     /// planner needs for exact gradients of `E[R]` through predicted covariances. Models
     /// without it answer [`ModelError::Unsupported`].
     fn vjp_moments(
         &self,
         tape: &ModelTape,
-        mean_grad: &DMatrix<f64>,
-        cov_grad: Option<&[DMatrix<f64>]>,
+        output: OutputAdjoint<'_>,
     ) -> Result<InputAdjoint, ModelError> {
-        let _ = (tape, mean_grad, cov_grad);
+        let _ = (tape, output);
         Err(ModelError::Unsupported(
             "this model has no derivatives of its predicted moments".into(),
         ))

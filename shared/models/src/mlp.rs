@@ -28,6 +28,20 @@ pub enum Loss {
     },
 }
 
+/// A mini-batch with its targets and how its loss is taken: inputs `x` (`in × n`),
+/// targets `t` (`out × n`), the loss, and the dropout probability of hidden units (0: none).
+#[derive(Debug, Clone, Copy)]
+pub struct LossBatch<'a> {
+    /// Inputs, one column per sample.
+    pub x: &'a DMatrix<f64>,
+    /// Targets, one column per sample.
+    pub t: &'a DMatrix<f64>,
+    /// The loss averaged over the batch.
+    pub loss: Loss,
+    /// Probability of dropping a hidden unit in this pass, in [0, 1).
+    pub dropout: f64,
+}
+
 /// Weights and biases of an MLP. `w[l]` is `sizes[l+1] × sizes[l]`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Mlp {
@@ -271,18 +285,14 @@ impl Mlp {
     }
 
     /// One mini-batch update. Returns the batch loss (before the update).
-    #[allow(clippy::too_many_arguments)]
     pub fn train_step(
         &mut self,
-        x: &DMatrix<f64>,
-        t: &DMatrix<f64>,
-        loss: Loss,
-        dropout: f64,
+        batch: LossBatch<'_>,
         opt: &mut OptimizerState,
         s: &mut TrainScratch,
         rng: &mut StdRng,
     ) -> f64 {
-        let l = self.forward_loss(x, t, loss, dropout, s, rng);
+        let l = self.forward_loss(batch, s, rng);
         // Layer by layer from the top: gradient, the input gradient with the old weights,
         // then the update (while this layer's data are still in cache).
         opt.begin_step();
@@ -339,16 +349,8 @@ impl Mlp {
     }
 
     /// Loss of a batch and its gradient (left in the scratch), with dropout when > 0.
-    pub fn loss_grad(
-        &self,
-        x: &DMatrix<f64>,
-        t: &DMatrix<f64>,
-        loss: Loss,
-        dropout: f64,
-        s: &mut TrainScratch,
-        rng: &mut StdRng,
-    ) -> f64 {
-        let l = self.forward_loss(x, t, loss, dropout, s, rng);
+    pub fn loss_grad(&self, batch: LossBatch<'_>, s: &mut TrainScratch, rng: &mut StdRng) -> f64 {
+        let l = self.forward_loss(batch, s, rng);
         for layer in (0..self.w.len()).rev() {
             self.backward_layer(layer, s);
         }
@@ -356,15 +358,13 @@ impl Mlp {
     }
 
     /// Forward pass with dropout, loss, and the loss gradient w.r.t. the output.
-    fn forward_loss(
-        &self,
-        x: &DMatrix<f64>,
-        t: &DMatrix<f64>,
-        loss: Loss,
-        dropout: f64,
-        s: &mut TrainScratch,
-        rng: &mut StdRng,
-    ) -> f64 {
+    fn forward_loss(&self, batch: LossBatch<'_>, s: &mut TrainScratch, rng: &mut StdRng) -> f64 {
+        let LossBatch {
+            x,
+            t,
+            loss,
+            dropout,
+        } = batch;
         let nl = self.w.len();
         let n = x.ncols();
         s.h.resize_with(nl + 1, || DMatrix::zeros(0, 0));
@@ -507,7 +507,13 @@ impl Mlp {
                     std::mem::take(&mut scratch.xb),
                     std::mem::take(&mut scratch.tb),
                 );
-                let l = self.train_step(&xb, &tb, loss, cfg.dropout, opt, &mut scratch, rng);
+                let batch = LossBatch {
+                    x: &xb,
+                    t: &tb,
+                    loss,
+                    dropout: cfg.dropout,
+                };
+                let l = self.train_step(batch, opt, &mut scratch, rng);
                 scratch.xb = xb;
                 scratch.tb = tb;
                 if !l.is_finite() {

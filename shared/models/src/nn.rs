@@ -7,7 +7,7 @@ use crate::error_model::{self, ErrorTargets};
 use crate::io::{self, ModelKind};
 use crate::linear;
 use crate::mlp::{GradientMode, Loss, Mlp};
-use crate::propagation::{self, ErrorTerm, InputAdjoint, NetTape, PropagationMode};
+use crate::propagation::{self, ErrorTerm, InputAdjoint, NetTape, OutputAdjoint, PropagationMode};
 use crate::special::SpecialFns;
 use crate::train::{NetTrainStats, OptimizerState, TrainConfig};
 use crate::{
@@ -1196,13 +1196,12 @@ impl StochasticModel for StochasticNn {
     fn vjp_moments(
         &self,
         tape: &ModelTape,
-        mean_grad: &DMatrix<f64>,
-        cov_grad: Option<&[DMatrix<f64>]>,
+        output: OutputAdjoint<'_>,
     ) -> Result<InputAdjoint, ModelError> {
         let t = self.own_tape(tape)?;
-        check_grad("output mean gradient", self.out_dim, t.n, mean_grad)?;
-        let g = self.output_grad_to_normalised(mean_grad);
-        let gs = match cov_grad {
+        check_grad("output mean gradient", self.out_dim, t.n, output.mean)?;
+        let g = self.output_grad_to_normalised(output.mean);
+        let gs = match output.cov {
             Some(list) => Some(self.cov_grads_to_normalised(list, t.n)?),
             None => None,
         };

@@ -5,7 +5,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use crate::gemm::{Op, matmul};
-use crate::mlp::{GradientMode, Loss, Mlp, TrainScratch};
+use crate::mlp::{GradientMode, Loss, LossBatch, Mlp, TrainScratch};
+use crate::propagation::OutputAdjoint;
 use crate::special::SpecialFns;
 use crate::train::TrainConfig;
 use crate::{
@@ -365,7 +366,13 @@ fn training_gradient_matches_finite_differences() {
     let t = randn(&mut rng, 2, 6);
     for loss in [Loss::Squared, Loss::Asymmetric { neg_weight: 0.1 }] {
         let mut s = TrainScratch::default();
-        net.loss_grad(&x, &t, loss, 0.0, &mut s, &mut rng);
+        let batch = LossBatch {
+            x: &x,
+            t: &t,
+            loss,
+            dropout: 0.0,
+        };
+        net.loss_grad(batch, &mut s, &mut rng);
         for l in 0..3 {
             let (gw, gb) = net.scratch_grad(&s, l);
             let (gw, gb) = (gw.clone(), gb.to_vec());
@@ -376,8 +383,8 @@ fn training_gradient_matches_finite_differences() {
                 p.layer_mut(l).0.as_mut_slice()[idx] += h;
                 q.layer_mut(l).0.as_mut_slice()[idx] -= h;
                 let mut s2 = TrainScratch::default();
-                let fd = (p.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng)
-                    - q.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng))
+                let fd = (p.loss_grad(batch, &mut s2, &mut rng)
+                    - q.loss_grad(batch, &mut s2, &mut rng))
                     / (2.0 * h);
                 let a = gw.as_slice()[idx];
                 assert!(
@@ -390,8 +397,8 @@ fn training_gradient_matches_finite_differences() {
             p.layer_mut(l).1[0] += 1e-6;
             q.layer_mut(l).1[0] -= 1e-6;
             let mut s2 = TrainScratch::default();
-            let fd = (p.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng)
-                - q.loss_grad(&x, &t, loss, 0.0, &mut s2, &mut rng))
+            let fd = (p.loss_grad(batch, &mut s2, &mut rng)
+                - q.loss_grad(batch, &mut s2, &mut rng))
                 / 2e-6;
             assert!(
                 (gb[0] - fd).abs() < 1e-6 * (1.0 + fd.abs()),
@@ -1029,9 +1036,14 @@ fn fused_train_step_is_bit_identical_to_gradient_then_update() {
             for step in 0..4 {
                 let x = randn(&mut rng, i, 7 + step);
                 let t = randn(&mut rng, o, 7 + step);
-                let lf =
-                    fused.train_step(&x, &t, Loss::Squared, dropout, &mut of, &mut sf, &mut rf);
-                let lr = reference.loss_grad(&x, &t, Loss::Squared, dropout, &mut sr, &mut rr);
+                let batch = LossBatch {
+                    x: &x,
+                    t: &t,
+                    loss: Loss::Squared,
+                    dropout,
+                };
+                let lf = fused.train_step(batch, &mut of, &mut sf, &mut rf);
+                let lr = reference.loss_grad(batch, &mut sr, &mut rr);
                 or.begin_step();
                 for l in 0..reference.num_layers() {
                     let (gw, gb) = reference.scratch_grad(&sr, l);
@@ -1223,7 +1235,7 @@ fn a_linear_part_keeps_the_vjps_exact_and_the_moments_close_to_monte_carlo() {
             let e = rel_err(&vjp, &fd);
             assert!(e <= 1e-5, "{mode:?} {name}: VJP relative error {e:e}");
             // vjp_moments' mean adjoint is the same product.
-            let adj = m.vjp_moments(&tape, &g, None).unwrap();
+            let adj = m.vjp_moments(&tape, OutputAdjoint::of_mean(&g)).unwrap();
             assert!(rel_err(&adj.mean, &vjp) <= 1e-12, "{mode:?} {name}");
         }
     }

@@ -15,16 +15,50 @@ pub enum OptimizerConfig {
         eps: f64,
     },
     /// Adam (Kingma & Ba 2015) with bias correction.
-    Adam {
-        /// Learning rate (> 0).
-        lr: f64,
-        /// Decay of the first-moment (mean gradient) average, in [0, 1).
-        beta1: f64,
-        /// Decay of the second-moment (mean squared gradient) average, in [0, 1).
-        beta2: f64,
-        /// Added to the root of the second moment (> 0).
-        eps: f64,
-    },
+    Adam(Adam),
+}
+
+/// Adam's hyper-parameters (Kingma & Ba 2015): the step is
+/// `lr · m̂ / (√v̂ + eps)` with the bias-corrected averages m̂, v̂ of g and g². Shared by the
+/// networks' optimiser and the planner's step rule.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Adam {
+    /// Learning rate (> 0).
+    pub lr: f64,
+    /// Decay of the first-moment (mean gradient) average, in [0, 1).
+    pub beta1: f64,
+    /// Decay of the second-moment (mean squared gradient) average, in [0, 1).
+    pub beta2: f64,
+    /// Added to the root of the bias-corrected second moment (> 0).
+    pub eps: f64,
+}
+
+impl Adam {
+    /// The usual decays (0.9, 0.999) and ε 1e-8 with the given learning rate.
+    pub fn with_lr(lr: f64) -> Self {
+        Self {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+
+    /// Whether the hyper-parameters are in range (NaN is not); the message says which
+    /// ranges.
+    pub fn check(&self) -> Result<(), &'static str> {
+        let beta = 0.0..1.0;
+        if self.lr > 0.0
+            && beta.contains(&self.beta1)
+            && beta.contains(&self.beta2)
+            && self.eps > 0.0
+        {
+            Ok(())
+        } else {
+            Err("Adam needs lr > 0, beta1 and beta2 in [0, 1), eps > 0")
+        }
+    }
 }
 
 impl OptimizerConfig {
@@ -38,12 +72,7 @@ impl OptimizerConfig {
 
     /// Adam with the usual defaults and the given learning rate.
     pub fn adam(lr: f64) -> Self {
-        Self::Adam {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        }
+        Self::Adam(Adam::with_lr(lr))
     }
 }
 
@@ -138,24 +167,19 @@ fn apply(
 ) {
     match *config {
         OptimizerConfig::AdaDelta { rho, eps } => crate::simd::adadelta(p, g, s1, s2, rho, eps),
-        OptimizerConfig::Adam {
-            lr,
-            beta1,
-            beta2,
-            eps,
-        } => {
-            let (step, eps_hat) = adam_step(steps, lr, beta1, beta2, eps);
-            crate::simd::adam(p, g, s1, s2, beta1, beta2, step, eps_hat);
+        OptimizerConfig::Adam(adam) => {
+            let (step, eps_hat) = adam_step(steps, &adam);
+            crate::simd::adam(p, g, s1, s2, adam.beta1, adam.beta2, step, eps_hat);
         }
     }
 }
 
 /// Adam's bias-corrected step size and ε̂ at step `steps`.
-fn adam_step(steps: u64, lr: f64, beta1: f64, beta2: f64, eps: f64) -> (f64, f64) {
+fn adam_step(steps: u64, adam: &Adam) -> (f64, f64) {
     let t = steps.max(1) as i32;
-    let c1 = 1.0 - beta1.powi(t);
-    let c2 = 1.0 - beta2.powi(t);
-    (lr * c2.sqrt() / c1, eps * c2.sqrt())
+    let c1 = 1.0 - adam.beta1.powi(t);
+    let c2 = 1.0 - adam.beta2.powi(t);
+    (adam.lr * c2.sqrt() / c1, adam.eps * c2.sqrt())
 }
 
 /// How one network is trained on all data (a retrain).
@@ -240,20 +264,7 @@ impl TrainConfig {
                     return Err("AdaDelta needs rho in [0,1) and eps > 0".into());
                 }
             }
-            OptimizerConfig::Adam {
-                lr,
-                beta1,
-                beta2,
-                eps,
-            } => {
-                if lr.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
-                    || !(0.0..1.0).contains(&beta1)
-                    || !(0.0..1.0).contains(&beta2)
-                    || eps.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
-                {
-                    return Err("Adam needs lr > 0, betas in [0,1), eps > 0".into());
-                }
-            }
+            OptimizerConfig::Adam(adam) => adam.check()?,
         }
         Ok(())
     }

@@ -4,6 +4,7 @@
 use crate::error::DdpError;
 use crate::eval::EvalConfig;
 use std::time::Duration;
+use tasklevel_models::Adam;
 
 /// The update rule of the gradient ascent (all in normalised action coordinates).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -33,17 +34,8 @@ pub enum StepRule {
         /// Cap on the step length after growing.
         max_step: f64,
     },
-    /// Adam (every step is taken; the best point seen is kept).
-    Adam {
-        /// Step size (normalised units).
-        lr: f64,
-        /// Decay of the average projected gradient, in [0, 1).
-        beta1: f64,
-        /// Decay of the average squared projected gradient, in [0, 1).
-        beta2: f64,
-        /// Added to the root of the bias-corrected second moment.
-        eps: f64,
-    },
+    /// Adam (every step is taken; the best point seen is kept), `lr` in normalised units.
+    Adam(Adam),
     /// AdaDelta as in the original code (ρ, ε), scaled by `lr` (1 is plain AdaDelta).
     AdaDelta {
         /// Decay of the running averages of g² and Δ², in [0, 1).
@@ -77,12 +69,7 @@ impl StepRule {
 
     /// Adam with step 0.02 (in units of the action range).
     pub fn adam() -> Self {
-        Self::Adam {
-            lr: 0.02,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        }
+        Self::Adam(Adam::with_lr(0.02))
     }
 
     /// The original AdaDelta (ρ 0.9, ε 1e-6).
@@ -251,20 +238,7 @@ pub(crate) fn validate(cfg: &DdpConfig) -> Result<(), DdpError> {
                 );
             }
         }
-        StepRule::Adam {
-            lr,
-            beta1,
-            beta2,
-            eps,
-        } => {
-            if !(lr > 0.0
-                && (0.0..1.0).contains(&beta1)
-                && (0.0..1.0).contains(&beta2)
-                && eps > 0.0)
-            {
-                return bad("Adam needs lr > 0, β in [0, 1), ε > 0");
-            }
-        }
+        StepRule::Adam(adam) => adam.check().or_else(&bad)?,
         StepRule::AdaDelta { rho, eps, lr } => {
             if !(lr > 0.0 && (0.0..1.0).contains(&rho) && eps > 0.0) {
                 return bad("AdaDelta needs lr > 0, ρ in [0, 1), ε > 0");

@@ -4,6 +4,7 @@
 use super::config::{DdpConfig, StepRule};
 use super::local::Start;
 use nalgebra::DVector;
+use tasklevel_models::Adam;
 
 /// Ends a start's backward-pass phase: into the finite-difference phase if enabled,
 /// else stopped.
@@ -20,7 +21,7 @@ pub(super) fn finish_start(st: &mut Start, cfg: &DdpConfig, rank: usize) {
         st.step = match cfg.step {
             StepRule::QuasiNewton { .. } => 1.0,
             StepRule::Backtracking { initial, .. } => initial,
-            StepRule::Adam { lr, .. } | StepRule::AdaDelta { lr, .. } => lr,
+            StepRule::Adam(Adam { lr, .. }) | StepRule::AdaDelta { lr, .. } => lr,
         };
     } else {
         st.active = false;

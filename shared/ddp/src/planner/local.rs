@@ -12,6 +12,7 @@ use crate::error::DdpError;
 use crate::eval::Evaluator;
 use nalgebra::{DMatrix, DVector};
 use std::time::Instant;
+use tasklevel_models::Adam;
 
 /// Per-start optimiser state (normalised coordinates).
 #[derive(Debug, Clone)]
@@ -118,7 +119,7 @@ fn initial_starts(
     }
     let initial_step = match cfg.step {
         StepRule::QuasiNewton { initial, .. } | StepRule::Backtracking { initial, .. } => initial,
-        StepRule::Adam { lr, .. } | StepRule::AdaDelta { lr, .. } => lr,
+        StepRule::Adam(Adam { lr, .. }) | StepRule::AdaDelta { lr, .. } => lr,
     };
     Ok(u0
         .into_iter()

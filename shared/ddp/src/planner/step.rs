@@ -4,6 +4,7 @@
 use super::config::{DdpConfig, StepRule};
 use super::local::Start;
 use nalgebra::{DMatrix, DVector};
+use tasklevel_models::Adam;
 
 /// The gradient with the components that push out of the box at an active bound
 /// removed.
@@ -73,12 +74,12 @@ pub(super) fn propose(
                 &st.u + dir * st.step
             }
         }
-        StepRule::Adam {
+        StepRule::Adam(Adam {
             lr,
             beta1,
             beta2,
             eps,
-        } => {
+        }) => {
             st.t += 1;
             st.m = &st.m * beta1 + &pg * (1.0 - beta1);
             st.v = &st.v * beta2 + pg.component_mul(&pg) * (1.0 - beta2);
@@ -190,7 +191,7 @@ pub(super) fn update(
                 st.step *= shrink;
             }
         }
-        StepRule::Adam { .. } | StepRule::AdaDelta { .. } => {
+        StepRule::Adam(_) | StepRule::AdaDelta { .. } => {
             if j_new.is_finite() {
                 st.u = u_new;
                 st.j = j_new;

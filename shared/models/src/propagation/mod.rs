@@ -120,6 +120,31 @@ pub struct InputAdjoint {
     pub cov: Vec<DMatrix<f64>>,
 }
 
+/// Adjoints of the output moments of a scalar f: ∂f/∂E[yᵢ] (`out × n`, one column per
+/// input) and, when f depends on the covariances, ∂f/∂Cov[yᵢ] (`n` matrices `out × out`).
+#[derive(Debug, Clone, Copy)]
+pub struct OutputAdjoint<'a> {
+    /// ∂f/∂E[yᵢ], one column per input: `out × n`.
+    pub mean: &'a DMatrix<f64>,
+    /// ∂f/∂Cov[yᵢ], one `out × out` matrix per input; `None`: f does not depend on them.
+    pub cov: Option<&'a [DMatrix<f64>]>,
+}
+
+impl<'a> OutputAdjoint<'a> {
+    /// Adjoints of the means only (f does not depend on the covariances).
+    pub fn of_mean(mean: &'a DMatrix<f64>) -> Self {
+        Self { mean, cov: None }
+    }
+
+    /// Adjoints of the means and of the covariances.
+    pub fn of_moments(mean: &'a DMatrix<f64>, cov: &'a [DMatrix<f64>]) -> Self {
+        Self {
+            mean,
+            cov: Some(cov),
+        }
+    }
+}
+
 /// The input covariances as dense matrices (zero for deterministic inputs).
 pub(crate) fn dense_covs(cov: &BatchCov, d: usize, n: usize) -> Vec<DMatrix<f64>> {
     match cov {

@@ -4,6 +4,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use crate::monte_carlo::{mean_error_in_sd, monte_carlo, rel_frobenius};
+use crate::propagation::OutputAdjoint;
 use crate::special::SpecialFns;
 use crate::tests::{committee_config, rand_cov, randn, rel_err, trained_near_linear, trained_nn};
 use crate::{
@@ -114,7 +115,11 @@ fn adjoints(
         cov: cov.clone(),
     };
     let (_, tape) = nn.predict_with_tape(&batch).unwrap();
-    (nn.vjp_moments(&tape, g, Some(gs)).unwrap(), tape)
+    (
+        nn.vjp_moments(&tape, OutputAdjoint::of_moments(g, gs))
+            .unwrap(),
+        tape,
+    )
 }
 
 fn max_rel(a: &[DMatrix<f64>], b: &[DMatrix<f64>]) -> f64 {
@@ -142,7 +147,7 @@ fn every_mode_s_reverse_pass_matches_finite_differences() {
             let e_cov = max_rel(&adj.cov, &fd_cov(&nn, &mu, &sigma, &g, &gs, 1e-5));
             // Mean only: vjp_mean, and the Σ adjoint of gᵀE[y] alone.
             let zero = vec![DMatrix::zeros(2, 2); n];
-            let only = nn.vjp_moments(&tape, &g, None).unwrap();
+            let only = nn.vjp_moments(&tape, OutputAdjoint::of_mean(&g)).unwrap();
             let e_only = rel_err(&nn.vjp_mean(&tape, &g).unwrap(), &only.mean).max(rel_err(
                 &only.mean,
                 &fd_mean(&nn, &mu, &full, &g, &zero, 1e-5),
@@ -216,7 +221,9 @@ fn deterministic_inputs_give_the_same_prediction_in_every_mode() {
     for term in ErrorTerm::ALL {
         let lin = with_mode(4, PropagationMode::Linearized, term);
         let (_, t) = lin.predict_with_tape(&batch).unwrap();
-        let lin_adj = lin.vjp_moments(&t, &g, Some(&gs)).unwrap();
+        let lin_adj = lin
+            .vjp_moments(&t, OutputAdjoint::of_moments(&g, &gs))
+            .unwrap();
         for mode in PropagationMode::ALL {
             let nn = with_mode(4, mode, term);
             let p = nn.predict(&batch).unwrap();
@@ -225,7 +232,9 @@ fn deterministic_inputs_give_the_same_prediction_in_every_mode() {
             // Every mode that is exact to first order in Σ has the linearisation's
             // covariance adjoint Jᵀ G J at Σ = 0; the diagonal one does not.
             let (_, t) = nn.predict_with_tape(&batch).unwrap();
-            let adj = nn.vjp_moments(&t, &g, Some(&gs)).unwrap();
+            let adj = nn
+                .vjp_moments(&t, OutputAdjoint::of_moments(&g, &gs))
+                .unwrap();
             let e = max_rel(&adj.cov, &lin_adj.cov);
             if mode == PropagationMode::Diagonal {
                 assert!(e > 1e-3, "{mode} / {term}: {e:e}");
@@ -247,7 +256,7 @@ fn unsupported_moment_gradients_are_errors() {
     let (_, t) = nn.predict_with_tape(&batch).unwrap();
     let g = DMatrix::from_element(2, 1, 1.0);
     assert!(matches!(
-        nn.vjp_moments(&t, &g, None),
+        nn.vjp_moments(&t, OutputAdjoint::of_mean(&g)),
         Err(ModelError::Unsupported(_))
     ));
     let mut lwr = crate::Lwr::new(3, 2, crate::LwrConfig::default()).unwrap();
@@ -258,7 +267,7 @@ fn unsupported_moment_gradients_are_errors() {
     crate::OnlineModel::retrain(&mut lwr).unwrap();
     let (_, t) = lwr.predict_with_tape(&batch).unwrap();
     assert!(matches!(
-        lwr.vjp_moments(&t, &g, None),
+        lwr.vjp_moments(&t, OutputAdjoint::of_mean(&g)),
         Err(ModelError::Unsupported(_))
     ));
     // A wrongly shaped covariance gradient is a dimension error.
@@ -266,7 +275,7 @@ fn unsupported_moment_gradients_are_errors() {
     let (_, t) = nn.predict_with_tape(&batch).unwrap();
     let bad = vec![DMatrix::zeros(3, 3)];
     assert!(matches!(
-        nn.vjp_moments(&t, &g, Some(&bad)),
+        nn.vjp_moments(&t, OutputAdjoint::of_moments(&g, &bad)),
         Err(ModelError::Dimension { .. })
     ));
 }
