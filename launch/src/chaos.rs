@@ -41,7 +41,7 @@ pub struct ChaosArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Do not echo the processes' logs.
-    #[arg(long)]
+    #[arg(short, long)]
     pub quiet: bool,
     /// Directory of the process binaries (default: next to the launcher).
     #[arg(long)]

@@ -59,7 +59,7 @@ pub struct CompareArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// No progress lines, only warnings and errors in the log.
-    #[arg(long)]
+    #[arg(short, long)]
     pub quiet: bool,
 }
 

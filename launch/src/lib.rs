@@ -123,7 +123,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub lock_step: Option<bool>,
     /// Do not echo the processes' logs (they still go to `<run dir>/logs/`).
-    #[arg(long)]
+    #[arg(short, long)]
     pub quiet: bool,
     /// Directory of the process binaries (default: next to the launcher).
     #[arg(long)]

@@ -42,7 +42,7 @@ pub struct StudyArgs {
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// No progress bar and no line per run; warnings, failures and the summary still print.
-    #[arg(long)]
+    #[arg(short, long)]
     pub quiet: bool,
 }
 

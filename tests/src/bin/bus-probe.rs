@@ -26,26 +26,31 @@ struct Cli {
 enum Cmd {
     /// Send transitions reliably (kept until acked).
     Send {
+        /// Transitions to send (seq 0 .. count, or on from the receiver's ack).
         #[arg(long)]
         count: u64,
+        /// Source id the transitions carry.
         #[arg(long, default_value_t = 1)]
         source: u32,
-        /// Resume numbering from the receiver's ack, waiting this long for it.
+        /// Resume numbering from the receiver's ack, waiting this long for it (ms).
         #[arg(long)]
         resume_ms: Option<u64>,
-        /// Pause between sends.
+        /// Pause between sends (µs).
         #[arg(long, default_value_t = 0)]
         interval_us: u64,
-        /// How long to wait for the receiver before giving up.
+        /// How long to wait for the receiver before giving up (ms).
         #[arg(long, default_value_t = 20_000)]
         handshake_ms: u64,
     },
     /// Receive transitions, ack them, watch peers; exit after `expect` distinct ones.
     Receive {
+        /// Distinct transitions to receive before printing the summary.
         #[arg(long)]
         expect: u64,
+        /// Give up after this many seconds.
         #[arg(long, default_value_t = 60)]
         timeout_s: u64,
+        /// Publish an ack after this many received transitions.
         #[arg(long, default_value_t = 64)]
         ack_every: u64,
         /// Keep acking for this long after the summary (so the sender sees the last ack).
@@ -54,13 +59,16 @@ enum Cmd {
     },
     /// Send a mix of valid and malformed transitions (raw, unvalidated).
     SendMalformed {
+        /// Source id the transitions carry.
         #[arg(long, default_value_t = 1)]
         source: u32,
     },
     /// Answer plan requests at once (benchmark peer).
     ServePlans {
+        /// Busy-poll for requests instead of blocking on the bus's wake-up.
         #[arg(long)]
         busy: bool,
+        /// Requests to answer before exiting.
         #[arg(long)]
         count: u64,
         /// Answer with the centre of the pouring task's action bounds (a stub planner).
@@ -69,17 +77,22 @@ enum Cmd {
     },
     /// Read model blobs and print the write→read latency of each.
     ReadBlobs {
+        /// Blobs to read before exiting.
         #[arg(long)]
         count: u64,
+        /// Blob service to subscribe to (its acks go to `<service>/ack`).
         #[arg(long, default_value = "tasklevel/models/bench")]
         service: String,
     },
     /// Echo fixed-size frames over a Unix socket (baseline).
     UnixEcho {
+        /// Path of the Unix socket to listen on.
         #[arg(long)]
         path: String,
+        /// Frame size in bytes.
         #[arg(long)]
         frame: usize,
+        /// Frames to echo before exiting.
         #[arg(long)]
         count: u64,
     },
