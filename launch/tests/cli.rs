@@ -156,7 +156,8 @@ fn study_help_describes_every_flag() {
     for opt in ["--seeds", "--episodes", "--parallel", "--out", "--quiet"] {
         let line = text
             .lines()
-            .position(|l| l.trim_start().starts_with(opt))
+            // "  --out <DIR>" or, with a short form, "  -q, --quiet".
+            .position(|l| l.trim_start().split(", ").any(|f| f.starts_with(opt)))
             .unwrap_or_else(|| panic!("study --help lacks {opt}:\n{text}"));
         let described = text
             .lines()
