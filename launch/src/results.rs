@@ -243,6 +243,7 @@ where
     chart
         .configure_mesh()
         .x_desc("episode")
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .draw()
         .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
     chart
