@@ -6,7 +6,7 @@
 //! runs_dir = "runs"      # where run directories go (default "runs")
 //! seed = 1               # every random source of the run derives from it (default 1)
 //! episodes = 60          # episodes the simulator runs (default 60)
-//! feature_set = "compact" # "compact" (2,3,6,4,2) or "redundant" (12,13,16,4,2)
+//! feature_set = "compact" # "compact" (2,3,5,4,2), "compact_collision" (2,3,6,4,2) or "redundant" (12,13,16,4,2)
 //! model = "nn"           # "nn" or "lwr"
 //! target = 0.5           # target poured fraction
 //! target_changes = [{ from_episode = 40, target = 0.3 }]
@@ -52,7 +52,7 @@ pub struct RunSettings {
     pub seed: u64,
     /// Episodes the episode source runs (default 60; at least 1).
     pub episodes: u64,
-    /// State features, "compact" or "redundant" (default "compact").
+    /// State features, "compact", "compact_collision" or "redundant" (default "compact").
     #[serde(deserialize_with = "feature_set_named")]
     pub feature_set: tasklevel_task::FeatureSet,
     /// Model of every stage, "nn" or "lwr" (default "nn").

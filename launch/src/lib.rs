@@ -113,7 +113,7 @@ pub struct RunArgs {
     /// weighted regression).
     #[arg(long, value_enum, hide_possible_values = true)]
     pub model: Option<tasklevel_learner::ModelChoice>,
-    /// State features: "compact" or "redundant".
+    /// State features: "compact", "compact_collision" or "redundant".
     #[arg(long, value_parser = feature_set_arg)]
     pub feature_set: Option<tasklevel_task::FeatureSet>,
     /// Target amount, fraction of the material to pour.

@@ -16,7 +16,7 @@ pub struct BridgeConfig {
     pub seed: u64,
     /// Episodes to run; the bridge exits when they are done (0 = forever).
     pub episodes: u64,
-    /// Feature set of the states: "compact" or "redundant".
+    /// Feature set of the states: "compact", "compact_collision" or "redundant".
     pub feature_set: FeatureSet,
     /// Target poured fraction of the reward.
     pub target: f64,

@@ -32,9 +32,14 @@ pub struct RunSettings {
 /// The raw fields the features of `stage` read.
 pub fn needed_raw_fields(set: FeatureSet, stage: usize) -> &'static [&'static str] {
     match (set, stage) {
-        (FeatureSet::Compact, 0) => &["receiver_center"],
-        (FeatureSet::Compact, 1) => &["receiver_center", "grasp_height"],
-        (FeatureSet::Compact, 2) => &["receiver_displacement", "collision", "lip", "grasp_height"],
+        (FeatureSet::Compact | FeatureSet::CompactCollision, 0) => &["receiver_center"],
+        (FeatureSet::Compact | FeatureSet::CompactCollision, 1) => {
+            &["receiver_center", "grasp_height"]
+        }
+        (FeatureSet::Compact, 2) => &["receiver_displacement", "lip", "grasp_height"],
+        (FeatureSet::CompactCollision, 2) => {
+            &["receiver_displacement", "collision", "lip", "grasp_height"]
+        }
         (FeatureSet::Redundant, 0) => &["receiver_corners"],
         (FeatureSet::Redundant, 1) => &["receiver_corners", "grasp_height"],
         (FeatureSet::Redundant, 2) => &["receiver_corners", "grasp_height", "lip"],

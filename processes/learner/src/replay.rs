@@ -489,6 +489,7 @@ mod tests {
     use crate::synthetic;
     use crate::transitions_log::tests::Scratch;
     use tasklevel_models::ErrorTargets;
+    use tasklevel_task::FeatureSet;
 
     #[test]
     fn replay_rebuilds_the_live_models_bit_for_bit_and_reports_errors() {
@@ -559,6 +560,8 @@ mod tests {
         for mode in [ErrorTargets::InSample, ErrorTargets::Prequential] {
             let cfg = LearnerConfig {
                 error_targets: mode,
+                // Recorded when the compact x2 carried the collision.
+                feature_set: FeatureSet::CompactCollision,
                 ..LearnerConfig::default()
             };
             let rep =

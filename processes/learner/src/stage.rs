@@ -252,14 +252,14 @@ mod tests {
     fn dims_are_checked_against_the_feature_set() {
         let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
         assert_eq!(check_dims(&spec, 0, 2, 1, 3), Ok(()));
-        assert_eq!(check_dims(&spec, 1, 3, 2, 6), Ok(()));
-        assert_eq!(check_dims(&spec, 2, 6, 0, 4), Ok(()));
+        assert_eq!(check_dims(&spec, 1, 3, 2, 5), Ok(()));
+        assert_eq!(check_dims(&spec, 2, 5, 0, 4), Ok(()));
         assert_eq!(check_dims(&spec, 3, 4, 0, 2), Ok(()));
         assert!(matches!(
             check_dims(&spec, 4, 2, 0, 2),
             Err(DimError::Stage { stage: 4, .. })
         ));
-        let e = check_dims(&spec, 1, 3, 1, 6).expect_err("action");
+        let e = check_dims(&spec, 1, 3, 1, 5).expect_err("action");
         assert!(matches!(
             e,
             DimError::Dim {
@@ -271,7 +271,9 @@ mod tests {
         ));
         assert!(e.to_string().contains("compact"), "{e}");
         assert!(check_dims(&spec, 0, 12, 1, 13).is_err());
-        assert!(check_dims(&spec, 2, 5, 0, 5).is_err());
+        assert!(check_dims(&spec, 2, 6, 0, 4).is_err());
+        let with_collision = chain_spec(FeatureSet::CompactCollision, &ActionBounds::default());
+        assert_eq!(check_dims(&with_collision, 2, 6, 0, 4), Ok(()));
         let red = chain_spec(FeatureSet::Redundant, &ActionBounds::default());
         assert_eq!(check_dims(&red, 0, 12, 1, 13), Ok(()));
         assert_eq!(model_dims(&red, 1), (15, 16));

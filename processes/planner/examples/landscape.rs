@@ -4,7 +4,8 @@
 //! grid of pour_x × pour_z. For looking at why a plan went where it went.
 //!
 //! `cargo run --release -p tasklevel-planner --example landscape -- RUN_DIR X0,Y0 [A0] [TARGET]`
-//! (`LANDSCAPE_UNCERTAINTY=mean_only|own_error` evaluates as the planner key `uncertainty`)
+//! (`LANDSCAPE_UNCERTAINTY=mean_only|own_error` evaluates as the planner key `uncertainty`;
+//! `LANDSCAPE_ZS=0.05,0.08` sets the pour_z columns)
 
 use anyhow::{Context, Result, bail};
 use nalgebra::DMatrix;
@@ -26,15 +27,26 @@ fn main() -> Result<()> {
         .context("X0,Y0")?;
     let a0: f64 = rest.first().map_or(Ok(0.3), |v| v.parse())?;
     let target: f64 = rest.get(1).map_or(Ok(0.5), |v| v.parse())?;
-    let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
-    let mut b = Chain::builder(spec.state_dims.clone());
-    for n in 0..spec.stages.len() {
+    let mut models: Vec<Arc<dyn StochasticModel>> = Vec::new();
+    for n in 0..tasklevel_task::NUM_SUBPROCESSES {
         let path = std::path::Path::new(run_dir).join(format!("models/stage-{n}.model"));
         let bytes = std::fs::read(&path).with_context(|| format!("{}", path.display()))?;
-        let model: Arc<dyn StochasticModel> = match AnyModel::from_bytes(&bytes)? {
+        models.push(match AnyModel::from_bytes(&bytes)? {
             AnyModel::Nn(m) => Arc::new(*m),
             AnyModel::Lwr(m) => Arc::new(m),
-        };
+        });
+    }
+    // The feature set is the one whose flow-control input the run's models have.
+    let set = FeatureSet::ALL
+        .into_iter()
+        .find(|set| set.dims()[2] == models[2].input_dim())
+        .context("the flow-control model's input fits no feature set")?;
+    let names = set.feature_names(2)?;
+    let lip_x = names.iter().position(|f| f == "lip_x").context("lip_x")?;
+    let collision = names.iter().position(|f| f == "collision");
+    let spec = chain_spec(set, &ActionBounds::default());
+    let mut b = Chain::builder(spec.state_dims.clone());
+    for (n, model) in models.into_iter().enumerate() {
         b = b.model(n, model);
         let s = &spec.stages[n];
         if s.action_dim > 0 {
@@ -60,10 +72,17 @@ fn main() -> Result<()> {
     };
     let eval = Evaluator::new(&chain, 0, &x0, config)?;
     let xs: Vec<f64> = (0..=30).map(|i| -0.15 + 0.01 * i as f64).collect();
-    let zs = [0.02, 0.06, 0.1, 0.14];
+    let zs: Vec<f64> = match std::env::var("LANDSCAPE_ZS") {
+        Ok(list) => list
+            .split(',')
+            .map(|v| v.parse::<f64>())
+            .collect::<Result<_, _>>()
+            .context("LANDSCAPE_ZS")?,
+        Err(_) => vec![0.02, 0.06, 0.1, 0.14],
+    };
     println!("J (predicted poured mean±sd) at a0 = {a0}, x0 = {x0:?}, target {target}");
     print!("{:>7}", "pour_x");
-    for z in zs {
+    for &z in &zs {
         print!(" | {:>22}", format!("z = {z}"));
     }
     println!();
@@ -102,8 +121,8 @@ fn main() -> Result<()> {
         let sd = |k: usize, i: usize| e.states[k].cov[0][(i, i)].max(0.0).sqrt();
         println!(
             "{x:>7.2}: lip_x {:>6.3}±{:.3}  flow_cx {:>6.3}±{:.3}  left {:>5.2}  poured {:>5.2}±{:.2}",
-            m(2, 3),
-            sd(2, 3),
+            m(2, lip_x),
+            sd(2, lip_x),
             m(3, 1),
             sd(3, 1),
             m(3, 0),
@@ -112,19 +131,25 @@ fn main() -> Result<()> {
         );
         if std::env::var_os("LANDSCAPE_X2").is_some() {
             // The flow model alone at the predicted x2 mean (no input uncertainty), and
-            // with the collision set to 0.
+            // with the collision (where the feature set has one) set to 0.
             let mut x2: Vec<f64> = (0..e.states[2].mean.nrows()).map(|i| m(2, i)).collect();
             let flow = chain.model(2).context("stage 2 model")?;
             let (y, c) = flow.predict_one(&x2, None)?;
-            x2[2] = 0.0;
-            let (y0, c0) = flow.predict_one(&x2, None)?;
-            println!(
-                "         flow model at the x2 mean: cx {:.3}±{:.3}; with collision 0: cx {:.3}±{:.3}",
+            print!(
+                "         flow model at the x2 mean: cx {:.3}±{:.3}",
                 y[1],
-                c[(1, 1)].sqrt(),
-                y0[1],
-                c0[(1, 1)].sqrt()
+                c[(1, 1)].sqrt()
             );
+            if let Some(k) = collision {
+                x2[k] = 0.0;
+                let (y0, c0) = flow.predict_one(&x2, None)?;
+                print!(
+                    "; with collision 0: cx {:.3}±{:.3}",
+                    y0[1],
+                    c0[(1, 1)].sqrt()
+                );
+            }
+            println!();
             let x2: Vec<String> = (0..e.states[2].mean.nrows())
                 .map(|i| format!("{:.4}±{:.4}", m(2, i), sd(2, i)))
                 .collect();

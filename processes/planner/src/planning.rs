@@ -634,14 +634,15 @@ mod tests {
     }
 
     /// A linear chain whose best actions with the default bounds are grasp 1 and
-    /// pour_x 0.1: x1 = (x0, a0); x2 = (0, 0, 0.5 − 0.5·a0, a1); x3 = (0.3 + 2·lip_x,
-    /// x2[2], 0, 0); x4 = (x3[0], x3[1]): poured 0.3 + 2·pour_x, spill 0.5 − 0.5·grasp.
+    /// pour_x 0.1: x1 = (x0, a0); x2 = (0, 0, a1, a0); x3 = (0.3 + 2·lip_x,
+    /// 0.5 − 0.5·grasp, 0, 0); x4 = (x3[0], x3[1]): poured 0.3 + 2·pour_x, spill
+    /// 0.5 − 0.5·grasp.
     fn feed_linear_chain(core: &mut PlannerCore) -> Result<()> {
         type StageMap = fn(&[f64]) -> Vec<f64>;
         let maps: [StageMap; 4] = [
             |x| x.to_vec(),
-            |x| vec![0.0, 0.0, 0.5 - 0.5 * x[2], x[3], x[4], x[2]],
-            |x| vec![0.3 + 2.0 * x[3], x[2], 0.0, 0.0],
+            |x| vec![0.0, 0.0, x[3], x[4], x[2]],
+            |x| vec![0.3 + 2.0 * x[2], 0.5 - 0.5 * x[4], 0.0, 0.0],
             |x| vec![x[0], x[1]],
         ];
         let mut rng = StdRng::seed_from_u64(11);
@@ -811,7 +812,11 @@ mod tests {
         let planned = answer_with(None)?;
         assert_eq!(planned.flags & PLAN_RESP_EXPLORATORY, 0);
         let (g, x) = a(&planned);
-        assert!(g > 0.99 && x > 0.099, "the optimum: grasp {g}, pour_x {x}");
+        // (pour_x within the LWR fits' bias of the linear maps.)
+        assert!(
+            g > 0.99 && (x - 0.1).abs() < 0.002,
+            "the optimum: grasp {g}, pour_x {x}"
+        );
         // A wide margin keeps the best past episode's actions (not the worse one's) ...
         let kept = answer_with(Some(1e6))?;
         assert_eq!(a(&kept), (0.9, 0.09));

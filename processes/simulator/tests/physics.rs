@@ -171,23 +171,22 @@ fn grasp_height_changes_the_outcome() {
 fn low_pour_collides_with_receiver() {
     let cfg = cfg100();
     let (s, _) = episode(&cfg, 10, 0.5, 0.0, 0.0);
-    // Compact x2 = (dx, dy, collision, lip x, lip z, grasp).
     assert!(
-        s.states[2][2] > 0.0,
+        s.raw[2].collision > 0.0,
         "no collision observed: {:?}",
-        s.states[2]
+        s.raw[2]
     );
     assert!(s.guard_stopped);
     // The guarded stop leaves the lip above the commanded height.
-    assert!(s.states[2][4] > 0.02);
+    assert!(s.raw[2].lip[2] > 0.02);
     // A high pour does not collide.
     let (s, _) = episode(&cfg, 10, 0.5, 0.0, 0.14);
-    assert_eq!(s.states[2][2], 0.0);
+    assert_eq!(s.raw[2].collision, 0.0);
 }
 
 #[test]
 fn feature_dims_both_sets_and_random_receiver() {
-    for set in [FeatureSet::Compact, FeatureSet::Redundant] {
+    for set in FeatureSet::ALL {
         let cfg = SimConfig {
             feature_set: set,
             ..cfg100()

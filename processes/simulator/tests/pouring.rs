@@ -38,10 +38,10 @@ fn the_lip_stays_at_the_pouring_point_while_tipping() {
             s.lip_deviation
         );
         // x2 reports the lip where it was planned.
-        let x2 = &s.states[2];
+        let lip = s.raw[2].lip;
         assert!(
-            (x2[3] - x).abs() < 0.003 && (x2[4] - z).abs() < 0.003,
-            "{x2:?}"
+            (lip[0] - x).abs() < 0.003 && (lip[2] - z).abs() < 0.003,
+            "{lip:?}"
         );
     }
 }
@@ -120,8 +120,8 @@ fn x2_carries_what_the_flow_depends_on() {
         .map(|&a0| episode(&cfg, 1, a0, x, z))
         .collect();
     for s in &low {
-        let x2 = &s.states[2];
-        assert!((x2[3] - x).abs() < 0.003 && (x2[4] - z).abs() < 0.003);
+        let lip = s.raw[2].lip;
+        assert!((lip[0] - x).abs() < 0.003 && (lip[2] - z).abs() < 0.003);
     }
     let spread = centre_range(&low);
     assert!(
@@ -136,7 +136,7 @@ fn x2_carries_what_the_flow_depends_on() {
         shift > 0.008,
         "a0 = 1 moved the flow centre by {shift:.4} m only"
     );
-    assert!(high.states[2][5] - low[1].states[2][5] > 0.3);
+    assert!(high.raw[2].grasp_height - low[1].raw[2].grasp_height > 0.3);
 }
 
 #[test]

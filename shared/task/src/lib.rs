@@ -22,8 +22,21 @@
 //! the grasp height at its extremes: a grasp high enough that the front finger stands
 //! above the rim (a0 ≳ 0.8) puts the finger in the stream, which it pushes out by
 //! 1–2 cm; the lowest grasps land it about 5 mm closer. So
-//! the compact `x2` carries the grasp height too: (2, 3, 6, 4, 2) where the paper,
-//! whose gripper only detected collisions, had (2, 3, 5, 4, 2).
+//! the compact `x2` carries the grasp height too.
+//!
+//! **No collision in the compact `x2`.** The paper's `x2` has a collision magnitude;
+//! here it is how long the cup or the fingers touched the receiver during the guarded
+//! descent, which stops at the first touch: 0, 1 or 2 physics steps, so a flag of "the
+//! cup came down on the rim". What that touch does to the pour already shows in the
+//! state: the guard lifts the cup (the achieved `lip_z`), a push moves the receiver
+//! (`rcv_dx`, `rcv_dy`). As an input of the flow model it only adds a correlate (a cup
+//! whose lip is outside the rim does not touch it, so every miss comes with 0) that a
+//! learned model leans on; the planner then gets the touch's predicted ±1 step through
+//! that steep dependence, and predicts 0.27 ± 0.26 for a pouring point that poured 0.50
+//! thirty times. So the compact set is (2, 3, 5, 4, 2) — the paper's dimensions, with
+//! the grasp height in the collision's place — and `compact_collision`
+//! (2, 3, 6, 4, 2) keeps the collision for comparison. The observation still carries
+//! it (logs, the robot protocol).
 //!
 //! **Spill scaling.** The state `x4 = (a_pour, s)` carries the spill as
 //! `s = SPILL_SCALE · spilled_fraction` with [`SPILL_SCALE`] = 10, so the reward
@@ -109,7 +122,9 @@ pub enum TaskError {
         got: usize,
     },
     /// An unknown feature-set name.
-    #[error("unknown feature set {0:?} (expected \"compact\" or \"redundant\")")]
+    #[error(
+        "unknown feature set {0:?} (expected \"compact\", \"compact_collision\" or \"redundant\")"
+    )]
     UnknownFeatureSet(String),
     /// A bound pair that is not finite with lo < hi, or a grasp range outside [0, 1].
     #[error("bounds.{name} = [{lo}, {hi}]: {why}")]
@@ -179,22 +194,34 @@ impl SubProcess {
 
 /// Which state features describe the stage states.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum FeatureSet {
-    /// The paper's states, dimensions (2, 3, 6, 4, 2): x2 also carries the grasp height,
-    /// because a high grasp puts the front finger into the stream (see `x2` in the
-    /// module docs).
+    /// The paper's states, dimensions (2, 3, 5, 4, 2): x2 is the receiver displacement,
+    /// the lip position and the grasp height, which matters because a high grasp puts
+    /// the front finger into the stream (see the module docs, also for why x2 has no
+    /// collision magnitude).
     #[default]
     Compact,
+    /// The compact states with the collision magnitude in x2, as the paper has it:
+    /// (2, 3, 6, 4, 2).
+    CompactCollision,
     /// Receiver as four rim corners: (12, 13, 16, 4, 2).
     Redundant,
 }
 
 impl FeatureSet {
+    /// Every feature set.
+    pub const ALL: [FeatureSet; 3] = [
+        FeatureSet::Compact,
+        FeatureSet::CompactCollision,
+        FeatureSet::Redundant,
+    ];
+
     /// Dimension of each stage state `x0..x4`.
     pub fn dims(self) -> [usize; NUM_STATES] {
         match self {
-            FeatureSet::Compact => [2, 3, 6, 4, 2],
+            FeatureSet::Compact => [2, 3, 5, 4, 2],
+            FeatureSet::CompactCollision => [2, 3, 6, 4, 2],
             FeatureSet::Redundant => [12, 13, 16, 4, 2],
         }
     }
@@ -203,6 +230,7 @@ impl FeatureSet {
     pub fn name(self) -> &'static str {
         match self {
             FeatureSet::Compact => "compact",
+            FeatureSet::CompactCollision => "compact_collision",
             FeatureSet::Redundant => "redundant",
         }
     }
@@ -218,9 +246,12 @@ impl FeatureSet {
         let x3 = s(&["left_source", "flow_cx", "flow_cy", "flow_spread"]);
         let x4 = s(&["poured", "spill"]);
         Ok(match (self, stage) {
-            (FeatureSet::Compact, 0) => s(&["rcv_x", "rcv_y"]),
-            (FeatureSet::Compact, 1) => s(&["rcv_x", "rcv_y", "grasp_h"]),
-            (FeatureSet::Compact, 2) => {
+            (FeatureSet::Compact | FeatureSet::CompactCollision, 0) => s(&["rcv_x", "rcv_y"]),
+            (FeatureSet::Compact | FeatureSet::CompactCollision, 1) => {
+                s(&["rcv_x", "rcv_y", "grasp_h"])
+            }
+            (FeatureSet::Compact, 2) => s(&["rcv_dx", "rcv_dy", "lip_x", "lip_z", "grasp_h"]),
+            (FeatureSet::CompactCollision, 2) => {
                 s(&["rcv_dx", "rcv_dy", "collision", "lip_x", "lip_z", "grasp_h"])
             }
             (FeatureSet::Redundant, 0) => corners(),
@@ -252,6 +283,7 @@ impl FromStr for FeatureSet {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s.to_ascii_lowercase().as_str() {
             "compact" => Ok(FeatureSet::Compact),
+            "compact_collision" => Ok(FeatureSet::CompactCollision),
             "redundant" => Ok(FeatureSet::Redundant),
             _ => Err(TaskError::UnknownFeatureSet(s.to_string())),
         }
@@ -544,11 +576,20 @@ pub fn features(set: FeatureSet, stage: usize, o: &RawObservation) -> Result<Vec
     };
     let x4 = || vec![o.poured, SPILL_SCALE * o.spilled];
     let v = match (set, stage) {
-        (FeatureSet::Compact, 0) => vec![o.receiver_center[0], o.receiver_center[1]],
-        (FeatureSet::Compact, 1) => {
+        (FeatureSet::Compact | FeatureSet::CompactCollision, 0) => {
+            vec![o.receiver_center[0], o.receiver_center[1]]
+        }
+        (FeatureSet::Compact | FeatureSet::CompactCollision, 1) => {
             vec![o.receiver_center[0], o.receiver_center[1], o.grasp_height]
         }
         (FeatureSet::Compact, 2) => vec![
+            o.receiver_displacement[0],
+            o.receiver_displacement[1],
+            o.lip[0],
+            o.lip[2],
+            o.grasp_height,
+        ],
+        (FeatureSet::CompactCollision, 2) => vec![
             o.receiver_displacement[0],
             o.receiver_displacement[1],
             o.collision,
@@ -651,7 +692,7 @@ mod tests {
 
     #[test]
     fn dims_of_both_sets() {
-        for set in [FeatureSet::Compact, FeatureSet::Redundant] {
+        for set in FeatureSet::ALL {
             let o = sample_obs();
             for n in 0..NUM_STATES {
                 let x = features(set, n, &o).unwrap();
@@ -660,7 +701,8 @@ mod tests {
                 assert_eq!(set.feature_names(n).unwrap().len(), x.len());
             }
         }
-        assert_eq!(FeatureSet::Compact.dims(), [2, 3, 6, 4, 2]);
+        assert_eq!(FeatureSet::Compact.dims(), [2, 3, 5, 4, 2]);
+        assert_eq!(FeatureSet::CompactCollision.dims(), [2, 3, 6, 4, 2]);
         assert_eq!(FeatureSet::Redundant.dims(), [12, 13, 16, 4, 2]);
         assert!(features(FeatureSet::Compact, 5, &sample_obs()).is_err());
     }
@@ -677,7 +719,7 @@ mod tests {
 
     #[test]
     fn chain_spec_matches_dims() {
-        for set in [FeatureSet::Compact, FeatureSet::Redundant] {
+        for set in FeatureSet::ALL {
             let c = chain_spec(set, &ActionBounds::default());
             assert_eq!(c.stages.len(), NUM_SUBPROCESSES);
             for (i, s) in c.stages.iter().enumerate() {
