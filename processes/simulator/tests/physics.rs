@@ -185,7 +185,7 @@ fn low_pour_collides_with_receiver() {
 }
 
 #[test]
-fn feature_dims_both_sets_and_random_receiver() {
+fn feature_dims_every_set_and_random_receiver() {
     for set in FeatureSet::ALL {
         let cfg = SimConfig {
             feature_set: set,

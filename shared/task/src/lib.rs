@@ -691,7 +691,7 @@ mod tests {
     }
 
     #[test]
-    fn dims_of_both_sets() {
+    fn dims_of_every_set() {
         for set in FeatureSet::ALL {
             let o = sample_obs();
             for n in 0..NUM_STATES {
