@@ -118,6 +118,7 @@ pub fn run(
                     "lock-step wait timed out; planning with the models at hand"
                 );
             }
+            let waited = w.since.elapsed();
             let mut resp = core.answer(&req, late && !ready);
             resp.stats.wait_time_us = w.since.elapsed().as_micros() as u64;
             let kind = if resp.exploratory_stages != 0 {
@@ -131,6 +132,7 @@ pub fn run(
                 kind,
                 expected_return = format!("{:.4}", resp.expected_return),
                 plan_ms = format!("{:.1}", resp.stats.plan_time_us as f64 / 1e3),
+                waited_ms = format!("{:.1}", waited.as_secs_f64() * 1e3),
                 "plan"
             );
             if let Err(e) = w.plan.respond(&server, resp) {

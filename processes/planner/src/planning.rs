@@ -191,12 +191,16 @@ impl PlannerCore {
     }
 
     /// Lock-step: does the planner hold models trained on every sample the requester has
-    /// sent, and the summary of the requester's previous episode?
+    /// sent, and the summary of the requester's previous episode? Only the models the
+    /// plan uses count (stages from the request's on): a plan at stage n reads no model of
+    /// an earlier stage, so waiting for it would change nothing but the time (the
+    /// learner trains the grasp model while the move is planned).
     pub fn ready(&self, req: &PlanRequest) -> bool {
         if !self.lock_step(req) {
             return true;
         }
-        let models_ready = (0..self.spec.stages.len().min(MAX_STAGES))
+        let n = req.header.stage as usize;
+        let models_ready = (n..self.spec.stages.len().min(MAX_STAGES))
             .all(|k| self.version(k) >= req.samples_sent[k]);
         let e = req.header.episode;
         models_ready && (e == 0 || self.past.contains_key(&(e - 1)))
@@ -740,6 +744,70 @@ mod tests {
             let (g, x) = (resp.actions[0].as_slice()[0], resp.actions[1].as_slice()[0]);
             assert!(g > 0.9 && x > 0.08, "{method:?}: grasp {g}, pour_x {x}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn lock_step_waits_only_for_the_models_the_plan_uses() -> Result<()> {
+        let mut core = PlannerCore::new(PlannerConfig::default())?;
+        feed_linear_chain(&mut core)?;
+        let at = |stage: u32, sent: [u64; 4]| -> Result<PlanRequest> {
+            let mut req = PlanRequest {
+                header: Header::new(0, 0, 0, stage, 0.0),
+                flags: PLAN_FLAG_LOCK_STEP,
+                num_stages: 4,
+                seed: 3,
+                ..Default::default()
+            };
+            let state: &[f64] = if stage == 0 {
+                &[0.3, 0.1]
+            } else {
+                &[0.3, 0.1, 0.5]
+            };
+            req.state = tasklevel_msgs::StateVec::from_slice(state).context("fits")?;
+            req.samples_sent[..4].copy_from_slice(&sent);
+            Ok(req)
+        };
+        // Every model holds 30 samples; the grasp model is one behind what was sent.
+        assert!(core.ready(&at(1, [31, 30, 30, 30])?));
+        assert!(!core.ready(&at(0, [31, 30, 30, 30])?));
+        assert!(!core.ready(&at(1, [30, 31, 30, 30])?));
+        assert!(!core.ready(&at(1, [30, 30, 30, 31])?));
+        // The oracle: the plan at stage 1 is the same whatever grasp model is held.
+        let before = core.answer(&at(1, [31, 30, 30, 30])?, false);
+        let (din, dout) = (
+            core.spec.stages[0].input_dim + core.spec.stages[0].action_dim,
+            core.spec.stages[0].output_dim,
+        );
+        let mut other =
+            tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
+        let mut rng = StdRng::seed_from_u64(5);
+        for _ in 0..31 {
+            let x: Vec<f64> = (0..din).map(|_| rng.random_range(0.0..2.0)).collect();
+            let y: Vec<f64> = x.iter().map(|v| 0.5 * v - 0.1).collect();
+            tasklevel_models::OnlineModel::update(&mut other, &x, &y)?;
+        }
+        let header = ModelUpdate {
+            header: Header::new(0, 0, 0, 0, 0.0),
+            version: 31,
+            input_dim: din as u32,
+            output_dim: dout as u32,
+            ..Default::default()
+        };
+        assert!(core.accept_model(&header, &other.to_bytes()?)?);
+        assert!(core.ready(&at(0, [31, 30, 30, 30])?));
+        let after = core.answer(&at(1, [31, 30, 30, 30])?, false);
+        assert_eq!(before.flags & PLAN_RESP_EXPLORATORY, 0, "planned");
+        assert_eq!(before.actions, after.actions);
+        assert_eq!(before.expected_return, after.expected_return);
+        // ... while the plan at stage 0 reads it.
+        let mut unchanged = PlannerCore::new(PlannerConfig::default())?;
+        feed_linear_chain(&mut unchanged)?;
+        let req0 = at(0, [30, 30, 30, 30])?;
+        assert_ne!(
+            core.answer(&req0, false).expected_return,
+            unchanged.answer(&req0, false).expected_return
+        );
         Ok(())
     }
 

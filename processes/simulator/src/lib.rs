@@ -368,6 +368,7 @@ pub(crate) fn log_episode(k: u64, s: &EpisodeSummary) {
         spilled = format!("{:.3}", s.record.spilled),
         duration = format!("{:.2}", s.record.duration),
         wall = format!("{:.2}", s.record.wall_time),
+        physics = format!("{:.2}", s.physics_time),
         conserved = s.record.particles_conserved,
         stop = ?s.stop_reason,
         "episode"

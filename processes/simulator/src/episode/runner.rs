@@ -14,7 +14,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rapier3d::prelude::*;
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use tasklevel_episode::EpisodeRecord;
 use tasklevel_task::{
     ActionBounds, FlowStats, NUM_STATES, RawObservation, SubProcess, TaskError, features,
@@ -120,6 +120,7 @@ pub fn run_episode_io(
         guard_stopped: ep.guard_stopped,
         lip_deviation: ep.lip_deviation,
         spill_at_stop: ep.spill_at_stop,
+        physics_time: ep.physics_time.as_secs_f64(),
     };
     io.episode_end(&summary).map_err(SimError::Sink)?;
     Ok(summary)
@@ -157,6 +158,8 @@ struct Runner<'c> {
     tilt: f64,
     dt: f64,
     steps: u64,
+    /// Wall time spent in physics steps.
+    physics_time: Duration,
     // Flow tracking.
     track_flow: bool,
     flow: FlowMonitor,
@@ -187,6 +190,7 @@ impl<'c> Runner<'c> {
             stage_label: 0,
             tilt: 0.0,
             steps: 0,
+            physics_time: Duration::ZERO,
             track_flow: false,
             flow: FlowMonitor::new(n, FLOW_RATE_WINDOW),
             lip_correction: Vec3::ZERO,
@@ -204,7 +208,9 @@ impl<'c> Runner<'c> {
     }
 
     fn tick(&mut self) -> Result<(), SimError> {
+        let start = Instant::now();
         self.scene.step();
+        self.physics_time += start.elapsed();
         self.steps += 1;
         if self.track_collision {
             let imp = self.scene.receiver_contact_impulse();

@@ -29,13 +29,17 @@ pub struct EpisodeSummary {
     pub lip_deviation: f64,
     /// Fraction spilled (as flow control counts it) when flow control decided to stop.
     pub spill_at_stop: f64,
+    /// Wall time of the physics steps, s (the rest of `record.wall_time` is waiting
+    /// for plans, the bus and observing).
+    pub physics_time: f64,
 }
 
 impl EpisodeSummary {
-    /// Everything deterministic (wall time excluded), for comparisons.
+    /// Everything deterministic (wall times excluded), for comparisons.
     pub fn deterministic_eq(&self, o: &Self) -> bool {
         let mut a = self.clone();
         a.record.wall_time = o.record.wall_time;
+        a.physics_time = o.physics_time;
         a == *o
     }
 }
