@@ -191,7 +191,12 @@ fn axpy_avx512(x: AxpyArgs<'_>) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn axpy_avx2(x: AxpyArgs<'_>) {
-    axpy_gemm::<8, 4>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
+    // Eight 4-wide accumulators per tile; a short C (an output layer) takes more columns.
+    if x.0 < 8 {
+        axpy_gemm::<4, 8>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
+    } else {
+        axpy_gemm::<8, 4>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -268,12 +273,12 @@ fn axpy_rows<const MR: usize, const NR: usize>(
     i0
 }
 
+/// Columns `[q0, q0 + NR)` of C: rows in tiles of MR, the rows left over in tiles of 8,
+/// 4, 2 and 1 (as many side-by-side chains as the columns allow).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn axpy_scalar(
-    r0: usize,
+fn axpy_cols<const MR: usize, const NR: usize>(
     q0: usize,
-    q1: usize,
     m: usize,
     k: usize,
     a: &[f64],
@@ -284,18 +289,16 @@ fn axpy_scalar(
     beta: f64,
     c: &mut [f64],
 ) {
-    for q in q0..q1 {
-        for i in r0..m {
-            let mut s = 0.0;
-            for p in 0..k {
-                s = a[p * m + i].mul_add(b[p * rsb + q * csb], s);
-            }
-            store(&mut c[q * m + i], alpha, beta, s);
-        }
-    }
+    let r = axpy_rows::<MR, NR>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    let r = axpy_rows::<8, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    let r = axpy_rows::<4, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    let r = axpy_rows::<2, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    axpy_rows::<1, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
 }
 
-/// C (m × n) = α·A·B + β·C, A column-major `m × k`, B strided.
+/// C (m × n) = α·A·B + β·C, A column-major `m × k`, B strided. Every element of C is one
+/// sequential FMA chain over p = 0..k; the tiles only choose how many chains run side
+/// by side (FMA latency needs about eight), so the result does not depend on them.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn axpy_gemm<const MR: usize, const NR: usize>(
@@ -312,16 +315,21 @@ fn axpy_gemm<const MR: usize, const NR: usize>(
 ) {
     let mut q0 = 0;
     while q0 + NR <= n {
-        let r = axpy_rows::<MR, NR>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-        axpy_scalar(r, q0, q0 + NR, m, k, a, b, rsb, csb, alpha, beta, c);
+        axpy_cols::<MR, NR>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
         q0 += NR;
     }
-    // Leftover columns one at a time, with taller tiles (a matrix-vector product
-    // needs more independent accumulators).
-    for q in q0..n {
-        let r = axpy_rows::<MR, 1>(0, q, m, k, a, b, rsb, csb, alpha, beta, c);
-        let r = if r == 0 { 0 } else { r };
-        axpy_scalar(r, q, q + 1, m, k, a, b, rsb, csb, alpha, beta, c);
+    // Leftover columns with taller tiles: fewer columns need more rows side by side.
+    while q0 + 4 <= n {
+        axpy_cols::<8, 4>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+        q0 += 4;
+    }
+    while q0 + 2 <= n {
+        axpy_cols::<16, 2>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+        q0 += 2;
+    }
+    while q0 < n {
+        axpy_cols::<32, 1>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+        q0 += 1;
     }
 }
 
@@ -689,5 +697,55 @@ mod tests {
         gemm(2.0, &a, Op::N, &b, Op::N, 0.5, &mut c);
         let want2 = want * 2.0 + DMatrix::from_element(7, 4, 0.5);
         assert!((c - want2).abs().max() < 1e-14);
+    }
+    /// The oracle of the tiled kernels: each element is the sequential FMA chain over
+    /// the inner index, whatever tile it falls in (so results are bit-identical across
+    /// tilings and to the reference).
+    #[test]
+    fn every_tile_and_remainder_computes_the_sequential_fma_chain() {
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (3, 64, 11),
+            (5, 200, 32),
+            (7, 9, 17),
+            (8, 5, 4),
+            (13, 31, 3),
+            (64, 64, 37),
+            (71, 6, 2),
+            (200, 200, 1),
+        ] {
+            let a = DMatrix::from_fn(m, k, |i, j| ((i * 7 + j * 3) as f64 * 0.37).sin());
+            let b = DMatrix::from_fn(k, n, |i, j| ((i * 5 + j * 11) as f64 * 0.21).cos());
+            let bt = b.transpose();
+            for (y, ty) in [(&b, Op::N), (&bt, Op::T)] {
+                for (alpha, beta) in [(1.0, 0.0), (1.5, 2.0)] {
+                    let c0 = DMatrix::from_fn(m, n, |i, j| (i as f64 - j as f64) * 0.1);
+                    let mut c = c0.clone();
+                    gemm(alpha, &a, Op::N, y, ty, beta, &mut c);
+                    for i in 0..m {
+                        for q in 0..n {
+                            let mut acc = 0.0f64;
+                            for p in 0..k {
+                                acc = a[(i, p)].mul_add(b[(p, q)], acc);
+                            }
+                            let want = if beta == 0.0 {
+                                alpha * acc
+                            } else {
+                                alpha * acc + beta * c0[(i, q)]
+                            };
+                            if simd::level() != simd::Level::Base {
+                                assert_eq!(
+                                    c[(i, q)].to_bits(),
+                                    want.to_bits(),
+                                    "{m}x{k}x{n} {ty:?} at ({i}, {q})"
+                                );
+                            } else {
+                                assert!((c[(i, q)] - want).abs() < 1e-12 * k as f64);
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 }
