@@ -191,11 +191,12 @@ fn axpy_avx512(x: AxpyArgs<'_>) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn axpy_avx2(x: AxpyArgs<'_>) {
-    // Eight 4-wide accumulators per tile; a short C (an output layer) takes more columns.
+    // A short C (an output layer) takes eight columns of 4-row tiles; a tall one twelve
+    // accumulators of explicit registers (auto-vectorised tiles spill beyond eight).
     if x.0 < 8 {
         axpy_gemm::<4, 8>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
     } else {
-        axpy_gemm::<8, 4>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
+        avx2::axpy(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
     }
 }
 
@@ -340,6 +341,109 @@ pub fn matmul(a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op) -> DMatrix<f64
     let mut c = DMatrix::zeros(m, n);
     gemm(1.0, a, ta, b, tb, 0.0, &mut c);
     c
+}
+
+/// AVX2 kernel of the tall products with explicit vector registers: 8 × 6 tiles, twelve
+/// accumulators (FMA latency times throughput wants about ten in flight).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{axpy_cols, axpy_rows, store};
+    use std::arch::x86_64::*;
+
+    /// Columns of C in a tile, and rows (4-wide vectors) of it.
+    const NR: usize = 6;
+    const MV: usize = 2;
+
+    /// One 8 × 6 tile of C = A·B at rows `i0..i0 + 8`, columns `q0..q0 + 6`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn tile(
+        i0: usize,
+        q0: usize,
+        m: usize,
+        k: usize,
+        a: &[f64],
+        b: &[f64],
+        rsb: usize,
+        csb: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        // Bounds of everything the loop reads, checked once.
+        assert!(k >= 1 && (k - 1) * m + i0 + 4 * MV <= a.len());
+        assert!((k - 1) * rsb + (q0 + NR - 1) * csb < b.len());
+        let mut acc = [[_mm256_setzero_pd(); MV]; NR];
+        let (ap, bp) = (a.as_ptr(), b.as_ptr());
+        for p in 0..k {
+            // SAFETY: p·m + i0 + 4·MV ≤ a.len() and p·rsb + (q0 + j)·csb < b.len() for all
+            // p < k, j < NR, by the asserts above.
+            unsafe {
+                let col = ap.add(p * m + i0);
+                let av = [_mm256_loadu_pd(col), _mm256_loadu_pd(col.add(4))];
+                for (j, accj) in acc.iter_mut().enumerate() {
+                    let bj = _mm256_set1_pd(*bp.add(p * rsb + (q0 + j) * csb));
+                    for v in 0..MV {
+                        accj[v] = _mm256_fmadd_pd(av[v], bj, accj[v]);
+                    }
+                }
+            }
+        }
+        for (j, accj) in acc.iter().enumerate() {
+            for (v, x) in accj.iter().enumerate() {
+                let mut lanes = [0.0f64; 4];
+                // SAFETY: `lanes` holds exactly 4 elements.
+                unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), *x) };
+                let off = (q0 + j) * m + i0 + 4 * v;
+                for (dst, &l) in c[off..off + 4].iter_mut().zip(&lanes) {
+                    store(dst, alpha, beta, l);
+                }
+            }
+        }
+    }
+
+    /// C (m × n, m ≥ 8) = α·A·B + β·C: 8 × 6 tiles, the rows and columns left over in
+    /// the generic tiles. Every element is the same sequential FMA chain as there.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn axpy(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f64],
+        b: &[f64],
+        rsb: usize,
+        csb: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        let mut q0 = 0;
+        while q0 + NR <= n {
+            let mut i0 = 0;
+            while i0 + 4 * MV <= m {
+                tile(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                i0 += 4 * MV;
+            }
+            let r = axpy_rows::<4, NR>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            let r = axpy_rows::<2, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            axpy_rows::<1, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += NR;
+        }
+        while q0 + 4 <= n {
+            axpy_cols::<8, 4>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += 4;
+        }
+        while q0 + 2 <= n {
+            axpy_cols::<16, 2>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += 2;
+        }
+        while q0 < n {
+            axpy_cols::<32, 1>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            q0 += 1;
+        }
+    }
 }
 
 /// AVX-512 kernels with explicit vector registers (auto-vectorisation of the generic
@@ -710,6 +814,8 @@ mod tests {
             (7, 9, 17),
             (8, 5, 4),
             (13, 31, 3),
+            (12, 3, 10),
+            (19, 7, 13),
             (64, 64, 37),
             (71, 6, 2),
             (200, 200, 1),
