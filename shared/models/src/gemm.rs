@@ -191,13 +191,7 @@ fn axpy_avx512(x: AxpyArgs<'_>) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn axpy_avx2(x: AxpyArgs<'_>) {
-    // A short C (an output layer) takes eight columns of 4-row tiles; a tall one twelve
-    // accumulators of explicit registers (auto-vectorised tiles spill beyond eight).
-    if x.0 < 8 {
-        axpy_gemm::<4, 8>(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
-    } else {
-        avx2::axpy(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
-    }
+    avx2::axpy(x.0, x.1, x.2, x.3, x.4, x.5, x.6, x.7, x.8, x.9)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -292,17 +286,37 @@ fn axpy_cols<const MR: usize, const NR: usize>(
 ) {
     let r = axpy_rows::<MR, NR>(0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
     let r = axpy_rows::<8, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-    let r = axpy_rows::<4, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    short_cols::<NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+}
+
+/// Rows `[r0, m)` (fewer than 8) of columns `[q0, q0 + NR)` in tiles of 4, 2 and 1 rows.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn short_cols<const NR: usize>(
+    r0: usize,
+    q0: usize,
+    m: usize,
+    k: usize,
+    a: &[f64],
+    b: &[f64],
+    rsb: usize,
+    csb: usize,
+    alpha: f64,
+    beta: f64,
+    c: &mut [f64],
+) {
+    let r = axpy_rows::<4, NR>(r0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
     let r = axpy_rows::<2, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
     axpy_rows::<1, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
 }
 
-/// C (m × n) = α·A·B + β·C, A column-major `m × k`, B strided. Every element of C is one
-/// sequential FMA chain over p = 0..k; the tiles only choose how many chains run side
-/// by side (FMA latency needs about eight), so the result does not depend on them.
+/// Rows `[r0, m)` (fewer than 8: a short C such as an output layer's, or the rows a
+/// tall kernel leaves) of every column: 8-column blocks, then 4, 2 and 1, so that even
+/// one row runs eight chains side by side.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn axpy_gemm<const MR: usize, const NR: usize>(
+fn short_rows(
+    r0: usize,
     m: usize,
     k: usize,
     n: usize,
@@ -315,22 +329,20 @@ fn axpy_gemm<const MR: usize, const NR: usize>(
     c: &mut [f64],
 ) {
     let mut q0 = 0;
-    while q0 + NR <= n {
-        axpy_cols::<MR, NR>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
-        q0 += NR;
+    while q0 + 8 <= n {
+        short_cols::<8>(r0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+        q0 += 8;
     }
-    // Leftover columns with taller tiles: fewer columns need more rows side by side.
-    while q0 + 4 <= n {
-        axpy_cols::<8, 4>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    if q0 + 4 <= n {
+        short_cols::<4>(r0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
         q0 += 4;
     }
-    while q0 + 2 <= n {
-        axpy_cols::<16, 2>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+    if q0 + 2 <= n {
+        short_cols::<2>(r0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
         q0 += 2;
     }
-    while q0 < n {
-        axpy_cols::<32, 1>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
-        q0 += 1;
+    if q0 < n {
+        short_cols::<1>(r0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
     }
 }
 
@@ -343,11 +355,89 @@ pub fn matmul(a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op) -> DMatrix<f64
     c
 }
 
+/// A matrix kept for products `A·B` with A fixed (a layer's weights while they are
+/// used for predictions): beside the matrix, its rows in 8-row panels, each panel one
+/// contiguous `k × 8` run (rows padded with zeros to a multiple of 8). A panel then
+/// streams from memory in order: the planner's narrow batches meet each weight matrix
+/// cold, and read strided by columns a 200 × 200 one left the prefetcher behind; a
+/// short A (an output layer's 2-5 rows) fills whole vector registers.
+#[derive(Debug, Clone, Default)]
+pub struct PackedMatrix {
+    matrix: DMatrix<f64>,
+    /// Empty unless the products run on the AVX2 kernels (else they take [`gemm`]).
+    panels: Vec<f64>,
+}
+
+impl PackedMatrix {
+    /// Packs `a` (kept as well).
+    pub fn new(a: DMatrix<f64>) -> Self {
+        let (m, k) = a.shape();
+        // AVX-512 machines keep their own kernel (its stores round α·acc + β·c once).
+        let panels = if simd::level() != simd::Level::Avx2 {
+            Vec::new()
+        } else {
+            let mut v = vec![0.0; m.div_ceil(8) * 8 * k];
+            for (p, col) in a.column_iter().enumerate() {
+                for (i, &x) in col.iter().enumerate() {
+                    v[((i / 8) * k + p) * 8 + i % 8] = x;
+                }
+            }
+            v
+        };
+        Self { matrix: a, panels }
+    }
+
+    /// The matrix.
+    pub fn matrix(&self) -> &DMatrix<f64> {
+        &self.matrix
+    }
+}
+
+/// C ← α·A·B + β·C for a packed A: the same results as [`gemm`] with `Op::N, Op::N`
+/// (every element the same sequential FMA chain), read from the panels.
+pub fn gemm_packed(
+    alpha: f64,
+    a: &PackedMatrix,
+    b: &DMatrix<f64>,
+    beta: f64,
+    c: &mut DMatrix<f64>,
+) {
+    let (m, k) = a.matrix.shape();
+    let n = b.ncols();
+    let small = (m as u64) * (n as u64) * (k as u64) <= 64 * 1024 * 1024;
+    if a.panels.is_empty() || !small || m == 0 || n == 0 || k == 0 {
+        gemm(alpha, &a.matrix, Op::N, b, Op::N, beta, c);
+        return;
+    }
+    assert_eq!(b.nrows(), k, "gemm_packed: inner dimensions differ");
+    assert_eq!(c.shape(), (m, n), "gemm_packed: output shape");
+    // SAFETY: panels exist only where AVX2 and FMA were detected.
+    unsafe {
+        avx2::axpy_packed(
+            m,
+            k,
+            n,
+            &a.panels,
+            b.as_slice(),
+            alpha,
+            beta,
+            c.as_mut_slice(),
+        )
+    }
+}
+
+/// A·B for a packed A into a new matrix.
+pub fn matmul_packed(a: &PackedMatrix, b: &DMatrix<f64>) -> DMatrix<f64> {
+    let mut c = DMatrix::zeros(a.matrix.nrows(), b.ncols());
+    gemm_packed(1.0, a, b, 0.0, &mut c);
+    c
+}
+
 /// AVX2 kernel of the tall products with explicit vector registers: 8 × 6 tiles, twelve
 /// accumulators (FMA latency times throughput wants about ten in flight).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{axpy_cols, axpy_rows, store};
+    use super::{axpy_cols, axpy_tile, short_rows, store};
     use std::arch::x86_64::*;
 
     /// Columns of C in a tile, and rows (4-wide vectors) of it.
@@ -403,8 +493,13 @@ mod avx2 {
         }
     }
 
-    /// C (m × n, m ≥ 8) = α·A·B + β·C: 8 × 6 tiles, the rows and columns left over in
-    /// the generic tiles. Every element is the same sequential FMA chain as there.
+    /// C (m × n) = α·A·B + β·C. Every element is one sequential FMA chain over the
+    /// inner index, whatever tile computes it.
+    ///
+    /// Row tiles outside, column tiles inside: an 8-row panel of A (8·k values) stays in
+    /// L1 while it meets every column, so A is read from memory once. The planner's
+    /// batches are narrow (16 starts): with the column tiles outside, each 200 × 200
+    /// weight matrix came from L3 once per six columns.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) fn axpy(
@@ -419,29 +514,142 @@ mod avx2 {
         beta: f64,
         c: &mut [f64],
     ) {
-        let mut q0 = 0;
-        while q0 + NR <= n {
+        if n < 4 {
+            // One or two columns (a matrix-vector product): A is read once per column
+            // pair anyway; tall tiles give the chains.
+            let mut q0 = 0;
+            if q0 + 2 <= n {
+                axpy_cols::<16, 2>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                q0 += 2;
+            }
+            if q0 < n {
+                axpy_cols::<32, 1>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
+            }
+            return;
+        }
+        // Column blocks whose B part (k × block) stays in L2 (128 KiB) across the row
+        // tiles; A is read once per block.
+        let block = ((16 * 1024 / k.max(1)) / NR * NR).max(NR);
+        let mut qa = 0;
+        while qa < n {
+            let qb = (qa + block).min(n);
             let mut i0 = 0;
             while i0 + 4 * MV <= m {
-                tile(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                let mut q0 = qa;
+                while q0 + NR <= qb {
+                    tile(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                    q0 += NR;
+                }
+                if q0 + 4 <= qb {
+                    axpy_tile::<8, 4>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                    q0 += 4;
+                }
+                if q0 + 2 <= qb {
+                    axpy_tile::<8, 2>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                    q0 += 2;
+                }
+                if q0 < qb {
+                    axpy_tile::<8, 1>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
+                }
                 i0 += 4 * MV;
             }
-            let r = axpy_rows::<4, NR>(i0, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            let r = axpy_rows::<2, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            axpy_rows::<1, NR>(r, q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            q0 += NR;
+            qa = qb;
         }
-        while q0 + 4 <= n {
-            axpy_cols::<8, 4>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            q0 += 4;
+        let i0 = m - m % (4 * MV);
+        if i0 < m {
+            short_rows(i0, m, k, n, a, b, rsb, csb, alpha, beta, c);
         }
-        while q0 + 2 <= n {
-            axpy_cols::<16, 2>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            q0 += 2;
+    }
+
+    /// One tile of 8 (padded) rows × PNR columns of C from a packed panel; stores the
+    /// first `rows` rows of it at row `i0` of C.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn packed_tile<const PNR: usize>(
+        panel: &[f64],
+        k: usize,
+        b: &[f64],
+        q0: usize,
+        i0: usize,
+        rows: usize,
+        m: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        assert!(k >= 1 && panel.len() >= 8 * k && (q0 + PNR) * k <= b.len());
+        let mut acc = [[_mm256_setzero_pd(); 2]; PNR];
+        let (ap, bp) = (panel.as_ptr(), b.as_ptr());
+        for p in 0..k {
+            // SAFETY: 8·p + 8 ≤ panel.len() and p + (q0 + j)·k < b.len() for all p < k,
+            // j < PNR, by the assert above.
+            unsafe {
+                let a0 = _mm256_loadu_pd(ap.add(8 * p));
+                let a1 = _mm256_loadu_pd(ap.add(8 * p + 4));
+                for (j, accj) in acc.iter_mut().enumerate() {
+                    let bj = _mm256_set1_pd(*bp.add(p + (q0 + j) * k));
+                    accj[0] = _mm256_fmadd_pd(a0, bj, accj[0]);
+                    accj[1] = _mm256_fmadd_pd(a1, bj, accj[1]);
+                }
+            }
         }
-        while q0 < n {
-            axpy_cols::<32, 1>(q0, m, k, a, b, rsb, csb, alpha, beta, c);
-            q0 += 1;
+        for (j, accj) in acc.iter().enumerate() {
+            let mut lanes = [0.0f64; 8];
+            // SAFETY: `lanes` holds exactly 8 elements.
+            unsafe {
+                _mm256_storeu_pd(lanes.as_mut_ptr(), accj[0]);
+                _mm256_storeu_pd(lanes.as_mut_ptr().add(4), accj[1]);
+            }
+            let off = (q0 + j) * m + i0;
+            for (dst, &l) in c[off..off + rows].iter_mut().zip(&lanes) {
+                store(dst, alpha, beta, l);
+            }
+        }
+    }
+
+    /// C (m × n) = α·A·B + β·C from A's 8-row panels (see `PackedMatrix`), B plain
+    /// column-major `k × n`: column blocks that stay in L2, each panel against every
+    /// column of the block.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn axpy_packed(
+        m: usize,
+        k: usize,
+        n: usize,
+        panels: &[f64],
+        b: &[f64],
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        let np = m.div_ceil(8);
+        assert!(panels.len() == np * 8 * k && b.len() >= k * n && c.len() >= m * n);
+        let block = ((16 * 1024 / k) / NR * NR).max(NR);
+        let mut qa = 0;
+        while qa < n {
+            let qb = (qa + block).min(n);
+            for r in 0..np {
+                let panel = &panels[r * 8 * k..(r + 1) * 8 * k];
+                let (i0, rows) = (8 * r, (m - 8 * r).min(8));
+                let mut q0 = qa;
+                while q0 + NR <= qb {
+                    packed_tile::<NR>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                    q0 += NR;
+                }
+                if q0 + 4 <= qb {
+                    packed_tile::<4>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                    q0 += 4;
+                }
+                if q0 + 2 <= qb {
+                    packed_tile::<2>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                    q0 += 2;
+                }
+                if q0 < qb {
+                    packed_tile::<1>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                }
+            }
+            qa = qb;
         }
     }
 }
@@ -852,6 +1060,37 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+    #[test]
+    fn packed_products_equal_the_plain_ones_bit_for_bit() {
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (3, 64, 11),
+            (5, 200, 16),
+            (8, 7, 6),
+            (13, 31, 3),
+            (19, 7, 13),
+            (64, 64, 37),
+            (200, 200, 16),
+            (200, 5, 2050),
+        ] {
+            let a = DMatrix::from_fn(m, k, |i, j| ((i * 7 + j * 3) as f64 * 0.37).sin());
+            let b = DMatrix::from_fn(k, n, |i, j| ((i * 5 + j * 11) as f64 * 0.21).cos());
+            let packed = PackedMatrix::new(a.clone());
+            assert_eq!(packed.matrix(), &a);
+            for (alpha, beta) in [(1.0, 0.0), (1.0, 1.0), (-0.5, 2.0)] {
+                let c0 = DMatrix::from_fn(m, n, |i, j| (i as f64 - j as f64) * 0.1);
+                let (mut want, mut got) = (c0.clone(), c0.clone());
+                gemm(alpha, &a, Op::N, &b, Op::N, beta, &mut want);
+                gemm_packed(alpha, &packed, &b, beta, &mut got);
+                let same = want
+                    .iter()
+                    .zip(got.iter())
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(same, "{m}x{k}x{n} alpha {alpha} beta {beta}");
+            }
+            assert_eq!(matmul_packed(&packed, &b), matmul(&a, Op::N, &b, Op::N));
         }
     }
 }

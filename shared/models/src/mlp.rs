@@ -3,7 +3,7 @@
 //! with the original's stopping rule, Gaussian moment propagation (ARCHITECTURE.md, “Stochastic network”) with a
 //! tape, and the vector-Jacobian product of the propagated mean.
 
-use crate::gemm::{Op, gemm, matmul};
+use crate::gemm::{Op, PackedMatrix, gemm, gemm_packed, matmul, matmul_packed};
 use crate::propagation::InputAdjoint;
 use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
 use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
@@ -48,18 +48,24 @@ pub struct Mlp {
     sizes: Vec<usize>,
     w: Vec<DMatrix<f64>>,
     b: Vec<Vec<f64>>,
-    /// W∘W per layer (variance propagation); rebuilt by [`Mlp::refresh`].
+    /// The caches below are rebuilt by [`Mlp::refresh`]; predictions read them, training
+    /// reads `w` itself (the caches are stale while the weights move).
+    ///
+    /// W packed for the forward products.
     #[serde(skip)]
-    w2: Vec<DMatrix<f64>>,
+    wp: Vec<PackedMatrix>,
+    /// W∘W per layer (variance propagation).
+    #[serde(skip)]
+    w2: Vec<PackedMatrix>,
     /// Rows W_L[j,·]∘W_L[k,·] for j ≤ k (output covariance as one product).
     #[serde(skip)]
-    out_pairs: DMatrix<f64>,
+    out_pairs: PackedMatrix,
     /// Transposes of W and W∘W: the VJP's products then take the fast plain-product
     /// kernel instead of the dot-product one.
     #[serde(skip)]
-    wt: Vec<DMatrix<f64>>,
+    wt: Vec<PackedMatrix>,
     #[serde(skip)]
-    w2t: Vec<DMatrix<f64>>,
+    w2t: Vec<PackedMatrix>,
 }
 
 /// How the variance path enters the gradient.
@@ -165,8 +171,9 @@ impl Mlp {
             sizes: sizes.to_vec(),
             w,
             b,
+            wp: Vec::new(),
             w2: Vec::new(),
-            out_pairs: DMatrix::zeros(0, 0),
+            out_pairs: PackedMatrix::default(),
             wt: Vec::new(),
             w2t: Vec::new(),
         };
@@ -220,9 +227,18 @@ impl Mlp {
 
     /// Rebuilds the derived caches after the weights changed or after decoding.
     pub fn refresh(&mut self) {
-        self.w2 = self.w.iter().map(|w| w.map(|x| x * x)).collect();
-        self.wt = self.w.iter().map(|w| w.transpose()).collect();
-        self.w2t = self.w2.iter().map(|w| w.transpose()).collect();
+        let w2: Vec<DMatrix<f64>> = self.w.iter().map(|w| w.map(|x| x * x)).collect();
+        self.wp = self.w.iter().cloned().map(PackedMatrix::new).collect();
+        self.wt = self
+            .w
+            .iter()
+            .map(|w| PackedMatrix::new(w.transpose()))
+            .collect();
+        self.w2t = w2
+            .iter()
+            .map(|w| PackedMatrix::new(w.transpose()))
+            .collect();
+        self.w2 = w2.into_iter().map(PackedMatrix::new).collect();
         let wl = &self.w[self.w.len() - 1];
         let (out, h) = wl.shape();
         let npairs = out * (out + 1) / 2;
@@ -236,7 +252,7 @@ impl Mlp {
                 r += 1;
             }
         }
-        self.out_pairs = p;
+        self.out_pairs = PackedMatrix::new(p);
     }
 
     /// Checks shapes and finiteness (used after decoding).
@@ -270,12 +286,23 @@ impl Mlp {
         gemm(1.0, &self.w[l], Op::N, x, Op::N, 1.0, out);
     }
 
+    /// [`affine_into`](Self::affine_into) from the packed weights (predictions only;
+    /// the same results).
+    fn packed_affine_into(&self, l: usize, x: &DMatrix<f64>, out: &mut DMatrix<f64>) {
+        let n = x.ncols();
+        resize(out, self.sizes[l + 1], n);
+        for mut col in out.column_iter_mut() {
+            col.copy_from_slice(&self.b[l]);
+        }
+        gemm_packed(1.0, &self.wp[l], x, 1.0, out);
+    }
+
     /// Deterministic forward pass of a batch (`in × n` → `out × n`).
     pub fn forward(&self, x: &DMatrix<f64>) -> DMatrix<f64> {
         let mut h = x.clone();
         let mut z = DMatrix::zeros(0, 0);
         for l in 0..self.w.len() {
-            self.affine_into(l, &h, &mut z);
+            self.packed_affine_into(l, &h, &mut z);
             if l + 1 < self.w.len() {
                 z.apply(|v| *v = v.max(0.0));
             }
@@ -560,10 +587,10 @@ impl Mlp {
         let nl = self.w.len();
         let n = mu.ncols();
         let mut m = DMatrix::zeros(0, 0);
-        self.affine_into(0, mu, &mut m);
+        self.packed_affine_into(0, mu, &mut m);
         let mut v: Option<DMatrix<f64>> = match cov {
             BatchCov::Zero => None,
-            BatchCov::Diagonal(vd) => Some(matmul(&self.w2[0], Op::N, vd, Op::N)),
+            BatchCov::Diagonal(vd) => Some(matmul_packed(&self.w2[0], vd)),
             BatchCov::Full(list) => {
                 let w = &self.w[0];
                 let mut v = DMatrix::zeros(w.nrows(), n);
@@ -648,13 +675,13 @@ impl Mlp {
                         layers.push(d);
                     }
                     if l + 1 < nl - 1 {
-                        v = Some(matmul(&self.w2[l + 1], Op::N, &u, Op::N));
+                        v = Some(matmul_packed(&self.w2[l + 1], &u));
                     } else {
                         last_var = Some(u);
                     }
                 }
             }
-            self.affine_into(l + 1, &a, &mut m);
+            self.packed_affine_into(l + 1, &a, &mut m);
         }
         Propagated {
             mean: m,
@@ -672,7 +699,7 @@ impl Mlp {
     /// variances `u` (`h × n`).
     pub fn output_covs(&self, u: &DMatrix<f64>) -> Vec<DMatrix<f64>> {
         let out = self.output_dim();
-        let pairs = matmul(&self.out_pairs, Op::N, u, Op::N);
+        let pairs = matmul_packed(&self.out_pairs, u);
         (0..u.ncols())
             .map(|i| {
                 let mut c = DMatrix::zeros(out, out);
@@ -709,19 +736,19 @@ impl Mlp {
                 }
             }
         }
-        matmul(&self.out_pairs, Op::T, &gp, Op::N)
+        matmul(self.out_pairs.matrix(), Op::T, &gp, Op::N)
     }
 
     /// W_l·X + b_l for a batch.
     pub(crate) fn affine(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
         let mut out = DMatrix::zeros(0, 0);
-        self.affine_into(l, x, &mut out);
+        self.packed_affine_into(l, x, &mut out);
         out
     }
 
     /// (W_l∘W_l)·X: how independent variances of layer l's inputs add up.
     pub(crate) fn var_product(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
-        matmul(&self.w2[l], Op::N, x, Op::N)
+        matmul_packed(&self.w2[l], x)
     }
 
     /// W_lᵀ·X. Wide batches: a plain product on the cached transpose (fastest kernel);
@@ -731,16 +758,16 @@ impl Mlp {
         if x.ncols() <= 2 {
             matmul(&self.w[l], Op::T, x, Op::N)
         } else {
-            matmul(&self.wt[l], Op::N, x, Op::N)
+            matmul_packed(&self.wt[l], x)
         }
     }
 
     /// (W_l∘W_l)ᵀ·X, as [`transpose_product`](Self::transpose_product).
     pub(crate) fn var_transpose_product(&self, l: usize, x: &DMatrix<f64>) -> DMatrix<f64> {
         if x.ncols() <= 2 {
-            matmul(&self.w2[l], Op::T, x, Op::N)
+            matmul(self.w2[l].matrix(), Op::T, x, Op::N)
         } else {
-            matmul(&self.w2t[l], Op::N, x, Op::N)
+            matmul_packed(&self.w2t[l], x)
         }
     }
 
