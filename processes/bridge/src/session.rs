@@ -29,25 +29,6 @@ pub struct RunSettings {
     pub episodes: u64,
 }
 
-/// The raw fields the features of `stage` read.
-pub fn needed_raw_fields(set: FeatureSet, stage: usize) -> &'static [&'static str] {
-    match (set, stage) {
-        (FeatureSet::Compact | FeatureSet::CompactCollision, 0) => &["receiver_center"],
-        (FeatureSet::Compact | FeatureSet::CompactCollision, 1) => {
-            &["receiver_center", "grasp_height"]
-        }
-        (FeatureSet::Compact, 2) => &["receiver_displacement", "lip", "grasp_height"],
-        (FeatureSet::CompactCollision, 2) => {
-            &["receiver_displacement", "collision", "lip", "grasp_height"]
-        }
-        (FeatureSet::Redundant, 0) => &["receiver_corners"],
-        (FeatureSet::Redundant, 1) => &["receiver_corners", "grasp_height"],
-        (FeatureSet::Redundant, 2) => &["receiver_corners", "grasp_height", "lip"],
-        (_, 3) => &["flow"],
-        _ => &["poured", "spilled"],
-    }
-}
-
 /// An episode between its x0 and its end.
 #[derive(Debug)]
 struct Episode {
@@ -413,10 +394,10 @@ impl Session {
                         provided.push(f);
                     }
                 }
-                if let Some(missing) = needed_raw_fields(set, stage)
-                    .iter()
-                    .find(|f| !provided.contains(f))
-                {
+                let needed = set
+                    .raw_fields(stage)
+                    .map_err(|e| Refusal::field(ErrorCode::Order, "stage", e.to_string()))?;
+                if let Some(missing) = needed.iter().find(|f| !provided.contains(f)) {
                     return Err(Refusal::field(
                         ErrorCode::Missing,
                         format!("raw.{missing}"),

@@ -237,38 +237,129 @@ impl FeatureSet {
 
     /// Names of the components of stage state `stage`.
     pub fn feature_names(self, stage: usize) -> Result<Vec<String>, TaskError> {
-        let corners = || {
-            (0..4)
-                .flat_map(|i| ["x", "y", "z"].map(|c| format!("corner{i}_{c}")))
-                .collect::<Vec<_>>()
-        };
-        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
-        let x3 = s(&["left_source", "flow_cx", "flow_cy", "flow_spread"]);
-        let x4 = s(&["poured", "spill"]);
+        Ok(self.layout(stage)?.into_iter().map(Feature::name).collect())
+    }
+
+    /// The raw observation fields (as [`RawObservation`] and the robot protocol name
+    /// them) that the features of stage `stage` read, in the order they first appear.
+    pub fn raw_fields(self, stage: usize) -> Result<Vec<&'static str>, TaskError> {
+        let mut v: Vec<&'static str> = Vec::new();
+        for f in self.layout(stage)? {
+            if !v.contains(&f.raw_field()) {
+                v.push(f.raw_field());
+            }
+        }
+        Ok(v)
+    }
+
+    /// The components of stage state `stage`, in order: the one table that
+    /// [`features`], [`feature_names`](Self::feature_names) and
+    /// [`raw_fields`](Self::raw_fields) read.
+    fn layout(self, stage: usize) -> Result<Vec<Feature>, TaskError> {
+        use Feature::*;
+        let corners = (0..4).flat_map(|i| (0..3).map(move |c| Corner(i, c)));
+        let compact = matches!(self, FeatureSet::Compact | FeatureSet::CompactCollision);
         Ok(match (self, stage) {
-            (FeatureSet::Compact | FeatureSet::CompactCollision, 0) => s(&["rcv_x", "rcv_y"]),
-            (FeatureSet::Compact | FeatureSet::CompactCollision, 1) => {
-                s(&["rcv_x", "rcv_y", "grasp_h"])
+            (_, 0) if compact => vec![ReceiverCenter(0), ReceiverCenter(1)],
+            (_, 1) if compact => vec![ReceiverCenter(0), ReceiverCenter(1), GraspHeight],
+            (FeatureSet::Compact, 2) => {
+                vec![
+                    Displacement(0),
+                    Displacement(1),
+                    Lip(0),
+                    Lip(2),
+                    GraspHeight,
+                ]
             }
-            (FeatureSet::Compact, 2) => s(&["rcv_dx", "rcv_dy", "lip_x", "lip_z", "grasp_h"]),
-            (FeatureSet::CompactCollision, 2) => {
-                s(&["rcv_dx", "rcv_dy", "collision", "lip_x", "lip_z", "grasp_h"])
-            }
-            (FeatureSet::Redundant, 0) => corners(),
-            (FeatureSet::Redundant, 1) => {
-                let mut v = corners();
-                v.push("grasp_h".into());
-                v
-            }
-            (FeatureSet::Redundant, 2) => {
-                let mut v = corners();
-                v.extend(s(&["grasp_h", "lip_x", "lip_y", "lip_z"]));
-                v
-            }
-            (_, 3) => x3,
-            (_, 4) => x4,
+            (FeatureSet::CompactCollision, 2) => vec![
+                Displacement(0),
+                Displacement(1),
+                Collision,
+                Lip(0),
+                Lip(2),
+                GraspHeight,
+            ],
+            (FeatureSet::Redundant, 0) => corners.collect(),
+            (FeatureSet::Redundant, 1) => corners.chain([GraspHeight]).collect(),
+            (FeatureSet::Redundant, 2) => corners
+                .chain([GraspHeight, Lip(0), Lip(1), Lip(2)])
+                .collect(),
+            (_, 3) => vec![LeftSource, FlowCenter(0), FlowCenter(1), FlowSpread],
+            (_, 4) => vec![Poured, Spill],
             (_, n) => return Err(TaskError::StageOutOfRange(n)),
         })
+    }
+}
+
+/// One component of a stage state: the raw observation value it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Feature {
+    /// Receiver rim centre, x (0) or y (1).
+    ReceiverCenter(usize),
+    /// Rim corner `i`, coordinate `c` (x, y, z).
+    Corner(usize, usize),
+    GraspHeight,
+    /// Receiver displacement, x (0) or y (1).
+    Displacement(usize),
+    Collision,
+    /// Lip coordinate (x, y, z).
+    Lip(usize),
+    LeftSource,
+    /// Flow centre, x (0) or y (1).
+    FlowCenter(usize),
+    FlowSpread,
+    Poured,
+    /// The spilled fraction times [`SPILL_SCALE`].
+    Spill,
+}
+
+impl Feature {
+    const AXES: [&'static str; 3] = ["x", "y", "z"];
+
+    fn name(self) -> String {
+        match self {
+            Feature::ReceiverCenter(c) => format!("rcv_{}", Self::AXES[c]),
+            Feature::Corner(i, c) => format!("corner{i}_{}", Self::AXES[c]),
+            Feature::GraspHeight => "grasp_h".into(),
+            Feature::Displacement(c) => format!("rcv_d{}", Self::AXES[c]),
+            Feature::Collision => "collision".into(),
+            Feature::Lip(c) => format!("lip_{}", Self::AXES[c]),
+            Feature::LeftSource => "left_source".into(),
+            Feature::FlowCenter(c) => format!("flow_c{}", Self::AXES[c]),
+            Feature::FlowSpread => "flow_spread".into(),
+            Feature::Poured => "poured".into(),
+            Feature::Spill => "spill".into(),
+        }
+    }
+
+    fn raw_field(self) -> &'static str {
+        match self {
+            Feature::ReceiverCenter(_) => "receiver_center",
+            Feature::Corner(..) => "receiver_corners",
+            Feature::GraspHeight => "grasp_height",
+            Feature::Displacement(_) => "receiver_displacement",
+            Feature::Collision => "collision",
+            Feature::Lip(_) => "lip",
+            Feature::LeftSource | Feature::FlowCenter(_) | Feature::FlowSpread => "flow",
+            Feature::Poured => "poured",
+            Feature::Spill => "spilled",
+        }
+    }
+
+    fn value(self, o: &RawObservation) -> f64 {
+        match self {
+            Feature::ReceiverCenter(c) => o.receiver_center[c],
+            Feature::Corner(i, c) => o.receiver_corners[i][c],
+            Feature::GraspHeight => o.grasp_height,
+            Feature::Displacement(c) => o.receiver_displacement[c],
+            Feature::Collision => o.collision,
+            Feature::Lip(c) => o.lip[c],
+            Feature::LeftSource => o.flow.left_source,
+            Feature::FlowCenter(c) => o.flow.center[c],
+            Feature::FlowSpread => o.flow.spread,
+            Feature::Poured => o.poured,
+            Feature::Spill => SPILL_SCALE * o.spilled,
+        }
     }
 }
 
@@ -559,59 +650,7 @@ pub fn features(set: FeatureSet, stage: usize, o: &RawObservation) -> Result<Vec
         return Err(TaskError::StageOutOfRange(stage));
     }
     o.check_finite()?;
-    let corners = || {
-        o.receiver_corners
-            .iter()
-            .flatten()
-            .copied()
-            .collect::<Vec<f64>>()
-    };
-    let x3 = || {
-        vec![
-            o.flow.left_source,
-            o.flow.center[0],
-            o.flow.center[1],
-            o.flow.spread,
-        ]
-    };
-    let x4 = || vec![o.poured, SPILL_SCALE * o.spilled];
-    let v = match (set, stage) {
-        (FeatureSet::Compact | FeatureSet::CompactCollision, 0) => {
-            vec![o.receiver_center[0], o.receiver_center[1]]
-        }
-        (FeatureSet::Compact | FeatureSet::CompactCollision, 1) => {
-            vec![o.receiver_center[0], o.receiver_center[1], o.grasp_height]
-        }
-        (FeatureSet::Compact, 2) => vec![
-            o.receiver_displacement[0],
-            o.receiver_displacement[1],
-            o.lip[0],
-            o.lip[2],
-            o.grasp_height,
-        ],
-        (FeatureSet::CompactCollision, 2) => vec![
-            o.receiver_displacement[0],
-            o.receiver_displacement[1],
-            o.collision,
-            o.lip[0],
-            o.lip[2],
-            o.grasp_height,
-        ],
-        (FeatureSet::Redundant, 0) => corners(),
-        (FeatureSet::Redundant, 1) => {
-            let mut v = corners();
-            v.push(o.grasp_height);
-            v
-        }
-        (FeatureSet::Redundant, 2) => {
-            let mut v = corners();
-            v.push(o.grasp_height);
-            v.extend(o.lip);
-            v
-        }
-        (_, 3) => x3(),
-        (_, _) => x4(),
-    };
+    let v: Vec<f64> = set.layout(stage)?.into_iter().map(|f| f.value(o)).collect();
     debug_assert_eq!(v.len(), set.dims()[stage]);
     Ok(v)
 }
@@ -666,6 +705,57 @@ pub fn reward_from_amounts(poured: f64, spilled: f64, target: f64) -> Result<f64
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    /// The layout table against the dims, the names and the raw observation's own
+    /// field names (the robot protocol's keys).
+    #[test]
+    fn every_feature_set_layout_matches_its_dims_names_and_raw_fields() {
+        let keys: Vec<String> = match serde_json::to_value(RawObservation::default()) {
+            Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
+            other => panic!("raw observation as JSON: {other:?}"),
+        };
+        for set in FeatureSet::ALL {
+            for stage in 0..NUM_STATES {
+                let names = set.feature_names(stage).unwrap();
+                assert_eq!(names.len(), set.dims()[stage], "{set} x{stage}");
+                let mut unique = names.clone();
+                unique.sort();
+                unique.dedup();
+                assert_eq!(unique.len(), names.len(), "{set} x{stage}: {names:?}");
+                let raw = set.raw_fields(stage).unwrap();
+                assert!(!raw.is_empty());
+                for f in &raw {
+                    assert!(
+                        keys.iter().any(|k| k == f),
+                        "{set} x{stage}: {f} not a raw field"
+                    );
+                }
+                // The features change with a raw field exactly when it is named.
+                let base = RawObservation::default();
+                let x = features(set, stage, &base).unwrap();
+                for k in &keys {
+                    let mut v = serde_json::to_value(base).unwrap();
+                    bump(&mut v[k.as_str()]);
+                    let o: RawObservation = serde_json::from_value(v).unwrap();
+                    let changed = features(set, stage, &o).unwrap() != x;
+                    assert_eq!(changed, raw.contains(&k.as_str()), "{set} x{stage}: {k}");
+                }
+            }
+            assert!(set.raw_fields(NUM_STATES).is_err());
+        }
+    }
+
+    /// Adds 0.25 to every number in `v`.
+    fn bump(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Number(n) => {
+                *v = serde_json::json!(n.as_f64().unwrap_or(0.0) + 0.25);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(bump),
+            serde_json::Value::Object(m) => m.values_mut().for_each(bump),
+            _ => {}
+        }
+    }
 
     fn sample_obs() -> RawObservation {
         RawObservation {
