@@ -5,14 +5,17 @@
 //!
 //! `cargo run --release -p tasklevel-planner --example landscape -- RUN_DIR X0,Y0 [A0] [TARGET]`
 //! (`LANDSCAPE_UNCERTAINTY=mean_only|own_error` evaluates as the planner key `uncertainty`;
-//! `LANDSCAPE_ZS=0.05,0.08` sets the pour_z columns)
+//! `LANDSCAPE_ZS=0.05,0.08` sets the pour_z columns). The feature set is the run's
+//! (`RUN_DIR/planner.toml`).
 
 use anyhow::{Context, Result, bail};
 use nalgebra::DMatrix;
 use std::sync::Arc;
 use tasklevel_ddp::{Bounds, Chain, CovPropagation, EvalConfig, Evaluator};
 use tasklevel_models::{AnyModel, StochasticModel};
+use tasklevel_planner::config::PlannerConfig;
 use tasklevel_planner::planning::end_reward;
+use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
 
 fn main() -> Result<()> {
@@ -36,11 +39,25 @@ fn main() -> Result<()> {
             AnyModel::Lwr(m) => Arc::new(m),
         });
     }
-    // The feature set is the one whose flow-control input the run's models have.
-    let set = FeatureSet::ALL
-        .into_iter()
-        .find(|set| set.dims()[2] == models[2].input_dim())
-        .context("the flow-control model's input fits no feature set")?;
+    // The run's feature set: its planner.toml says it; a directory without one (models
+    // copied elsewhere) gets the set whose flow-control input the models have.
+    let planner_toml = std::path::Path::new(run_dir).join("planner.toml");
+    let set = if planner_toml.is_file() {
+        PlannerConfig::load(&planner_toml)?.feature_set
+    } else {
+        FeatureSet::ALL
+            .into_iter()
+            .find(|set| set.dims()[2] == models[2].input_dim())
+            .context("the flow-control model's input fits no feature set")?
+    };
+    if set.dims()[2] != models[2].input_dim() {
+        bail!(
+            "{}: feature set {set} has a {}-dim x2, the flow-control model takes {}",
+            planner_toml.display(),
+            set.dims()[2],
+            models[2].input_dim()
+        );
+    }
     let names = set.feature_names(2)?;
     let lip_x = names.iter().position(|f| f == "lip_x").context("lip_x")?;
     let collision = names.iter().position(|f| f == "collision");
