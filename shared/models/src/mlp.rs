@@ -4,7 +4,7 @@
 //! tape, and the vector-Jacobian product of the propagated mean.
 
 use crate::gemm::{Op, PackedMatrix, gemm, gemm_packed, matmul, matmul_packed};
-use crate::propagation::InputAdjoint;
+use crate::propagation::{InputAdjoint, OutputAdjoint};
 use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
 use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
 use crate::{BatchCov, ModelError};
@@ -782,9 +782,9 @@ impl Mlp {
     pub(crate) fn vjp_moments(
         &self,
         tape: &PropTape,
-        g: &DMatrix<f64>,
-        cov_grad: Option<&[DMatrix<f64>]>,
+        output: OutputAdjoint<'_>,
     ) -> Result<InputAdjoint, ModelError> {
+        let (g, cov_grad) = (output.mean, output.cov);
         if tape.mode == GradientMode::MeanPathOnly {
             return Err(ModelError::Unsupported(
                 "covariance adjoints need the exact gradient mode, the tape was recorded \

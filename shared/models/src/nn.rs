@@ -891,7 +891,7 @@ impl StochasticNn {
                     .column_iter()
                     .map(|c| DMatrix::from_diagonal(&c.into_owned()))
                     .collect();
-                propagation::backward(&self.err_net, t, &e_bar, Some(&g))?
+                propagation::backward(&self.err_net, t, OutputAdjoint::of_moments(&e_bar, &g))?
             }
         };
         if !err.spread.is_empty() {
@@ -1171,7 +1171,7 @@ impl StochasticModel for StochasticNn {
         let g = self.output_grad_to_normalised(out_grad);
         let mut r = match &t.mean {
             NetTape::Diagonal(pt) => self.mean_net.vjp(pt, &g),
-            other => propagation::backward(&self.mean_net, other, &g, None)?.mean,
+            other => propagation::backward(&self.mean_net, other, OutputAdjoint::of_mean(&g))?.mean,
         };
         if let Some(w) = self.linear_part() {
             r += linear::a(&w).transpose() * &g;
@@ -1205,7 +1205,11 @@ impl StochasticModel for StochasticNn {
             Some(list) => Some(self.cov_grads_to_normalised(list, t.n)?),
             None => None,
         };
-        let mut adj = propagation::backward(&self.mean_net, &t.mean, &g, gs.as_deref())?;
+        let output = OutputAdjoint {
+            mean: &g,
+            cov: gs.as_deref(),
+        };
+        let mut adj = propagation::backward(&self.mean_net, &t.mean, output)?;
         if let Some(w) = self.linear_part() {
             let a = linear::a(&w);
             adj.mean += a.transpose() * &g;

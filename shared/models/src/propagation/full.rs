@@ -4,10 +4,10 @@
 
 use crate::gemm::{Op, matmul};
 use crate::mlp::Mlp;
-use crate::propagation::InputAdjoint;
 use crate::propagation::bivariate::{
     QuadrantMoments, conditional_rectified_means, quadrant_moments,
 };
+use crate::propagation::{InputAdjoint, OutputAdjoint};
 use crate::special::{ReluMoments, SpecialFns, relu_moments_fast, relu_moments_precise};
 use nalgebra::DMatrix;
 
@@ -225,12 +225,8 @@ pub(crate) fn propagate(
 }
 
 /// The reverse pass of [`propagate`].
-pub(crate) fn backward(
-    net: &Mlp,
-    tape: &FullTape,
-    g: &DMatrix<f64>,
-    cov_grad: Option<&[DMatrix<f64>]>,
-) -> InputAdjoint {
+pub(crate) fn backward(net: &Mlp, tape: &FullTape, output: OutputAdjoint<'_>) -> InputAdjoint {
+    let (g, cov_grad) = (output.mean, output.cov);
     let nl = net.num_layers();
     let wl = net.weight(nl - 1);
     let d = net.input_dim();

@@ -207,19 +207,23 @@ pub(crate) fn propagate(
     }
 }
 
-/// The reverse pass of a propagation: from ∂f/∂E[yᵢ] (`out × n`) and, optionally,
-/// ∂f/∂Cov[yᵢ] (`n` matrices `out × out`) to the adjoints of the input moments.
+/// The reverse pass of a propagation: from the output moments' adjoints to those of the
+/// input moments. The backends get the covariance adjoints symmetrised.
 pub(crate) fn backward(
     net: &Mlp,
     tape: &NetTape,
-    mean_grad: &DMatrix<f64>,
-    cov_grad: Option<&[DMatrix<f64>]>,
+    output: OutputAdjoint<'_>,
 ) -> Result<InputAdjoint, ModelError> {
-    let sym: Option<Vec<DMatrix<f64>>> =
-        cov_grad.map(|list| list.iter().map(|g| (g + g.transpose()) * 0.5).collect());
+    let sym: Option<Vec<DMatrix<f64>>> = output
+        .cov
+        .map(|list| list.iter().map(|g| (g + g.transpose()) * 0.5).collect());
+    let output = OutputAdjoint {
+        mean: output.mean,
+        cov: sym.as_deref(),
+    };
     match tape {
-        NetTape::Diagonal(t) => net.vjp_moments(t, mean_grad, sym.as_deref()),
-        NetTape::Tangent(t) => Ok(tangent::backward(net, t, mean_grad, sym.as_deref())),
-        NetTape::Full(t) => Ok(full::backward(net, t, mean_grad, sym.as_deref())),
+        NetTape::Diagonal(t) => net.vjp_moments(t, output),
+        NetTape::Tangent(t) => Ok(tangent::backward(net, t, output)),
+        NetTape::Full(t) => Ok(full::backward(net, t, output)),
     }
 }

@@ -7,7 +7,7 @@
 
 use crate::gemm::{Op, matmul};
 use crate::mlp::Mlp;
-use crate::propagation::InputAdjoint;
+use crate::propagation::{InputAdjoint, OutputAdjoint};
 use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
 use nalgebra::DMatrix;
 
@@ -233,12 +233,8 @@ fn output_cov_adjoints(
 
 /// The reverse pass of [`propagate`]: from ∂f/∂E[y] and (optionally) ∂f/∂Cov[y]
 /// (symmetric) to ∂f/∂μ and ∂f/∂Σ.
-pub(crate) fn backward(
-    net: &Mlp,
-    tape: &TangentTape,
-    g: &DMatrix<f64>,
-    cov_grad: Option<&[DMatrix<f64>]>,
-) -> InputAdjoint {
+pub(crate) fn backward(net: &Mlp, tape: &TangentTape, output: OutputAdjoint<'_>) -> InputAdjoint {
+    let (g, cov_grad) = (output.mean, output.cov);
     let (d, n) = (tape.d, tape.n);
     let nl = net.num_layers();
     let mut sigma_bar = vec![DMatrix::zeros(d, d); n];
