@@ -25,6 +25,13 @@ fn view(a: &DMatrix<f64>, op: Op) -> (usize, usize, isize, isize) {
     }
 }
 
+/// Whether an `m × k` by `k × n` product goes to the register-tiled kernels (very large
+/// ones go to `matrixmultiply`); one rule for the plain and the packed products, so both
+/// take the same path and give the same bits.
+fn tiled(m: usize, n: usize, k: usize) -> bool {
+    (m as u64) * (n as u64) * (k as u64) <= 64 * 1024 * 1024
+}
+
 /// C ← α·op(A)·op(B) + β·C. Shapes are the caller's invariant (checked, panics on a
 /// programming error; never on data).
 ///
@@ -56,7 +63,7 @@ pub fn gemm(
         }
         return;
     }
-    let small = (m as u64) * (n as u64) * (k as u64) <= 64 * 1024 * 1024;
+    let small = tiled(m, n, k);
     if small && simd::level() != simd::Level::Base {
         let (rsb, csb) = (rsb as usize, csb as usize);
         match (ta, tb) {
@@ -404,7 +411,7 @@ pub fn gemm_packed(
 ) {
     let (m, k) = a.matrix.shape();
     let n = b.ncols();
-    let small = (m as u64) * (n as u64) * (k as u64) <= 64 * 1024 * 1024;
+    let small = tiled(m, n, k);
     if a.panels.is_empty() || !small || m == 0 || n == 0 || k == 0 {
         gemm(alpha, &a.matrix, Op::N, b, Op::N, beta, c);
         return;
