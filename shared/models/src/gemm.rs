@@ -362,46 +362,110 @@ pub fn matmul(a: &DMatrix<f64>, ta: Op, b: &DMatrix<f64>, tb: Op) -> DMatrix<f64
     c
 }
 
+/// Number format of the products that read a [`PackedMatrix`]: the weights of a
+/// prediction and the batch they meet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f64 throughout: the same bits as [`gemm`].
+    #[default]
+    F64,
+    /// The weights rounded to f32 once, the batch to f32 per product, f32 FMA chains
+    /// (8 lanes, half the bytes), results widened to f64. Relative error per element
+    /// ≈ 1e-7·√k of Σ|a·b|; matrices of fewer than 16 rows stay in f64 (a 16-row f32
+    /// panel would be mostly padding).
+    F32,
+}
+
+impl Precision {
+    /// Every precision, in the order of their names.
+    pub const ALL: [Self; 2] = [Self::F64, Self::F32];
+
+    /// Name in configs and on command lines.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F64 => "f64",
+            Self::F32 => "f32",
+        }
+    }
+}
+
+named_enum_parsing!(Precision, "precision");
+
 /// A matrix kept for products `A·B` with A fixed (a layer's weights while they are
 /// used for predictions): beside the matrix, its rows in 8-row panels, each panel one
 /// contiguous `k × 8` run (rows padded with zeros to a multiple of 8). A panel then
 /// streams from memory in order: the planner's narrow batches meet each weight matrix
 /// cold, and read strided by columns a 200 × 200 one left the prefetcher behind; a
-/// short A (an output layer's 2-5 rows) fills whole vector registers.
+/// short A (an output layer's 2-5 rows) fills whole vector registers. In
+/// [`Precision::F32`] the panels are 16 rows of f32 instead.
 #[derive(Debug, Clone, Default)]
 pub struct PackedMatrix {
     matrix: DMatrix<f64>,
-    /// Empty unless the products run on the AVX2 kernels (else they take [`gemm`]).
+    /// Empty unless the products run on the AVX2 f64 kernels (else they take [`gemm`]).
     panels: Vec<f64>,
+    /// 16-row f32 panels; non-empty exactly when the products run in f32.
+    panels32: Vec<f32>,
+}
+
+/// Panels of `rows` rows: panel r holds rows `r·rows..`, one contiguous `k × rows` run
+/// (p-major), zero-padded.
+fn pack<T: Copy + Default>(a: &DMatrix<f64>, rows: usize, convert: impl Fn(f64) -> T) -> Vec<T> {
+    let (m, k) = a.shape();
+    let mut v = vec![T::default(); m.div_ceil(rows) * rows * k];
+    for (p, col) in a.column_iter().enumerate() {
+        for (i, &x) in col.iter().enumerate() {
+            v[((i / rows) * k + p) * rows + i % rows] = convert(x);
+        }
+    }
+    v
 }
 
 impl PackedMatrix {
-    /// Packs `a` (kept as well).
+    /// Packs `a` (kept as well) for f64 products.
     pub fn new(a: DMatrix<f64>) -> Self {
-        let (m, k) = a.shape();
-        // AVX-512 machines keep their own kernel (its stores round α·acc + β·c once).
-        let panels = if simd::level() != simd::Level::Avx2 {
-            Vec::new()
-        } else {
-            let mut v = vec![0.0; m.div_ceil(8) * 8 * k];
-            for (p, col) in a.column_iter().enumerate() {
-                for (i, &x) in col.iter().enumerate() {
-                    v[((i / 8) * k + p) * 8 + i % 8] = x;
-                }
+        Self::with_precision(a, Precision::F64)
+    }
+
+    /// Packs `a` (kept as well) for products in `precision`.
+    pub fn with_precision(a: DMatrix<f64>, precision: Precision) -> Self {
+        let level = simd::level();
+        let (panels, panels32) = match precision {
+            Precision::F32 if level != simd::Level::Base && a.nrows() >= 16 => {
+                (Vec::new(), pack(&a, 16, |x| x as f32))
             }
-            v
+            // AVX-512 machines keep their own f64 kernel (its stores round α·acc + β·c
+            // once, so mixing would change bits).
+            _ if level == simd::Level::Avx2 => (pack(&a, 8, |x| x), Vec::new()),
+            _ => (Vec::new(), Vec::new()),
         };
-        Self { matrix: a, panels }
+        Self {
+            matrix: a,
+            panels,
+            panels32,
+        }
     }
 
     /// The matrix.
     pub fn matrix(&self) -> &DMatrix<f64> {
         &self.matrix
     }
+
+    /// The precision its products run in (f64 where f32 was asked of a short matrix or
+    /// a machine without AVX2).
+    pub fn precision(&self) -> Precision {
+        if self.panels32.is_empty() {
+            Precision::F64
+        } else {
+            Precision::F32
+        }
+    }
 }
 
-/// C ← α·A·B + β·C for a packed A: the same results as [`gemm`] with `Op::N, Op::N`
-/// (every element the same sequential FMA chain), read from the panels.
+/// C ← α·A·B + β·C for a packed A: in [`Precision::F64`] the same results as [`gemm`]
+/// with `Op::N, Op::N` (every element the same sequential FMA chain), read from the
+/// panels; in [`Precision::F32`] each element is the f32 FMA chain of the rounded
+/// operands, widened.
 pub fn gemm_packed(
     alpha: f64,
     a: &PackedMatrix,
@@ -411,6 +475,24 @@ pub fn gemm_packed(
 ) {
     let (m, k) = a.matrix.shape();
     let n = b.ncols();
+    if !a.panels32.is_empty() && n > 0 && k > 0 {
+        assert_eq!(b.nrows(), k, "gemm_packed: inner dimensions differ");
+        assert_eq!(c.shape(), (m, n), "gemm_packed: output shape");
+        thread_local! {
+            /// B rounded to f32, reused: a fresh vector per product cost more than the
+            /// conversion (page faults).
+            static B32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        B32.with_borrow_mut(|b32| {
+            b32.clear();
+            b32.extend(b.as_slice().iter().map(|&x| x as f32));
+            // SAFETY: f32 panels exist only where AVX2 and FMA were detected.
+            unsafe {
+                avx2::axpy_packed_f32(m, k, n, &a.panels32, b32, alpha, beta, c.as_mut_slice())
+            }
+        });
+        return;
+    }
     let small = tiled(m, n, k);
     if a.panels.is_empty() || !small || m == 0 || n == 0 || k == 0 {
         gemm(alpha, &a.matrix, Op::N, b, Op::N, beta, c);
@@ -654,6 +736,99 @@ mod avx2 {
                 }
                 if q0 < qb {
                     packed_tile::<1>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                }
+            }
+            qa = qb;
+        }
+    }
+    /// Columns of C in an f32 tile (16 rows: two 8-lane vectors, twelve accumulators).
+    const NR32: usize = 6;
+
+    /// One tile of 16 (padded) rows × PNR columns of C from an f32 panel; stores the
+    /// first `rows` rows of it, widened, at row `i0` of C.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn packed_tile_f32<const PNR: usize>(
+        panel: &[f32],
+        k: usize,
+        b: &[f32],
+        q0: usize,
+        i0: usize,
+        rows: usize,
+        m: usize,
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        assert!(k >= 1 && panel.len() >= 16 * k && (q0 + PNR) * k <= b.len());
+        let mut acc = [[_mm256_setzero_ps(); 2]; PNR];
+        let (ap, bp) = (panel.as_ptr(), b.as_ptr());
+        for p in 0..k {
+            // SAFETY: 16·p + 16 ≤ panel.len() and p + (q0 + j)·k < b.len() for all p < k,
+            // j < PNR, by the assert above.
+            unsafe {
+                let a0 = _mm256_loadu_ps(ap.add(16 * p));
+                let a1 = _mm256_loadu_ps(ap.add(16 * p + 8));
+                for (j, accj) in acc.iter_mut().enumerate() {
+                    let bj = _mm256_set1_ps(*bp.add(p + (q0 + j) * k));
+                    accj[0] = _mm256_fmadd_ps(a0, bj, accj[0]);
+                    accj[1] = _mm256_fmadd_ps(a1, bj, accj[1]);
+                }
+            }
+        }
+        for (j, accj) in acc.iter().enumerate() {
+            let mut lanes = [0.0f32; 16];
+            // SAFETY: `lanes` holds exactly 16 elements.
+            unsafe {
+                _mm256_storeu_ps(lanes.as_mut_ptr(), accj[0]);
+                _mm256_storeu_ps(lanes.as_mut_ptr().add(8), accj[1]);
+            }
+            let off = (q0 + j) * m + i0;
+            for (dst, &l) in c[off..off + rows].iter_mut().zip(&lanes) {
+                store(dst, alpha, beta, f64::from(l));
+            }
+        }
+    }
+
+    /// C (m × n) = α·A·B + β·C from A's 16-row f32 panels and B rounded to f32
+    /// (column-major `k × n`), in the loop order of [`axpy_packed`].
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn axpy_packed_f32(
+        m: usize,
+        k: usize,
+        n: usize,
+        panels: &[f32],
+        b: &[f32],
+        alpha: f64,
+        beta: f64,
+        c: &mut [f64],
+    ) {
+        let np = m.div_ceil(16);
+        assert!(panels.len() == np * 16 * k && b.len() >= k * n && c.len() >= m * n);
+        let block = ((32 * 1024 / k) / NR32 * NR32).max(NR32);
+        let mut qa = 0;
+        while qa < n {
+            let qb = (qa + block).min(n);
+            for r in 0..np {
+                let panel = &panels[r * 16 * k..(r + 1) * 16 * k];
+                let (i0, rows) = (16 * r, (m - 16 * r).min(16));
+                let mut q0 = qa;
+                while q0 + NR32 <= qb {
+                    packed_tile_f32::<NR32>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                    q0 += NR32;
+                }
+                if q0 + 4 <= qb {
+                    packed_tile_f32::<4>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                    q0 += 4;
+                }
+                if q0 + 2 <= qb {
+                    packed_tile_f32::<2>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
+                    q0 += 2;
+                }
+                if q0 < qb {
+                    packed_tile_f32::<1>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
                 }
             }
             qa = qb;
@@ -1099,5 +1274,56 @@ mod tests {
             }
             assert_eq!(matmul_packed(&packed, &b), matmul(&a, Op::N, &b, Op::N));
         }
+    }
+
+    /// The f32 products' oracle: each element is the sequential f32 FMA chain of the
+    /// operands rounded to f32, widened, then scaled; and within the f32 error bound of
+    /// the f64 product.
+    #[test]
+    fn f32_products_compute_the_f32_fma_chain_of_the_rounded_operands() {
+        for &(m, k, n) in &[
+            (16, 1, 1),
+            (17, 9, 5),
+            (40, 64, 13),
+            (200, 200, 16),
+            (64, 5, 2050),
+        ] {
+            let a = DMatrix::from_fn(m, k, |i, j| ((i * 7 + j * 3) as f64 * 0.37).sin());
+            let b = DMatrix::from_fn(k, n, |i, j| ((i * 5 + j * 11) as f64 * 0.21).cos());
+            let packed = PackedMatrix::with_precision(a.clone(), Precision::F32);
+            if simd::level() == simd::Level::Base {
+                assert_eq!(packed.precision(), Precision::F64);
+                continue;
+            }
+            assert_eq!(packed.precision(), Precision::F32);
+            for (alpha, beta) in [(1.0, 0.0), (-0.5, 2.0)] {
+                let c0 = DMatrix::from_fn(m, n, |i, j| (i as f64 - j as f64) * 0.1);
+                let mut c = c0.clone();
+                gemm_packed(alpha, &packed, &b, beta, &mut c);
+                let exact = &a * &b * alpha + &c0 * beta;
+                for i in 0..m {
+                    for q in 0..n {
+                        let mut acc = 0.0f32;
+                        let mut scale = 0.0;
+                        for p in 0..k {
+                            acc = (a[(i, p)] as f32).mul_add(b[(p, q)] as f32, acc);
+                            scale += (a[(i, p)] * b[(p, q)]).abs();
+                        }
+                        let mut want = c0[(i, q)];
+                        store(&mut want, alpha, beta, f64::from(acc));
+                        let at = format!("{m}x{k}x{n} alpha {alpha} at ({i}, {q})");
+                        assert_eq!(c[(i, q)].to_bits(), want.to_bits(), "{at}");
+                        let bound = 1.2e-7 * (k as f64 + 2.0) * scale * alpha.abs();
+                        assert!((c[(i, q)] - exact[(i, q)]).abs() <= bound, "{at}");
+                    }
+                }
+            }
+        }
+        // Too short for 16-row panels: f64, the same bits as the plain product.
+        let a = DMatrix::from_fn(15, 8, |i, j| (i + 2 * j) as f64 * 0.1);
+        let packed = PackedMatrix::with_precision(a.clone(), Precision::F32);
+        assert_eq!(packed.precision(), Precision::F64);
+        let b = DMatrix::from_fn(8, 3, |i, j| (i * j) as f64 * 0.3);
+        assert_eq!(matmul_packed(&packed, &b), matmul(&a, Op::N, &b, Op::N));
     }
 }

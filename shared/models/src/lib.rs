@@ -98,6 +98,7 @@ mod tests;
 
 pub use calibration::Coverage;
 pub use error_model::ErrorTargets;
+pub use gemm::Precision;
 pub use io::{Header, ModelKind};
 pub use lwr::{Lwr, LwrConfig};
 pub use mlp::GradientMode;
@@ -431,6 +432,14 @@ impl AnyModel {
         match self {
             Self::Nn(m) => m.as_mut(),
             Self::Lwr(m) => m,
+        }
+    }
+
+    /// Sets the number format of a network's prediction products
+    /// ([`StochasticNn::set_prediction_precision`]); LWR predicts in f64 always.
+    pub fn set_prediction_precision(&mut self, precision: Precision) {
+        if let Self::Nn(m) = self {
+            m.set_prediction_precision(precision);
         }
     }
 

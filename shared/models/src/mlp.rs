@@ -3,7 +3,7 @@
 //! with the original's stopping rule, Gaussian moment propagation (ARCHITECTURE.md, “Stochastic network”) with a
 //! tape, and the vector-Jacobian product of the propagated mean.
 
-use crate::gemm::{Op, PackedMatrix, gemm, gemm_packed, matmul, matmul_packed};
+use crate::gemm::{Op, PackedMatrix, Precision, gemm, gemm_packed, matmul, matmul_packed};
 use crate::propagation::{InputAdjoint, OutputAdjoint};
 use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
 use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
@@ -66,6 +66,9 @@ pub struct Mlp {
     wt: Vec<PackedMatrix>,
     #[serde(skip)]
     w2t: Vec<PackedMatrix>,
+    /// Number format of the prediction products (not saved: a choice of the reader).
+    #[serde(skip)]
+    precision: Precision,
 }
 
 /// How the variance path enters the gradient.
@@ -176,6 +179,7 @@ impl Mlp {
             out_pairs: PackedMatrix::default(),
             wt: Vec::new(),
             w2t: Vec::new(),
+            precision: Precision::F64,
         };
         net.refresh();
         Ok(net)
@@ -225,20 +229,28 @@ impl Mlp {
             .collect()
     }
 
+    /// Number format of the prediction products.
+    pub fn prediction_precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Sets the number format of the prediction products (forward, moment propagation
+    /// and its VJP; training stays in f64) and repacks the weights.
+    pub fn set_prediction_precision(&mut self, precision: Precision) {
+        if precision != self.precision {
+            self.precision = precision;
+            self.refresh();
+        }
+    }
+
     /// Rebuilds the derived caches after the weights changed or after decoding.
     pub fn refresh(&mut self) {
+        let pack = |a: DMatrix<f64>| PackedMatrix::with_precision(a, self.precision);
         let w2: Vec<DMatrix<f64>> = self.w.iter().map(|w| w.map(|x| x * x)).collect();
-        self.wp = self.w.iter().cloned().map(PackedMatrix::new).collect();
-        self.wt = self
-            .w
-            .iter()
-            .map(|w| PackedMatrix::new(w.transpose()))
-            .collect();
-        self.w2t = w2
-            .iter()
-            .map(|w| PackedMatrix::new(w.transpose()))
-            .collect();
-        self.w2 = w2.into_iter().map(PackedMatrix::new).collect();
+        self.wp = self.w.iter().cloned().map(pack).collect();
+        self.wt = self.w.iter().map(|w| pack(w.transpose())).collect();
+        self.w2t = w2.iter().map(|w| pack(w.transpose())).collect();
+        self.w2 = w2.into_iter().map(pack).collect();
         let wl = &self.w[self.w.len() - 1];
         let (out, h) = wl.shape();
         let npairs = out * (out + 1) / 2;
@@ -252,7 +264,7 @@ impl Mlp {
                 r += 1;
             }
         }
-        self.out_pairs = PackedMatrix::new(p);
+        self.out_pairs = pack(p);
     }
 
     /// Checks shapes and finiteness (used after decoding).

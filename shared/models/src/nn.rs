@@ -356,6 +356,16 @@ impl StochasticNn {
         &self.config
     }
 
+    /// Sets the number format of the prediction products of every net (training stays
+    /// in f64; a decoded model predicts in f64 until this is called).
+    pub fn set_prediction_precision(&mut self, precision: crate::Precision) {
+        self.mean_net.set_prediction_precision(precision);
+        self.err_net.set_prediction_precision(precision);
+        for net in &mut self.fold_nets {
+            net.set_prediction_precision(precision);
+        }
+    }
+
     /// Chooses the gradient mode used by later forward passes with tape.
     pub fn set_gradient_mode(&mut self, mode: GradientMode) {
         self.config.gradient = mode;

@@ -4,7 +4,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use crate::gemm::{Op, matmul};
+use crate::gemm::{Op, Precision, matmul};
 use crate::mlp::{GradientMode, Loss, LossBatch, Mlp, TrainScratch};
 use crate::propagation::OutputAdjoint;
 use crate::special::SpecialFns;
@@ -1360,4 +1360,68 @@ fn a_format_5_file_loads_with_the_disagreement_off() {
     assert!(next.fold_fits.iter().all(Option::is_some));
     let again = StochasticNn::from_bytes(&next.to_bytes().unwrap()).unwrap();
     assert_eq!(again.fold_fits, next.fold_fits);
+}
+
+/// f32 prediction products against the Monte Carlo reference of the f64 ones: the f32
+/// moments move by far less than the propagation's own error, and the f32 VJP stays
+/// close to finite differences of the f64 model.
+#[test]
+fn f32_predictions_keep_the_monte_carlo_accuracy_and_the_gradient() {
+    let mut rng = StdRng::seed_from_u64(9);
+    let (mut worst_shift, mut worst_var_shift, mut worst_mc) = (0.0f64, 0.0f64, 0.0f64);
+    for _ in 0..3 {
+        let net = Mlp::new(&[3, 32, 32, 32, 2], (-1.0, 1.0), &mut rng).unwrap();
+        let mut net32 = net.clone();
+        net32.set_prediction_precision(Precision::F32);
+        let mu: Vec<f64> = (0..3)
+            .map(|_| rng.sample::<f64, _>(StandardNormal) * 0.5)
+            .collect();
+        let sigma = rand_cov(&mut rng, 3, 0.15);
+        let mu_m = DMatrix::from_column_slice(3, 1, &mu);
+        let cov = BatchCov::Full(vec![sigma.clone()]);
+        let p64 = net.propagate(&mu_m, &cov, SpecialFns::Fast, None);
+        let p32 = net32.propagate(&mu_m, &cov, SpecialFns::Fast, None);
+        let c64 = net.output_covs(p64.last_var.as_ref().unwrap());
+        let c32 = net32.output_covs(p32.last_var.as_ref().unwrap());
+        let y = mc_outputs(&net, &mu, &sigma, 200_000, &mut rng);
+        let (m, v, _) = mean_var_rows(&y);
+        for j in 0..2 {
+            let sd = v[j].sqrt();
+            worst_shift = worst_shift.max((p32.mean[(j, 0)] - p64.mean[(j, 0)]).abs() / sd);
+            worst_var_shift = worst_var_shift.max((c32[0][(j, j)] / c64[0][(j, j)] - 1.0).abs());
+            worst_mc = worst_mc.max((p32.mean[(j, 0)] - m[j]).abs() / sd);
+            assert!((0.25..4.0).contains(&(c32[0][(j, j)] / v[j])));
+        }
+    }
+    let nn = trained_nn(1, SpecialFns::Precise);
+    let mut nn32 = nn.clone();
+    nn32.set_prediction_precision(Precision::F32);
+    let n = 6;
+    let mu = DMatrix::from_fn(3, n, |_, _| rng.random_range(-1.0..3.0));
+    let g = randn(&mut rng, 2, n);
+    let cov = BatchCov::Diagonal(DMatrix::from_fn(3, n, |_, _| rng.random_range(0.05..0.8)));
+    let batch = GaussianBatch {
+        mean: mu.clone(),
+        cov: cov.clone(),
+    };
+    let (pred64, _) = nn.predict_with_tape(&batch).unwrap();
+    let (pred32, tape) = nn32.predict_with_tape(&batch).unwrap();
+    let vjp = nn32.vjp_mean(&tape, &g).unwrap();
+    let grad_err = rel_err(&vjp, &fd_vjp(&nn, &mu, &cov, &g, 1e-5));
+    let pred_err = rel_err(&pred32.mean, &pred64.mean);
+    println!(
+        "f32 products: mean shift {worst_shift:e} sd, variance shift {worst_var_shift:e}, \
+         mean vs MC {worst_mc:.3} sd; trained net: prediction {pred_err:e}, VJP vs FD of the f64 model {grad_err:e}"
+    );
+    assert!(worst_shift < 1e-5, "f32 moved the mean by {worst_shift} sd");
+    assert!(
+        worst_var_shift < 1e-5,
+        "f32 moved the variance by {worst_var_shift}"
+    );
+    assert!(worst_mc < 0.6, "f32 mean error {worst_mc} sd");
+    assert!(
+        pred_err > 0.0 && pred_err < 1e-6,
+        "f32 prediction relative error {pred_err:e}"
+    );
+    assert!(grad_err < 1e-6, "f32 VJP relative error {grad_err:e}");
 }
