@@ -1,6 +1,7 @@
 //! The planner's configuration file (TOML). Every key is optional; defaults below.
 
 use serde::{Deserialize, Serialize};
+use tasklevel_models::Precision;
 use tasklevel_process::ProcessConfig;
 use tasklevel_task::{ActionBounds, FeatureSet};
 
@@ -32,6 +33,8 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   max_iterations = 100     DDP iteration cap (at least 1)
   threads = 2              threads each batch of plans is split over (1 to 64; the plans
                            do not depend on it)
+  precision = \"f64\"        number format of the NN models' prediction products: \"f64\" or
+                           \"f32\" (about twice as fast products; J moves by ~1e-6 relative)
   method = \"ddp\"           \"ddp\" (stochastic DDP, the paper) or a baseline: \"grid\", \"random\", \"cem\"
   search_budget = 10000    plans a baseline method evaluates per request (at least 1)
   past_starts = 4          best past episodes whose actions are added as starting points
@@ -200,6 +203,11 @@ pub struct PlannerConfig {
     /// not depend on it. In lock-step the other processes wait while the planner plans,
     /// so both cores of this machine are free then. Default 2.
     pub threads: usize,
+    /// Number format of the NN models' prediction products (`Precision`): "f64", or
+    /// "f32" (weights and batches rounded to f32, 8-lane FMA chains; the predicted
+    /// moments move by ~1e-7 of their scale, the planned J by ~1e-6). Training stays
+    /// in f64 in the learner; the LWR always predicts in f64. Default "f64".
+    pub precision: Precision,
     /// "ddp" (the paper's stochastic DDP), or a baseline: "grid", "random", "cem"
     /// (each judging plans by the same J). Default "ddp".
     pub method: PlanMethod,
@@ -257,6 +265,7 @@ impl Default for PlannerConfig {
             refine_width: ddp.refine.width,
             max_iterations: ddp.max_iterations,
             threads: 2,
+            precision: Precision::F64,
             method: PlanMethod::Ddp,
             search_budget: 10_000,
             past_starts: 4,

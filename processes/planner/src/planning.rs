@@ -122,9 +122,10 @@ impl PlannerCore {
         if header.version <= self.version(n) {
             return Ok(false);
         }
-        let model: Arc<dyn StochasticModel> = match AnyModel::from_bytes(bytes)
-            .with_context(|| format!("decoding stage {n} model version {}", header.version))?
-        {
+        let mut decoded = AnyModel::from_bytes(bytes)
+            .with_context(|| format!("decoding stage {n} model version {}", header.version))?;
+        decoded.set_prediction_precision(self.config.precision);
+        let model: Arc<dyn StochasticModel> = match decoded {
             AnyModel::Nn(m) => Arc::new(*m),
             AnyModel::Lwr(m) => Arc::new(m),
         };
@@ -808,6 +809,56 @@ mod tests {
             core.answer(&req0, false).expected_return,
             unchanged.answer(&req0, false).expected_return
         );
+        Ok(())
+    }
+
+    #[test]
+    fn the_precision_key_sets_the_decoded_networks_prediction_products() -> Result<()> {
+        let mut f64_core = PlannerCore::new(PlannerConfig::default())?;
+        let mut f32_core = PlannerCore::new(PlannerConfig {
+            precision: tasklevel_models::Precision::F32,
+            ..PlannerConfig::default()
+        })?;
+        let s = &f64_core.spec.stages[0];
+        let (din, dout) = (s.input_dim + s.action_dim, s.output_dim);
+        let mut cfg = tasklevel_models::NnConfig::fast(3);
+        cfg.hidden = vec![32, 32];
+        let mut nn = tasklevel_models::StochasticNn::new(din, dout, cfg)?;
+        let mut rng = StdRng::seed_from_u64(4);
+        for _ in 0..20 {
+            let x: Vec<f64> = (0..din).map(|_| rng.random_range(0.0..1.0)).collect();
+            let y: Vec<f64> = (0..dout)
+                .map(|j| x[j % din].sin() + 0.1 * j as f64)
+                .collect();
+            tasklevel_models::OnlineModel::add_sample(&mut nn, &x, &y)?;
+        }
+        tasklevel_models::OnlineModel::retrain(&mut nn)?;
+        let header = ModelUpdate {
+            header: Header::new(0, 0, 0, 0, 0.0),
+            version: 20,
+            input_dim: din as u32,
+            output_dim: dout as u32,
+            ..Default::default()
+        };
+        let bytes = nn.to_bytes()?;
+        assert!(f64_core.accept_model(&header, &bytes)?);
+        assert!(f32_core.accept_model(&header, &bytes)?);
+        let input =
+            tasklevel_models::GaussianBatch::deterministic(DMatrix::from_fn(din, 5, |i, j| {
+                0.1 * (i + j) as f64
+            }));
+        let predict = |core: &PlannerCore| -> Result<DMatrix<f64>> {
+            let m = core.models[0].as_ref().context("stage 0 model")?;
+            Ok(m.model.predict(&input)?.mean)
+        };
+        let (p64, p32) = (predict(&f64_core)?, predict(&f32_core)?);
+        // f64: the sender's network exactly; f32: the same to ~1e-7, not the same bits.
+        assert_eq!(
+            p64,
+            tasklevel_models::StochasticModel::predict(&nn, &input)?.mean
+        );
+        let rel = (&p32 - &p64).norm() / p64.norm();
+        assert!(rel > 0.0 && rel < 1e-6, "f32 against f64: {rel:e}");
         Ok(())
     }
 

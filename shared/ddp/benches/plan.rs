@@ -25,6 +25,7 @@ use criterion::{Criterion, criterion_group};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 use tasklevel_ddp::*;
+use tasklevel_models::Precision;
 
 const X0: [f64; 2] = [0.2, -0.4];
 
@@ -235,7 +236,9 @@ fn bench(c: &mut Criterion) {
 /// - `plan_k16_i50_f64`: fixed work 16 × 50 with Adam steps (`StepRule::adam`), one
 ///   thread; `_t2`: the same with the batches split over two threads;
 /// - `plan_k16_i50_f64_qn`: the default quasi-Newton steps with backtracking (the
-///   fixed-work figure of the benchmark above), one thread.
+///   fixed-work figure of the benchmark above), one thread;
+/// - `plan_k16_i50_f32` (and `_t2`): the Adam plan over the same models predicting
+///   with f32 products (`Precision::F32`).
 ///
 /// Every iteration is one batched forward pass with tape and one backward pass over
 /// the 16 starts in all three. Unlike the peer's, each stage model also runs its error
@@ -264,20 +267,23 @@ fn peers(reps: usize) {
     let mut adam2 = adam.clone();
     adam2.eval.threads = 2;
     let qn = DdpConfig::default().fixed_work(16, 50);
-    for (name, cfg) in [
-        ("plan_k16_i50_f64", adam),
-        ("plan_k16_i50_f64_t2", adam2),
-        ("plan_k16_i50_f64_qn", qn),
+    let chain32 = nn_chain_in(1, &[200, 200, 200], 40, 300, false, Precision::F32);
+    for (name, cfg, chain) in [
+        ("plan_k16_i50_f64", adam.clone(), &chain),
+        ("plan_k16_i50_f64_t2", adam2.clone(), &chain),
+        ("plan_k16_i50_f64_qn", qn, &chain),
+        ("plan_k16_i50_f32", adam, &chain32),
+        ("plan_k16_i50_f32_t2", adam2, &chain32),
     ] {
         let threads = cfg.eval.threads;
         let planner = DdpPlanner::new(cfg);
-        let p = planner.plan(&chain, 0, &X0, &[]).unwrap();
+        let p = planner.plan(chain, 0, &X0, &[]).unwrap();
         assert_eq!(p.stats.iterations, 50);
-        black_box(planner.plan(&chain, 0, &X0, &[]).unwrap());
+        black_box(planner.plan(chain, 0, &X0, &[]).unwrap());
         let mut t: Vec<f64> = (0..reps)
             .map(|_| {
                 let t0 = Instant::now();
-                black_box(planner.plan(&chain, 0, &X0, &[]).unwrap());
+                black_box(planner.plan(chain, 0, &X0, &[]).unwrap());
                 t0.elapsed().as_secs_f64() * 1e6
             })
             .collect();

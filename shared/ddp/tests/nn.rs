@@ -10,7 +10,9 @@ use common::*;
 use nalgebra::DMatrix;
 use std::sync::Arc;
 use tasklevel_ddp::*;
-use tasklevel_models::{GaussianBatch, ModelError, ModelTape, PredictionBatch, StochasticModel};
+use tasklevel_models::{
+    GaussianBatch, ModelError, ModelTape, Precision, PredictionBatch, StochasticModel,
+};
 
 /// Central differences of `J` at every parameter of every column of `params`, and the
 /// worst relative error of the backward pass's gradient against them.
@@ -178,6 +180,50 @@ fn ddp_within_one_percent_of_grid_on_nn_chains() {
     println!(
         "worst relative gap to the grid: {worst:.2e} (on the grid's range of J: {worst_range:.2e})"
     );
+}
+
+/// Plans over models whose predictions run in f32 (`Precision::F32`), judged on the
+/// same models in f64: the f32 plan's actions are within 1% of the f64 grid's best J,
+/// and its J moves by far less than that between the two precisions.
+#[test]
+fn ddp_with_f32_products_stays_within_one_percent_of_the_f64_grid() {
+    let planner = DdpPlanner::default();
+    let grid = GridSearch::new(21);
+    let (mut worst, mut worst_shift) = (f64::NEG_INFINITY, 0.0f64);
+    for seed in 0..4u64 {
+        let chain64 = nn_chain(100 + seed, &[32, 32], 40, 600, false);
+        let chain32 = nn_chain_in(100 + seed, &[32, 32], 40, 600, false, Precision::F32);
+        for x0 in [[0.2, -0.4], [-0.7, 0.5]] {
+            let g = grid
+                .plan(&chain64, 0, &x0, EvalConfig::default(), &[])
+                .unwrap();
+            let d = planner.plan(&chain32, 0, &x0, &[]).unwrap();
+            let actions: Vec<f64> = (0..2)
+                .flat_map(|n| d.action(n).unwrap().as_slice().to_vec())
+                .collect();
+            let params = DMatrix::from_column_slice(3, 1, &actions);
+            let on64 = Evaluator::new(&chain64, 0, &x0, EvalConfig::default())
+                .unwrap()
+                .evaluate(&params)
+                .unwrap()
+                .value[0];
+            let gap = relative_gap(on64, g.value);
+            let shift = (on64 - d.value).abs() / g.value.abs().max(1e-12);
+            println!(
+                "seed {seed} x0 {x0:?}: f64 grid J {:.6}, f32 plan J {:.6} (in f64 {on64:.6}), gap {gap:.2e}, shift {shift:.1e}",
+                g.value, d.value
+            );
+            assert!(
+                gap <= 0.01,
+                "f32 plan J {on64} (in f64) vs grid J {}",
+                g.value
+            );
+            worst = worst.max(gap);
+            worst_shift = worst_shift.max(shift);
+        }
+    }
+    println!("worst gap {worst:.2e}, worst f32/f64 shift of J {worst_shift:.1e}");
+    assert!(worst_shift < 1e-4, "f32 moved J by {worst_shift:e} of |J|");
 }
 
 /// The lowest J on the 21³ grid.

@@ -9,7 +9,9 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
 use tasklevel_ddp::{Bounds, Chain, Evaluator, LinearGaussianModel, QuadraticReward, Reward};
-use tasklevel_models::{NnConfig, OnlineModel, SpecialFns, StochasticModel, StochasticNn};
+use tasklevel_models::{
+    NnConfig, OnlineModel, Precision, SpecialFns, StochasticModel, StochasticNn,
+};
 
 /// Uniform matrix in [-s, s].
 pub fn rand_mat(rng: &mut StdRng, r: usize, c: usize, s: f64) -> DMatrix<f64> {
@@ -132,6 +134,19 @@ pub fn nn_chain(
     max_updates: usize,
     precise: bool,
 ) -> Chain {
+    nn_chain_in(seed, hidden, rollouts, max_updates, precise, Precision::F64)
+}
+
+/// [`nn_chain`] whose models predict with products in `precision`.
+#[allow(dead_code)]
+pub fn nn_chain_in(
+    seed: u64,
+    hidden: &[usize],
+    rollouts: usize,
+    max_updates: usize,
+    precise: bool,
+    precision: Precision,
+) -> Chain {
     let mut rng = StdRng::seed_from_u64(seed);
     let teachers: Vec<Teacher> = (0..4)
         .map(|n| Teacher::new(&mut rng, DIMS[n] + ACTION_DIMS[n], DIMS[n + 1]))
@@ -171,6 +186,7 @@ pub fn nn_chain(
             nn.add_sample(x.as_slice(), y.as_slice()).unwrap();
         }
         nn.retrain().unwrap();
+        nn.set_prediction_precision(precision);
         assert!(nn.is_predictable());
         let m: Arc<dyn StochasticModel> = Arc::new(nn);
         b = b.model(n, m);
