@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 # JAX peer of tasklevel's kernels: the same numerical work as tasklevel's train step,
 # moment propagation (+ VJP) and multi-start plan, in JAX (jit, CPU, float64), run by
-# benches/peers.sh. Copied unchanged below this header from the project's reference
-# anchors; torch_anchor.py, which it mentions, is the PyTorch version and is not included.
+# benches/peers.sh. Copied below this header from the project's reference anchors, with
+# one change: the propagation and plan figures run in float32 as well (the `_f32` names,
+# the peers of tasklevel's f32 prediction products); torch_anchor.py, which it mentions,
+# is the PyTorch version and is not included.
 """Anchor: the same numerical work as torch_anchor.py, in JAX on CPU with jax.jit,
 as a Python user who wants speed would write it. Prints one line per figure
 (median of repeats, microseconds), same names and format as torch_anchor.py.
@@ -14,12 +16,12 @@ warm-up calls, the first of which compiles, are not timed):
   train_b{10,64}_{f32,f64}  one Adam step (optax.adam, lr 1e-3) of a [8,200,200,200,5]
                             ReLU MLP, MSE, via jax.value_and_grad; params and
                             optimizer state donated, as torch updates them in place
-  prop_b{1,32}_f64          mean+diag-var moment propagation through that net,
+  prop_b{1,32}_{f64,f32}    mean+diag-var moment propagation through that net,
                             plus output covariance, forward only
-  propvjp_b{1,32}_f64       the same plus jax.vjp of sum(E[y]) w.r.t. input mean
+  propvjp_b{1,32}_{f64,f32} the same plus jax.vjp of sum(E[y]) w.r.t. input mean
                             (the output covariance is still computed and returned,
                             as torch computes it in its forward pass)
-  plan_k16_i50_f64          multi-start (16) projected Adam ascent, 50 iterations
+  plan_k16_i50_{f64,f32}    multi-start (16) projected Adam ascent, 50 iterations
                             (lax.fori_loop), over the 4-stage pouring chain
                             (3->3, 5->5, 5->4, 4->2), expected quadratic reward at
                             the end; all starts batched; random starts drawn inside
@@ -165,8 +167,8 @@ X0 = jnp.array([0.3, 0.0], F64)
 
 
 def plan_loss(acts, nets, target):
-    K = acts.shape[0]
-    m = jnp.broadcast_to(X0, (K, 2)); v = jnp.zeros((K, 2), F64)
+    K, dt = acts.shape[0], acts.dtype
+    m = jnp.broadcast_to(X0.astype(dt), (K, 2)); v = jnp.zeros((K, 2), dt)
     for i, (net_, (dx, da, dy)) in enumerate(zip(nets, STAGES)):
         if i == 0: a_ = acts[:, 0:1]
         elif i == 1: a_ = acts[:, 1:3]
@@ -182,7 +184,8 @@ def plan_loss(acts, nets, target):
 def plan_from_u(nets, u, iters=50, target=0.5):
     """u: (K, 3) uniforms in [0, 1), the draws torch.rand makes in torch's plan()."""
     opt = optax.adam(0.02)
-    acts = LO + (HI - LO) * u
+    lo, hi = LO.astype(u.dtype), HI.astype(u.dtype)
+    acts = lo + (hi - lo) * u
     state = opt.init(acts)
     grad = jax.grad(plan_loss)
 
@@ -190,16 +193,16 @@ def plan_from_u(nets, u, iters=50, target=0.5):
         acts, state = carry
         updates, state = opt.update(grad(acts, nets, target), state, acts)
         acts = optax.apply_updates(acts, updates)
-        return jnp.maximum(jnp.minimum(acts, HI), LO), state
+        return jnp.maximum(jnp.minimum(acts, hi), lo), state
 
     acts, _ = jax.lax.fori_loop(0, iters, body, (acts, state))
     return acts
 
 
-@functools.partial(jax.jit, static_argnames="K")
-def plan(nets, key, K=16):
+@functools.partial(jax.jit, static_argnames=("K", "dtype"))
+def plan(nets, key, K=16, dtype=F64):
     key, sub = jax.random.split(key)
-    return plan_from_u(nets, jax.random.uniform(sub, (K, 3), F64)), key
+    return plan_from_u(nets, jax.random.uniform(sub, (K, 3), dtype)), key
 
 
 def main(a):
@@ -226,21 +229,25 @@ def main(a):
                 st["p"], st["s"] = p, s
             print(f"train_b{b}_{tag} {med_us(run, a.reps):.1f} us", flush=True)
 
-    key, net = mlp_init(key, 8, 5, F64)
-    for b in (1, 32):
-        key, km, kv = jax.random.split(key, 3)
-        mu = jax.random.normal(km, (b, 8), F64); var = jax.random.uniform(kv, (b, 8), F64) * 0.01
-        print(f"prop_b{b}_f64 {med_us(lambda: bur(prop(net, mu, var)), a.reps):.1f} us", flush=True)
-        print(f"propvjp_b{b}_f64 {med_us(lambda: bur(propvjp(net, mu, var)), a.reps):.1f} us",
-              flush=True)
+    for dtype, tag in ((F64, "f64"), (F32, "f32")):
+        key, net = mlp_init(key, 8, 5, dtype)
+        for b in (1, 32):
+            key, km, kv = jax.random.split(key, 3)
+            mu = jax.random.normal(km, (b, 8), dtype)
+            var = jax.random.uniform(kv, (b, 8), dtype) * 0.01
+            print(f"prop_b{b}_{tag} {med_us(lambda: bur(prop(net, mu, var)), a.reps):.1f} us",
+                  flush=True)
+            print(f"propvjp_b{b}_{tag} {med_us(lambda: bur(propvjp(net, mu, var)), a.reps):.1f} us",
+                  flush=True)
 
-    nets = []
-    for dx, da, dy in STAGES:
-        key, p_ = mlp_init(key, dx + da, dy, F64); nets.append(p_)
-    pk = {"k": key}
-    def run_plan():
-        acts, pk["k"] = bur(plan(nets, pk["k"]))
-    print(f"plan_k16_i50_f64 {med_us(run_plan, max(5, a.reps // 20)):.1f} us", flush=True)
+    for dtype, tag in ((F64, "f64"), (F32, "f32")):
+        nets = []
+        for dx, da, dy in STAGES:
+            key, p_ = mlp_init(key, dx + da, dy, dtype); nets.append(p_)
+        pk = {"k": key}
+        def run_plan():
+            acts, pk["k"] = bur(plan(nets, pk["k"], dtype=dtype))
+        print(f"plan_k16_i50_{tag} {med_us(run_plan, max(5, a.reps // 20)):.1f} us", flush=True)
 
 
 if __name__ == "__main__":

@@ -93,6 +93,16 @@ more_rows = [
     ("plan, quasi-Newton steps instead of Adam ²", J1("plan_k16_i50_f64"), T("plan_k16_i50_f64_qn")),
 ]
 
+f32_rows = [
+    ("moment propagation + VJP, batch 32 ¹", J1("propvjp_b32_f32"), T("propvjp_b32_f32")),
+    ("moment propagation, one input ¹", J1("prop_b1_f32"), T("prop_b1_f32")),
+    ("moment propagation, batch 32 ¹", J1("prop_b32_f32"), T("prop_b32_f32")),
+    ("plan, 16 starts × 50 iterations, 4 stages ²", J1("plan_k16_i50_f32"), T("plan_k16_i50_f32")),
+    ("plan, 2 threads ³", best(jax2, "plan_k16_i50_f32"), T("plan_k16_i50_f32_t2")),
+    ("tasklevel f32 against JAX f64: propagation + VJP, batch 32", J1("propvjp_b32_f64"), T("propvjp_b32_f32")),
+    ("tasklevel f32 against JAX f64: plan", J1("plan_k16_i50_f64"), T("plan_k16_i50_f32")),
+]
+
 missing = [lab for lab, j, t in main_rows if j is None or t is None]
 print(table(main_rows))
 if not has_t2:
@@ -101,6 +111,8 @@ if not has_t2:
         else "one side's 2-thread figure is missing)"))
 print("\nMore figures (the JAX column of a variant ², ⁴, ⁵ is the plain JAX figure):\n")
 print(table(more_rows))
+print("\nf32 ⁶ (both sides in float32 unless the row says otherwise):\n")
+print(table(f32_rows))
 
 cols = re.search(r"columns (\d+)", tl_extra.get("plan_k16_i50_f64", ""))
 share = None
@@ -139,7 +151,10 @@ weights updated in place / donated).
 ⁴ tasklevel with libm's erfc and std's exp (SpecialFns::Precise, ~1e-16), as accurate
   as XLA's f64 erfc (~4e-15 relative on [−8, 8]), against the same JAX figure.
 ⁵ What tasklevel's planner calls: StochasticNn, with input/output standardisation and
-  the error net at the input mean, more work than the JAX figure.""")
+  the error net at the input mean, more work than the JAX figure.
+⁶ tasklevel's prediction products in f32 (Precision::F32: weights and batch rounded to
+  f32, 8-lane FMA chains, results widened; erfc/exp and the rest stay f64); JAX with
+  float32 parameters and inputs throughout.""")
 if missing:
     print(f"\nmissing figures: {', '.join(missing)}", file=sys.stderr)
     sys.exit(1)
