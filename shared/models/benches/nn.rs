@@ -18,7 +18,6 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
-use tasklevel_models::OutputAdjoint;
 use tasklevel_models::gemm::{Op, gemm};
 use tasklevel_models::mlp::{Loss, LossBatch, Mlp, TrainScratch};
 use tasklevel_models::monte_carlo::fresh_nn;
@@ -27,6 +26,7 @@ use tasklevel_models::{
     BatchCov, GaussianBatch, GradientMode, NnConfig, OnlineModel, PropagationMode, SpecialFns,
     StochasticModel, StochasticNn, TrainConfig,
 };
+use tasklevel_models::{OutputAdjoint, Precision};
 
 const SIZES: [usize; 5] = [8, 200, 200, 200, 5];
 
@@ -530,6 +530,7 @@ fn retrain_group() {
 ///   of sum(E[y]) w.r.t. μ (through the mean and the variance paths).
 /// - `*_precise`: the same with libm's erfc and std's exp instead of the default
 ///   vectorised approximations (erfc to ~1.2e-7 relative).
+/// - `*_f32`: the same with the prediction products in f32 (`Precision::F32`).
 /// - `model_*`: what the planner calls, `StochasticNn` (trained, standardised), which
 ///   also runs the error net at the input mean: more work than the peer's figure.
 fn peers(reps: usize) {
@@ -555,12 +556,19 @@ fn peers(reps: usize) {
         ));
     }
     let mlp = std::sync::Arc::new(net(4));
-    for (fns, tag) in [(SpecialFns::Fast, ""), (SpecialFns::Precise, "_precise")] {
+    let mut net32 = net(4);
+    net32.set_prediction_precision(Precision::F32);
+    let mlp32 = std::sync::Arc::new(net32);
+    for (fns, tag, mlp) in [
+        (SpecialFns::Fast, "_f64", &mlp),
+        (SpecialFns::Precise, "_f64_precise", &mlp),
+        (SpecialFns::Fast, "_f32", &mlp32),
+    ] {
         for n in [1, 32] {
             let b = batch(8, n, 10 + n as u64);
             let (m, mu, cov) = (mlp.clone(), b.mean.clone(), b.cov.clone());
             v.push((
-                format!("prop_b{n}_f64{tag}"),
+                format!("prop_b{n}{tag}"),
                 Box::new(move || {
                     let p = m.propagate(&mu, &cov, fns, None);
                     black_box(m.output_covs(p.last_var.as_ref().expect("variances")));
@@ -570,7 +578,7 @@ fn peers(reps: usize) {
             let (m, mu, cov) = (mlp.clone(), b.mean, b.cov);
             let g = DMatrix::from_element(5, n, 1.0);
             v.push((
-                format!("propvjp_b{n}_f64{tag}"),
+                format!("propvjp_b{n}{tag}"),
                 Box::new(move || {
                     let p = m.propagate(&mu, &cov, fns, Some(GradientMode::Exact));
                     black_box(m.output_covs(p.last_var.as_ref().expect("variances")));
@@ -581,7 +589,20 @@ fn peers(reps: usize) {
         }
     }
     let model = std::sync::Arc::new(trained_model());
+    let mut model32 = trained_model();
+    model32.set_prediction_precision(Precision::F32);
+    let model32 = std::sync::Arc::new(model32);
     for n in [1, 32] {
+        let (m, b) = (model32.clone(), batch(8, n, 20 + n as u64));
+        let g = DMatrix::from_element(5, n, 1.0);
+        v.push((
+            format!("model_propvjp_b{n}_f32"),
+            Box::new(move || {
+                let (p, tape) = m.predict_with_tape(&b).unwrap();
+                black_box(p);
+                black_box(m.vjp_mean(&tape, &g).unwrap());
+            }),
+        ));
         let (m, b) = (model.clone(), batch(8, n, 20 + n as u64));
         v.push((
             format!("model_prop_b{n}_f64"),

@@ -373,7 +373,8 @@ pub enum Precision {
     /// The weights rounded to f32 once, the batch to f32 per product, f32 FMA chains
     /// (8 lanes, half the bytes), results widened to f64. Relative error per element
     /// ≈ 1e-7·√k of Σ|a·b|; matrices of fewer than 16 rows stay in f64 (a 16-row f32
-    /// panel would be mostly padding).
+    /// panel would be mostly padding). An `Mlp` in this precision also takes the
+    /// ReLU moments' exp and erfc in f32 (`special::relu_moments_fast_f32`).
     F32,
 }
 

@@ -5,7 +5,7 @@
 
 use crate::gemm::{Op, PackedMatrix, Precision, gemm, gemm_packed, matmul, matmul_packed};
 use crate::propagation::{InputAdjoint, OutputAdjoint};
-use crate::special::{MomentOut, SpecialFns, relu_moments_slice};
+use crate::special::{MomentOut, SpecialFns, relu_moments_slice, relu_moments_slice_f32};
 use crate::train::{LossMaf, NetTrainStats, OptimizerState, TrainConfig};
 use crate::{BatchCov, ModelError};
 use nalgebra::DMatrix;
@@ -240,6 +240,16 @@ impl Mlp {
         if precision != self.precision {
             self.precision = precision;
             self.refresh();
+        }
+    }
+
+    /// The ReLU moments of a propagation: in [`Precision::F32`] with the fast special
+    /// functions, their exp and erfc in f32 as well.
+    fn relu_moments(&self, fns: SpecialFns, m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
+        if self.precision == Precision::F32 && fns == SpecialFns::Fast {
+            relu_moments_slice_f32(m, v, out);
+        } else {
+            relu_moments_slice(fns, m, v, out);
         }
     }
 
@@ -672,7 +682,7 @@ impl Mlp {
                                 d3.as_mut_slice(),
                             ]),
                         };
-                        relu_moments_slice(fns, m.as_slice(), vv.as_slice(), &mut out);
+                        self.relu_moments(fns, m.as_slice(), vv.as_slice(), &mut out);
                         d = Vec::from(d4);
                     } else {
                         let mut out = MomentOut {
@@ -680,7 +690,7 @@ impl Mlp {
                             var: u.as_mut_slice(),
                             derivs: None,
                         };
-                        relu_moments_slice(fns, m.as_slice(), vv.as_slice(), &mut out);
+                        self.relu_moments(fns, m.as_slice(), vv.as_slice(), &mut out);
                     }
                     if want > 0 {
                         d.truncate(want);

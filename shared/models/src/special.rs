@@ -160,6 +160,64 @@ pub fn relu_moments_fast(m: f64, v: f64) -> ReluMoments {
     moments_from(m, v, s, alpha, tail, pdf)
 }
 
+/// exp(x) in f32 for the f32 prediction path, branch-free: Cody-Waite reduction and a
+/// degree-7 Taylor polynomial on |r| ≤ ln2/2 (truncation < 6e-9, below f32's rounding);
+/// 0 below -87, +inf above 88.7.
+#[inline(always)]
+fn fast_exp_f32(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2^23
+    let xc = x.clamp(-87.0, 88.0);
+    let t = xc * std::f32::consts::LOG2_E + MAGIC;
+    let kf = t - MAGIC;
+    let k = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    let r = (xc - kf * 0.693_359_4) - kf * -2.121_944_4e-4;
+    let mut p = 1.0 / 5_040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    let scale = f32::from_bits((k.wrapping_add(127) as u32) << 23);
+    let y = p * scale;
+    let y = if x < -87.0 { 0.0 } else { y };
+    if x > 88.7 { f32::INFINITY } else { y }
+}
+
+/// [`half_erfc_abs`] in f32 (the same rational form; fractional error ≈ 2e-7).
+#[inline(always)]
+fn half_erfc_abs_f32(z: f32) -> f32 {
+    let z = z.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let mut p = 0.170_872_77_f32;
+    p = p * t - 0.822_152_2;
+    p = p * t + 1.488_515_9;
+    p = p * t - 1.135_204;
+    p = p * t + 0.278_868_07;
+    p = p * t - 0.186_288_06;
+    p = p * t + 0.096_784_18;
+    p = p * t + 0.374_091_96;
+    p = p * t + 1.000_023_7;
+    p = p * t - 1.265_512_2;
+    0.5 * t * fast_exp_f32(-z * z + p)
+}
+
+/// ReLU moments of the f32 prediction path: [`relu_moments_fast`] with the density and
+/// the tail probability (exp and erfc) taken in f32, the rest in f64 (relative error of
+/// Φ ≈ 2e-7 instead of 1.2e-7).
+#[inline(always)]
+pub fn relu_moments_fast_f32(m: f64, v: f64) -> ReluMoments {
+    let v = v.max(0.0);
+    let s = v.sqrt();
+    let s_safe = s.max(1e-300);
+    let alpha = relu_alpha(m, v, m / s_safe);
+    let a = alpha as f32;
+    let pdf = INV_SQRT_2PI * f64::from(fast_exp_f32(-0.5 * a * a));
+    let tail = f64::from(half_erfc_abs_f32(a * std::f32::consts::FRAC_1_SQRT_2));
+    moments_from(m, v, s, alpha, tail, pdf)
+}
+
 /// ReLU moments with libm's erfc and std's exp.
 pub fn relu_moments_precise(m: f64, v: f64) -> ReluMoments {
     let v = v.max(0.0);
@@ -186,38 +244,54 @@ pub struct MomentOut<'a> {
     pub derivs: Option<[&'a mut [f64]; 4]>,
 }
 
+/// The slice kernel of one scalar moment function, expanded in place (a generic
+/// function taking the moment function was not inlined into the target-feature copies,
+/// and ran 2.5× slower).
+macro_rules! moment_kernel {
+    ($moments:ident, $m:expr, $v:expr, $out:expr) => {{
+        let (m, v, out): (&[f64], &[f64], &mut MomentOut<'_>) = ($m, $v, $out);
+        let n = m.len();
+        let (mean, var) = (&mut out.mean[..n], &mut out.var[..n]);
+        let v = &v[..n];
+        match &mut out.derivs {
+            Some([a, b, c, d]) => {
+                let (a, b, c, d) = (&mut a[..n], &mut b[..n], &mut c[..n], &mut d[..n]);
+                for i in 0..n {
+                    let r = $moments(m[i], v[i]);
+                    mean[i] = r.mean;
+                    var[i] = r.var;
+                    a[i] = r.dmean_dm;
+                    b[i] = r.dmean_dv;
+                    c[i] = r.dvar_dm;
+                    d[i] = r.dvar_dv;
+                }
+            }
+            None => {
+                for i in 0..n {
+                    let r = $moments(m[i], v[i]);
+                    mean[i] = r.mean;
+                    var[i] = r.var;
+                }
+            }
+        }
+    }};
+}
+
 #[inline(always)]
 fn kernel_generic(m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
-    let n = m.len();
-    let (mean, var) = (&mut out.mean[..n], &mut out.var[..n]);
-    let v = &v[..n];
-    match &mut out.derivs {
-        Some([a, b, c, d]) => {
-            let (a, b, c, d) = (&mut a[..n], &mut b[..n], &mut c[..n], &mut d[..n]);
-            for i in 0..n {
-                let r = relu_moments_fast(m[i], v[i]);
-                mean[i] = r.mean;
-                var[i] = r.var;
-                a[i] = r.dmean_dm;
-                b[i] = r.dmean_dv;
-                c[i] = r.dvar_dm;
-                d[i] = r.dvar_dv;
-            }
-        }
-        None => {
-            for i in 0..n {
-                let r = relu_moments_fast(m[i], v[i]);
-                mean[i] = r.mean;
-                var[i] = r.var;
-            }
-        }
-    }
+    moment_kernel!(relu_moments_fast, m, v, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn kernel_avx2(m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
     kernel_generic(m, v, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn kernel_f32_avx2(m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
+    moment_kernel!(relu_moments_fast_f32, m, v, out)
 }
 
 // No FMA contraction happens without explicit `mul_add`, so this gives the same bits as
@@ -264,6 +338,20 @@ pub fn relu_moments_slice(which: SpecialFns, m: &[f64], v: &[f64], out: &mut Mom
             kernel_generic(m, v, out)
         }
     }
+}
+
+/// [`relu_moments_slice`] of the f32 prediction path ([`relu_moments_fast_f32`] per
+/// element).
+pub fn relu_moments_slice_f32(m: &[f64], v: &[f64], out: &mut MomentOut<'_>) {
+    assert_eq!(m.len(), v.len(), "relu_moments_slice_f32: length mismatch");
+    assert!(out.mean.len() >= m.len() && out.var.len() >= m.len());
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::level() != crate::simd::Level::Base {
+        // SAFETY: AVX2 and FMA were detected on this CPU (every level above Base has them).
+        unsafe { kernel_f32_avx2(m, v, out) };
+        return;
+    }
+    moment_kernel!(relu_moments_fast_f32, m, v, out)
 }
 
 #[cfg(test)]
@@ -345,6 +433,7 @@ mod tests {
                 let (mc_mean, mc_var, se_m, se_v) = mc_moments(&z, m, s);
                 for (name, r) in [
                     ("fast", relu_moments_fast(m, s * s)),
+                    ("fast_f32", relu_moments_fast_f32(m, s * s)),
                     ("precise", relu_moments_precise(m, s * s)),
                 ] {
                     // 5 standard errors, plus a floor far below any formula error
@@ -411,23 +500,32 @@ mod tests {
             let p = relu_moments_precise(m, s * s);
             assert!((p.mean - qm).abs() <= 1e-10 * s, "precise mean a={a}");
             assert!((p.var - qv).abs() <= 1e-10 * s * s, "precise var a={a}");
-            let f = relu_moments_fast(m, s * s);
-            // erfc's 1.2e-7 relative error, amplified by the cancellation in the far
-            // left tail (values there are ~s·φ(α)/α², so bounded in absolute terms).
-            assert!(
-                (f.mean - qm).abs() <= 3e-7 * s * (qm / s).max(0.05),
-                "fast mean a={a}"
-            );
-            assert!(
-                (f.var - qv).abs() <= 1e-6 * s * s * (qv / (s * s)).max(0.05),
-                "fast var a={a}"
-            );
+            // erfc's 1.2e-7 relative error (2e-7 with f32 exp/erfc), amplified by the
+            // cancellation in the far left tail (values there are ~s·φ(α)/α², so bounded
+            // in absolute terms).
+            for (f, what, rel) in [
+                (relu_moments_fast(m, s * s), "fast", 1.0),
+                (relu_moments_fast_f32(m, s * s), "fast_f32", 2.0),
+            ] {
+                assert!(
+                    (f.mean - qm).abs() <= rel * 3e-7 * s * (qm / s).max(0.05),
+                    "{what} mean a={a}"
+                );
+                assert!(
+                    (f.var - qv).abs() <= rel * 1e-6 * s * s * (qv / (s * s)).max(0.05),
+                    "{what} var a={a}"
+                );
+            }
         }
     }
 
     #[test]
     fn relu_moment_limits() {
-        for f in [relu_moments_fast, relu_moments_precise] {
+        for f in [
+            relu_moments_fast,
+            relu_moments_fast_f32,
+            relu_moments_precise,
+        ] {
             let r = f(2.5, 0.0);
             assert_eq!(
                 (r.mean, r.var, r.dmean_dm, r.dmean_dv),
