@@ -651,6 +651,43 @@ mod avx2 {
         }
     }
 
+    /// The loops of a packed product: column blocks whose B part (k × block) stays in
+    /// L2 (128 KiB), each `$h`-row panel against every column of the block in tiles of
+    /// `$nr`, 4, 2 and 1 columns of `$tile`.
+    macro_rules! panel_loop {
+        ($tile:ident, $h:expr, $nr:ident, $m:ident, $k:ident, $n:ident, $panels:ident, $b:ident, $alpha:ident, $beta:ident, $c:ident) => {{
+            let (m, k, n, h) = ($m, $k, $n, $h);
+            let np = m.div_ceil(h);
+            assert!($panels.len() == np * h * k && $b.len() >= k * n && $c.len() >= m * n);
+            let block = ((128 * 1024 / (k * std::mem::size_of_val(&$b[0]))) / $nr * $nr).max($nr);
+            let mut qa = 0;
+            while qa < n {
+                let qb = (qa + block).min(n);
+                for r in 0..np {
+                    let panel = &$panels[r * h * k..(r + 1) * h * k];
+                    let (i0, rows) = (h * r, (m - h * r).min(h));
+                    let mut q0 = qa;
+                    while q0 + $nr <= qb {
+                        $tile::<$nr>(panel, k, $b, q0, i0, rows, m, $alpha, $beta, $c);
+                        q0 += $nr;
+                    }
+                    if q0 + 4 <= qb {
+                        $tile::<4>(panel, k, $b, q0, i0, rows, m, $alpha, $beta, $c);
+                        q0 += 4;
+                    }
+                    if q0 + 2 <= qb {
+                        $tile::<2>(panel, k, $b, q0, i0, rows, m, $alpha, $beta, $c);
+                        q0 += 2;
+                    }
+                    if q0 < qb {
+                        $tile::<1>(panel, k, $b, q0, i0, rows, m, $alpha, $beta, $c);
+                    }
+                }
+                qa = qb;
+            }
+        }};
+    }
+
     /// One tile of 8 (padded) rows × PNR columns of C from a packed panel; stores the
     /// first `rows` rows of it at row `i0` of C.
     #[inline]
@@ -713,34 +750,7 @@ mod avx2 {
         beta: f64,
         c: &mut [f64],
     ) {
-        let np = m.div_ceil(8);
-        assert!(panels.len() == np * 8 * k && b.len() >= k * n && c.len() >= m * n);
-        let block = ((16 * 1024 / k) / NR * NR).max(NR);
-        let mut qa = 0;
-        while qa < n {
-            let qb = (qa + block).min(n);
-            for r in 0..np {
-                let panel = &panels[r * 8 * k..(r + 1) * 8 * k];
-                let (i0, rows) = (8 * r, (m - 8 * r).min(8));
-                let mut q0 = qa;
-                while q0 + NR <= qb {
-                    packed_tile::<NR>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                    q0 += NR;
-                }
-                if q0 + 4 <= qb {
-                    packed_tile::<4>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                    q0 += 4;
-                }
-                if q0 + 2 <= qb {
-                    packed_tile::<2>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                    q0 += 2;
-                }
-                if q0 < qb {
-                    packed_tile::<1>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                }
-            }
-            qa = qb;
-        }
+        panel_loop!(packed_tile, 8, NR, m, k, n, panels, b, alpha, beta, c);
     }
     /// Columns of C in an f32 tile (16 rows: two 8-lane vectors, twelve accumulators).
     const NR32: usize = 6;
@@ -806,34 +816,19 @@ mod avx2 {
         beta: f64,
         c: &mut [f64],
     ) {
-        let np = m.div_ceil(16);
-        assert!(panels.len() == np * 16 * k && b.len() >= k * n && c.len() >= m * n);
-        let block = ((32 * 1024 / k) / NR32 * NR32).max(NR32);
-        let mut qa = 0;
-        while qa < n {
-            let qb = (qa + block).min(n);
-            for r in 0..np {
-                let panel = &panels[r * 16 * k..(r + 1) * 16 * k];
-                let (i0, rows) = (16 * r, (m - 16 * r).min(16));
-                let mut q0 = qa;
-                while q0 + NR32 <= qb {
-                    packed_tile_f32::<NR32>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                    q0 += NR32;
-                }
-                if q0 + 4 <= qb {
-                    packed_tile_f32::<4>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                    q0 += 4;
-                }
-                if q0 + 2 <= qb {
-                    packed_tile_f32::<2>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                    q0 += 2;
-                }
-                if q0 < qb {
-                    packed_tile_f32::<1>(panel, k, b, q0, i0, rows, m, alpha, beta, c);
-                }
-            }
-            qa = qb;
-        }
+        panel_loop!(
+            packed_tile_f32,
+            16,
+            NR32,
+            m,
+            k,
+            n,
+            panels,
+            b,
+            alpha,
+            beta,
+            c
+        );
     }
 }
 

@@ -57,6 +57,20 @@ pub fn fast_exp(x: f64) -> f64 {
     if x > 709.78 { f64::INFINITY } else { y }
 }
 
+/// Numerical Recipes' `erfcc` polynomial in t = 1/(1 + |x|/2), highest degree first.
+const ERFCC: [f64; 10] = [
+    0.170_872_77,
+    -0.822_152_23,
+    1.488_515_87,
+    -1.135_203_98,
+    0.278_868_07,
+    -0.186_288_06,
+    0.096_784_18,
+    0.374_091_96,
+    1.000_023_68,
+    -1.265_512_23,
+];
+
 /// erfc(|x|)/2 style tail helper: returns `(tail, e)` where tail = Φ(−|α|) for
 /// α = x·√2 — i.e. ½·erfc(|x|) — computed with the Numerical Recipes `erfcc` rational
 /// form (fractional error < 1.2e-7).
@@ -64,16 +78,7 @@ pub fn fast_exp(x: f64) -> f64 {
 fn half_erfc_abs(z: f64) -> f64 {
     let z = z.abs();
     let t = 1.0 / (1.0 + 0.5 * z);
-    let mut p = 0.170_872_77;
-    p = p * t - 0.822_152_23;
-    p = p * t + 1.488_515_87;
-    p = p * t - 1.135_203_98;
-    p = p * t + 0.278_868_07;
-    p = p * t - 0.186_288_06;
-    p = p * t + 0.096_784_18;
-    p = p * t + 0.374_091_96;
-    p = p * t + 1.000_023_68;
-    p = p * t - 1.265_512_23;
+    let p = ERFCC[1..].iter().fold(ERFCC[0], |p, &c| p * t + c);
     0.5 * t * fast_exp(-z * z + p)
 }
 
@@ -190,16 +195,9 @@ fn fast_exp_f32(x: f32) -> f32 {
 fn half_erfc_abs_f32(z: f32) -> f32 {
     let z = z.abs();
     let t = 1.0 / (1.0 + 0.5 * z);
-    let mut p = 0.170_872_77_f32;
-    p = p * t - 0.822_152_2;
-    p = p * t + 1.488_515_9;
-    p = p * t - 1.135_204;
-    p = p * t + 0.278_868_07;
-    p = p * t - 0.186_288_06;
-    p = p * t + 0.096_784_18;
-    p = p * t + 0.374_091_96;
-    p = p * t + 1.000_023_7;
-    p = p * t - 1.265_512_2;
+    let p = ERFCC[1..]
+        .iter()
+        .fold(ERFCC[0] as f32, |p, &c| p * t + c as f32);
     0.5 * t * fast_exp_f32(-z * z + p)
 }
 
