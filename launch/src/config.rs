@@ -12,6 +12,8 @@
 //! target_changes = [{ from_episode = 40, target = 0.3 }]
 //!                        # the target from given episodes on (default none; simulator only)
 //! lock_step = true       # planner waits for models trained on every sample sent
+//! simulators = 1         # free-running simulators feeding the learner (default 1;
+//!                        # more than 1 needs lock_step = false)
 //! bounds = { grasp = [0.0, 1.0], pour_x = [-0.15, 0.15], pour_z = [0.0, 0.16] }
 //!                        # action bounds (the task's defaults), for simulator and planner
 //! max_restarts = 3       # per process, then the run is aborted
@@ -39,6 +41,38 @@ use tasklevel_process::ProcessConfig;
 /// Processes the launcher knows how to start; the episode source is the one whose
 /// clean exit ends the run.
 pub const KNOWN_PROCESSES: [&str; 4] = ["learner", "planner", "simulator", "bridge"];
+
+/// Most simulators of one run: one learner acks at most this many sources.
+pub const MAX_SIMULATORS: u32 = tasklevel_msgs::MAX_ACK_SOURCES as u32;
+
+/// Seeds of two simulators of a run lie this far apart (episode k of a simulator uses
+/// its seed + k, so their episodes never share a seed).
+pub const SIMULATOR_SEED_STRIDE: u64 = 1_000_000;
+
+/// The process name of simulator `source` (1-based): `simulator`, `simulator-2`, ...
+pub fn simulator_name(source: u32) -> String {
+    if source <= 1 {
+        "simulator".into()
+    } else {
+        format!("simulator-{source}")
+    }
+}
+
+/// The kind (binary) of process `name`: `simulator-3` is a simulator.
+pub fn process_kind(name: &str) -> &str {
+    match name.split_once('-') {
+        Some((kind, n)) if n.parse::<u32>().is_ok() => kind,
+        _ => name,
+    }
+}
+
+/// The source id of an episode source process (`simulator` and `bridge` are 1,
+/// `simulator-<s>` is s).
+pub fn source_id(name: &str) -> u32 {
+    name.split_once('-')
+        .and_then(|(_, n)| n.parse().ok())
+        .unwrap_or(1)
+}
 
 /// The `[run]` table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -68,6 +102,11 @@ pub struct RunSettings {
     pub lock_step: bool,
     /// Action bounds: the simulator clamps to them, the planner plans inside them.
     pub bounds: tasklevel_task::ActionBounds,
+    /// Simulators feeding one learner and one planner (default 1; at most
+    /// [`MAX_SIMULATORS`]). Simulator `s` (1-based) is process `simulator` for s = 1 and
+    /// `simulator-<s>` after, with source id `s`, seed `seed + (s − 1)·10⁶` and its share
+    /// of `episodes`. More than one needs `lock_step = false`.
+    pub simulators: u32,
     /// Restarts allowed per process before the run is aborted (default 3).
     pub max_restarts: u32,
     /// Processes to start, in order; exactly one of simulator or bridge (default
@@ -88,6 +127,7 @@ impl Default for RunSettings {
             target_changes: Vec::new(),
             lock_step: true,
             bounds: tasklevel_task::ActionBounds::default(),
+            simulators: 1,
             max_restarts: 3,
             processes: vec!["learner".into(), "planner".into(), "simulator".into()],
         }
@@ -291,6 +331,31 @@ impl LaunchFile {
         if sources != 1 {
             bail!("{origin}: [run] processes must contain exactly one of simulator or bridge");
         }
+        if !(1..=MAX_SIMULATORS).contains(&run.simulators) {
+            bail!(
+                "{origin}: [run] simulators must be 1 to {MAX_SIMULATORS}, not {}",
+                run.simulators
+            );
+        }
+        if run.simulators > 1 {
+            if run.lock_step {
+                bail!(
+                    "{origin}: [run] simulators = {} needs lock_step = false (free-running: \
+                     the planner answers with the models it has)",
+                    run.simulators
+                );
+            }
+            if !run.processes.iter().any(|p| p == "simulator") {
+                bail!("{origin}: [run] simulators > 1 needs the simulator among the processes");
+            }
+            if run.episodes < run.simulators as u64 {
+                bail!(
+                    "{origin}: [run] episodes ({}) must be at least simulators ({})",
+                    run.episodes,
+                    run.simulators
+                );
+            }
+        }
         if !(run.target.is_finite() && (0.0..=1.0).contains(&run.target)) {
             bail!(
                 "{origin}: [run] target {} is not a fraction in [0, 1]",
@@ -325,7 +390,7 @@ impl LaunchFile {
         let origin = &self.origin;
         for (name, table) in self.process_tables() {
             let text = toml::to_string(&table).with_context(|| format!("{origin}: [{name}]"))?;
-            check_process_config(&name, &text, &format!("[{name}]"))
+            check_process_config(process_kind(&name), &text, &format!("[{name}]"))
                 .with_context(|| format!("{origin}: in [{name}]"))?;
         }
         Ok(())
@@ -333,16 +398,38 @@ impl LaunchFile {
 
     /// The config table of each process to start, in start order, with the run-level
     /// keys filled in.
+    /// `simulators = K` gives K simulator tables (see [`RunSettings::simulators`]); with
+    /// more than one, the learner coalesces waiting samples (`train_every_sample =
+    /// false`) unless its table says otherwise.
     pub fn process_tables(&self) -> Vec<(String, toml::Table)> {
         let run = &self.run;
+        let k = run.simulators.max(1);
         run.processes
             .iter()
-            .map(|p| {
+            .flat_map(|p| {
+                let sources = if p == "simulator" { 1..=k } else { 1..=1 };
+                sources.map(move |s| (p, s))
+            })
+            .map(|(p, s)| {
                 let mut t = self.raw.get(p).cloned().unwrap_or_default();
+                let (seed, episodes) = if p == "simulator" {
+                    let share =
+                        run.episodes / k as u64 + u64::from(s <= (run.episodes % k as u64) as u32);
+                    (
+                        run.seed
+                            .wrapping_add((s as u64 - 1) * SIMULATOR_SEED_STRIDE),
+                        share,
+                    )
+                } else {
+                    (run.seed, run.episodes)
+                };
+                if p == "learner" && k > 1 && !t.contains_key("train_every_sample") {
+                    t.insert("train_every_sample".into(), toml::Value::Boolean(false));
+                }
                 for key in owned_keys(p) {
                     let v = match *key {
-                        "seed" => toml::Value::Integer(run.seed as i64),
-                        "episodes" => toml::Value::Integer(run.episodes as i64),
+                        "seed" => toml::Value::Integer(seed as i64),
+                        "episodes" => toml::Value::Integer(episodes as i64),
                         "feature_set" => toml::Value::String(run.feature_set.name().to_string()),
                         "model" => toml::Value::String(run.model.name().to_string()),
                         "target" => toml::Value::Float(run.target),
@@ -353,7 +440,12 @@ impl LaunchFile {
                     };
                     t.insert((*key).to_string(), v);
                 }
-                (p.clone(), t)
+                let name = if p == "simulator" {
+                    simulator_name(s)
+                } else {
+                    p.clone()
+                };
+                (name, t)
             })
             .collect()
     }
@@ -371,13 +463,14 @@ impl LaunchFile {
         Ok(file)
     }
 
-    /// The episode source (simulator or bridge).
-    pub fn episode_source(&self) -> &str {
-        self.run
-            .processes
-            .iter()
-            .find(|p| *p == "simulator" || *p == "bridge")
-            .map_or("simulator", |s| s.as_str())
+    /// The episode sources (the simulators, or the bridge), by process name.
+    pub fn episode_sources(&self) -> Vec<String> {
+        match self.run.processes.iter().find(|p| *p == "bridge") {
+            Some(b) => vec![b.clone()],
+            None => (1..=self.run.simulators.max(1))
+                .map(simulator_name)
+                .collect(),
+        }
     }
 }
 
@@ -426,6 +519,88 @@ mod tests {
         assert_eq!(pour_x[0].as_float(), Some(-0.15));
         assert_eq!(sim["bounds"]["grasp"].as_array().map(|a| a.len()), Some(2));
         assert!(!learner.contains_key("episodes"));
+        Ok(())
+    }
+
+    #[test]
+    fn several_simulators_get_their_own_name_seed_source_and_share_of_episodes() -> Result<()> {
+        let f = LaunchFile::parse(
+            "[run]\nseed = 7\nepisodes = 10\nsimulators = 3\nlock_step = false\n",
+            "t",
+        )?;
+        f.validate()?;
+        f.check_process_tables()?;
+        let tables = f.process_tables();
+        let names: Vec<&str> = tables.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "learner",
+                "planner",
+                "simulator",
+                "simulator-2",
+                "simulator-3"
+            ]
+        );
+        let sims: Vec<(i64, i64)> = tables[2..]
+            .iter()
+            .map(|(_, t)| {
+                (
+                    t["seed"].as_integer().unwrap_or(-1),
+                    t["episodes"].as_integer().unwrap_or(-1),
+                )
+            })
+            .collect();
+        assert_eq!(sims, [(7, 4), (1_000_007, 3), (2_000_007, 3)]);
+        assert_eq!(tables[0].1["train_every_sample"].as_bool(), Some(false));
+        assert_eq!(
+            f.episode_sources(),
+            ["simulator", "simulator-2", "simulator-3"]
+        );
+        assert_eq!(
+            names
+                .iter()
+                .map(|n| (process_kind(n), source_id(n)))
+                .collect::<Vec<_>>(),
+            [
+                ("learner", 1),
+                ("planner", 1),
+                ("simulator", 1),
+                ("simulator", 2),
+                ("simulator", 3)
+            ]
+        );
+        // One simulator: the tables as before (no learner key added).
+        let one = LaunchFile::parse("[run]\nseed = 7\n", "t")?.process_tables();
+        assert!(!one[0].1.contains_key("train_every_sample"));
+        assert_eq!(one[2].0, "simulator");
+        // The learner's own choice stands.
+        let own = LaunchFile::parse(
+            "[run]\nsimulators = 2\nlock_step = false\n[learner]\ntrain_every_sample = true\n",
+            "t",
+        )?
+        .process_tables();
+        assert_eq!(own[0].1["train_every_sample"].as_bool(), Some(true));
+        for (text, needle) in [
+            ("[run]\nsimulators = 2\n", "needs lock_step = false"),
+            ("[run]\nsimulators = 0\n", "simulators must be 1 to 8"),
+            (
+                "[run]\nsimulators = 9\nlock_step = false\n",
+                "simulators must be 1 to 8",
+            ),
+            (
+                "[run]\nsimulators = 4\nlock_step = false\nepisodes = 3\n",
+                "at least simulators",
+            ),
+            (
+                "[run]\nsimulators = 2\nlock_step = false\nprocesses = [\"learner\", \"planner\", \"bridge\"]\n",
+                "needs the simulator",
+            ),
+        ] {
+            let err = LaunchFile::parse(text, "f.toml").and_then(|f| f.validate());
+            let err = format!("{:#}", err.expect_err(text));
+            assert!(err.contains(needle), "{text:?} gave {err}");
+        }
         Ok(())
     }
 

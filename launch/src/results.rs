@@ -11,7 +11,9 @@ use tasklevel_msgs::EpisodeSummary;
 /// One row of `episodes.csv`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRow {
-    /// Episode index.
+    /// The source that ran it (its simulator's source id; 1 with one simulator).
+    pub source: u32,
+    /// Episode index of that source.
     pub episode: u64,
     /// Reward of the final state (column `return`).
     pub episode_return: f64,
@@ -59,6 +61,7 @@ impl EpisodeRow {
             })
             .collect();
         Self {
+            source: s.header.source,
             episode: s.header.episode,
             episode_return: s.episode_return,
             poured: s.poured,
@@ -94,7 +97,7 @@ pub const NOT_SEED_COLUMNS: [&str; 3] = ["plan_time_ms", "wall_time_s", "restart
 
 /// The CSV header for `action_names`.
 pub fn csv_header(action_names: &[String]) -> String {
-    let mut cols = vec!["episode", "return", "poured", "spilled", "target"]
+    let mut cols = vec!["source", "episode", "return", "poured", "spilled", "target"]
         .into_iter()
         .map(String::from)
         .collect::<Vec<_>>();
@@ -119,6 +122,7 @@ pub fn csv_header(action_names: &[String]) -> String {
 /// One CSV line (full precision, so runs can be compared exactly).
 pub fn csv_line(r: &EpisodeRow) -> String {
     let mut f = vec![
+        r.source.to_string(),
         r.episode.to_string(),
         format!("{:?}", r.episode_return),
         format!("{:?}", r.poured),
@@ -280,7 +284,8 @@ where
     root.fill(&WHITE)
         .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
     let panels = root.split_evenly((3, 1));
-    let xs: Vec<f64> = rows.iter().map(|r| r.episode as f64).collect();
+    // Episodes in the order they finished (with several simulators, over all of them).
+    let xs: Vec<f64> = (0..rows.len()).map(|i| i as f64).collect();
     let window = 5;
     panel(
         &panels[0],
@@ -388,6 +393,7 @@ mod tests {
     fn csv_line_matches_header_width() {
         let names = vec!["grasp_ratio".to_string(), "pour_x".into(), "pour_z".into()];
         let row = EpisodeRow {
+            source: 2,
             episode: 3,
             episode_return: -1.5,
             poured: 0.4,

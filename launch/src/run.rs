@@ -5,6 +5,7 @@
 pub(crate) mod setup;
 mod watch;
 
+use crate::config::source_id;
 use crate::supervise::Supervisor;
 use crate::{RunArgs, RunOutcome, chaos, results};
 use anyhow::Result;
@@ -32,10 +33,20 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
     let bar = setup::progress_bar(cli.quiet, run.episodes);
 
     let mut sup = Supervisor::new(&bin_dir, &run_dir, &prefix, bar.clone(), cli.quiet);
+    let sources = launch.episode_sources();
+    for name in sources
+        .iter()
+        .filter(|n| crate::config::process_kind(n) == "simulator")
+    {
+        let mut args = vec!["--source".to_string(), source_id(name).to_string()];
+        if !run.lock_step {
+            args.push("--free-running".into());
+        }
+        sup.set_args(name, args);
+    }
     for (name, _) in &tables {
         sup.start(name, &[])?;
     }
-    let source = launch.episode_source().to_string();
 
     let mut seen = Seen::default();
     let result = Watch {
@@ -49,7 +60,7 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
         },
         bar: &bar,
         run_dir: &run_dir,
-        source: &source,
+        sources: &sources,
         episodes: run.episodes,
         max_restarts: cli.max_restarts.unwrap_or(run.max_restarts),
     }

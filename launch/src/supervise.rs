@@ -57,6 +57,8 @@ pub struct Supervisor {
     starts: BTreeMap<String, u32>,
     /// Per process: the wait before its next restart.
     backoff: BTreeMap<String, Duration>,
+    /// Per process: arguments it gets at every start (before a start's own).
+    args: BTreeMap<String, Vec<String>>,
 }
 
 impl Supervisor {
@@ -76,7 +78,13 @@ impl Supervisor {
             children: BTreeMap::new(),
             starts: BTreeMap::new(),
             backoff: BTreeMap::new(),
+            args: BTreeMap::new(),
         }
+    }
+
+    /// Arguments `name` gets at every start and restart.
+    pub fn set_args(&mut self, name: &str, args: Vec<String>) {
+        self.args.insert(name.to_string(), args);
     }
 
     /// Times `name` has been restarted.
@@ -161,10 +169,11 @@ impl Supervisor {
         delay
     }
 
-    /// Starts (or restarts) `name` with `--config <run>/<name>.toml --run-dir <run>` and
-    /// `extra` arguments.
+    /// Starts (or restarts) `name` (the binary of its [kind](crate::config::process_kind))
+    /// with `--config <run>/<name>.toml --run-dir <run>`, its [set](Self::set_args)
+    /// arguments and `extra` arguments.
     pub fn start(&mut self, name: &str, extra: &[&str]) -> Result<()> {
-        let bin = self.bin_dir.join(name);
+        let bin = self.bin_dir.join(crate::config::process_kind(name));
         if !bin.is_file() {
             anyhow::bail!(
                 "binary {} not found; build with `cargo build --release --workspace --bins`",
@@ -177,6 +186,7 @@ impl Supervisor {
             .arg(&config)
             .arg("--run-dir")
             .arg(&self.run_dir)
+            .args(self.args.get(name).into_iter().flatten())
             .args(extra)
             .env(tasklevel_bus::PREFIX_ENV, &self.prefix)
             .env("NO_COLOR", "1")

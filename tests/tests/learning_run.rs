@@ -1,20 +1,28 @@
 //! End-to-end: the launcher starts learner, planner and simulator as separate processes
 //! on one bus; short lock-step runs (100 spheres, small nets) must complete, keep every
 //! transition exactly once, plan with models of the requested versions and be
-//! reproducible from the seed.
+//! reproducible from the seed; a free-running run of two simulators keeps every
+//! transition of both exactly once and the planner serves both.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
-use tasklevel_system_tests::{Harness, assert_same_episodes, num, read_csv, run_launcher};
+use tasklevel_learner::transitions_log;
+use tasklevel_system_tests::{Harness, assert_same_episodes, fields, num, read_csv, run_launcher};
 
 fn launch_file(dir: &Path, episodes: u64, seed: u64) -> Result<PathBuf> {
+    launch_file_with(dir, episodes, seed, "")
+}
+
+/// The short run's launch file with `run_keys` (lines of `[run]`) added.
+fn launch_file_with(dir: &Path, episodes: u64, seed: u64, run_keys: &str) -> Result<PathBuf> {
     let path = dir.join(format!("short-{seed}-{episodes}.toml"));
     std::fs::write(
         &path,
         format!(
             "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = {seed}\nepisodes = {episodes}\n\
-             max_restarts = 0\n\n[simulator]\nparticles = 100\n\n[learner]\nnn_preset = \"fast\"\nerror_targets = \"cross_validated\"\nerror_neg_weight = 1.0\nlinear_ridge = 1.0\ndisagreement = 0.1\n\n\
+             max_restarts = 0\n{run_keys}\n[simulator]\nparticles = 100\n\n[learner]\nnn_preset = \"fast\"\nerror_targets = \"cross_validated\"\nerror_neg_weight = 1.0\nlinear_ridge = 1.0\ndisagreement = 0.1\n\n\
              [planner]\nrandom_starts = 8\nscreening = 64\nrefine_levels = 0\nmax_iterations = 40\n\
              exploration = \"space_filling\"\nexplore_until_return = -5.0\n",
             dir.join("runs").display()
@@ -122,5 +130,102 @@ fn the_same_seed_gives_the_same_episodes() -> Result<()> {
     );
     assert_eq!(ca.rows.len(), 5);
     assert_same_episodes(&ca, &cb, "two runs of one seed");
+    Ok(())
+}
+
+#[test]
+fn two_free_running_simulators_feed_one_learner_and_planner() -> Result<()> {
+    let h = Harness::new("free", Duration::from_secs(420))?;
+    let per_source = 4u64;
+    let file = launch_file_with(
+        &h.dir,
+        2 * per_source,
+        5,
+        "simulators = 2\nlock_step = false\n",
+    )?;
+    let run_dir = h.dir.join("run-k2");
+    run_launcher(&h, &file, &run_dir)?;
+
+    // Both simulators' episodes completed, each source's in its order, particles kept.
+    let csv = read_csv(&run_dir.join("episodes.csv"))?;
+    let mut episodes: BTreeMap<u32, Vec<u64>> = BTreeMap::new();
+    for row in &csv.rows {
+        assert_eq!(row["particles_conserved"], "1", "{row:?}");
+        episodes
+            .entry(num(row, "source")? as u32)
+            .or_default()
+            .push(num(row, "episode")? as u64);
+    }
+    let want: Vec<u64> = (0..per_source).collect();
+    assert_eq!(
+        episodes,
+        BTreeMap::from([(1, want.clone()), (2, want.clone())]),
+        "episodes by source"
+    );
+    // The two sources ran other episodes (their seeds, and so their requests' seeds,
+    // differ).
+    let grasps = |s: &str| -> Vec<&String> {
+        csv.rows
+            .iter()
+            .filter(|r| r["source"] == s)
+            .map(|r| &r["grasp_ratio"])
+            .collect()
+    };
+    assert_ne!(grasps("1"), grasps("2"), "both sources grasped alike");
+
+    // Every transition of both sources is in the log exactly once.
+    let records = transitions_log::read(&run_dir.join(transitions_log::LOG_FILE))?.records;
+    let by_stage: BTreeSet<_> = records
+        .iter()
+        .map(|r| (r.source, r.episode, r.stage))
+        .collect();
+    let by_seq: BTreeSet<_> = records.iter().map(|r| (r.source, r.stage, r.seq)).collect();
+    assert_eq!(
+        records.len() as u64,
+        2 * per_source * 4,
+        "2 sources x episodes x 4 stages"
+    );
+    assert_eq!(
+        by_stage.len(),
+        records.len(),
+        "a (source, episode, stage) twice"
+    );
+    assert_eq!(by_seq.len(), records.len(), "a (source, stage, seq) twice");
+    let want: BTreeSet<_> = [1u32, 2]
+        .into_iter()
+        .flat_map(|s| (0..per_source).flat_map(move |e| (0..4u32).map(move |n| (s, e, n))))
+        .collect();
+    assert_eq!(by_stage, want);
+
+    // The planner answered every decision stage of both sources (grasp and pour of
+    // each episode), and never in lock-step.
+    let log =
+        std::fs::read_to_string(run_dir.join("logs/planner.log")).context("the planner's log")?;
+    let mut served: BTreeMap<String, BTreeSet<(String, String)>> = BTreeMap::new();
+    for line in log.lines().filter(|l| l.contains(" plan ")) {
+        let f = fields(line);
+        if let (Some(s), Some(e), Some(n)) = (f.get("source"), f.get("episode"), f.get("stage")) {
+            served
+                .entry(s.clone())
+                .or_default()
+                .insert((e.clone(), n.clone()));
+        }
+    }
+    assert_eq!(served.keys().collect::<Vec<_>>(), ["1", "2"], "{log}");
+    for (s, plans) in &served {
+        assert_eq!(plans.len() as u64, 2 * per_source, "source {s}: {plans:?}");
+    }
+    assert!(
+        !log.contains("lock-step wait timed out"),
+        "a free-running request waited: {log}"
+    );
+    // ... and remembers every episode of both (their episode numbers overlap).
+    let journal = std::fs::read_to_string(run_dir.join(tasklevel_planner::memory::MEMORY_FILE))?;
+    let mut remembered = BTreeSet::new();
+    for line in journal.lines() {
+        let e: tasklevel_planner::memory::PastEpisode = serde_json::from_str(line)?;
+        remembered.insert((e.source, e.episode));
+    }
+    assert_eq!(remembered.len() as u64, 2 * per_source, "{journal}");
     Ok(())
 }

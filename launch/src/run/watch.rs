@@ -22,11 +22,12 @@ pub(super) struct Summaries<'a> {
 
 impl Summaries<'_> {
     /// Takes every summary waiting; a summary of an episode already in `rows` (sent
-    /// again by a restarted source) is dropped.
+    /// again by a restarted source) is dropped. Each source's episodes come in order.
     fn take(&mut self, rows: &mut Vec<EpisodeRow>, restarts: u32) -> Result<()> {
         while let Some(s) = self.sub.try_recv()? {
-            if s.header.episode < rows.len() as u64 {
+            if s.header.episode < rows_of(rows, s.header.source) {
                 tracing::debug!(
+                    source = s.header.source,
                     episode = s.header.episode,
                     "a summary of an episode already in episodes.csv arrived again; dropped"
                 );
@@ -46,6 +47,7 @@ impl Summaries<'_> {
             ));
             self.bar.inc(1);
             tracing::info!(
+                source = row.source,
                 episode = row.episode,
                 ret = format!("{:.4}", row.episode_return),
                 poured = format!("{:.3}", row.poured),
@@ -60,6 +62,11 @@ impl Summaries<'_> {
     }
 }
 
+/// Rows of episodes.csv from `source`.
+fn rows_of(rows: &[EpisodeRow], source: u32) -> u64 {
+    rows.iter().filter(|r| r.source == source).count() as u64
+}
+
 /// What a run watches with, fixed for the run.
 pub(super) struct Watch<'a> {
     pub(super) bus: &'a Bus,
@@ -67,8 +74,8 @@ pub(super) struct Watch<'a> {
     pub(super) summaries: Summaries<'a>,
     pub(super) bar: &'a ProgressBar,
     pub(super) run_dir: &'a Path,
-    /// The episode source (simulator or bridge): its clean exit ends the run.
-    pub(super) source: &'a str,
+    /// The episode sources (simulators or the bridge): their clean exits end the run.
+    pub(super) sources: &'a [String],
     pub(super) episodes: u64,
     pub(super) max_restarts: u32,
 }
@@ -80,6 +87,9 @@ pub(super) struct Seen {
     pub(super) rows: Vec<EpisodeRow>,
     /// Stopped by SIGINT/SIGTERM.
     pub(super) interrupted: bool,
+    /// The sources that exited cleanly.
+    sources_done: std::collections::BTreeSet<String>,
+    /// When the last of them did.
     source_done_at: Option<Instant>,
     all_in_at: Option<Instant>,
     /// Processes that died, with the time their restart is due.
@@ -124,7 +134,7 @@ impl Watch<'_> {
                 if t.elapsed() > Duration::from_secs(5) {
                     bail!(
                         "{} finished but only {} of {} episode summaries arrived",
-                        self.source,
+                        self.sources.join(", "),
                         seen.rows.len(),
                         self.episodes
                     );
@@ -142,8 +152,8 @@ impl Watch<'_> {
         }
         let t = seen.all_in_at.get_or_insert_with(Instant::now);
         if t.elapsed() > Duration::from_secs(30) {
-            let source = self.source;
-            tracing::warn!(%source, "still running 30 s after the last episode; stopping it");
+            let sources = self.sources.join(", ");
+            tracing::warn!(%sources, "still running 30 s after the last episode; stopping it");
             return true;
         }
         false
@@ -156,8 +166,11 @@ impl Watch<'_> {
         let max_restarts = self.max_restarts;
         for exit in self.sup.poll_exits()? {
             match exit {
-                Exit::Clean(name) if name == self.source => {
-                    seen.source_done_at.get_or_insert_with(Instant::now);
+                Exit::Clean(name) if self.sources.contains(&name) => {
+                    seen.sources_done.insert(name);
+                    if seen.sources_done.len() == self.sources.len() {
+                        seen.source_done_at.get_or_insert_with(Instant::now);
+                    }
                 }
                 Exit::Clean(name) => {
                     bail!(
@@ -196,12 +209,13 @@ impl Watch<'_> {
             seen.restarts_due.drain(..).partition(|(t, _)| *t <= now);
         seen.restarts_due = later;
         for (_, name) in due {
-            let extra: Vec<String> = if name == self.source {
+            let extra: Vec<String> = if self.sources.contains(&name) {
                 // Every summary the source sent before it died is in the subscriber's
                 // queue: take them, so it restarts at the first episode not finished.
                 self.summaries
                     .take(&mut seen.rows, self.sup.total_restarts())?;
-                vec!["--start-episode".into(), seen.rows.len().to_string()]
+                let done = rows_of(&seen.rows, crate::config::source_id(&name));
+                vec!["--start-episode".into(), done.to_string()]
             } else {
                 vec![]
             };

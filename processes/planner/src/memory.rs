@@ -19,7 +19,11 @@ pub const MEMORY_FILE: &str = "planner-episodes.jsonl";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PastEpisode {
-    /// The episode index (from the summary's header).
+    /// The sender that ran it (the summary header's source; journals written before
+    /// sources were kept apart hold only source 1's episodes).
+    #[serde(default = "first_source")]
+    pub source: u32,
+    /// The episode index of that sender (from the summary's header).
     pub episode: u64,
     /// The summary's return, the reward of its final state (JSON field `return`;
     /// finite, or the journal is refused).
@@ -31,6 +35,10 @@ pub struct PastEpisode {
     /// journals written before it was kept.
     #[serde(default)]
     pub outcome: Option<Outcome>,
+}
+
+fn first_source() -> u32 {
+    1
 }
 
 /// What an episode poured and spilled, and the target its return was computed for.
@@ -112,6 +120,7 @@ mod tests {
     fn episodes_read_back_a_torn_line_is_dropped_and_a_bad_one_named() {
         let d = dir("rw");
         let a = PastEpisode {
+            source: 1,
             episode: 0,
             episode_return: -0.25,
             actions: vec![Some(vec![0.3]), Some(vec![-0.01, 0.08]), None, None],
@@ -122,6 +131,7 @@ mod tests {
             }),
         };
         let b = PastEpisode {
+            source: 1,
             episode: 1,
             episode_return: -12.5,
             ..a.clone()

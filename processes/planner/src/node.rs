@@ -77,9 +77,13 @@ pub fn run(
             }
         }
         while let Some(s) = episodes.try_recv()? {
-            if core.remembers(s.header.episode) {
+            if core.remembers(s.header.source, s.header.episode) {
                 // Replayed to a restarted planner, or re-sent by a restarted sender.
-                tracing::debug!(episode = s.header.episode, "summary known already");
+                tracing::debug!(
+                    source = s.header.source,
+                    episode = s.header.episode,
+                    "summary known already"
+                );
                 continue;
             }
             let e = core.accept_episode(&s);
@@ -127,6 +131,7 @@ pub fn run(
                 "planned"
             };
             tracing::info!(
+                source = req.header.source,
                 episode = req.header.episode,
                 stage = req.header.stage,
                 kind,

@@ -48,8 +48,9 @@ pub struct PlannerCore {
     /// The validated configuration.
     pub config: PlannerConfig,
     models: Vec<Option<StageModel>>,
-    /// Episode → what the planner keeps of it.
-    past: BTreeMap<u64, Past>,
+    /// (Source, episode) → what the planner keeps of it: free-running senders number
+    /// their episodes each from 0.
+    past: BTreeMap<(u32, u64), Past>,
 }
 
 /// A past episode as the planner uses it.
@@ -147,6 +148,7 @@ impl PlannerCore {
     /// returns it as the memory journal stores it.
     pub fn accept_episode(&mut self, s: &EpisodeSummary) -> PastEpisode {
         let e = PastEpisode {
+            source: s.header.source,
             episode: s.header.episode,
             episode_return: s.episode_return,
             outcome: s.reward_params.as_slice().first().map(|&target| Outcome {
@@ -172,7 +174,7 @@ impl PlannerCore {
             })
             .collect();
         self.past.insert(
-            e.episode,
+            (e.source, e.episode),
             Past {
                 ret: e.episode_return,
                 outcome: e.outcome,
@@ -181,9 +183,9 @@ impl PlannerCore {
         );
     }
 
-    /// Whether the summary of `episode` was taken in.
-    pub fn remembers(&self, episode: u64) -> bool {
-        self.past.contains_key(&episode)
+    /// Whether the summary of `source`'s `episode` was taken in.
+    pub fn remembers(&self, source: u32, episode: u64) -> bool {
+        self.past.contains_key(&(source, episode))
     }
 
     /// Episodes remembered.
@@ -204,7 +206,7 @@ impl PlannerCore {
         let models_ready = (n..self.spec.stages.len().min(MAX_STAGES))
             .all(|k| self.version(k) >= req.samples_sent[k]);
         let e = req.header.episode;
-        models_ready && (e == 0 || self.past.contains_key(&(e - 1)))
+        models_ready && (e == 0 || self.remembers(req.header.source, e - 1))
     }
 
     /// Whether `req` is answered in lock-step.
