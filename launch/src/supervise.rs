@@ -115,6 +115,11 @@ impl Supervisor {
         self.children.get(name).map(|r| r.started)
     }
 
+    /// How long the most recently (re)started running child has run (`None`: none runs).
+    pub fn youngest_age(&self) -> Option<Duration> {
+        self.children.values().map(|r| r.started.elapsed()).min()
+    }
+
     /// SIGKILLs `name` (its exit is then seen by [`poll_exits`](Self::poll_exits));
     /// the pid it had, or `None` when it was not running.
     pub fn kill(&mut self, name: &str) -> Option<u32> {

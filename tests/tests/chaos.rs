@@ -66,10 +66,25 @@ fn a_run_with_processes_killed_at_random_equals_the_undisturbed_one() -> Result<
     )?;
     let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
     let text = p.output();
-    assert!(
-        status.success(),
-        "launcher chaos failed ({status}):\n{text}"
-    );
+    if !status.success() {
+        // The verdict, the errors and the report, before and after the whole output (a
+        // long log is cut in the middle where CI shows it).
+        let key: Vec<&str> = text
+            .lines()
+            .filter(|l| {
+                l.contains("Error")
+                    || l.contains("ERROR")
+                    || l.contains(": no")
+                    || l.contains("lost")
+            })
+            .collect();
+        let key = key.join("\n");
+        let report = std::fs::read_to_string(out.join("chaos.txt")).unwrap_or_default();
+        panic!(
+            "launcher chaos failed ({status}):\n{key}\n{report}\n\nwhole output:\n{text}\n\n\
+             again, the errors:\n{key}\n{report}"
+        );
+    }
 
     // Each process was killed at least twice.
     let kills = read_csv(&out.join("kills.csv"))?;

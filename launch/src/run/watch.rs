@@ -62,6 +62,10 @@ impl Summaries<'_> {
     }
 }
 
+/// How long a (re)started process runs before the run may stop it (it must have set up
+/// its SIGTERM handling, which comes with its bus node).
+const SETTLE: Duration = Duration::from_secs(1);
+
 /// Rows of episodes.csv from `source`.
 fn rows_of(rows: &[EpisodeRow], source: u32) -> u64 {
     rows.iter().filter(|r| r.source == source).count() as u64
@@ -121,7 +125,10 @@ impl Watch<'_> {
             }
             self.summaries
                 .take(&mut seen.rows, self.sup.total_restarts())?;
-            if seen.rows.len() as u64 >= self.episodes && self.all_in_and_done(seen) {
+            if seen.rows.len() as u64 >= self.episodes
+                && self.none_restarting(seen)
+                && self.all_in_and_done(seen)
+            {
                 return Ok(());
             }
             if let Some(plan) = chaos.as_deref_mut() {
@@ -141,6 +148,13 @@ impl Watch<'_> {
                 }
             }
         }
+    }
+
+    /// No process is due for a restart, and none was (re)started in the last
+    /// [`SETTLE`]: a learner that died after acking the last transitions is restarted
+    /// and can take SIGTERM (train what waits, checkpoint) before the run stops.
+    fn none_restarting(&self, seen: &Seen) -> bool {
+        seen.restarts_due.is_empty() && self.sup.youngest_age().is_none_or(|a| a >= SETTLE)
     }
 
     /// Every summary is in: true once the run can stop.

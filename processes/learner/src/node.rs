@@ -18,6 +18,11 @@ use tasklevel_msgs::{ACKS, Ack, Header, ModelUpdate, TRANSITIONS, Transition, mo
 /// Longest sleep without an event (the loop also re-checks joiners then).
 const IDLE_WAKE: Duration = Duration::from_millis(500);
 
+/// On SIGTERM, samples stored but not yet trained are trained first for at most this
+/// long (the launcher waits 10 s before a SIGKILL), so a run's final checkpoints hold
+/// every sample it stored, whenever the stop came.
+const STOP_TRAINING_BUDGET: Duration = Duration::from_secs(8);
+
 struct Ports {
     transitions: Subscriber<Transition>,
     acks: Publisher<Ack>,
@@ -254,7 +259,7 @@ fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -
             }
             // SIGTERM is only seen in a wait: look between retrains.
             match bus.sleep(Duration::ZERO) {
-                Err(BusError::Terminated) => return Ok(()),
+                Err(BusError::Terminated) => return train_what_waits(ports, learner, source),
                 Err(e) => return Err(e.into()),
                 Ok(()) => continue,
             }
@@ -263,8 +268,33 @@ fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -
         listeners.extend(ports.models.iter().map(|m| m.ready_listener()));
         match bus.wait_any(&listeners, IDLE_WAKE) {
             Ok(_) => ports.transitions.clear_events(),
-            Err(BusError::Terminated) => return Ok(()),
+            Err(BusError::Terminated) => return train_what_waits(ports, learner, source),
             Err(e) => return Err(e.into()),
         }
     }
+}
+
+/// After SIGTERM: stores what is queued, then trains (and publishes) the samples still
+/// waiting, for at most [`STOP_TRAINING_BUDGET`].
+fn train_what_waits(ports: &mut Ports, learner: &mut Learner, source: u32) -> Result<()> {
+    let (stored, dups) = drain(ports, learner)?;
+    if stored > 0 || dups > 0 {
+        ports.acks.send(learner.ack())?;
+    }
+    let start = Instant::now();
+    let waiting = learner.pending();
+    while learner.has_pending() && start.elapsed() < STOP_TRAINING_BUDGET {
+        if let Some(t) = learner.train_next()? {
+            publish(ports, &t, source)?;
+        }
+    }
+    if waiting > 0 {
+        tracing::info!(
+            trained = waiting - learner.pending(),
+            untrained = learner.pending(),
+            ms = format!("{:.1}", start.elapsed().as_secs_f64() * 1e3),
+            "terminated; trained the samples that waited"
+        );
+    }
+    Ok(())
 }

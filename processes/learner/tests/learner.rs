@@ -324,3 +324,51 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     let _ = std::fs::remove_dir_all(&tmp);
     eprintln!("learner system test took {:?}", t0.elapsed());
 }
+
+#[test]
+fn sigterm_trains_the_samples_still_waiting_before_it_checkpoints() {
+    let prefix = tasklevel_bus::unique_prefix("lt");
+    let _cleanup = BusFiles(prefix.clone());
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(&prefix);
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let config = tmp.join("learner.toml");
+    // Wide nets and many updates: each retrain takes long enough that samples wait.
+    std::fs::write(
+        &config,
+        "seed = 5\nfeature_set = \"compact\"\nmodel = \"nn\"\nnn_preset = \"fast\"\n\
+         hidden = [96, 96]\nmax_updates = 1500\n",
+    )
+    .unwrap();
+    let run_dir = tmp.join("run");
+    let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
+    let learner = Learner::start(&prefix, &config, &run_dir, "stop");
+    let bus = Bus::open(&prefix, "lt-sender").unwrap();
+    let mut sender = ReliableSender::<Transition>::create(&bus, TRANSITIONS, ACKS, 1).unwrap();
+    sender
+        .wait_for_receiver(&bus, Duration::from_secs(20))
+        .unwrap();
+    for seq in 0..12 {
+        sender.send(synthetic::transition(&spec, 1, seq)).unwrap();
+    }
+    // Acked means stored, not trained: stop at once.
+    sender
+        .wait_all_acked(&bus, Duration::from_secs(20))
+        .unwrap();
+    let (status, text) = learner.terminate(Duration::from_secs(10));
+    assert!(status.success(), "exit {status:?}; log:\n{text}");
+    assert!(
+        text.contains("trained the samples that waited"),
+        "nothing waited at the stop (retrains too fast for this test?):\n{text}"
+    );
+    assert!(text.contains("untrained=0"), "{text}");
+    // The checkpoints hold all three episodes: a restart has nothing to retrain.
+    let again = Learner::start(&prefix, &config, &run_dir, "again");
+    let text = again.wait_for_log("loaded 12 transitions", Duration::from_secs(20));
+    assert!(text.contains("no retrain needed"), "{text}");
+    // A clean stop: a learner killed while it creates its services leaves files a
+    // cleanup would wait on.
+    let (status, text) = again.terminate(Duration::from_secs(10));
+    assert!(status.success(), "exit {status:?}; log:\n{text}");
+    let _ = std::fs::remove_dir_all(&tmp);
+}

@@ -143,6 +143,12 @@ impl Bus {
             .create::<Svc>()
             .map_err(|e| BusError::ipc("node create", name, e))?;
         node.try_cleanup_dead_nodes();
+        // iceoryx2 installs its SIGTERM/SIGINT capture at the first termination check,
+        // not at node creation: check once now, or a SIGTERM before the first wait (a
+        // learner busy training) takes the default action and kills the process.
+        if node.wait(Duration::ZERO).is_err() {
+            return Err(BusError::Terminated);
+        }
         restrict_global_segment(prefix);
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
