@@ -850,9 +850,10 @@ mod avx512 {
             let v = if beta == 0.0 {
                 _mm512_mul_pd(acc, va)
             } else {
-                _mm512_fmadd_pd(
-                    acc,
-                    va,
+                // α·acc + β·C rounded twice, as `store` does: the same bits as every
+                // other kernel (an FMA here would round once).
+                _mm512_add_pd(
+                    _mm512_mul_pd(acc, va),
                     _mm512_mul_pd(_mm512_loadu_pd(dst.as_ptr()), _mm512_set1_pd(beta)),
                 )
             };
@@ -975,9 +976,8 @@ mod avx512 {
                 let v = if beta == 0.0 {
                     _mm512_mul_pd(*x, va)
                 } else {
-                    _mm512_fmadd_pd(
-                        *x,
-                        va,
+                    _mm512_add_pd(
+                        _mm512_mul_pd(*x, va),
                         _mm512_mul_pd(_mm512_maskz_loadu_pd(mask, dst), _mm512_set1_pd(beta)),
                     )
                 };
