@@ -99,22 +99,52 @@ impl Drop for BusFiles {
     }
 }
 
+/// A test's own bus prefix (its files removed at the end) and directory, with a learner
+/// config of seed 5, compact features and the fast NN preset plus `extra` keys.
+struct Scratch {
+    prefix: String,
+    _cleanup: BusFiles,
+    tmp: PathBuf,
+    config: PathBuf,
+    run_dir: PathBuf,
+}
+
+impl Scratch {
+    fn new(extra: &str) -> Self {
+        let prefix = tasklevel_bus::unique_prefix("lt");
+        let _cleanup = BusFiles(prefix.clone());
+        let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(&prefix);
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).unwrap();
+        let config = tmp.join("learner.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "seed = 5\nfeature_set = \"compact\"\nmodel = \"nn\"\nnn_preset = \"fast\"\n{extra}"
+            ),
+        )
+        .unwrap();
+        let run_dir = tmp.join("run");
+        Self {
+            prefix,
+            _cleanup,
+            tmp,
+            config,
+            run_dir,
+        }
+    }
+}
+
 #[test]
 fn stores_acks_publishes_restarts_without_retraining_and_replays() {
     let t0 = Instant::now();
-    let prefix = tasklevel_bus::unique_prefix("lt");
-    let _cleanup = BusFiles(prefix.clone());
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(&prefix);
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
-    let config = tmp.join("learner.toml");
-    std::fs::write(
-        &config,
-        "seed = 5\nfeature_set = \"compact\"\nmodel = \"nn\"\nnn_preset = \"fast\"\n\
-         hidden = [8]\nmax_updates = 100\n",
-    )
-    .unwrap();
-    let run_dir = tmp.join("run");
+    let Scratch {
+        prefix,
+        _cleanup,
+        tmp,
+        config,
+        run_dir,
+    } = Scratch::new("hidden = [8]\nmax_updates = 100\n");
     let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
 
     let learner = Learner::start(&prefix, &config, &run_dir, "first");
@@ -327,20 +357,14 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
 
 #[test]
 fn sigterm_trains_the_samples_still_waiting_before_it_checkpoints() {
-    let prefix = tasklevel_bus::unique_prefix("lt");
-    let _cleanup = BusFiles(prefix.clone());
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(&prefix);
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
-    let config = tmp.join("learner.toml");
     // Wide nets and many updates: each retrain takes long enough that samples wait.
-    std::fs::write(
-        &config,
-        "seed = 5\nfeature_set = \"compact\"\nmodel = \"nn\"\nnn_preset = \"fast\"\n\
-         hidden = [96, 96]\nmax_updates = 1500\n",
-    )
-    .unwrap();
-    let run_dir = tmp.join("run");
+    let Scratch {
+        prefix,
+        _cleanup,
+        tmp,
+        config,
+        run_dir,
+    } = Scratch::new("hidden = [96, 96]\nmax_updates = 1500\n");
     let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
     let learner = Learner::start(&prefix, &config, &run_dir, "stop");
     let bus = Bus::open(&prefix, "lt-sender").unwrap();
