@@ -58,20 +58,24 @@ pub fn simulator_name(source: u32) -> String {
     }
 }
 
+/// `name` as kind and instance number: `simulator-3` is ("simulator", 3), every other
+/// name (`simulator`, `learner`, `bridge`) is itself with 1.
+fn kind_and_number(name: &str) -> (&str, u32) {
+    match name.split_once('-').map(|(k, n)| (k, n.parse::<u32>())) {
+        Some((kind, Ok(n))) => (kind, n),
+        _ => (name, 1),
+    }
+}
+
 /// The kind (binary) of process `name`: `simulator-3` is a simulator.
 pub fn process_kind(name: &str) -> &str {
-    match name.split_once('-') {
-        Some((kind, n)) if n.parse::<u32>().is_ok() => kind,
-        _ => name,
-    }
+    kind_and_number(name).0
 }
 
 /// The source id of an episode source process (`simulator` and `bridge` are 1,
 /// `simulator-<s>` is s).
 pub fn source_id(name: &str) -> u32 {
-    name.split_once('-')
-        .and_then(|(_, n)| n.parse().ok())
-        .unwrap_or(1)
+    kind_and_number(name).1
 }
 
 /// The `[run]` table.

@@ -204,6 +204,16 @@ pub fn serve(mut learner: Learner, bus: &Bus) -> Result<()> {
     Ok(())
 }
 
+/// Stores every queued transition, then acks what changed.
+fn drain_and_ack(ports: &mut Ports, learner: &mut Learner) -> Result<()> {
+    let (stored, dups) = drain(ports, learner)?;
+    if stored > 0 || dups > 0 {
+        // After duplicates too: a re-sending sender evidently missed the last ack.
+        ports.acks.send(learner.ack())?;
+    }
+    Ok(())
+}
+
 fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -> Result<()> {
     let mut last_episode_log = Instant::now();
     loop {
@@ -220,11 +230,7 @@ fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -
                 publish(ports, &t, source)?;
             }
         }
-        let (stored, dups) = drain(ports, learner)?;
-        if stored > 0 || dups > 0 {
-            // After duplicates too: a re-sending sender evidently missed the last ack.
-            ports.acks.send(learner.ack())?;
-        }
+        drain_and_ack(ports, learner)?;
         if learner.has_pending() {
             if let Some(t) = learner.train_next()? {
                 tracing::debug!(
@@ -277,10 +283,7 @@ fn main_loop(bus: &Bus, ports: &mut Ports, learner: &mut Learner, source: u32) -
 /// After SIGTERM: stores what is queued, then trains (and publishes) the samples still
 /// waiting, for at most [`STOP_TRAINING_BUDGET`].
 fn train_what_waits(ports: &mut Ports, learner: &mut Learner, source: u32) -> Result<()> {
-    let (stored, dups) = drain(ports, learner)?;
-    if stored > 0 || dups > 0 {
-        ports.acks.send(learner.ack())?;
-    }
+    drain_and_ack(ports, learner)?;
     let start = Instant::now();
     let waiting = learner.pending();
     while learner.has_pending() && start.elapsed() < STOP_TRAINING_BUDGET {
