@@ -373,6 +373,7 @@ pub fn run_chaos(args: &ChaosArgs) -> Result<ChaosReport> {
         quiet: args.quiet,
         bin_dir: args.bin_dir.clone(),
         max_restarts: None,
+        host: None,
         print_config: false,
     };
     let processes: Vec<String> = launch

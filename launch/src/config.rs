@@ -179,6 +179,10 @@ pub struct LaunchFile {
     pub raw: std::collections::BTreeMap<String, toml::Table>,
     /// Where the file came from, for errors.
     pub origin: String,
+    /// The `[hosts.<name>]` tables (empty: every process on this host).
+    pub hosts: std::collections::BTreeMap<String, crate::hosts::HostSettings>,
+    /// The host this launcher runs the part of (`--host`; `None` without `[hosts]`).
+    pub host: Option<String>,
 }
 
 /// The bounds as the `[bounds]` table of a process config.
@@ -236,6 +240,9 @@ pub fn check_process_config(process: &str, text: &str, origin: &str) -> Result<(
         "bridge" => tasklevel_bridge::config::BridgeConfig::parse(text, origin)
             .map(drop)
             .map_err(Into::into),
+        "tunnel" => tasklevel_tunnel::TunnelConfig::parse(text, origin)
+            .map(drop)
+            .map_err(Into::into),
         other => bail!("no config rules for process {other:?}"),
     }
 }
@@ -286,11 +293,17 @@ impl LaunchFile {
                 .with_context(|| format!("{origin}: in [run]"))?,
             None => RunSettings::default(),
         };
+        let hosts = match table.remove("hosts") {
+            Some(v) => v
+                .try_into()
+                .with_context(|| format!("{origin}: in [hosts]"))?,
+            None => Default::default(),
+        };
         let mut raw = std::collections::BTreeMap::new();
         for (key, value) in table {
             if !KNOWN_PROCESSES.contains(&key.as_str()) {
                 bail!(
-                    "{origin}: unknown table [{key}] (known: [run], {})",
+                    "{origin}: unknown table [{key}] (known: [run], [hosts], {})",
                     KNOWN_PROCESSES.map(|p| format!("[{p}]")).join(", ")
                 );
             }
@@ -305,6 +318,8 @@ impl LaunchFile {
             run,
             raw,
             origin: origin.to_string(),
+            hosts,
+            host: None,
         };
         file.validate()?;
         Ok(file)
@@ -377,6 +392,7 @@ impl LaunchFile {
         run.bounds
             .validate()
             .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
+        crate::hosts::validate(origin, &self.hosts, &run.processes)?;
         for (p, t) in &self.raw {
             for key in owned_keys(p) {
                 if t.contains_key(*key) {
@@ -385,6 +401,45 @@ impl LaunchFile {
             }
         }
         Ok(())
+    }
+
+    /// Makes this launcher run the part of `host` (`--host`): required when the file has
+    /// `[hosts]`, refused when it has none.
+    pub fn choose_host(&mut self, host: Option<&str>) -> Result<()> {
+        let origin = &self.origin;
+        let names = || self.hosts.keys().cloned().collect::<Vec<_>>().join(", ");
+        match (host, self.hosts.is_empty()) {
+            (None, false) => bail!(
+                "{origin}: the run is spread over hosts {}: say which one this is with --host",
+                names()
+            ),
+            (Some(h), true) => bail!("--host {h}: {origin} has no [hosts] tables"),
+            (Some(h), false) if !self.hosts.contains_key(h) => {
+                bail!(
+                    "--host {h}: {origin} has no [hosts.{h}] (hosts: {})",
+                    names()
+                )
+            }
+            _ => {}
+        }
+        self.host = host.map(str::to_string);
+        Ok(())
+    }
+
+    /// The Zenoh name of the run (`<name>-seed<seed>`): the hosts of a run agree on it.
+    pub fn network_run_key(&self) -> String {
+        format!("{}-seed{}", self.run.name, self.run.seed)
+    }
+
+    /// Whether process `name` (`simulator-2` is a `simulator`) runs on this host.
+    fn runs_here(&self, name: &str) -> bool {
+        match &self.host {
+            None => true,
+            Some(h) => self.hosts[h]
+                .processes
+                .iter()
+                .any(|p| p == process_kind(name)),
+        }
     }
 
     /// Parses and validates every process table (with the run-level keys filled in) as
@@ -451,7 +506,22 @@ impl LaunchFile {
                 };
                 (name, t)
             })
+            .filter(|(name, _)| self.runs_here(name))
+            .chain(self.tunnel_table())
             .collect()
+    }
+
+    /// The tunnel's table on a host of a multi-host run.
+    fn tunnel_table(&self) -> Option<(String, toml::Table)> {
+        let host = self.host.as_deref()?;
+        let config = crate::hosts::tunnel_config(
+            &self.hosts,
+            host,
+            &self.network_run_key(),
+            tasklevel_task::NUM_SUBPROCESSES,
+        );
+        let table = toml::Table::try_from(&config).ok()?;
+        Some(("tunnel".to_string(), table))
     }
 
     /// Reads and parses the file at `path`; relative paths in its process tables become
@@ -468,13 +538,15 @@ impl LaunchFile {
     }
 
     /// The episode sources (the simulators, or the bridge), by process name.
+    /// On a host of a multi-host run, those of this host (none on the other hosts).
     pub fn episode_sources(&self) -> Vec<String> {
-        match self.run.processes.iter().find(|p| *p == "bridge") {
+        let all = match self.run.processes.iter().find(|p| *p == "bridge") {
             Some(b) => vec![b.clone()],
             None => (1..=self.run.simulators.max(1))
                 .map(simulator_name)
                 .collect(),
-        }
+        };
+        all.into_iter().filter(|n| self.runs_here(n)).collect()
     }
 }
 

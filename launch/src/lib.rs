@@ -10,6 +10,7 @@
 pub mod chaos;
 pub mod compare;
 pub mod config;
+pub mod hosts;
 pub mod results;
 mod run;
 pub mod study;
@@ -132,6 +133,10 @@ pub struct RunArgs {
     /// file's `max_restarts`).
     #[arg(long)]
     pub max_restarts: Option<u32>,
+    /// The host of a multi-host launch file (`[hosts.<name>]`) whose part this launcher
+    /// runs: its processes and a tunnel to the other hosts.
+    #[arg(long, value_name = "NAME")]
+    pub host: Option<String>,
     /// Print the launch file as the run would use it (the flags applied, every process
     /// table with the run-level keys filled in, all checked) as TOML, and exit.
     #[arg(long)]

@@ -199,3 +199,52 @@ fn a_bad_study_is_refused_by_name_before_any_run() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_multi_host_file_runs_one_hosts_part_named_by_host() {
+    let file = concat!(env!("CARGO_MANIFEST_DIR"), "/two-hosts.toml");
+    let run = |args: &[&str]| {
+        Command::new(BIN)
+            .arg(file)
+            .args(args)
+            .output()
+            .expect("run launcher")
+    };
+    let out = run(&["--print-config"]);
+    assert!(!out.status.success(), "no --host accepted");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("robot, trainer") && err.contains("--host"),
+        "{err}"
+    );
+    let out = run(&["--host", "lab", "--print-config"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no [hosts.lab]"), "{err}");
+
+    let out = run(&["--host", "trainer", "--seed", "4", "--print-config"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let printed: toml::Table = toml::from_str(&String::from_utf8_lossy(&out.stdout)).expect("TOML");
+    assert!(printed.contains_key("learner") && printed.contains_key("planner"));
+    assert!(
+        !printed.contains_key("simulator"),
+        "the robot's process on the trainer"
+    );
+    let tunnel = printed["tunnel"].as_table().expect("a tunnel table");
+    let names = |key: &str| -> Vec<&str> {
+        tunnel[key]
+            .as_array()
+            .expect(key)
+            .iter()
+            .filter_map(|v| v.as_str())
+            .collect()
+    };
+    assert_eq!(names("export"), ["acks", "plans"]);
+    assert_eq!(names("import"), ["transitions", "episodes"]);
+    assert_eq!(tunnel["run"].as_str(), Some("two-hosts-seed4"));
+    assert_eq!(names("connect"), ["tcp/robot.local:7447"]);
+}

@@ -32,6 +32,7 @@ pub(crate) fn load_launch(cli: &RunArgs) -> Result<LaunchFile> {
         r.lock_step = v;
     }
     launch.validate()?;
+    launch.choose_host(cli.host.as_deref())?;
     launch.check_process_tables()?;
     Ok(launch)
 }
@@ -63,6 +64,12 @@ pub(crate) fn used_config_toml(
         "run".into(),
         toml::Value::try_from(&launch.run).context("serialising [run]")?,
     );
+    if !launch.hosts.is_empty() {
+        all.insert(
+            "hosts".into(),
+            toml::Value::try_from(&launch.hosts).context("serialising [hosts]")?,
+        );
+    }
     for (name, t) in tables {
         all.insert(name.clone(), toml::Value::Table(t.clone()));
     }

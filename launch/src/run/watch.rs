@@ -160,8 +160,10 @@ impl Watch<'_> {
     /// Every summary is in: true once the run can stop.
     fn all_in_and_done(&self, seen: &mut Seen) -> bool {
         // Every summary is in; the source exits once the learner has acked its
-        // last transitions (stopping everyone now could lose them).
-        if seen.source_done_at.is_some() {
+        // last transitions (stopping everyone now could lose them). A host of a
+        // multi-host run without the source is done once the summaries are in: each was
+        // sent only after the learner had acked that episode's transitions.
+        if seen.source_done_at.is_some() || self.sources.is_empty() {
             return true;
         }
         let t = seen.all_in_at.get_or_insert_with(Instant::now);

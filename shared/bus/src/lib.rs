@@ -22,6 +22,8 @@ mod rpc;
 
 pub use blob::{BlobPublisher, BlobSubscriber};
 pub use error::BusError;
+/// The bound every payload type of a port has (the contract's payloads derive it).
+pub use iceoryx2::prelude::ZeroCopySend;
 pub use node::{Bus, PREFIX_ENV, WaitMode, Wake, prefix_from_env, unique_prefix};
 pub use peers::{PeerEvent, PeerInfo, PeerState, PeerWatch, remove_bus_files};
 pub use pubsub::{Publisher, Subscriber, SubscriberStats};

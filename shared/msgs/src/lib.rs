@@ -14,6 +14,9 @@
 mod payloads;
 mod services;
 mod validate;
+// Byte views of the payloads; the layouts are checked to have no padding.
+#[allow(unsafe_code)]
+pub mod wire;
 
 pub use payloads::*;
 pub use services::*;

@@ -1,0 +1,156 @@
+//! Two "hosts" on one machine: the simulator's launcher on one bus, the learner's and
+//! planner's on another, a tunnel each, Zenoh peers on loopback TCP. A short lock-step
+//! run gives the episodes of the single-host run with the same seed; a tunnel killed and
+//! restarted mid-run loses no transition and stores none twice.
+
+use anyhow::{Context, Result, bail};
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tasklevel_learner::transitions_log;
+use tasklevel_system_tests::{
+    Harness, Proc, assert_same_episodes, bin_path, read_csv, run_launcher,
+};
+
+const EPISODES: u64 = 4;
+
+/// The short run's launch file; with `port`, spread over hosts robot (simulator,
+/// listening on the port) and trainer (learner and planner, connecting to it).
+fn launch_file(dir: &Path, port: Option<u16>, max_restarts: u32) -> Result<PathBuf> {
+    let hosts = match port {
+        None => String::new(),
+        Some(p) => format!(
+            "[hosts.robot]\nprocesses = [\"simulator\"]\nlisten = [\"tcp/127.0.0.1:{p}\"]\n\n\
+             [hosts.trainer]\nprocesses = [\"learner\", \"planner\"]\n\
+             connect = [\"tcp/127.0.0.1:{p}\"]\n\n"
+        ),
+    };
+    let name = port.map_or("one-host".to_string(), |p| format!("two-hosts-{p}"));
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(
+        &path,
+        format!(
+            "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = 3\nepisodes = {EPISODES}\n\
+             max_restarts = {max_restarts}\n\n{hosts}[simulator]\nparticles = 100\n\n\
+             [learner]\nnn_preset = \"fast\"\n\n[planner]\nrandom_starts = 8\nscreening = 64\n\
+             refine_levels = 0\nmax_iterations = 40\n",
+            dir.join("runs").display()
+        ),
+    )?;
+    Ok(path)
+}
+
+/// A TCP port of the loopback that was free a moment ago.
+fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+fn spawn_host(h: &Harness, file: &Path, host: &str, run_dir: &Path) -> Result<Proc> {
+    h.spawn_path(
+        &bin_path("launcher")?,
+        host,
+        &[
+            &file.to_string_lossy(),
+            "--host",
+            host,
+            "--run-dir",
+            &run_dir.to_string_lossy(),
+            "--quiet",
+        ],
+    )
+}
+
+fn wait_success(h: &Harness, p: &mut Proc) -> Result<()> {
+    let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
+    if !status.success() {
+        bail!("{} failed ({status}):\n{}", p_name(p), p.output());
+    }
+    Ok(())
+}
+
+fn p_name(p: &Proc) -> String {
+    format!("launcher pid {}", p.pid())
+}
+
+/// Every transition of the run is in the trainer's log exactly once.
+fn assert_every_transition_once(trainer: &Path) -> Result<()> {
+    let records = transitions_log::read(&trainer.join(transitions_log::LOG_FILE))?.records;
+    let by_stage: BTreeSet<_> = records.iter().map(|r| (r.episode, r.stage)).collect();
+    let by_seq: BTreeSet<_> = records.iter().map(|r| (r.stage, r.seq)).collect();
+    let want: BTreeSet<_> = (0..EPISODES)
+        .flat_map(|e| (0..4u32).map(move |n| (e, n)))
+        .collect();
+    assert_eq!(by_stage, want, "(episode, stage) stored");
+    assert_eq!(records.len(), want.len(), "a transition stored twice");
+    assert_eq!(by_seq.len(), records.len(), "a (stage, seq) stored twice");
+    Ok(())
+}
+
+#[test]
+fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart() -> Result<()> {
+    let h = Harness::new("hosts", Duration::from_secs(400))?;
+    let one = h.dir.join("one-host");
+    run_launcher(&h, &launch_file(&h.dir, None, 0)?, &one)?;
+    let single = read_csv(&one.join("episodes.csv"))?;
+    assert_eq!(single.rows.len() as u64, EPISODES);
+
+    // Two hosts, undisturbed.
+    let file = launch_file(&h.dir, Some(free_port()?), 0)?;
+    let (robot, trainer) = (h.dir.join("robot"), h.dir.join("trainer"));
+    let mut r = spawn_host(&h, &file, "robot", &robot)?;
+    let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
+    wait_success(&h, &mut r)?;
+    wait_success(&h, &mut t)?;
+    for dir in [&robot, &trainer] {
+        let csv = read_csv(&dir.join("episodes.csv"))?;
+        assert_same_episodes(&single, &csv, &format!("single host vs {}", dir.display()));
+    }
+    assert!(
+        !robot.join(transitions_log::LOG_FILE).exists(),
+        "the robot host ran a learner"
+    );
+    assert_every_transition_once(&trainer)?;
+    let tunnel_log = std::fs::read_to_string(robot.join("logs/tunnel.log"))?;
+    assert!(tunnel_log.contains("tunnel up"), "{tunnel_log}");
+
+    // Again, and the robot's tunnel is SIGKILLed once the first episode is in.
+    let file = launch_file(&h.dir, Some(free_port()?), 2)?;
+    let (robot, trainer) = (h.dir.join("robot-k"), h.dir.join("trainer-k"));
+    let mut r = spawn_host(&h, &file, "robot", &robot)?;
+    let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
+    let start = Instant::now();
+    loop {
+        let rows = read_csv(&robot.join("episodes.csv")).map_or(0, |c| c.rows.len());
+        if rows >= 1 {
+            break;
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            bail!("no episode after 120 s:\n{}", r.output());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pattern = format!("tunnel --config {}", robot.join("tunnel.toml").display());
+    let killed = std::process::Command::new("pkill")
+        .args(["-KILL", "-f", &pattern])
+        .status()
+        .context("pkill")?;
+    assert!(killed.success(), "no tunnel process matched {pattern:?}");
+    wait_success(&h, &mut r)?;
+    wait_success(&h, &mut t)?;
+    for dir in [&robot, &trainer] {
+        let csv = read_csv(&dir.join("episodes.csv"))?;
+        assert_same_episodes(
+            &single,
+            &csv,
+            &format!("single host vs {} (tunnel killed)", dir.display()),
+        );
+    }
+    assert_every_transition_once(&trainer)?;
+    let restarts = std::fs::read_to_string(robot.join("logs/tunnel.log"))?
+        .matches("tunnel up")
+        .count();
+    assert_eq!(restarts, 2, "the killed tunnel was not restarted once");
+    Ok(())
+}
