@@ -1,7 +1,7 @@
 //! Two "hosts" on one machine: the simulator's launcher on one bus, the learner's and
 //! planner's on another, a tunnel each, Zenoh peers on loopback TCP. A short lock-step
-//! run gives the episodes of the single-host run with the same seed; a tunnel killed and
-//! restarted mid-run loses no transition and stores none twice.
+//! run gives the episodes of the single-host run with the same seed; with each tunnel
+//! killed and restarted mid-run, nothing is lost and nothing stored twice.
 
 use anyhow::{Context, Result, bail};
 use std::collections::BTreeSet;
@@ -65,13 +65,41 @@ fn spawn_host(h: &Harness, file: &Path, host: &str, run_dir: &Path) -> Result<Pr
 fn wait_success(h: &Harness, p: &mut Proc) -> Result<()> {
     let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
     if !status.success() {
-        bail!("{} failed ({status}):\n{}", p_name(p), p.output());
+        bail!(
+            "launcher pid {} failed ({status}):\n{}",
+            p.pid(),
+            p.output()
+        );
     }
     Ok(())
 }
 
-fn p_name(p: &Proc) -> String {
-    format!("launcher pid {}", p.pid())
+/// Waits until `run_dir`'s episodes.csv has `rows` rows.
+fn wait_rows(run_dir: &Path, rows: usize, launcher: &Proc) -> Result<()> {
+    let start = Instant::now();
+    while read_csv(&run_dir.join("episodes.csv")).map_or(0, |c| c.rows.len()) < rows {
+        if start.elapsed() > Duration::from_secs(120) {
+            bail!(
+                "fewer than {rows} episodes after 120 s:\n{}",
+                launcher.output()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(())
+}
+
+/// SIGKILLs the tunnel the launcher started for `run_dir`.
+fn kill_tunnel(run_dir: &Path) -> Result<()> {
+    let pattern = format!("tunnel --config {}", run_dir.join("tunnel.toml").display());
+    let killed = std::process::Command::new("pkill")
+        .args(["-KILL", "-f", &pattern])
+        .status()
+        .context("pkill")?;
+    if !killed.success() {
+        bail!("no tunnel process matched {pattern:?}");
+    }
+    Ok(())
 }
 
 /// Every transition of the run is in the trainer's log exactly once.
@@ -115,28 +143,16 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
     let tunnel_log = std::fs::read_to_string(robot.join("logs/tunnel.log"))?;
     assert!(tunnel_log.contains("tunnel up"), "{tunnel_log}");
 
-    // Again, and the robot's tunnel is SIGKILLed once the first episode is in.
+    // Again, with the robot's tunnel SIGKILLed once the first episode is in and the
+    // trainer's once the second is.
     let file = launch_file(&h.dir, Some(free_port()?), 2)?;
     let (robot, trainer) = (h.dir.join("robot-k"), h.dir.join("trainer-k"));
     let mut r = spawn_host(&h, &file, "robot", &robot)?;
     let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
-    let start = Instant::now();
-    loop {
-        let rows = read_csv(&robot.join("episodes.csv")).map_or(0, |c| c.rows.len());
-        if rows >= 1 {
-            break;
-        }
-        if start.elapsed() > Duration::from_secs(120) {
-            bail!("no episode after 120 s:\n{}", r.output());
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let pattern = format!("tunnel --config {}", robot.join("tunnel.toml").display());
-    let killed = std::process::Command::new("pkill")
-        .args(["-KILL", "-f", &pattern])
-        .status()
-        .context("pkill")?;
-    assert!(killed.success(), "no tunnel process matched {pattern:?}");
+    wait_rows(&robot, 1, &r)?;
+    kill_tunnel(&robot)?;
+    wait_rows(&trainer, 2, &t)?;
+    kill_tunnel(&trainer)?;
     wait_success(&h, &mut r)?;
     wait_success(&h, &mut t)?;
     for dir in [&robot, &trainer] {
@@ -148,9 +164,16 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
         );
     }
     assert_every_transition_once(&trainer)?;
-    let restarts = std::fs::read_to_string(robot.join("logs/tunnel.log"))?
-        .matches("tunnel up")
-        .count();
-    assert_eq!(restarts, 2, "the killed tunnel was not restarted once");
+    for dir in [&robot, &trainer] {
+        let starts = std::fs::read_to_string(dir.join("logs/tunnel.log"))?
+            .matches("tunnel up")
+            .count();
+        assert_eq!(
+            starts,
+            2,
+            "{}: the killed tunnel was not restarted once",
+            dir.display()
+        );
+    }
     Ok(())
 }

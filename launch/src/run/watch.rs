@@ -22,10 +22,14 @@ pub(super) struct Summaries<'a> {
 
 impl Summaries<'_> {
     /// Takes every summary waiting; a summary of an episode already in `rows` (sent
-    /// again by a restarted source) is dropped. Each source's episodes come in order.
+    /// again by a restarted source, or replayed by a restarted tunnel) is dropped.
     fn take(&mut self, rows: &mut Vec<EpisodeRow>, restarts: u32) -> Result<()> {
         while let Some(s) = self.sub.try_recv()? {
-            if s.header.episode < rows_of(rows, s.header.source) {
+            let (source, episode) = (s.header.source, s.header.episode);
+            if rows
+                .iter()
+                .any(|r| r.source == source && r.episode == episode)
+            {
                 tracing::debug!(
                     source = s.header.source,
                     episode = s.header.episode,

@@ -5,13 +5,13 @@
 //! tunnel or a dropped link loses no ack, summary or model for good.
 
 use crate::config::{Service, TunnelConfig, key};
-use crate::link::{decode, model_from_bytes};
-use crate::{Counts, Stop};
+use crate::link::{decode, model_from_bytes, model_id};
+use crate::{Counts, Stop, terminated};
 use anyhow::{Result, anyhow};
 use std::collections::BTreeSet;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-use tasklevel_bus::{BlobPublisher, Bus, BusError, Publisher};
+use tasklevel_bus::{BlobPublisher, Bus, Publisher};
 use tasklevel_msgs::model_service;
 use tasklevel_msgs::{ACKS, Ack, EPISODES, EpisodeSummary, TRANSITIONS, Transition};
 use zenoh::Wait;
@@ -42,8 +42,8 @@ pub(crate) struct Inbound {
     models: Vec<BlobPublisher>,
     last_ack: Option<Ack>,
     summaries_seen: BTreeSet<(u32, u64)>,
-    /// (version, checksum) of each stage's last model published.
-    last_models: Vec<Option<(u64, u32)>>,
+    /// The [`model_id`] of each stage's last model published.
+    last_models: Vec<Option<[u8; 12]>>,
 }
 
 impl Inbound {
@@ -136,10 +136,8 @@ impl Inbound {
                 }
             }
             self.serve_joiners()?;
-            match bus.sleep(Duration::ZERO) {
-                Ok(()) => {}
-                Err(BusError::Terminated) => return Ok(()),
-                Err(e) => return Err(e.into()),
+            if terminated(bus.sleep(Duration::ZERO))? {
+                return Ok(());
             }
         }
         Ok(())
@@ -149,9 +147,16 @@ impl Inbound {
     fn ask_for_state(&self) {
         for (service, stage, k) in &self.state_keys {
             let (service, stage, to) = (*service, *stage, self.tx.clone());
-            let asked = self
-                .session
-                .get(k.clone())
+            // A model query says which model this side has (no reply when it is current).
+            let known = match service {
+                Service::Models => self.last_models[stage].map(|id| id.to_vec()),
+                _ => None,
+            };
+            let mut get = self.session.get(k.clone());
+            if let Some(id) = known {
+                get = get.payload(id);
+            }
+            let asked = get
                 .callback(move |reply| {
                     if let Ok(sample) = reply.result() {
                         let bytes = sample.payload().to_bytes().into_owned();
@@ -212,7 +217,7 @@ impl Inbound {
             },
             Service::Models => match model_from_bytes(&a.bytes) {
                 Ok((h, model)) => {
-                    let id = Some((h.version, h.checksum));
+                    let id = Some(model_id(&h));
                     let stage = h.header.stage as usize;
                     if stage != a.stage {
                         refused(format!(

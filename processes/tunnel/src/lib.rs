@@ -22,7 +22,7 @@ use clap::Parser;
 pub use config::{Service, TunnelConfig};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use tasklevel_bus::Bus;
+use tasklevel_bus::{Bus, BusError};
 use tasklevel_process::{CommonArgs, ProcessConfig};
 use zenoh::Wait;
 
@@ -81,6 +81,16 @@ impl Stop {
     }
     pub(crate) fn is_set(&self) -> bool {
         self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// `Ok(true)` once SIGTERM/SIGINT came (a bus wait says so), `Ok(false)` when the wait
+/// just ended, the error of a broken bus.
+pub(crate) fn terminated<T>(wait: Result<T, BusError>) -> Result<bool> {
+    match wait {
+        Ok(_) => Ok(false),
+        Err(BusError::Terminated) => Ok(true),
+        Err(e) => Err(e.into()),
     }
 }
 

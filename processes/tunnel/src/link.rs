@@ -52,6 +52,15 @@ pub fn model_to_bytes(header: &ModelUpdate, payload: &[u8]) -> Vec<u8> {
     bytes
 }
 
+/// What tells two model updates apart: version and checksum, as a state query's
+/// payload (little-endian).
+pub fn model_id(header: &ModelUpdate) -> [u8; 12] {
+    let mut id = [0u8; 12];
+    id[..8].copy_from_slice(&header.version.to_le_bytes());
+    id[8..].copy_from_slice(&header.checksum.to_le_bytes());
+    id
+}
+
 /// The header and model of a model update's bytes, checked (header, length, checksum).
 pub fn model_from_bytes(bytes: &[u8]) -> Result<(ModelUpdate, &[u8]), String> {
     let head = std::mem::size_of::<ModelUpdate>();

@@ -4,10 +4,10 @@
 //! also kept and answered on `<key>/state`.
 
 use crate::config::{Service, TunnelConfig, key};
-use crate::link::model_to_bytes;
+use crate::link::{model_id, model_to_bytes};
 use crate::{Counts, StateQueryable, Stop};
 use anyhow::{Result, anyhow};
-use std::collections::BTreeMap;
+use std::collections::VecDeque;
 use std::time::Duration;
 use tasklevel_bus::{BlobSubscriber, Bus, BusError, EventListener, Subscriber, ZeroCopySend};
 use tasklevel_msgs::model_service;
@@ -53,7 +53,8 @@ struct ModelStream {
     sub: BlobSubscriber,
     publisher: Publisher<'static>,
     state: StateQueryable,
-    last: Option<Vec<u8>>,
+    /// The last update: its [`model_id`] and its bytes on the wire.
+    last: Option<([u8; 12], Vec<u8>)>,
 }
 
 /// The exported streams and what late importers are answered.
@@ -63,8 +64,14 @@ pub(crate) struct Outbound {
     episodes: Option<(Stream<EpisodeSummary>, StateQueryable)>,
     models: Vec<ModelStream>,
     last_ack: Option<Ack>,
-    summaries: BTreeMap<(u32, u64), EpisodeSummary>,
+    /// The last [`STATE_SUMMARIES`] summaries, oldest first.
+    summaries: VecDeque<EpisodeSummary>,
 }
+
+/// Summaries a state query is answered with: many more than finish during a link outage
+/// of a minute (a lock-step simulator waits for its plans meanwhile), and a bounded
+/// answer however long the run.
+const STATE_SUMMARIES: usize = 64;
 
 fn state_queryable(session: &zenoh::Session, run: &str, what: &str) -> Result<StateQueryable> {
     let k = key(run, &format!("{what}/state"));
@@ -127,7 +134,7 @@ impl Outbound {
             episodes,
             models,
             last_ack: None,
-            summaries: BTreeMap::new(),
+            summaries: VecDeque::new(),
         })
     }
 
@@ -184,17 +191,23 @@ impl Outbound {
             s.sub.clear_events();
             let kept = &mut self.summaries;
             s.forward(counts, |e| {
-                kept.insert((e.header.source, e.header.episode), *e);
+                if kept.len() == STATE_SUMMARIES {
+                    kept.pop_front();
+                }
+                kept.push_back(*e);
             })?;
         }
         for m in &mut self.models {
             m.sub.clear_events();
-            while let Some(bytes) = m.sub.try_recv_with(model_to_bytes)? {
+            while let Some((id, bytes)) = m
+                .sub
+                .try_recv_with(|h, model| (model_id(h), model_to_bytes(h, model)))?
+            {
                 m.publisher
                     .put(bytes.clone())
                     .wait()
                     .map_err(|e| anyhow!("Zenoh put on {}: {e}", m.publisher.key_expr()))?;
-                m.last = Some(bytes);
+                m.last = Some((id, bytes));
                 counts.out(1);
             }
         }
@@ -202,11 +215,12 @@ impl Outbound {
     }
 
     /// Answers `<key>/state` queries with what was kept (a failed reply only means the
-    /// importer went away).
+    /// importer went away). A model query carries the importer's model id: an equal
+    /// one gets no reply (models are large; acks and summaries are not).
     fn answer_state_queries(&self) {
-        fn answer(q: &StateQueryable, values: impl Fn() -> Vec<Vec<u8>>) {
+        fn answer(q: &StateQueryable, values: impl Fn(&zenoh::query::Query) -> Vec<Vec<u8>>) {
             while let Ok(Some(query)) = q.try_recv() {
-                for v in values() {
+                for v in values(&query) {
                     if let Err(e) = query.reply(query.key_expr().clone(), v).wait() {
                         tracing::debug!(key = %query.key_expr(), error = %e, "state reply failed");
                     }
@@ -214,13 +228,20 @@ impl Outbound {
             }
         }
         if let Some((_, q)) = &self.acks {
-            answer(q, || self.last_ack.iter().map(to_bytes).collect());
+            answer(q, |_| self.last_ack.iter().map(to_bytes).collect());
         }
         if let Some((_, q)) = &self.episodes {
-            answer(q, || self.summaries.values().map(to_bytes).collect());
+            answer(q, |_| self.summaries.iter().map(to_bytes).collect());
         }
         for m in &self.models {
-            answer(&m.state, || m.last.iter().cloned().collect());
+            answer(&m.state, |query| {
+                let known = query.payload().map(|p| p.to_bytes().into_owned());
+                match &m.last {
+                    Some((id, _)) if known.as_deref() == Some(&id[..]) => Vec::new(),
+                    Some((_, bytes)) => vec![bytes.clone()],
+                    None => Vec::new(),
+                }
+            });
         }
     }
 }

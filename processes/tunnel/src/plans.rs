@@ -9,7 +9,7 @@
 
 use crate::config::key;
 use crate::link::decode;
-use crate::{Counts, Stop};
+use crate::{Counts, Stop, terminated};
 use anyhow::{Result, anyhow};
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -75,10 +75,8 @@ pub(crate) fn serve_remote_planner(
             }
             if answer.is_none() {
                 // No planner reachable yet (or it failed): ask again shortly.
-                match bus.sleep(RETRY_EVERY) {
-                    Ok(()) => {}
-                    Err(BusError::Terminated) => return Ok(()),
-                    Err(e) => return Err(e.into()),
+                if terminated(bus.sleep(RETRY_EVERY))? {
+                    return Ok(());
                 }
             }
         }
@@ -118,10 +116,8 @@ pub(crate) fn answer_remote_requests(
         let query = match queryable.recv_timeout(Duration::from_millis(100)) {
             Ok(Some(q)) => q,
             Ok(None) => {
-                match bus.sleep(Duration::ZERO) {
-                    Ok(()) => {}
-                    Err(BusError::Terminated) => return Ok(()),
-                    Err(e) => return Err(e.into()),
+                if terminated(bus.sleep(Duration::ZERO))? {
+                    return Ok(());
                 }
                 continue;
             }

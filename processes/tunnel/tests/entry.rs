@@ -198,3 +198,84 @@ fn bad_payloads_are_refused_and_good_ones_keep_their_source_and_seq() {
         log.join("\n")
     );
 }
+
+/// The replies of one `<key>/state` query with `payload` (if any).
+fn state_replies(session: &zenoh::Session, key: &str, payload: Option<Vec<u8>>) -> Vec<Vec<u8>> {
+    let mut get = session.get(key.to_string()).timeout(Duration::from_secs(2));
+    if let Some(p) = payload {
+        get = get.payload(p);
+    }
+    let replies = get.wait().expect("query");
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            out.push(sample.payload().to_bytes().into_owned());
+        }
+    }
+    out
+}
+
+#[test]
+fn a_model_goes_out_and_its_state_query_answers_only_a_side_without_it() {
+    use tasklevel_msgs::{MODEL_KIND_NN, ModelUpdate, model_service};
+    use tasklevel_tunnel::link::{model_from_bytes, model_id};
+    let prefix = tasklevel_bus::unique_prefix("tunnelm");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let run = format!("models{port}");
+    let _tunnel = start_tunnel(
+        &format!(
+            "run = \"{run}\"\nexport = [\"models\"]\nstages = 2\n\
+             listen = [\"tcp/127.0.0.1:{port}\"]\n"
+        ),
+        &prefix,
+    );
+    let bus = Bus::open(&prefix, "test").expect("bus");
+    let mut models = bus.blob_publisher(&model_service(1), 4).expect("publisher");
+
+    let mut z = zenoh::Config::default();
+    z.insert_json5("scouting/multicast/enabled", "false")
+        .expect("key");
+    z.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .expect("key");
+    let session = zenoh::open(z).wait().expect("zenoh session");
+    let state_key = format!("tasklevel/{run}/models/1/state");
+    let model: Vec<u8> = (0..5000u32).map(|i| (i * 7 % 251) as u8).collect();
+    let header = ModelUpdate {
+        header: Header::new(0, 0, 0, 1, 0.0),
+        version: 6,
+        kind: MODEL_KIND_NN,
+        input_dim: 5,
+        output_dim: 4,
+        ..Default::default()
+    };
+    // Until the tunnel has it (the subscriber connects as the tunnel starts).
+    let start = Instant::now();
+    let kept = loop {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "no model state in 30 s"
+        );
+        models.send(header, &model).expect("send");
+        models.serve_joiners().expect("joiners");
+        if let Some(bytes) = state_replies(&session, &state_key, None).pop() {
+            break bytes;
+        }
+    };
+    let (h, m) = model_from_bytes(&kept).expect("a valid model update");
+    assert_eq!((h.version, h.header.stage, m), (6, 1, &model[..]));
+    assert_eq!(h.header.source, 4, "the learner's source");
+    // A side that has it gets nothing; one with another model gets it again.
+    assert!(state_replies(&session, &state_key, Some(model_id(&h).to_vec())).is_empty());
+    let mut older = h;
+    older.version = 5;
+    assert_eq!(
+        state_replies(&session, &state_key, Some(model_id(&older).to_vec())),
+        [kept]
+    );
+    // Stage 0 has no model yet: no reply.
+    let stage0 = format!("tasklevel/{run}/models/0/state");
+    assert!(state_replies(&session, &stage0, None).is_empty());
+}
