@@ -57,6 +57,24 @@ fn start_tunnel(config: &str, prefix: &str) -> Tunnel {
     }
 }
 
+/// A TCP port of the loopback that was free a moment ago.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port()
+}
+
+/// This test's Zenoh peer, connected to the tunnel listening on `port`.
+fn peer_of(port: u16) -> zenoh::Session {
+    let mut z = zenoh::Config::default();
+    z.insert_json5("scouting/multicast/enabled", "false")
+        .expect("key");
+    z.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .expect("key");
+    zenoh::open(z).wait().expect("zenoh session")
+}
+
 fn transition(source: u32, seq: u64) -> Transition {
     Transition {
         header: Header::new(source, seq, 2, 1, 0.5),
@@ -69,10 +87,7 @@ fn transition(source: u32, seq: u64) -> Transition {
 #[test]
 fn bad_payloads_are_refused_and_good_ones_keep_their_source_and_seq() {
     let prefix = tasklevel_bus::unique_prefix("tunnel");
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port();
+    let port = free_port();
     let run = format!("entry{port}");
     let mut tunnel = start_tunnel(
         &format!(
@@ -87,12 +102,7 @@ fn bad_payloads_are_refused_and_good_ones_keep_their_source_and_seq() {
         .expect("subscriber");
     let mut acks = bus.latest_publisher::<Ack>(ACKS, 9).expect("ack publisher");
 
-    let mut z = zenoh::Config::default();
-    z.insert_json5("scouting/multicast/enabled", "false")
-        .expect("key");
-    z.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
-        .expect("key");
-    let session = zenoh::open(z).wait().expect("zenoh session");
+    let session = peer_of(port);
     let key = format!("tasklevel/{run}/transitions");
     let publisher = session.declare_publisher(key).wait().expect("publisher");
 
@@ -220,10 +230,7 @@ fn a_model_goes_out_and_its_state_query_answers_only_a_side_without_it() {
     use tasklevel_msgs::{MODEL_KIND_NN, ModelUpdate, model_service};
     use tasklevel_tunnel::link::{model_from_bytes, model_id};
     let prefix = tasklevel_bus::unique_prefix("tunnelm");
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port();
+    let port = free_port();
     let run = format!("models{port}");
     let _tunnel = start_tunnel(
         &format!(
@@ -235,12 +242,7 @@ fn a_model_goes_out_and_its_state_query_answers_only_a_side_without_it() {
     let bus = Bus::open(&prefix, "test").expect("bus");
     let mut models = bus.blob_publisher(&model_service(1), 4).expect("publisher");
 
-    let mut z = zenoh::Config::default();
-    z.insert_json5("scouting/multicast/enabled", "false")
-        .expect("key");
-    z.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
-        .expect("key");
-    let session = zenoh::open(z).wait().expect("zenoh session");
+    let session = peer_of(port);
     let state_key = format!("tasklevel/{run}/models/1/state");
     let model: Vec<u8> = (0..5000u32).map(|i| (i * 7 % 251) as u8).collect();
     let header = ModelUpdate {
