@@ -14,9 +14,10 @@ use tasklevel_system_tests::{
 
 const EPISODES: u64 = 4;
 
-/// The short run's launch file; with `port`, spread over hosts robot (simulator,
-/// listening on the port) and trainer (learner and planner, connecting to it).
-fn launch_file(dir: &Path, port: Option<u16>, max_restarts: u32) -> Result<PathBuf> {
+/// The short run's launch file with `run_keys` (lines of `[run]`); with `port`, spread
+/// over hosts robot (simulator, listening on the port) and trainer (learner and planner,
+/// connecting to it).
+fn launch_file(dir: &Path, port: Option<u16>, run_keys: &str) -> Result<PathBuf> {
     let hosts = match port {
         None => String::new(),
         Some(p) => format!(
@@ -30,8 +31,8 @@ fn launch_file(dir: &Path, port: Option<u16>, max_restarts: u32) -> Result<PathB
     std::fs::write(
         &path,
         format!(
-            "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = 3\nepisodes = {EPISODES}\n\
-             max_restarts = {max_restarts}\n\n{hosts}[simulator]\nparticles = 100\n\n\
+            "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = 3\n\
+             {run_keys}\n\n{hosts}[simulator]\nparticles = 100\n\n\
              [learner]\nnn_preset = \"fast\"\n\n[planner]\nrandom_starts = 8\nscreening = 64\n\
              refine_levels = 0\nmax_iterations = 40\n",
             dir.join("runs").display()
@@ -102,17 +103,26 @@ fn kill_tunnel(run_dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Every transition of the run is in the trainer's log exactly once.
-fn assert_every_transition_once(trainer: &Path) -> Result<()> {
+/// Every transition of the run (episodes 0..`per_source` of each of `sources`) is in the
+/// trainer's log exactly once.
+fn assert_every_transition_once(trainer: &Path, sources: &[u32], per_source: u64) -> Result<()> {
     let records = transitions_log::read(&trainer.join(transitions_log::LOG_FILE))?.records;
-    let by_stage: BTreeSet<_> = records.iter().map(|r| (r.episode, r.stage)).collect();
-    let by_seq: BTreeSet<_> = records.iter().map(|r| (r.stage, r.seq)).collect();
-    let want: BTreeSet<_> = (0..EPISODES)
-        .flat_map(|e| (0..4u32).map(move |n| (e, n)))
+    let by_stage: BTreeSet<_> = records
+        .iter()
+        .map(|r| (r.source, r.episode, r.stage))
         .collect();
-    assert_eq!(by_stage, want, "(episode, stage) stored");
+    let by_seq: BTreeSet<_> = records.iter().map(|r| (r.source, r.stage, r.seq)).collect();
+    let want: BTreeSet<_> = sources
+        .iter()
+        .flat_map(|&s| (0..per_source).flat_map(move |e| (0..4u32).map(move |n| (s, e, n))))
+        .collect();
+    assert_eq!(by_stage, want, "(source, episode, stage) stored");
     assert_eq!(records.len(), want.len(), "a transition stored twice");
-    assert_eq!(by_seq.len(), records.len(), "a (stage, seq) stored twice");
+    assert_eq!(
+        by_seq.len(),
+        records.len(),
+        "a (source, stage, seq) stored twice"
+    );
     Ok(())
 }
 
@@ -120,12 +130,24 @@ fn assert_every_transition_once(trainer: &Path) -> Result<()> {
 fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart() -> Result<()> {
     let h = Harness::new("hosts", Duration::from_secs(400))?;
     let one = h.dir.join("one-host");
-    run_launcher(&h, &launch_file(&h.dir, None, 0)?, &one)?;
+    run_launcher(
+        &h,
+        &launch_file(
+            &h.dir,
+            None,
+            &format!("max_restarts = 0\nepisodes = {EPISODES}"),
+        )?,
+        &one,
+    )?;
     let single = read_csv(&one.join("episodes.csv"))?;
     assert_eq!(single.rows.len() as u64, EPISODES);
 
     // Two hosts, undisturbed.
-    let file = launch_file(&h.dir, Some(free_port()?), 0)?;
+    let file = launch_file(
+        &h.dir,
+        Some(free_port()?),
+        &format!("max_restarts = 0\nepisodes = {EPISODES}"),
+    )?;
     let (robot, trainer) = (h.dir.join("robot"), h.dir.join("trainer"));
     let mut r = spawn_host(&h, &file, "robot", &robot)?;
     let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
@@ -139,13 +161,17 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
         !robot.join(transitions_log::LOG_FILE).exists(),
         "the robot host ran a learner"
     );
-    assert_every_transition_once(&trainer)?;
+    assert_every_transition_once(&trainer, &[1], EPISODES)?;
     let tunnel_log = std::fs::read_to_string(robot.join("logs/tunnel.log"))?;
     assert!(tunnel_log.contains("tunnel up"), "{tunnel_log}");
 
     // Again, with the robot's tunnel SIGKILLed once the first episode is in and the
     // trainer's once the second is.
-    let file = launch_file(&h.dir, Some(free_port()?), 2)?;
+    let file = launch_file(
+        &h.dir,
+        Some(free_port()?),
+        &format!("max_restarts = 2\nepisodes = {EPISODES}"),
+    )?;
     let (robot, trainer) = (h.dir.join("robot-k"), h.dir.join("trainer-k"));
     let mut r = spawn_host(&h, &file, "robot", &robot)?;
     let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
@@ -163,7 +189,7 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
             &format!("single host vs {} (tunnel killed)", dir.display()),
         );
     }
-    assert_every_transition_once(&trainer)?;
+    assert_every_transition_once(&trainer, &[1], EPISODES)?;
     for dir in [&robot, &trainer] {
         let starts = std::fs::read_to_string(dir.join("logs/tunnel.log"))?
             .matches("tunnel up")
@@ -174,6 +200,47 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
             "{}: the killed tunnel was not restarted once",
             dir.display()
         );
+    }
+    Ok(())
+}
+
+#[test]
+fn two_free_running_simulators_on_one_host_feed_the_learner_and_planner_of_another() -> Result<()> {
+    let h = Harness::new("hostsk2", Duration::from_secs(300))?;
+    let per_source = 3;
+    let file = launch_file(
+        &h.dir,
+        Some(free_port()?),
+        &format!(
+            "max_restarts = 0\nsimulators = 2\nlock_step = false\nepisodes = {}",
+            2 * per_source
+        ),
+    )?;
+    let (robot, trainer) = (h.dir.join("robot"), h.dir.join("trainer"));
+    let mut r = spawn_host(&h, &file, "robot", &robot)?;
+    let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
+    wait_success(&h, &mut r)?;
+    wait_success(&h, &mut t)?;
+    for dir in [&robot, &trainer] {
+        let csv = read_csv(&dir.join("episodes.csv"))?;
+        let mut seen: Vec<(String, String)> = csv
+            .rows
+            .iter()
+            .map(|r| (r["source"].clone(), r["episode"].clone()))
+            .collect();
+        seen.sort();
+        let want: Vec<(String, String)> = ["1", "2"]
+            .iter()
+            .flat_map(|s| (0..per_source).map(move |e| (s.to_string(), e.to_string())))
+            .collect();
+        assert_eq!(seen, want, "{}: episodes by source", dir.display());
+    }
+    assert_every_transition_once(&trainer, &[1, 2], per_source)?;
+    // The planner answered both sources through the tunnels, as themselves.
+    let plans = std::fs::read_to_string(trainer.join("logs/planner.log"))?;
+    for s in [1, 2] {
+        let n = plans.matches(&format!("plan source={s} ")).count() as u64;
+        assert_eq!(n, 2 * per_source, "plans for source {s}");
     }
     Ok(())
 }

@@ -20,7 +20,6 @@ mod plans;
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 pub use config::{Service, TunnelConfig};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use tasklevel_bus::{Bus, BusError};
 use tasklevel_process::{CommonArgs, ProcessConfig};
@@ -72,8 +71,8 @@ pub fn main(cli: Cli) -> Result<()> {
 }
 
 /// Set by the first thread that ends; the others see it within 100 ms and end too.
-#[derive(Debug, Clone, Default)]
-pub(crate) struct Stop(Arc<AtomicBool>);
+#[derive(Debug, Default)]
+pub(crate) struct Stop(AtomicBool);
 
 impl Stop {
     pub(crate) fn set(&self) {
@@ -149,9 +148,9 @@ pub fn run(config: &TunnelConfig, prefix: &str) -> Result<()> {
         "tunnel up"
     );
     let stop = Stop::default();
-    let counts = Arc::new(Counts::default());
+    let counts = Counts::default();
     let result = std::thread::scope(|scope| -> Result<()> {
-        let (session, stop, counts) = (&session, &stop, &*counts);
+        let (session, stop, counts) = (&session, &stop, &counts);
         let mut threads = Vec::new();
         if config.import.iter().any(|&s| s != Service::Plans) {
             threads.push(part(scope, prefix, stop, "tunnel-in", move |bus| {
