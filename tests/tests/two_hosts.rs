@@ -48,31 +48,55 @@ fn free_port() -> Result<u16> {
         .port())
 }
 
-fn spawn_host(h: &Harness, file: &Path, host: &str, run_dir: &Path) -> Result<Proc> {
-    h.spawn_path(
-        &bin_path("launcher")?,
-        host,
-        &[
-            &file.to_string_lossy(),
-            "--host",
-            host,
-            "--run-dir",
-            &run_dir.to_string_lossy(),
-            "--quiet",
-        ],
-    )
+/// The two hosts' launchers of `file`, started with `--host robot` and `--host
+/// trainer` into `<tag>-robot` and `<tag>-trainer` of the test's directory.
+struct Hosts {
+    robot: PathBuf,
+    trainer: PathBuf,
+    robot_launcher: Proc,
+    trainer_launcher: Proc,
 }
 
-fn wait_success(h: &Harness, p: &mut Proc) -> Result<()> {
-    let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
-    if !status.success() {
-        bail!(
-            "launcher pid {} failed ({status}):\n{}",
-            p.pid(),
-            p.output()
-        );
+impl Hosts {
+    fn start(h: &Harness, file: &Path, tag: &str) -> Result<Self> {
+        let spawn = |host: &str, run_dir: &Path| {
+            h.spawn_path(
+                &bin_path("launcher")?,
+                host,
+                &[
+                    &file.to_string_lossy(),
+                    "--host",
+                    host,
+                    "--run-dir",
+                    &run_dir.to_string_lossy(),
+                    "--quiet",
+                ],
+            )
+        };
+        let robot = h.dir.join(format!("{tag}-robot"));
+        let trainer = h.dir.join(format!("{tag}-trainer"));
+        Ok(Self {
+            robot_launcher: spawn("robot", &robot)?,
+            trainer_launcher: spawn("trainer", &trainer)?,
+            robot,
+            trainer,
+        })
     }
-    Ok(())
+
+    /// Waits for both launchers to succeed.
+    fn finish(&mut self, h: &Harness) -> Result<()> {
+        for p in [&mut self.robot_launcher, &mut self.trainer_launcher] {
+            let status = p.wait_exit(h.left().saturating_sub(Duration::from_secs(5)))?;
+            if !status.success() {
+                bail!(
+                    "launcher pid {} failed ({status}):\n{}",
+                    p.pid(),
+                    p.output()
+                );
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Waits until `run_dir`'s episodes.csv has `rows` rows.
@@ -148,11 +172,9 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
         Some(free_port()?),
         &format!("max_restarts = 0\nepisodes = {EPISODES}"),
     )?;
-    let (robot, trainer) = (h.dir.join("robot"), h.dir.join("trainer"));
-    let mut r = spawn_host(&h, &file, "robot", &robot)?;
-    let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
-    wait_success(&h, &mut r)?;
-    wait_success(&h, &mut t)?;
+    let mut hosts = Hosts::start(&h, &file, "calm")?;
+    hosts.finish(&h)?;
+    let (robot, trainer) = (&hosts.robot, &hosts.trainer);
     for dir in [&robot, &trainer] {
         let csv = read_csv(&dir.join("episodes.csv"))?;
         assert_same_episodes(&single, &csv, &format!("single host vs {}", dir.display()));
@@ -161,7 +183,7 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
         !robot.join(transitions_log::LOG_FILE).exists(),
         "the robot host ran a learner"
     );
-    assert_every_transition_once(&trainer, &[1], EPISODES)?;
+    assert_every_transition_once(trainer, &[1], EPISODES)?;
     let tunnel_log = std::fs::read_to_string(robot.join("logs/tunnel.log"))?;
     assert!(tunnel_log.contains("tunnel up"), "{tunnel_log}");
 
@@ -172,15 +194,13 @@ fn a_run_over_two_hosts_equals_the_single_host_run_and_survives_a_tunnel_restart
         Some(free_port()?),
         &format!("max_restarts = 2\nepisodes = {EPISODES}"),
     )?;
-    let (robot, trainer) = (h.dir.join("robot-k"), h.dir.join("trainer-k"));
-    let mut r = spawn_host(&h, &file, "robot", &robot)?;
-    let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
-    wait_rows(&robot, 1, &r)?;
+    let mut hosts = Hosts::start(&h, &file, "killed")?;
+    let (robot, trainer) = (hosts.robot.clone(), hosts.trainer.clone());
+    wait_rows(&robot, 1, &hosts.robot_launcher)?;
     kill_tunnel(&robot)?;
-    wait_rows(&trainer, 2, &t)?;
+    wait_rows(&trainer, 2, &hosts.trainer_launcher)?;
     kill_tunnel(&trainer)?;
-    wait_success(&h, &mut r)?;
-    wait_success(&h, &mut t)?;
+    hosts.finish(&h)?;
     for dir in [&robot, &trainer] {
         let csv = read_csv(&dir.join("episodes.csv"))?;
         assert_same_episodes(
@@ -216,11 +236,9 @@ fn two_free_running_simulators_on_one_host_feed_the_learner_and_planner_of_anoth
             2 * per_source
         ),
     )?;
-    let (robot, trainer) = (h.dir.join("robot"), h.dir.join("trainer"));
-    let mut r = spawn_host(&h, &file, "robot", &robot)?;
-    let mut t = spawn_host(&h, &file, "trainer", &trainer)?;
-    wait_success(&h, &mut r)?;
-    wait_success(&h, &mut t)?;
+    let mut hosts = Hosts::start(&h, &file, "calm")?;
+    hosts.finish(&h)?;
+    let (robot, trainer) = (&hosts.robot, &hosts.trainer);
     for dir in [&robot, &trainer] {
         let csv = read_csv(&dir.join("episodes.csv"))?;
         let mut seen: Vec<(String, String)> = csv
@@ -235,7 +253,7 @@ fn two_free_running_simulators_on_one_host_feed_the_learner_and_planner_of_anoth
             .collect();
         assert_eq!(seen, want, "{}: episodes by source", dir.display());
     }
-    assert_every_transition_once(&trainer, &[1, 2], per_source)?;
+    assert_every_transition_once(trainer, &[1, 2], per_source)?;
     // The planner answered both sources through the tunnels, as themselves.
     let plans = std::fs::read_to_string(trainer.join("logs/planner.log"))?;
     for s in [1, 2] {
