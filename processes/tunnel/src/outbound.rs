@@ -25,12 +25,10 @@ struct Stream<T: Wire + ZeroCopySend> {
 
 impl<T: Wire + ZeroCopySend> Stream<T> {
     fn open(session: &zenoh::Session, sub: Subscriber<T>, key: String) -> Result<Self> {
-        let publisher = session
-            .declare_publisher(key.clone())
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-        Ok(Self { sub, publisher })
+        Ok(Self {
+            sub,
+            publisher: publisher(session, key)?,
+        })
     }
 
     /// Puts every message waiting; `keep` sees each first.
@@ -73,6 +71,16 @@ pub(crate) struct Outbound {
 /// answer however long the run.
 const STATE_SUMMARIES: usize = 64;
 
+/// A Zenoh publisher on `key` that waits rather than drops when the link is congested
+/// (the exported streams are lossless or must not lose their last value).
+fn publisher(session: &zenoh::Session, key: String) -> Result<Publisher<'static>> {
+    session
+        .declare_publisher(key.clone())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))
+}
+
 fn state_queryable(session: &zenoh::Session, run: &str, what: &str) -> Result<StateQueryable> {
     let k = key(run, &format!("{what}/state"));
     session
@@ -114,15 +122,9 @@ impl Outbound {
         if exports(Service::Models) {
             for n in 0..config.stages {
                 let what = format!("models/{n}");
-                let k = key(run, &what);
-                let publisher = session
-                    .declare_publisher(k.clone())
-                    .congestion_control(CongestionControl::Block)
-                    .wait()
-                    .map_err(|e| anyhow!("declaring the Zenoh publisher {k}: {e}"))?;
                 models.push(ModelStream {
                     sub: bus.blob_subscriber(&model_service(n))?,
-                    publisher,
+                    publisher: publisher(session, key(run, &what))?,
                     state: state_queryable(session, run, &what)?,
                     last: None,
                 });
