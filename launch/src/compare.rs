@@ -12,12 +12,10 @@ use anyhow::{Context, Result, bail};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+use tasklevel_episode::EpisodeTask;
 use tasklevel_learner::LearnerConfig;
-use tasklevel_learner::stage::update_kind_code;
-use tasklevel_models::AnyModel;
 use tasklevel_msgs::{
-    FixedVec, Header, MAX_STAGES, ModelUpdate, PLAN_RESP_INVALID_REQUEST, PlanRequest,
-    PlanResponse, StateVec,
+    FixedVec, Header, MAX_STAGES, PLAN_RESP_INVALID_REQUEST, PlanRequest, PlanResponse, StateVec,
 };
 use tasklevel_planner::config::{PlanMethod, PlannerConfig};
 use tasklevel_planner::planning::PlannerCore;
@@ -89,13 +87,18 @@ pub struct RunFiles {
     pub planner: PlannerConfig,
     /// learner.toml.
     pub learner: LearnerConfig,
-    /// Per stage: the model-update header and the checkpoint bytes.
-    pub models: Vec<(ModelUpdate, Vec<u8>)>,
+    /// Per stage: the checkpoint file and its bytes.
+    pub models: Vec<(PathBuf, Vec<u8>)>,
 }
 
 /// Reads the configs and the checkpoints of `run_dir`; a missing or unusable file is
 /// an error naming it.
 pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
+    load_run_with_models(run_dir, &run_dir.join("models"))
+}
+
+/// [`load_run`] with the checkpoints of `models_dir` (a snapshot of the run's models).
+pub fn load_run_with_models(run_dir: &Path, models_dir: &Path) -> Result<RunFiles> {
     if !run_dir.is_dir() {
         bail!("run directory {} does not exist", run_dir.display());
     }
@@ -131,10 +134,9 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
             "the planner's action bounds differ from the simulator's; the simulator clamps"
         );
     }
-    let spec = tasklevel_task::chain_spec(set, &planner.bounds);
-    let mut models = Vec::with_capacity(spec.stages.len());
-    for n in 0..spec.stages.len() {
-        let path = run_dir.join("models").join(format!("stage-{n}.model"));
+    let mut models = Vec::with_capacity(tasklevel_task::NUM_SUBPROCESSES);
+    for n in 0..tasklevel_task::NUM_SUBPROCESSES {
+        let path = models_dir.join(format!("stage-{n}.model"));
         if !path.is_file() {
             bail!(
                 "{} is missing: no checkpoint of stage {n} (the learner writes \
@@ -143,23 +145,7 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
             );
         }
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        let model =
-            AnyModel::from_bytes(&bytes).with_context(|| format!("decoding {}", path.display()))?;
-        let (samples, kind) = (model.num_samples(), update_kind_code(model.kind()));
-        let m = model.as_model();
-        let header = ModelUpdate {
-            header: Header::new(0, 0, 0, n as u32, 0.0),
-            // Samples the model holds: what the learner's updates carry as version.
-            version: samples as u64,
-            kind,
-            input_dim: m.input_dim() as u32,
-            output_dim: m.output_dim() as u32,
-            // The bus checks the checksum, `accept_model` does not; the file is whole
-            // (the learner writes it atomically, and it decoded).
-            checksum: 0,
-            payload_len: bytes.len() as u64,
-        };
-        models.push((header, bytes));
+        models.push((path, bytes));
     }
     Ok(RunFiles {
         run_dir: run_dir.to_path_buf(),
@@ -168,6 +154,22 @@ pub fn load_run(run_dir: &Path) -> Result<RunFiles> {
         learner,
         models,
     })
+}
+
+impl RunFiles {
+    /// Hands every checkpoint to `core`; one that does not fit its task, or holds no
+    /// sample, is an error naming the file.
+    pub fn give_models(&self, core: &mut PlannerCore) -> Result<()> {
+        for (n, (path, bytes)) in self.models.iter().enumerate() {
+            let taken = core
+                .accept_checkpoint(n, bytes)
+                .with_context(|| format!("{}", path.display()))?;
+            if !taken {
+                bail!("{}: the checkpoint holds no sample", path.display());
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The planner config of `method`: the run's, with exploration and the incumbent rule
@@ -180,7 +182,7 @@ pub fn method_config(
     PlannerConfig {
         method,
         search_budget: search_budget.unwrap_or(base.search_budget),
-        explore_until_return: None,
+        explore_until_poured: None,
         keep_best_within_sd: None,
         past_starts: 0,
         lock_step: false,
@@ -196,18 +198,7 @@ pub fn method_core(
     search_budget: Option<usize>,
 ) -> Result<PlannerCore> {
     let mut core = PlannerCore::new(method_config(&files.planner, method, search_budget))?;
-    for (n, (header, bytes)) in files.models.iter().enumerate() {
-        let path = files
-            .run_dir
-            .join("models")
-            .join(format!("stage-{n}.model"));
-        let taken = core
-            .accept_model(header, bytes)
-            .with_context(|| format!("{}", path.display()))?;
-        if !taken {
-            bail!("{}: the checkpoint holds no sample", path.display());
-        }
-    }
+    files.give_models(&mut core)?;
     if !core.predictable_from(0) {
         let samples: Vec<u64> = (0..core.spec.stages.len())
             .map(|n| core.version(n))
@@ -288,15 +279,27 @@ pub struct Comparison {
 }
 
 /// Asks a planner core at each decision stage, as the bus sender would.
-struct PlannerSource<'a> {
-    core: &'a PlannerCore,
+#[derive(Debug)]
+pub(crate) struct PlannerSource<'a> {
+    pub(crate) core: &'a PlannerCore,
     /// Seed mixed into the request seeds (the run seed of a run).
-    run_seed: u64,
-    target: f64,
-    decisions: Vec<Decision>,
+    pub(crate) run_seed: u64,
+    /// The episode's reward (from [`ActionSource::begin`]) and x0 (its first request's).
+    pub(crate) task: EpisodeTask,
+    pub(crate) decisions: Vec<Decision>,
 }
 
-impl PlannerSource<'_> {
+impl<'a> PlannerSource<'a> {
+    /// A source asking `core`, with request seeds mixed from `run_seed`.
+    pub(crate) fn new(core: &'a PlannerCore, run_seed: u64) -> Self {
+        Self {
+            core,
+            run_seed,
+            task: EpisodeTask::default(),
+            decisions: Vec::new(),
+        }
+    }
+
     fn request(&self, episode: u64, stage: usize, state: &[f64]) -> Result<PlanRequest> {
         // What `BusEpisodeIo` sends, minus lock-step (flag and sample counts only decide
         // when the planner answers, not what).
@@ -306,14 +309,21 @@ impl PlannerSource<'_> {
             num_stages: tasklevel_task::NUM_SUBPROCESSES as u32,
             flags: 0,
             samples_sent: [0; MAX_STAGES],
-            reward_params: FixedVec::from_slice(&[self.target]).context("reward params")?,
+            reward_params: FixedVec::from_slice(&self.task.reward.params())
+                .context("reward params")?,
             deadline_ms: u32::MAX,
             seed: request_seed(self.run_seed, episode, stage),
+            initial_state: StateVec::from_slice(&self.task.initial_state)
+                .context("x0 longer than a message allows")?,
             ..Default::default()
         })
     }
 
     fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>> {
+        if stage == 0 {
+            // The grasp starts from x0.
+            self.task.initial_state = state.to_vec();
+        }
         let req = self.request(episode, stage, state)?;
         let start = Instant::now();
         let resp = self.core.answer(&req, false);
@@ -330,7 +340,7 @@ impl PlannerSource<'_> {
             bail!("the plan for episode {episode} has no action for stage {stage}");
         }
         let exploratory = resp.exploratory_stages != 0;
-        if exploratory {
+        if exploratory && self.core.config.method != PlanMethod::Nearest {
             tracing::warn!(
                 method = self.core.config.method.name(),
                 episode,
@@ -352,6 +362,14 @@ impl PlannerSource<'_> {
 }
 
 impl ActionSource for PlannerSource<'_> {
+    fn begin(&mut self, _episode: u64, reward: &tasklevel_task::Reward) -> Result<(), BoxError> {
+        self.task = EpisodeTask {
+            reward: *reward,
+            initial_state: Vec::new(),
+        };
+        Ok(())
+    }
+
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
         self.plan(episode, stage, state).map_err(Into::into)
     }
@@ -359,7 +377,7 @@ impl ActionSource for PlannerSource<'_> {
 
 /// Drops what the episode produces (nothing learns during a comparison).
 #[derive(Debug)]
-struct Discard;
+pub(crate) struct Discard;
 
 impl TransitionSink for Discard {
     fn transition(&mut self, _t: &Transition) -> Result<(), BoxError> {
@@ -423,12 +441,7 @@ pub fn compare(run_dir: &Path, opts: &CompareOptions) -> Result<Comparison> {
         let (cfg, seed) = episode_config(&files.sim, first_seed, k);
         for core in &cores {
             let method = core.config.method;
-            let mut source = PlannerSource {
-                core,
-                run_seed: first_seed,
-                target: cfg.target,
-                decisions: Vec::new(),
-            };
+            let mut source = PlannerSource::new(core, first_seed);
             let opts_k = EpisodeOptions {
                 index: k,
                 record_dir: None,
@@ -664,7 +677,7 @@ mod tests {
         let cli = Cli::try_parse_from(["x", "run", "--methods", "cem,ddp"]).expect("parses");
         assert_eq!(cli.args.methods, [PlanMethod::Cem, PlanMethod::Ddp]);
         let all = Cli::try_parse_from(["x", "run"]).expect("parses");
-        assert_eq!(all.args.methods, PlanMethod::ALL);
+        assert_eq!(all.args.methods, PlanMethod::ALL[..4]);
         let e = Cli::try_parse_from(["x", "run", "--methods", "ddp,annealing"])
             .err()
             .expect("unknown method");
@@ -674,14 +687,14 @@ mod tests {
     #[test]
     fn a_method_config_plans_with_the_optimiser_alone() {
         let base = PlannerConfig {
-            explore_until_return: Some(-5.0),
+            explore_until_poured: Some(0.5),
             keep_best_within_sd: Some(1.0),
             ..PlannerConfig::default()
         };
         let c = method_config(&base, PlanMethod::Cem, Some(640));
         assert_eq!((c.method, c.search_budget), (PlanMethod::Cem, 640));
         assert_eq!(
-            (c.explore_until_return, c.keep_best_within_sd),
+            (c.explore_until_poured, c.keep_best_within_sd),
             (None, None)
         );
         assert_eq!(c.past_starts, 0);

@@ -11,6 +11,10 @@
 //! target = 0.5           # target poured fraction
 //! target_changes = [{ from_episode = 40, target = 0.3 }]
 //!                        # the target from given episodes on (default none; simulator only)
+//! reward = { target_weight = 100.0, spill_weight = 1.0 }
+//!                        # R = -target_weight (target - poured)^2 - spill_weight (10 spilled)^2
+//! reward_changes = [{ from_episode = 60, spill_weight = 4.0 }]
+//!                        # new weights from given episodes on (default none; simulator only)
 //! lock_step = true       # planner waits for models trained on every sample sent
 //! simulators = 1         # free-running simulators feeding the learner (default 1;
 //!                        # more than 1 needs lock_step = false)
@@ -28,7 +32,8 @@
 //! ```
 //!
 //! The launcher writes each process table to `<run dir>/<process>.toml` with the run-level
-//! keys it owns (seed, episodes, feature_set, model, target, target_changes, lock_step, bounds)
+//! keys it owns (seed, episodes, feature_set, model, target, target_changes, reward,
+//! reward_changes, lock_step, bounds)
 //! filled in, and
 //! starts the process with `--config` on that file. A run-level key repeated in a process
 //! table is an error (one place decides it).
@@ -101,6 +106,10 @@ pub struct RunSettings {
     /// The target from given episodes on (the models are not reset: the reward changes,
     /// the sub-processes do not).
     pub target_changes: Vec<tasklevel_task::TargetChange>,
+    /// Weights of the end reward (default target_weight 100, spill_weight 1).
+    pub reward: tasklevel_task::RewardWeights,
+    /// The reward's weights from given episodes on (the models are not reset).
+    pub reward_changes: Vec<tasklevel_task::WeightChange>,
     /// The planner answers only with models trained on every sample sent (default true:
     /// runs are reproducible).
     pub lock_step: bool,
@@ -129,6 +138,8 @@ impl Default for RunSettings {
             model: tasklevel_learner::ModelChoice::Nn,
             target: 0.5,
             target_changes: Vec::new(),
+            reward: tasklevel_task::RewardWeights::default(),
+            reward_changes: Vec::new(),
             lock_step: true,
             bounds: tasklevel_task::ActionBounds::default(),
             simulators: 1,
@@ -256,13 +267,27 @@ fn owned_keys(process: &str) -> &'static [&'static str] {
             "feature_set",
             "target",
             "target_changes",
+            "reward",
+            "reward_changes",
             "bounds",
         ],
-        "bridge" => &["seed", "episodes", "feature_set", "target", "bounds"],
+        "bridge" => &[
+            "seed",
+            "episodes",
+            "feature_set",
+            "target",
+            "reward",
+            "bounds",
+        ],
         "learner" => &["seed", "feature_set", "model"],
         "planner" => &["seed", "feature_set", "lock_step", "bounds"],
         _ => &[],
     }
+}
+
+/// `value` as TOML (the run's own validated settings always serialise).
+fn serialized<T: Serialize>(value: &T) -> toml::Value {
+    toml::Value::try_from(value).unwrap_or_else(|_| toml::Value::Table(toml::Table::new()))
 }
 
 fn target_changes_value(changes: &[tasklevel_task::TargetChange]) -> toml::Value {
@@ -389,6 +414,11 @@ impl LaunchFile {
         if !run.target_changes.is_empty() && run.processes.iter().any(|p| p == "bridge") {
             bail!("{origin}: [run] target_changes works with the simulator only");
         }
+        tasklevel_task::validate_weight_changes(run.reward, &run.reward_changes)
+            .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
+        if !run.reward_changes.is_empty() && run.processes.iter().any(|p| p == "bridge") {
+            bail!("{origin}: [run] reward_changes works with the simulator only");
+        }
         run.bounds
             .validate()
             .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
@@ -493,6 +523,8 @@ impl LaunchFile {
                         "model" => toml::Value::String(run.model.name().to_string()),
                         "target" => toml::Value::Float(run.target),
                         "target_changes" => target_changes_value(&run.target_changes),
+                        "reward" => serialized(&run.reward),
+                        "reward_changes" => serialized(&run.reward_changes),
                         "lock_step" => toml::Value::Boolean(run.lock_step),
                         "bounds" => bounds_table(&run.bounds),
                         _ => continue,

@@ -10,6 +10,7 @@
 pub mod chaos;
 pub mod compare;
 pub mod config;
+pub mod evaluate;
 pub mod hosts;
 pub mod results;
 mod run;
@@ -93,6 +94,19 @@ pub enum Command {
                       writes every (method, episode) row as CSV."
     )]
     ComparePlanners(compare::CompareArgs),
+    /// Plan with a run's models on contexts it never saw, and measure.
+    #[command(
+        long_about = "Loads RUN_DIR's planner, model checkpoints (or the snapshot after \
+                      --after-episodes N) and configs, and simulates N held-out contexts: \
+                      context k is the one `simulator --standalone --config \
+                      RUN_DIR/simulator.toml --seed S+k --episodes 1` draws. No exploration \
+                      rule, no past episode replayed or used as a start (the \
+                      nearest-context baseline alone replays the run's episodes). Prints \
+                      the mean |poured - target|, spill, largest error, contexts above \
+                      0.15 and the correlation of predicted J with the return; writes \
+                      every context as CSV."
+    )]
+    Evaluate(evaluate::EvaluateArgs),
 }
 
 /// The flags of one run.
@@ -183,6 +197,10 @@ pub fn main_with_args() -> Result<()> {
         Some(Command::ComparePlanners(args)) => {
             tasklevel_process::init_logging_with(args.quiet, cli.log_level);
             return compare::run_compare(args).map(drop);
+        }
+        Some(Command::Evaluate(args)) => {
+            tasklevel_process::init_logging_with(args.quiet, cli.log_level);
+            return evaluate::run_evaluate(args).map(drop);
         }
         None => {}
     }

@@ -27,8 +27,12 @@ pub struct EpisodeRow {
     pub actions: Vec<f64>,
     /// Bit n: stage n's action was exploratory.
     pub exploratory: u8,
-    /// The planner's predicted return at the first decision stage.
+    /// The first plan replayed a past episode's actions instead of the optimised plan.
+    pub replayed: bool,
+    /// The planner's predicted return at the first decision stage (of the actions run).
     pub predicted_return: f64,
+    /// The optimised plan's own predicted return there (differs when `replayed`).
+    pub planned_return: f64,
     /// Total planning time of the episode, ms.
     pub plan_time_ms: f64,
     /// Model versions (samples included; 0: no model) the first plan used, stages 0–3.
@@ -43,13 +47,26 @@ pub struct EpisodeRow {
     pub aborted: bool,
     /// Process restarts in the run before this row was written.
     pub restarts: u32,
+    /// The episode's x0 (its context), as many values as the feature set's x0 has.
+    pub initial_state: Vec<f64>,
+}
+
+/// What the rows of one run's episodes.csv hold: the decision stages with their action
+/// dimensions, and the x0 dimension.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RowLayout {
+    /// (stage, action dimension) of each decision stage.
+    pub decision: Vec<(usize, usize)>,
+    /// Dimension of x0.
+    pub x0_dim: usize,
 }
 
 impl EpisodeRow {
     /// The row of summary `s`; `decision_stages` lists (stage, action dimension). A stage
     /// an aborted episode never ran gets NaN actions, so every row has every column.
-    pub fn from_summary(s: &EpisodeSummary, decision_stages: &[(usize, usize)]) -> Self {
-        let actions = decision_stages
+    pub fn from_summary(s: &EpisodeSummary, layout: &RowLayout) -> Self {
+        let actions = layout
+            .decision
             .iter()
             .flat_map(|&(n, dim)| {
                 let a = s.actions.get(n).map(|a| a.as_slice()).unwrap_or_default();
@@ -74,7 +91,9 @@ impl EpisodeRow {
                 .unwrap_or(f64::NAN),
             actions,
             exploratory: s.exploratory_stages,
+            replayed: s.replayed != 0,
             predicted_return: s.predicted_return,
+            planned_return: s.planned_return,
             plan_time_ms: s.plan_time_us as f64 / 1e3,
             model_versions: s.model_versions[..4].to_vec(),
             particles_conserved: s.particles_conserved == 1,
@@ -82,6 +101,12 @@ impl EpisodeRow {
             wall_time_s: s.wall_time,
             aborted: s.aborted != 0,
             restarts: 0,
+            initial_state: {
+                let x0 = s.initial_state.as_slice();
+                (0..layout.x0_dim)
+                    .map(|i| x0.get(i).copied().unwrap_or(f64::NAN))
+                    .collect()
+            },
         }
     }
 
@@ -95,8 +120,9 @@ impl EpisodeRow {
 /// runs).
 pub const NOT_SEED_COLUMNS: [&str; 3] = ["plan_time_ms", "wall_time_s", "restarts"];
 
-/// The CSV header for `action_names`.
-pub fn csv_header(action_names: &[String]) -> String {
+/// The CSV header for `action_names` and the names of x0's components (columns
+/// `x0_<name>`).
+pub fn csv_header(action_names: &[String], x0_names: &[String]) -> String {
     let mut cols = vec!["source", "episode", "return", "poured", "spilled", "target"]
         .into_iter()
         .map(String::from)
@@ -105,7 +131,9 @@ pub fn csv_header(action_names: &[String]) -> String {
     cols.extend(
         [
             "exploratory",
+            "replayed",
             "predicted_return",
+            "planned_return",
             "plan_time_ms",
             "model_versions",
             "particles_conserved",
@@ -116,6 +144,7 @@ pub fn csv_header(action_names: &[String]) -> String {
         ]
         .map(String::from),
     );
+    cols.extend(x0_names.iter().map(|n| format!("x0_{n}")));
     cols.join(",")
 }
 
@@ -131,7 +160,9 @@ pub fn csv_line(r: &EpisodeRow) -> String {
     ];
     f.extend(r.actions.iter().map(|a| format!("{a:?}")));
     f.push(r.exploratory.to_string());
+    f.push(u8::from(r.replayed).to_string());
     f.push(format!("{:?}", r.predicted_return));
+    f.push(format!("{:?}", r.planned_return));
     f.push(format!("{:.3}", r.plan_time_ms));
     f.push(
         r.model_versions
@@ -145,6 +176,7 @@ pub fn csv_line(r: &EpisodeRow) -> String {
     f.push(format!("{:.3}", r.wall_time_s));
     f.push(u8::from(r.aborted).to_string());
     f.push(r.restarts.to_string());
+    f.extend(r.initial_state.iter().map(|v| format!("{v:?}")));
     f.join(",")
 }
 
@@ -155,11 +187,12 @@ pub struct CsvWriter {
 }
 
 impl CsvWriter {
-    /// Creates (truncates) `path` and writes the header for `action_names`.
-    pub fn create(path: &Path, action_names: &[String]) -> Result<Self> {
+    /// Creates (truncates) `path` and writes the header for `action_names` and the
+    /// components of x0.
+    pub fn create(path: &Path, action_names: &[String], x0_names: &[String]) -> Result<Self> {
         let mut file =
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        writeln!(file, "{}", csv_header(action_names))?;
+        writeln!(file, "{}", csv_header(action_names, x0_names))?;
         Ok(Self { file })
     }
 
@@ -401,7 +434,9 @@ mod tests {
             target: 0.5,
             actions: vec![0.5, 0.0, 0.1],
             exploratory: 3,
+            replayed: false,
             predicted_return: -2.0,
+            planned_return: -2.0,
             plan_time_ms: 12.0,
             model_versions: vec![3, 3, 3, 3],
             particles_conserved: true,
@@ -409,8 +444,9 @@ mod tests {
             wall_time_s: 0.5,
             aborted: false,
             restarts: 0,
+            initial_state: vec![0.25, 0.01],
         };
-        let header = csv_header(&names);
+        let header = csv_header(&names, &["rcv_x".into(), "rcv_y".into()]);
         assert_eq!(header.split(',').count(), csv_line(&row).split(',').count());
         assert!(header.contains("plan_time_ms"));
     }

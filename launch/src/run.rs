@@ -29,7 +29,7 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
 
     let bus = Bus::open(&prefix, "launcher")?;
     let mut episodes_sub = bus.replaying_subscriber::<EpisodeSummary>(EPISODES)?;
-    let (decision, mut csv) = setup::episodes_csv(&run_dir, run.feature_set)?;
+    let (layout, mut csv) = setup::episodes_csv(&run_dir, run.feature_set)?;
     let bar = setup::progress_bar(cli.quiet, run.episodes);
 
     let mut sup = Supervisor::new(&bin_dir, &run_dir, &prefix, bar.clone(), cli.quiet);
@@ -54,7 +54,7 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
         sup: &mut sup,
         summaries: Summaries {
             sub: &mut episodes_sub,
-            decision: &decision,
+            layout: &layout,
             csv: &mut csv,
             bar: &bar,
         },

@@ -22,7 +22,7 @@ const SIMULATOR_TOML: &str = "episodes = 60\nfeature_set = \"compact\"\nparticle
     seed = 1\ntarget = 0.5\ntarget_changes = []\n";
 /// The default launch file's planner table: exploration and the keep-best rule on, so
 /// the comparison must switch them off.
-const PLANNER_TOML: &str = "exploration = \"space_filling\"\nexplore_until_return = -5.0\n\
+const PLANNER_TOML: &str = "exploration = \"space_filling\"\nexplore_until_poured = 0.5\n\
     feature_set = \"compact\"\nkeep_best_within_sd = 1.0\nlock_step = true\nseed = 1\n";
 const LEARNER_TOML: &str = "feature_set = \"compact\"\nmodel = \"nn\"\nnn_preset = \"fast\"\n\
     hidden = [8]\nmax_updates = 50\ntrain_every_sample = false\nseed = 1\n";

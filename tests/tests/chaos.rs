@@ -23,7 +23,7 @@ fn launch_file(h: &Harness) -> Result<std::path::PathBuf> {
              error_neg_weight = 1.0\nlinear_ridge = 1.0\ndisagreement = 0.1\n\n\
              [planner]\nrandom_starts = 8\nscreening = 64\nrefine_levels = 0\n\
              max_iterations = 40\nexploration = \"space_filling\"\n\
-             explore_until_return = -5.0\nkeep_best_within_sd = 1.0\n",
+             explore_until_poured = 0.5\nkeep_best_within_sd = 1.0\n",
             h.dir.join("runs").display()
         ),
     )?;

@@ -24,7 +24,7 @@ fn launch_file_with(dir: &Path, episodes: u64, seed: u64, run_keys: &str) -> Res
             "[run]\nname = \"short\"\nruns_dir = \"{}\"\nseed = {seed}\nepisodes = {episodes}\n\
              max_restarts = 0\n{run_keys}\n[simulator]\nparticles = 100\n\n[learner]\nnn_preset = \"fast\"\nerror_targets = \"cross_validated\"\nerror_neg_weight = 1.0\nlinear_ridge = 1.0\ndisagreement = 0.1\n\n\
              [planner]\nrandom_starts = 8\nscreening = 64\nrefine_levels = 0\nmax_iterations = 40\n\
-             exploration = \"space_filling\"\nexplore_until_return = -5.0\n",
+             exploration = \"space_filling\"\nexplore_until_poured = 0.5\n",
             dir.join("runs").display()
         ),
     )?;

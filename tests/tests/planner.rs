@@ -19,7 +19,7 @@ fn planner_without_models_answers_with_an_exploratory_plan() -> Result<()> {
     let mut client = bus.plan_client(9)?;
     let req = PlanRequest {
         header: Header::new(0, 0, 0, 0, 0.0),
-        state: StateVec::from_slice(&[0.25, 0.01]).unwrap_or_default(),
+        state: StateVec::from_slice(&[0.25; 10]).unwrap_or_default(),
         num_stages: 4,
         reward_params: FixedVec::from_slice(&[0.5]).unwrap_or_default(),
         deadline_ms: 5000,

@@ -46,7 +46,7 @@ fn launch_file(h: &Harness, episodes: u64) -> Result<std::path::PathBuf> {
             "[run]\nname = \"restart\"\nruns_dir = \"{}\"\nseed = 3\nepisodes = {episodes}\n\
              model = \"lwr\"\nmax_restarts = 2\n\n[simulator]\nparticles = 100\n\n\
              [planner]\nrandom_starts = 4\nscreening = 64\nrefine_levels = 0\nmax_iterations = 20\n\
-             explore_until_return = -5.0\n",
+             explore_until_poured = 0.5\n",
             h.dir.join("runs").display()
         ),
     )?;

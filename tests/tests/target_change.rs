@@ -29,8 +29,8 @@ fn a_target_change_rewards_each_episode_under_its_own_target() -> Result<()> {
     assert_eq!(csv.rows.len(), want.len());
     for (e, (row, target)) in csv.rows.iter().zip(want).enumerate() {
         assert_eq!(num(row, "target")?, target, "episode {e}");
-        let reward =
-            tasklevel_task::reward_from_amounts(num(row, "poured")?, num(row, "spilled")?, target)?;
+        let reward = tasklevel_task::Reward::new(target)
+            .of_amounts(num(row, "poured")?, num(row, "spilled")?)?;
         assert!(
             (num(row, "return")? - reward).abs() < 1e-9,
             "episode {e}: the return is not the reward under its target"

@@ -3,7 +3,7 @@
 
 use crate::RunArgs;
 use crate::config::{LaunchFile, RunSettings};
-use crate::results::CsvWriter;
+use crate::results::{CsvWriter, RowLayout};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -107,12 +107,12 @@ pub(super) fn bin_dir(cli: &RunArgs) -> Result<PathBuf> {
     })
 }
 
-/// The decision stages with their action dimensions, and episodes.csv created in
-/// `run_dir` with a column per action component.
+/// The rows' layout (decision stages with their action dimensions, x0's dimension),
+/// and episodes.csv created in `run_dir` with a column per action and x0 component.
 pub(super) fn episodes_csv(
     run_dir: &Path,
     feature_set: tasklevel_task::FeatureSet,
-) -> Result<(Vec<(usize, usize)>, CsvWriter)> {
+) -> Result<(RowLayout, CsvWriter)> {
     let spec = tasklevel_task::chain_spec(feature_set, &tasklevel_task::ActionBounds::default());
     let decision: Vec<(usize, usize)> = spec
         .decision_stages()
@@ -123,8 +123,15 @@ pub(super) fn episodes_csv(
         .iter()
         .flat_map(|&(n, _)| spec.stages[n].action_names.clone())
         .collect();
-    let csv = CsvWriter::create(&run_dir.join("episodes.csv"), &action_names)?;
-    Ok((decision, csv))
+    let x0_names = feature_set.feature_names(0)?;
+    let csv = CsvWriter::create(&run_dir.join("episodes.csv"), &action_names, &x0_names)?;
+    Ok((
+        RowLayout {
+            decision,
+            x0_dim: x0_names.len(),
+        },
+        csv,
+    ))
 }
 
 /// The episode progress bar (hidden when `quiet`).

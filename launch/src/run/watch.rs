@@ -3,7 +3,7 @@
 //! kills, and when the run is done.
 
 use crate::chaos;
-use crate::results::{CsvWriter, EpisodeRow};
+use crate::results::{CsvWriter, EpisodeRow, RowLayout};
 use crate::supervise::{self, Exit, Supervisor};
 use anyhow::{Result, bail};
 use indicatif::ProgressBar;
@@ -15,7 +15,7 @@ use tasklevel_msgs::EpisodeSummary;
 /// The episode summaries arriving on the bus, turned into rows of episodes.csv.
 pub(super) struct Summaries<'a> {
     pub(super) sub: &'a mut tasklevel_bus::Subscriber<EpisodeSummary>,
-    pub(super) decision: &'a [(usize, usize)],
+    pub(super) layout: &'a RowLayout,
     pub(super) csv: &'a mut CsvWriter,
     pub(super) bar: &'a ProgressBar,
 }
@@ -37,7 +37,7 @@ impl Summaries<'_> {
                 );
                 continue;
             }
-            let mut row = EpisodeRow::from_summary(&s, self.decision);
+            let mut row = EpisodeRow::from_summary(&s, self.layout);
             row.restarts = restarts;
             self.csv.append(&row)?;
             let kind = if row.exploratory != 0 {

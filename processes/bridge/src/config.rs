@@ -1,12 +1,13 @@
 //! The bridge's configuration: a TOML file (`deny_unknown_fields`, every key with a
-//! default). The launcher fills `seed`, `episodes`, `feature_set`, `target` and `bounds`
+//! default). The launcher fills `seed`, `episodes`, `feature_set`, `target`, `reward` and
+//! `bounds`
 //! from its `[run]` table; `bridge --print-config` shows every key.
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, FeatureSet};
+use tasklevel_task::{ActionBounds, FeatureSet, RewardWeights};
 
 /// Every key of the bridge's config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -20,6 +21,8 @@ pub struct BridgeConfig {
     pub feature_set: FeatureSet,
     /// Target poured fraction of the reward.
     pub target: f64,
+    /// Weights of the reward (`[reward]`: `target_weight` 100, `spill_weight` 1).
+    pub reward: RewardWeights,
     /// Action bounds the robot's executed actions are checked against.
     pub bounds: ActionBounds,
     /// Address to listen on for the robot (default loopback only; any other address is
@@ -41,6 +44,7 @@ impl Default for BridgeConfig {
             episodes: 60,
             feature_set: FeatureSet::Compact,
             target: tasklevel_task::DEFAULT_TARGET,
+            reward: RewardWeights::default(),
             bounds: ActionBounds::default(),
             listen: "127.0.0.1:7600".into(),
             robot_timeout_s: 300.0,
@@ -58,6 +62,7 @@ impl ProcessConfig for BridgeConfig {
         if !(self.target.is_finite() && (0.0..=1.0).contains(&self.target)) {
             bail!("target {} is not a fraction in [0, 1]", self.target);
         }
+        self.reward.validate().map_err(anyhow::Error::msg)?;
         self.bounds.validate()?;
         self.listen_addr()?;
         for (name, v) in [

@@ -28,8 +28,6 @@ pub fn run(
         plan_timeout: Duration::from_secs_f64(config.plan_timeout_s),
         start_episode,
         seed: config.seed,
-        target: config.target,
-        target_changes: Vec::new(),
         journal: run_dir.map(|d| tasklevel_episode::sender_journal_path(d, config.source)),
     };
     let mut io = BusEpisodeIo::connect(bus, opts)?;
@@ -37,7 +35,10 @@ pub fn run(
         RunSettings {
             feature_set: config.feature_set,
             bounds: config.bounds.clone(),
-            target: config.target,
+            reward: tasklevel_task::Reward {
+                target: config.target,
+                weights: config.reward,
+            },
             episodes: config.episodes,
         },
         start_episode,

@@ -10,9 +10,9 @@ use tasklevel_episode::robot::{
     BridgeMessage, ErrorCode, ObservationKind, PROTOCOL_VERSION, RawFields, Refusal, RobotMessage,
     parse_robot_line,
 };
-use tasklevel_episode::{EpisodePeer, EpisodeRecord, Transition};
+use tasklevel_episode::{EpisodePeer, EpisodeRecord, EpisodeTask, Transition};
 use tasklevel_task::{
-    ActionBounds, FeatureSet, NUM_STATES, RawObservation, SubProcess, features, reward_from_amounts,
+    ActionBounds, FeatureSet, NUM_STATES, RawObservation, Reward, SubProcess, features,
 };
 
 /// What the session needs to know of the run.
@@ -23,8 +23,9 @@ pub struct RunSettings {
     pub feature_set: FeatureSet,
     /// The action bounds sent in `welcome`; an executed action outside them is refused.
     pub bounds: ActionBounds,
-    /// Target poured fraction: the reward's parameter, sent in `welcome`.
-    pub target: f64,
+    /// The reward: its target (sent in `welcome` and every `act` and `ack`, the robot's
+    /// flow controller stops there) and weights.
+    pub reward: Reward,
     /// Episodes in all (0 = forever).
     pub episodes: u64,
 }
@@ -185,7 +186,7 @@ impl Session {
                             .map(|&s| self.run.bounds.of(s).0.len())
                             .collect(),
                         bounds: self.run.bounds.clone(),
-                        target: self.run.target,
+                        target: self.run.reward.target,
                     },
                     Progress::None,
                 )))
@@ -336,8 +337,13 @@ impl Session {
         ep.sent = None;
         let decision = stage < tasklevel_task::NUM_SUBPROCESSES
             && !self.run.bounds.of(SubProcess::ALL[stage]).0.is_empty();
+        let target = self.run.reward.target;
         if decision {
-            let plan = peer.plan(episode, stage, &x)?;
+            let task = EpisodeTask {
+                reward: self.run.reward,
+                initial_state: ep.states[0].clone(),
+            };
+            let plan = peer.plan(episode, stage, &x, &task)?;
             ep.sent = Some(plan.action.clone());
             return Ok(Ok((
                 BridgeMessage::Act {
@@ -347,11 +353,19 @@ impl Session {
                     predicted_return: plan.predicted_return,
                     return_sd: plan.return_sd,
                     exploratory: plan.exploratory,
+                    target,
                 },
                 Progress::None,
             )));
         }
-        Ok(Ok((BridgeMessage::Ack { episode, stage }, Progress::None)))
+        Ok(Ok((
+            BridgeMessage::Ack {
+                episode,
+                stage,
+                target,
+            },
+            Progress::None,
+        )))
     }
 
     /// x_stage from the observation, merging raw fields into the episode's observation.
@@ -388,7 +402,7 @@ impl Session {
                     *obs = RawObservation::default();
                     provided.clear();
                 }
-                raw.merge_into(obs);
+                raw.merge_into(obs, self.run.reward.target);
                 for f in raw.present() {
                     if !provided.contains(&f) {
                         provided.push(f);
@@ -520,14 +534,17 @@ impl Session {
         duration: f64,
         aborted: bool,
     ) -> Result<f64> {
-        let ret = reward_from_amounts(poured, spilled, self.run.target)?;
+        let reward = self.run.reward;
+        let ret = reward.of_amounts(poured, spilled)?;
         let actions = ep.actions.clone();
         peer.episode_end(&EpisodeRecord {
             episode: ep.index,
             ret,
             poured,
             spilled,
-            target: self.run.target,
+            target: reward.target,
+            weights: reward.weights,
+            initial_state: ep.states.first().cloned().unwrap_or_default(),
             duration,
             wall_time: ep.started.elapsed().as_secs_f64(),
             particles_conserved: true,

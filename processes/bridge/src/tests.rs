@@ -13,7 +13,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::net::{TcpListener, TcpStream};
 use std::time::Duration;
 use tasklevel_episode::robot::{RawFields, RobotMessage, to_line};
-use tasklevel_episode::{EpisodePeer, EpisodeRecord, Plan, Transition};
+use tasklevel_episode::{EpisodePeer, EpisodeRecord, EpisodeTask, Plan, Transition};
 use tasklevel_task::{ActionBounds, FeatureSet, FlowStats, RawObservation, features};
 
 /// Records what the bridge sends; plans are fixed (a0 = 0.25, a1 = (−0.03, 0.08)).
@@ -22,11 +22,19 @@ pub(crate) struct RecordingPeer {
     pub transitions: Vec<Transition>,
     pub records: Vec<EpisodeRecord>,
     pub plans: Vec<(u64, usize, Vec<f64>)>,
+    pub tasks: Vec<EpisodeTask>,
 }
 
 impl EpisodePeer for RecordingPeer {
-    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan> {
+    fn plan(
+        &mut self,
+        episode: u64,
+        stage: usize,
+        state: &[f64],
+        task: &EpisodeTask,
+    ) -> Result<Plan> {
         self.plans.push((episode, stage, state.to_vec()));
+        self.tasks.push(task.clone());
         Ok(Plan {
             action: if stage == 0 {
                 vec![0.25]
@@ -36,6 +44,7 @@ impl EpisodePeer for RecordingPeer {
             predicted_return: -0.8,
             return_sd: 0.6,
             exploratory: false,
+            replayed: false,
         })
     }
 
@@ -54,7 +63,7 @@ pub(crate) fn settings(episodes: u64) -> RunSettings {
     RunSettings {
         feature_set: FeatureSet::Compact,
         bounds: ActionBounds::default(),
-        target: 0.5,
+        reward: tasklevel_task::Reward::new(0.5),
         episodes,
     }
 }
@@ -94,6 +103,7 @@ fn measured_at(stage: usize) -> RawFields {
         0 => RawFields {
             receiver_center: all.receiver_center,
             receiver_corners: all.receiver_corners,
+            context: all.context,
             ..o
         },
         1 => RawFields {
@@ -129,7 +139,7 @@ fn observe_line(episode: u64, stage: usize, executed: Option<Vec<f64>>) -> Strin
     })
 }
 
-const HELLO: &str = r#"{"type":"hello","protocol":1,"robot":"test arm","observations":"raw"}"#;
+const HELLO: &str = r#"{"type":"hello","protocol":2,"robot":"test arm","observations":"raw"}"#;
 
 fn reply(s: &mut Session, peer: &mut RecordingPeer, line: &str) -> Value {
     let (m, _) = s.handle_line(line, peer).unwrap();
@@ -164,7 +174,7 @@ fn an_episode_sends_four_transitions_of_the_task_s_features_and_one_record() {
     let w = reply(&mut s, &mut peer, HELLO);
     assert_eq!(w["type"], "welcome");
     assert_eq!(w["episode"], 3, "a restarted run continues at its episode");
-    assert_eq!(w["state_dims"], serde_json::json!([2, 3, 5, 4, 2]));
+    assert_eq!(w["state_dims"], serde_json::json!([10, 11, 13, 7, 2]));
     assert_eq!(w["action_dims"], serde_json::json!([1, 2, 0, 0]));
     whole_episode(&mut s, &mut peer, 3);
     let x: Vec<Vec<f64>> = (0..5)
@@ -182,7 +192,9 @@ fn an_episode_sends_four_transitions_of_the_task_s_features_and_one_record() {
     assert_eq!(peer.plans[1].2, x[1], "the second plan starts from x1");
     let r = &peer.records[0];
     assert_eq!((r.episode, r.aborted), (3, false));
-    let want = tasklevel_task::reward_from_amounts(0.49, 0.004, 0.5).unwrap();
+    let want = tasklevel_task::Reward::new(0.5)
+        .of_amounts(0.49, 0.004)
+        .unwrap();
     assert_eq!(r.ret, want);
     assert_eq!(s.next_episode(), 4);
 }
@@ -244,7 +256,7 @@ fn every_bad_input_gets_its_error_changes_nothing_and_the_session_goes_on() {
     let r = reply(
         &mut s,
         &mut peer,
-        &HELLO.replace("\"protocol\":1", "\"protocol\":2"),
+        &HELLO.replace("\"protocol\":2", "\"protocol\":3"),
     );
     assert_eq!(
         (r["code"].as_str(), r["field"].as_str()),
@@ -300,13 +312,15 @@ fn a_features_robot_sends_vectors_of_the_run_s_dims() {
         (r["code"].as_str(), r["field"].as_str()),
         (Some("dims"), Some("features"))
     );
+    let x0 = [0.2, -0.01, 0.5, 0.045, 0.07, 0.03, 0.004, 0.3, 0.1, 0.25];
     let r = reply(
         &mut s,
         &mut peer,
-        r#"{"type":"observe","episode":0,"stage":0,"features":[0.2,-0.01]}"#,
+        &format!(r#"{{"type":"observe","episode":0,"stage":0,"features":{x0:?}}}"#),
     );
     assert_eq!(r["type"], "act");
-    assert_eq!(peer.plans[0].2, vec![0.2, -0.01]);
+    assert_eq!(peer.plans[0].2, x0);
+    assert_eq!(peer.tasks[0].initial_state, x0);
 }
 
 /// The exchange in README.md ("Running on a robot"), replayed line by line: the

@@ -100,26 +100,7 @@ impl LineJournal {
             .create(true)
             .open(path)
             .map_err(file_error("opening", path))?;
-        let bytes = std::fs::read(path).map_err(file_error("reading", path))?;
-        let complete = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-        let bad = |line: usize, why: String| JournalError::BadLine {
-            path: path.display().to_string(),
-            line,
-            why,
-        };
-        let text = std::str::from_utf8(&bytes[..complete]).map_err(|e| {
-            let line = 1 + bytes[..e.valid_up_to()]
-                .iter()
-                .filter(|&&b| b == b'\n')
-                .count();
-            bad(line, "not UTF-8".into())
-        })?;
-        let records = text
-            .lines()
-            .enumerate()
-            .map(|(i, line)| parse(line).map_err(|why| bad(i + 1, why)))
-            .collect::<Result<Vec<_>, _>>()?;
-        let torn = bytes.len() - complete;
+        let (records, complete, torn) = read_lines(path, parse)?;
         if torn > 0 {
             file.set_len(complete as u64)
                 .and_then(|_| file.sync_all())
@@ -166,6 +147,34 @@ impl LineJournal {
     }
 }
 
+/// Every complete line of `path` parsed with `parse`, the length of the complete part
+/// and the bytes of a torn last line after it (read only: the file is not changed).
+fn read_lines<T>(
+    path: &Path,
+    parse: impl Fn(&str) -> Result<T, String>,
+) -> Result<(Vec<T>, usize, usize), JournalError> {
+    let bytes = std::fs::read(path).map_err(file_error("reading", path))?;
+    let complete = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    let bad = |line: usize, why: String| JournalError::BadLine {
+        path: path.display().to_string(),
+        line,
+        why,
+    };
+    let text = std::str::from_utf8(&bytes[..complete]).map_err(|e| {
+        let line = 1 + bytes[..e.valid_up_to()]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count();
+        bad(line, "not UTF-8".into())
+    })?;
+    let records = text
+        .lines()
+        .enumerate()
+        .map(|(i, line)| parse(line).map_err(|why| bad(i + 1, why)))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((records, complete, bytes.len() - complete))
+}
+
 /// A line journal of JSON records of type `T` (unknown fields are the type's business:
 /// use `#[serde(deny_unknown_fields)]`).
 #[derive(Debug)]
@@ -188,6 +197,15 @@ impl<T: Serialize + DeserializeOwned> JsonJournal<T> {
             records: o.records,
             torn: o.torn,
         })
+    }
+
+    /// The complete records of the journal at `path`, without opening it for appending
+    /// (the file is not changed; a torn last line is left out).
+    pub fn read(path: &Path) -> Result<Vec<T>, JournalError> {
+        read_lines(path, |line| {
+            serde_json::from_str::<T>(line).map_err(|e| e.to_string())
+        })
+        .map(|(records, _, _)| records)
     }
 
     /// Appends one record (durable after [`sync`](Self::sync)).

@@ -78,7 +78,7 @@ fn main() {
             // big presets; train once on n-1 (warm start), then time the n-th retrain.
             let mut warm = new_model(&config, stage, i, o).unwrap();
             let first: Vec<&LogRecord> = records[..n - 1].iter().collect();
-            learn(&mut warm, &first).unwrap();
+            learn(&mut warm, &spec.stages[stage], &first).unwrap();
             let reps = if preset == NnPreset::Fast || kind == ModelChoice::Lwr {
                 9
             } else {
@@ -89,7 +89,7 @@ fn main() {
             for _ in 0..reps {
                 let mut m = warm.clone();
                 let t = Instant::now();
-                report = Some(learn(&mut m, &[&records[n - 1]]).unwrap());
+                report = Some(learn(&mut m, &spec.stages[stage], &[&records[n - 1]]).unwrap());
                 times.push(t.elapsed());
             }
             let bytes = warm.to_bytes().unwrap();

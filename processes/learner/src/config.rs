@@ -5,7 +5,9 @@
 //! `learner --print-config` writes the defaults as TOML.
 
 use serde::{Deserialize, Serialize};
-use tasklevel_models::{ErrorTargets, ErrorTerm, LwrConfig, NnConfig, PropagationMode};
+use tasklevel_models::{
+    ErrorCalibration, ErrorTargets, ErrorTerm, LwrConfig, NnConfig, PropagationMode,
+};
 use tasklevel_process::ProcessConfig;
 use tasklevel_task::FeatureSet;
 
@@ -38,8 +40,12 @@ Config keys (TOML, all optional):
                            nets' spread at the input ((K-1)/K sum_j (F_j - mean)^2, the
                            jackknife variance of the fit) to the predicted variance, so it
                            grows where no sample was (default 0, the paper)
+  error_calibration = \"none\"  NN only: the error net's output as the standard deviation
+                           (\"none\", the paper) or divided by what its loss learns of Gaussian
+                           residuals (\"gaussian\": sqrt(pi/2) larger with the symmetric loss)
   min_samples = 3          a model is trained (and predictable) from this many samples on (NN and LWR)
   checkpoint_every = 1     checkpoint a stage's model after every k-th retrain (0 = only on clean exit)
+  snapshot_every = 0       every k episodes keep the models in models/after-episode-<N>/ (0 = never)
   train_every_sample = true  retrain after every new sample (the paper's protocol, bit-reproducible);
                            false: samples of a stage that wait together are added and trained once
   source = 0               source id in the learner's acks and model updates
@@ -151,11 +157,19 @@ pub struct LearnerConfig {
     /// NN's predicted covariance; needs cross-validated error targets (default 0: off,
     /// the paper).
     pub disagreement: f64,
+    /// How the NN's error net output becomes a standard deviation: "none" (as it is, the
+    /// paper) or "gaussian" (divided by what the error loss learns of Gaussian
+    /// residuals: the mean |e| = σ√(2/π) under a symmetric loss). Default "none".
+    pub error_calibration: ErrorCalibration,
     /// A model is trained, and predictable, from this many samples on (default 3).
     pub min_samples: usize,
     /// Checkpoint a stage's model after every k-th retrain; 0 = only on a clean exit
     /// (default 1).
     pub checkpoint_every: u64,
+    /// Every k episodes, keep the models as they are after the episode's last stage in
+    /// `models/after-episode-<N>/` (what the planner held for episode N: a learning
+    /// curve can be evaluated on held-out contexts afterwards); 0 = none (default).
+    pub snapshot_every: u64,
     /// Retrain after every new sample (default true: the paper's protocol, and the model
     /// after k samples depends on those k samples only, so runs are bit-reproducible).
     /// When false, samples of one stage that are waiting together (free-running senders,
@@ -208,8 +222,10 @@ impl Default for LearnerConfig {
             error_neg_weight: None,
             linear_ridge: None,
             disagreement: 0.0,
+            error_calibration: ErrorCalibration::None,
             min_samples: 3,
             checkpoint_every: 1,
+            snapshot_every: 0,
             train_every_sample: true,
             source: 0,
             prior: None,
@@ -301,6 +317,7 @@ impl LearnerConfig {
             c.linear_ridge = self.linear_ridge;
         }
         c.disagreement = self.disagreement;
+        c.error_calibration = self.error_calibration;
         c.min_samples = self.min_samples;
         c
     }
@@ -320,12 +337,14 @@ impl LearnerConfig {
             ModelChoice::Nn => {
                 let c = self.nn_config(0);
                 format!(
-                    "nn preset {} hidden {:?} error targets {} disagreement {} propagation {:?} \
-                     error term {:?} max_updates {} min_samples {} seed {}·1000+n",
+                    "nn preset {} hidden {:?} error targets {} disagreement {} calibration {} \
+                     propagation {:?} error term {:?} max_updates {} min_samples {} seed \
+                     {}·1000+n",
                     self.nn_preset.name(),
                     c.hidden,
                     c.error_targets,
                     c.disagreement,
+                    c.error_calibration,
                     c.propagation,
                     c.error_term,
                     c.train_mean.max_updates,

@@ -10,7 +10,7 @@ use crate::config::LearnerConfig;
 use crate::rejections::{Rejection, RejectionJournal};
 use crate::stage::{
     CheckpointUse, DimError, check_dims, checkpoint_path, judge_checkpoint, learn, model_dims,
-    new_model, update_kind_code, write_atomic,
+    new_model, snapshot_dir_name, update_kind_code, write_atomic,
 };
 use crate::transitions_log::{LogError, LogRecord, Opened, TransitionLog};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -288,7 +288,7 @@ fn open_stage(
                 why: format!("cannot read it: {e}"),
             },
         ),
-        Ok(bytes) => judge_checkpoint(&bytes, config, n, dims, &history),
+        Ok(bytes) => judge_checkpoint(&bytes, config, (n, &spec.stages[n]), &history),
     };
     if let CheckpointUse::Rejected { why } = &used {
         tracing::warn!(
@@ -588,7 +588,7 @@ impl Learner {
         let refs: Vec<&LogRecord> = batch.iter().collect();
         let stage = &mut self.stages[n];
         let start = Instant::now();
-        let result = learn(&mut stage.model, &refs);
+        let result = learn(&mut stage.model, &self.spec.stages[n], &refs);
         let train_time = start.elapsed();
         // Episode and time of the newest sample of this run (an earlier run's say nothing
         // about this one).
@@ -634,7 +634,38 @@ impl Learner {
             train_time,
             episode_done: own && n + 1 == self.spec.stages.len(),
         };
+        let every = self.config.snapshot_every;
+        if trained.episode_done && every > 0 && (last.episode + 1) % every == 0 {
+            self.write_snapshot(last.episode + 1);
+        }
         Ok(Some(trained))
+    }
+
+    /// Copies every stage's current model into `models/after-episode-<N>/` (N =
+    /// `episodes`, four digits): what the planner held when it planned episode N, for a
+    /// held-out evaluation of the learning curve (`launcher evaluate --after-episodes`).
+    fn write_snapshot(&mut self, episodes: u64) {
+        let Some(models_dir) = self.stages.first().and_then(|s| s.checkpoint.parent()) else {
+            return;
+        };
+        let dir = models_dir.join(snapshot_dir_name(episodes));
+        if let Err(e) = std::fs::create_dir_all(&dir) {
+            tracing::warn!(dir = %dir.display(), error = %e, "model snapshot not written");
+            return;
+        }
+        for (n, stage) in self.stages.iter().enumerate() {
+            let written = stage
+                .model
+                .to_bytes()
+                .map_err(|e| e.to_string())
+                .and_then(|b| {
+                    write_atomic(&checkpoint_path(&dir, n), &b).map_err(|e| e.to_string())
+                });
+            if let Err(e) = written {
+                tracing::warn!(dir = %dir.display(), stage = n, error = %e, "model snapshot not written");
+            }
+        }
+        tracing::info!(episodes, dir = %dir.display(), "model snapshot");
     }
 
     fn write_checkpoint(stage: &mut Stage, bytes: &[u8], counters: &mut Counters) {

@@ -344,19 +344,22 @@ pub fn replay(
         .map(|n| StageReplay {
             stage: n,
             name: spec.stages[n].name.clone(),
-            outputs: config.feature_set.feature_names(n + 1).unwrap_or_else(|_| {
-                (0..spec.stages[n].output_dim)
-                    .map(|j| format!("y{j}"))
+            outputs: {
+                let names = config.feature_set.feature_names(n + 1).unwrap_or_default();
+                spec.stages[n]
+                    .learned
+                    .iter()
+                    .map(|&j| names.get(j).cloned().unwrap_or_else(|| format!("y{j}")))
                     .collect()
-            }),
+            },
             samples: 0,
             evaluated: 0,
             failed_predictions: 0,
-            preq_rmse: vec![0.0; spec.stages[n].output_dim],
+            preq_rmse: vec![0.0; spec.stages[n].learned.len()],
             preq_rmse_all: f64::NAN,
             preq_pred_sd: f64::NAN,
-            preq_coverage: Coverage::new(spec.stages[n].output_dim),
-            train_rmse: vec![f64::NAN; spec.stages[n].output_dim],
+            preq_coverage: Coverage::new(spec.stages[n].learned.len()),
+            train_rmse: vec![f64::NAN; spec.stages[n].learned.len()],
             train_rmse_all: f64::NAN,
             last_report: TrainReport::default(),
             retrains: 0,
@@ -379,16 +382,17 @@ pub fn replay(
         let n = r.stage as usize;
         let (model, rep) = (&mut models[n], &mut reports[n]);
         let x = r.input();
+        let y = r.target(&spec.stages[n]);
         if model.num_samples() >= PREQUENTIAL_FROM && model.as_model().is_predictable() {
             match model.as_model().predict_one(&x, None) {
                 Ok((mean, cov)) => {
                     rep.preq_coverage
-                        .add(&mean, &cov, &r.next_state)
+                        .add(&mean, &cov, &y)
                         .map_err(|e| ReplayError::Model {
                             stage: n,
                             source: e,
                         })?;
-                    for (j, y) in r.next_state.iter().enumerate() {
+                    for (j, y) in y.iter().enumerate() {
                         let e = y - mean[j];
                         rep.preq_rmse[j] += e * e;
                         pred_var[n] += cov[(j, j)].max(0.0);
@@ -404,7 +408,7 @@ pub fn replay(
             }
         }
         let start = Instant::now();
-        rep.last_report = learn(model, &[r]).map_err(|e| ReplayError::Model {
+        rep.last_report = learn(model, &spec.stages[n], &[r]).map_err(|e| ReplayError::Model {
             stage: n,
             source: e,
         })?;
@@ -447,7 +451,7 @@ pub fn replay(
                 })?;
             let mut per = vec![0.0; d];
             for (c, r) in mine.iter().enumerate() {
-                for (j, y) in r.next_state.iter().enumerate() {
+                for (j, y) in r.target(&spec.stages[n]).iter().enumerate() {
                     per[j] += (y - p.mean[(j, c)]).powi(2);
                 }
             }
@@ -517,7 +521,7 @@ mod tests {
             assert_eq!(r.same_as_checkpoint, Some(true), "stage {}", r.stage);
             assert!(r.preq_rmse_all.is_finite() && r.preq_rmse_all >= 0.0);
             assert!(r.train_rmse_all.is_finite());
-            assert_eq!(r.preq_rmse.len(), spec.stages[r.stage].output_dim);
+            assert_eq!(r.preq_rmse.len(), spec.stages[r.stage].learned.len());
             assert!(
                 out.join(format!("models/stage-{}.model", r.stage))
                     .is_file()

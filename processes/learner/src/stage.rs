@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use tasklevel_models::io::{self as model_io, ModelKind};
 use tasklevel_models::{AnyModel, Lwr, ModelError, StochasticNn, TrainReport};
 use tasklevel_msgs::{MODEL_KIND_LWR, MODEL_KIND_NN};
-use tasklevel_task::ChainSpec;
+use tasklevel_task::{ChainSpec, StageSpec};
 
 /// Why a transition does not fit the configured chain.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -72,10 +72,10 @@ pub fn check_dims(
     Ok(())
 }
 
-/// Model input and output dimensions of `stage`: ([x_n; a_n], x_{n+1}).
+/// Model input and output dimensions of `stage`: ([x_n; a_n], the learned components
+/// of x_{n+1}).
 pub fn model_dims(spec: &ChainSpec, stage: usize) -> (usize, usize) {
-    let s = &spec.stages[stage];
-    (s.input_dim + s.action_dim, s.output_dim)
+    spec.stages[stage].model_dims()
 }
 
 /// A fresh model of `stage` as configured.
@@ -103,13 +103,23 @@ pub fn update_kind_code(kind: ModelKind) -> u32 {
     }
 }
 
-/// Adds `samples` to `model` and retrains once.
-pub fn learn(model: &mut AnyModel, samples: &[&LogRecord]) -> Result<TrainReport, ModelError> {
+/// Adds `samples` of the stage `spec` describes to `model` (their learned components as
+/// targets) and retrains once.
+pub fn learn(
+    model: &mut AnyModel,
+    spec: &StageSpec,
+    samples: &[&LogRecord],
+) -> Result<TrainReport, ModelError> {
     let m = model.as_online_mut();
     for r in samples {
-        m.add_sample(&r.input(), &r.next_state)?;
+        m.add_sample(&r.input(), &r.target(spec))?;
     }
     m.retrain()
+}
+
+/// Name of the directory (inside `models/`) of the snapshot after `episodes` episodes.
+pub fn snapshot_dir_name(episodes: u64) -> String {
+    format!("after-episode-{episodes:04}")
 }
 
 /// Path of the checkpoint of `stage`.
@@ -169,10 +179,10 @@ fn same_bits(a: &[f64], b: &[f64]) -> bool {
 pub fn judge_checkpoint(
     bytes: &[u8],
     config: &LearnerConfig,
-    stage: usize,
-    dims: (usize, usize),
+    (stage, spec): (usize, &StageSpec),
     logged: &[&LogRecord],
 ) -> (Option<AnyModel>, CheckpointUse) {
+    let dims = spec.model_dims();
     let reject = |why: String| (None, CheckpointUse::Rejected { why });
     let header = match model_io::read_header(bytes) {
         Ok(h) => h,
@@ -210,7 +220,7 @@ pub fn judge_checkpoint(
                 let k = x.ncols().min(logged.len());
                 if let Some(i) = (0..k).find(|&i| {
                     !same_bits(x.column(i).as_slice(), &logged[i].input())
-                        || !same_bits(y.column(i).as_slice(), &logged[i].next_state)
+                        || !same_bits(y.column(i).as_slice(), &logged[i].target(spec))
                 }) {
                     return reject(format!(
                         "its sample {i} differs from the log's sample {i} of this stage"
@@ -251,15 +261,15 @@ mod tests {
     #[test]
     fn dims_are_checked_against_the_feature_set() {
         let spec = chain_spec(FeatureSet::Compact, &ActionBounds::default());
-        assert_eq!(check_dims(&spec, 0, 2, 1, 3), Ok(()));
-        assert_eq!(check_dims(&spec, 1, 3, 2, 5), Ok(()));
-        assert_eq!(check_dims(&spec, 2, 5, 0, 4), Ok(()));
-        assert_eq!(check_dims(&spec, 3, 4, 0, 2), Ok(()));
+        assert_eq!(check_dims(&spec, 0, 10, 1, 11), Ok(()));
+        assert_eq!(check_dims(&spec, 1, 11, 2, 13), Ok(()));
+        assert_eq!(check_dims(&spec, 2, 13, 0, 7), Ok(()));
+        assert_eq!(check_dims(&spec, 3, 7, 0, 2), Ok(()));
         assert!(matches!(
             check_dims(&spec, 4, 2, 0, 2),
             Err(DimError::Stage { stage: 4, .. })
         ));
-        let e = check_dims(&spec, 1, 3, 1, 5).expect_err("action");
+        let e = check_dims(&spec, 1, 11, 1, 13).expect_err("action");
         assert!(matches!(
             e,
             DimError::Dim {
@@ -270,14 +280,17 @@ mod tests {
             }
         ));
         assert!(e.to_string().contains("compact"), "{e}");
-        assert!(check_dims(&spec, 0, 12, 1, 13).is_err());
-        assert!(check_dims(&spec, 2, 6, 0, 4).is_err());
+        assert!(check_dims(&spec, 0, 20, 1, 21).is_err());
+        assert!(check_dims(&spec, 2, 14, 0, 7).is_err());
         let with_collision = chain_spec(FeatureSet::CompactCollision, &ActionBounds::default());
-        assert_eq!(check_dims(&with_collision, 2, 6, 0, 4), Ok(()));
+        assert_eq!(check_dims(&with_collision, 2, 14, 0, 7), Ok(()));
         let red = chain_spec(FeatureSet::Redundant, &ActionBounds::default());
-        assert_eq!(check_dims(&red, 0, 12, 1, 13), Ok(()));
-        assert_eq!(model_dims(&red, 1), (15, 16));
-        assert_eq!(model_dims(&spec, 0), (3, 3));
+        assert_eq!(check_dims(&red, 0, 20, 1, 21), Ok(()));
+        // The models learn what a stage can change: the grasp height of x1, the lip and
+        // the displacement of x2 (the context and the grasp height are carried).
+        assert_eq!(model_dims(&red, 1), (23, 15));
+        assert_eq!(model_dims(&spec, 0), (11, 1));
+        assert_eq!(model_dims(&spec, 1), (13, 4));
     }
 
     #[test]

@@ -23,8 +23,9 @@ use tasklevel_process::journal::{FileError, file_error};
 pub const LOG_FILE: &str = "transitions.log";
 /// First bytes of the file.
 pub const MAGIC: [u8; 8] = *b"TLTRANS\0";
-/// Version of the record layout; bump on any change of [`LogRecord`].
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the record layout; bump on any change of [`LogRecord`] or of what its
+/// states mean. 2: the pouring task's states carry the episode's context.
+pub const FORMAT_VERSION: u32 = 2;
 /// Length of the file header.
 pub const HEADER_LEN: usize = 16;
 /// Length of a record's frame (length + checksum).
@@ -55,6 +56,12 @@ pub struct LogRecord {
 }
 
 impl LogRecord {
+    /// What the stage's model learns of this transition: the learned components of
+    /// x_{n+1} (the carried ones are copies of x_n).
+    pub fn target(&self, spec: &tasklevel_task::StageSpec) -> Vec<f64> {
+        spec.learned_part(&self.next_state)
+    }
+
     /// The record of a received transition.
     pub fn from_transition(t: &Transition) -> Self {
         Self {

@@ -1,81 +1,56 @@
 //! What the learned chain of a run predicts over the pouring point: loads the stage
-//! checkpoints of a run directory and prints, for one receiver position x0 and grasp
+//! checkpoints of a run directory and prints, for one context x0 and grasp
 //! a0, the planner's objective J and the predicted poured amount (mean ± sd) over a
 //! grid of pour_x × pour_z. For looking at why a plan went where it went.
 //!
-//! `cargo run --release -p tasklevel-planner --example landscape -- RUN_DIR X0,Y0 [A0] [TARGET]`
+//! `cargo run --release -p tasklevel-planner --example landscape -- RUN_DIR X0 [A0] [TARGET]`
+//! (X0: every component of x0, comma-separated, as episodes.csv's `x0_*` columns give it)
 //! (`LANDSCAPE_UNCERTAINTY=mean_only|own_error` evaluates as the planner key `uncertainty`;
 //! `LANDSCAPE_ZS=0.05,0.08` sets the pour_z columns). The feature set is the run's
 //! (`RUN_DIR/planner.toml`).
 
 use anyhow::{Context, Result, bail};
 use nalgebra::DMatrix;
-use std::sync::Arc;
-use tasklevel_ddp::{Bounds, Chain, CovPropagation, EvalConfig, Evaluator};
-use tasklevel_models::{AnyModel, StochasticModel};
+use tasklevel_ddp::{CovPropagation, EvalConfig, Evaluator};
 use tasklevel_planner::config::PlannerConfig;
-use tasklevel_planner::planning::end_reward;
+use tasklevel_planner::planning::PlannerCore;
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, FeatureSet, chain_spec};
+use tasklevel_task::Reward;
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [run_dir, x0, rest @ ..] = args.as_slice() else {
-        bail!("usage: landscape RUN_DIR X0,Y0 [A0] [TARGET]");
+        bail!("usage: landscape RUN_DIR X0 [A0] [TARGET] (X0: the comma-separated x0)");
     };
     let x0: Vec<f64> = x0
         .split(',')
         .map(|v| v.parse::<f64>())
         .collect::<Result<_, _>>()
-        .context("X0,Y0")?;
+        .context("X0")?;
     let a0: f64 = rest.first().map_or(Ok(0.3), |v| v.parse())?;
     let target: f64 = rest.get(1).map_or(Ok(0.5), |v| v.parse())?;
-    let mut models: Vec<Arc<dyn StochasticModel>> = Vec::new();
+    let run_dir = std::path::Path::new(run_dir);
+    let config = PlannerConfig::load(&run_dir.join("planner.toml"))?;
+    let set = config.feature_set;
+    let bounds = config.bounds.clone();
+    let mut core = PlannerCore::new(config)?;
     for n in 0..tasklevel_task::NUM_SUBPROCESSES {
-        let path = std::path::Path::new(run_dir).join(format!("models/stage-{n}.model"));
+        let path = run_dir.join(format!("models/stage-{n}.model"));
         let bytes = std::fs::read(&path).with_context(|| format!("{}", path.display()))?;
-        models.push(match AnyModel::from_bytes(&bytes)? {
-            AnyModel::Nn(m) => Arc::new(*m),
-            AnyModel::Lwr(m) => Arc::new(m),
-        });
+        core.accept_checkpoint(n, &bytes)
+            .with_context(|| format!("{} (feature set {set})", path.display()))?;
     }
-    // The run's feature set: its planner.toml says it; a directory without one (models
-    // copied elsewhere) gets the set whose flow-control input the models have.
-    let planner_toml = std::path::Path::new(run_dir).join("planner.toml");
-    let set = if planner_toml.is_file() {
-        PlannerConfig::load(&planner_toml)?.feature_set
-    } else {
-        FeatureSet::ALL
-            .into_iter()
-            .find(|set| set.dims()[2] == models[2].input_dim())
-            .context("the flow-control model's input fits no feature set")?
-    };
-    if set.dims()[2] != models[2].input_dim() {
+    if x0.len() != set.dims()[0] {
         bail!(
-            "{}: feature set {set} has a {}-dim x2, the flow-control model takes {}",
-            planner_toml.display(),
-            set.dims()[2],
-            models[2].input_dim()
+            "X0 has {} values, x0 of the {set} set {:?}",
+            x0.len(),
+            set.feature_names(0)?
         );
     }
     let names = set.feature_names(2)?;
     let lip_x = names.iter().position(|f| f == "lip_x").context("lip_x")?;
     let collision = names.iter().position(|f| f == "collision");
-    let spec = chain_spec(set, &ActionBounds::default());
-    let mut b = Chain::builder(spec.state_dims.clone());
-    for (n, model) in models.into_iter().enumerate() {
-        b = b.model(n, model);
-        let s = &spec.stages[n];
-        if s.action_dim > 0 {
-            b = b.action(
-                n,
-                Bounds::new(s.action_lower.clone(), s.action_upper.clone())?,
-            );
-        }
-    }
-    let chain = b
-        .reward(spec.reward_stage, Arc::new(end_reward(target)?))
-        .build()?;
+    let chain = core.chain(&Reward::new(target))?;
     // LANDSCAPE_UNCERTAINTY: "propagated" (default), "mean_only" or "own_error".
     let covariance = match std::env::var("LANDSCAPE_UNCERTAINTY").as_deref() {
         Ok("mean_only") => CovPropagation::MeanOnly,
@@ -88,14 +63,20 @@ fn main() -> Result<()> {
         ..EvalConfig::default()
     };
     let eval = Evaluator::new(&chain, 0, &x0, config)?;
-    let xs: Vec<f64> = (0..=30).map(|i| -0.15 + 0.01 * i as f64).collect();
+    let [x_lo, x_hi] = bounds.pour_x;
+    let xs: Vec<f64> = (0..=30)
+        .map(|i| x_lo + (x_hi - x_lo) * i as f64 / 30.0)
+        .collect();
+    let [z_lo, z_hi] = bounds.pour_z;
     let zs: Vec<f64> = match std::env::var("LANDSCAPE_ZS") {
         Ok(list) => list
             .split(',')
             .map(|v| v.parse::<f64>())
             .collect::<Result<_, _>>()
             .context("LANDSCAPE_ZS")?,
-        Err(_) => vec![0.02, 0.06, 0.1, 0.14],
+        Err(_) => (0..4)
+            .map(|i| z_lo + (z_hi - z_lo) * (i as f64 + 0.5) / 4.0)
+            .collect(),
     };
     println!("J (predicted poured mean±sd) at a0 = {a0}, x0 = {x0:?}, target {target}");
     print!("{:>7}", "pour_x");
@@ -112,7 +93,7 @@ fn main() -> Result<()> {
         }
         let e = eval.evaluate(&p)?;
         let x4 = e.states.last().context("no final state")?;
-        print!("{x:>7.2}");
+        print!("{x:>7.3}");
         for j in 0..zs.len() {
             let sd = x4.cov[j][(0, 0)].max(0.0).sqrt();
             print!(
@@ -137,7 +118,7 @@ fn main() -> Result<()> {
         let m = |k: usize, i: usize| e.states[k].mean[(i, 0)];
         let sd = |k: usize, i: usize| e.states[k].cov[0][(i, i)].max(0.0).sqrt();
         println!(
-            "{x:>7.2}: lip_x {:>6.3}±{:.3}  flow_cx {:>6.3}±{:.3}  left {:>5.2}  poured {:>5.2}±{:.2}",
+            "{x:>7.3}: lip_x {:>6.3}±{:.3}  flow_cx {:>6.3}±{:.3}  left {:>5.2}  poured {:>5.2}±{:.2}",
             m(2, lip_x),
             sd(2, lip_x),
             m(3, 1),

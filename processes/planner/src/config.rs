@@ -22,9 +22,9 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
                            then its actions are random in bounds (exploratory)
   exploration = \"uniform\"  exploratory actions: \"uniform\" in the bounds (the paper) or
                            \"space_filling\" (the candidate farthest from past actions)
-  explore_until_return = -5.0  keep exploring after min_samples until a past episode returned
-                           at least this (default: absent, the paper)
-  max_exploration_episodes = 20  cap on the episodes explore_until_return explores (0: off)
+  explore_until_poured = 0.5  keep exploring after min_samples until a past episode poured at
+                           least this fraction of its target (default: absent, the paper)
+  max_exploration_episodes = 20  cap on the episodes explore_until_poured explores (0: off)
   random_starts = 8        gradient-ascent starts taken from the screen's best plans
                            (uniform random ones when screening <= random_starts)
   screening = 4096         plans of the screen's regular grid over the action box
@@ -35,7 +35,9 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
                            do not depend on it)
   precision = \"f64\"        number format of the NN models' prediction products: \"f64\" or
                            \"f32\" (about twice as fast products; J moves by ~1e-6 relative)
-  method = \"ddp\"           \"ddp\" (stochastic DDP, the paper) or a baseline: \"grid\", \"random\", \"cem\"
+  method = \"ddp\"           \"ddp\" (stochastic DDP, the paper) or a baseline: \"grid\", \"random\",
+                           \"cem\", or \"nearest\" (no model: the best actions of the nearest
+                           past contexts)
   search_budget = 10000    plans a baseline method evaluates per request (at least 1)
   past_starts = 4          best past episodes whose actions are added as starting points
   kappa = 0.0              weight of the summed reward standard deviations in J (> 0: optimistic)
@@ -43,9 +45,12 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   moment_gradients = false  true: DDP's gradient follows the predicted covariances too (the
                            whole J's, for the NN); false: means only with covariances held,
                            then finite differences (learns better here; the LWR always plans so)
-  keep_best_within_sd = 1.0  answer with the best past episode's actions unless the plan's J
-                           beats theirs by more than this many predicted return standard
-                           deviations (default: absent, always the optimised plan)
+  keep_best_within_sd = 1.0  answer with the best past episode of a matching context unless
+                           the plan's J beats its actions' by more than this many predicted
+                           return standard deviations (default: absent, always the plan)
+  keep_best_context_tolerance = 0.05  a past episode's context matches when every component
+                           of its x0 is within this fraction of that component's spread over
+                           the past episodes (components that never varied must be equal)
   action_noise.grasp = 0.0   standard deviation with which the grasp height ratio is carried out
   action_noise.pour_x = 0.0  same for the pouring point x, m
   action_noise.pour_z = 0.0  same for the pouring point z, m
@@ -80,11 +85,20 @@ pub enum PlanMethod {
     Random,
     /// The cross-entropy method, 64 plans per iteration, `search_budget` in all.
     Cem,
+    /// No model: the actions of the past episode that did best among the few whose
+    /// contexts (x0) are nearest the request's — what a practitioner tries first.
+    Nearest,
 }
 
 impl PlanMethod {
     /// Every method, in the order of the comparison table.
-    pub const ALL: [PlanMethod; 4] = [Self::Ddp, Self::Grid, Self::Random, Self::Cem];
+    pub const ALL: [PlanMethod; 5] = [
+        Self::Ddp,
+        Self::Grid,
+        Self::Random,
+        Self::Cem,
+        Self::Nearest,
+    ];
 
     /// The name in planner.toml and on the command line.
     pub fn name(self) -> &'static str {
@@ -93,6 +107,7 @@ impl PlanMethod {
             Self::Grid => "grid",
             Self::Random => "random",
             Self::Cem => "cem",
+            Self::Nearest => "nearest",
         }
     }
 }
@@ -176,13 +191,15 @@ pub struct PlannerConfig {
     /// How exploratory actions are drawn: "uniform" (the paper) or "space_filling".
     /// Default "uniform".
     pub exploration: Exploration,
-    /// Keep exploring after `min_samples` until some past episode returned at least
-    /// this (for example -5: a pour that got near the target); absent = do not (the
-    /// paper). While every episode so far failed, the models have seen nothing of
-    /// where the task succeeds, and planning on them only repeats the failures.
+    /// Keep exploring after `min_samples` until some past episode poured at least this
+    /// fraction of its own target (0.5: half of what it asked for); absent = do not (the
+    /// paper). While every episode so far failed, the models have seen nothing of where
+    /// the task succeeds, and planning on them only repeats the failures. (A fraction of
+    /// the target, not a return: a return threshold is passed by pouring nothing when
+    /// the target is small.)
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub explore_until_return: Option<f64>,
-    /// Upper bound on the episodes `explore_until_return` keeps exploring (0 switches
+    pub explore_until_poured: Option<f64>,
+    /// Upper bound on the episodes `explore_until_poured` keeps exploring (0 switches
     /// it off). Default 20.
     pub max_exploration_episodes: u64,
     /// Starts of the gradient ascent taken from the screen (its best distinct plans;
@@ -228,14 +245,20 @@ pub struct PlannerConfig {
     /// close to the target with it (README, "The planner's gradient"); the exact
     /// gradient optimises the models' predicted variance more sharply than it deserves.
     pub moment_gradients: bool,
-    /// Answer with the best past episode's actions (the highest observed return) unless
+    /// Answer with the best past episode's actions (the highest observed return) among
+    /// the past episodes of a matching context (`keep_best_context_tolerance`) unless
     /// the optimised plan's objective J beats the models' J for them, from the current
     /// state, by more than this many of the plan's predicted return standard deviations:
-    /// a gain the models are not sure of does not justify leaving what worked. The
-    /// actions are relative to the receiver, so a good pour carries over to a new
-    /// receiver position. Absent or 0: always the optimised plan (the paper).
+    /// a gain the models are not sure of does not justify leaving what worked in the same
+    /// situation. Such an answer is flagged as replayed (episodes.csv `replayed`). Absent
+    /// or 0: always the optimised plan (the paper, and the default).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub keep_best_within_sd: Option<f64>,
+    /// With `keep_best_within_sd`: a past episode's context matches the request's when
+    /// every component of their x0 differs by at most this fraction of the component's
+    /// spread (max − min) over the past episodes; a component that never varied must be
+    /// equal. Default 0.05.
+    pub keep_best_context_tolerance: f64,
     /// Table `[action_noise]`: `grasp`, `pour_x`, `pour_z`, the standard deviations with
     /// which actions are carried out (see [`ActionNoise`]). Default all 0.
     pub action_noise: ActionNoise,
@@ -257,7 +280,7 @@ impl Default for PlannerConfig {
             lock_step_timeout_ms: 120_000,
             min_samples: 3,
             exploration: Exploration::Uniform,
-            explore_until_return: None,
+            explore_until_poured: None,
             max_exploration_episodes: 20,
             random_starts: ddp.random_starts,
             screening: ddp.screening,
@@ -274,6 +297,7 @@ impl Default for PlannerConfig {
             moment_gradients: false,
             action_noise: ActionNoise::default(),
             keep_best_within_sd: None,
+            keep_best_context_tolerance: 0.05,
             bounds: ActionBounds::default(),
         }
     }
@@ -289,14 +313,22 @@ impl ProcessConfig for PlannerConfig {
         if self.search_budget == 0 {
             anyhow::bail!("planner config search_budget must be at least 1");
         }
-        if self.explore_until_return.is_some_and(|r| !r.is_finite()) {
-            anyhow::bail!("planner config explore_until_return must be finite");
+        if self
+            .explore_until_poured
+            .is_some_and(|f| !(f.is_finite() && f > 0.0))
+        {
+            anyhow::bail!("planner config explore_until_poured must be a fraction > 0");
         }
         if self
             .keep_best_within_sd
             .is_some_and(|m| !(m.is_finite() && m >= 0.0))
         {
             anyhow::bail!("planner config keep_best_within_sd must be finite and >= 0");
+        }
+        if !(self.keep_best_context_tolerance.is_finite()
+            && self.keep_best_context_tolerance >= 0.0)
+        {
+            anyhow::bail!("planner config keep_best_context_tolerance must be finite and >= 0");
         }
         if !self.kappa.is_finite() {
             anyhow::bail!("planner config kappa must be finite");
@@ -362,7 +394,7 @@ mod tests {
         }
         // The keys that are absent by default are listed with an example value.
         let c = PlannerConfig {
-            explore_until_return: Some(-5.0),
+            explore_until_poured: Some(0.5),
             keep_best_within_sd: Some(1.0),
             ..PlannerConfig::default()
         };
@@ -383,7 +415,7 @@ mod tests {
         for c in [
             PlannerConfig::default(),
             PlannerConfig {
-                explore_until_return: Some(-5.0),
+                explore_until_poured: Some(0.5),
                 keep_best_within_sd: Some(0.5),
                 method: PlanMethod::Cem,
                 action_noise: ActionNoise {

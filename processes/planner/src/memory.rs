@@ -1,5 +1,6 @@
 //! The planner's memory of finished episodes, `<run-dir>/planner-episodes.jsonl`: one
-//! JSON line per episode summary it took in (episode, return, actions by stage). A
+//! JSON line per episode summary it took in (episode, return, actions by stage, its
+//! first state and outcome). A
 //! restarted planner reads it back, so it keeps its starting points and its exploration
 //! rule, and a lock-step request that waits for the previous episode's summary (sent
 //! once, before the restart) is not left waiting.
@@ -11,6 +12,7 @@ use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tasklevel_process::journal::JsonJournal;
+use tasklevel_task::{Reward, RewardWeights};
 
 /// File name inside the run directory.
 pub const MEMORY_FILE: &str = "planner-episodes.jsonl";
@@ -31,17 +33,17 @@ pub struct PastEpisode {
     pub episode_return: f64,
     /// Actions by stage (`null` for a stage without action).
     pub actions: Vec<Option<Vec<f64>>>,
-    /// The outcome, so the episode can be scored again under another target; absent in
-    /// journals written before it was kept.
-    #[serde(default)]
-    pub outcome: Option<Outcome>,
+    /// The outcome, so the episode can be scored again under other reward weights.
+    pub outcome: Outcome,
+    /// Its first state x0 (the context it was run in), to compare contexts by.
+    pub initial_state: Vec<f64>,
 }
 
 fn first_source() -> u32 {
     1
 }
 
-/// What an episode poured and spilled, and the target its return was computed for.
+/// What an episode poured and spilled, and the reward its return was computed with.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Outcome {
@@ -49,19 +51,25 @@ pub struct Outcome {
     pub poured: f64,
     /// Fraction of the material spilled.
     pub spilled: f64,
-    /// The target poured fraction the return was computed for (the summary's first
-    /// reward parameter).
-    pub target: f64,
+    /// The reward the return was computed with (the summary's reward parameters).
+    pub reward: Reward,
 }
 
 impl Outcome {
-    /// The return of this outcome under `target` (`own`: the return it was given, used
-    /// as it is under its own target).
-    pub fn score(&self, own: f64, target: f64) -> f64 {
-        if target == self.target {
+    /// How well the episode did its own task (its own target) with misses weighed by
+    /// `weights` (`own`: the return it was given, used as it is under its own weights).
+    /// Its own target, not another one: the flow controller stops at the episode's
+    /// target, so what it poured says how well it did that, not how it would do another.
+    pub fn score(&self, own: f64, weights: RewardWeights) -> f64 {
+        if weights == self.reward.weights {
             return own;
         }
-        tasklevel_task::reward_from_amounts(self.poured, self.spilled, target).unwrap_or(own)
+        Reward {
+            weights,
+            ..self.reward
+        }
+        .of_amounts(self.poured, self.spilled)
+        .unwrap_or(own)
     }
 }
 
@@ -95,6 +103,12 @@ impl EpisodeMemory {
         Ok((Self(o.journal), o.records))
     }
 
+    /// What the journal in `dir` remembers, without opening it for appending (the file
+    /// is not changed).
+    pub fn read(dir: &Path) -> Result<Vec<PastEpisode>> {
+        Ok(JsonJournal::<PastEpisode>::read(&dir.join(MEMORY_FILE))?)
+    }
+
     /// Appends one episode.
     pub fn append(&mut self, e: &PastEpisode) -> Result<()> {
         Ok(self.0.append(e)?)
@@ -124,11 +138,12 @@ mod tests {
             episode: 0,
             episode_return: -0.25,
             actions: vec![Some(vec![0.3]), Some(vec![-0.01, 0.08]), None, None],
-            outcome: Some(Outcome {
+            outcome: Outcome {
                 poured: 0.45,
                 spilled: 0.002,
-                target: 0.5,
-            }),
+                reward: Reward::new(0.5),
+            },
+            initial_state: vec![0.25, 0.01],
         };
         let b = PastEpisode {
             source: 1,

@@ -11,17 +11,20 @@ use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use tasklevel_ddp::{
-    Actions, Bounds, Cem, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig, Evaluator,
-    GridSearch, QuadraticReward, RandomSearch, Refinement, Search,
+    Actions, Bounds, CarriedModel, Cem, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig,
+    Evaluator, GridSearch, QuadraticReward, RandomSearch, Refinement, Search,
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
     ActionVec, EpisodeSummary, MAX_STAGES, ModelUpdate, PLAN_FLAG_EXPLORE, PLAN_FLAG_LOCK_STEP,
-    PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PlanRequest,
-    PlanResponse, PlannerStats,
+    PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_REPLAYED, PLAN_RESP_TIMED_OUT,
+    PlanRequest, PlanResponse, PlannerStats,
 };
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ChainSpec, TARGET_WEIGHT};
+use tasklevel_task::{ChainSpec, Reward, RewardWeights};
+
+/// How many of the nearest past contexts the nearest-context baseline chooses from.
+pub const NEAREST_CONTEXTS: usize = 3;
 
 /// A stage's current model.
 #[derive(Clone)]
@@ -56,26 +59,69 @@ pub struct PlannerCore {
 /// A past episode as the planner uses it.
 #[derive(Debug, Clone)]
 struct Past {
-    /// The return it was given (under its own target).
+    /// The return it was given (under its own reward).
     ret: f64,
-    /// To score it under another target.
-    outcome: Option<Outcome>,
+    /// To score it under other reward weights.
+    outcome: Outcome,
     actions: Actions,
+    /// Its first state x0: the context it ran in.
+    x0: Vec<f64>,
 }
 
 impl Past {
-    /// Its return under `target`: the reward is a function of the outcome, so a run that
-    /// changes its target still ranks its past episodes by what it asks for now.
-    fn score(&self, target: f64) -> f64 {
-        self.outcome.map_or(self.ret, |o| o.score(self.ret, target))
+    /// How well it did its own task, with misses weighed as the request weighs them
+    /// (a run that raises its spill weight ranks its past episodes by what it asks now).
+    fn score(&self, weights: RewardWeights) -> f64 {
+        self.outcome.score(self.ret, weights)
     }
 }
 
 /// The pouring task's end reward as the planner's quadratic:
-/// `R(x4) = −100 (target − x4[0])² − x4[1]²` (`x4[1]` is the scaled spill).
-pub fn end_reward(target: f64) -> Result<QuadraticReward> {
-    QuadraticReward::target(vec![target, 0.0], vec![TARGET_WEIGHT, 1.0])
-        .map_err(|e| anyhow::anyhow!("end reward: {e}"))
+/// `R(x4) = −w_t (target − x4[0])² − w_s x4[1]²` (`x4[1]` is the scaled spill).
+pub fn end_reward(reward: &Reward) -> Result<QuadraticReward> {
+    let w = &reward.weights;
+    QuadraticReward::target(
+        vec![reward.target, 0.0],
+        vec![w.target_weight, w.spill_weight],
+    )
+    .map_err(|e| anyhow::anyhow!("end reward: {e}"))
+}
+
+/// Per component of x0, the spread (max − min) over `states`; what context distances
+/// are measured in (0 for a component that never varied: there only equality matches).
+fn context_scales<'a>(states: impl Iterator<Item = &'a [f64]>, dim: usize) -> Vec<f64> {
+    let mut lo = vec![f64::INFINITY; dim];
+    let mut hi = vec![f64::NEG_INFINITY; dim];
+    for x in states.filter(|x| x.len() == dim) {
+        for (i, &v) in x.iter().enumerate() {
+            lo[i] = lo[i].min(v);
+            hi[i] = hi[i].max(v);
+        }
+    }
+    lo.iter()
+        .zip(&hi)
+        .map(|(l, h)| if h > l { h - l } else { 0.0 })
+        .collect()
+}
+
+/// The components' differences of `a` and `b` in units of `scales` (infinite where a
+/// component that never varied differs, or the lengths differ).
+fn scaled_differences<'a>(
+    a: &'a [f64],
+    b: &'a [f64],
+    scales: &'a [f64],
+) -> impl Iterator<Item = f64> + 'a {
+    let mismatch = (a.len() != b.len() || a.len() != scales.len()).then_some(f64::INFINITY);
+    mismatch.into_iter().chain(
+        a.iter()
+            .zip(b)
+            .zip(scales)
+            .map(|((x, y), s)| match (x - y).abs() {
+                d if d == 0.0 => 0.0,
+                d if *s > 0.0 => d / s,
+                _ => f64::INFINITY,
+            }),
+    )
 }
 
 impl PlannerCore {
@@ -112,7 +158,7 @@ impl PlannerCore {
                 self.spec.stages.len()
             );
         };
-        let (want_in, want_out) = (stage.input_dim + stage.action_dim, stage.output_dim);
+        let (want_in, want_out) = stage.model_dims();
         if header.input_dim as usize != want_in || header.output_dim as usize != want_out {
             bail!(
                 "model update for stage {n} has dims {}→{}, the task needs {want_in}→{want_out}",
@@ -137,11 +183,39 @@ impl PlannerCore {
                 model.output_dim()
             );
         }
+        // The chain sees the whole next state: the learned part and what the stage
+        // carries through from its input.
+        let model: Arc<dyn StochasticModel> = Arc::new(
+            CarriedModel::new(
+                model,
+                stage.output_dim,
+                stage.learned.clone(),
+                stage.carried.clone(),
+            )
+            .with_context(|| format!("stage {n}: the carried components"))?,
+        );
         self.models[n] = Some(StageModel {
             version: header.version,
             model,
         });
         Ok(true)
+    }
+
+    /// Takes a model checkpoint of stage `n` (the bytes of a `models/stage-<n>.model`
+    /// file, whole: written atomically by the learner) as [`accept_model`](Self::accept_model)
+    /// takes an update, its version the samples it holds.
+    pub fn accept_checkpoint(&mut self, n: usize, bytes: &[u8]) -> Result<bool> {
+        let decoded = AnyModel::from_bytes(bytes).context("decoding the checkpoint")?;
+        let m = decoded.as_model();
+        let header = ModelUpdate {
+            header: tasklevel_msgs::Header::new(0, 0, 0, n as u32, 0.0),
+            version: decoded.num_samples() as u64,
+            input_dim: m.input_dim() as u32,
+            output_dim: m.output_dim() as u32,
+            payload_len: bytes.len() as u64,
+            ..Default::default()
+        };
+        self.accept_model(&header, bytes)
     }
 
     /// Remembers a finished episode's return and actions (starting points later), and
@@ -151,14 +225,15 @@ impl PlannerCore {
             source: s.header.source,
             episode: s.header.episode,
             episode_return: s.episode_return,
-            outcome: s.reward_params.as_slice().first().map(|&target| Outcome {
+            outcome: Outcome {
                 poured: s.poured,
                 spilled: s.spilled,
-                target,
-            }),
+                reward: Reward::from_params(s.reward_params.as_slice()).unwrap_or_default(),
+            },
             actions: (0..self.spec.stages.len())
                 .map(|n| s.actions.get(n).map(|a| a.as_slice().to_vec()))
                 .collect(),
+            initial_state: s.initial_state.as_slice().to_vec(),
         };
         self.remember(&e);
         e
@@ -179,6 +254,7 @@ impl PlannerCore {
                 ret: e.episode_return,
                 outcome: e.outcome,
                 actions,
+                x0: e.initial_state.clone(),
             },
         );
     }
@@ -231,15 +307,22 @@ impl PlannerCore {
                 self.spec.feature_set
             );
         }
+        let x0 = req.initial_state.as_slice().len();
+        if x0 != 0 && x0 != self.spec.state_dims[0] {
+            bail!(
+                "the request's x0 has {x0} values, the {} feature set has {}",
+                self.spec.feature_set,
+                self.spec.state_dims[0]
+            );
+        }
+        Reward::from_params(req.reward_params.as_slice())
+            .map_err(|e| anyhow::anyhow!("reward parameters: {e}"))?;
         Ok(())
     }
 
-    fn target(req: &PlanRequest) -> f64 {
-        req.reward_params
-            .as_slice()
-            .first()
-            .copied()
-            .unwrap_or(tasklevel_task::DEFAULT_TARGET)
+    /// The request's reward (its parameters are checked by `check_request`).
+    fn reward(req: &PlanRequest) -> Reward {
+        Reward::from_params(req.reward_params.as_slice()).unwrap_or_default()
     }
 
     /// Is every stage from `n` on predictable (enough samples, trained)?
@@ -261,7 +344,9 @@ impl PlannerCore {
             .map_err(|e| anyhow::anyhow!("bounds of stage {n}: {e}"))
     }
 
-    fn chain(&self, target: f64) -> Result<Chain> {
+    /// The chain of the models held, with the bounds, action noise and `reward` of the
+    /// planner's task (what every plan is judged on).
+    pub fn chain(&self, reward: &Reward) -> Result<Chain> {
         let mut b = Chain::builder(self.spec.state_dims.clone());
         for n in 0..self.spec.stages.len() {
             if let Some(m) = &self.models[n] {
@@ -274,25 +359,19 @@ impl PlannerCore {
                 }
             }
         }
-        b = b.reward(self.spec.reward_stage, Arc::new(end_reward(target)?));
+        b = b.reward(self.spec.reward_stage, Arc::new(end_reward(reward)?));
         b.build()
             .map_err(|e| anyhow::anyhow!("building the chain: {e}"))
     }
 
-    /// The best past episode's actions (highest observed return) with the models' J,
-    /// expected return and spread for them from `state` at stage `n`; `None` without a
-    /// past episode that has actions for every stage from `n` on.
-    #[allow(clippy::type_complexity)]
-    fn incumbent(
-        &self,
-        chain: &Chain,
-        n: usize,
-        state: &[f64],
-        eval: EvalConfig,
-        target: f64,
-    ) -> Result<Option<(Actions, f64, f64, f64)>> {
-        let Some(Past { actions, .. }) = self
-            .past
+    /// The context distances of every past episode with actions for the stages from
+    /// `n` on, to the request's x0: `(largest component difference, Euclidean distance)`
+    /// in units of each component's spread over the past episodes' contexts.
+    fn context_neighbours(&self, req: &PlanRequest) -> Vec<(f64, f64, &Past)> {
+        let n = req.header.stage as usize;
+        let x0 = req.initial_state.as_slice();
+        let scales = context_scales(self.past.values().map(|p| p.x0.as_slice()), x0.len());
+        self.past
             .values()
             .filter(|p| {
                 (n..self.spec.stages.len()).all(|k| {
@@ -300,11 +379,41 @@ impl PlannerCore {
                         || p.actions.get(k).is_some_and(Option::is_some)
                 })
             })
-            .max_by(|a, b| a.score(target).total_cmp(&b.score(target)))
+            .map(|p| {
+                let (mut largest, mut sq) = (0.0f64, 0.0);
+                for d in scaled_differences(x0, &p.x0, &scales) {
+                    largest = largest.max(d);
+                    sq += d * d;
+                }
+                (largest, sq.sqrt(), p)
+            })
+            .collect()
+    }
+
+    /// The best past episode (highest score under the request's weights) among those
+    /// whose context matches the request's within `keep_best_context_tolerance`, with
+    /// the models' J, expected return and spread for its actions from `state` at stage
+    /// `n`; `None` without one.
+    #[allow(clippy::type_complexity)]
+    fn incumbent(
+        &self,
+        chain: &Chain,
+        req: &PlanRequest,
+        eval: EvalConfig,
+    ) -> Result<Option<(Actions, f64, f64, f64)>> {
+        let n = req.header.stage as usize;
+        let weights = Self::reward(req).weights;
+        let tolerance = self.config.keep_best_context_tolerance;
+        let Some((_, _, Past { actions, .. })) = self
+            .context_neighbours(req)
+            .into_iter()
+            .filter(|(largest, _, _)| *largest <= tolerance)
+            .max_by(|a, b| a.2.score(weights).total_cmp(&b.2.score(weights)))
         else {
             return Ok(None);
         };
-        let ev = Evaluator::new(chain, n, state, eval).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let ev = Evaluator::new(chain, n, req.state.as_slice(), eval)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         let p = ev.pack(actions).map_err(|e| anyhow::anyhow!("{e}"))?;
         let e = ev
             .evaluate(&DMatrix::from_column_slice(p.len(), 1, p.as_slice()))
@@ -320,9 +429,24 @@ impl PlannerCore {
         )))
     }
 
-    /// The best past episodes' actions (by return under `target`), as starting points.
-    fn warm_starts(&self, target: f64) -> Vec<Actions> {
-        let mut v: Vec<(f64, &Past)> = self.past.values().map(|p| (p.score(target), p)).collect();
+    /// The nearest-context baseline: of the [`NEAREST_CONTEXTS`] past episodes whose
+    /// contexts are nearest the request's, the actions of the one that did best; no
+    /// model is asked. `None` without a past episode.
+    fn nearest_context(&self, req: &PlanRequest) -> Option<(&Past, f64)> {
+        let weights = Self::reward(req).weights;
+        let mut near = self.context_neighbours(req);
+        near.sort_by(|a, b| a.1.total_cmp(&b.1));
+        near.truncate(NEAREST_CONTEXTS);
+        near.into_iter()
+            .map(|(_, _, p)| (p, p.score(weights)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+    }
+
+    /// The best past episodes' actions (by their score under `weights`), as starting
+    /// points: the optimiser judges them by the models from the current state, as every
+    /// other start.
+    fn warm_starts(&self, weights: RewardWeights) -> Vec<Actions> {
+        let mut v: Vec<(f64, &Past)> = self.past.values().map(|p| (p.score(weights), p)).collect();
         v.sort_by(|a, b| b.0.total_cmp(&a.0));
         v.into_iter()
             .take(self.config.past_starts)
@@ -351,10 +475,16 @@ impl PlannerCore {
             return resp;
         }
         let explore = req.flags & PLAN_FLAG_EXPLORE != 0
-            || !self.predictable_from(n)
-            || self.no_success_yet(req.header.episode, Self::target(req));
+            || self.no_success_yet(req.header.episode)
+            || if self.config.method == PlanMethod::Nearest {
+                (self.past.len() as u64) < self.config.min_samples
+            } else {
+                !self.predictable_from(n)
+            };
         let result = if explore {
             self.explore(req, &mut resp)
+        } else if self.config.method == PlanMethod::Nearest {
+            self.replay_nearest(req, &mut resp)
         } else {
             self.optimise(req, &mut resp)
         };
@@ -370,14 +500,37 @@ impl PlannerCore {
         resp
     }
 
-    /// With `explore_until_return` set: is episode `episode` still within the
-    /// exploration budget with no past episode at or above the threshold?
-    pub fn no_success_yet(&self, episode: u64, target: f64) -> bool {
-        let Some(threshold) = self.config.explore_until_return else {
+    /// With `explore_until_poured` set: is episode `episode` still within the
+    /// exploration budget with no past episode that poured that fraction of its target?
+    pub fn no_success_yet(&self, episode: u64) -> bool {
+        let Some(fraction) = self.config.explore_until_poured else {
             return false;
         };
         episode < self.config.max_exploration_episodes
-            && self.past.values().all(|p| p.score(target) < threshold)
+            && self
+                .past
+                .values()
+                .all(|p| p.outcome.poured < fraction * p.outcome.reward.target)
+    }
+
+    /// Answers with the nearest-context baseline's actions (see
+    /// [`nearest_context`](Self::nearest_context)); its "prediction" is the return that
+    /// episode got.
+    fn replay_nearest(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
+        let n = req.header.stage as usize;
+        let Some((past, score)) = self.nearest_context(req) else {
+            bail!("no past episode to take the actions of");
+        };
+        for k in n..self.spec.stages.len() {
+            if let Some(a) = past.actions.get(k).and_then(Option::as_ref) {
+                resp.actions[k] = ActionVec::from_slice(a.as_slice()).context("action too long")?;
+            }
+        }
+        resp.flags |= PLAN_RESP_REPLAYED;
+        resp.expected_return = score;
+        resp.planned_return = score;
+        resp.return_std = 0.0;
+        Ok(())
     }
 
     /// Uniform actions in bounds for the stages from `n` on, as absolute-stage slots.
@@ -440,13 +593,15 @@ impl PlannerCore {
         }
         resp.flags |= PLAN_RESP_EXPLORATORY;
         resp.expected_return = 0.0;
+        resp.planned_return = 0.0;
         resp.return_std = 0.0;
         Ok(())
     }
 
     fn optimise(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
         let n = req.header.stage as usize;
-        let chain = self.chain(Self::target(req))?;
+        let reward = Self::reward(req);
+        let chain = self.chain(&reward)?;
         let config = DdpConfig {
             eval: EvalConfig {
                 kappa: self.config.kappa,
@@ -470,7 +625,7 @@ impl PlannerCore {
             ..DdpConfig::default()
         };
         let eval = config.eval;
-        let warm = self.warm_starts(Self::target(req));
+        let warm = self.warm_starts(reward.weights);
         let state = req.state.as_slice();
         let budget = self.config.search_budget;
         let plan = match self.config.method {
@@ -498,6 +653,7 @@ impl PlannerCore {
                 }
                 .plan(&chain, n, state, eval, &warm)
             }
+            PlanMethod::Nearest => bail!("the nearest-context baseline has no models to optimise"),
         }
         .map_err(|e| anyhow::anyhow!("{:?}: {e}", self.config.method))?;
         let mut answer: (Actions, f64, f64) = (
@@ -507,9 +663,9 @@ impl PlannerCore {
             plan.expected_return,
             plan.spread,
         );
+        resp.planned_return = plan.expected_return;
         if let Some(z) = self.config.keep_best_within_sd.filter(|z| *z > 0.0)
-            && let Some(best) =
-                self.incumbent(&chain, n, req.state.as_slice(), eval, Self::target(req))?
+            && let Some(best) = self.incumbent(&chain, req, eval)?
             && plan.value - best.1 <= z * plan.spread
         {
             tracing::debug!(
@@ -517,9 +673,11 @@ impl PlannerCore {
                 stage = n,
                 planned = plan.value,
                 incumbent = best.1,
-                "keeping the best past actions: the models cannot tell them from the plan"
+                "replaying the best past actions of a matching context: the models cannot \
+                 tell them from the plan"
             );
             answer = (best.0, best.2, best.3);
+            resp.flags |= PLAN_RESP_REPLAYED;
         }
         for k in n..self.spec.stages.len() {
             if let Some(a) = answer.0.get(k).and_then(Option::as_ref) {
@@ -548,25 +706,40 @@ mod tests {
 
     #[test]
     fn the_planner_reward_is_the_task_reward() -> Result<()> {
-        let r = end_reward(0.3)?;
+        let task = tasklevel_task::Reward {
+            target: 0.3,
+            weights: RewardWeights {
+                target_weight: 50.0,
+                spill_weight: 3.0,
+            },
+        };
+        let r = end_reward(&task)?;
         for x in [[0.3, 0.0], [0.1, 0.5], [0.9, -0.2]] {
-            let want = tasklevel_task::reward(&x, 0.3)?;
+            let want = task.value(&x)?;
             let got = r.value(&x);
             assert!((want - got).abs() < 1e-12, "{x:?}: {want} vs {got}");
         }
         Ok(())
     }
 
+    /// A state of stage `n` of the compact set: every component `v`.
+    fn state(n: usize, v: f64) -> tasklevel_msgs::StateVec {
+        let d = tasklevel_task::FeatureSet::Compact.dims()[n];
+        tasklevel_msgs::StateVec::from_slice(&vec![v; d]).unwrap_or_default()
+    }
+
     #[test]
     fn a_planner_restored_from_its_memory_decides_as_before() -> Result<()> {
         let config = PlannerConfig {
-            explore_until_return: Some(-5.0),
+            explore_until_poured: Some(0.5),
             ..PlannerConfig::default()
         };
         let mut first = PlannerCore::new(config.clone())?;
         let mut summary = EpisodeSummary {
             header: Header::new(1, 0, 0, 0, 0.0),
             episode_return: -0.5,
+            poured: 0.43,
+            reward_params: tasklevel_msgs::FixedVec::from_slice(&[0.5]).context("target")?,
             ..Default::default()
         };
         summary.actions[0] = ActionVec::from_slice(&[0.4]).context("fits")?;
@@ -587,9 +760,10 @@ mod tests {
         assert!(first.ready(&req) && restored.ready(&req) && !fresh.ready(&req));
         // A success was seen, so exploration is over; a planner without memory would
         // explore again.
-        assert!(!first.no_success_yet(1, 0.5) && !restored.no_success_yet(1, 0.5));
-        assert!(fresh.no_success_yet(1, 0.5));
-        assert_eq!(restored.warm_starts(0.5), first.warm_starts(0.5));
+        let w = RewardWeights::default();
+        assert!(!first.no_success_yet(1) && !restored.no_success_yet(1));
+        assert!(fresh.no_success_yet(1));
+        assert_eq!(restored.warm_starts(w), first.warm_starts(w));
         Ok(())
     }
 
@@ -603,12 +777,13 @@ mod tests {
             },
             ..PlannerConfig::default()
         };
-        let chain = PlannerCore::new(config)?.chain(0.5)?;
+        let chain = PlannerCore::new(config)?.chain(&tasklevel_task::Reward::default())?;
         let sd = |n: usize| chain.action_noise(n).map(|v| v.as_slice().to_vec());
         assert_eq!(sd(0), Some(vec![0.02]));
         assert_eq!(sd(1), Some(vec![0.01, 0.0]));
         assert_eq!((sd(2), sd(3)), (None, None));
-        let exact = PlannerCore::new(PlannerConfig::default())?.chain(0.5)?;
+        let exact =
+            PlannerCore::new(PlannerConfig::default())?.chain(&tasklevel_task::Reward::default())?;
         assert!((0..4).all(|n| exact.action_noise(n).is_none()));
         Ok(())
     }
@@ -618,7 +793,7 @@ mod tests {
         let core = PlannerCore::new(PlannerConfig::default())?;
         let req = PlanRequest {
             header: Header::new(0, 0, 0, 0, 0.0),
-            state: tasklevel_msgs::StateVec::from_slice(&[0.1, 0.2]).context("fits")?,
+            state: state(0, 0.1),
             num_stages: 4,
             seed: 5,
             ..Default::default()
@@ -641,21 +816,21 @@ mod tests {
     }
 
     /// A linear chain whose best actions with the default bounds are grasp 1 and
-    /// pour_x 0.1: x1 = (x0, a0); x2 = (0, 0, a1, a0); x3 = (0.3 + 2·lip_x,
-    /// 0.5 − 0.5·grasp, 0, 0); x4 = (x3[0], x3[1]): poured 0.3 + 2·pour_x, spill
-    /// 0.5 − 0.5·grasp.
+    /// pour_x 0.1 (the maps give the learned components; the context is carried): grasp
+    /// height a0; displacement 0 and lip (a1); x3's flow (0.3 + 2·lip_x, 0.5 −
+    /// 0.5·grasp, 0, 0); x4 = (x3[0], x3[1]): poured 0.3 + 2·pour_x, spill 0.5 −
+    /// 0.5·grasp.
     fn feed_linear_chain(core: &mut PlannerCore) -> Result<()> {
         type StageMap = fn(&[f64]) -> Vec<f64>;
         let maps: [StageMap; 4] = [
-            |x| x.to_vec(),
-            |x| vec![0.0, 0.0, x[3], x[4], x[2]],
+            |x| vec![x[10]],
+            |x| vec![0.0, 0.0, x[11], x[12]],
             |x| vec![0.3 + 2.0 * x[2], 0.5 - 0.5 * x[4], 0.0, 0.0],
             |x| vec![x[0], x[1]],
         ];
         let mut rng = StdRng::seed_from_u64(11);
         for (n, map) in maps.iter().enumerate() {
-            let s = &core.spec.stages[n];
-            let (din, dout) = (s.input_dim + s.action_dim, s.output_dim);
+            let (din, dout) = core.spec.stages[n].model_dims();
             let mut m =
                 tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
             for _ in 0..30 {
@@ -693,7 +868,7 @@ mod tests {
         };
         let req = |seed: u32| PlanRequest {
             header: Header::new(0, 0, 0, 0, 0.0),
-            state: tasklevel_msgs::StateVec::from_slice(&[0.3, 0.1]).unwrap_or_default(),
+            state: state(0, 0.3),
             num_stages: 4,
             seed,
             ..Default::default()
@@ -762,12 +937,7 @@ mod tests {
                 seed: 3,
                 ..Default::default()
             };
-            let state: &[f64] = if stage == 0 {
-                &[0.3, 0.1]
-            } else {
-                &[0.3, 0.1, 0.5]
-            };
-            req.state = tasklevel_msgs::StateVec::from_slice(state).context("fits")?;
+            req.state = state(stage as usize, 0.3);
             req.samples_sent[..4].copy_from_slice(&sent);
             Ok(req)
         };
@@ -778,16 +948,13 @@ mod tests {
         assert!(!core.ready(&at(1, [30, 30, 30, 31])?));
         // The oracle: the plan at stage 1 is the same whatever grasp model is held.
         let before = core.answer(&at(1, [31, 30, 30, 30])?, false);
-        let (din, dout) = (
-            core.spec.stages[0].input_dim + core.spec.stages[0].action_dim,
-            core.spec.stages[0].output_dim,
-        );
+        let (din, dout) = core.spec.stages[0].model_dims();
         let mut other =
             tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
         let mut rng = StdRng::seed_from_u64(5);
         for _ in 0..31 {
             let x: Vec<f64> = (0..din).map(|_| rng.random_range(0.0..2.0)).collect();
-            let y: Vec<f64> = x.iter().map(|v| 0.5 * v - 0.1).collect();
+            let y: Vec<f64> = x[..dout].iter().map(|v| 0.5 * v - 0.1).collect();
             tasklevel_models::OnlineModel::update(&mut other, &x, &y)?;
         }
         let header = ModelUpdate {
@@ -821,8 +988,8 @@ mod tests {
             precision: tasklevel_models::Precision::F32,
             ..PlannerConfig::default()
         })?;
-        let s = &f64_core.spec.stages[0];
-        let (din, dout) = (s.input_dim + s.action_dim, s.output_dim);
+        // Flow to amounts: a stage that carries nothing, so the chain's model is the net.
+        let (din, dout) = f64_core.spec.stages[3].model_dims();
         let mut cfg = tasklevel_models::NnConfig::fast(3);
         cfg.hidden = vec![32, 32];
         let mut nn = tasklevel_models::StochasticNn::new(din, dout, cfg)?;
@@ -836,7 +1003,7 @@ mod tests {
         }
         tasklevel_models::OnlineModel::retrain(&mut nn)?;
         let header = ModelUpdate {
-            header: Header::new(0, 0, 0, 0, 0.0),
+            header: Header::new(0, 0, 0, 3, 0.0),
             version: 20,
             input_dim: din as u32,
             output_dim: dout as u32,
@@ -850,7 +1017,7 @@ mod tests {
                 0.1 * (i + j) as f64
             }));
         let predict = |core: &PlannerCore| -> Result<DMatrix<f64>> {
-            let m = core.models[0].as_ref().context("stage 0 model")?;
+            let m = core.models[3].as_ref().context("stage 3 model")?;
             Ok(m.model.predict(&input)?.mean)
         };
         let (p64, p32) = (predict(&f64_core)?, predict(&f32_core)?);
@@ -865,9 +1032,21 @@ mod tests {
     }
 
     fn past_episode(episode: u64, ret: f64, a0: f64, a1: [f64; 2]) -> Result<EpisodeSummary> {
+        past_episode_in(0.3, episode, ret, a0, a1)
+    }
+
+    /// A past episode whose context x0 has every component `context`.
+    fn past_episode_in(
+        context: f64,
+        episode: u64,
+        ret: f64,
+        a0: f64,
+        a1: [f64; 2],
+    ) -> Result<EpisodeSummary> {
         let mut s = EpisodeSummary {
             header: Header::new(0, 0, episode, 0, 0.0),
             episode_return: ret,
+            initial_state: state(0, context),
             ..Default::default()
         };
         s.actions[0] = ActionVec::from_slice(&[a0]).context("a0")?;
@@ -876,9 +1055,15 @@ mod tests {
     }
 
     fn request(episode: u64, seed: u32) -> Result<PlanRequest> {
+        request_in(0.3, episode, seed)
+    }
+
+    /// A request at stage 0 in the context whose every component is `context`.
+    fn request_in(context: f64, episode: u64, seed: u32) -> Result<PlanRequest> {
         Ok(PlanRequest {
             header: Header::new(0, 0, episode, 0, 0.0),
-            state: tasklevel_msgs::StateVec::from_slice(&[0.3, 0.1]).context("fits")?,
+            state: state(0, context),
+            initial_state: state(0, context),
             num_stages: 4,
             seed,
             ..Default::default()
@@ -886,65 +1071,182 @@ mod tests {
     }
 
     #[test]
-    fn past_episodes_are_ranked_by_their_outcome_under_the_asked_target() -> Result<()> {
+    fn past_episodes_are_ranked_by_their_own_task_weighed_as_asked() -> Result<()> {
         let mut core = PlannerCore::new(PlannerConfig {
             past_starts: 1,
-            explore_until_return: Some(-1.0),
             ..PlannerConfig::default()
         })?;
-        // Episode 0 poured 0.5 (return 0 for target 0.5), episode 1 poured 0.3 (-4).
-        for (e, ret, poured, a0) in [(0, 0.0, 0.5, 0.2), (1, -4.0, 0.3, 0.9)] {
+        // Episode 0 asked for 0.5 and poured 0.45 (return -0.25); episode 1 asked for
+        // 0.3, poured it and spilled 4 % (return -0.16).
+        for (e, ret, target, poured, spilled, a0) in [
+            (0, -0.25, 0.5, 0.45, 0.0, 0.2),
+            (1, -0.16, 0.3, 0.3, 0.04, 0.9),
+        ] {
             let mut s = past_episode(e, ret, a0, [0.0, 0.08])?;
-            s.poured = poured;
-            s.reward_params = tasklevel_msgs::FixedVec::from_slice(&[0.5]).context("target")?;
+            (s.poured, s.spilled) = (poured, spilled);
+            s.reward_params =
+                tasklevel_msgs::FixedVec::from_slice(&tasklevel_task::Reward::new(target).params())
+                    .context("reward")?;
             core.accept_episode(&s);
         }
-        let first_grasp = |target: f64| -> Option<f64> {
-            core.warm_starts(target)
+        let first_grasp = |w: RewardWeights| -> Option<f64> {
+            core.warm_starts(w)
                 .first()
                 .and_then(|a| a[0].as_ref())
                 .map(|a| a[0])
         };
-        assert_eq!(first_grasp(0.5), Some(0.2));
-        // Asked for 0.3, the episode that poured 0.3 is the best one (return 0, not -4).
-        assert_eq!(first_grasp(0.3), Some(0.9));
-        // The exploration rule too: under 0.7 neither is within 1 of the best return.
-        assert!(!core.no_success_yet(2, 0.5) && !core.no_success_yet(2, 0.3));
-        assert!(core.no_success_yet(2, 0.7));
+        let default = RewardWeights::default();
+        let heavy_spill = RewardWeights {
+            spill_weight: 4.0,
+            ..default
+        };
+        assert_eq!(first_grasp(default), Some(0.9));
+        // With spill four times as costly, the episode that spilled is the worse one
+        // (-0.64 against -0.25): each is scored for its own target, weighed as asked.
+        assert_eq!(first_grasp(heavy_spill), Some(0.2));
         Ok(())
     }
 
     #[test]
-    fn the_best_past_actions_are_kept_when_the_models_cannot_tell_them_from_the_plan() -> Result<()>
-    {
+    fn the_best_past_actions_of_a_matching_context_are_kept_when_the_models_cannot_tell()
+    -> Result<()> {
         // The linear chain's optimum is grasp 1, pour_x 0.1 (return 0.5 + spill 0): a past
         // episode at grasp 0.9, pour_x 0.09 is predicted slightly worse.
-        let answer_with = |margin: Option<f64>| -> Result<PlanResponse> {
+        let answer_with = |margin: Option<f64>, good_context: f64| -> Result<PlanResponse> {
             let mut core = PlannerCore::new(PlannerConfig {
                 keep_best_within_sd: margin,
                 ..PlannerConfig::default()
             })?;
             feed_linear_chain(&mut core)?;
             core.accept_episode(&past_episode(0, -3.0, 0.2, [-0.1, 0.05])?);
-            core.accept_episode(&past_episode(1, -0.1, 0.9, [0.09, 0.08])?);
+            core.accept_episode(&past_episode_in(good_context, 1, -0.1, 0.9, [0.09, 0.08])?);
             Ok(core.answer(&request(2, 1)?, false))
         };
         let a = |r: &PlanResponse| (r.actions[0].as_slice()[0], r.actions[1].as_slice()[0]);
-        let planned = answer_with(None)?;
-        assert_eq!(planned.flags & PLAN_RESP_EXPLORATORY, 0);
+        let planned = answer_with(None, 0.3)?;
+        assert_eq!(
+            planned.flags & (PLAN_RESP_EXPLORATORY | PLAN_RESP_REPLAYED),
+            0
+        );
+        assert_eq!(planned.planned_return, planned.expected_return);
         let (g, x) = a(&planned);
         // (pour_x within the LWR fits' bias of the linear maps.)
         assert!(
             g > 0.99 && (x - 0.1).abs() < 0.002,
             "the optimum: grasp {g}, pour_x {x}"
         );
-        // A wide margin keeps the best past episode's actions (not the worse one's) ...
-        let kept = answer_with(Some(1e6))?;
+        // A wide margin keeps the best past episode's actions (not the worse one's),
+        // says so, and keeps the plan's own prediction beside the replayed one's ...
+        let kept = answer_with(Some(1e6), 0.3)?;
         assert_eq!(a(&kept), (0.9, 0.09));
+        assert_ne!(kept.flags & PLAN_RESP_REPLAYED, 0);
         assert!(kept.expected_return < planned.expected_return);
+        assert!((kept.planned_return - planned.expected_return).abs() < 1e-9);
+        // ... only from a matching context: run elsewhere, the good episode does not
+        // count, and the best of the matching ones is the other ...
+        assert_eq!(a(&answer_with(Some(1e12), 0.9)?), (0.2, -0.1));
         // ... and a margin below the predicted gain does not; 0 is off.
-        assert_eq!(a(&answer_with(Some(1e-9))?), (g, x));
-        assert_eq!(a(&answer_with(Some(0.0))?), (g, x));
+        assert_eq!(a(&answer_with(Some(1e-9), 0.3)?), (g, x));
+        assert_eq!(a(&answer_with(Some(0.0), 0.3)?), (g, x));
+        Ok(())
+    }
+
+    #[test]
+    fn the_nearest_context_baseline_replays_the_best_of_the_nearest_contexts() -> Result<()> {
+        let mut core = PlannerCore::new(PlannerConfig {
+            method: PlanMethod::Nearest,
+            ..PlannerConfig::default()
+        })?;
+        let contexts = [
+            (0.1, -1.0),
+            (0.2, -0.5),
+            (0.3, -3.0),
+            (0.8, 0.0),
+            (0.9, 0.0),
+        ];
+        for (e, &(c, ret)) in contexts.iter().enumerate().take(2) {
+            core.accept_episode(&past_episode_in(c, e as u64, ret, c, [c / 10.0, 0.08])?);
+        }
+        // Fewer past episodes than min_samples: explore.
+        let resp = core.answer(&request_in(0.25, 2, 1)?, false);
+        assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
+        for (e, &(c, ret)) in contexts.iter().enumerate().skip(2) {
+            core.accept_episode(&past_episode_in(c, e as u64, ret, c, [c / 10.0, 0.08])?);
+        }
+        // The three nearest of 0.25 are 0.2, 0.3 and 0.1; 0.2 did best of them (the far
+        // contexts did better, but are not near).
+        let resp = core.answer(&request_in(0.25, 5, 1)?, false);
+        assert_eq!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
+        assert_ne!(resp.flags & PLAN_RESP_REPLAYED, 0);
+        assert_eq!(resp.actions[0].as_slice(), &[0.2]);
+        assert_eq!(resp.actions[1].as_slice(), &[0.02, 0.08]);
+        assert_eq!(resp.expected_return, -0.5);
+        let far = core.answer(&request_in(0.85, 5, 1)?, false);
+        assert!([0.8, 0.9].contains(&far.actions[0].as_slice()[0]));
+        Ok(())
+    }
+
+    /// A chain where the best pouring point depends on the context: the lip ends up at
+    /// a1.x − x0[0] (a pouring point in the table frame, the receiver at x0[0]), and
+    /// pours 0.3 + 2·lip_x, so the target 0.5 wants a1.x = x0[0] + 0.1.
+    fn feed_context_chain(core: &mut PlannerCore) -> Result<()> {
+        type StageMap = fn(&[f64]) -> Vec<f64>;
+        let maps: [StageMap; 4] = [
+            |x| vec![x[10]],
+            |x| vec![0.0, 0.0, x[11] - x[0], x[12]],
+            |x| vec![0.3 + 2.0 * x[2], 0.0, 0.0, 0.0],
+            |x| vec![x[0], x[1]],
+        ];
+        let mut rng = StdRng::seed_from_u64(12);
+        for (n, map) in maps.iter().enumerate() {
+            let (din, dout) = core.spec.stages[n].model_dims();
+            let mut m =
+                tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
+            for _ in 0..40 {
+                let x: Vec<f64> = (0..din).map(|_| rng.random_range(-0.2..0.3)).collect();
+                tasklevel_models::OnlineModel::update(&mut m, &x, &map(&x))?;
+            }
+            let header = ModelUpdate {
+                header: Header::new(0, 0, 0, n as u32, 0.0),
+                version: 40,
+                input_dim: din as u32,
+                output_dim: dout as u32,
+                ..Default::default()
+            };
+            assert!(core.accept_model(&header, &m.to_bytes()?)?);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_context_dependent_optimum_is_found_by_the_planner_and_not_by_replay() -> Result<()> {
+        let mut planner = PlannerCore::new(PlannerConfig::default())?;
+        feed_context_chain(&mut planner)?;
+        let mut nearest = PlannerCore::new(PlannerConfig {
+            method: PlanMethod::Nearest,
+            ..PlannerConfig::default()
+        })?;
+        // Three perfect past pours, all with the receiver at -0.1 (so a1.x = 0.0).
+        for e in 0..3 {
+            for core in [&mut planner, &mut nearest] {
+                core.accept_episode(&past_episode_in(-0.1, e, 0.0, 0.5, [0.0, 0.08])?);
+            }
+        }
+        for (context, best) in [(-0.1, 0.0), (0.0, 0.1), (-0.05, 0.05)] {
+            let req = request_in(context, 3, 4)?;
+            let plan = planner.answer(&req, false);
+            assert_eq!(plan.flags & (PLAN_RESP_EXPLORATORY | PLAN_RESP_REPLAYED), 0);
+            let x = plan.actions[1].as_slice()[0];
+            assert!(
+                (x - best).abs() < 0.005,
+                "context {context}: planned {x}, best {best}"
+            );
+            let replayed = nearest.answer(&req, false).actions[1].as_slice()[0];
+            assert_eq!(
+                replayed, 0.0,
+                "the baseline replays the only context it saw"
+            );
+        }
         Ok(())
     }
 
@@ -997,14 +1299,17 @@ mod tests {
     #[test]
     fn exploration_goes_on_until_an_episode_succeeds() -> Result<()> {
         let config = PlannerConfig {
-            explore_until_return: Some(-5.0),
+            explore_until_poured: Some(0.5),
             max_exploration_episodes: 8,
             ..PlannerConfig::default()
         };
         let mut core = PlannerCore::new(config)?;
         feed_linear_chain(&mut core)?;
+        // Asked for 0.2 and poured nothing: a return of -4, and no success.
         for e in 0..4 {
-            core.accept_episode(&past_episode(e, -25.0, 0.5, [0.1, 0.08])?);
+            let mut s = past_episode(e, -4.0, 0.5, [0.1, 0.08])?;
+            s.reward_params = tasklevel_msgs::FixedVec::from_slice(&[0.2]).context("target")?;
+            core.accept_episode(&s);
         }
         let resp = core.answer(&request(4, 1)?, false);
         assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0, "all failed: explore");
@@ -1013,7 +1318,11 @@ mod tests {
             core.answer(&request(8, 1)?, false).flags & PLAN_RESP_EXPLORATORY,
             0
         );
-        core.accept_episode(&past_episode(4, -0.5, 0.5, [0.0, 0.08])?);
+        // Asked for 0.5, poured 0.3: more than half of it.
+        let mut s = past_episode(4, -4.0, 0.5, [0.0, 0.08])?;
+        s.poured = 0.3;
+        s.reward_params = tasklevel_msgs::FixedVec::from_slice(&[0.5]).context("target")?;
+        core.accept_episode(&s);
         let resp = core.answer(&request(5, 1)?, false);
         assert_eq!(resp.flags & PLAN_RESP_EXPLORATORY, 0, "a success: plan");
         Ok(())

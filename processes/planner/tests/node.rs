@@ -34,7 +34,7 @@ fn run_answers_each_request_once_and_returns_after_max_requests() {
     for episode in 0..3 {
         let req = PlanRequest {
             header: Header::new(4, episode, episode, 0, 0.0),
-            state: StateVec::from_slice(&[0.25, 0.01]).unwrap_or_default(),
+            state: StateVec::from_slice(&[0.25; 10]).unwrap_or_default(),
             num_stages: 4,
             reward_params: FixedVec::from_slice(&[0.5]).unwrap_or_default(),
             deadline_ms: 5000,

@@ -102,7 +102,11 @@ fn main() {
     println!("simulator benchmark: medians of {reps} runs");
     if run("pile") {
         per_size("pile", &sizes, reps, |cfg, rep| {
-            let mut scene = Scene::new(cfg, 0.26, 0.0, rep as u64)
+            let setup = tasklevel_simulator::variation::EpisodeSetup {
+                receiver: [0.26, 0.0],
+                ..cfg.setup(rep as u64)
+            };
+            let mut scene = Scene::new(cfg, &setup, rep as u64)
                 .map_err(|e| format!("scene with {} spheres failed: {e}", cfg.particles))?;
             for _ in 0..48 {
                 scene.step();

@@ -5,9 +5,10 @@
 //! configuration with `--config` and the flags applied; `simulator.example.toml` in the
 //! crate lists every key.
 
+use crate::variation::{EpisodeSetup, Variation};
 use serde::{Deserialize, Serialize};
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, FeatureSet};
+use tasklevel_task::{ActionBounds, FeatureSet, PourFrame, RewardWeights, WeightChange};
 
 /// A value of the configuration is out of its valid range (the message names the key).
 #[derive(Debug, thiserror::Error)]
@@ -54,7 +55,8 @@ impl Default for ActionsConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SceneConfig {
-    /// Total mass of the material, kg (default 0.15), split evenly over the spheres.
+    /// Total mass of the material, kg (default 0.15), split evenly over the spheres of
+    /// `particles` and `radius`: its density (a varied fill or grain size keeps it).
     pub material_mass: f64,
     /// Mass of the receiver cup, kg (default 2.0): heavy, but a collision can push it.
     pub receiver_mass: f64,
@@ -151,10 +153,15 @@ pub struct SimConfig {
     /// Changes of the target during the run (`[[target_changes]]` with `from_episode`
     /// and `target`; default none).
     pub target_changes: Vec<tasklevel_task::TargetChange>,
-    /// Receiver centre x range relative to the source start, m (default [0.22, 0.30]).
-    pub receiver_x: [f64; 2],
-    /// Receiver centre y range, m (default [-0.05, 0.05]).
-    pub receiver_y: [f64; 2],
+    /// Weights of the end reward (`[reward]`: `target_weight` 100, `spill_weight` 1).
+    pub reward: RewardWeights,
+    /// Changes of the reward's weights during the run (`[[reward_changes]]` with
+    /// `from_episode` and `target_weight` and/or `spill_weight`; default none).
+    pub reward_changes: Vec<WeightChange>,
+    /// Frame of the pouring point a1: "receiver" (default; x from the receiver centre,
+    /// z above its rim) or "table" (x from the source's start, z above the table, the
+    /// lip's y following the receiver's).
+    pub pour_frame: PourFrame,
     /// Flow control stops once this fraction is spilled (default 0.03). A grain counts as spilled the moment it crosses the receiver's
     /// rim plane outside the opening, or once it rests outside both cups.
     pub spill_limit: f64,
@@ -180,6 +187,9 @@ pub struct SimConfig {
     pub actions: ActionsConfig,
     /// Scene physics (`[scene]`).
     pub scene: SceneConfig,
+    /// What changes from episode to episode (`[variation]`): receiver position, cups,
+    /// target, material, fill.
+    pub variation: Variation,
 }
 
 impl Default for SimConfig {
@@ -192,8 +202,9 @@ impl Default for SimConfig {
             solver_iterations: 4,
             target: tasklevel_task::DEFAULT_TARGET,
             target_changes: Vec::new(),
-            receiver_x: [0.22, 0.30],
-            receiver_y: [-0.05, 0.05],
+            reward: RewardWeights::default(),
+            reward_changes: Vec::new(),
+            pour_frame: PourFrame::Receiver,
             spill_limit: 0.03,
             stop_lead: 0.1,
             flow_timeout: 4.0,
@@ -205,6 +216,7 @@ impl Default for SimConfig {
             bounds: ActionBounds::default(),
             actions: ActionsConfig::default(),
             scene: SceneConfig::default(),
+            variation: Variation::default(),
         }
     }
 }
@@ -215,10 +227,12 @@ impl SimConfig {
         tasklevel_task::target_at(self.target, &self.target_changes, episode)
     }
 
-    /// This config as episode `episode` runs it (its target in `target`).
+    /// This config as episode `episode` runs it (its target in `target`, its reward
+    /// weights in `reward`).
     pub fn for_episode(&self, episode: u64) -> SimConfig {
         SimConfig {
             target: self.target_at(episode),
+            reward: tasklevel_task::weights_at(self.reward, &self.reward_changes, episode),
             ..self.clone()
         }
     }
@@ -226,6 +240,40 @@ impl SimConfig {
     /// Seed of episode `episode` of a run: the run seed + the episode index (wrapping).
     pub fn episode_seed(&self, episode: u64) -> u64 {
         self.seed.wrapping_add(episode)
+    }
+
+    /// What episode `episode` is dealt: this config's episode config drawn at the
+    /// episode's seed (see [`Variation::draw`]).
+    pub fn setup(&self, seed: u64) -> EpisodeSetup {
+        self.variation.draw(self, seed)
+    }
+
+    /// In the table frame every receiver position must be reachable: the pouring
+    /// point's x bounds cover the receiver's x range, and its z bounds reach above the
+    /// highest rim.
+    fn check_pour_frame(&self) -> Result<(), InvalidConfig> {
+        if self.pour_frame != PourFrame::Table {
+            return Ok(());
+        }
+        let (x_lo, x_hi) = self.variation.receiver_x.span();
+        let (_, h_hi) = self.variation.receiver_height.span();
+        let [px_lo, px_hi] = self.bounds.pour_x;
+        if px_lo > x_lo || px_hi < x_hi {
+            return Err(InvalidConfig(format!(
+                "bounds.pour_x = [{px_lo}, {px_hi}] does not cover the receiver positions \
+                 variation.receiver_x = {} of the table frame (pour_frame = \"table\": x is \
+                 measured from the source's start)",
+                self.variation.receiver_x
+            )));
+        }
+        if self.bounds.pour_z[1] <= h_hi {
+            return Err(InvalidConfig(format!(
+                "bounds.pour_z = {:?} does not reach above the highest rim ({h_hi} m) in the \
+                 table frame (pour_frame = \"table\": z is measured from the table)",
+                self.bounds.pour_z
+            )));
+        }
+        Ok(())
     }
 
     /// The sphere radius actually used.
@@ -261,20 +309,12 @@ impl ProcessConfig for SimConfig {
             return bad(format!("target = {} (0..=1)", self.target));
         }
         tasklevel_task::validate_target_changes(&self.target_changes).or_else(bad)?;
+        tasklevel_task::validate_weight_changes(self.reward, &self.reward_changes).or_else(bad)?;
         if !(0.0..=1.0).contains(&self.spill_limit) {
             return bad(format!("spill_limit = {} (0..=1)", self.spill_limit));
         }
-        for (name, r) in [
-            ("receiver_x", self.receiver_x),
-            ("receiver_y", self.receiver_y),
-        ] {
-            if !(r[0] <= r[1] && r[0].is_finite() && r[1].is_finite()) {
-                return bad(format!("{name} = {r:?}"));
-            }
-        }
-        if self.receiver_x[0] < 0.15 {
-            return bad("receiver_x must stay >= 0.15 m (the cups would overlap)".into());
-        }
+        self.variation.validate(self)?;
+        self.check_pour_frame()?;
         if !(self.stop_lead >= 0.0 && self.stop_lead <= 2.0) {
             return bad(format!("stop_lead = {} (0..=2 s)", self.stop_lead));
         }

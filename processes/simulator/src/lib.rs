@@ -6,6 +6,7 @@
 //! - [`episode`]: the behaviour, [`ActionSource`] / [`TransitionSink`] and
 //!   [`run_episode`].
 //! - [`flow`]: what flow control watches (outflow, rim crossings, spill, forecast).
+//! - [`variation`]: what changes from episode to episode and its per-episode draw.
 //! - [`record`], [`render`]: per-frame recordings and PNG frames of them.
 //!
 //! Standalone mode (`simulator --standalone`) uses a built-in action source (random or
@@ -23,6 +24,7 @@ pub mod render;
 pub mod robot;
 pub mod scene;
 pub mod sweep;
+pub mod variation;
 
 pub use config::{ActionMode, SimConfig};
 pub use episode::{
@@ -36,7 +38,8 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::FeatureSet;
+use tasklevel_task::{FeatureSet, PourFrame};
+use variation::Varied;
 
 /// Command line of the `simulator` binary.
 #[derive(Debug, Parser)]
@@ -94,9 +97,28 @@ pub struct SweepArgs {
     /// Pouring point heights above the receiver rim, m, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "0.08")]
     pub pour_z: Vec<f64>,
-    /// Episode seeds, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "3,4")]
+    /// Episode seeds, comma-separated (each seed is also a context: it draws the
+    /// episode's `[variation]`).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "3,4",
+        conflicts_with = "contexts"
+    )]
     pub seeds: Vec<u64>,
+    /// Instead of --seeds: N contexts, the seeds S..S+N of --first-seed, and a table of
+    /// each context's best grid action against the best fixed action for all.
+    #[arg(long, value_name = "N")]
+    pub contexts: Option<u64>,
+    /// First seed of --contexts (the context `simulator --standalone --seed S+k
+    /// --episodes 1` draws is context k).
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 1_000_000,
+        requires = "contexts"
+    )]
+    pub first_seed: u64,
     /// Worker threads (episodes are independent; results do not depend on it).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -155,12 +177,15 @@ pub struct RunArgs {
     /// Target amount a_trg, fraction of the material.
     #[arg(long)]
     pub target: Option<f64>,
-    /// Receiver x range "lo,hi", m.
-    #[arg(long, value_parser = parse_range)]
+    /// Receiver x range "lo,hi", m (sets `variation.receiver_x`).
+    #[arg(long, value_parser = parse_range, allow_hyphen_values = true)]
     pub receiver_x: Option<[f64; 2]>,
-    /// Receiver y range "lo,hi", m.
-    #[arg(long, value_parser = parse_range)]
+    /// Receiver y range "lo,hi", m (sets `variation.receiver_y`).
+    #[arg(long, value_parser = parse_range, allow_hyphen_values = true)]
     pub receiver_y: Option<[f64; 2]>,
+    /// Frame of the pouring point: receiver or table.
+    #[arg(long, value_parser = parse_pour_frame)]
+    pub pour_frame: Option<PourFrame>,
     /// Flow control stops once this fraction of the material is spilled.
     #[arg(long)]
     pub spill_limit: Option<f64>,
@@ -216,6 +241,14 @@ fn parse_actions(s: &str) -> Result<[f64; 3], String> {
     parse_floats::<3>(s)
 }
 
+fn parse_pour_frame(s: &str) -> Result<PourFrame, String> {
+    match s {
+        "receiver" => Ok(PourFrame::Receiver),
+        "table" => Ok(PourFrame::Table),
+        _ => Err(format!("{s:?} is neither \"receiver\" nor \"table\"")),
+    }
+}
+
 impl RunArgs {
     /// The defaults, overridden by the `--config` file, overridden by the flags;
     /// validated.
@@ -234,9 +267,14 @@ impl RunArgs {
             ($($f:ident => $k:ident),*) => {$(if let Some(v) = self.$f { c.$k = v; })*};
         }
         set!(particles => particles, dt => dt, length_unit => length_unit, target => target,
-             receiver_x => receiver_x, receiver_y => receiver_y, spill_limit => spill_limit,
-             timeout => flow_timeout, seed => seed, feature_set => feature_set,
-             episodes => episodes);
+             spill_limit => spill_limit, timeout => flow_timeout, seed => seed,
+             feature_set => feature_set, episodes => episodes, pour_frame => pour_frame);
+        if let Some(r) = self.receiver_x {
+            c.variation.receiver_x = Varied::Range(r);
+        }
+        if let Some(r) = self.receiver_y {
+            c.variation.receiver_y = Varied::Range(r);
+        }
         if let Some(r) = self.radius {
             c.radius = Some(r);
         }
@@ -342,7 +380,11 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
         },
         SimConfig::validate,
     )?;
-    let points = sweep::grid(&a.grasp, &a.pour_x, &a.pour_z, &a.seeds);
+    let seeds: Vec<u64> = match a.contexts {
+        Some(n) => (a.first_seed..a.first_seed + n).collect(),
+        None => a.seeds.clone(),
+    };
+    let points = sweep::grid(&a.grasp, &a.pour_x, &a.pour_z, &seeds);
     let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         indicatif::ProgressBar::new(points.len() as u64)
     } else {
@@ -355,7 +397,14 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
     if let Some(path) = &a.csv {
         sweep::write_csv(path, &results)?;
     }
-    print!("{}", sweep::to_tables(&results));
+    if a.contexts.is_some() {
+        match sweep::ContextComparison::new(&results) {
+            Some(c) => print!("{}", c.to_table()),
+            None => anyhow::bail!("the sweep has no result to compare contexts by"),
+        }
+    } else {
+        print!("{}", sweep::to_tables(&results));
+    }
     Ok(())
 }
 

@@ -10,16 +10,37 @@ use anyhow::{Context, Result};
 use std::path::Path;
 use std::time::Duration;
 use tasklevel_bus::Bus;
-use tasklevel_episode::EpisodePeer;
 pub use tasklevel_episode::{BusEpisodeIo, BusOptions, request_seed, sender_journal_path};
+use tasklevel_episode::{EpisodePeer, EpisodeTask};
+use tasklevel_task::Reward;
 
-/// The simulator's episode runner talking to the bus.
+/// The simulator's episode runner talking to the bus, with the task of the episode
+/// under way (its reward and x0, sent with every plan request).
 #[derive(Debug)]
-pub struct SimulatorOnBus(pub BusEpisodeIo);
+pub struct SimulatorOnBus(pub BusEpisodeIo, pub EpisodeTask);
+
+impl SimulatorOnBus {
+    /// A runner on `io`.
+    pub fn new(io: BusEpisodeIo) -> Self {
+        Self(io, EpisodeTask::default())
+    }
+}
 
 impl EpisodeIo for SimulatorOnBus {
+    fn begin(&mut self, _episode: u64, reward: &Reward) -> Result<(), BoxError> {
+        self.1 = EpisodeTask {
+            reward: *reward,
+            initial_state: Vec::new(),
+        };
+        Ok(())
+    }
+
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
-        Ok(self.0.plan(episode, stage, state)?.action)
+        if stage == 0 {
+            // The grasp starts from x0.
+            self.1.initial_state = state.to_vec();
+        }
+        Ok(self.0.plan(episode, stage, state, &self.1)?.action)
     }
 
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
@@ -47,8 +68,6 @@ pub fn bus_options(
         plan_timeout,
         start_episode,
         seed: cfg.seed,
-        target: cfg.target,
-        target_changes: cfg.target_changes.clone(),
         journal: run_dir.map(|d| sender_journal_path(d, source)),
     }
 }
@@ -57,7 +76,7 @@ pub fn bus_options(
 /// once every transition of them is acknowledged (or after a minute of waiting).
 pub fn run(cfg: &SimConfig, bus: Bus, opts: BusOptions) -> Result<()> {
     let start = opts.start_episode;
-    let mut io = SimulatorOnBus(BusEpisodeIo::connect(bus, opts)?);
+    let mut io = SimulatorOnBus::new(BusEpisodeIo::connect(bus, opts)?);
     run_episodes(cfg, start, &mut io)?;
     io.0.flush(Duration::from_secs(60))?;
     Ok(())

@@ -6,6 +6,7 @@
 //! bottom face. rapier uses f32 glam types; this module converts to f64 at its edge.
 
 use crate::config::SimConfig;
+use crate::variation::EpisodeSetup;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rapier3d::prelude::*;
@@ -87,6 +88,37 @@ impl Geometry {
             Vec3::new(-a, a, h),
         ]
     }
+}
+
+/// The lattice the spheres start in: spacing 4 % above their diameter.
+struct Lattice {
+    spacing: f64,
+    per_row: usize,
+}
+
+impl Lattice {
+    fn new(radius: f64, inner_half: f64) -> Self {
+        let spacing = 2.0 * radius * 1.04;
+        let per_row = ((2.0 * inner_half - 2.0 * radius) / spacing)
+            .floor()
+            .max(-1.0)
+            + 1.0;
+        Self {
+            spacing,
+            per_row: per_row as usize,
+        }
+    }
+}
+
+/// How many spheres of `radius` the starting lattice fits into a square cup of inner
+/// half-width `inner_half` and inner height `inner_height`.
+pub fn lattice_capacity(radius: f64, inner_half: f64, inner_height: f64) -> usize {
+    let l = Lattice::new(radius, inner_half);
+    let layers = ((inner_height - 2.0 * radius) / l.spacing)
+        .floor()
+        .max(-1.0)
+        + 1.0;
+    l.per_row * l.per_row * layers as usize
 }
 
 /// Rotation angle about y of `rot`, rad (from where it sends the x axis; exact for a
@@ -230,14 +262,13 @@ fn cup_volume(half: f64, height: f64, wall: f64) -> f64 {
 }
 
 impl Scene {
-    /// Builds the scene with the receiver centre at `(rx, ry)` and the spheres in a
-    /// lattice (seeded jitter) inside the source cup.
-    pub fn new(cfg: &SimConfig, rx: f64, ry: f64, seed: u64) -> Result<Self, SceneError> {
-        let geom = Geometry {
-            grasp_range: cfg.scene.grasp_range,
-            ..Geometry::default()
-        };
-        let r = cfg.particle_radius();
+    /// Builds the scene an episode was dealt (receiver position, cup sizes, grains) with
+    /// the spheres in a lattice (seeded jitter) inside the source cup.
+    pub fn new(cfg: &SimConfig, setup: &EpisodeSetup, seed: u64) -> Result<Self, SceneError> {
+        let geom = setup.geometry;
+        let [rx, ry] = setup.receiver;
+        let material = &setup.context;
+        let r = material.grain_radius;
         let mut world = PhysicsWorld::new();
         world.gravity = Vec3::new(0.0, 0.0, -9.81);
         let ip = &mut world.integration_parameters;
@@ -308,22 +339,21 @@ impl Scene {
         let finger_colliders = [finger_colliders[0], finger_colliders[1]];
 
         // Spheres in a lattice inside the source.
-        let spacing = 2.0 * r * 1.04;
         let inner = sh - w;
-        let per_row = ((2.0 * inner - 2.0 * r) / spacing).floor() as usize + 1;
+        let Lattice { spacing, per_row } = Lattice::new(r, inner);
         let per_layer = per_row * per_row;
-        let layers_fit = ((sht - w - 2.0 * r) / spacing).floor() as usize + 1;
-        let n = cfg.particles;
-        if per_layer == 0 || n > per_layer * layers_fit {
-            return Err(SceneError::TooManyParticles {
-                n,
-                r,
-                max: per_layer * layers_fit,
-            });
+        let n = setup.particles;
+        let max = lattice_capacity(r, inner, sht - w);
+        if n > max {
+            return Err(SceneError::TooManyParticles { n, r, max });
         }
         let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_0f5a_1100);
-        let mass = cfg.scene.material_mass / n as f64;
-        let density = (mass / (4.0 / 3.0 * std::f64::consts::PI * r.powi(3))) as f32;
+        // The material's density is the base config's (its mass over its grains), so more
+        // grains are more material and larger grains heavier ones.
+        let sphere_volume = |r: f64| 4.0 / 3.0 * std::f64::consts::PI * r.powi(3);
+        let density = (cfg.scene.material_mass
+            / (cfg.particles.max(1) as f64 * sphere_volume(cfg.particle_radius())))
+            as f32;
         let x0 = -inner + r;
         let mut particles = Vec::with_capacity(n);
         for k in 0..n {
@@ -346,8 +376,8 @@ impl Scene {
             world.insert_collider(
                 ColliderBuilder::ball(r as f32)
                     .density(density)
-                    .friction(cfg.scene.particle_friction as f32)
-                    .restitution(cfg.scene.particle_restitution as f32)
+                    .friction(material.grain_friction as f32)
+                    .restitution(material.grain_restitution as f32)
                     .collision_groups(groups(G_PART, G_TABLE | G_RCV | G_SRC | G_FINGER | G_PART)),
                 Some(b),
             );

@@ -1,12 +1,15 @@
 //! `simulator sweep`: runs fixed actions over a grid of grasp heights × pouring points
 //! and seeds, and reports what each does (poured, spilled, where the flow landed), as a
-//! CSV of every episode and a table of means over seeds.
+//! CSV of every episode and a table of means over seeds. Each seed draws its episode's
+//! context (`[variation]`), so the seeds are also the contexts: the context table sets
+//! the best grid action of each context against the one best fixed action for all.
 
 use crate::SimConfig;
 use crate::episode::{CollectSink, EpisodeSummary, FixedActions, StopReason, run_episode};
-use anyhow::{Context, Result};
+use anyhow::{Context as _, Result};
 use std::fmt::Write as _;
 use std::path::Path;
+use tasklevel_task::Context;
 
 /// One grid point of a sweep.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -30,6 +33,8 @@ pub struct SweepResult {
     pub poured: f64,
     /// Fraction spilled at the end.
     pub spilled: f64,
+    /// The episode's context (its target among it).
+    pub context: Context,
     /// Fraction that left the source (`x3[0]`).
     pub left_source: f64,
     /// Flow centre relative to the receiver centre (`x3[1]`, `x3[2]`), m.
@@ -44,17 +49,25 @@ pub struct SweepResult {
     pub stop: StopReason,
     /// Every sphere accounted for at every stage boundary (none lost or tunnelled).
     pub conserved: bool,
+    /// Receiver centre (x, y) at the start, relative to the source start, m.
+    pub receiver: [f64; 2],
     /// End reward.
     pub ret: f64,
 }
 
 impl SweepResult {
+    /// |poured − target|.
+    pub fn error(&self) -> f64 {
+        (self.poured - self.context.target).abs()
+    }
+
     fn from_summary(point: SweepPoint, s: &EpisodeSummary) -> Self {
         let x3 = &s.raw[3].flow;
         Self {
             point,
             poured: s.record.poured,
             spilled: s.record.spilled,
+            context: s.raw[0].context,
             left_source: x3.left_source,
             flow_center: x3.center,
             flow_spread: x3.spread,
@@ -62,6 +75,7 @@ impl SweepResult {
             lip_deviation: s.lip_deviation,
             stop: s.stop_reason,
             conserved: s.record.particles_conserved,
+            receiver: [s.raw[0].receiver_center[0], s.raw[0].receiver_center[1]],
             ret: s.record.ret,
         }
     }
@@ -134,18 +148,24 @@ pub fn run_sweep(
 /// CSV of every episode.
 pub fn to_csv(results: &[SweepResult]) -> String {
     let mut out = String::from(
-        "grasp,pour_x,pour_z,seed,poured,spilled,left_source,flow_cx,flow_cy,flow_spread,\
-         collision,lip_deviation,stop,conserved,return\n",
+        "grasp,pour_x,pour_z,seed,receiver_x,receiver_y,target,receiver_mouth,\
+         receiver_height,source_size,grain_radius,grain_friction,grain_restitution,fill,\
+         poured,spilled,left_source,flow_cx,flow_cy,flow_spread,collision,lip_deviation,\
+         stop,conserved,return\n",
     );
     for r in results {
         let p = r.point;
+        let context: Vec<String> = r.context.values().iter().map(|v| format!("{v}")).collect();
         let _ = writeln!(
             out,
-            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:?},{},{:.4}",
+            "{},{},{},{},{:.4},{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:?},{},{:.4}",
             p.grasp,
             p.pour_x,
             p.pour_z,
             p.seed,
+            r.receiver[0],
+            r.receiver[1],
+            context.join(","),
             r.poured,
             r.spilled,
             r.left_source,
@@ -213,6 +233,118 @@ pub fn to_tables(results: &[SweepResult]) -> String {
     out
 }
 
+/// The action of a grid point (grasp, pour_x, pour_z), bit-exact so it can key a map.
+type ActionKey = [u64; 3];
+
+fn action_key(p: &SweepPoint) -> ActionKey {
+    [p.grasp.to_bits(), p.pour_x.to_bits(), p.pour_z.to_bits()]
+}
+
+/// Per seed (context): its best grid point (highest return), and the one grid action
+/// whose mean return over all seeds is highest, with what it did in each context.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ContextComparison {
+    /// Per seed, in seed order: (the best point's result, the best fixed action's
+    /// result in that context).
+    pub rows: Vec<(SweepResult, SweepResult)>,
+}
+
+impl ContextComparison {
+    /// The comparison of `results` (every seed must have every action of the grid).
+    pub fn new(results: &[SweepResult]) -> Option<Self> {
+        use std::collections::BTreeMap;
+        let mut by_action: BTreeMap<ActionKey, Vec<&SweepResult>> = BTreeMap::new();
+        let mut by_seed: BTreeMap<u64, Vec<&SweepResult>> = BTreeMap::new();
+        for r in results {
+            by_action.entry(action_key(&r.point)).or_default().push(r);
+            by_seed.entry(r.point.seed).or_default().push(r);
+        }
+        let mean_return =
+            |v: &[&SweepResult]| v.iter().map(|r| r.ret).sum::<f64>() / v.len().max(1) as f64;
+        let (fixed, _) = by_action
+            .iter()
+            .filter(|(_, v)| v.len() == by_seed.len())
+            .max_by(|a, b| mean_return(a.1).total_cmp(&mean_return(b.1)))?;
+        let rows = by_seed
+            .values()
+            .map(|v| {
+                let best = v.iter().max_by(|a, b| a.ret.total_cmp(&b.ret))?;
+                let at_fixed = v.iter().find(|r| action_key(&r.point) == *fixed)?;
+                Some(((*best).clone(), (*at_fixed).clone()))
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(Self { rows })
+    }
+
+    /// Mean |poured − target| of the per-context best and of the best fixed action.
+    pub fn mean_errors(&self) -> (f64, f64) {
+        let n = self.rows.len().max(1) as f64;
+        (
+            self.rows.iter().map(|(b, _)| b.error()).sum::<f64>() / n,
+            self.rows.iter().map(|(_, f)| f.error()).sum::<f64>() / n,
+        )
+    }
+
+    /// A markdown table: per context its values, its best action and outcome, and the
+    /// best fixed action's outcome there; then the means.
+    pub fn to_table(&self) -> String {
+        let mut out = String::new();
+        let Some((_, f0)) = self.rows.first() else {
+            return out;
+        };
+        let p = f0.point;
+        let _ = writeln!(
+            out,
+            "Per context (seed): its best grid action (highest return) against the best fixed \
+             action for all contexts (grasp {}, pour_x {}, pour_z {})\n",
+            p.grasp, p.pour_x, p.pour_z
+        );
+        let _ = writeln!(
+            out,
+            "| seed | target | rcv x | rcv y | mouth | height | source | grain r | friction | \
+             restit. | fill | best a0, x, z | best \\|p−t\\| | best spill | fixed \\|p−t\\| | \
+             fixed spill |"
+        );
+        let _ = writeln!(out, "|{}", "---|".repeat(16));
+        for (b, f) in &self.rows {
+            let c = &b.context;
+            let rcv = b.receiver;
+            let _ = writeln!(
+                out,
+                "| {} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.3} | {:.3} | {:.4} | {:.2} | {:.2} | \
+                 {:.3} | {}, {}, {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                b.point.seed,
+                c.target,
+                rcv[0],
+                rcv[1],
+                c.receiver_mouth,
+                c.receiver_height,
+                c.source_size,
+                c.grain_radius,
+                c.grain_friction,
+                c.grain_restitution,
+                c.fill,
+                b.point.grasp,
+                b.point.pour_x,
+                b.point.pour_z,
+                b.error(),
+                b.spilled,
+                f.error(),
+                f.spilled
+            );
+        }
+        let (best, fixed) = self.mean_errors();
+        let _ = writeln!(
+            out,
+            "\nmean |poured − target| over {} contexts: per-context best {best:.4}, best fixed \
+             action {fixed:.4} ({:.1}×)",
+            self.rows.len(),
+            fixed / best.max(1e-12)
+        );
+        out
+    }
+}
+
 /// Writes the CSV to `path`.
 pub fn write_csv(path: &Path, results: &[SweepResult]) -> Result<()> {
     std::fs::write(path, to_csv(results)).with_context(|| format!("writing {}", path.display()))
@@ -232,6 +364,7 @@ mod tests {
             },
             poured,
             spilled: 0.1,
+            context: Context::default(),
             left_source: 0.5,
             flow_center: [pour_x + 0.02, 0.0],
             flow_spread: 0.01,
@@ -239,8 +372,38 @@ mod tests {
             lip_deviation: 0.001,
             stop: StopReason::Target,
             conserved: true,
-            ret: -1.0,
+            receiver: [0.26, 0.0],
+            ret: -100.0 * (poured - 0.5_f64).powi(2),
         }
+    }
+
+    #[test]
+    fn the_context_table_sets_each_contexts_best_against_the_best_fixed_action() {
+        // Two contexts (seeds), three actions: x = -0.02 is best on average, x = 0.04 is
+        // the best of seed 4 only.
+        let rs = [
+            result(0.5, -0.02, 3, 0.5),
+            result(0.5, -0.02, 4, 0.4),
+            result(0.5, 0.04, 3, 0.1),
+            result(0.5, 0.04, 4, 0.48),
+            result(0.5, 0.0, 3, 0.3),
+            result(0.5, 0.0, 4, 0.3),
+        ];
+        let c = ContextComparison::new(&rs).unwrap_or_else(|| panic!("a comparison"));
+        assert_eq!(c.rows.len(), 2);
+        assert_eq!(c.rows[0].0.point.pour_x, -0.02);
+        assert_eq!(c.rows[1].0.point.pour_x, 0.04);
+        assert!(c.rows.iter().all(|(_, f)| f.point.pour_x == -0.02));
+        let (best, fixed) = c.mean_errors();
+        assert!((best - 0.01).abs() < 1e-12 && (fixed - 0.05).abs() < 1e-12);
+        let t = c.to_table();
+        assert!(
+            t.contains("per-context best 0.0100, best fixed action 0.0500 (5.0×)"),
+            "{t}"
+        );
+        // A grid missing an action in one context has no fixed action for all.
+        assert!(ContextComparison::new(&rs[..5]).is_some_and(|c| c.rows.len() == 2));
+        assert!(ContextComparison::new(&[]).is_none());
     }
 
     #[test]

@@ -216,8 +216,10 @@ fn feature_dims_every_set_and_random_receiver() {
     for seed in [20, 21] {
         let (s, _) = episode(&cfg, seed, 0.5, 0.0, 0.11);
         let x0 = &s.states[0];
-        assert!(x0[0] >= cfg.receiver_x[0] - 0.005 && x0[0] <= cfg.receiver_x[1] + 0.005);
-        assert!(x0[1] >= cfg.receiver_y[0] - 0.005 && x0[1] <= cfg.receiver_y[1] + 0.005);
+        let (x_lo, x_hi) = cfg.variation.receiver_x.span();
+        let (y_lo, y_hi) = cfg.variation.receiver_y.span();
+        assert!(x0[0] >= x_lo - 0.005 && x0[0] <= x_hi + 0.005);
+        assert!(x0[1] >= y_lo - 0.005 && x0[1] <= y_hi + 0.005);
         xs.push(x0.clone());
     }
     assert_ne!(xs[0], xs[1]);
@@ -229,7 +231,11 @@ fn thousand_spheres_fit_and_stay_put() {
         particles: 1000,
         ..SimConfig::default()
     };
-    let mut scene = Scene::new(&cfg, 0.26, 0.0, 1).unwrap();
+    let setup = tasklevel_simulator::variation::EpisodeSetup {
+        receiver: [0.26, 0.0],
+        ..cfg.setup(1)
+    };
+    let mut scene = Scene::new(&cfg, &setup, 1).unwrap();
     for _ in 0..60 {
         scene.step();
     }
@@ -283,7 +289,8 @@ fn single_io_object_and_clamped_actions() {
     let mut io = OneObject::default();
     let opts = tasklevel_simulator::EpisodeOptions::default();
     let s = tasklevel_simulator::run_episode_io(&cfg, 30, &opts, &mut io).unwrap();
-    assert_eq!(io.requests, vec![(0, 2), (1, 3)]);
+    let dims = cfg.feature_set.dims();
+    assert_eq!(io.requests, vec![(0, dims[0]), (1, dims[1])]);
     assert_eq!((io.transitions, io.summaries), (4, 1));
     assert_eq!(s.record.actions[0], vec![1.0]);
 }

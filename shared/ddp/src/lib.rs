@@ -34,6 +34,7 @@
 
 #![warn(missing_docs)]
 
+mod carry;
 mod chain;
 mod error;
 mod eval;
@@ -44,6 +45,7 @@ mod refined;
 mod reward;
 mod search;
 
+pub use carry::CarriedModel;
 pub use chain::{Actions, Bounds, Chain, ChainBuilder};
 pub use error::DdpError;
 pub use eval::{BatchEvaluation, CovPropagation, EvalConfig, Evaluator, StateBatch};

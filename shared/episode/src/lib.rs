@@ -72,6 +72,10 @@ pub struct EpisodeRecord {
     pub spilled: f64,
     /// Target amount of the reward.
     pub target: f64,
+    /// Weights of the reward.
+    pub weights: tasklevel_task::RewardWeights,
+    /// The episode's first state x0 (its context).
+    pub initial_state: Vec<f64>,
     /// Duration of the episode (simulated or robot time), s.
     pub duration: f64,
     /// Wall time, s.
@@ -82,6 +86,26 @@ pub struct EpisodeRecord {
     pub actions: Vec<Vec<f64>>,
     /// The episode was broken off before its end.
     pub aborted: bool,
+}
+
+impl EpisodeRecord {
+    /// The reward the episode was scored with.
+    pub fn reward(&self) -> tasklevel_task::Reward {
+        tasklevel_task::Reward {
+            target: self.target,
+            weights: self.weights,
+        }
+    }
+}
+
+/// What the planner is told of the episode beside the state it plans from: how the
+/// episode is scored and its first state (the context it runs in).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EpisodeTask {
+    /// The episode's reward.
+    pub reward: tasklevel_task::Reward,
+    /// Its first state x0.
+    pub initial_state: Vec<f64>,
 }
 
 /// The planner's answer for one decision stage.
@@ -95,13 +119,22 @@ pub struct Plan {
     pub return_sd: f64,
     /// The action is exploratory (random in bounds).
     pub exploratory: bool,
+    /// The action is a past episode's, replayed instead of the optimised plan.
+    pub replayed: bool,
 }
 
 /// What drives an episode needs from the rest of the system: [`BusEpisodeIo`] on the
 /// bus, a recording double in tests.
 pub trait EpisodePeer {
-    /// The plan for decision stage `stage` of `episode` from the observed state.
-    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan>;
+    /// The plan for decision stage `stage` of `episode` from the observed state, for
+    /// the episode's task.
+    fn plan(
+        &mut self,
+        episode: u64,
+        stage: usize,
+        state: &[f64],
+        task: &EpisodeTask,
+    ) -> Result<Plan>;
     /// Sends one transition.
     fn transition(&mut self, t: &Transition) -> Result<()>;
     /// Sends the episode's summary.
@@ -126,10 +159,6 @@ pub struct BusOptions {
     pub start_episode: u64,
     /// Run seed (mixed into each plan request's seed).
     pub seed: u64,
-    /// Target amount of the reward, sent with every plan request and summary.
-    pub target: f64,
-    /// Changes of the target from given episodes on.
-    pub target_changes: Vec<tasklevel_task::TargetChange>,
     /// Journal of the plans answered and summaries sent (see [`sender_journal_path`]);
     /// `None`: not kept, a re-run episode asks the planner again.
     pub journal: Option<PathBuf>,
@@ -168,15 +197,10 @@ struct AnsweredPlan {
     expected_return: f64,
     return_sd: f64,
     exploratory_stages: u8,
+    replayed: bool,
+    planned_return: f64,
     plan_time_us: u64,
     model_versions: [u64; MAX_STAGES],
-}
-
-impl BusOptions {
-    /// The target amount of episode `episode`.
-    pub fn target_at(&self, episode: u64) -> f64 {
-        tasklevel_task::target_at(self.target, &self.target_changes, episode)
-    }
 }
 
 impl Default for BusOptions {
@@ -187,8 +211,6 @@ impl Default for BusOptions {
             plan_timeout: Duration::from_secs(180),
             start_episode: 0,
             seed: 1,
-            target: 0.5,
-            target_changes: Vec::new(),
             journal: None,
         }
     }
@@ -253,7 +275,11 @@ impl Resume {
 #[serde(deny_unknown_fields)]
 struct EpisodePlans {
     exploratory: u8,
+    /// The first plan replayed a past episode's actions.
+    replayed: bool,
     predicted_return: Option<f64>,
+    /// The first plan's own prediction (differs from `predicted_return` when replayed).
+    planned_return: Option<f64>,
     plan_time_us: u64,
     model_versions: [u64; MAX_STAGES],
 }
@@ -395,7 +421,7 @@ impl BusEpisodeIo {
     fn journal_answer(&mut self, p: AnsweredPlan) -> Result<()> {
         let finite = all_finite(&p.state)
             && all_finite(&p.action)
-            && all_finite(&[p.expected_return, p.return_sd]);
+            && all_finite(&[p.expected_return, p.return_sd, p.planned_return]);
         let entry = Journaled::Plan(p);
         self.journal(&entry, finite)?;
         if let Journaled::Plan(p) = entry {
@@ -420,11 +446,15 @@ impl BusEpisodeIo {
             particles_conserved: u8::from(r.particles_conserved),
             exploratory_stages: plans.exploratory,
             aborted: u8::from(r.aborted),
+            replayed: u8::from(plans.replayed),
             actions,
             predicted_return: plans.predicted_return.unwrap_or(0.0),
+            planned_return: plans.planned_return.unwrap_or(0.0),
+            initial_state: StateVec::from_slice(&r.initial_state)
+                .context("initial state too long")?,
             plan_time_us: plans.plan_time_us,
             model_versions: plans.model_versions,
-            reward_params: FixedVec::from_slice(&[r.target]).context("reward params")?,
+            reward_params: FixedVec::from_slice(&r.reward().params()).context("reward params")?,
             ..Default::default()
         };
         self.episodes.send(msg)?;
@@ -448,7 +478,14 @@ impl BusEpisodeIo {
     }
 
     /// Asks the planner (blocking) for the action of `stage`.
-    fn ask_planner(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<AnsweredPlan> {
+    fn ask_planner(
+        &mut self,
+        episode: u64,
+        stage: usize,
+        state: &[f64],
+        task: &EpisodeTask,
+    ) -> Result<AnsweredPlan> {
+        let (reward, initial_state) = (&task.reward, &task.initial_state);
         let req = PlanRequest {
             header: Header::new(self.opts.source, 0, episode, stage as u32, 0.0),
             state: StateVec::from_slice(state).context("state longer than the message allows")?,
@@ -459,10 +496,11 @@ impl BusEpisodeIo {
                 0
             },
             samples_sent: self.samples_sent,
-            reward_params: FixedVec::from_slice(&[self.opts.target_at(episode)])
-                .context("reward params")?,
+            reward_params: FixedVec::from_slice(&reward.params()).context("reward params")?,
             deadline_ms: self.opts.plan_timeout.as_millis().min(u32::MAX as u128) as u32,
             seed: request_seed(self.opts.seed, episode, stage),
+            initial_state: StateVec::from_slice(initial_state)
+                .context("x0 longer than the message allows")?,
             ..Default::default()
         };
         // While it waits, acks are taken and unacked transitions re-sent: a learner that
@@ -509,6 +547,8 @@ impl BusEpisodeIo {
             expected_return: resp.expected_return,
             return_sd: resp.return_std,
             exploratory_stages: resp.exploratory_stages,
+            replayed: resp.flags & msgs::PLAN_RESP_REPLAYED != 0,
+            planned_return: resp.planned_return,
             plan_time_us: resp.stats.plan_time_us,
             model_versions: resp.model_versions,
         })
@@ -523,11 +563,17 @@ impl BusEpisodeIo {
 }
 
 impl EpisodePeer for BusEpisodeIo {
-    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Plan> {
+    fn plan(
+        &mut self,
+        episode: u64,
+        stage: usize,
+        state: &[f64],
+        task: &EpisodeTask,
+    ) -> Result<Plan> {
         let answer = match self.answered_before(episode, stage, state) {
             Some(p) => p,
             None => {
-                let p = self.ask_planner(episode, stage, state)?;
+                let p = self.ask_planner(episode, stage, state, task)?;
                 self.journal_answer(p.clone())?;
                 p
             }
@@ -537,6 +583,8 @@ impl EpisodePeer for BusEpisodeIo {
         self.plans.plan_time_us += answer.plan_time_us;
         if self.plans.predicted_return.is_none() {
             self.plans.predicted_return = Some(answer.expected_return);
+            self.plans.planned_return = Some(answer.planned_return);
+            self.plans.replayed = answer.replayed;
             self.plans.model_versions = answer.model_versions;
         }
         Ok(Plan {
@@ -544,6 +592,7 @@ impl EpisodePeer for BusEpisodeIo {
             predicted_return: answer.expected_return,
             return_sd: answer.return_sd,
             exploratory: exploratory != 0,
+            replayed: answer.replayed,
         })
     }
 
@@ -590,8 +639,16 @@ impl EpisodePeer for BusEpisodeIo {
             r.target,
             r.duration,
             r.wall_time,
-        ]) && r.actions.iter().all(|a| all_finite(a))
-            && all_finite(&plans.predicted_return.into_iter().collect::<Vec<_>>());
+        ]) && all_finite(&r.reward().params())
+            && all_finite(&r.initial_state)
+            && r.actions.iter().all(|a| all_finite(a))
+            && all_finite(
+                &plans
+                    .predicted_return
+                    .into_iter()
+                    .chain(plans.planned_return)
+                    .collect::<Vec<_>>(),
+            );
         let entry = Journaled::Summary {
             record: r.clone(),
             plans: plans.clone(),

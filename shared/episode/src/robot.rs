@@ -6,10 +6,10 @@
 //! shows a whole exchange.
 
 use serde::{Deserialize, Serialize};
-use tasklevel_task::{ActionBounds, FlowStats, RawObservation};
+use tasklevel_task::{ActionBounds, Context, FlowStats, RawObservation};
 
 /// Version of the robot protocol (the `protocol` field of `hello` and `welcome`).
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Longest line accepted from a robot, bytes (newline excluded).
 pub const MAX_LINE_BYTES: usize = 16 * 1024;
@@ -85,7 +85,8 @@ macro_rules! raw_fields {
             lip,
             flow,
             poured,
-            spilled
+            spilled,
+            context
         )
     };
 }
@@ -122,6 +123,72 @@ pub struct RawFields {
     /// Fraction of the material spilled, in [0, 1].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub spilled: Option<f64>,
+    /// What the robot knows of the episode before it acts: its cups and material (the
+    /// target is the run's; the bridge tells it in every `act` and `ack`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub context: Option<MeasuredContext>,
+}
+
+/// The part of an episode's [`Context`] a robot measures: cups, material, fill (SI
+/// units, as [`Context`] documents them).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeasuredContext {
+    /// Inner half-width of the receiver's opening, m.
+    pub receiver_mouth: f64,
+    /// Receiver rim height above the table, m.
+    pub receiver_height: f64,
+    /// Inner half-width of the source cup, m.
+    pub source_size: f64,
+    /// Grain radius, m.
+    pub grain_radius: f64,
+    /// Grain friction coefficient.
+    pub grain_friction: f64,
+    /// Grain restitution.
+    pub grain_restitution: f64,
+    /// Fraction of the source cup's inner volume the grains take.
+    pub fill: f64,
+}
+
+impl MeasuredContext {
+    /// The measured part of `c`.
+    pub fn of(c: &Context) -> Self {
+        Self {
+            receiver_mouth: c.receiver_mouth,
+            receiver_height: c.receiver_height,
+            source_size: c.source_size,
+            grain_radius: c.grain_radius,
+            grain_friction: c.grain_friction,
+            grain_restitution: c.grain_restitution,
+            fill: c.fill,
+        }
+    }
+
+    /// The whole context, with the run's `target`.
+    pub fn with_target(&self, target: f64) -> Context {
+        Context {
+            target,
+            receiver_mouth: self.receiver_mouth,
+            receiver_height: self.receiver_height,
+            source_size: self.source_size,
+            grain_radius: self.grain_radius,
+            grain_friction: self.grain_friction,
+            grain_restitution: self.grain_restitution,
+            fill: self.fill,
+        }
+    }
+
+    fn numbers(&self) -> [(&'static str, f64); 7] {
+        [
+            ("context.receiver_mouth", self.receiver_mouth),
+            ("context.receiver_height", self.receiver_height),
+            ("context.source_size", self.source_size),
+            ("context.grain_radius", self.grain_radius),
+            ("context.grain_friction", self.grain_friction),
+            ("context.grain_restitution", self.grain_restitution),
+            ("context.fill", self.fill),
+        ]
+    }
 }
 
 impl RawFields {
@@ -137,6 +204,7 @@ impl RawFields {
             flow: Some(o.flow),
             poured: Some(o.poured),
             spilled: Some(o.spilled),
+            context: Some(MeasuredContext::of(&o.context)),
         }
     }
 
@@ -183,15 +251,35 @@ impl RawFields {
         if let Some(s) = self.spilled {
             put("spilled", &[s]);
         }
+        if let Some(c) = &self.context {
+            v.extend(c.numbers());
+        }
         v
     }
 
-    /// Writes the fields present into `o`.
-    pub fn merge_into(&self, o: &mut RawObservation) {
+    /// Writes the fields present into `o`; the context gets the run's `target`.
+    pub fn merge_into(&self, o: &mut RawObservation, target: f64) {
         macro_rules! each {
-            ($($f:ident),*) => {$(if let Some(v) = self.$f { o.$f = v; })*};
+            ($($f:ident),*) => {$(if let Some(v) = self.$f { o.$f = Merge::merged(v, target); })*};
         }
         raw_fields!(each);
+    }
+}
+
+/// A raw field's value as [`RawObservation`] holds it.
+trait Merge<T> {
+    fn merged(self, target: f64) -> T;
+}
+
+impl<T> Merge<T> for T {
+    fn merged(self, _target: f64) -> T {
+        self
+    }
+}
+
+impl Merge<Context> for MeasuredContext {
+    fn merged(self, target: f64) -> Context {
+        self.with_target(target)
     }
 }
 
@@ -232,6 +320,8 @@ pub enum BridgeMessage {
         return_sd: f64,
         /// A random action in the bounds (the planner is still exploring).
         exploratory: bool,
+        /// The episode's target poured fraction: where the robot's flow controller stops.
+        target: f64,
     },
     /// The observation is stored; stage `stage` has no action.
     Ack {
@@ -239,6 +329,8 @@ pub enum BridgeMessage {
         episode: u64,
         /// The boundary observed.
         stage: usize,
+        /// The episode's target poured fraction.
+        target: f64,
     },
     /// The episode is stored, with its return.
     EpisodeDone {

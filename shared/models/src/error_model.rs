@@ -56,6 +56,71 @@ impl ErrorTargets {
 
 named_enum_parsing!(ErrorTargets, "error targets");
 
+/// How the error net's output becomes a predicted standard deviation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCalibration {
+    /// ΔF itself is the standard deviation (the paper).
+    #[default]
+    None,
+    /// ΔF is what the error loss makes of |residual|, which for Gaussian residuals is
+    /// a fixed multiple of σ: the mean |e| = σ·√(2/π) under the symmetric loss (β = 1),
+    /// an expectile of |e| above σ under the paper's β = 0.1. The predicted standard
+    /// deviation is ΔF divided by that multiple, so that ±1σ covers 68 % of Gaussian
+    /// residuals whatever β is.
+    Gaussian,
+}
+
+impl ErrorCalibration {
+    /// Every mode, in the order of their names in configs.
+    pub const ALL: [Self; 2] = [Self::None, Self::Gaussian];
+
+    /// Name as used in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Gaussian => "gaussian",
+        }
+    }
+
+    /// The factor on ΔF² that gives the predicted variance, for the error loss with
+    /// weight `beta` on over-predictions.
+    pub fn variance_factor(self, beta: f64) -> f64 {
+        match self {
+            Self::None => 1.0,
+            Self::Gaussian => {
+                let m = abs_normal_expectile(beta);
+                1.0 / (m * m)
+            }
+        }
+    }
+}
+
+named_enum_parsing!(ErrorCalibration, "error calibration");
+
+/// The minimiser m of E[max(0, Y − m)² + β·min(0, Y − m)²] for Y = |Z|, Z ~ N(0, 1):
+/// the expectile with E[(Y − m)⁺] = β·E[(m − Y)⁺] (β = 1: the mean √(2/π)).
+pub(crate) fn abs_normal_expectile(beta: f64) -> f64 {
+    let phi = |x: f64| (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    let upper_tail = |x: f64| 0.5 * libm::erfc(x / std::f64::consts::SQRT_2);
+    let mean = (2.0 / std::f64::consts::PI).sqrt();
+    // E[(Y − m)⁺] = 2(φ(m) − m·Q(m)); E[(m − Y)⁺] = m − E[Y] + E[(Y − m)⁺].
+    let gap = |m: f64| {
+        let above = 2.0 * (phi(m) - m * upper_tail(m));
+        above - beta.max(1e-9) * (m - mean + above)
+    };
+    let (mut lo, mut hi) = (0.0, 20.0);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if gap(mid) > 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
 /// Fills the residuals of samples that had no trained mean net to predict them (NaN,
 /// raw units, `out × N` column-major like `data_y`) with the leave-one-out residual of
 /// the constant predictor |y_i − mean_{j≠i} y_j| over those samples. A single one gets
@@ -108,6 +173,48 @@ mod tests {
     use crate::{Coverage, GaussianBatch, NnConfig, OnlineModel, StochasticModel, StochasticNn};
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_gaussian_calibration_inverts_what_the_error_loss_learns_of_gaussian_residuals() {
+        // The symmetric loss learns the mean |e| = σ√(2/π).
+        let m = abs_normal_expectile(1.0);
+        assert!(
+            (m - (2.0 / std::f64::consts::PI).sqrt()).abs() < 1e-9,
+            "{m}"
+        );
+        assert!(
+            (ErrorCalibration::Gaussian.variance_factor(1.0) - std::f64::consts::PI / 2.0).abs()
+                < 1e-9
+        );
+        assert_eq!(ErrorCalibration::None.variance_factor(0.1), 1.0);
+        // The expectile against a Monte Carlo minimisation of the asymmetric loss.
+        let mut rng = StdRng::seed_from_u64(7);
+        let ys: Vec<f64> = (0..200_000)
+            .map(|_| {
+                let (u1, u2): (f64, f64) = (rng.random(), rng.random());
+                ((-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()).abs()
+            })
+            .collect();
+        for beta in [0.1, 0.5, 2.0] {
+            let loss = |m: f64| {
+                ys.iter()
+                    .map(|y| {
+                        let d = y - m;
+                        if d > 0.0 { d * d } else { beta * d * d }
+                    })
+                    .sum::<f64>()
+            };
+            let e = abs_normal_expectile(beta);
+            assert!(
+                loss(e) <= loss(e + 0.01) && loss(e) <= loss(e - 0.01),
+                "beta {beta}"
+            );
+        }
+        assert!(
+            abs_normal_expectile(0.1) > 1.0,
+            "β = 0.1 learns more than σ"
+        );
+    }
 
     #[test]
     fn names_round_trip_and_unknown_names_are_refused() {

@@ -15,12 +15,14 @@ pub const MAGIC: [u8; 8] = *b"TLMODEL\0";
 /// residual. 3: the NN config names its propagation mode and error term. 4: the NN
 /// stores the fold nets of cross-validated error targets. 5: the NN config names its
 /// linear part and the NN stores it. 6: the NN config names the weight of the fold nets'
-/// disagreement and the NN stores each fold net's linear part.
-pub const FORMAT_VERSION: u16 = 6;
-/// The oldest version this build still reads (an NN of format 4 loads as one without a
-/// linear part, of formats 4 and 5 with the disagreement off; LWR payloads are the same
-/// in all).
-pub const OLDEST_READABLE: u16 = 4;
+/// disagreement and the NN stores each fold net's linear part. 7: the NN config names
+/// its error calibration, an input that never varied is ignored (infinite scale), and
+/// the pouring task's models predict the learned part of states that carry the
+/// episode's context.
+pub const FORMAT_VERSION: u16 = 7;
+/// The oldest version this build still reads: models of older formats were trained on
+/// other states and are refused.
+pub const OLDEST_READABLE: u16 = 7;
 /// Header length in bytes.
 pub const HEADER_LEN: usize = 32;
 /// Largest payload accepted (guards allocations while decoding).

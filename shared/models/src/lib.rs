@@ -97,7 +97,7 @@ pub mod train;
 mod tests;
 
 pub use calibration::Coverage;
-pub use error_model::ErrorTargets;
+pub use error_model::{ErrorCalibration, ErrorTargets};
 pub use gemm::Precision;
 pub use io::{Header, ModelKind};
 pub use lwr::{Lwr, LwrConfig};

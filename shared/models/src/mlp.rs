@@ -887,8 +887,16 @@ impl Mlp {
         // First layer: W' = W·diag(σ_new/σ_old), b' = b + W·((μ_new − μ_old)/σ_old).
         let (w, b) = (&mut self.w[0], &mut self.b[0]);
         for c in 0..w.ncols() {
-            let shift = (new_in.0[c] - old_in.0[c]) / old_in.1[c];
-            let scale = new_in.1[c] / old_in.1[c];
+            // An input that never varied has an infinite scale: the net ignored it, so
+            // its weights start from 0 once it varies.
+            let (shift, scale) = match (old_in.1[c].is_finite(), new_in.1[c].is_finite()) {
+                (true, _) => (
+                    (new_in.0[c] - old_in.0[c]) / old_in.1[c],
+                    new_in.1[c] / old_in.1[c],
+                ),
+                (false, true) => (0.0, 0.0),
+                (false, false) => (0.0, 1.0),
+            };
             for r in 0..w.nrows() {
                 b[r] += w[(r, c)] * shift;
                 w[(r, c)] *= scale;

@@ -3,7 +3,7 @@
 //! kept inside the model so that the API speaks raw units, moment propagation, VJP and
 //! serialisation.
 
-use crate::error_model::{self, ErrorTargets};
+use crate::error_model::{self, ErrorCalibration, ErrorTargets};
 use crate::io::{self, ModelKind};
 use crate::linear;
 use crate::mlp::{GradientMode, Loss, Mlp};
@@ -49,9 +49,10 @@ pub struct NnConfig {
     pub bias_init_err: (f64, f64),
     /// Standardise inputs and outputs from the data (inside the model).
     pub standardize: bool,
-    /// Smallest standard deviation used for standardising (raw units): a coordinate that
-    /// barely varies in the data is not blown up, so an unusual value of it at query
-    /// time does not become a huge normalised input.
+    /// Smallest standard deviation used for standardising (raw units). An input whose
+    /// spread in the data is below it is ignored (it never varied: the data say nothing
+    /// of its effect, and a new value of it at query time must not become a huge
+    /// normalised input); an output is scaled by at least this.
     pub std_floor: f64,
     /// Gradient of `E[y]` in the diagonal mode: exact or the original's mean path only (the
     /// other modes' gradients are exact).
@@ -83,6 +84,11 @@ pub struct NnConfig {
     /// every preset).
     #[serde(default)]
     pub disagreement: f64,
+    /// How the error net's output becomes a standard deviation: as it is (the paper,
+    /// every preset) or divided by what the error loss learns of Gaussian residuals
+    /// (see [`ErrorCalibration`]).
+    #[serde(default)]
+    pub error_calibration: ErrorCalibration,
 }
 
 impl NnConfig {
@@ -108,6 +114,7 @@ impl NnConfig {
             error_term: ErrorTerm::AtMean,
             linear_ridge: None,
             disagreement: 0.0,
+            error_calibration: ErrorCalibration::None,
         }
     }
 
@@ -215,8 +222,10 @@ impl Affine {
         }
     }
 
-    /// From the rows of a `d × N` column-major data block.
-    fn from_data(data: &[f64], d: usize, floor: f64) -> Self {
+    /// From the rows of a `d × N` column-major data block; a coordinate whose spread is
+    /// below `floor` gets `floor`, or with `ignore_constant` an infinite scale (its
+    /// normalised value is 0 whatever its value: the data say nothing of its effect).
+    fn from_data(data: &[f64], d: usize, floor: f64, ignore_constant: bool) -> Self {
         let n = data.len() / d.max(1);
         let mut mean = vec![0.0; d];
         let mut std = vec![1.0; d];
@@ -228,7 +237,11 @@ impl Affine {
             let var = (0..n).map(|i| (data[i * d + j] - m).powi(2)).sum::<f64>() / n as f64;
             let s = var.sqrt();
             mean[j] = m;
-            std[j] = s.max(floor);
+            std[j] = if ignore_constant && s < floor {
+                f64::INFINITY
+            } else {
+                s.max(floor)
+            };
         }
         Self { mean, std }
     }
@@ -497,19 +510,9 @@ impl StochasticNn {
     }
 
     /// Decodes and validates a model written by [`to_bytes`](Self::to_bytes) (of this
-    /// format or of formats 4 and 5).
+    /// format: an older file is refused with an error naming its version).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
-        let (h, mut m): (io::Header, Self) = match io::read_header(bytes)?.version {
-            4 => {
-                let (h, v): (_, compat::StochasticNnV4) = io::decode(bytes, ModelKind::Nn)?;
-                (h, compat::upgrade(v))
-            }
-            5 => {
-                let (h, v): (_, compat::StochasticNnV5) = io::decode(bytes, ModelKind::Nn)?;
-                (h, compat::upgrade(v))
-            }
-            _ => io::decode(bytes, ModelKind::Nn)?,
-        };
+        let (h, mut m): (io::Header, Self) = io::decode(bytes, ModelKind::Nn)?;
         m.check_decoded(h)?;
         m.mean_net.refresh();
         m.err_net.refresh();
@@ -567,12 +570,10 @@ impl StochasticNn {
             || self.norm_x.std.len() != self.in_dim
             || self.norm_y.mean.len() != self.out_dim
             || self.norm_y.std.len() != self.out_dim
-            || self
-                .norm_x
-                .std
-                .iter()
-                .chain(&self.norm_y.std)
-                .any(|s| !(*s > 0.0 && s.is_finite()))
+            || self.norm_x.mean.iter().chain(&self.norm_y.mean).any(|m| !m.is_finite())
+            // An input scale may be infinite (an input that never varied), not an output's.
+            || self.norm_x.std.iter().any(|s| !(*s > 0.0))
+            || self.norm_y.std.iter().any(|s| !(*s > 0.0 && s.is_finite()))
         {
             return Err(c("standardisation statistics are malformed".into()));
         }
@@ -752,11 +753,12 @@ impl StochasticNn {
 
     /// The error net's contribution to the covariance for normalised inputs.
     fn error_part(&self, mu: DMatrix<f64>, cov: &BatchCov, record: bool) -> ErrorPart {
+        let factor = self.error_variance_factor();
         let mut part = match self.config.error_term {
             ErrorTerm::AtMean => {
                 let e = self.err_net.forward(&mu);
                 ErrorPart {
-                    var: e.map(|x| x * x),
+                    var: e.map(|x| factor * x * x),
                     mean: e,
                     mu,
                     tape: None,
@@ -773,7 +775,7 @@ impl StochasticNn {
                     record.then_some(GradientMode::Exact),
                 );
                 let var = DMatrix::from_fn(self.out_dim, mu.ncols(), |j, i| {
-                    p.mean[(j, i)] * p.mean[(j, i)] + p.cov[i][(j, j)]
+                    factor * (p.mean[(j, i)] * p.mean[(j, i)] + p.cov[i][(j, j)])
                 });
                 ErrorPart {
                     var,
@@ -788,6 +790,13 @@ impl StochasticNn {
             self.add_disagreement(&mut part);
         }
         part
+    }
+
+    /// The factor on the error net's squared output that gives the predicted variance.
+    fn error_variance_factor(&self) -> f64 {
+        self.config
+            .error_calibration
+            .variance_factor(self.config.error_neg_weight)
     }
 
     /// Each trained fold net's prediction at the normalised input means, with its
@@ -878,7 +887,8 @@ impl StochasticNn {
         err: &ErrorPart,
         diag: &DMatrix<f64>,
     ) -> Result<InputAdjoint, ModelError> {
-        let e_bar = err.mean.component_mul(diag) * 2.0;
+        let own = diag * self.error_variance_factor();
+        let e_bar = err.mean.component_mul(&own) * 2.0;
         let mut adj = match &err.tape {
             None => {
                 let det = self.err_net.propagate(
@@ -897,7 +907,7 @@ impl StochasticNn {
                 }
             }
             Some(t) => {
-                let g: Vec<DMatrix<f64>> = diag
+                let g: Vec<DMatrix<f64>> = own
                     .column_iter()
                     .map(|c| DMatrix::from_diagonal(&c.into_owned()))
                     .collect();
@@ -1023,8 +1033,8 @@ impl StochasticNn {
         }
         // Standardisation from all data; warm start keeps the raw-unit function intact.
         if self.config.standardize {
-            let nx = Affine::from_data(&self.data_x, self.in_dim, self.config.std_floor);
-            let ny = Affine::from_data(&self.data_y, self.out_dim, self.config.std_floor);
+            let nx = Affine::from_data(&self.data_x, self.in_dim, self.config.std_floor, true);
+            let ny = Affine::from_data(&self.data_y, self.out_dim, self.config.std_floor, false);
             if self.num_train > 0 {
                 let (ox, oy) = (&self.norm_x, &self.norm_y);
                 self.mean_net.restandardise(
@@ -1349,146 +1359,5 @@ impl OnlineModel for StochasticNn {
 
     fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
         StochasticNn::to_bytes(self)
-    }
-}
-
-#[doc(hidden)]
-pub use compat::NnConfigV2;
-
-/// Payloads of formats 4 (no linear part) and 5 (no disagreement weight, no fold fits).
-/// Both load with the disagreement off and no fold fits: the next retrain fits them.
-mod compat {
-    use super::*;
-
-    /// The format-2 `NnConfig`, which formats 3 to 5 begin with (for the upgrade
-    /// tool; the library reads no format-2 file).
-    #[derive(Debug, Deserialize)]
-    pub struct NnConfigV2 {
-        hidden: Vec<usize>,
-        train_mean: TrainConfig,
-        train_err: TrainConfig,
-        error_neg_weight: f64,
-        error_targets: ErrorTargets,
-        bias_init_mean: (f64, f64),
-        bias_init_err: (f64, f64),
-        standardize: bool,
-        std_floor: f64,
-        gradient: GradientMode,
-        special: SpecialFns,
-        min_samples: usize,
-        seed: u64,
-    }
-
-    /// Format 4's config: format 2's and the two fields format 3 appends (bincode lays a
-    /// nested struct out as its fields).
-    #[derive(Deserialize)]
-    pub(super) struct NnConfigV4 {
-        v2: NnConfigV2,
-        propagation: PropagationMode,
-        error_term: ErrorTerm,
-    }
-
-    /// Format 5's config: format 4's and the linear part's ridge (bincode lays a nested
-    /// struct out as its fields).
-    #[derive(Deserialize)]
-    pub(super) struct NnConfigV5 {
-        v4: NnConfigV4,
-        linear_ridge: Option<f64>,
-    }
-
-    /// An older model as bincode laid it out: its config `C`, the fields formats 4 to 6
-    /// share (from `in_dim` to `trained_on`, in the order of [`StochasticNn`]'s, without
-    /// the fold fits format 6 added) and its linear part `L` (`()` in format 4). A tuple
-    /// is laid out as its elements, like a struct as its fields.
-    pub(super) type StochasticNnOld<C, L> = (C, SharedFields, L);
-
-    type SharedFields = (
-        (usize, usize),
-        (Mlp, Mlp, OptimizerState, OptimizerState),
-        (Vec<f64>, Vec<f64>, Vec<f64>),
-        (Vec<Mlp>, Vec<OptimizerState>),
-        (Affine, Affine, u64, usize),
-    );
-
-    pub(super) type StochasticNnV4 = StochasticNnOld<NnConfigV4, ()>;
-    pub(super) type StochasticNnV5 = StochasticNnOld<NnConfigV5, Vec<f64>>;
-
-    impl From<NnConfigV4> for NnConfig {
-        fn from(c: NnConfigV4) -> Self {
-            let v2 = c.v2;
-            NnConfig {
-                hidden: v2.hidden,
-                train_mean: v2.train_mean,
-                train_err: v2.train_err,
-                error_neg_weight: v2.error_neg_weight,
-                error_targets: v2.error_targets,
-                bias_init_mean: v2.bias_init_mean,
-                bias_init_err: v2.bias_init_err,
-                standardize: v2.standardize,
-                std_floor: v2.std_floor,
-                gradient: v2.gradient,
-                special: v2.special,
-                min_samples: v2.min_samples,
-                seed: v2.seed,
-                propagation: c.propagation,
-                error_term: c.error_term,
-                linear_ridge: None,
-                disagreement: 0.0,
-            }
-        }
-    }
-
-    impl From<NnConfigV5> for NnConfig {
-        fn from(c: NnConfigV5) -> Self {
-            NnConfig {
-                linear_ridge: c.linear_ridge,
-                ..c.v4.into()
-            }
-        }
-    }
-
-    /// An older payload's linear part.
-    pub(super) trait OldLinear {
-        fn into_values(self) -> Vec<f64>;
-    }
-
-    impl OldLinear for () {
-        fn into_values(self) -> Vec<f64> {
-            Vec::new()
-        }
-    }
-
-    impl OldLinear for Vec<f64> {
-        fn into_values(self) -> Vec<f64> {
-            self
-        }
-    }
-
-    /// The current model of an older one's fields.
-    pub(super) fn upgrade<C: Into<NnConfig>, L: OldLinear>(
-        old: StochasticNnOld<C, L>,
-    ) -> StochasticNn {
-        let (config, (dims, nets, data, folds, rest), linear) = old;
-        StochasticNn {
-            config: config.into(),
-            in_dim: dims.0,
-            out_dim: dims.1,
-            mean_net: nets.0,
-            err_net: nets.1,
-            opt_mean: nets.2,
-            opt_err: nets.3,
-            data_x: data.0,
-            data_y: data.1,
-            preq_resid: data.2,
-            fold_fits: vec![None; folds.0.len()],
-            fold_nets: folds.0,
-            fold_opts: folds.1,
-            norm_x: rest.0,
-            norm_y: rest.1,
-            num_train: rest.2,
-            trained_on: rest.3,
-            linear: linear.into_values(),
-            uid: new_uid(),
-        }
     }
 }

@@ -23,9 +23,9 @@ pub use services::*;
 pub use validate::{Message, ValidationError, crc32};
 
 /// Version of this contract. Bump it whenever a payload layout or meaning changes.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
-/// Capacity of a state vector (the redundant feature set needs 16).
+/// Capacity of a state vector (the redundant feature set needs 24).
 pub const MAX_STATE_DIM: usize = 32;
 /// Capacity of one stage's action vector (the pouring task needs 2).
 pub const MAX_ACTION_DIM: usize = 8;

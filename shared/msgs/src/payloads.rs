@@ -147,12 +147,16 @@ pub struct PlanRequest {
     pub reserved: [u8; 3],
     /// Per stage: how many transitions of that stage the requester has sent so far.
     pub samples_sent: [u64; MAX_STAGES],
-    /// Reward parameters (for pouring: target amount), so a new target needs no relearning.
+    /// Reward parameters (for pouring: target amount, target weight, spill weight), so a
+    /// new target or weight needs no relearning.
     pub reward_params: FixedVec<MAX_REWARD_PARAMS>,
     /// How long the requester will wait, in milliseconds (lock-step waits end earlier).
     pub deadline_ms: u32,
     /// Seed for the planner's random starts and exploration of this request.
     pub seed: u32,
+    /// The episode's first state x0 (its context), whatever the stage asked for: what
+    /// the planner compares past episodes by.
+    pub initial_state: StateVec,
 }
 
 /// Planner statistics of one answer.
@@ -180,6 +184,9 @@ pub const PLAN_RESP_TIMED_OUT: u8 = 2;
 /// The request did not fit the planner's task (dims, stage); no actions are given and
 /// the reason is in the planner's log.
 pub const PLAN_RESP_INVALID_REQUEST: u8 = 4;
+/// The actions are a past episode's (of a matching context) replayed instead of the
+/// optimised plan; `planned_return` is the plan's own prediction.
+pub const PLAN_RESP_REPLAYED: u8 = 8;
 
 /// The planned actions of stages `first_stage..num_stages`.
 #[repr(C)]
@@ -200,6 +207,10 @@ pub struct PlanResponse {
     /// Predicted spread of the return, `Σ_{k>first_stage} std R_k` (0 for an exploratory
     /// answer).
     pub return_std: f64,
+    /// The optimised plan's own predicted expected return: `expected_return` unless the
+    /// answer replayed a past episode's actions ([`PLAN_RESP_REPLAYED`]); 0 when
+    /// exploratory.
+    pub planned_return: f64,
     /// Bit set of `PLAN_RESP_*`.
     pub flags: u8,
     /// Bit n set: stage n's action was exploratory.
@@ -378,16 +389,25 @@ pub struct EpisodeSummary {
     /// completed were sent as transitions, the rest never happened, and the amounts are
     /// what was measured when it stopped (0 when nothing was).
     pub aborted: u8,
+    /// 1 when the first plan replayed a past episode's actions instead of the optimised
+    /// plan (`planned_return` is the plan's own prediction).
+    pub replayed: u8,
     /// Reserved, zero.
-    pub reserved: [u8; 5],
+    pub reserved: [u8; 4],
     /// Actions executed per stage.
     pub actions: [ActionVec; MAX_STAGES],
-    /// Planner's predicted return at the first decision stage.
+    /// Planner's predicted return at the first decision stage (of the actions sent).
     pub predicted_return: f64,
+    /// The optimised plan's own predicted return at the first decision stage (differs
+    /// from `predicted_return` when `replayed`).
+    pub planned_return: f64,
     /// Total planning time of the episode, microseconds.
     pub plan_time_us: u64,
     /// Model versions the first plan used, per stage.
     pub model_versions: [u64; MAX_STAGES],
-    /// Reward parameters used (target amount first).
+    /// Reward parameters used: target amount, target weight, spill weight.
     pub reward_params: FixedVec<MAX_REWARD_PARAMS>,
+    /// The episode's first state x0 (its context: what the planner compares past
+    /// episodes by).
+    pub initial_state: StateVec,
 }

@@ -4,8 +4,8 @@
 use crate::{
     Ack, EpisodeSummary, FixedVec, Header, MAX_MODEL_BYTES, MAX_STAGES, MODEL_KIND_LWR,
     MODEL_KIND_NN, ModelUpdate, PLAN_FLAG_EXPLORE, PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY,
-    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_TIMED_OUT, PROTOCOL_VERSION, PlanRequest, PlanResponse,
-    StageState, Transition,
+    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_REPLAYED, PLAN_RESP_TIMED_OUT, PROTOCOL_VERSION,
+    PlanRequest, PlanResponse, StageState, Transition,
 };
 
 /// Why a payload was rejected. Each variant names the offending field.
@@ -178,6 +178,7 @@ impl Message for PlanRequest {
             });
         }
         check_flags("flags", self.flags, PLAN_FLAG_LOCK_STEP | PLAN_FLAG_EXPLORE)?;
+        check_vec("initial_state", &self.initial_state)?;
         check_vec("reward_params", &self.reward_params)
     }
 }
@@ -202,10 +203,14 @@ impl Message for PlanResponse {
         }
         check_finite("expected_return", &[self.expected_return])?;
         check_finite("return_std", &[self.return_std])?;
+        check_finite("planned_return", &[self.planned_return])?;
         check_flags(
             "flags",
             self.flags,
-            PLAN_RESP_EXPLORATORY | PLAN_RESP_TIMED_OUT | PLAN_RESP_INVALID_REQUEST,
+            PLAN_RESP_EXPLORATORY
+                | PLAN_RESP_TIMED_OUT
+                | PLAN_RESP_INVALID_REQUEST
+                | PLAN_RESP_REPLAYED,
         )
     }
 }
@@ -313,17 +318,25 @@ impl Message for EpisodeSummary {
                 self.duration,
                 self.wall_time,
                 self.predicted_return,
+                self.planned_return,
             ],
         )?;
-        if self.particles_conserved > 1 {
-            return Err(ValidationError::Invalid {
-                field: "particles_conserved",
-                why: format!("flag byte {}", self.particles_conserved),
-            });
+        for (field, flag) in [
+            ("particles_conserved", self.particles_conserved),
+            ("aborted", self.aborted),
+            ("replayed", self.replayed),
+        ] {
+            if flag > 1 {
+                return Err(ValidationError::Invalid {
+                    field,
+                    why: format!("flag byte {flag}"),
+                });
+            }
         }
         for a in &self.actions {
             check_vec("actions", a)?;
         }
+        check_vec("initial_state", &self.initial_state)?;
         check_vec("reward_params", &self.reward_params)
     }
 }

@@ -103,7 +103,8 @@ mod tests {
             samples_sent,
             reward_params,
             deadline_ms,
-            seed
+            seed,
+            initial_state
         });
         assert_no_padding!(crate::PlannerStats {
             starts,
@@ -119,6 +120,7 @@ mod tests {
             actions,
             expected_return,
             return_std,
+            planned_return,
             flags,
             exploratory_stages,
             reserved,
@@ -159,12 +161,15 @@ mod tests {
             particles_conserved,
             exploratory_stages,
             aborted,
+            replayed,
             reserved,
             actions,
             predicted_return,
+            planned_return,
             plan_time_us,
             model_versions,
-            reward_params
+            reward_params,
+            initial_state
         });
     }
 

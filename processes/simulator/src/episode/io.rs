@@ -3,13 +3,20 @@
 //! ([`EpisodeIo`]), and an in-memory sink ([`CollectSink`]).
 
 use super::{EpisodeSummary, Transition};
-use tasklevel_task::RawObservation;
+use tasklevel_task::{RawObservation, Reward};
 
 /// Boxed error from an action source or sink implementation (e.g. a bus error).
 pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Chooses the actions of a decision stage.
 pub trait ActionSource {
+    /// Episode `episode` starts, scored with `reward` (its target is the one the flow
+    /// controller stops at). Default: nothing to do.
+    fn begin(&mut self, episode: u64, reward: &Reward) -> Result<(), BoxError> {
+        let _ = (episode, reward);
+        Ok(())
+    }
+
     /// Actions for sub-process `stage` (0 = grasp, 1 = move) of `episode`, given the
     /// observed stage state `state` (= x_stage). Must return the stage's action
     /// dimension; values are clamped into the bounds.
@@ -28,6 +35,11 @@ pub trait TransitionSink {
 /// all its ports (which are not `Send`) and counts the transitions it has sent for
 /// its plan requests. Anything implementing both traits is one.
 pub trait EpisodeIo {
+    /// See [`ActionSource::begin`].
+    fn begin(&mut self, episode: u64, reward: &Reward) -> Result<(), BoxError> {
+        let _ = (episode, reward);
+        Ok(())
+    }
     /// See [`ActionSource::actions`].
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError>;
     /// See [`TransitionSink::transition`].
@@ -50,6 +62,9 @@ pub trait EpisodeIo {
 }
 
 impl<T: ActionSource + TransitionSink> EpisodeIo for T {
+    fn begin(&mut self, episode: u64, reward: &Reward) -> Result<(), BoxError> {
+        ActionSource::begin(self, episode, reward)
+    }
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
         ActionSource::actions(self, episode, stage, state)
     }
@@ -68,6 +83,9 @@ pub(super) struct Split<'a> {
 }
 
 impl EpisodeIo for Split<'_> {
+    fn begin(&mut self, episode: u64, reward: &Reward) -> Result<(), BoxError> {
+        self.source.begin(episode, reward)
+    }
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
         self.source.actions(episode, stage, state)
     }

@@ -10,15 +10,14 @@ use crate::config::SimConfig;
 use crate::flow::FlowMonitor;
 use crate::record::Recorder;
 use crate::scene::{Counts, Scene, SceneError, pitch};
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
+use crate::variation::EpisodeSetup;
 use rapier3d::prelude::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
 use tasklevel_episode::EpisodeRecord;
 use tasklevel_task::{
-    ActionBounds, FlowStats, NUM_STATES, RawObservation, SubProcess, TaskError, features,
-    reward_from_amounts,
+    ActionBounds, FlowStats, NUM_STATES, PourFrame, RawObservation, Reward, SubProcess, TaskError,
+    features,
 };
 
 /// Errors of an episode.
@@ -79,22 +78,25 @@ pub fn run_episode_io(
     io: &mut dyn EpisodeIo,
 ) -> Result<EpisodeSummary, SimError> {
     let wall = Instant::now();
-    let mut rng = StdRng::seed_from_u64(seed);
-    let rx = sample(&mut rng, cfg.receiver_x);
-    let ry = sample(&mut rng, cfg.receiver_y);
-    let scene = Scene::new(cfg, rx, ry, seed)?;
+    let setup = cfg.setup(seed);
+    let scene = Scene::new(cfg, &setup, seed)?;
     let recorder = match opts.record_dir {
         Some(dir) => Some(Recorder::create(dir, &scene, cfg)?),
         None => None,
     };
-    let mut ep = Runner::new(cfg, scene, recorder);
+    let reward = Reward {
+        target: setup.context.target,
+        weights: cfg.reward,
+    };
+    io.begin(opts.index, &reward).map_err(SimError::Action)?;
+    let mut ep = Runner::new(cfg, &setup, scene, recorder);
     let result = ep.run(opts.index, io);
     if let Some(r) = ep.recorder.take() {
         r.finish()?;
     }
     let (states, actions, counts, raw, stop_reason) = result?;
     let x4 = &raw[NUM_STATES - 1];
-    let ret = reward_from_amounts(x4.poured, x4.spilled, cfg.target)?;
+    let ret = reward.of_amounts(x4.poured, x4.spilled)?;
     let total = ep.scene.particles.len();
     let conserved = counts
         .iter()
@@ -105,7 +107,9 @@ pub fn run_episode_io(
             ret,
             poured: x4.poured,
             spilled: x4.spilled,
-            target: cfg.target,
+            target: reward.target,
+            weights: reward.weights,
+            initial_state: states.first().cloned().unwrap_or_default(),
             duration: ep.scene.time,
             wall_time: wall.elapsed().as_secs_f64(),
             particles_conserved: conserved,
@@ -126,14 +130,6 @@ pub fn run_episode_io(
     Ok(summary)
 }
 
-fn sample(rng: &mut StdRng, r: [f64; 2]) -> f64 {
-    if r[1] > r[0] {
-        rng.random_range(r[0]..r[1])
-    } else {
-        r[0]
-    }
-}
-
 type RunOutput = (
     Vec<Vec<f64>>,
     Vec<Vec<f64>>,
@@ -152,6 +148,8 @@ pub const STAGE_LABELS: [&str; 6] = ["fill", "grasp", "move", "flow", "settle", 
 
 struct Runner<'c> {
     cfg: &'c SimConfig,
+    /// The target the flow controller stops at (the episode's context's).
+    target: f64,
     scene: Scene,
     recorder: Option<Recorder>,
     stage_label: u8,
@@ -180,10 +178,16 @@ struct Runner<'c> {
 }
 
 impl<'c> Runner<'c> {
-    fn new(cfg: &'c SimConfig, scene: Scene, recorder: Option<Recorder>) -> Self {
+    fn new(
+        cfg: &'c SimConfig,
+        setup: &EpisodeSetup,
+        scene: Scene,
+        recorder: Option<Recorder>,
+    ) -> Self {
         let n = scene.particles.len();
         Self {
             cfg,
+            target: setup.context.target,
             dt: cfg.dt,
             scene,
             recorder,
@@ -203,7 +207,10 @@ impl<'c> Runner<'c> {
             guard_stopped: false,
             src_start: Vec3::ZERO,
             rim_start: Vec3::ZERO,
-            obs: RawObservation::default(),
+            obs: RawObservation {
+                context: setup.context,
+                ..RawObservation::default()
+            },
         }
     }
 
@@ -365,7 +372,11 @@ impl<'c> Runner<'c> {
         self.stage_label = 2;
         let a1 = stage_actions(io, episode, &states[1], SubProcess::MoveToPour, bounds)?;
         let rim = self.scene.receiver_rim_center();
-        let mut lip_target = rim + Vec3::new(a1[0] as f32, 0.0, a1[1] as f32);
+        let mut lip_target = match cfg.pour_frame {
+            PourFrame::Receiver => rim + Vec3::new(a1[0] as f32, 0.0, a1[1] as f32),
+            // x from the source's start, z above the table (z = 0), y the receiver's.
+            PourFrame::Table => Vec3::new(self.src_start.x + a1[0] as f32, rim.y, a1[1] as f32),
+        };
         // A pouring point so low that the upright cup would reach into the table (the
         // source cup is taller than the receiver) is raised to the workspace limit.
         lip_target.z += self.scene.table_intrusion(lip_target, 0.0, TABLE_CLEARANCE);
@@ -545,7 +556,7 @@ impl<'c> Runner<'c> {
     /// Why flow control should stop now, if it should.
     fn stop_reason(&self, start: f64) -> Option<StopReason> {
         let cfg = self.cfg;
-        if self.flow.forecast_poured(&self.scene, cfg.stop_lead) >= cfg.target {
+        if self.flow.forecast_poured(&self.scene, cfg.stop_lead) >= self.target {
             Some(StopReason::Target)
         } else if self.flow.spilled_fraction(&self.scene) >= cfg.spill_limit {
             Some(StopReason::SpillLimit)
