@@ -15,6 +15,9 @@
 //!                        # R = -target_weight (target - poured)^2 - spill_weight (10 spilled)^2
 //! reward_changes = [{ from_episode = 60, spill_weight = 4.0 }]
 //!                        # new weights from given episodes on (default none; simulator only)
+//! evaluate = { every = 20, contexts = 20, seed = 1000000 }
+//!                        # after the run, plan with the models after every 20 episodes on
+//!                        # 20 held-out contexts (heldout.csv; default none)
 //! lock_step = true       # planner waits for models trained on every sample sent
 //! simulators = 1         # free-running simulators feeding the learner (default 1;
 //!                        # more than 1 needs lock_step = false)
@@ -110,6 +113,11 @@ pub struct RunSettings {
     pub reward: tasklevel_task::RewardWeights,
     /// The reward's weights from given episodes on (the models are not reset).
     pub reward_changes: Vec<tasklevel_task::WeightChange>,
+    /// After the run, the models after every `every` episodes plan on held-out contexts
+    /// (`launcher evaluate`): `heldout.csv` and `heldout-summary.csv` in the run
+    /// directory, the learner keeping the snapshots (default: none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub evaluate: Option<HeldOutSettings>,
     /// The planner answers only with models trained on every sample sent (default true:
     /// runs are reproducible).
     pub lock_step: bool,
@@ -140,12 +148,49 @@ impl Default for RunSettings {
             target_changes: Vec::new(),
             reward: tasklevel_task::RewardWeights::default(),
             reward_changes: Vec::new(),
+            evaluate: None,
             lock_step: true,
             bounds: tasklevel_task::ActionBounds::default(),
             simulators: 1,
             max_restarts: 3,
             processes: vec!["learner".into(), "planner".into(), "simulator".into()],
         }
+    }
+}
+
+/// `[run] evaluate`: the held-out evaluation of a run's learning curve.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HeldOutSettings {
+    /// Evaluate the models after every this many episodes, and the final ones (default:
+    /// 0 = the final ones only).
+    pub every: u64,
+    /// Held-out contexts per evaluation (default 20).
+    pub contexts: u64,
+    /// Seed of context 0 (default 1000000; context k is the one a standalone simulator
+    /// with seed + k draws for its episode 0).
+    pub seed: u64,
+}
+
+impl Default for HeldOutSettings {
+    fn default() -> Self {
+        Self {
+            every: 0,
+            contexts: 20,
+            seed: crate::evaluate::HELD_OUT_SEED,
+        }
+    }
+}
+
+impl HeldOutSettings {
+    /// The episode counts after which the models are evaluated for a run of `episodes`.
+    pub fn points(&self, episodes: u64) -> Vec<u64> {
+        let mut v: Vec<u64> = match self.every {
+            0 => Vec::new(),
+            k => (1..).map(|i| i * k).take_while(|&n| n < episodes).collect(),
+        };
+        v.push(episodes);
+        v
     }
 }
 
@@ -400,9 +445,11 @@ impl LaunchFile {
                 );
             }
         }
-        if !(run.target.is_finite() && (0.0..=1.0).contains(&run.target)) {
+        if !(run.target.is_finite()
+            && (tasklevel_task::reward::MIN_TARGET..=1.0).contains(&run.target))
+        {
             bail!(
-                "{origin}: [run] target {} is not a fraction in [0, 1]",
+                "{origin}: [run] target {} is not a fraction in [0.05, 1]",
                 run.target
             );
         }
@@ -416,6 +463,27 @@ impl LaunchFile {
         }
         tasklevel_task::validate_weight_changes(run.reward, &run.reward_changes)
             .map_err(|e| anyhow::anyhow!("{origin}: [run] {e}"))?;
+        if let Some(h) = &run.evaluate {
+            if h.contexts == 0 {
+                bail!("{origin}: [run] evaluate.contexts must be at least 1");
+            }
+            if !run.processes.iter().any(|p| p == "simulator") || !self.hosts.is_empty() {
+                bail!(
+                    "{origin}: [run] evaluate needs the simulator on this host (it simulates \
+                     the held-out contexts with the run's simulator.toml)"
+                );
+            }
+            if self
+                .raw
+                .get("learner")
+                .is_some_and(|t| t.contains_key("snapshot_every"))
+            {
+                bail!(
+                    "{origin}: [learner] snapshot_every is set by [run] evaluate.every; set \
+                     it there"
+                );
+            }
+        }
         if !run.reward_changes.is_empty() && run.processes.iter().any(|p| p == "bridge") {
             bail!("{origin}: [run] reward_changes works with the simulator only");
         }
@@ -514,6 +582,15 @@ impl LaunchFile {
                 };
                 if p == "learner" && k > 1 && !t.contains_key("train_every_sample") {
                     t.insert("train_every_sample".into(), toml::Value::Boolean(false));
+                }
+                if p == "learner"
+                    && let Some(h) = &run.evaluate
+                    && h.every > 0
+                {
+                    t.insert(
+                        "snapshot_every".into(),
+                        toml::Value::Integer(h.every as i64),
+                    );
                 }
                 for key in owned_keys(p) {
                     let v = match *key {

@@ -195,8 +195,7 @@ impl Evaluation {
                 .map(|v| v.to_string())
                 .collect();
             let first = r.decisions.first();
-            let _ =
-                writeln!(
+            let _ = writeln!(
                     out,
                     "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:?}",
                     r.context,

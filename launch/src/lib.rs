@@ -11,6 +11,7 @@ pub mod chaos;
 pub mod compare;
 pub mod config;
 pub mod evaluate;
+pub mod heldout;
 pub mod hosts;
 pub mod results;
 mod run;

@@ -72,6 +72,11 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
     drop(bus);
     finish(&prefix, &run_dir, &seen.rows)?;
     result?;
+    if let Some(h) = &run.evaluate
+        && !seen.interrupted
+    {
+        crate::heldout::evaluate_run(&run_dir, h, run.episodes, cli.quiet)?;
+    }
     Ok(RunOutcome {
         run_dir,
         rows: seen.rows,

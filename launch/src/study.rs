@@ -142,12 +142,15 @@ fn completed_runs(results: &[RunResult]) -> Result<Vec<CompletedRun>> {
         .filter(|r| r.status == RunStatus::Completed)
         .map(|r| {
             let episodes = CsvTable::read(&r.spec.run_dir.join("episodes.csv"))?;
-            let metrics = metrics::run_metrics_last(&episodes.outcomes()?, r.spec.last);
+            let mut metrics = metrics::run_metrics_last(&episodes.outcomes()?, r.spec.last);
+            let heldout = metrics::HeldOutMetrics::read_all(&r.spec.run_dir)?;
+            metrics.heldout = heldout.last().copied();
             Ok(CompletedRun {
                 config: r.spec.config.clone(),
                 seed: r.spec.seed,
                 episodes,
                 metrics,
+                heldout,
             })
         })
         .collect()
@@ -185,13 +188,15 @@ fn write_report(
         .collect();
     let episodes = study.episodes();
     report::write_summary_csv(&dir.join("summary.csv"), episodes, study.last(), &configs)?;
-    let text = report::summary_text(
+    let mut text = report::summary_text(
         &study.settings.name,
         &study.settings.seeds,
         episodes,
         study.last(),
         &configs,
     );
+    text.push_str(&report::heldout_text(completed, &configs));
+    report::write_heldout(&dir.join("heldout.csv"), completed)?;
     std::fs::write(dir.join("summary.txt"), &text)?;
     let curves: Vec<curves::ConfigCurves> = study
         .configs

@@ -64,6 +64,55 @@ pub struct RunMetrics {
     /// First episode from which the WINDOW-episode trailing moving average of
     /// |poured − target| stays ≤ SETTLED_ERROR to the end; None if it never does.
     pub settled_at: Option<usize>,
+    /// The held-out evaluation of the run's final models, when the run made one
+    /// (`[run] evaluate`).
+    pub heldout: Option<HeldOutMetrics>,
+}
+
+/// What the held-out evaluation of a run's final models measured (the last line of its
+/// `heldout-summary.csv`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeldOutMetrics {
+    /// Episodes the models had learned from.
+    pub after_episodes: u64,
+    /// Mean |poured − target| over the contexts.
+    pub error: f64,
+    /// Mean spilled fraction.
+    pub spill: f64,
+    /// Largest |poured − target|.
+    pub max_error: f64,
+    /// Contexts with |poured − target| above 0.15.
+    pub above_015: f64,
+}
+
+impl HeldOutMetrics {
+    /// Every line of `heldout-summary.csv` in `run_dir` (none when the run made no
+    /// held-out evaluation; a malformed file is an error naming it).
+    pub fn read_all(run_dir: &std::path::Path) -> anyhow::Result<Vec<Self>> {
+        let path = run_dir.join(crate::heldout::HELDOUT_SUMMARY_CSV);
+        if !path.is_file() {
+            return Ok(Vec::new());
+        }
+        let t = super::table::CsvTable::read(&path)?;
+        let [after, error, spill, max_error, above] = [
+            "after_episodes",
+            "mean_error",
+            "mean_spill",
+            "max_error",
+            "above_015",
+        ]
+        .map(|c| t.numbers(c));
+        let (after, error, spill, max_error, above) = (after?, error?, spill?, max_error?, above?);
+        Ok((0..t.rows.len())
+            .map(|i| Self {
+                after_episodes: after[i] as u64,
+                error: error[i],
+                spill: spill[i],
+                max_error: max_error[i],
+                above_015: above[i],
+            })
+            .collect())
+    }
 }
 
 fn mean(v: impl Iterator<Item = f64>) -> f64 {
@@ -96,6 +145,7 @@ pub fn run_metrics_last(episodes: &[Outcome], last: usize) -> RunMetrics {
         last_return: mean(last.iter().map(|o| o.episode_return)),
         mean_return: mean(episodes.iter().map(|o| o.episode_return)),
         settled_at: (settled_from < n).then_some(settled_from),
+        heldout: None,
     }
 }
 
@@ -118,7 +168,7 @@ impl Metric {
 
 /// Every metric, in report order. `settled` counts a run that never settles as its
 /// episode count.
-pub const METRICS: [Metric; 6] = [
+pub const METRICS: [Metric; 10] = [
     Metric::new("last_error", "last-N mean |poured − target|", |m| {
         m.last_error
     }),
@@ -132,6 +182,18 @@ pub const METRICS: [Metric; 6] = [
     Metric::new("mean_return", "all-episode mean return", |m| m.mean_return),
     Metric::new("settled", "settled from episode (5-ep MA ≤ 0.1)", |m| {
         m.settled_at.unwrap_or(m.episodes) as f64
+    }),
+    Metric::new("heldout_error", "held-out mean |poured − target|", |m| {
+        m.heldout.map_or(f64::NAN, |h| h.error)
+    }),
+    Metric::new("heldout_spill", "held-out mean spilled fraction", |m| {
+        m.heldout.map_or(f64::NAN, |h| h.spill)
+    }),
+    Metric::new("heldout_max", "held-out max |poured − target|", |m| {
+        m.heldout.map_or(f64::NAN, |h| h.max_error)
+    }),
+    Metric::new("heldout_above", "held-out contexts above 0.15", |m| {
+        m.heldout.map_or(f64::NAN, |h| h.above_015)
     }),
 ];
 

@@ -1,7 +1,7 @@
 //! The study's report files: all episodes, one row per run, and the per-config summary
 //! (CSV and the printed table).
 
-use super::metrics::{ConfigSummary, METRICS, RunMetrics, Spread};
+use super::metrics::{ConfigSummary, HeldOutMetrics, METRICS, RunMetrics, Spread};
 use super::runner::{RunResult, RunStatus};
 use super::table::CsvTable;
 use anyhow::{Context, Result};
@@ -19,6 +19,68 @@ pub struct CompletedRun {
     pub episodes: CsvTable,
     /// Its metrics (the "last" ones over the study's `last` episodes).
     pub metrics: RunMetrics,
+    /// Its held-out evaluations, one per `after_episodes` (empty without `[run]
+    /// evaluate`).
+    pub heldout: Vec<HeldOutMetrics>,
+}
+
+/// `heldout.csv`: every held-out evaluation of every completed run (none without
+/// `[run] evaluate`).
+pub fn write_heldout(path: &Path, runs: &[CompletedRun]) -> Result<()> {
+    let mut out =
+        String::from("config,seed,after_episodes,mean_error,mean_spill,max_error,above_015\n");
+    for r in runs {
+        for h in &r.heldout {
+            writeln!(
+                out,
+                "{},{},{},{},{},{},{}",
+                r.config, r.seed, h.after_episodes, h.error, h.spill, h.max_error, h.above_015
+            )?;
+        }
+    }
+    write(path, &out)
+}
+
+/// The held-out learning curves as text: per config and number of episodes learned
+/// from, the mean over seeds of the held-out mean |poured − target| (and its largest
+/// error, contexts above 0.15); empty without held-out evaluations.
+pub fn heldout_text(runs: &[CompletedRun], configs: &[ConfigReport]) -> String {
+    let mut out = String::new();
+    if runs.iter().all(|r| r.heldout.is_empty()) {
+        return out;
+    }
+    let _ = writeln!(
+        out,
+        "\nheld-out contexts, mean over seeds: after episodes  mean |poured − target|  \
+         mean spill  mean of max  contexts above 0.15 (sum)"
+    );
+    for c in configs {
+        let mine: Vec<&CompletedRun> = runs.iter().filter(|r| r.config == c.config).collect();
+        let mut points: Vec<u64> = mine
+            .iter()
+            .flat_map(|r| r.heldout.iter().map(|h| h.after_episodes))
+            .collect();
+        points.sort_unstable();
+        points.dedup();
+        for n in points {
+            let at: Vec<&HeldOutMetrics> = mine
+                .iter()
+                .filter_map(|r| r.heldout.iter().find(|h| h.after_episodes == n))
+                .collect();
+            let k = at.len().max(1) as f64;
+            let mean = |f: fn(&HeldOutMetrics) -> f64| at.iter().map(|h| f(h)).sum::<f64>() / k;
+            let _ = writeln!(
+                out,
+                "  {:<24} {n:>4} {:>10.4} {:>10.4} {:>10.4} {:>6}",
+                c.config,
+                mean(|h| h.error),
+                mean(|h| h.spill),
+                mean(|h| h.max_error),
+                at.iter().map(|h| h.above_015).sum::<f64>()
+            );
+        }
+    }
+    out
 }
 
 /// A config's summary with the runs behind it.
@@ -240,6 +302,10 @@ pub fn summary_text(
         for (m, s) in METRICS.iter().zip(&c.summary.spreads) {
             let label = m.label.replace("last-N", &format!("last-{n}"));
             let Spread { mean, sd, min, max } = *s;
+            if m.key.starts_with("heldout") && mean.is_nan() {
+                // The runs made no held-out evaluation.
+                continue;
+            }
             let (lo, hi) = if m.key == "settled" {
                 let never = |v: f64| c.summary.never_settled > 0 && v >= episodes as f64;
                 (

@@ -59,8 +59,10 @@ impl ProcessConfig for BridgeConfig {
 
     /// Checks every value.
     fn validate(&self) -> Result<()> {
-        if !(self.target.is_finite() && (0.0..=1.0).contains(&self.target)) {
-            bail!("target {} is not a fraction in [0, 1]", self.target);
+        if !(self.target.is_finite()
+            && (tasklevel_task::reward::MIN_TARGET..=1.0).contains(&self.target))
+        {
+            bail!("target {} is not a fraction in [0.05, 1]", self.target);
         }
         self.reward.validate().map_err(anyhow::Error::msg)?;
         self.bounds.validate()?;

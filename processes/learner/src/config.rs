@@ -31,6 +31,9 @@ Config keys (TOML, all optional):
                            \"expected\" (its mean over the input distribution)
   hidden = [32, 32]        override the preset's hidden layer sizes (default: the preset's)
   max_updates = 600        override the preset's mini-batch updates per retrain (default: the preset's)
+  weight_decay = 0.001     NN only: L2 penalty on the nets' weights (standardised units; default 0,
+                           the paper): with few samples, inputs the outcome hardly depends on
+                           keep small weights instead of explaining the samples
   error_neg_weight = 0.1   weight of over-predicted errors in the error net's loss, where an
                            under-predicted error costs 1 (the paper's 0.1; 1 is a symmetric loss)
   linear_ridge = 1.0       NN only: a linear part under the mean net, refit by ridge regression
@@ -144,6 +147,9 @@ pub struct LearnerConfig {
     /// preset's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_updates: Option<usize>,
+    /// L2 penalty on the NN's weights (not biases), standardised units (default 0: none,
+    /// the paper).
+    pub weight_decay: f64,
     /// Weight β of over-predicted errors in the error net's asymmetric loss, relative
     /// to 1 for under-predicted ones (default: the preset's, 0.1 as in the paper; 1 is
     /// a symmetric loss).
@@ -219,6 +225,7 @@ impl Default for LearnerConfig {
             error_term: ErrorTerm::AtMean,
             hidden: None,
             max_updates: None,
+            weight_decay: 0.0,
             error_neg_weight: None,
             linear_ridge: None,
             disagreement: 0.0,
@@ -247,6 +254,12 @@ impl ProcessConfig for LearnerConfig {
         {
             return bad(format!(
                 "hidden must list at least one layer size > 0, got {h:?}"
+            ));
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad(format!(
+                "weight_decay = {} (finite, >= 0)",
+                self.weight_decay
             ));
         }
         if self.max_updates == Some(0) {
@@ -310,6 +323,8 @@ impl LearnerConfig {
             c.train_mean.max_updates = m;
             c.train_err.max_updates = m;
         }
+        c.train_mean.weight_decay = self.weight_decay;
+        c.train_err.weight_decay = self.weight_decay;
         if let Some(w) = self.error_neg_weight {
             c.error_neg_weight = w;
         }

@@ -86,6 +86,10 @@ pub struct Cli {
     /// them when it planned episode N.
     #[arg(long, value_name = "N", requires = "replay")]
     pub episodes: Option<u64>,
+    /// With --replay: score the prequential predictions (error, calibration) from each
+    /// stage's K-th sample on, counted from 1 (default 4, the first a model predicts).
+    #[arg(long, value_name = "K", default_value_t = replay::PREQUENTIAL_FROM + 1, requires = "replay")]
+    pub score_from: usize,
     /// Print the configuration (defaults, file and flags applied) as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
@@ -187,8 +191,11 @@ pub fn main(cli: Cli) -> Result<()> {
             run_dir,
             cli.out.as_deref(),
             &config,
-            cli.episodes,
-            !cli.common.quiet,
+            replay::ReplayOptions {
+                episodes: cli.episodes,
+                score_from: cli.score_from,
+                progress: !cli.common.quiet,
+            },
         )
         .with_context(|| format!("replaying {}", run_dir.display()))?;
         let table = report.table();

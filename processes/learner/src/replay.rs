@@ -22,6 +22,28 @@ use tasklevel_task::{ActionBounds, chain_spec};
 /// Prequential errors are counted from this many samples before the predicted one on.
 pub const PREQUENTIAL_FROM: usize = 3;
 
+/// What a replay does beyond the log and the config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReplayOptions {
+    /// Replay only the transitions of the first N episodes.
+    pub episodes: Option<u64>,
+    /// Score the prequential predictions from each stage's K-th sample on (counted from
+    /// 1; at least [`PREQUENTIAL_FROM`] + 1, the first a model can predict).
+    pub score_from: usize,
+    /// A progress bar on a terminal.
+    pub progress: bool,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        Self {
+            episodes: None,
+            score_from: PREQUENTIAL_FROM + 1,
+            progress: false,
+        }
+    }
+}
+
 /// Errors of a replay.
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -120,6 +142,8 @@ pub struct ReplayReport {
     pub models_dir: PathBuf,
     /// A torn tail that was ignored (the file is not changed by a replay).
     pub ignored_tail: Option<transitions_log::Tail>,
+    /// The prequential predictions were scored from each stage's sample this on.
+    pub score_from: usize,
 }
 
 fn rmse(sum_sq: f64, n: usize) -> f64 {
@@ -160,8 +184,8 @@ impl ReplayReport {
         let _ = writeln!(
             s,
             "prequential error: each sample predicted by the model trained on the samples \
-             before it (from sample {} on)",
-            PREQUENTIAL_FROM + 1
+             before it (from sample {} of each stage on)",
+            self.score_from
         );
         let _ = writeln!(s);
         let _ = writeln!(
@@ -302,9 +326,12 @@ pub fn replay(
     run_dir: &Path,
     out: Option<&Path>,
     config: &LearnerConfig,
-    episodes: Option<u64>,
-    progress: bool,
+    opts: ReplayOptions,
 ) -> Result<ReplayReport, ReplayError> {
+    let ReplayOptions {
+        episodes, progress, ..
+    } = opts;
+    let score_from = opts.score_from.max(PREQUENTIAL_FROM + 1);
     config.validate()?;
     let spec = chain_spec(config.feature_set, &ActionBounds::default());
     let log_path = run_dir.join(LOG_FILE);
@@ -383,7 +410,7 @@ pub fn replay(
         let (model, rep) = (&mut models[n], &mut reports[n]);
         let x = r.input();
         let y = r.target(&spec.stages[n]);
-        if model.num_samples() >= PREQUENTIAL_FROM && model.as_model().is_predictable() {
+        if model.num_samples() + 1 >= score_from && model.as_model().is_predictable() {
             match model.as_model().predict_one(&x, None) {
                 Ok((mean, cov)) => {
                     rep.preq_coverage
@@ -483,6 +510,7 @@ pub fn replay(
         stages: reports,
         models_dir,
         ignored_tail: parsed.tail,
+        score_from,
     })
 }
 
@@ -512,7 +540,7 @@ mod tests {
         }
         drop(l);
         let out = s.0.join("out");
-        let rep = replay(&s.0, Some(&out), &cfg, None, false).expect("replay");
+        let rep = replay(&s.0, Some(&out), &cfg, ReplayOptions::default()).expect("replay");
         assert_eq!(rep.records, 24);
         assert_eq!(rep.episodes, 6);
         for r in &rep.stages {
@@ -534,7 +562,16 @@ mod tests {
         );
         // the models as they were after the first 4 episodes: 4 samples per stage, and
         // no longer the final checkpoints
-        let early = replay(&s.0, Some(&s.0.join("early")), &cfg, Some(4), false).expect("replay 4");
+        let early = replay(
+            &s.0,
+            Some(&s.0.join("early")),
+            &cfg,
+            ReplayOptions {
+                episodes: Some(4),
+                ..ReplayOptions::default()
+            },
+        )
+        .expect("replay 4");
         for r in &early.stages {
             assert_eq!(r.samples, 4, "stage {}", r.stage);
             assert_eq!(r.same_as_checkpoint, Some(false), "stage {}", r.stage);
@@ -544,7 +581,7 @@ mod tests {
             model: crate::config::ModelChoice::Lwr,
             ..cfg
         };
-        let rep = replay(&s.0, None, &lwr, None, false).expect("replay lwr");
+        let rep = replay(&s.0, None, &lwr, ReplayOptions::default()).expect("replay lwr");
         assert!(
             rep.stages
                 .iter()
@@ -568,8 +605,13 @@ mod tests {
                 feature_set: FeatureSet::CompactCollision,
                 ..LearnerConfig::default()
             };
-            let rep =
-                replay(&run, Some(&s.0.join(mode.name())), &cfg, None, false).expect("replay");
+            let rep = replay(
+                &run,
+                Some(&s.0.join(mode.name())),
+                &cfg,
+                ReplayOptions::default(),
+            )
+            .expect("replay");
             assert_eq!((rep.records, rep.episodes), (120, 30));
             let table = rep.table();
             println!("error targets {mode}:");

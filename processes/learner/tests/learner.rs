@@ -207,7 +207,7 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
             && h.version == 3
         {
             assert_eq!((h.header.stage, h.kind), (0, MODEL_KIND_NN));
-            assert_eq!((h.input_dim, h.output_dim), (3, 3));
+            assert_eq!((h.input_dim, h.output_dim), (11, 1));
             break AnyModel::from_bytes(&bytes).unwrap();
         }
         assert!(Instant::now() < until, "no version-3 model of stage 0");

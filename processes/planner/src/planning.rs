@@ -76,15 +76,11 @@ impl Past {
     }
 }
 
-/// The pouring task's end reward as the planner's quadratic:
-/// `R(x4) = −w_t (target − x4[0])² − w_s x4[1]²` (`x4[1]` is the scaled spill).
+/// The pouring task's end reward as the planner's quadratic in `x4 = (poured / target,
+/// spill)`: `R = −w_t target² (1 − x4[0])² − w_s x4[1]²`.
 pub fn end_reward(reward: &Reward) -> Result<QuadraticReward> {
-    let w = &reward.weights;
-    QuadraticReward::target(
-        vec![reward.target, 0.0],
-        vec![w.target_weight, w.spill_weight],
-    )
-    .map_err(|e| anyhow::anyhow!("end reward: {e}"))
+    QuadraticReward::target(vec![1.0, 0.0], reward.x4_weights().to_vec())
+        .map_err(|e| anyhow::anyhow!("end reward: {e}"))
 }
 
 /// Per component of x0, the spread (max − min) over `states`; what context distances

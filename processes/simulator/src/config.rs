@@ -305,8 +305,9 @@ impl ProcessConfig for SimConfig {
         if self.solver_iterations == 0 {
             return bad("solver_iterations = 0".into());
         }
-        if !(0.0..=1.0).contains(&self.target) {
-            return bad(format!("target = {} (0..=1)", self.target));
+        let min = tasklevel_task::reward::MIN_TARGET;
+        if !(min..=1.0).contains(&self.target) {
+            return bad(format!("target = {} ({min}..=1)", self.target));
         }
         tasklevel_task::validate_target_changes(&self.target_changes).or_else(bad)?;
         tasklevel_task::validate_weight_changes(self.reward, &self.reward_changes).or_else(bad)?;

@@ -282,7 +282,13 @@ impl Variation {
             Some(v) => v.check(key, lo, hi, unit),
             None => Ok(()),
         };
-        opt(&self.target, "target", 0.0, 1.0, "")?;
+        opt(
+            &self.target,
+            "target",
+            tasklevel_task::reward::MIN_TARGET,
+            1.0,
+            "",
+        )?;
         opt(&self.grain_radius, "grain_radius", 0.0015, 0.008, " m")?;
         opt(&self.grain_friction, "grain_friction", 0.0, 2.0, "")?;
         opt(&self.grain_restitution, "grain_restitution", 0.0, 0.95, "")?;

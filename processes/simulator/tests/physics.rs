@@ -111,7 +111,7 @@ fn deterministic_bit_for_bit() {
 fn pour_over_centre_fills_and_beside_spills() {
     let cfg = cfg100();
     let (good, _) = episode(&cfg, 7, 0.5, 0.0, 0.11);
-    let left = good.states[3][0];
+    let left = good.raw[3].flow.left_source;
     assert!(left > 0.3, "little material left the source: {good:?}");
     assert!(
         good.record.poured > 0.8 * left,
@@ -121,7 +121,7 @@ fn pour_over_centre_fills_and_beside_spills() {
     );
     // 15 cm beside: the spill limit stops the pour early; what left is spilled.
     let (bad, _) = episode(&cfg, 7, 0.5, 0.15, 0.11);
-    let left = bad.states[3][0];
+    let left = bad.raw[3].flow.left_source;
     assert!(left > 0.0);
     assert!(
         bad.record.spilled > 0.8 * left && bad.record.poured < 0.02,
@@ -155,7 +155,9 @@ fn grasp_height_changes_the_outcome() {
     let (high, _) = episode(&cfg, 9, 1.0, 0.0, 0.11);
     // Same receiver (same seed), so x0 agrees and x1's grasp component differs.
     assert_eq!(low.states[0], high.states[0]);
-    assert!(high.states[1][2] - low.states[1][2] > 0.5);
+    let names = cfg.feature_set.feature_names(1).unwrap();
+    let g = names.iter().position(|n| n == "grasp_h").unwrap();
+    assert!(high.states[1][g] - low.states[1][g] > 0.5);
     // The flow centre (x3[1]) moves: the front finger of a high grasp stands above the
     // rim, in the stream, and pushes it outward.
     let dx = (low.states[3][1] - high.states[3][1]).abs();

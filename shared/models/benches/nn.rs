@@ -143,6 +143,7 @@ fn cases() -> Vec<Case> {
                     t: &t,
                     loss: Loss::Squared,
                     dropout,
+                    weight_decay: 0.0,
                 };
                 black_box(m.train_step(batch, &mut o, &mut s, &mut rng));
             }),
@@ -550,6 +551,7 @@ fn peers(reps: usize) {
                     t: &t,
                     loss: Loss::Squared,
                     dropout: 0.0,
+                    weight_decay: 0.0,
                 };
                 black_box(m.train_step(batch, &mut o, &mut s, &mut rng));
             }),

@@ -40,6 +40,9 @@ pub struct LossBatch<'a> {
     pub loss: Loss,
     /// Probability of dropping a hidden unit in this pass, in [0, 1).
     pub dropout: f64,
+    /// L2 penalty `λ/2 ‖W‖²` on every weight matrix (not the biases) added to the loss's
+    /// gradient of the update (0: none). Not part of the returned loss.
+    pub weight_decay: f64,
 }
 
 /// Weights and biases of an MLP. `w[l]` is `sizes[l+1] × sizes[l]`.
@@ -341,6 +344,7 @@ impl Mlp {
         s: &mut TrainScratch,
         rng: &mut StdRng,
     ) -> f64 {
+        let decay = batch.weight_decay;
         let l = self.forward_loss(batch, s, rng);
         // Layer by layer from the top: gradient, the input gradient with the old weights,
         // then the update (while this layer's data are still in cache).
@@ -348,10 +352,15 @@ impl Mlp {
         let fused = crate::simd::level() != crate::simd::Level::Base;
         for layer in (0..self.w.len()).rev() {
             if fused {
-                self.backward_update_layer(layer, s, opt);
+                self.backward_update_layer(layer, s, opt, decay);
                 continue;
             }
             self.backward_layer(layer, s);
+            if decay > 0.0 {
+                for (g, w) in s.gw[layer].iter_mut().zip(self.w[layer].iter()) {
+                    *g += decay * w;
+                }
+            }
             opt.update(
                 2 * layer,
                 self.w[layer].as_mut_slice(),
@@ -368,7 +377,13 @@ impl Mlp {
     /// are in L1. The whole ∂W is never written (for [8,200,200,200,5] it is 660 kB of
     /// stores and loads per step on top of W and two states that already exceed L2).
     /// Same arithmetic per element as the unfused path, so bit-identical results.
-    fn backward_update_layer(&mut self, l: usize, s: &mut TrainScratch, opt: &mut OptimizerState) {
+    fn backward_update_layer(
+        &mut self,
+        l: usize,
+        s: &mut TrainScratch,
+        opt: &mut OptimizerState,
+        decay: f64,
+    ) {
         let n = s.h[0].ncols();
         let (wr, wc) = self.w[l].shape();
         self.bias_and_input_grad(l, s);
@@ -386,6 +401,11 @@ impl Mlp {
             // ∂W[:, c0..c0+cols] = D·H[c0..c0+cols, :]ᵀ: B(p, q) = H[c0 + q, p].
             let done = crate::gemm::axpy_slices(wr, n, cols, d, &h[c0..], wc, 1, blk);
             debug_assert!(done, "fused path needs a SIMD level");
+            if decay > 0.0 {
+                for (g, w) in blk.iter_mut().zip(&w[c0 * wr..(c0 + cols) * wr]) {
+                    *g += decay * w;
+                }
+            }
             opt.update_part(2 * l, c0 * wr, &mut w[c0 * wr..(c0 + cols) * wr], blk);
             c0 += cols;
         }
@@ -413,6 +433,7 @@ impl Mlp {
             t,
             loss,
             dropout,
+            ..
         } = batch;
         let nl = self.w.len();
         let n = x.ncols();
@@ -561,6 +582,7 @@ impl Mlp {
                     t: &tb,
                     loss,
                     dropout: cfg.dropout,
+                    weight_decay: cfg.weight_decay,
                 };
                 let l = self.train_step(batch, opt, &mut scratch, rng);
                 scratch.xb = xb;

@@ -371,6 +371,7 @@ fn training_gradient_matches_finite_differences() {
             t: &t,
             loss,
             dropout: 0.0,
+            weight_decay: 0.0,
         };
         net.loss_grad(batch, &mut s, &mut rng);
         for l in 0..3 {
@@ -1041,13 +1042,18 @@ fn fused_train_step_is_bit_identical_to_gradient_then_update() {
                     t: &t,
                     loss: Loss::Squared,
                     dropout,
+                    weight_decay: if step % 2 == 0 { 0.0 } else { 0.01 },
                 };
                 let lf = fused.train_step(batch, &mut of, &mut sf, &mut rf);
                 let lr = reference.loss_grad(batch, &mut sr, &mut rr);
                 or.begin_step();
                 for l in 0..reference.num_layers() {
                     let (gw, gb) = reference.scratch_grad(&sr, l);
-                    let (gw, gb) = (gw.clone(), gb.to_vec());
+                    let (mut gw, gb) = (gw.clone(), gb.to_vec());
+                    // The weight decay joins the weights' gradient (not the biases').
+                    for (g, w) in gw.iter_mut().zip(reference.weight(l).iter()) {
+                        *g += batch.weight_decay * w;
+                    }
                     let (w, b) = reference.layer_mut(l);
                     or.update(2 * l, w.as_mut_slice(), gw.as_slice());
                     or.update(2 * l + 1, b, &gb);
@@ -1322,44 +1328,21 @@ fn the_fold_nets_disagreement_grows_away_from_the_samples() {
 }
 
 #[test]
-fn a_format_5_file_loads_with_the_disagreement_off() {
+fn a_format_5_file_of_an_earlier_build_is_refused_by_its_version() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/data/format-5/baseline-nn-seed1-stage-1.model");
     let bytes = std::fs::read(&path).unwrap();
-    assert_eq!(crate::io::read_header(&bytes).unwrap().version, 5);
-    let nn = StochasticNn::from_bytes(&bytes).unwrap();
-    let c = nn.config();
-    assert_eq!(c.linear_ridge, Some(1.0));
-    assert_eq!(c.error_targets, crate::ErrorTargets::CrossValidated);
-    assert_eq!(c.disagreement, 0.0);
-    // Decoded right: the model fits its own 60 samples to a small part of their spread.
-    let (x, y) = nn.samples();
-    assert_eq!(x.ncols(), 60);
-    let fit = nn.predict_mean_deterministic(&x).unwrap();
-    for j in 0..y.nrows() {
-        let row = y.row(j);
-        let m = row.mean();
-        let spread = (row.iter().map(|v| (v - m).powi(2)).sum::<f64>() / 60.0).sqrt();
-        let rmse = ((fit.row(j) - row).norm_squared() / 60.0).sqrt();
-        assert!(
-            rmse <= 0.25 * spread + 1e-6,
-            "output {j}: rmse {rmse}, spread {spread}"
-        );
-    }
-    // Written again it is format 6 and predicts the same.
-    let back = StochasticNn::from_bytes(&nn.to_bytes().unwrap()).unwrap();
     assert_eq!(
-        back.predict_mean_deterministic(&x).unwrap(),
-        fit,
-        "round trip through format 6"
+        u16::from_le_bytes([bytes[8], bytes[9]]),
+        5,
+        "the header's version"
     );
-    // Its next retrain fits the fold nets' linear parts; a file of format 6 keeps them.
-    let mut next = back;
-    next.update(x.column(0).as_slice(), y.column(0).as_slice())
-        .unwrap();
-    assert!(next.fold_fits.iter().all(Option::is_some));
-    let again = StochasticNn::from_bytes(&next.to_bytes().unwrap()).unwrap();
-    assert_eq!(again.fold_fits, next.fold_fits);
+    let m = corrupt_msg(StochasticNn::from_bytes(&bytes));
+    assert!(
+        m.contains("format version 5 is not supported") && m.contains("older build"),
+        "{m}"
+    );
+    assert!(AnyModel::from_bytes(&bytes).is_err());
 }
 
 /// f32 prediction products against the Monte Carlo reference of the f64 ones: the f32
@@ -1424,4 +1407,96 @@ fn f32_predictions_keep_the_monte_carlo_accuracy_and_the_gradient() {
         "f32 prediction relative error {pred_err:e}"
     );
     assert!(grad_err < 1e-6, "f32 VJP relative error {grad_err:e}");
+}
+
+/// 30 samples of y = sin(3 x₀) + x₁ with a third input that never varies (at 0.5).
+fn with_a_constant_input(config: NnConfig) -> StochasticNn {
+    let mut nn = StochasticNn::new(3, 1, config).unwrap();
+    let mut rng = StdRng::seed_from_u64(31);
+    for _ in 0..30 {
+        let x = [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            0.5,
+        ];
+        nn.add_sample(&x, &[(3.0 * x[0]).sin() + x[1]]).unwrap();
+    }
+    nn.retrain().unwrap();
+    nn
+}
+
+#[test]
+fn an_input_that_never_varied_is_ignored_until_it_varies() {
+    let mut nn = with_a_constant_input(NnConfig::fast(4));
+    // Another value of the constant input changes nothing: the data say nothing of it.
+    let at = |nn: &StochasticNn, c: f64| nn.predict_one(&[0.3, -0.2, c], None).unwrap();
+    let base = at(&nn, 0.5);
+    for c in [0.3, 0.0, 40.0] {
+        assert_eq!(at(&nn, c), base, "input at {c}");
+    }
+    // Its gradient is zero, the others' not.
+    let x = GaussianBatch::deterministic(DMatrix::from_column_slice(3, 1, &[0.3, -0.2, 0.5]));
+    let (_, tape) = nn.predict_with_tape(&x).unwrap();
+    let g = nn
+        .vjp_mean(&tape, &DMatrix::from_element(1, 1, 1.0))
+        .unwrap();
+    assert_eq!(g[(2, 0)], 0.0);
+    assert!(g[(1, 0)].abs() > 0.1, "{g}");
+    // Once it varies, it is learned: y now also depends on it.
+    let mut rng = StdRng::seed_from_u64(32);
+    for _ in 0..30 {
+        let x = [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(0.0..1.0),
+        ];
+        nn.add_sample(&x, &[(3.0 * x[0]).sin() + x[1] + 2.0 * (x[2] - 0.5)])
+            .unwrap();
+        nn.retrain().unwrap();
+    }
+    let (lo, hi) = (at(&nn, 0.1).0[0], at(&nn, 0.9).0[0]);
+    assert!(hi - lo > 0.8, "learned slope {}", (hi - lo) / 0.8);
+    // A file keeps the infinite scale of an input that never varied.
+    let fresh = with_a_constant_input(NnConfig::fast(4));
+    let back = StochasticNn::from_bytes(&fresh.to_bytes().unwrap()).unwrap();
+    assert_eq!(at(&back, 7.0), at(&fresh, 0.5));
+}
+
+#[test]
+fn weight_decay_keeps_the_weights_smaller() {
+    let norm = |nn: &StochasticNn| -> f64 {
+        (0..nn.mean_net().num_layers())
+            .map(|l| nn.mean_net().weight(l).norm_squared())
+            .sum::<f64>()
+    };
+    let plain = with_a_constant_input(NnConfig::fast(5));
+    let mut c = NnConfig::fast(5);
+    c.train_mean.weight_decay = 0.05;
+    let decayed = with_a_constant_input(c);
+    assert!(
+        norm(&decayed) < 0.8 * norm(&plain),
+        "{} vs {}",
+        norm(&decayed),
+        norm(&plain)
+    );
+}
+
+#[test]
+fn the_gaussian_error_calibration_scales_the_error_term_as_derived() {
+    let mut c = NnConfig::fast(6);
+    c.error_neg_weight = 1.0;
+    let plain = with_a_constant_input(c.clone());
+    c.error_calibration = crate::ErrorCalibration::Gaussian;
+    let calibrated = with_a_constant_input(c);
+    for x in [[0.3, -0.2, 0.5], [-0.8, 0.6, 0.5]] {
+        let (m0, c0) = plain.predict_one(&x, None).unwrap();
+        let (m1, c1) = calibrated.predict_one(&x, None).unwrap();
+        assert_eq!(m0, m1);
+        // Under the symmetric loss the error net learns the mean |e| = σ √(2/π).
+        let ratio = c1[(0, 0)] / c0[(0, 0)];
+        assert!(
+            (ratio - std::f64::consts::FRAC_PI_2).abs() < 1e-9,
+            "{ratio}"
+        );
+    }
 }

@@ -201,6 +201,10 @@ pub struct TrainConfig {
     pub stop_stddev_init: f64,
     /// Dropout ratio on hidden layers while training (0 disables).
     pub dropout: f64,
+    /// L2 penalty λ on the weights (not the biases), in the units of the standardised
+    /// loss: each update adds λ·W to the weights' gradient (0: none, the paper).
+    #[serde(default)]
+    pub weight_decay: f64,
 }
 
 impl TrainConfig {
@@ -216,6 +220,7 @@ impl TrainConfig {
             stop_stddev: 1e-3,
             stop_stddev_init: 2.0,
             dropout: 0.01,
+            weight_decay: 0.0,
         }
     }
 
@@ -239,6 +244,7 @@ impl TrainConfig {
             stop_stddev: 1e-4,
             stop_stddev_init: 2.0,
             dropout: 0.0,
+            weight_decay: 0.0,
         }
     }
 

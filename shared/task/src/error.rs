@@ -11,6 +11,9 @@ pub enum TaskError {
     /// A raw observation or computed feature is NaN or infinite.
     #[error("non-finite value in {0}")]
     NonFinite(&'static str),
+    /// A target outside [`crate::reward::MIN_TARGET`, 1].
+    #[error("target {0} is not a fraction in [0.05, 1] (the amounts are states per target)")]
+    BadTarget(f64),
     /// A vector has the wrong length.
     #[error("{what}: expected length {expected}, got {got}")]
     Dim {

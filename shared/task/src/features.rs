@@ -16,9 +16,11 @@ use std::str::FromStr;
 pub enum FeatureSet {
     /// The paper's states with the episode's context: x0 receiver position + context
     /// (10), x1 + grasp height (11), x2 receiver displacement, lip (x, z), grasp height
-    /// + context (13), x3 flow + the receiver's mouth and height and the grains'
-    /// restitution (7), x4 amounts (2). x2 has the grasp height where the paper had a
-    /// collision magnitude (see the crate docs).
+    /// + context (13), x3 where the flow crossed the rim plane (centre x, y and spread)
+    /// + the target, the receiver's mouth and height and the grains' restitution (7),
+    /// x4 amounts (2; see the crate docs for their scale). x2 has the grasp height where
+    /// the paper had a collision magnitude, x3 no amount that left the source (see the
+    /// crate docs).
     #[default]
     Compact,
     /// The compact states with the collision magnitude in x2, as the paper has it:
@@ -64,8 +66,10 @@ impl FeatureSet {
     pub fn raw_fields(self, stage: usize) -> Result<Vec<&'static str>, TaskError> {
         let mut v: Vec<&'static str> = Vec::new();
         for f in self.layout(stage)? {
-            if !v.contains(&f.raw_field()) {
-                v.push(f.raw_field());
+            for r in f.raw_fields() {
+                if !v.contains(r) {
+                    v.push(r);
+                }
             }
         }
         Ok(v)
@@ -107,8 +111,10 @@ impl FeatureSet {
         use Feature::*;
         let corners = (0..4).flat_map(|i| (0..3).map(move |c| Corner(i, c)));
         let context = ContextField::ALL.map(Context);
-        // What decides where the stream lands in the receiver and what stays there.
+        // What decides what of a stream landing there stays in the receiver, and the
+        // target the amounts are fractions of.
         let receiving = [
+            Context(ContextField::Target),
             Context(ContextField::ReceiverMouth),
             Context(ContextField::ReceiverHeight),
             Context(ContextField::GrainRestitution),
@@ -144,7 +150,7 @@ impl FeatureSet {
             1 => [receiver, context.to_vec(), vec![GraspHeight]].concat(),
             2 => [at_pour, context.to_vec()].concat(),
             3 => [
-                vec![LeftSource, FlowCenter(0), FlowCenter(1), FlowSpread],
+                vec![FlowCenter(0), FlowCenter(1), FlowSpread],
                 receiving.to_vec(),
             ]
             .concat(),
@@ -167,10 +173,10 @@ enum Feature {
     Collision,
     /// Lip coordinate (x, y, z).
     Lip(usize),
-    LeftSource,
     /// Flow centre, x (0) or y (1).
     FlowCenter(usize),
     FlowSpread,
+    /// What is in the receiver as a fraction of the target.
     Poured,
     /// The spilled fraction times [`SPILL_SCALE`].
     Spill,
@@ -189,27 +195,26 @@ impl Feature {
             Feature::Displacement(c) => format!("rcv_d{}", Self::AXES[c]),
             Feature::Collision => "collision".into(),
             Feature::Lip(c) => format!("lip_{}", Self::AXES[c]),
-            Feature::LeftSource => "left_source".into(),
             Feature::FlowCenter(c) => format!("flow_c{}", Self::AXES[c]),
             Feature::FlowSpread => "flow_spread".into(),
-            Feature::Poured => "poured".into(),
+            Feature::Poured => "poured_per_target".into(),
             Feature::Spill => "spill".into(),
             Feature::Context(f) => f.name().into(),
         }
     }
 
-    fn raw_field(self) -> &'static str {
+    fn raw_fields(self) -> &'static [&'static str] {
         match self {
-            Feature::ReceiverCenter(_) => "receiver_center",
-            Feature::Corner(..) => "receiver_corners",
-            Feature::GraspHeight => "grasp_height",
-            Feature::Displacement(_) => "receiver_displacement",
-            Feature::Collision => "collision",
-            Feature::Lip(_) => "lip",
-            Feature::LeftSource | Feature::FlowCenter(_) | Feature::FlowSpread => "flow",
-            Feature::Poured => "poured",
-            Feature::Spill => "spilled",
-            Feature::Context(_) => "context",
+            Feature::ReceiverCenter(_) => &["receiver_center"],
+            Feature::Corner(..) => &["receiver_corners"],
+            Feature::GraspHeight => &["grasp_height"],
+            Feature::Displacement(_) => &["receiver_displacement"],
+            Feature::Collision => &["collision"],
+            Feature::Lip(_) => &["lip"],
+            Feature::FlowCenter(_) | Feature::FlowSpread => &["flow"],
+            Feature::Poured => &["poured", "context"],
+            Feature::Spill => &["spilled"],
+            Feature::Context(_) => &["context"],
         }
     }
 
@@ -221,10 +226,9 @@ impl Feature {
             Feature::Displacement(c) => o.receiver_displacement[c],
             Feature::Collision => o.collision,
             Feature::Lip(c) => o.lip[c],
-            Feature::LeftSource => o.flow.left_source,
             Feature::FlowCenter(c) => o.flow.center[c],
             Feature::FlowSpread => o.flow.spread,
-            Feature::Poured => o.poured,
+            Feature::Poured => o.poured / o.context.target,
             Feature::Spill => SPILL_SCALE * o.spilled,
             Feature::Context(f) => f.value(&o.context),
         }
@@ -357,6 +361,9 @@ pub fn features(set: FeatureSet, stage: usize, o: &RawObservation) -> Result<Vec
         return Err(TaskError::StageOutOfRange(stage));
     }
     o.check_finite()?;
+    if !(o.context.target > 0.0) {
+        return Err(TaskError::NonFinite("amounts per target (the target is 0)"));
+    }
     Ok(set.layout(stage)?.into_iter().map(|f| f.value(o)).collect())
 }
 
@@ -390,7 +397,7 @@ mod tests {
                     );
                 }
                 // The features change with a raw field exactly when it is named.
-                let base = RawObservation::default();
+                let base = sample_obs();
                 let x = features(set, stage, &base).unwrap();
                 for k in &keys {
                     let mut v = serde_json::to_value(base).unwrap();
@@ -493,11 +500,8 @@ mod tests {
         };
         assert_eq!(names(0), ["grasp_h"]);
         assert_eq!(names(1), ["rcv_dx", "rcv_dy", "lip_x", "lip_z"]);
-        assert_eq!(
-            names(2),
-            ["left_source", "flow_cx", "flow_cy", "flow_spread"]
-        );
-        assert_eq!(names(3), ["poured", "spill"]);
+        assert_eq!(names(2), ["flow_cx", "flow_cy", "flow_spread"]);
+        assert_eq!(names(3), ["poured_per_target", "spill"]);
         // The redundant set moves the corners through the grasp only.
         assert_eq!(FeatureSet::Redundant.learned(0).unwrap(), vec![20]);
         assert_eq!(FeatureSet::Redundant.learned(1).unwrap().len(), 15);

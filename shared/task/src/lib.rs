@@ -26,7 +26,8 @@
 //! and restitution, the fill — is in `x0` and carried to every state whose sub-process
 //! depends on it: the flow controller stops at the target and the flow depends on cups
 //! and material, so `x2` carries all of it; what lands in the receiver and stays there
-//! depends on its mouth and height and on how the grains bounce, so `x3` carries those.
+//! depends on its mouth and height and on how the grains bounce, so `x3` carries those
+//! (and the target: `x4`'s amounts are fractions of it).
 //! A sub-process cannot change a carried value, so its model does not predict it
 //! ([`FeatureSet::carried`], [`StageSpec::learned`]): the planner copies it through.
 //!
@@ -51,7 +52,28 @@
 //! `compact_collision` keeps the collision for comparison. The observation still carries
 //! it (logs, the robot protocol).
 //!
-//! **Spill scaling.** The state `x4 = (a_pour, s)` carries the spill as
+//! **x3 is where the flow went.** The flow controller stops when what will end up in
+//! the receiver reaches the target, or when the spill reaches its limit; which one
+//! happens is decided by where the stream crosses the rim plane. So `x3` is the flow's
+//! crossing centre and spread (with what decides what of it stays in the receiver),
+//! and not the paper's amount that left the source: that amount is a step function of
+//! the crossing point (the target when it lands inside, ~15 % of the material when the
+//! spill limit stops it), which a flow-control model had to learn from the lip position
+//! in every context, and the flow-to-amounts model then took it from that model's
+//! blurred prediction. The crossing point is a near-linear map of the lip position
+//! (residual 5 mm over 200 random pours), and the step is learned once, from it, by
+//! the flow-to-amounts model. Planning on NN models relearnt from 200 random episodes
+//! of `launch/generalization.toml`, 30 held-out contexts: mean |poured − target| 0.24
+//! with the amount in `x3`, 0.022 without (README, "Generalization").
+//!
+//! **Amounts per target.** What is in the receiver (`x4`) tracks the target whenever
+//! the stream lands inside, so it is a state as a fraction of the target
+//! (`poured_per_target`: 1 is a pour that did what it was asked, whatever it was asked).
+//! A model then learns one outcome for every target — where the stream lands, not how
+//! much was asked — and a new target needs no relearning. The reward takes the target
+//! back in (below).
+//!
+//! **Spill scaling.** The state `x4 = (a_pour / a_trg, s)` carries the spill as
 //! `s = SPILL_SCALE · spilled_fraction` with [`SPILL_SCALE`] = 10, so the default reward
 //! `R = −100 (a_trg − a_pour)² − s²` costs exactly 1 for missing the target by 0.1
 //! and 1 for spilling 10 % of the material.

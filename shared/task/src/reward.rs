@@ -1,10 +1,14 @@
-//! The end reward `R(x4) = −w_t (a_trg − a_pour)² − w_s s²` with `s` the scaled spill,
-//! its weights, and how a run changes the target or the weights from an episode on
-//! (the models stay: the reward changes, the sub-processes do not).
+//! The end reward `R = −w_t (a_trg − a_pour)² − w_s s²` with `s` the scaled spill, as a
+//! function of `x4 = (a_pour / a_trg, s)`; its weights, and how a run changes the target
+//! or the weights from an episode on (the models stay: the reward changes, the
+//! sub-processes do not).
 
 use crate::error::TaskError;
 use crate::{DEFAULT_TARGET, SPILL_SCALE};
 use serde::{Deserialize, Serialize};
+
+/// The smallest target: the amounts are states as fractions of the target.
+pub const MIN_TARGET: f64 = 0.05;
 
 /// Weights of the end reward. The defaults make missing the target by 0.1 cost as much
 /// as spilling 10 % of the material (1 each).
@@ -98,18 +102,28 @@ impl Reward {
                 });
             }
         };
-        if r.params().iter().all(|v| v.is_finite()) {
-            Ok(r)
-        } else {
-            Err(TaskError::NonFinite("reward parameters"))
+        if !r.params().iter().all(|v| v.is_finite()) {
+            return Err(TaskError::NonFinite("reward parameters"));
         }
+        if !(r.target >= MIN_TARGET && r.target <= 1.0) {
+            return Err(TaskError::BadTarget(r.target));
+        }
+        Ok(r)
     }
 
-    /// `R(x4) = −w_t (target − x4[0])² − w_s x4[1]²`.
-    pub fn value(&self, x4: &[f64]) -> Result<f64, TaskError> {
-        let [poured, spill] = x4_parts(x4)?;
+    /// The weights of the quadratic `R(x4) = −c₀ (1 − x4[0])² − c₁ x4[1]²` in `x4 =
+    /// (poured / target, spill)`: `c₀ = w_t · target²`, `c₁ = w_s`.
+    pub fn x4_weights(&self) -> [f64; 2] {
         let w = &self.weights;
-        let r = -w.target_weight * (self.target - poured).powi(2) - w.spill_weight * spill * spill;
+        [w.target_weight * self.target * self.target, w.spill_weight]
+    }
+
+    /// `R(x4) = −w_t (target − target · x4[0])² − w_s x4[1]²` with `x4 = (poured /
+    /// target, spill)`.
+    pub fn value(&self, x4: &[f64]) -> Result<f64, TaskError> {
+        let [share, spill] = x4_parts(x4)?;
+        let [c0, c1] = self.x4_weights();
+        let r = -c0 * (1.0 - share).powi(2) - c1 * spill * spill;
         if r.is_finite() {
             Ok(r)
         } else {
@@ -117,33 +131,30 @@ impl Reward {
         }
     }
 
-    /// The reward of measured amounts (fractions).
+    /// The reward of measured amounts (fractions of the material).
     pub fn of_amounts(&self, poured: f64, spilled: f64) -> Result<f64, TaskError> {
-        self.value(&[poured, SPILL_SCALE * spilled])
+        self.value(&[poured / self.target, SPILL_SCALE * spilled])
     }
 
     /// Gradient of [`value`](Self::value) with respect to `x4`.
     pub fn gradient(&self, x4: &[f64]) -> Result<[f64; 2], TaskError> {
-        let [poured, spill] = x4_parts(x4)?;
-        let w = &self.weights;
-        Ok([
-            2.0 * w.target_weight * (self.target - poured),
-            -2.0 * w.spill_weight * spill,
-        ])
+        let [share, spill] = x4_parts(x4)?;
+        let [c0, c1] = self.x4_weights();
+        Ok([2.0 * c0 * (1.0 - share), -2.0 * c1 * spill])
     }
 
     /// Hessian with respect to `x4` (constant: the reward is quadratic).
     pub fn hessian(&self) -> [[f64; 2]; 2] {
-        let w = &self.weights;
-        [[-2.0 * w.target_weight, 0.0], [0.0, -2.0 * w.spill_weight]]
+        let [c0, c1] = self.x4_weights();
+        [[-2.0 * c0, 0.0], [0.0, -2.0 * c1]]
     }
 
     /// Closed-form expected reward for `x4 ~ N(mean, diag(var))` (exact: R is quadratic).
     pub fn expected(&self, mean: &[f64], var: &[f64]) -> Result<f64, TaskError> {
         let r = self.value(mean)?;
         let [v0, v1] = x4_parts(var)?;
-        let w = &self.weights;
-        Ok(r - w.target_weight * v0 - w.spill_weight * v1)
+        let [c0, c1] = self.x4_weights();
+        Ok(r - c0 * v0 - c1 * v1)
     }
 }
 
@@ -240,9 +251,9 @@ pub fn weights_at(initial: RewardWeights, changes: &[WeightChange], episode: u64
 /// increasing. The error names the first bad change.
 pub fn validate_target_changes(changes: &[TargetChange]) -> Result<(), String> {
     for (i, c) in changes.iter().enumerate() {
-        if !(c.target.is_finite() && (0.0..=1.0).contains(&c.target)) {
+        if !(c.target.is_finite() && (MIN_TARGET..=1.0).contains(&c.target)) {
             return Err(format!(
-                "target_changes[{i}]: target {} is not a fraction in [0, 1]",
+                "target_changes[{i}]: target {} is not a fraction in [{MIN_TARGET}, 1]",
                 c.target
             ));
         }
@@ -342,21 +353,24 @@ mod tests {
     #[test]
     fn reward_properties() {
         let r = Reward::new(0.5);
-        // Maximum 0 at the target with no spill.
-        assert_eq!(r.value(&[0.5, 0.0]).unwrap(), 0.0);
-        assert!(r.value(&[0.4, 0.0]).unwrap() < 0.0);
+        // Maximum 0 at the target with no spill (x4[0] = poured / target = 1).
+        assert_eq!(r.value(&[1.0, 0.0]).unwrap(), 0.0);
+        assert_eq!(r.of_amounts(0.5, 0.0).unwrap(), 0.0);
+        assert!(r.value(&[0.8, 0.0]).unwrap() < 0.0);
         // Missing by 0.1 costs as much as spilling 10 %.
         let miss = r.of_amounts(0.4, 0.0).unwrap();
         let spill = r.of_amounts(0.5, 0.1).unwrap();
         assert!((miss - spill).abs() < 1e-12);
         assert!((miss + 1.0).abs() < 1e-12);
         // Symmetric in the target error, monotone in spill.
-        let a = r.value(&[0.3, 0.5]).unwrap();
-        let b = r.value(&[0.7, 0.5]).unwrap();
+        let a = r.of_amounts(0.3, 0.05).unwrap();
+        let b = r.of_amounts(0.7, 0.05).unwrap();
         assert!((a - b).abs() < 1e-12);
-        assert!(r.value(&[0.5, 1.0]).unwrap() < r.value(&[0.5, 0.5]).unwrap());
-        // Changing the target changes the optimum, with no other change.
-        assert_eq!(Reward::new(0.3).value(&[0.3, 0.0]).unwrap(), 0.0);
+        assert!(r.value(&[1.0, 1.0]).unwrap() < r.value(&[1.0, 0.5]).unwrap());
+        // Changing the target changes the optimum in amounts, and not in x4.
+        assert_eq!(Reward::new(0.3).of_amounts(0.3, 0.0).unwrap(), 0.0);
+        assert!(Reward::new(0.3).of_amounts(0.5, 0.0).unwrap() < -3.99);
+        assert_eq!(Reward::new(0.3).value(&[1.0, 0.0]).unwrap(), 0.0);
         // A heavier spill weight costs more for the same spill.
         let heavy = Reward {
             weights: RewardWeights {
@@ -392,13 +406,17 @@ mod tests {
         assert_eq!(Reward::from_params(&[]).unwrap(), Reward::default());
         assert!(Reward::from_params(&[0.5, 1.0]).is_err());
         assert!(Reward::from_params(&[f64::NAN]).is_err());
+        assert!(
+            Reward::from_params(&[0.0]).is_err(),
+            "a target of 0 pours nothing"
+        );
     }
 
     #[test]
     fn expected_reward_matches_monte_carlo() {
         // Deterministic quasi-random check of E[R] for a Gaussian x4 (Box-Muller over a
         // fixed grid of uniforms), with the default and with other weights.
-        let (m, v): ([f64; 2], [f64; 2]) = ([0.42, 0.3], [0.004, 0.09]);
+        let (m, v): ([f64; 2], [f64; 2]) = ([0.84, 0.3], [0.016, 0.09]);
         for r in [
             Reward::new(0.5),
             Reward {
