@@ -204,6 +204,9 @@ pub fn main(cli: Cli) -> Result<()> {
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("replay.txt");
         std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
+        let csv = dir.join("calibration.csv");
+        std::fs::write(&csv, report.calibration_csv())
+            .with_context(|| format!("writing {}", csv.display()))?;
         tracing::info!(file = %path.display(), "replay report written");
         return Ok(());
     }

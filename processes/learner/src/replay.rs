@@ -311,6 +311,25 @@ impl ReplayReport {
     }
 }
 
+impl ReplayReport {
+    /// `calibration.csv`: per stage output, the prequential predictions scored and the
+    /// fractions within ±1σ and ±2σ.
+    pub fn calibration_csv(&self) -> String {
+        let mut s = String::from("stage,name,output,count,within_1sd,within_2sd\n");
+        for r in &self.stages {
+            let c = &r.preq_coverage;
+            for (n, (a, b)) in r
+                .outputs
+                .iter()
+                .zip(c.within_1sd().into_iter().zip(c.within_2sd()))
+            {
+                let _ = writeln!(s, "{},{},{n},{},{a},{b}", r.stage, r.name, c.count());
+            }
+        }
+        s
+    }
+}
+
 /// Where a replay of `run_dir` writes: (`replay.txt` directory, models directory). With
 /// `--out DIR`: DIR and DIR/models; without: the run directory and
 /// RUN_DIR/replay-models (the run's own checkpoints are never overwritten).

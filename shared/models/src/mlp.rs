@@ -912,10 +912,12 @@ impl Mlp {
             // An input that never varied has an infinite scale: the net ignored it, so
             // its weights start from 0 once it varies.
             let (shift, scale) = match (old_in.1[c].is_finite(), new_in.1[c].is_finite()) {
-                (true, _) => (
+                (true, true) => (
                     (new_in.0[c] - old_in.0[c]) / old_in.1[c],
                     new_in.1[c] / old_in.1[c],
                 ),
+                // Now ignored: the net keeps its value at the new mean.
+                (true, false) => ((new_in.0[c] - old_in.0[c]) / old_in.1[c], 0.0),
                 (false, true) => (0.0, 0.0),
                 (false, false) => (0.0, 1.0),
             };

@@ -49,10 +49,10 @@ pub struct NnConfig {
     pub bias_init_err: (f64, f64),
     /// Standardise inputs and outputs from the data (inside the model).
     pub standardize: bool,
-    /// Smallest standard deviation used for standardising (raw units). An input whose
-    /// spread in the data is below it is ignored (it never varied: the data say nothing
-    /// of its effect, and a new value of it at query time must not become a huge
-    /// normalised input); an output is scaled by at least this.
+    /// Smallest standard deviation used for standardising (raw units): a coordinate
+    /// that barely varies in the data is not blown up. An input that never varied is
+    /// ignored instead (the data say nothing of its effect, and a new value of it at
+    /// query time must not become a huge normalised input).
     pub std_floor: f64,
     /// Gradient of `E[y]` in the diagonal mode: exact or the original's mean path only (the
     /// other modes' gradients are exact).
@@ -223,8 +223,9 @@ impl Affine {
     }
 
     /// From the rows of a `d × N` column-major data block; a coordinate whose spread is
-    /// below `floor` gets `floor`, or with `ignore_constant` an infinite scale (its
-    /// normalised value is 0 whatever its value: the data say nothing of its effect).
+    /// below `floor` gets `floor`, or with `ignore_constant`, when it never varied, an
+    /// infinite scale (its normalised value is 0 whatever its value: the data say
+    /// nothing of its effect).
     fn from_data(data: &[f64], d: usize, floor: f64, ignore_constant: bool) -> Self {
         let n = data.len() / d.max(1);
         let mut mean = vec![0.0; d];
@@ -237,7 +238,11 @@ impl Affine {
             let var = (0..n).map(|i| (data[i * d + j] - m).powi(2)).sum::<f64>() / n as f64;
             let s = var.sqrt();
             mean[j] = m;
-            std[j] = if ignore_constant && s < floor {
+            // Constant to rounding (a carried context value): a spread that is really
+            // there, however small, is not, and once a coordinate varied it never gets
+            // back below this.
+            let constant = s <= 1e-12 * m.abs().max(1.0);
+            std[j] = if ignore_constant && constant {
                 f64::INFINITY
             } else {
                 s.max(floor)

@@ -1500,3 +1500,25 @@ fn the_gaussian_error_calibration_scales_the_error_term_as_derived() {
         );
     }
 }
+
+/// An input whose spread shrinks below the standardisation floor as samples come in
+/// (a flow statistic that barely varies) keeps being an input: retraining stays finite.
+#[test]
+fn an_input_whose_spread_shrinks_below_the_floor_keeps_training_finite() {
+    let mut nn = StochasticNn::new(2, 1, NnConfig::fast(9)).unwrap();
+    let mut rng = StdRng::seed_from_u64(33);
+    for i in 0..40 {
+        // Spread 2e-3 for the first four samples, then everything at the mean.
+        let tiny = if i < 4 { [-2e-3, 2e-3][i % 2] } else { 0.0 };
+        let x = [rng.random_range(-1.0..1.0), 0.01 + tiny];
+        nn.add_sample(&x, &[x[0] * 2.0]).unwrap();
+        nn.retrain().unwrap();
+        if i >= 2 {
+            let (m, c) = nn.predict_one(&[0.2, 0.01], None).unwrap();
+            assert!(
+                m[0].is_finite() && c[(0, 0)].is_finite(),
+                "after sample {i}"
+            );
+        }
+    }
+}
