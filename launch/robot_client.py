@@ -23,7 +23,7 @@ import random
 import socket
 import sys
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 
 class BridgeError(RuntimeError):
@@ -42,8 +42,10 @@ class PouringRobot:
     episode need not be repeated)."""
 
     def start(self, episode):
-        """Ready for episode ``episode``; return the raw fields of x0 (receiver_center,
-        and receiver_corners for the redundant features)."""
+        """Ready for episode ``episode``; return the raw fields of x0: receiver_center
+        (and receiver_corners for the redundant features) and ``context``, what the robot
+        knows of this episode's cups and material (receiver_mouth, receiver_height,
+        source_size, grain_radius, grain_friction, grain_restitution, fill)."""
         raise NotImplementedError
 
     def grasp(self, episode, grasp_ratio):
@@ -58,9 +60,10 @@ class PouringRobot:
         (receiver_displacement, collision, lip)."""
         raise NotImplementedError
 
-    def flow_control(self, episode):
-        """Tip and pour until the target is reached; return the raw fields of x3
-        (flow: left_source, center, spread)."""
+    def flow_control(self, episode, target):
+        """Tip and pour until ``target`` (the fraction of the material to pour, which the
+        bridge sends with every ``act`` and ``ack``) is reached; return the raw fields of
+        x3 (flow: left_source, center, spread)."""
         raise NotImplementedError
 
     def settle(self, episode):
@@ -109,8 +112,8 @@ class BridgeClient:
         if stop_after_stage == 1:
             return None
         executed, raw = robot.move_to_pour(episode, *act["action"])
-        self.observe(episode, 2, raw, executed)
-        self.observe(episode, 3, robot.flow_control(episode))
+        ack = self.observe(episode, 2, raw, executed)
+        self.observe(episode, 3, robot.flow_control(episode, ack["target"]))
         x4 = robot.settle(episode)
         self.observe(episode, 4, x4)
         return self.send({"type": "episode_end", "episode": episode,
@@ -129,9 +132,13 @@ class ToyRobot(PouringRobot):
         self.rng = random.Random(seed)
         self.lip = [0.0, 0.0, 0.0]
 
+    CONTEXT = {"receiver_mouth": 0.045, "receiver_height": 0.07, "source_size": 0.03,
+               "grain_radius": 0.004, "grain_friction": 0.4, "grain_restitution": 0.1,
+               "fill": 0.45}
+
     def start(self, episode):
         self.center = [0.2 + self.rng.uniform(-0.02, 0.02), self.rng.uniform(-0.02, 0.02), 0.07]
-        return {"receiver_center": self.center}
+        return {"receiver_center": self.center, "context": dict(self.CONTEXT)}
 
     def grasp(self, episode, grasp_ratio):
         self.grasp_ratio = grasp_ratio
@@ -142,14 +149,15 @@ class ToyRobot(PouringRobot):
         return [pour_x, pour_z], {"receiver_displacement": [0.0, 0.0], "collision": 0.0,
                                   "lip": self.lip}
 
-    def flow_control(self, episode):
-        return {"flow": {"left_source": 0.5, "center": [self.lip[0] + 0.01, 0.0],
+    def flow_control(self, episode, target):
+        self.target = target
+        return {"flow": {"left_source": target, "center": [self.lip[0] + 0.01, 0.0],
                          "spread": 0.004 + 0.02 * self.lip[2]}}
 
     def settle(self, episode):
         miss = abs(self.lip[0] + 0.02) + 0.1 * self.lip[2]
-        poured = 0.5 * math.exp(-(miss / 0.04) ** 2)
-        return {"poured": poured, "spilled": 0.5 - poured}
+        poured = self.target * math.exp(-(miss / 0.04) ** 2)
+        return {"poured": poured, "spilled": self.target - poured}
 
 
 def main():

@@ -174,7 +174,7 @@ fn an_episode_sends_four_transitions_of_the_task_s_features_and_one_record() {
     let w = reply(&mut s, &mut peer, HELLO);
     assert_eq!(w["type"], "welcome");
     assert_eq!(w["episode"], 3, "a restarted run continues at its episode");
-    assert_eq!(w["state_dims"], serde_json::json!([10, 11, 13, 8, 2]));
+    assert_eq!(w["state_dims"], serde_json::json!([10, 11, 13, 7, 2]));
     assert_eq!(w["action_dims"], serde_json::json!([1, 2, 0, 0]));
     whole_episode(&mut s, &mut peer, 3);
     let x: Vec<Vec<f64>> = (0..5)
