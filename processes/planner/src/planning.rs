@@ -113,7 +113,7 @@ fn scaled_differences<'a>(
             .zip(b)
             .zip(scales)
             .map(|((x, y), s)| match (x - y).abs() {
-                d if d == 0.0 => 0.0,
+                0.0 => 0.0,
                 d if *s > 0.0 => d / s,
                 _ => f64::INFINITY,
             }),

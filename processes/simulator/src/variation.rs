@@ -56,7 +56,9 @@ impl Varied {
     fn check(&self, key: &str, lo: f64, hi: f64, unit: &str) -> Result<(), InvalidConfig> {
         let bad = |why: String| Err(InvalidConfig(format!("variation.{key} = {self}: {why}")));
         match self {
-            Varied::Range([a, b]) if !(a <= b) => return bad("the range has lo > hi".into()),
+            Varied::Range([a, b]) if a.is_nan() || b.is_nan() || a > b => {
+                return bad("the range has lo > hi".into());
+            }
             Varied::Set(v) if v.is_empty() => return bad("the set is empty".into()),
             _ => {}
         }

@@ -577,8 +577,8 @@ impl StochasticNn {
             || self.norm_y.std.len() != self.out_dim
             || self.norm_x.mean.iter().chain(&self.norm_y.mean).any(|m| !m.is_finite())
             // An input scale may be infinite (an input that never varied), not an output's.
-            || self.norm_x.std.iter().any(|s| !(*s > 0.0))
-            || self.norm_y.std.iter().any(|s| !(*s > 0.0 && s.is_finite()))
+            || self.norm_x.std.iter().any(|s| s.is_nan() || *s <= 0.0)
+            || self.norm_y.std.iter().any(|s| !s.is_finite() || *s <= 0.0)
         {
             return Err(c("standardisation statistics are malformed".into()));
         }

@@ -14,13 +14,13 @@ use std::str::FromStr;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FeatureSet {
-    /// The paper's states with the episode's context: x0 receiver position + context
-    /// (10), x1 + grasp height (11), x2 receiver displacement, lip (x, z), grasp height
-    /// + context (13), x3 where the flow crossed the rim plane (centre x, y and spread)
-    /// + the target, the receiver's mouth and height and the grains' restitution (7),
-    /// x4 amounts (2; see the crate docs for their scale). x2 has the grasp height where
-    /// the paper had a collision magnitude, x3 no amount that left the source (see the
-    /// crate docs).
+    /// The paper's states with the episode's context: x0 receiver position and context
+    /// (10), x1 and grasp height (11), x2 receiver displacement, lip (x, z), grasp
+    /// height and context (13), x3 where the flow crossed the rim plane (centre x, y and
+    /// spread) with the target, the receiver's mouth and height and the grains'
+    /// restitution (7), x4 amounts (2; see the crate docs for their scale). x2 has the
+    /// grasp height where the paper had a collision magnitude, x3 no amount that left
+    /// the source (see the crate docs).
     #[default]
     Compact,
     /// The compact states with the collision magnitude in x2, as the paper has it:
@@ -361,7 +361,7 @@ pub fn features(set: FeatureSet, stage: usize, o: &RawObservation) -> Result<Vec
         return Err(TaskError::StageOutOfRange(stage));
     }
     o.check_finite()?;
-    if !(o.context.target > 0.0) {
+    if o.context.target.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         return Err(TaskError::NonFinite("amounts per target (the target is 0)"));
     }
     Ok(set.layout(stage)?.into_iter().map(|f| f.value(o)).collect())

@@ -197,30 +197,30 @@ pub struct WeightChange {
 
 /// Something that takes effect from an episode on.
 trait FromEpisode {
-    fn from_episode(&self) -> u64;
+    fn first_episode(&self) -> u64;
 }
 
 impl FromEpisode for TargetChange {
-    fn from_episode(&self) -> u64 {
+    fn first_episode(&self) -> u64 {
         self.from_episode
     }
 }
 
 impl FromEpisode for WeightChange {
-    fn from_episode(&self) -> u64 {
+    fn first_episode(&self) -> u64 {
         self.from_episode
     }
 }
 
 /// The changes in effect at `episode`, in order.
 fn in_effect<C: FromEpisode>(changes: &[C], episode: u64) -> impl Iterator<Item = &C> {
-    changes.iter().filter(move |c| c.from_episode() <= episode)
+    changes.iter().filter(move |c| c.first_episode() <= episode)
 }
 
 /// Checks that the episodes of `changes` strictly increase; the error names `key`.
 fn check_order<C: FromEpisode>(key: &str, changes: &[C]) -> Result<(), String> {
     for (i, pair) in changes.windows(2).enumerate() {
-        let (a, b) = (pair[0].from_episode(), pair[1].from_episode());
+        let (a, b) = (pair[0].first_episode(), pair[1].first_episode());
         if b <= a {
             return Err(format!(
                 "{key}[{}]: from_episode {b} does not come after {a}",
