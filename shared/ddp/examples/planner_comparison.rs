@@ -53,30 +53,31 @@ fn main() -> Result<(), Error> {
         .map_or(Ok(1), |s| s.parse())?;
     let eval = EvalConfig::default();
     let mut tally: BTreeMap<(usize, usize), Tally> = BTreeMap::new();
-    for fx in load_all(false)? {
+    for fx in load_all()? {
         for s in &fx.file.states {
             fx.check_oracle(s)?;
+            let chain = fx.chain(s);
             for seed in 0..seeds {
                 let ddp = DdpPlanner::new(DdpConfig {
                     seed,
                     ..DdpConfig::default()
                 })
-                .plan(&fx.chain, s.stage, &s.x, &[])?;
+                .plan(chain, s.stage, &s.x, &[])?;
                 let budget = ddp.stats.evaluations.max(1);
-                let grid = GridSearch::new(21).plan(&fx.chain, s.stage, &s.x, eval, &[])?;
+                let grid = GridSearch::new(21).plan(chain, s.stage, &s.x, eval, &[])?;
                 let random = RandomSearch {
                     samples: budget,
                     seed,
                     ..RandomSearch::default()
                 }
-                .plan(&fx.chain, s.stage, &s.x, eval, &[])?;
+                .plan(chain, s.stage, &s.x, eval, &[])?;
                 let cem_default = Cem::default();
                 let cem = Cem {
                     iterations: budget.div_ceil(cem_default.population).max(1),
                     seed,
                     ..cem_default
                 }
-                .plan(&fx.chain, s.stage, &s.x, eval, &[])?;
+                .plan(chain, s.stage, &s.x, eval, &[])?;
                 for (m, plan) in [&ddp, &grid, &random, &cem].into_iter().enumerate() {
                     tally.entry((s.stage, m)).or_default().add(plan, s.j_ref);
                 }

@@ -1,15 +1,14 @@
 //! Measures the planner on the real-model fixtures of `tests/data/real/`: for every
 //! fixture state, the plan's `J` against the oracle's (`J ≥ J_ref − 0.01·|J_ref|` is a
-//! hit) and the time per plan, summarised per net size and stage.
+//! hit) and the time per plan, summarised per fixture and stage.
 //!
 //! ```text
-//! real_planner [--rebuilt] [--only SUBSTRING] [--seeds N] [--quiet] [KEY=VALUE ...]
+//! real_planner [--only SUBSTRING] [--seeds N] [--quiet] [KEY=VALUE ...]
 //! ```
 //!
-//! `--rebuilt` also loads the fixtures whose models are rebuilt by training (the 3×200
-//! chain: slow); `--seeds N` plans with planner seeds 0..N; KEY=VALUE sets a
-//! `DdpConfig` field (see `set` below). `TASKLEVEL_DDP_FIXTURES=DIR` reads the
-//! fixtures of another directory.
+//! `--only` keeps the fixtures whose name contains SUBSTRING; `--seeds N` plans with
+//! planner seeds 0..N; KEY=VALUE sets a `DdpConfig` field (see `set` below).
+//! `TASKLEVEL_DDP_FIXTURES=DIR` reads the fixtures of another directory.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 #[path = "../tests/common/mod.rs"]
@@ -63,7 +62,7 @@ fn main() -> Result<(), Error> {
     let only = value("--only");
     let quiet = flag("--quiet");
     let mut tally: BTreeMap<(String, usize), Tally> = BTreeMap::new();
-    for fx in load_all(flag("--rebuilt"))? {
+    for fx in load_all()? {
         if only.is_some_and(|o| !fx.file.name.contains(o.as_str())) {
             continue;
         }
@@ -74,11 +73,14 @@ fn main() -> Result<(), Error> {
                     seed,
                     ..cfg.clone()
                 });
-                let plan = planner.plan(&fx.chain, s.stage, &s.x, &[])?;
+                let plan = planner.plan(fx.chain(s), s.stage, &s.x, &[])?;
                 let gap = relative_gap(plan.value, s.j_ref);
                 let hit = gap <= 0.01;
                 let t = tally
-                    .entry((fx.file.source.preset.clone(), s.stage))
+                    .entry((
+                        format!("{} ({})", fx.file.name, fx.file.source.net()),
+                        s.stage,
+                    ))
                     .or_default();
                 t.n += 1;
                 t.hits += usize::from(hit);
@@ -107,12 +109,15 @@ fn main() -> Result<(), Error> {
             }
         }
     }
-    println!("\npreset  stage  hits/plans   hit rate  worst gap  median ms  max ms  evals/plan");
-    for ((preset, stage), t) in &mut tally {
+    println!(
+        "\n{:<36} stage  hits/plans   hit rate  worst gap  median ms  max ms  evals/plan",
+        "fixture (net)"
+    );
+    for ((fixture, stage), t) in &mut tally {
         t.times.sort();
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         println!(
-            "{preset:<7} {stage:>5}  {:>4}/{:<5}  {:>8.1}%  {:>9.2e}  {:>9.1}  {:>6.1}  {:>10.0}",
+            "{fixture:<36} {stage:>5}  {:>4}/{:<5}  {:>8.1}%  {:>9.2e}  {:>9.1}  {:>6.1}  {:>10.0}",
             t.hits,
             t.n,
             100.0 * t.hits as f64 / t.n as f64,

@@ -1,14 +1,22 @@
-//! The planner on real learned models (`tests/data/real`: stage checkpoints and
-//! observed states of real learning runs) against the refined 41³ grid whose values the
-//! fixtures store; a plan hits when `J ≥ J_ref − 0.01·|J_ref|`.
+//! The planner on real learned models (`tests/data/real`: the stage models and observed
+//! states of real learning runs) against the refined 41³ grid whose values the fixtures
+//! store; a plan hits when `J ≥ J_ref − 0.01·|J_ref|`. The fixtures' models are rebuilt
+//! from the runs' transitions once per test binary (a few seconds of training).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 
 use common::real::*;
 use common::relative_gap;
+use std::sync::OnceLock;
 use std::time::Duration;
 use tasklevel_ddp::*;
+
+/// Every fixture, loaded once for the tests of this binary.
+fn fixtures() -> &'static [RealFixture] {
+    static FIXTURES: OnceLock<Vec<RealFixture>> = OnceLock::new();
+    FIXTURES.get_or_init(|| load_all().unwrap())
+}
 
 /// Plans every state of `fixtures` with `config`; returns (hits, plans) per stage.
 fn hit_rates(fixtures: &[RealFixture], config: &DdpConfig) -> [(usize, usize); 2] {
@@ -18,14 +26,14 @@ fn hit_rates(fixtures: &[RealFixture], config: &DdpConfig) -> [(usize, usize); 2
     for fx in fixtures {
         for s in &fx.file.states {
             fx.check_oracle(s).unwrap();
-            let plan = planner.plan(&fx.chain, s.stage, &s.x, &[]).unwrap();
+            let plan = planner.plan(fx.chain(s), s.stage, &s.x, &[]).unwrap();
             let gap = relative_gap(plan.value, s.j_ref);
             let t = &mut tally[s.stage.min(1)];
             t.1 += 1;
             t.0 += usize::from(gap <= 0.01);
             time += plan.stats.wall_time;
             println!(
-                "{:<32} ep {:>2} stage {}: J_ref {:>10.6}, J {:>10.6}, gap {gap:>9.2e}, {:>5} evaluations",
+                "{:<28} ep {:>2} stage {}: J_ref {:>10.6}, J {:>10.6}, gap {gap:>9.2e}, {:>5} evaluations",
                 fx.file.name, s.episode, s.stage, s.j_ref, plan.value, plan.stats.evaluations
             );
         }
@@ -44,10 +52,12 @@ fn hit_rates(fixtures: &[RealFixture], config: &DdpConfig) -> [(usize, usize); 2
 
 #[test]
 fn default_planner_is_within_one_percent_of_the_oracle_on_real_models() {
-    let fixtures = load_all(false).unwrap();
+    let fixtures = fixtures();
     let states: usize = fixtures.iter().map(|f| f.file.states.len()).sum();
-    assert!(fixtures.len() >= 5 && states >= 40, "{states} states");
-    let [s0, s1] = hit_rates(&fixtures, &DdpConfig::default());
+    assert!(fixtures.len() >= 3 && states >= 36, "{states} states");
+    // The fixed task and the varied one (the episode's target in the reward).
+    assert!(fixtures.iter().any(|f| f.chains.len() > 1));
+    let [s0, s1] = hit_rates(fixtures, &DdpConfig::default());
     for (stage, (hits, n)) in [(0, s0), (1, s1)] {
         assert!(
             hits as f64 >= 0.95 * n as f64,
@@ -58,17 +68,20 @@ fn default_planner_is_within_one_percent_of_the_oracle_on_real_models() {
 
 #[test]
 fn plans_on_real_models_are_deterministic() {
-    let fx = RealFixture::load(&fixtures_root().join("fast-in-sample-s1-e60")).unwrap();
+    let fx = fixtures()
+        .iter()
+        .find(|f| f.file.name == "default-s1-e60")
+        .expect("the default-s1-e60 fixture");
     let s = &fx.file.states[0];
     let cfg = DdpConfig {
         seed: 3,
         ..DdpConfig::default()
     };
     let a = DdpPlanner::new(cfg.clone())
-        .plan(&fx.chain, s.stage, &s.x, &[])
+        .plan(fx.chain(s), s.stage, &s.x, &[])
         .unwrap();
     let b = DdpPlanner::new(cfg.clone())
-        .plan(&fx.chain, s.stage, &s.x, &[])
+        .plan(fx.chain(s), s.stage, &s.x, &[])
         .unwrap();
     let threaded = DdpConfig {
         eval: EvalConfig {
@@ -78,24 +91,11 @@ fn plans_on_real_models_are_deterministic() {
         ..cfg
     };
     let c = DdpPlanner::new(threaded)
-        .plan(&fx.chain, s.stage, &s.x, &[])
+        .plan(fx.chain(s), s.stage, &s.x, &[])
         .unwrap();
     for p in [&b, &c] {
         assert_eq!(a.actions, p.actions);
         assert_eq!(a.value.to_bits(), p.value.to_bits());
         assert_eq!(a.stats.evaluations, p.stats.evaluations);
     }
-}
-
-/// Every fixture, the 3×200 chain among them: its models are rebuilt by online
-/// training on the run's transitions (its checkpoints are 4 MB each), which takes a
-/// minute or more on two loaded cores.
-#[test]
-#[ignore = "rebuilds a 3×200 chain by training (~1 min) and plans with it; run with --ignored"]
-fn default_planner_on_every_fixture_with_the_rebuilt_3x200_chain() {
-    let fixtures = load_all(true).unwrap();
-    assert!(fixtures.iter().any(|f| f.file.is_rebuilt()));
-    let [s0, s1] = hit_rates(&fixtures, &DdpConfig::default());
-    let (hits, n) = (s0.0 + s1.0, s0.1 + s1.1);
-    assert!(hits as f64 >= 0.95 * n as f64, "{hits} of {n}");
 }
