@@ -11,11 +11,12 @@ use tasklevel_system_tests::{
     Harness, Proc, assert_same_episodes, read_csv, replay_counts, run_launcher, spawn_launcher,
 };
 
-/// The project's settings, but planned from the 4th episode on (any return counts as a
-/// success), so the few episodes compared include planned ones.
+/// The project's settings, but planned from the 4th episode on (no exploration rule:
+/// on 100 spheres the first episodes may pour nothing at all), so the few episodes
+/// compared include planned ones.
 const LEARNER_PLANNER: &str = "[learner]\nnn_preset = \"fast\"\nerror_targets = \"cross_validated\"\n\
     error_neg_weight = 1.0\nlinear_ridge = 1.0\ndisagreement = 0.1\n\n[planner]\nrandom_starts = 8\nscreening = 64\n\
-    refine_levels = 0\nmax_iterations = 40\nexploration = \"space_filling\"\nexplore_until_poured = 0.0001\n";
+    refine_levels = 0\nmax_iterations = 40\nexploration = \"space_filling\"\n";
 
 fn launch_file(dir: &Path, name: &str, episodes: u64, seed: u64, source: &str) -> Result<PathBuf> {
     let path = dir.join(format!("{name}.toml"));

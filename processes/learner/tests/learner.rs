@@ -213,7 +213,7 @@ fn stores_acks_publishes_restarts_without_retraining_and_replays() {
         assert!(Instant::now() < until, "no version-3 model of stage 0");
     };
     assert!(model.as_model().is_predictable());
-    assert_eq!(model.as_model().input_dim(), 3);
+    assert_eq!(model.as_model().input_dim(), 11);
     drop(models);
     // Stage 3 is trained last: once its version 3 is out, every model is current.
     let mut last = bus.blob_subscriber(&model_service(3)).unwrap();
@@ -390,8 +390,9 @@ fn sigterm_trains_the_samples_still_waiting_before_it_checkpoints() {
     let again = Learner::start(&prefix, &config, &run_dir, "again");
     let text = again.wait_for_log("loaded 12 transitions", Duration::from_secs(20));
     assert!(text.contains("no retrain needed"), "{text}");
-    // A clean stop: a learner killed while it creates its services leaves files a
-    // cleanup would wait on.
+    // A clean stop once its ports are up: SIGTERM is handled from then on, and a
+    // learner killed while it creates its services leaves files a cleanup would wait on.
+    again.wait_for_log("serving", Duration::from_secs(20));
     let (status, text) = again.terminate(Duration::from_secs(10));
     assert!(status.success(), "exit {status:?}; log:\n{text}");
     let _ = std::fs::remove_dir_all(&tmp);

@@ -816,26 +816,29 @@ mod tests {
     /// height a0; displacement 0 and lip (a1); x3's flow (0.3 + 2·lip_x, 0.5 −
     /// 0.5·grasp, 0, 0); x4 = (x3[0], x3[1]): poured 0.3 + 2·pour_x, spill 0.5 −
     /// 0.5·grasp.
-    fn feed_linear_chain(core: &mut PlannerCore) -> Result<()> {
-        type StageMap = fn(&[f64]) -> Vec<f64>;
-        let maps: [StageMap; 4] = [
-            |x| vec![x[10]],
-            |x| vec![0.0, 0.0, x[11], x[12]],
-            |x| vec![0.3 + 2.0 * x[2], 0.5 - 0.5 * x[4], 0.0, 0.0],
-            |x| vec![x[0], x[1]],
-        ];
-        let mut rng = StdRng::seed_from_u64(11);
+    type StageMap = fn(&[f64]) -> Vec<f64>;
+
+    /// LWR stage models fitted to `maps` (the learned components of each next state)
+    /// on `samples` inputs uniform in `range`.
+    fn feed_chain(
+        core: &mut PlannerCore,
+        maps: [StageMap; 4],
+        seed: u64,
+        samples: u32,
+        range: std::ops::Range<f64>,
+    ) -> Result<()> {
+        let mut rng = StdRng::seed_from_u64(seed);
         for (n, map) in maps.iter().enumerate() {
             let (din, dout) = core.spec.stages[n].model_dims();
             let mut m =
                 tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
-            for _ in 0..30 {
-                let x: Vec<f64> = (0..din).map(|_| rng.random_range(-0.2..1.0)).collect();
+            for _ in 0..samples {
+                let x: Vec<f64> = (0..din).map(|_| rng.random_range(range.clone())).collect();
                 tasklevel_models::OnlineModel::update(&mut m, &x, &map(&x))?;
             }
             let header = ModelUpdate {
                 header: Header::new(0, 0, 0, n as u32, 0.0),
-                version: 30,
+                version: u64::from(samples),
                 input_dim: din as u32,
                 output_dim: dout as u32,
                 ..Default::default()
@@ -843,6 +846,18 @@ mod tests {
             assert!(core.accept_model(&header, &m.to_bytes()?)?);
         }
         Ok(())
+    }
+
+    /// A linear chain whose optimum is grasp 1, pour_x 0.1 (x4 = (1, 0)): x2's lip x
+    /// (x2[2]) sets the amount per target, its grasp height (x2[4]) the spill.
+    fn feed_linear_chain(core: &mut PlannerCore) -> Result<()> {
+        let maps: [StageMap; 4] = [
+            |x| vec![x[10]],
+            |x| vec![0.0, 0.0, x[11], x[12]],
+            |x| vec![0.8 + 2.0 * x[2], 0.5 - 0.5 * x[4], 0.0],
+            |x| vec![x[0], x[1]],
+        ];
+        feed_chain(core, maps, 11, 30, -0.2..1.0)
     }
 
     fn inside(b: &ActionBounds, resp: &PlanResponse) -> bool {
@@ -1185,33 +1200,16 @@ mod tests {
     /// A chain where the best pouring point depends on the context: the lip ends up at
     /// a1.x − x0[0] (a pouring point in the table frame, the receiver at x0[0]), and
     /// pours 0.3 + 2·lip_x, so the target 0.5 wants a1.x = x0[0] + 0.1.
+    /// A chain whose best pouring point depends on the context: the lip lands at
+    /// pour_x − receiver x, and the amount per target is 1 where the lip is at 0.1.
     fn feed_context_chain(core: &mut PlannerCore) -> Result<()> {
-        type StageMap = fn(&[f64]) -> Vec<f64>;
         let maps: [StageMap; 4] = [
             |x| vec![x[10]],
             |x| vec![0.0, 0.0, x[11] - x[0], x[12]],
-            |x| vec![0.3 + 2.0 * x[2], 0.0, 0.0, 0.0],
+            |x| vec![0.8 + 2.0 * x[2], 0.0, 0.0],
             |x| vec![x[0], x[1]],
         ];
-        let mut rng = StdRng::seed_from_u64(12);
-        for (n, map) in maps.iter().enumerate() {
-            let (din, dout) = core.spec.stages[n].model_dims();
-            let mut m =
-                tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
-            for _ in 0..40 {
-                let x: Vec<f64> = (0..din).map(|_| rng.random_range(-0.2..0.3)).collect();
-                tasklevel_models::OnlineModel::update(&mut m, &x, &map(&x))?;
-            }
-            let header = ModelUpdate {
-                header: Header::new(0, 0, 0, n as u32, 0.0),
-                version: 40,
-                input_dim: din as u32,
-                output_dim: dout as u32,
-                ..Default::default()
-            };
-            assert!(core.accept_model(&header, &m.to_bytes()?)?);
-        }
-        Ok(())
+        feed_chain(core, maps, 12, 40, -0.2..0.3)
     }
 
     #[test]
@@ -1228,14 +1226,24 @@ mod tests {
                 core.accept_episode(&past_episode_in(-0.1, e, 0.0, 0.5, [0.0, 0.08])?);
             }
         }
+        // The LWR fits carry a small bias (x4 about 0.03 off at the true optimum), the
+        // same in every context: the plans must follow the receiver, as the optimum does.
+        let mut first = None;
         for (context, best) in [(-0.1, 0.0), (0.0, 0.1), (-0.05, 0.05)] {
             let req = request_in(context, 3, 4)?;
             let plan = planner.answer(&req, false);
             assert_eq!(plan.flags & (PLAN_RESP_EXPLORATORY | PLAN_RESP_REPLAYED), 0);
             let x = plan.actions[1].as_slice()[0];
             assert!(
-                (x - best).abs() < 0.005,
+                (x - best).abs() < 0.03,
                 "context {context}: planned {x}, best {best}"
+            );
+            let (x0, best0) = *first.get_or_insert((x, best));
+            assert!(
+                ((x - x0) - (best - best0)).abs() < 0.005,
+                "context {context}: the plan moved {} where the optimum moved {}",
+                x - x0,
+                best - best0
             );
             let replayed = nearest.answer(&req, false).actions[1].as_slice()[0];
             assert_eq!(

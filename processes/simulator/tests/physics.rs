@@ -158,9 +158,9 @@ fn grasp_height_changes_the_outcome() {
     let names = cfg.feature_set.feature_names(1).unwrap();
     let g = names.iter().position(|n| n == "grasp_h").unwrap();
     assert!(high.states[1][g] - low.states[1][g] > 0.5);
-    // The flow centre (x3[1]) moves: the front finger of a high grasp stands above the
+    // The flow centre (x3[0]) moves: the front finger of a high grasp stands above the
     // rim, in the stream, and pushes it outward.
-    let dx = (low.states[3][1] - high.states[3][1]).abs();
+    let dx = (low.states[3][0] - high.states[3][0]).abs();
     assert!(
         dx > 0.01,
         "flow centre low {:?} high {:?}",

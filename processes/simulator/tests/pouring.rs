@@ -99,9 +99,9 @@ fn an_off_target_pour_stops_on_the_spill_limit_early() {
     }
 }
 
-/// Largest difference of the flow centre (x3[1]) over the episodes.
+/// Largest difference of the flow centre's x (x3[0]) over the episodes.
 fn centre_range(v: &[EpisodeSummary]) -> f64 {
-    let c: Vec<f64> = v.iter().map(|s| s.states[3][1]).collect();
+    let c: Vec<f64> = v.iter().map(|s| s.states[3][0]).collect();
     c.iter().copied().fold(f64::MIN, f64::max) - c.iter().copied().fold(f64::MAX, f64::min)
 }
 
@@ -131,7 +131,7 @@ fn x2_carries_what_the_flow_depends_on() {
     // A grasp high enough that the finger stands in the stream moves the flow: that is
     // why x2 carries the grasp height.
     let high = episode(&cfg, 1, 1.0, x, z);
-    let shift = high.states[3][1] - low[1].states[3][1];
+    let shift = high.states[3][0] - low[1].states[3][0];
     assert!(
         shift > 0.008,
         "a0 = 1 moved the flow centre by {shift:.4} m only"
@@ -161,17 +161,18 @@ fn x4_follows_from_x3_whatever_the_actions() {
     for (i, a) in runs.iter().enumerate() {
         for b in &runs[i + 1..] {
             let (x3a, x3b) = (&a.states[3], &b.states[3]);
-            let d_left = (x3a[0] - x3b[0]).abs();
-            let close = d_left < 0.04
+            // x3: where the stream crossed the rim plane (centre x, y, spread), then
+            // the context (the same here: one seed).
+            let close = (x3a[0] - x3b[0]).abs() < 0.006
                 && (x3a[1] - x3b[1]).abs() < 0.006
-                && (x3a[2] - x3b[2]).abs() < 0.006
-                && (x3a[3] - x3b[3]).abs() < 0.004;
+                && (x3a[2] - x3b[2]).abs() < 0.004;
             if !close {
                 continue;
             }
             pairs += 1;
-            // x4 may differ by what x3 says left the source differently, and noise.
-            let tol = 0.02 + d_left;
+            // The flow controller stops at the target whatever the actions: x4 may
+            // differ by the noise of its stop only (a few grains of 250: ±0.02 here).
+            let tol = 0.03;
             assert!(
                 (a.record.poured - b.record.poured).abs() <= tol
                     && (a.record.spilled - b.record.spilled).abs() <= tol,
