@@ -31,7 +31,14 @@ fn newest_source(dir: &Path) -> Option<std::time::SystemTime> {
         for entry in std::fs::read_dir(&d).ok()?.flatten() {
             let path = entry.path();
             if path.is_dir() {
-                stack.push(path);
+                // Integration tests, benches and examples are not linked into a binary:
+                // editing one leaves the binary as it is (cargo does not rebuild it).
+                let linked = !path.file_name().is_some_and(|n| {
+                    ["tests", "benches", "examples", "target"].contains(&n.to_str().unwrap_or(""))
+                });
+                if linked {
+                    stack.push(path);
+                }
             } else if (path.extension().is_some_and(|e| e == "rs")
                 || path.file_name().is_some_and(|n| n == "Cargo.toml"))
                 && let Ok(t) = entry.metadata().and_then(|m| m.modified())
