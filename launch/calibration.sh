@@ -5,19 +5,25 @@
 # trained on the samples before it), then prints per stage output the share of outcomes
 # within ±1σ and ±2σ (a Gaussian: 68 % / 95 %), pooled over the runs.
 # Usage: launch/calibration.sh STUDY_DIR CONFIG [FROM (default 20)]
+# LEARNER=path/to/learner uses that binary (e.g. the build that wrote the runs) instead of
+# building target/release/learner.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 study=${1:?usage: launch/calibration.sh STUDY_DIR CONFIG [FROM]}
 config=${2:?usage: launch/calibration.sh STUDY_DIR CONFIG [FROM]}
 from=${3:-20}
-cargo build --release -p tasklevel-learner --bins --quiet
+learner=${LEARNER:-}
+if [ -z "$learner" ]; then
+  cargo build --release --workspace --bins --quiet
+  learner=target/release/learner
+fi
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 n=0
 for run in "$study"/runs/"$config"-seed*/; do
   [ -f "$run/transitions.log" ] || continue
   name=$(basename "$run")
-  target/release/learner --replay "$run" --score-from "$from" --out "$out/$name" --quiet >/dev/null
+  "$learner" --replay "$run" --score-from "$from" --out "$out/$name" --quiet >/dev/null
   n=$((n + 1))
 done
 if [ "$n" -eq 0 ]; then

@@ -6,7 +6,7 @@
 //! runs_dir = "runs"      # where run directories go (default "runs")
 //! seed = 1               # every random source of the run derives from it (default 1)
 //! episodes = 60          # episodes the simulator runs (default 60)
-//! feature_set = "compact" # "compact" (2,3,5,4,2), "compact_collision" (2,3,6,4,2) or "redundant" (12,13,16,4,2)
+//! feature_set = "compact" # "compact" (10,11,13,7,2), "compact_collision" (10,11,14,7,2) or "redundant" (20,21,24,7,2)
 //! model = "nn"           # "nn" or "lwr"
 //! target = 0.5           # target poured fraction
 //! target_changes = [{ from_episode = 40, target = 0.3 }]

@@ -16,8 +16,8 @@ use tasklevel_task::FeatureSet;
 pub const KEYS_HELP: &str = "\
 Config keys (TOML, all optional):
   seed = 1                 run seed; the model of stage n is seeded with seed*1000 + n
-  feature_set = \"compact\"  state features: \"compact\" (2,3,5,4,2), \"compact_collision\"
-                           (2,3,6,4,2) or \"redundant\" (12,13,16,4,2)
+  feature_set = \"compact\"  state features: \"compact\" (10,11,13,7,2), \"compact_collision\"
+                           (10,11,14,7,2) or \"redundant\" (20,21,24,7,2)
   model = \"nn\"             \"nn\" (stochastic neural network) or \"lwr\" (locally weighted regression)
   nn_preset = \"fast\"       NN settings: \"paper\" (3x200, AdaDelta), \"adam\" (3x200, Adam),
                            \"fast\" (2x32, Adam), \"online\" (3x200, Adam, <=400 updates per net)

@@ -12,8 +12,8 @@ pub const KEYS_HELP: &str = "\
 Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   seed = 1                 run seed; each plan's random starts and exploration come from the
                            request's own seed, derived from it by the simulator
-  feature_set = \"compact\"  state features: \"compact\" (2,3,5,4,2), \"compact_collision\"
-                           (2,3,6,4,2) or \"redundant\" (12,13,16,4,2)
+  feature_set = \"compact\"  state features: \"compact\" (10,11,13,7,2), \"compact_collision\"
+                           (10,11,14,7,2) or \"redundant\" (20,21,24,7,2)
   lock_step = true         answer a request only once the models are trained on every sample
                            it says were sent (reproducible, the paper's protocol)
   lock_step_timeout_ms = 120000  longest lock-step wait, ms; then answer with the models at
@@ -176,8 +176,8 @@ pub struct PlannerConfig {
     /// Run seed (the launcher sets it). Default 1. Each plan's random starts and
     /// exploration come from the request's own seed, which the simulator derives from it.
     pub seed: u64,
-    /// "compact" (2,3,5,4,2), "compact_collision" (2,3,6,4,2) or "redundant"
-    /// (12,13,16,4,2). Default "compact".
+    /// "compact" (10,11,13,7,2), "compact_collision" (10,11,14,7,2) or "redundant"
+    /// (20,21,24,7,2). Default "compact".
     pub feature_set: FeatureSet,
     /// Wait for models trained on every sample the requester sent (reproducible, the
     /// paper's protocol). Default true. A request can also ask for it with its flag.

@@ -86,7 +86,8 @@ pub struct SweepArgs {
     /// Grasp heights a0, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "0,0.5,1")]
     pub grasp: Vec<f64>,
-    /// Pouring point x values relative to the receiver centre, m, comma-separated.
+    /// Pouring point x values, m, comma-separated: relative to the receiver's rim centre,
+    /// or to the source's start with `pour_frame = "table"`.
     #[arg(
         long,
         value_delimiter = ',',
@@ -94,7 +95,8 @@ pub struct SweepArgs {
         default_value = "-0.06,-0.04,-0.02,0,0.02,0.04"
     )]
     pub pour_x: Vec<f64>,
-    /// Pouring point heights above the receiver rim, m, comma-separated.
+    /// Pouring point heights, m, comma-separated: above the receiver's rim, or above the
+    /// table with `pour_frame = "table"`.
     #[arg(long, value_delimiter = ',', default_value = "0.08")]
     pub pour_z: Vec<f64>,
     /// Episode seeds, comma-separated (each seed is also a context: it draws the
