@@ -1209,7 +1209,25 @@ mod tests {
             |x| vec![0.8 + 2.0 * x[2], 0.0, 0.0],
             |x| vec![x[0], x[1]],
         ];
-        feed_chain(core, maps, 12, 40, -0.2..0.3)
+        feed_chain(core, maps, 12, 300, -0.2..0.6)
+    }
+
+    /// x0 with the receiver at `receiver_x`, a target of 0.5 and every other context
+    /// component 0.05 (inside the range the context chain was fitted on).
+    fn receiver_state(receiver_x: f64) -> tasklevel_msgs::StateVec {
+        let names = tasklevel_task::FeatureSet::Compact
+            .feature_names(0)
+            .expect("x0");
+        let v: Vec<f64> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| match (i, n.as_str()) {
+                (0, _) => receiver_x,
+                (_, "target") => 0.5,
+                _ => 0.05,
+            })
+            .collect();
+        tasklevel_msgs::StateVec::from_slice(&v).expect("x0 fits")
     }
 
     #[test]
@@ -1222,28 +1240,22 @@ mod tests {
         })?;
         // Three perfect past pours, all with the receiver at -0.1 (so a1.x = 0.0).
         for e in 0..3 {
+            let mut past = past_episode_in(-0.1, e, 0.0, 0.5, [0.0, 0.08])?;
+            past.initial_state = receiver_state(-0.1);
             for core in [&mut planner, &mut nearest] {
-                core.accept_episode(&past_episode_in(-0.1, e, 0.0, 0.5, [0.0, 0.08])?);
+                core.accept_episode(&past);
             }
         }
-        // The LWR fits carry a small bias (x4 about 0.03 off at the true optimum), the
-        // same in every context: the plans must follow the receiver, as the optimum does.
-        let mut first = None;
-        for (context, best) in [(-0.1, 0.0), (0.0, 0.1), (-0.05, 0.05)] {
-            let req = request_in(context, 3, 4)?;
+        for (receiver_x, best) in [(-0.1, 0.0), (0.0, 0.1), (-0.05, 0.05)] {
+            let mut req = request_in(0.05, 3, 4)?;
+            req.state = receiver_state(receiver_x);
+            req.initial_state = receiver_state(receiver_x);
             let plan = planner.answer(&req, false);
             assert_eq!(plan.flags & (PLAN_RESP_EXPLORATORY | PLAN_RESP_REPLAYED), 0);
             let x = plan.actions[1].as_slice()[0];
             assert!(
-                (x - best).abs() < 0.03,
-                "context {context}: planned {x}, best {best}"
-            );
-            let (x0, best0) = *first.get_or_insert((x, best));
-            assert!(
-                ((x - x0) - (best - best0)).abs() < 0.005,
-                "context {context}: the plan moved {} where the optimum moved {}",
-                x - x0,
-                best - best0
+                (x - best).abs() < 0.005,
+                "receiver at {receiver_x}: planned {x}, best {best}"
             );
             let replayed = nearest.answer(&req, false).actions[1].as_slice()[0];
             assert_eq!(
