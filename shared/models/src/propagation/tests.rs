@@ -281,7 +281,7 @@ fn unsupported_moment_gradients_are_errors() {
 }
 
 /// The CI part of the accuracy table (README, "Propagation modes"): fresh nets, 2·10⁵
-/// samples, bounds with a margin over what `examples/propagation_table` measures.
+/// samples, bounds with a margin over what the table's 10⁶-sample runs measured.
 #[test]
 fn modes_are_as_accurate_as_the_table_says() {
     let cases: [(&[usize], f64, [f64; 4]); 4] = [
