@@ -1043,12 +1043,12 @@ mod tests {
     }
 
     fn past_episode(episode: u64, ret: f64, a0: f64, a1: [f64; 2]) -> Result<EpisodeSummary> {
-        past_episode_in(0.3, episode, ret, a0, a1)
+        past_episode_in(state(0, 0.3), episode, ret, a0, a1)
     }
 
-    /// A past episode whose context x0 has every component `context`.
+    /// A past episode that started in `x0`.
     fn past_episode_in(
-        context: f64,
+        x0: tasklevel_msgs::StateVec,
         episode: u64,
         ret: f64,
         a0: f64,
@@ -1057,7 +1057,7 @@ mod tests {
         let mut s = EpisodeSummary {
             header: Header::new(0, 0, episode, 0, 0.0),
             episode_return: ret,
-            initial_state: state(0, context),
+            initial_state: x0,
             ..Default::default()
         };
         s.actions[0] = ActionVec::from_slice(&[a0]).context("a0")?;
@@ -1066,15 +1066,15 @@ mod tests {
     }
 
     fn request(episode: u64, seed: u32) -> Result<PlanRequest> {
-        request_in(0.3, episode, seed)
+        request_in(state(0, 0.3), episode, seed)
     }
 
-    /// A request at stage 0 in the context whose every component is `context`.
-    fn request_in(context: f64, episode: u64, seed: u32) -> Result<PlanRequest> {
+    /// A request at stage 0 in `x0`.
+    fn request_in(x0: tasklevel_msgs::StateVec, episode: u64, seed: u32) -> Result<PlanRequest> {
         Ok(PlanRequest {
             header: Header::new(0, 0, episode, 0, 0.0),
-            state: state(0, context),
-            initial_state: state(0, context),
+            state: x0,
+            initial_state: x0,
             num_stages: 4,
             seed,
             ..Default::default()
@@ -1130,7 +1130,13 @@ mod tests {
             })?;
             feed_linear_chain(&mut core)?;
             core.accept_episode(&past_episode(0, -3.0, 0.2, [-0.1, 0.05])?);
-            core.accept_episode(&past_episode_in(good_context, 1, -0.1, 0.9, [0.09, 0.08])?);
+            core.accept_episode(&past_episode_in(
+                state(0, good_context),
+                1,
+                -0.1,
+                0.9,
+                [0.09, 0.08],
+            )?);
             Ok(core.answer(&request(2, 1)?, false))
         };
         let a = |r: &PlanResponse| (r.actions[0].as_slice()[0], r.actions[1].as_slice()[0]);
@@ -1176,23 +1182,35 @@ mod tests {
             (0.9, 0.0),
         ];
         for (e, &(c, ret)) in contexts.iter().enumerate().take(2) {
-            core.accept_episode(&past_episode_in(c, e as u64, ret, c, [c / 10.0, 0.08])?);
+            core.accept_episode(&past_episode_in(
+                state(0, c),
+                e as u64,
+                ret,
+                c,
+                [c / 10.0, 0.08],
+            )?);
         }
         // Fewer past episodes than min_samples: explore.
-        let resp = core.answer(&request_in(0.25, 2, 1)?, false);
+        let resp = core.answer(&request_in(state(0, 0.25), 2, 1)?, false);
         assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
         for (e, &(c, ret)) in contexts.iter().enumerate().skip(2) {
-            core.accept_episode(&past_episode_in(c, e as u64, ret, c, [c / 10.0, 0.08])?);
+            core.accept_episode(&past_episode_in(
+                state(0, c),
+                e as u64,
+                ret,
+                c,
+                [c / 10.0, 0.08],
+            )?);
         }
         // The three nearest of 0.25 are 0.2, 0.3 and 0.1; 0.2 did best of them (the far
         // contexts did better, but are not near).
-        let resp = core.answer(&request_in(0.25, 5, 1)?, false);
+        let resp = core.answer(&request_in(state(0, 0.25), 5, 1)?, false);
         assert_eq!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
         assert_ne!(resp.flags & PLAN_RESP_REPLAYED, 0);
         assert_eq!(resp.actions[0].as_slice(), &[0.2]);
         assert_eq!(resp.actions[1].as_slice(), &[0.02, 0.08]);
         assert_eq!(resp.expected_return, -0.5);
-        let far = core.answer(&request_in(0.85, 5, 1)?, false);
+        let far = core.answer(&request_in(state(0, 0.85), 5, 1)?, false);
         assert!([0.8, 0.9].contains(&far.actions[0].as_slice()[0]));
         Ok(())
     }
@@ -1240,16 +1258,13 @@ mod tests {
         })?;
         // Three perfect past pours, all with the receiver at -0.1 (so a1.x = 0.0).
         for e in 0..3 {
-            let mut past = past_episode_in(-0.1, e, 0.0, 0.5, [0.0, 0.08])?;
-            past.initial_state = receiver_state(-0.1);
+            let past = past_episode_in(receiver_state(-0.1), e, 0.0, 0.5, [0.0, 0.08])?;
             for core in [&mut planner, &mut nearest] {
                 core.accept_episode(&past);
             }
         }
         for (receiver_x, best) in [(-0.1, 0.0), (0.0, 0.1), (-0.05, 0.05)] {
-            let mut req = request_in(0.05, 3, 4)?;
-            req.state = receiver_state(receiver_x);
-            req.initial_state = receiver_state(receiver_x);
+            let req = request_in(receiver_state(receiver_x), 3, 4)?;
             let plan = planner.answer(&req, false);
             assert_eq!(plan.flags & (PLAN_RESP_EXPLORATORY | PLAN_RESP_REPLAYED), 0);
             let x = plan.actions[1].as_slice()[0];
