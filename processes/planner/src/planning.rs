@@ -1181,26 +1181,18 @@ mod tests {
             (0.8, 0.0),
             (0.9, 0.0),
         ];
+        // Context c's episode chose a0 = c, a1 = (c / 10, 0.08).
+        let past = |e: usize, c: f64, ret: f64| {
+            past_episode_in(state(0, c), e as u64, ret, c, [c / 10.0, 0.08])
+        };
         for (e, &(c, ret)) in contexts.iter().enumerate().take(2) {
-            core.accept_episode(&past_episode_in(
-                state(0, c),
-                e as u64,
-                ret,
-                c,
-                [c / 10.0, 0.08],
-            )?);
+            core.accept_episode(&past(e, c, ret)?);
         }
         // Fewer past episodes than min_samples: explore.
         let resp = core.answer(&request_in(state(0, 0.25), 2, 1)?, false);
         assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
         for (e, &(c, ret)) in contexts.iter().enumerate().skip(2) {
-            core.accept_episode(&past_episode_in(
-                state(0, c),
-                e as u64,
-                ret,
-                c,
-                [c / 10.0, 0.08],
-            )?);
+            core.accept_episode(&past(e, c, ret)?);
         }
         // The three nearest of 0.25 are 0.2, 0.3 and 0.1; 0.2 did best of them (the far
         // contexts did better, but are not near).
