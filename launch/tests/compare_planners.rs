@@ -118,6 +118,8 @@ fn each_method_s_episode_is_the_simulator_s_with_its_actions_fixed() {
         let mut fixed = FixedActions {
             grasp: a0[0],
             pour: [a1[0], a1[1]],
+            strategy: tasklevel_task::Strategy::Tip,
+            shake: [0.006, 5.0],
         };
         let cfg = SimConfig {
             seed: 5,

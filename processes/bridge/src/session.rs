@@ -12,7 +12,7 @@ use tasklevel_episode::robot::{
 };
 use tasklevel_episode::{EpisodePeer, EpisodeRecord, EpisodeTask, Transition};
 use tasklevel_task::{
-    ActionBounds, FeatureSet, NUM_STATES, RawObservation, Reward, SubProcess, features,
+    ActionBounds, FeatureSet, NUM_STATES, RawObservation, Reward, Strategy, SubProcess, features,
 };
 
 /// What the session needs to know of the run.
@@ -181,7 +181,8 @@ impl Session {
                         episodes: self.run.episodes,
                         feature_set: self.run.feature_set.name().to_string(),
                         state_dims: dims.to_vec(),
-                        action_dims: SubProcess::ALL
+                        action_dims: Strategy::Tip
+                            .chain()
                             .iter()
                             .map(|&s| self.run.bounds.of(s).0.len())
                             .collect(),
@@ -269,7 +270,7 @@ impl Session {
             }
             None
         } else {
-            let sub = SubProcess::ALL[stage - 1];
+            let sub = Strategy::Tip.chain()[stage - 1];
             let (lo, _) = self.run.bounds.of(sub);
             let sent = self.episode().and_then(|ep| ep.sent.clone());
             match (executed, lo.is_empty()) {
@@ -336,7 +337,12 @@ impl Session {
         ep.next_stage = stage + 1;
         ep.sent = None;
         let decision = stage < tasklevel_task::NUM_SUBPROCESSES
-            && !self.run.bounds.of(SubProcess::ALL[stage]).0.is_empty();
+            && !self
+                .run
+                .bounds
+                .of(Strategy::Tip.chain()[stage])
+                .0
+                .is_empty();
         let target = self.run.reward.target;
         if decision {
             let task = EpisodeTask {

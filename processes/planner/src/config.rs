@@ -56,7 +56,10 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   action_noise.pour_z = 0.0  same for the pouring point z, m
   bounds.grasp = [0.0, 1.0]  bounds [lo, hi] of the grasp height ratio, within [0, 1]
   bounds.pour_x = [-0.15, 0.15]  bounds of the pouring point x, m (must match the simulator's)
-  bounds.pour_z = [0.0, 0.16]  bounds of the pouring point z, m (must match the simulator's)";
+  bounds.pour_z = [0.0, 0.16]  bounds of the pouring point z, m (must match the simulator's)
+  bounds.shake_amplitude = [0.002, 0.012]  bounds of the shaking strategy's amplitude, m (the
+                           planner plans tipping only so far)
+  bounds.shake_frequency = [2.0, 8.0]  bounds of the shaking strategy's frequency, Hz";
 
 /// How exploratory actions are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -151,6 +154,8 @@ impl ActionNoise {
         match sub {
             S::Grasp => vec![self.grasp],
             S::MoveToPour => vec![self.pour_x, self.pour_z],
+            // A shake's amplitude and frequency are carried out exactly.
+            S::Shake => vec![0.0; 2],
             S::FlowControl | S::FlowToAmounts => vec![],
         }
     }

@@ -872,6 +872,7 @@ mod tests {
             grasp: [0.2, 0.6],
             pour_x: [-0.05, 0.02],
             pour_z: [0.05, 0.08],
+            ..ActionBounds::default()
         };
         let config = PlannerConfig {
             bounds: narrow.clone(),

@@ -125,6 +125,8 @@ fn main() {
             let mut src = FixedActions {
                 grasp: 0.5,
                 pour: [0.0, 0.11],
+                strategy: tasklevel_task::Strategy::Tip,
+                shake: [0.006, 5.0],
             };
             let mut sink = CollectSink::default();
             let s = run_episode(cfg, 100 + rep as u64, &mut src, &mut sink)

@@ -8,7 +8,7 @@
 use crate::variation::{EpisodeSetup, Variation};
 use serde::{Deserialize, Serialize};
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, FeatureSet, PourFrame, RewardWeights, WeightChange};
+use tasklevel_task::{ActionBounds, FeatureSet, PourFrame, RewardWeights, Strategy, WeightChange};
 
 /// A value of the configuration is out of its valid range (the message names the key).
 #[derive(Debug, thiserror::Error)]
@@ -38,6 +38,13 @@ pub struct ActionsConfig {
     pub pour_x: f64,
     /// Fixed pouring point z above the receiver rim, m (default 0.11).
     pub pour_z: f64,
+    /// Fixed flow-control strategy: "tip" (default) or "shake" (must be one of the
+    /// `strategies`).
+    pub strategy: Strategy,
+    /// Fixed shaking amplitude along the cup's axis, m (default 0.006).
+    pub shake_amplitude: f64,
+    /// Fixed shaking frequency, Hz (default 5).
+    pub shake_frequency: f64,
 }
 
 impl Default for ActionsConfig {
@@ -47,6 +54,9 @@ impl Default for ActionsConfig {
             grasp: 0.5,
             pour_x: 0.0,
             pour_z: 0.11,
+            strategy: Strategy::Tip,
+            shake_amplitude: 0.006,
+            shake_frequency: 5.0,
         }
     }
 }
@@ -96,6 +106,10 @@ pub struct SceneConfig {
     pub rotate_back_speed: f64,
     /// Maximum tipping angle, degrees (default 150).
     pub max_tilt_deg: f64,
+    /// Shaking's fixed tilt, degrees (default 90): reached as tipping reaches its
+    /// pre-tilt (quickly to `pre_tilt_deg`, at `tip_speed` after it), then held while the
+    /// cup is shaken along its axis.
+    pub shake_tilt_deg: f64,
     /// Contact force between gripper/source and receiver that stops the descent, N
     /// (default 2): a guarded move, as a robot's collision detection would. While the
     /// cup tips, a contact above it lifts the pouring point until the cup is free.
@@ -127,6 +141,7 @@ impl Default for SceneConfig {
             tip_more_speed: 0.3,
             rotate_back_speed: 4.0,
             max_tilt_deg: 150.0,
+            shake_tilt_deg: 90.0,
             guard_force: 2.0,
             grasp_range: crate::scene::Geometry::default().grasp_range,
         }
@@ -183,6 +198,10 @@ pub struct SimConfig {
     pub record_every: usize,
     /// Action bounds (`[bounds]`, defaults in `tasklevel_task::ActionBounds`).
     pub bounds: ActionBounds,
+    /// The flow-control strategies this robot has (default ["tip"]; "tip", "shake"): in
+    /// bus mode the planner chooses among them, standalone random actions draw one per
+    /// episode (fixed actions use `[actions] strategy`).
+    pub strategies: Vec<Strategy>,
     /// Standalone actions (`[actions]`).
     pub actions: ActionsConfig,
     /// Scene physics (`[scene]`).
@@ -214,6 +233,7 @@ impl Default for SimConfig {
             feature_set: FeatureSet::Compact,
             record_every: 4,
             bounds: ActionBounds::default(),
+            strategies: vec![Strategy::Tip],
             actions: ActionsConfig::default(),
             scene: SceneConfig::default(),
             variation: Variation::default(),
@@ -351,6 +371,23 @@ impl ProcessConfig for SimConfig {
             return bad(format!(
                 "scene.pre_tilt_deg = {} (0..=max_tilt_deg)",
                 s.pre_tilt_deg
+            ));
+        }
+        if self.strategies.is_empty() {
+            return bad("strategies = [] (at least one of \"tip\", \"shake\")".into());
+        }
+        if self.actions.mode == ActionMode::Fixed
+            && !self.strategies.contains(&self.actions.strategy)
+        {
+            return bad(format!(
+                "actions.strategy = \"{}\" is not among strategies",
+                self.actions.strategy
+            ));
+        }
+        if !(s.shake_tilt_deg > 0.0 && s.shake_tilt_deg <= s.max_tilt_deg) {
+            return bad(format!(
+                "scene.shake_tilt_deg = {} (0 < shake_tilt_deg <= max_tilt_deg)",
+                s.shake_tilt_deg
             ));
         }
         if s.particle_soft_ccd < 0.0 || s.min_flow_rate < 0.0 {

@@ -11,11 +11,13 @@
 //! traits and [`CollectSink`]), `episode/actions.rs` ([`RandomActions`],
 //! [`FixedActions`]), `episode/summary.rs` ([`EpisodeSummary`], [`StopReason`]) and
 //! `episode/runner.rs` ([`run_episode`], [`run_episode_with`], [`run_episode_io`] and the
-//! stage runner behind them).
+//! stage runner behind them), `episode/schedule.rs` (the flow-control strategies'
+//! schedules: tipping, shaking).
 
 mod actions;
 mod io;
 mod runner;
+mod schedule;
 mod summary;
 
 pub use actions::{FixedActions, RandomActions};

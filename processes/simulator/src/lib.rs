@@ -38,7 +38,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{FeatureSet, PourFrame};
+use tasklevel_task::{FeatureSet, PourFrame, Strategy};
 use variation::Varied;
 
 /// Command line of the `simulator` binary.
@@ -77,7 +77,7 @@ pub enum Command {
     PrintConfig,
     /// Run fixed actions over a grid of grasp heights × pouring points × seeds and
     /// print what each did (poured, spilled, flow centre).
-    Sweep(SweepArgs),
+    Sweep(Box<SweepArgs>),
 }
 
 /// Options of the sweep command.
@@ -99,6 +99,20 @@ pub struct SweepArgs {
     /// table with `pour_frame = "table"`.
     #[arg(long, value_delimiter = ',', default_value = "0.08")]
     pub pour_z: Vec<f64>,
+    /// Flow-control strategies, comma-separated: tip, shake. With both and --contexts,
+    /// a table sets each context's best tipping pour against its best shaking pour.
+    #[arg(long, value_delimiter = ',', default_value = "tip", value_parser = parse_strategy)]
+    pub strategy: Vec<Strategy>,
+    /// Shaking amplitudes along the cup's axis, m, comma-separated (with shake).
+    #[arg(long, value_delimiter = ',', default_value = "0.006")]
+    pub shake_amplitude: Vec<f64>,
+    /// Shaking frequencies, Hz, comma-separated (with shake).
+    #[arg(long, value_delimiter = ',', default_value = "5")]
+    pub shake_frequency: Vec<f64>,
+    /// Margin in |poured − target| by which a strategy must beat the other to win a
+    /// context in the strategy table.
+    #[arg(long, default_value_t = 0.02)]
+    pub win_margin: f64,
     /// Episode seeds, comma-separated (each seed is also a context: it draws the
     /// episode's `[variation]`).
     #[arg(
@@ -316,10 +330,16 @@ pub fn run_standalone(
     quiet: bool,
 ) -> anyhow::Result<Vec<EpisodeSummary>> {
     let mut source: Box<dyn ActionSource> = match cfg.actions.mode {
-        ActionMode::Random => Box::new(RandomActions::new(cfg.seed, cfg.bounds.clone())),
+        ActionMode::Random => Box::new(RandomActions::with_strategies(
+            cfg.seed,
+            cfg.bounds.clone(),
+            &cfg.strategies,
+        )),
         ActionMode::Fixed => Box::new(FixedActions {
             grasp: cfg.actions.grasp,
             pour: [cfg.actions.pour_x, cfg.actions.pour_z],
+            strategy: cfg.actions.strategy,
+            shake: [cfg.actions.shake_amplitude, cfg.actions.shake_frequency],
         }),
     };
     let mut sink = LogSink;
@@ -386,7 +406,24 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
         Some(n) => (a.first_seed..a.first_seed + n).collect(),
         None => a.seeds.clone(),
     };
-    let points = sweep::grid(&a.grasp, &a.pour_x, &a.pour_z, &seeds);
+    for (name, values, [lo, hi]) in [
+        (
+            "--shake-amplitude",
+            &a.shake_amplitude,
+            cfg.bounds.shake_amplitude,
+        ),
+        (
+            "--shake-frequency",
+            &a.shake_frequency,
+            cfg.bounds.shake_frequency,
+        ),
+    ] {
+        if let Some(v) = values.iter().find(|v| !(lo..=hi).contains(*v)) {
+            anyhow::bail!("{name} {v} is outside the bounds [{lo}, {hi}]");
+        }
+    }
+    let flows = sweep::FlowAction::grid(&a.strategy, &a.shake_amplitude, &a.shake_frequency);
+    let points = sweep::grid(&flows, &a.grasp, &a.pour_x, &a.pour_z, &seeds);
     let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         indicatif::ProgressBar::new(points.len() as u64)
     } else {
@@ -404,10 +441,20 @@ fn run_sweep_command(a: &SweepArgs) -> anyhow::Result<()> {
             Some(c) => print!("{}", c.to_table()),
             None => anyhow::bail!("the sweep has no result to compare contexts by"),
         }
+        if let Some(c) = sweep::StrategyComparison::new(&results) {
+            print!("\n{}", c.to_table(a.win_margin));
+        }
     } else {
         print!("{}", sweep::to_tables(&results));
+        if a.strategy.len() > 1 {
+            print!("{}", sweep::best_mean_lines(&results));
+        }
     }
     Ok(())
+}
+
+fn parse_strategy(s: &str) -> Result<Strategy, String> {
+    Strategy::from_name(s).ok_or_else(|| format!("unknown strategy {s:?} (tip or shake)"))
 }
 
 /// The log line of a finished episode (standalone and bus mode alike).
@@ -422,6 +469,7 @@ pub(crate) fn log_episode(k: u64, s: &EpisodeSummary) {
         physics = format!("{:.2}", s.physics_time),
         conserved = s.record.particles_conserved,
         stop = ?s.stop_reason,
+        strategy = %s.strategy,
         "episode"
     );
 }
@@ -471,6 +519,7 @@ pub fn main(cli: Cli) -> anyhow::Result<()> {
                 cli.run.start_episode,
                 cli.run.common.run_dir.as_deref(),
             );
+            node::ensure_plannable(&cfg)?;
             match &cli.run.robot {
                 Some(addr) => robot::run_as_robot(&cfg, addr, opts.plan_timeout),
                 None => {

@@ -75,10 +75,23 @@ pub fn bus_options(
 /// Runs the configured episodes on `bus`, starting at `opts.start_episode`, and returns
 /// once every transition of them is acknowledged (or after a minute of waiting).
 pub fn run(cfg: &SimConfig, bus: Bus, opts: BusOptions) -> Result<()> {
+    ensure_plannable(cfg)?;
     let start = opts.start_episode;
     let mut io = SimulatorOnBus::new(BusEpisodeIo::connect(bus, opts)?);
     run_episodes(cfg, start, &mut io)?;
     io.0.flush(Duration::from_secs(60))?;
+    Ok(())
+}
+
+/// Refuses a strategy the planner cannot plan: it plans tipping only, so shaking runs in
+/// standalone mode and in sweeps.
+pub fn ensure_plannable(cfg: &SimConfig) -> Result<()> {
+    anyhow::ensure!(
+        cfg.strategies == [tasklevel_task::Strategy::Tip],
+        "strategies = {:?}: the planner plans tipping only; shaking runs in standalone mode \
+         and in sweeps",
+        cfg.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
+    );
     Ok(())
 }
 

@@ -7,9 +7,10 @@
 use crate::SimConfig;
 use crate::episode::{CollectSink, EpisodeSummary, FixedActions, StopReason, run_episode};
 use anyhow::{Context as _, Result};
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
-use tasklevel_task::Context;
+use tasklevel_task::{Context, Strategy};
 
 /// One grid point of a sweep.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -20,8 +21,57 @@ pub struct SweepPoint {
     pub pour_x: f64,
     /// a1.z, m.
     pub pour_z: f64,
+    /// The flow-control strategy and its actions.
+    pub flow: FlowAction,
     /// Episode seed.
     pub seed: u64,
+}
+
+/// A flow-control strategy with its actions: tipping (none) or shaking (amplitude m,
+/// frequency Hz).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlowAction {
+    /// The strategy.
+    pub strategy: Strategy,
+    /// Shaking's amplitude and frequency (unused when tipping).
+    pub shake: [f64; 2],
+}
+
+impl FlowAction {
+    /// Tipping.
+    pub const TIP: FlowAction = FlowAction {
+        strategy: Strategy::Tip,
+        shake: [0.0, 0.0],
+    };
+
+    /// Every flow action of `strategies`: tipping once, shaking at every amplitude ×
+    /// frequency.
+    pub fn grid(strategies: &[Strategy], amplitudes: &[f64], frequencies: &[f64]) -> Vec<Self> {
+        let mut v = Vec::new();
+        for &strategy in strategies {
+            match strategy {
+                Strategy::Tip => v.push(Self::TIP),
+                Strategy::Shake => {
+                    for &a in amplitudes {
+                        for &f in frequencies {
+                            v.push(FlowAction {
+                                strategy,
+                                shake: [a, f],
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    fn label(&self) -> String {
+        match self.strategy {
+            Strategy::Tip => "tip".into(),
+            Strategy::Shake => format!("shake {} m {} Hz", self.shake[0], self.shake[1]),
+        }
+    }
 }
 
 /// What one episode of a sweep did.
@@ -81,19 +131,28 @@ impl SweepResult {
     }
 }
 
-/// Every combination of the given values, seeds innermost.
-pub fn grid(grasp: &[f64], pour_x: &[f64], pour_z: &[f64], seeds: &[u64]) -> Vec<SweepPoint> {
+/// Every combination of the given values, seeds innermost, flow actions outermost.
+pub fn grid(
+    flow: &[FlowAction],
+    grasp: &[f64],
+    pour_x: &[f64],
+    pour_z: &[f64],
+    seeds: &[u64],
+) -> Vec<SweepPoint> {
     let mut v = Vec::new();
-    for &pour_z in pour_z {
-        for &grasp in grasp {
-            for &pour_x in pour_x {
-                for &seed in seeds {
-                    v.push(SweepPoint {
-                        grasp,
-                        pour_x,
-                        pour_z,
-                        seed,
-                    });
+    for &flow in flow {
+        for &pour_z in pour_z {
+            for &grasp in grasp {
+                for &pour_x in pour_x {
+                    for &seed in seeds {
+                        v.push(SweepPoint {
+                            grasp,
+                            pour_x,
+                            pour_z,
+                            flow,
+                            seed,
+                        });
+                    }
                 }
             }
         }
@@ -106,8 +165,14 @@ pub fn run_point(cfg: &SimConfig, p: SweepPoint) -> Result<SweepResult> {
     let mut source = FixedActions {
         grasp: p.grasp,
         pour: [p.pour_x, p.pour_z],
+        strategy: p.flow.strategy,
+        shake: p.flow.shake,
     };
-    let s = run_episode(cfg, p.seed, &mut source, &mut CollectSink::default())
+    let cfg = SimConfig {
+        strategies: vec![p.flow.strategy],
+        ..cfg.clone()
+    };
+    let s = run_episode(&cfg, p.seed, &mut source, &mut CollectSink::default())
         .with_context(|| format!("sweep point {p:?}"))?;
     Ok(SweepResult::from_summary(p, &s))
 }
@@ -148,7 +213,7 @@ pub fn run_sweep(
 /// CSV of every episode.
 pub fn to_csv(results: &[SweepResult]) -> String {
     let mut out = String::from(
-        "grasp,pour_x,pour_z,seed,receiver_x,receiver_y,target,receiver_mouth,\
+        "strategy,shake_amplitude,shake_frequency,grasp,pour_x,pour_z,seed,receiver_x,receiver_y,target,receiver_mouth,\
          receiver_height,source_size,grain_radius,grain_friction,grain_restitution,fill,\
          poured,spilled,left_source,flow_cx,flow_cy,flow_spread,collision,lip_deviation,\
          stop,conserved,return\n",
@@ -158,7 +223,10 @@ pub fn to_csv(results: &[SweepResult]) -> String {
         let context: Vec<String> = r.context.values().iter().map(|v| format!("{v}")).collect();
         let _ = writeln!(
             out,
-            "{},{},{},{},{:.4},{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:?},{},{:.4}",
+            "{},{},{},{},{},{},{},{:.4},{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:?},{},{:.4}",
+            p.flow.strategy,
+            p.flow.shake[0],
+            p.flow.shake[1],
             p.grasp,
             p.pour_x,
             p.pour_z,
@@ -182,7 +250,7 @@ pub fn to_csv(results: &[SweepResult]) -> String {
     out
 }
 
-/// Markdown tables (one per pour_z): rows a0, columns pour_x, cells
+/// Markdown tables (one per flow action and pour_z): rows a0, columns pour_x, cells
 /// "poured / spilled (flow centre x)" as means over the seeds.
 pub fn to_tables(results: &[SweepResult]) -> String {
     let uniq = |f: &dyn Fn(&SweepPoint) -> f64| {
@@ -196,48 +264,100 @@ pub fn to_tables(results: &[SweepResult]) -> String {
         v
     };
     let (zs, gs, xs) = (uniq(&|p| p.pour_z), uniq(&|p| p.grasp), uniq(&|p| p.pour_x));
-    let mut out = String::new();
-    for &z in &zs {
-        let _ = writeln!(
-            out,
-            "pour_z = {z} m: poured / spilled (flow centre x, m), mean over seeds\n"
-        );
-        let head: Vec<String> = xs.iter().map(|x| format!("{x:+.3}")).collect();
-        let _ = writeln!(out, "| a0 \\ pour_x | {} |", head.join(" | "));
-        let _ = writeln!(out, "|---|{}", "---|".repeat(xs.len()));
-        for &g in &gs {
-            let cells: Vec<String> = xs
-                .iter()
-                .map(|&x| {
-                    let sel: Vec<&SweepResult> = results
-                        .iter()
-                        .filter(|r| {
-                            r.point.pour_z == z && r.point.grasp == g && r.point.pour_x == x
-                        })
-                        .collect();
-                    let n = sel.len().max(1) as f64;
-                    let m =
-                        |f: &dyn Fn(&SweepResult) -> f64| sel.iter().map(|r| f(r)).sum::<f64>() / n;
-                    format!(
-                        "{:.2} / {:.2} ({:+.3})",
-                        m(&|r| r.poured),
-                        m(&|r| r.spilled),
-                        m(&|r| r.flow_center[0])
-                    )
-                })
-                .collect();
-            let _ = writeln!(out, "| {g} | {} |", cells.join(" | "));
+    let mut flows: Vec<FlowAction> = Vec::new();
+    for r in results {
+        if !flows.contains(&r.point.flow) {
+            flows.push(r.point.flow);
         }
-        out.push('\n');
+    }
+    let mut out = String::new();
+    for flow in &flows {
+        for &z in &zs {
+            let _ = writeln!(
+                out,
+                "{}, pour_z = {z} m: poured / spilled (flow centre x, m), mean over seeds\n",
+                flow.label()
+            );
+            let head: Vec<String> = xs.iter().map(|x| format!("{x:+.3}")).collect();
+            let _ = writeln!(out, "| a0 \\ pour_x | {} |", head.join(" | "));
+            let _ = writeln!(out, "|---|{}", "---|".repeat(xs.len()));
+            for &g in &gs {
+                let cells: Vec<String> = xs
+                    .iter()
+                    .map(|&x| {
+                        let sel: Vec<&SweepResult> = results
+                            .iter()
+                            .filter(|r| {
+                                r.point.flow == *flow
+                                    && r.point.pour_z == z
+                                    && r.point.grasp == g
+                                    && r.point.pour_x == x
+                            })
+                            .collect();
+                        let n = sel.len().max(1) as f64;
+                        let m = |f: &dyn Fn(&SweepResult) -> f64| {
+                            sel.iter().map(|r| f(r)).sum::<f64>() / n
+                        };
+                        format!(
+                            "{:.2} / {:.2} ({:+.3})",
+                            m(&|r| r.poured),
+                            m(&|r| r.spilled),
+                            m(&|r| r.flow_center[0])
+                        )
+                    })
+                    .collect();
+                let _ = writeln!(out, "| {g} | {} |", cells.join(" | "));
+            }
+            out.push('\n');
+        }
     }
     out
 }
 
-/// The action of a grid point (grasp, pour_x, pour_z), bit-exact so it can key a map.
-type ActionKey = [u64; 3];
+/// The action of a grid point (grasp, pour_x, pour_z, strategy, shake), bit-exact so it
+/// can key a map.
+type ActionKey = [u64; 6];
 
 fn action_key(p: &SweepPoint) -> ActionKey {
-    [p.grasp.to_bits(), p.pour_x.to_bits(), p.pour_z.to_bits()]
+    [
+        p.grasp.to_bits(),
+        p.pour_x.to_bits(),
+        p.pour_z.to_bits(),
+        p.flow.strategy as u64,
+        p.flow.shake[0].to_bits(),
+        p.flow.shake[1].to_bits(),
+    ]
+}
+
+/// `results` grouped by `key`, each group in grid order.
+fn group_by<K: Ord>(
+    results: &[SweepResult],
+    key: impl Fn(&SweepResult) -> K,
+) -> BTreeMap<K, Vec<&SweepResult>> {
+    let mut groups: BTreeMap<K, Vec<&SweepResult>> = BTreeMap::new();
+    for r in results {
+        groups.entry(key(r)).or_default().push(r);
+    }
+    groups
+}
+
+/// The table cells of a context's cups and material: mouth | height | source | grain
+/// radius | friction | restitution | fill.
+fn context_cells(c: &Context) -> String {
+    format!(
+        "{:.3} | {:.3} | {:.3} | {:.4} | {:.2} | {:.2} | {:.3}",
+        c.receiver_mouth,
+        c.receiver_height,
+        c.source_size,
+        c.grain_radius,
+        c.grain_friction,
+        c.grain_restitution,
+        c.fill
+    )
+}
+
+fn mean_return(v: &[&SweepResult]) -> f64 {
+    v.iter().map(|r| r.ret).sum::<f64>() / v.len().max(1) as f64
 }
 
 /// Per seed (context): its best grid point (highest return), and the one grid action
@@ -252,15 +372,8 @@ pub struct ContextComparison {
 impl ContextComparison {
     /// The comparison of `results` (every seed must have every action of the grid).
     pub fn new(results: &[SweepResult]) -> Option<Self> {
-        use std::collections::BTreeMap;
-        let mut by_action: BTreeMap<ActionKey, Vec<&SweepResult>> = BTreeMap::new();
-        let mut by_seed: BTreeMap<u64, Vec<&SweepResult>> = BTreeMap::new();
-        for r in results {
-            by_action.entry(action_key(&r.point)).or_default().push(r);
-            by_seed.entry(r.point.seed).or_default().push(r);
-        }
-        let mean_return =
-            |v: &[&SweepResult]| v.iter().map(|r| r.ret).sum::<f64>() / v.len().max(1) as f64;
+        let by_action = group_by(results, |r| action_key(&r.point));
+        let by_seed = group_by(results, |r| r.point.seed);
         let (fixed, _) = by_action
             .iter()
             .filter(|(_, v)| v.len() == by_seed.len())
@@ -296,13 +409,16 @@ impl ContextComparison {
         let _ = writeln!(
             out,
             "Per context (seed): its best grid action (highest return) against the best fixed \
-             action for all contexts (grasp {}, pour_x {}, pour_z {})\n",
-            p.grasp, p.pour_x, p.pour_z
+             action for all contexts (grasp {}, pour_x {}, pour_z {}, {})\n",
+            p.grasp,
+            p.pour_x,
+            p.pour_z,
+            p.flow.label()
         );
         let _ = writeln!(
             out,
             "| seed | target | rcv x | rcv y | mouth | height | source | grain r | friction | \
-             restit. | fill | best a0, x, z | best \\|p−t\\| | best spill | fixed \\|p−t\\| | \
+             restit. | fill | best a0, x, z, flow | best \\|p−t\\| | best spill | fixed \\|p−t\\| | \
              fixed spill |"
         );
         let _ = writeln!(out, "|{}", "---|".repeat(16));
@@ -311,22 +427,17 @@ impl ContextComparison {
             let rcv = b.receiver;
             let _ = writeln!(
                 out,
-                "| {} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.3} | {:.3} | {:.4} | {:.2} | {:.2} | \
-                 {:.3} | {}, {}, {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                "| {} | {:.3} | {:.3} | {:+.3} | {} | {}, {}, {}, {} | {:.3} | {:.3} | {:.3} | \
+                 {:.3} |",
                 b.point.seed,
                 c.target,
                 rcv[0],
                 rcv[1],
-                c.receiver_mouth,
-                c.receiver_height,
-                c.source_size,
-                c.grain_radius,
-                c.grain_friction,
-                c.grain_restitution,
-                c.fill,
+                context_cells(c),
                 b.point.grasp,
                 b.point.pour_x,
                 b.point.pour_z,
+                b.point.flow.label(),
                 b.error(),
                 b.spilled,
                 f.error(),
@@ -345,6 +456,152 @@ impl ContextComparison {
     }
 }
 
+/// Per seed (context): the best tipping pour and the best shaking pour of the grid (each
+/// the highest return of its strategy), and which is better by more than a margin.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StrategyComparison {
+    /// Per seed, in seed order: (best tipping result, best shaking result).
+    pub rows: Vec<(SweepResult, SweepResult)>,
+}
+
+impl StrategyComparison {
+    /// The comparison of `results`; `None` unless every seed has both strategies.
+    pub fn new(results: &[SweepResult]) -> Option<Self> {
+        let by_seed = group_by(results, |r| r.point.seed);
+        let best_of = |v: &[&SweepResult], s: Strategy| {
+            v.iter()
+                .filter(|r| r.point.flow.strategy == s)
+                .max_by(|a, b| a.ret.total_cmp(&b.ret))
+                .map(|r| (*r).clone())
+        };
+        let rows = by_seed
+            .values()
+            .map(|v| Some((best_of(v, Strategy::Tip)?, best_of(v, Strategy::Shake)?)))
+            .collect::<Option<Vec<_>>>()?;
+        (!rows.is_empty()).then_some(Self { rows })
+    }
+
+    /// How many contexts each strategy wins by more than `margin` in |poured − target|:
+    /// (tipping, shaking).
+    pub fn wins(&self, margin: f64) -> (usize, usize) {
+        let tip = self
+            .rows
+            .iter()
+            .filter(|(t, s)| s.error() - t.error() > margin)
+            .count();
+        let shake = self
+            .rows
+            .iter()
+            .filter(|(t, s)| t.error() - s.error() > margin)
+            .count();
+        (tip, shake)
+    }
+
+    /// A markdown table: per context its values, the best pour of each strategy, and the
+    /// winner by more than `margin` in |poured − target|; then the counts and means.
+    pub fn to_table(&self, margin: f64) -> String {
+        let mut out = String::new();
+        let _ = writeln!(
+            out,
+            "Per context (seed): the best tipping and the best shaking pour of the grid \
+             (highest return of each); winner by more than {margin} in |poured − target|\n"
+        );
+        let _ = writeln!(
+            out,
+            "| seed | target | mouth | height | source | grain r | friction | restit. | fill | \
+             tip a0, x, z | tip \\|p−t\\| | tip spill | shake a0, x, z, A, f | shake \\|p−t\\| | \
+             shake spill | winner |"
+        );
+        let _ = writeln!(out, "|{}", "---|".repeat(16));
+        for (t, s) in &self.rows {
+            let c = &t.context;
+            let winner = if s.error() - t.error() > margin {
+                "tip"
+            } else if t.error() - s.error() > margin {
+                "shake"
+            } else {
+                "—"
+            };
+            let _ = writeln!(
+                out,
+                "| {} | {:.3} | {} | {}, {}, {} | {:.3} | {:.3} | {}, {}, {}, {}, {} | {:.3} | \
+                 {:.3} | {winner} |",
+                t.point.seed,
+                c.target,
+                context_cells(c),
+                t.point.grasp,
+                t.point.pour_x,
+                t.point.pour_z,
+                t.error(),
+                t.spilled,
+                s.point.grasp,
+                s.point.pour_x,
+                s.point.pour_z,
+                s.point.flow.shake[0],
+                s.point.flow.shake[1],
+                s.error(),
+                s.spilled,
+            );
+        }
+        let n = self.rows.len() as f64;
+        let mean = |f: &dyn Fn(&(SweepResult, SweepResult)) -> f64| {
+            self.rows.iter().map(f).sum::<f64>() / n
+        };
+        let (tip, shake) = self.wins(margin);
+        let _ = writeln!(
+            out,
+            "\nover {} contexts: tipping wins {tip}, shaking wins {shake}; mean |poured − \
+             target| best tipping {:.4}, best shaking {:.4}, better of the two {:.4}",
+            self.rows.len(),
+            mean(&|(t, _)| t.error()),
+            mean(&|(_, s)| s.error()),
+            mean(&|(t, s)| t.error().min(s.error())),
+        );
+        out
+    }
+}
+
+/// Per strategy, the grid action with the highest mean return over the seeds (the reward
+/// weighs the spill too), as (strategy, the action's results over the seeds), tipping
+/// first.
+pub fn best_mean_per_strategy(results: &[SweepResult]) -> Vec<(Strategy, Vec<&SweepResult>)> {
+    Strategy::ALL
+        .into_iter()
+        .filter_map(|strategy| {
+            let best = group_by(results, |r| action_key(&r.point))
+                .into_values()
+                .filter(|v| v[0].point.flow.strategy == strategy)
+                .max_by(|a, b| mean_return(a).total_cmp(&mean_return(b)))?;
+            Some((strategy, best))
+        })
+        .collect()
+}
+
+/// One line per strategy: its best action by mean return over the seeds, with its mean
+/// |poured − target|, that error's spread over the seeds and the mean spill.
+pub fn best_mean_lines(results: &[SweepResult]) -> String {
+    let mut out = String::new();
+    for (strategy, v) in best_mean_per_strategy(results) {
+        let n = v.len().max(1) as f64;
+        let err: Vec<f64> = v.iter().map(|r| r.error()).collect();
+        let mean = err.iter().sum::<f64>() / n;
+        let sd = (err.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let spill = v.iter().map(|r| r.spilled).sum::<f64>() / n;
+        let p = v[0].point;
+        let _ = writeln!(
+            out,
+            "best {strategy}: {} at a0 {}, x {}, z {}: mean |poured − target| {mean:.4} (sd \
+             {sd:.4}) over {} seeds, spill {spill:.4}",
+            p.flow.label(),
+            p.grasp,
+            p.pour_x,
+            p.pour_z,
+            v.len()
+        );
+    }
+    out
+}
+
 /// Writes the CSV to `path`.
 pub fn write_csv(path: &Path, results: &[SweepResult]) -> Result<()> {
     std::fs::write(path, to_csv(results)).with_context(|| format!("writing {}", path.display()))
@@ -360,6 +617,7 @@ mod tests {
                 grasp,
                 pour_x,
                 pour_z: 0.08,
+                flow: FlowAction::TIP,
                 seed,
             },
             poured,
@@ -408,11 +666,27 @@ mod tests {
 
     #[test]
     fn the_grid_has_every_combination_with_seeds_innermost() {
-        let g = grid(&[0.0, 1.0], &[-0.1, 0.1], &[0.08], &[3, 4]);
+        let g = grid(
+            &[FlowAction::TIP],
+            &[0.0, 1.0],
+            &[-0.1, 0.1],
+            &[0.08],
+            &[3, 4],
+        );
         assert_eq!(g.len(), 8);
         assert_eq!((g[0].seed, g[1].seed), (3, 4));
         assert_eq!((g[1].pour_x, g[2].pour_x), (-0.1, 0.1));
         assert_eq!(g[4].grasp, 1.0);
+        let flows = FlowAction::grid(&[Strategy::Tip, Strategy::Shake], &[0.004, 0.008], &[3.0]);
+        assert_eq!(
+            flows.len(),
+            3,
+            "tipping once, shaking at every amplitude × frequency"
+        );
+        assert_eq!(flows[2].shake, [0.008, 3.0]);
+        let g = grid(&flows, &[0.5], &[0.0], &[0.08], &[3, 4]);
+        assert_eq!(g.len(), 6);
+        assert_eq!(g[2].flow, flows[1]);
     }
 
     #[test]
@@ -428,5 +702,53 @@ mod tests {
             "{t}"
         );
         assert_eq!(to_csv(&rs).lines().count(), 4);
+        assert!(
+            to_csv(&rs)
+                .lines()
+                .nth(1)
+                .is_some_and(|l| l.starts_with("tip,0,0,0.5,"))
+        );
+    }
+
+    #[test]
+    fn the_strategy_table_sets_each_contexts_best_tip_against_its_best_shake() {
+        let shake = |mut r: SweepResult, a: f64| {
+            r.point.flow = FlowAction {
+                strategy: Strategy::Shake,
+                shake: [a, 4.0],
+            };
+            r
+        };
+        // Seed 3: tipping 0.5 exact, shaking 0.4 best. Seed 4: tipping 0.3 best, shaking
+        // 0.49 at 8 mm. Seed 5: both within the margin.
+        let rs = [
+            result(0.5, 0.0, 3, 0.5),
+            shake(result(0.5, 0.0, 3, 0.4), 0.004),
+            result(0.5, 0.0, 4, 0.3),
+            result(0.5, 0.02, 4, 0.2),
+            shake(result(0.5, 0.0, 4, 0.1), 0.004),
+            shake(result(0.5, 0.0, 4, 0.49), 0.008),
+            result(0.5, 0.0, 5, 0.5),
+            shake(result(0.5, 0.0, 5, 0.49), 0.004),
+        ];
+        let c = StrategyComparison::new(&rs).unwrap_or_else(|| panic!("a comparison"));
+        assert_eq!(c.rows.len(), 3);
+        assert_eq!(c.rows[1].0.poured, 0.3);
+        assert_eq!(c.rows[1].1.point.flow.shake[0], 0.008);
+        assert_eq!(c.wins(0.02), (1, 1));
+        let t = c.to_table(0.02);
+        assert!(t.contains("tipping wins 1, shaking wins 1"), "{t}");
+        assert!(t.contains("better of the two 0.0033"), "{t}");
+        // Without shaking pours there is nothing to compare.
+        assert!(StrategyComparison::new(&rs[..1]).is_none());
+        // By the mean over seeds: tipping at x 0 (errors 0, 0.2, 0) beats x 0.02 (0.3);
+        // shaking at 4 mm (0.1, 0.4, 0.01) loses to 8 mm (0.01).
+        let best = best_mean_per_strategy(&rs);
+        assert_eq!(best.len(), 2);
+        assert_eq!((best[0].0, best[0].1.len()), (Strategy::Tip, 3));
+        assert_eq!(best[0].1[0].point.pour_x, 0.0);
+        assert_eq!(best[1].1[0].point.flow.shake[0], 0.008);
+        let lines = best_mean_lines(&rs);
+        assert!(lines.contains("mean |poured − target| 0.0667"), "{lines}");
     }
 }

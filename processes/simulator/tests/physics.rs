@@ -5,9 +5,9 @@
 
 use tasklevel_simulator::scene::Scene;
 use tasklevel_simulator::{
-    CollectSink, EpisodeSummary, FixedActions, RandomActions, SimConfig, run_episode,
+    CollectSink, EpisodeSummary, FixedActions, RandomActions, SimConfig, StopReason, run_episode,
 };
-use tasklevel_task::{FeatureSet, NUM_STATES};
+use tasklevel_task::{FeatureSet, NUM_STATES, Strategy};
 
 fn cfg100() -> SimConfig {
     SimConfig {
@@ -20,6 +20,8 @@ fn episode(cfg: &SimConfig, seed: u64, a0: f64, x: f64, z: f64) -> (EpisodeSumma
     let mut src = FixedActions {
         grasp: a0,
         pour: [x, z],
+        strategy: tasklevel_task::Strategy::Tip,
+        shake: [0.006, 5.0],
     };
     let mut sink = CollectSink::default();
     let s = run_episode(cfg, seed, &mut src, &mut sink).unwrap();
@@ -99,6 +101,15 @@ fn deterministic_bit_for_bit() {
     let (a, sa) = run();
     let (b, sb) = run();
     assert!(a.deterministic_eq(&b), "{a:?}\n{b:?}");
+    // Shaking (random amplitude and frequency) too.
+    let cfg_shake = shaking(&cfg);
+    let shake = || {
+        let mut src = RandomActions::with_strategies(12, cfg.bounds.clone(), &[Strategy::Shake]);
+        run_episode(&cfg_shake, 43, &mut src, &mut CollectSink::default()).unwrap()
+    };
+    let (c, d) = (shake(), shake());
+    assert_eq!(c.record.actions.len(), 3);
+    assert!(c.deterministic_eq(&d), "{c:?}\n{d:?}");
     let bits = |s: &EpisodeSummary| -> Vec<u64> {
         s.states.iter().flatten().map(|v| v.to_bits()).collect()
     };
@@ -295,4 +306,91 @@ fn single_io_object_and_clamped_actions() {
     assert_eq!(io.requests, vec![(0, dims[0]), (1, dims[1])]);
     assert_eq!((io.transitions, io.summaries), (4, 1));
     assert_eq!(s.record.actions[0], vec![1.0]);
+}
+
+fn shaking(cfg: &SimConfig) -> SimConfig {
+    SimConfig {
+        strategies: vec![Strategy::Shake],
+        ..cfg.clone()
+    }
+}
+
+fn shake_episode(
+    cfg: &SimConfig,
+    seed: u64,
+    a: [f64; 3],
+    shake: [f64; 2],
+) -> (EpisodeSummary, CollectSink) {
+    let mut src = FixedActions {
+        grasp: a[0],
+        pour: [a[1], a[2]],
+        strategy: Strategy::Shake,
+        shake,
+    };
+    let mut sink = CollectSink::default();
+    let s = run_episode(&shaking(cfg), seed, &mut src, &mut sink).unwrap();
+    (s, sink)
+}
+
+/// Shaking over the centre, beside the receiver and low by the table, gentle and at the
+/// bounds' most violent: every sphere accounted for, the cup kept out of the table, and
+/// the shake's actions in the flow-control transition.
+#[test]
+fn shaking_conserves_particles_and_keeps_the_cup_above_the_table() {
+    let cfg = cfg100();
+    let [a_hi, f_hi] = [cfg.bounds.shake_amplitude[1], cfg.bounds.shake_frequency[1]];
+    for (seed, a, shake) in [
+        (3, [0.5, 0.0, 0.08], [0.003, 5.0]),
+        (4, [0.5, 0.0, 0.08], [a_hi, f_hi]),
+        (5, [1.0, -0.1, 0.0], [a_hi, f_hi]),
+        (6, [0.0, 0.15, 0.0], [0.006, 2.0]),
+    ] {
+        let (s, sink) = shake_episode(&cfg, seed, a, shake);
+        check_accounting(&s, cfg.particles);
+        assert_eq!(s.strategy, Strategy::Shake);
+        assert_eq!(sink.transitions.len(), 4);
+        assert_eq!(sink.transitions[2].a, shake.to_vec(), "seed {seed}");
+        // Shaking's transition is its own sub-process's (id 4), from x2 to x3.
+        assert_eq!(sink.transitions[2].stage, 4);
+        assert_eq!(s.record.actions.len(), 3);
+        assert_eq!(s.record.actions[2], shake.to_vec());
+        for n in 0..3 {
+            assert_eq!(sink.transitions[n].y, sink.transitions[n + 1].x);
+        }
+    }
+}
+
+/// The shake's amplitude and frequency set how fast the material comes out at the
+/// shaking tilt: with a target the flow cannot reach in the timeout, a gentle shake gets
+/// less out than a strong one; a moderate shake stops at a reachable target.
+#[test]
+fn the_shake_sets_the_outflow_and_stops_at_the_target() {
+    let cfg = SimConfig {
+        target: 0.9,
+        ..cfg100()
+    };
+    let a = [0.5, 0.0, 0.08];
+    let (gentle, _) = shake_episode(&cfg, 3, a, [0.002, 2.0]);
+    let (strong, _) = shake_episode(&cfg, 3, a, [0.008, 4.0]);
+    let left = |s: &EpisodeSummary| s.raw[3].flow.left_source;
+    assert!(
+        left(&gentle) + 0.1 < left(&strong),
+        "gentle {} strong {}",
+        left(&gentle),
+        left(&strong)
+    );
+    assert_ne!(gentle.stop_reason, StopReason::Target);
+    let cfg = SimConfig {
+        target: 0.4,
+        ..cfg100()
+    };
+    for seed in [3, 4] {
+        let (s, _) = shake_episode(&cfg, seed, a, [0.003, 5.0]);
+        assert_eq!(s.stop_reason, StopReason::Target, "seed {seed}");
+        assert!(
+            (s.record.poured - 0.4).abs() < 0.06,
+            "seed {seed}: {}",
+            s.record.poured
+        );
+    }
 }

@@ -14,6 +14,8 @@ fn episode(cfg: &SimConfig, seed: u64, a0: f64, x: f64, z: f64) -> EpisodeSummar
     let mut src = FixedActions {
         grasp: a0,
         pour: [x, z],
+        strategy: tasklevel_task::Strategy::Tip,
+        shake: [0.006, 5.0],
     };
     run_episode(cfg, seed, &mut src, &mut CollectSink::default()).unwrap()
 }

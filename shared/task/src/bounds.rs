@@ -44,6 +44,10 @@ pub struct ActionBounds {
     /// Lip z, m, in the [`PourFrame`]: above the receiver rim or above the table;
     /// default [0.0, 0.16] (the receiver frame's).
     pub pour_z: [f64; 2],
+    /// Shaking's amplitude along the cup's axis, m; default [0.002, 0.012].
+    pub shake_amplitude: [f64; 2],
+    /// Shaking's frequency, Hz; default [2, 8].
+    pub shake_frequency: [f64; 2],
 }
 
 impl Default for ActionBounds {
@@ -52,17 +56,22 @@ impl Default for ActionBounds {
             grasp: [0.0, 1.0],
             pour_x: [-0.15, 0.15],
             pour_z: [0.0, 0.16],
+            shake_amplitude: [0.002, 0.012],
+            shake_frequency: [2.0, 8.0],
         }
     }
 }
 
 impl ActionBounds {
-    /// Checks that every pair is finite with lo < hi and the grasp range lies in [0, 1].
+    /// Checks that every pair is finite with lo < hi, the grasp range lies in [0, 1] and
+    /// the shake's amplitude and frequency are positive.
     pub fn validate(&self) -> Result<(), TaskError> {
         for (name, [lo, hi]) in [
             ("grasp", self.grasp),
             ("pour_x", self.pour_x),
             ("pour_z", self.pour_z),
+            ("shake_amplitude", self.shake_amplitude),
+            ("shake_frequency", self.shake_frequency),
         ] {
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
                 return Err(TaskError::BadBounds {
@@ -81,6 +90,19 @@ impl ActionBounds {
                 why: "must lie within [0, 1]",
             });
         }
+        for (name, [lo, hi]) in [
+            ("shake_amplitude", self.shake_amplitude),
+            ("shake_frequency", self.shake_frequency),
+        ] {
+            if lo <= 0.0 {
+                return Err(TaskError::BadBounds {
+                    name,
+                    lo,
+                    hi,
+                    why: "must be positive",
+                });
+            }
+        }
         Ok(())
     }
 
@@ -91,6 +113,10 @@ impl ActionBounds {
             SubProcess::MoveToPour => (
                 vec![self.pour_x[0], self.pour_z[0]],
                 vec![self.pour_x[1], self.pour_z[1]],
+            ),
+            SubProcess::Shake => (
+                vec![self.shake_amplitude[0], self.shake_frequency[0]],
+                vec![self.shake_amplitude[1], self.shake_frequency[1]],
             ),
             SubProcess::FlowControl | SubProcess::FlowToAmounts => (vec![], vec![]),
         }
@@ -158,6 +184,14 @@ mod tests {
                 grasp: [-0.1, 1.0],
                 ..ActionBounds::default()
             },
+            ActionBounds {
+                shake_amplitude: [0.0, 0.01],
+                ..ActionBounds::default()
+            },
+            ActionBounds {
+                shake_frequency: [5.0, 2.0],
+                ..ActionBounds::default()
+            },
         ] {
             assert!(
                 matches!(bad.validate(), Err(TaskError::BadBounds { .. })),
@@ -171,5 +205,8 @@ mod tests {
         let mut a = [0.5, f64::NAN];
         b.clamp(SubProcess::MoveToPour, &mut a);
         assert_eq!(a, [0.15, 0.08]);
+        let mut s = [1.0, f64::NAN];
+        b.clamp(SubProcess::Shake, &mut s);
+        assert_eq!(s, [0.012, 5.0]);
     }
 }

@@ -1,31 +1,48 @@
-//! The chain as plain data: the four sub-processes, and per sub-process its state and
-//! action dimensions, bounds and which output components its model learns.
+//! The task as plain data: the sub-processes, the branches the chain takes after the
+//! move (one per flow-control strategy), and per sub-process its state and action
+//! dimensions, bounds and which output components its model learns.
+//!
+//! ```text
+//!                                        ┌─ flow control: tipping ──────┐
+//! x0 ─grasp(a0)─► x1 ─move(a1)─► x2 ─────┤                              ├─► x3 ─flow to amounts─► x4
+//!                                        └─ flow control: shaking(a2) ──┘
+//! ```
+//!
+//! Each sub-process has a model of its own, numbered by [`SubProcess::id`]: the tipping
+//! branch's four are 0–3 (the line the task had before it branched, so its data and
+//! models keep their numbers), shaking is 4. Both branches end in the one
+//! flow-to-amounts model (3), trained on the samples of both.
 
 use crate::bounds::ActionBounds;
 use crate::features::FeatureSet;
+use crate::strategy::Strategy;
 use crate::{NUM_STATES, NUM_SUBPROCESSES};
 use serde::{Deserialize, Serialize};
 
-/// The four sub-processes of the pouring behaviour, in order.
+/// The sub-processes of the pouring behaviour, in id order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum SubProcess {
     /// Grasp the source cup at height `a0` and lift it.
     Grasp,
     /// Move the lip to the pouring point `a1`, approaching from above.
     MoveToPour,
-    /// Tip until flow starts, hold, tip more, stop, rotate back.
+    /// Flow control by tipping: tip until flow starts, hold, tip more, stop, rotate back.
     FlowControl,
     /// Let the material settle into amounts.
     FlowToAmounts,
+    /// Flow control by shaking: tilt to the shaking angle, shake along the cup's axis
+    /// with amplitude and frequency `a2`, stop, rotate back.
+    Shake,
 }
 
 impl SubProcess {
-    /// All sub-processes in chain order.
-    pub const ALL: [SubProcess; NUM_SUBPROCESSES] = [
+    /// All sub-processes in id order.
+    pub const ALL: [SubProcess; 5] = [
         SubProcess::Grasp,
         SubProcess::MoveToPour,
         SubProcess::FlowControl,
         SubProcess::FlowToAmounts,
+        SubProcess::Shake,
     ];
 
     /// Short name.
@@ -35,12 +52,47 @@ impl SubProcess {
             SubProcess::MoveToPour => "move_to_pour",
             SubProcess::FlowControl => "flow_control",
             SubProcess::FlowToAmounts => "flow_to_amounts",
+            SubProcess::Shake => "shake",
         }
     }
 
-    /// Index in the chain (the input stage state index).
+    /// The sub-process's id: the number of its model, of its transitions' stage on the
+    /// bus and in the transitions log (0–3 the tipping branch in order, 4 shaking).
     pub fn index(self) -> usize {
         self as usize
+    }
+
+    /// The index of its input stage state (`x_n`): its position in its branch.
+    pub fn position(self) -> usize {
+        match self {
+            SubProcess::Shake => 2,
+            s => s as usize,
+        }
+    }
+
+    /// The flow-control strategy it is, if it is one.
+    pub fn strategy(self) -> Option<Strategy> {
+        match self {
+            SubProcess::FlowControl => Some(Strategy::Tip),
+            SubProcess::Shake => Some(Strategy::Shake),
+            _ => None,
+        }
+    }
+}
+
+impl Strategy {
+    /// The sub-processes of the strategy's branch, in chain order.
+    pub fn chain(self) -> [SubProcess; NUM_SUBPROCESSES] {
+        let flow = match self {
+            Strategy::Tip => SubProcess::FlowControl,
+            Strategy::Shake => SubProcess::Shake,
+        };
+        [
+            SubProcess::Grasp,
+            SubProcess::MoveToPour,
+            flow,
+            SubProcess::FlowToAmounts,
+        ]
     }
 }
 
@@ -84,39 +136,70 @@ impl StageSpec {
     }
 }
 
-/// The whole chain as plain data: stage dims, actions, bounds (no planner types).
+/// The whole task as plain data: stage dims, the sub-processes with their actions and
+/// bounds, the strategies it branches into (no planner types).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChainSpec {
     /// Feature set the dims belong to.
     pub feature_set: FeatureSet,
     /// Dimensions of `x0..x4`.
     pub state_dims: Vec<usize>,
-    /// The four sub-processes.
+    /// The sub-processes by id: the tipping branch's four, and shaking when the task has
+    /// it (see [`chain_spec_with`]).
     pub stages: Vec<StageSpec>,
+    /// The flow-control strategies the task may take, tipping first when it has it.
+    pub strategies: Vec<Strategy>,
     /// Index of the stage state that carries the end reward (`x4`).
     pub reward_stage: usize,
 }
 
 impl ChainSpec {
-    /// Indices of the sub-processes that take an action.
+    /// Ids of the tipping branch's sub-processes that take an action.
     pub fn decision_stages(&self) -> Vec<usize> {
-        (0..self.stages.len())
+        (0..NUM_SUBPROCESSES)
             .filter(|&i| self.stages[i].action_dim > 0)
             .collect()
     }
+
+    /// The ids of the sub-processes of `strategy`'s branch, in chain order; `None` when
+    /// the task does not have the strategy.
+    pub fn branch(&self, strategy: Strategy) -> Option<[usize; NUM_SUBPROCESSES]> {
+        self.strategies
+            .contains(&strategy)
+            .then(|| strategy.chain().map(SubProcess::index))
+            .filter(|ids| ids.iter().all(|&id| id < self.stages.len()))
+    }
 }
 
-/// Describes the chain for `set` with the given action bounds.
+/// Describes the tipping-only chain for `set` with the given action bounds.
 pub fn chain_spec(set: FeatureSet, bounds: &ActionBounds) -> ChainSpec {
+    chain_spec_with(set, bounds, &[Strategy::Tip])
+}
+
+/// Describes the task for `set` with the given bounds and flow-control strategies: the
+/// tipping branch's four sub-processes (ids 0–3; the flow-control one unused in a
+/// shaking-only task), and shaking (id 4) when `strategies` has it.
+pub fn chain_spec_with(
+    set: FeatureSet,
+    bounds: &ActionBounds,
+    strategies: &[Strategy],
+) -> ChainSpec {
     let dims = set.dims();
+    let with_shake = strategies.contains(&Strategy::Shake);
     let stages = SubProcess::ALL
         .iter()
+        .filter(|&&sub| sub != SubProcess::Shake || with_shake)
         .map(|&sub| {
-            let n = sub.index();
+            let n = sub.position();
             let (lo, hi) = bounds.of(sub);
             let names: Vec<String> = match sub {
                 SubProcess::Grasp => vec!["grasp_ratio".into()],
                 SubProcess::MoveToPour => vec!["pour_x".into(), "pour_z".into()],
+                SubProcess::Shake => Strategy::Shake
+                    .action_names()
+                    .iter()
+                    .map(|&n| n.into())
+                    .collect(),
                 _ => vec![],
             };
             StageSpec {
@@ -135,10 +218,18 @@ pub fn chain_spec(set: FeatureSet, bounds: &ActionBounds) -> ChainSpec {
             }
         })
         .collect();
+    let mut strategies: Vec<Strategy> = Strategy::ALL
+        .into_iter()
+        .filter(|s| strategies.contains(s))
+        .collect();
+    if strategies.is_empty() {
+        strategies.push(Strategy::Tip);
+    }
     ChainSpec {
         feature_set: set,
         state_dims: dims.to_vec(),
         stages,
+        strategies,
         reward_stage: NUM_STATES - 1,
     }
 }
@@ -171,6 +262,39 @@ mod tests {
             }
             assert_eq!(c.decision_stages(), vec![0, 1]);
             assert_eq!(c.stages[1].action_dim, 2);
+            assert_eq!(c.branch(Strategy::Tip), Some([0, 1, 2, 3]));
+            assert_eq!(c.branch(Strategy::Shake), None);
+            // With shaking: a fifth sub-process from x2 to x3 with two actions, the
+            // same carried and learned components as tipping's.
+            let both = chain_spec_with(set, &ActionBounds::default(), &Strategy::ALL);
+            assert_eq!(both.stages.len(), 5);
+            assert_eq!(both.stages[..4], c.stages[..]);
+            let shake = &both.stages[4];
+            assert_eq!(shake.name, "shake");
+            assert_eq!(
+                (shake.input_dim, shake.output_dim),
+                (c.state_dims[2], c.state_dims[3])
+            );
+            assert_eq!(shake.action_dim, 2);
+            assert_eq!(shake.action_names, ["shake_amplitude", "shake_frequency"]);
+            assert_eq!(
+                (&shake.carried, &shake.learned),
+                (&c.stages[2].carried, &c.stages[2].learned)
+            );
+            assert_eq!(both.branch(Strategy::Shake), Some([0, 1, 4, 3]));
+            assert_eq!(both.strategies, Strategy::ALL);
+            let shake_only = chain_spec_with(set, &ActionBounds::default(), &[Strategy::Shake]);
+            assert_eq!(shake_only.branch(Strategy::Tip), None);
+            assert_eq!(shake_only.branch(Strategy::Shake), Some([0, 1, 4, 3]));
+        }
+        for sub in SubProcess::ALL {
+            let on_its_branch = sub
+                .strategy()
+                .map_or(Strategy::Tip, |s| s)
+                .chain()
+                .iter()
+                .position(|&s| s == sub);
+            assert_eq!(on_its_branch, Some(sub.position()), "{sub:?}");
         }
         let c = chain_spec(FeatureSet::Compact, &ActionBounds::default());
         assert_eq!(c.stages[3].learned_part(&[0.4, 0.1]), vec![0.4, 0.1]);

@@ -32,7 +32,7 @@ pub enum TaskError {
     /// A bound pair that is not finite with lo < hi, or a grasp range outside [0, 1].
     #[error("bounds.{name} = [{lo}, {hi}]: {why}")]
     BadBounds {
-        /// Which bound (`grasp`, `pour_x`, `pour_z`).
+        /// Which bound (`grasp`, `pour_x`, `pour_z`, `shake_amplitude`, `shake_frequency`).
         name: &'static str,
         /// Lower bound given.
         lo: f64,

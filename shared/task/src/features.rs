@@ -81,7 +81,9 @@ impl FeatureSet {
     /// the receiver's position while grasping, the grasp height while moving. A model
     /// of the sub-process learns only the other components ([`learned`](Self::learned)).
     pub fn carried(self, stage: usize) -> Result<Vec<(usize, usize)>, TaskError> {
-        let sub = *SubProcess::ALL
+        // Both flow-control strategies carry the same components: either branch will do.
+        let sub = *crate::Strategy::Tip
+            .chain()
             .get(stage)
             .ok_or(TaskError::StageOutOfRange(stage))?;
         let input = self.layout(stage)?;

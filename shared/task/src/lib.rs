@@ -9,6 +9,10 @@
 //! | flow control           | `x2`   | —                         | `x3`   |
 //! | flow to amounts        | `x3`   | —                         | `x4`   |
 //!
+//! Flow control has two strategies, and the chain branches after the move: tipping (no
+//! action) or shaking (`a2`: amplitude and frequency), both from `x2` to the same flow
+//! state `x3`, both followed by the one flow-to-amounts model ([`chain`], [`Strategy`]).
+//!
 //! The crate is pure: no physics, no IPC, no files. The simulator and the hardware
 //! bridge both fill a [`RawObservation`] and call [`features`]; the planner reads the
 //! chain from [`chain_spec`] and the end reward from [`Reward`].
@@ -16,7 +20,7 @@
 //! Files: `context` (what an episode asks and what it is given), `features` (feature
 //! sets, the layout table, raw observations, carried components), `chain` (the
 //! sub-processes and the chain as plain data), `bounds` (action bounds and the pouring
-//! point's frame), `reward` (the end reward, its weights and changes), `error`.
+//! point's frame), `strategy` (the flow-control strategies, tipping and shaking), `reward` (the end reward, its weights and changes), `error`.
 //!
 //! Units: metres, fractions of the material, seconds for the collision magnitude (how
 //! long the cup or the fingers touched the receiver during the move).
@@ -86,9 +90,10 @@ pub mod context;
 pub mod error;
 pub mod features;
 pub mod reward;
+pub mod strategy;
 
 pub use bounds::{ActionBounds, PourFrame};
-pub use chain::{ChainSpec, StageSpec, SubProcess, chain_spec};
+pub use chain::{ChainSpec, StageSpec, SubProcess, chain_spec, chain_spec_with};
 pub use context::{Context, ContextField, SOURCE_INNER_HEIGHT, fill_fraction};
 pub use error::TaskError;
 pub use features::{FeatureSet, FlowStats, RawObservation, features};
@@ -96,10 +101,11 @@ pub use reward::{
     Reward, RewardWeights, TargetChange, WeightChange, target_at, validate_target_changes,
     validate_weight_changes, weights_at,
 };
+pub use strategy::Strategy;
 
 /// Number of stage states `x0..x4`.
 pub const NUM_STATES: usize = 5;
-/// Number of sub-processes (state transitions).
+/// Number of sub-processes on a branch of the chain (state transitions per episode).
 pub const NUM_SUBPROCESSES: usize = 4;
 /// Scale from spilled fraction to the spill feature: `s = SPILL_SCALE · spilled_fraction`.
 pub const SPILL_SCALE: f64 = 10.0;

@@ -3,7 +3,7 @@
 //! ([`EpisodeIo`]), and an in-memory sink ([`CollectSink`]).
 
 use super::{EpisodeSummary, Transition};
-use tasklevel_task::{RawObservation, Reward};
+use tasklevel_task::{RawObservation, Reward, Strategy};
 
 /// Boxed error from an action source or sink implementation (e.g. a bus error).
 pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
@@ -17,10 +17,18 @@ pub trait ActionSource {
         Ok(())
     }
 
-    /// Actions for sub-process `stage` (0 = grasp, 1 = move) of `episode`, given the
-    /// observed stage state `state` (= x_stage). Must return the stage's action
-    /// dimension; values are clamped into the bounds.
+    /// Actions for sub-process `stage` (its id: 0 = grasp, 1 = move, 4 = shaking's
+    /// amplitude and frequency) of `episode`, given the observed state it starts from
+    /// `state` (x0, x1 or x2). Must return the sub-process's action dimension; values are
+    /// clamped into the bounds.
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError>;
+
+    /// The flow-control strategy of `episode`, asked after the move with the observed
+    /// `x2` (before shaking's actions are). Default: tipping.
+    fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
+        let _ = (episode, x2);
+        Ok(Strategy::Tip)
+    }
 }
 
 /// Receives what an episode produces.
@@ -42,6 +50,11 @@ pub trait EpisodeIo {
     }
     /// See [`ActionSource::actions`].
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError>;
+    /// See [`ActionSource::strategy`].
+    fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
+        let _ = (episode, x2);
+        Ok(Strategy::Tip)
+    }
     /// See [`TransitionSink::transition`].
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError>;
     /// See [`TransitionSink::episode_end`].
@@ -68,6 +81,9 @@ impl<T: ActionSource + TransitionSink> EpisodeIo for T {
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
         ActionSource::actions(self, episode, stage, state)
     }
+    fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
+        ActionSource::strategy(self, episode, x2)
+    }
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
         TransitionSink::transition(self, t)
     }
@@ -88,6 +104,9 @@ impl EpisodeIo for Split<'_> {
     }
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
         self.source.actions(episode, stage, state)
+    }
+    fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
+        self.source.strategy(episode, x2)
     }
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
         self.sink.transition(t)

@@ -1,8 +1,9 @@
 //! The entry points ([`run_episode`], [`run_episode_with`], [`run_episode_io`]) and the
 //! runner that drives the scene through the stages: grasp, move to the pouring point,
-//! flow control (tipping about the lip) and settle.
+//! flow control (tipping or shaking about the lip, `episode/schedule.rs`) and settle.
 
 use super::io::Split;
+use super::schedule::{FlowSchedule, FlowSignal};
 use super::{
     ActionSource, BoxError, EpisodeIo, EpisodeSummary, StopReason, Transition, TransitionSink,
 };
@@ -16,8 +17,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 use tasklevel_episode::EpisodeRecord;
 use tasklevel_task::{
-    ActionBounds, FlowStats, NUM_STATES, PourFrame, RawObservation, Reward, SubProcess, TaskError,
-    features,
+    ActionBounds, FlowStats, NUM_STATES, PourFrame, RawObservation, Reward, Strategy, SubProcess,
+    TaskError, features,
 };
 
 /// Errors of an episode.
@@ -121,6 +122,7 @@ pub fn run_episode_io(
         counts,
         raw,
         stop_reason,
+        strategy: ep.strategy,
         guard_stopped: ep.guard_stopped,
         lip_deviation: ep.lip_deviation,
         spill_at_stop: ep.spill_at_stop,
@@ -150,6 +152,8 @@ struct Runner<'c> {
     cfg: &'c SimConfig,
     /// The target the flow controller stops at (the episode's context's).
     target: f64,
+    /// How flow control gets the material out.
+    strategy: Strategy,
     scene: Scene,
     recorder: Option<Recorder>,
     stage_label: u8,
@@ -188,6 +192,7 @@ impl<'c> Runner<'c> {
         Self {
             cfg,
             target: setup.context.target,
+            strategy: Strategy::Tip,
             dt: cfg.dt,
             scene,
             recorder,
@@ -416,9 +421,25 @@ impl<'c> Runner<'c> {
         states.push(x2);
         actions.push(a1);
 
-        // Sub-process 2: flow control.
+        // Sub-process 2: flow control, by the episode's strategy.
         self.stage_label = 3;
-        let stop = self.flow_control()?;
+        self.strategy = io.strategy(episode, &states[2]).map_err(SimError::Action)?;
+        if !cfg.strategies.contains(&self.strategy) {
+            return Err(SimError::Action(
+                format!(
+                    "asked to pour by {}, which is not among this robot's strategies {:?}",
+                    self.strategy,
+                    cfg.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
+                )
+                .into(),
+            ));
+        }
+        let flow_sub = self.strategy.chain()[2];
+        let a2 = match flow_sub {
+            SubProcess::Shake => stage_actions(io, episode, &states[2], flow_sub, bounds)?,
+            _ => Vec::new(),
+        };
+        let stop = self.flow_control(FlowSchedule::new(self.strategy, &a2, &cfg.scene))?;
         let rim = self.scene.receiver_rim_center();
         let c = self.scene.boundary_counts();
         let n = self.scene.particles.len().max(1) as f64;
@@ -433,10 +454,13 @@ impl<'c> Runner<'c> {
         let x3 = features(set, 3, &self.obs)?;
         io.observed(episode, 3, &self.obs, self.scene.time)
             .map_err(SimError::Sink)?;
-        self.emit(io, episode, 2, &states[2], &[], &x3)?;
+        self.emit(io, episode, flow_sub.index(), &states[2], &a2, &x3)?;
         counts.push(c);
         raws.push(self.obs);
         states.push(x3);
+        if !a2.is_empty() {
+            actions.push(a2);
+        }
 
         // Sub-process 3: flow to amounts (settle).
         self.stage_label = 4;
@@ -477,10 +501,11 @@ impl<'c> Runner<'c> {
         io.transition(&t).map_err(SimError::Sink)
     }
 
-    /// Tip about the lip until flow starts, hold while it flows, tip further when it
-    /// stops; stop when the forecast of what ends up in the receiver reaches the target,
-    /// on the spill limit, a timeout or an empty cup; rotate back about the lip.
-    fn flow_control(&mut self) -> Result<StopReason, SimError> {
+    /// Runs `schedule` (tipping or shaking) about the lip until the forecast of what
+    /// ends up in the receiver reaches the target, the spill limit, a timeout, or
+    /// nothing more coming out; winds a shake down to the middle of its stroke and
+    /// rotates back about the lip.
+    fn flow_control(&mut self, mut schedule: FlowSchedule) -> Result<StopReason, SimError> {
         let cfg = self.cfg;
         let sc = &cfg.scene;
         let mut pivot = self.scene.lip();
@@ -490,20 +515,28 @@ impl<'c> Runner<'c> {
         // original's height control) instead of pushing the receiver over.
         self.track_collision = true;
         self.last_force = 0.0;
-        let mut tipping = Tipping::new(sc);
         let start = self.scene.time;
+        let mut offset = 0.0;
+        let mut left_before = 0;
         let stop = loop {
             if let Some(reason) = self.stop_reason(start) {
                 break reason;
             }
-            let flowing =
-                !self.flow.rate_known(self.scene.time) || self.flow.rate() >= sc.min_flow_rate;
+            let signal = FlowSignal {
+                any_left: self.flow.left_count() > 0,
+                flowing: !self.flow.rate_known(self.scene.time)
+                    || self.flow.rate() >= sc.min_flow_rate,
+                left_this_step: self.flow.left_count() > left_before,
+            };
+            left_before = self.flow.left_count();
             let touching = self.last_force > sc.guard_force;
             let mut theta = if touching {
                 pivot.z += (LIFT_ON_CONTACT_SPEED * self.dt) as f32;
                 self.tilt
             } else {
-                tipping.next(self.tilt, self.flow.left_count() > 0, flowing, self.dt)
+                let (theta, next_offset) = schedule.next(self.tilt, signal, self.dt);
+                offset = next_offset;
+                theta
             };
             // Kinematic safety: never tip the cup into the table.
             let at_limit = theta > self.tilt
@@ -511,15 +544,17 @@ impl<'c> Runner<'c> {
             if at_limit {
                 theta = self.tilt;
             }
-            if tipping.idle_too_long(theta, at_limit, flowing, self.dt) {
+            if schedule.idle_too_long(theta, at_limit, signal, self.dt) {
                 break StopReason::Empty;
             }
-            self.tip_about_lip(theta, pivot);
+            let target = self.shaken(pivot, theta, offset);
+            self.tip_about_lip(theta, target);
             self.tick()?;
             if self.steps.is_multiple_of(6) {
                 tracing::trace!(
                     t = format!("{:.3}", self.scene.time - start),
                     tilt_deg = format!("{:.1}", theta.to_degrees()),
+                    offset_mm = format!("{:.1}", offset * 1e3),
                     left = self.flow.left_count(),
                     rate = format!("{:.3}", self.flow.rate()),
                     spill = format!("{:.3}", self.flow.spilled_fraction(&self.scene)),
@@ -530,10 +565,15 @@ impl<'c> Runner<'c> {
                     "flow control"
                 );
             }
-            let dev = (self.scene.lip() - pivot).length() as f64;
+            let dev = (self.scene.lip() - target).length() as f64;
             self.lip_deviation = self.lip_deviation.max(dev);
         };
         self.spill_at_stop = self.flow.spilled_fraction(&self.scene);
+        while let Some(offset) = schedule.wind_down(self.dt) {
+            let target = self.shaken(pivot, self.tilt, offset);
+            self.tip_about_lip(self.tilt, target);
+            self.tick()?;
+        }
         let mut theta = self.tilt;
         while theta > 0.0 {
             if self.last_force > sc.guard_force {
@@ -551,6 +591,18 @@ impl<'c> Runner<'c> {
         self.last_force = 0.0;
         self.hold(0.1)?;
         Ok(stop)
+    }
+
+    /// The lip's commanded point: `pivot` moved by `offset` along the axis of the cup
+    /// tipped by `theta`, and lifted where that would put the cup into the table.
+    fn shaken(&self, pivot: Vec3, theta: f64, offset: f64) -> Vec3 {
+        if offset == 0.0 {
+            return pivot;
+        }
+        let axis = Rotation::from_rotation_y(theta as f32) * Vec3::Z;
+        let mut p = pivot + axis * offset as f32;
+        p.z += self.scene.table_intrusion(p, theta, TABLE_CLEARANCE);
+        p
     }
 
     /// Why flow control should stop now, if it should.
@@ -577,13 +629,15 @@ fn stage_actions(
     sub: SubProcess,
     bounds: &ActionBounds,
 ) -> Result<Vec<f64>, SimError> {
-    let (stage, what) = match sub {
-        SubProcess::Grasp => (0, "a0"),
-        SubProcess::MoveToPour => (1, "a1"),
+    let what = match sub {
+        SubProcess::Grasp => "a0",
+        SubProcess::MoveToPour => "a1",
+        SubProcess::Shake => "a2",
         SubProcess::FlowControl | SubProcess::FlowToAmounts => {
             unreachable!("{} takes no actions", sub.name())
         }
     };
+    let stage = sub.index();
     let expected = bounds.of(sub).0.len();
     let mut a = io
         .actions(episode, stage, state)
@@ -610,60 +664,3 @@ const LIP_SERVO_GAIN: f32 = 0.02;
 const LIP_SERVO_MAX_CORRECTION: f32 = 0.02;
 /// How fast the pouring point rises while the cup touches the receiver, m/s.
 const LIFT_ON_CONTACT_SPEED: f64 = 0.05;
-/// With the cup at its tipping limit and no flow for this long, it is empty, s.
-const EMPTY_AFTER: f64 = 0.5;
-
-/// The tipping schedule: quickly to the pre-tilt, then slowly until the flow starts,
-/// hold while it flows, tip further when it stops.
-struct Tipping {
-    pre_tilt: f64,
-    pre_tilt_speed: f64,
-    tip_speed: f64,
-    tip_more_speed: f64,
-    max_tilt: f64,
-    flow_started: bool,
-    idle_at_max: f64,
-}
-
-impl Tipping {
-    fn new(sc: &crate::config::SceneConfig) -> Self {
-        Self {
-            pre_tilt: sc.pre_tilt_deg.to_radians(),
-            pre_tilt_speed: sc.pre_tilt_speed,
-            tip_speed: sc.tip_speed,
-            tip_more_speed: sc.tip_more_speed,
-            max_tilt: sc.max_tilt_deg.to_radians(),
-            flow_started: false,
-            idle_at_max: 0.0,
-        }
-    }
-
-    /// The next commanded tilt from the current one.
-    fn next(&mut self, theta: f64, any_left: bool, flowing: bool, dt: f64) -> f64 {
-        let speed = if !self.flow_started {
-            self.flow_started = any_left;
-            if theta < self.pre_tilt {
-                self.pre_tilt_speed
-            } else {
-                self.tip_speed
-            }
-        } else if flowing {
-            0.0
-        } else {
-            self.tip_more_speed
-        };
-        (theta + speed * dt).min(self.max_tilt)
-    }
-
-    /// Counts time spent at the tipping limit with no flow; true once it is too long.
-    fn idle_too_long(&mut self, theta: f64, at_limit: bool, flowing: bool, dt: f64) -> bool {
-        if theta >= self.max_tilt || at_limit {
-            if flowing && self.flow_started {
-                self.idle_at_max = 0.0;
-            } else {
-                self.idle_at_max += dt;
-            }
-        }
-        self.idle_at_max > EMPTY_AFTER
-    }
-}

@@ -3,7 +3,7 @@
 use crate::scene::Counts;
 use serde::Serialize;
 use tasklevel_episode::EpisodeRecord;
-use tasklevel_task::RawObservation;
+use tasklevel_task::{RawObservation, Strategy};
 
 /// What an episode produced: the [`EpisodeRecord`] the bus carries of it (index, return,
 /// amounts, target, durations, conservation, actions; a simulated episode is never
@@ -23,6 +23,9 @@ pub struct EpisodeSummary {
     pub raw: Vec<RawObservation>,
     /// Why flow control stopped.
     pub stop_reason: StopReason,
+    /// How flow control got the material out (its actions, if any, are the last of
+    /// `record.actions`).
+    pub strategy: Strategy,
     /// Whether the guarded descent stopped on a collision.
     pub guard_stopped: bool,
     /// Largest distance of the lip from the pouring point while tipping, m.
@@ -54,6 +57,7 @@ pub enum StopReason {
     SpillLimit,
     /// The flow timeout passed.
     Timeout,
-    /// Tipped to the maximum angle and nothing flows any more.
+    /// Nothing more comes out: tipped to the maximum angle with no flow, or shaken at
+    /// the shaking tilt with no grain leaving for a second.
     Empty,
 }
