@@ -23,6 +23,9 @@
 //!                        # more than 1 needs lock_step = false)
 //! bounds = { grasp = [0.0, 1.0], pour_x = [-0.15, 0.15], pour_z = [0.0, 0.16] }
 //!                        # action bounds (the task's defaults), for simulator and planner
+//!                        # (shake_amplitude, shake_frequency: shaking's)
+//! strategies = ["tip"]   # flow-control strategies: "tip", "shake"; with both the planner
+//!                        # plans each branch and takes the better (default ["tip"])
 //! max_restarts = 3       # per process, then the run is aborted
 //! processes = ["learner", "planner", "simulator"]
 //!
@@ -36,7 +39,7 @@
 //!
 //! The launcher writes each process table to `<run dir>/<process>.toml` with the run-level
 //! keys it owns (seed, episodes, feature_set, model, target, target_changes, reward,
-//! reward_changes, lock_step, bounds)
+//! reward_changes, lock_step, bounds, strategies)
 //! filled in, and
 //! starts the process with `--config` on that file. A run-level key repeated in a process
 //! table is an error (one place decides it).
@@ -123,6 +126,10 @@ pub struct RunSettings {
     pub lock_step: bool,
     /// Action bounds: the simulator clamps to them, the planner plans inside them.
     pub bounds: tasklevel_task::ActionBounds,
+    /// The flow-control strategies of the task (default ["tip"]): the simulator can
+    /// carry them out, the learner has a model for each, the planner plans every branch
+    /// and answers with the best.
+    pub strategies: Vec<tasklevel_task::Strategy>,
     /// Simulators feeding one learner and one planner (default 1; at most
     /// [`MAX_SIMULATORS`]). Simulator `s` (1-based) is process `simulator` for s = 1 and
     /// `simulator-<s>` after, with source id `s`, seed `seed + (s − 1)·10⁶` and its share
@@ -133,6 +140,13 @@ pub struct RunSettings {
     /// Processes to start, in order; exactly one of simulator or bridge (default
     /// learner, planner, simulator).
     pub processes: Vec<String>,
+}
+
+impl RunSettings {
+    /// The run's task: its sub-processes (with shaking when `strategies` has it).
+    pub fn spec(&self) -> tasklevel_task::ChainSpec {
+        tasklevel_task::chain_spec_with(self.feature_set, &self.bounds, &self.strategies)
+    }
 }
 
 impl Default for RunSettings {
@@ -151,6 +165,7 @@ impl Default for RunSettings {
             evaluate: None,
             lock_step: true,
             bounds: tasklevel_task::ActionBounds::default(),
+            strategies: vec![tasklevel_task::Strategy::Tip],
             simulators: 1,
             max_restarts: 3,
             processes: vec!["learner".into(), "planner".into(), "simulator".into()],
@@ -248,6 +263,8 @@ fn bounds_table(b: &tasklevel_task::ActionBounds) -> toml::Value {
         ("grasp".to_string(), pair(b.grasp)),
         ("pour_x".to_string(), pair(b.pour_x)),
         ("pour_z".to_string(), pair(b.pour_z)),
+        ("shake_amplitude".to_string(), pair(b.shake_amplitude)),
+        ("shake_frequency".to_string(), pair(b.shake_frequency)),
     ]))
 }
 
@@ -315,6 +332,7 @@ fn owned_keys(process: &str) -> &'static [&'static str] {
             "reward",
             "reward_changes",
             "bounds",
+            "strategies",
         ],
         "bridge" => &[
             "seed",
@@ -324,8 +342,8 @@ fn owned_keys(process: &str) -> &'static [&'static str] {
             "reward",
             "bounds",
         ],
-        "learner" => &["seed", "feature_set", "model"],
-        "planner" => &["seed", "feature_set", "lock_step", "bounds"],
+        "learner" => &["seed", "feature_set", "model", "strategies"],
+        "planner" => &["seed", "feature_set", "lock_step", "bounds", "strategies"],
         _ => &[],
     }
 }
@@ -419,6 +437,17 @@ impl LaunchFile {
             .count();
         if sources != 1 {
             bail!("{origin}: [run] processes must contain exactly one of simulator or bridge");
+        }
+        if run.strategies.is_empty() {
+            bail!("{origin}: [run] strategies is empty (at least one of \"tip\", \"shake\")");
+        }
+        if run.strategies != [tasklevel_task::Strategy::Tip]
+            && run.processes.iter().any(|p| p == "bridge")
+        {
+            bail!(
+                "{origin}: [run] strategies = {:?}: a robot on the bridge pours by tipping only",
+                run.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
+            );
         }
         if !(1..=MAX_SIMULATORS).contains(&run.simulators) {
             bail!(
@@ -604,6 +633,7 @@ impl LaunchFile {
                         "reward_changes" => serialized(&run.reward_changes),
                         "lock_step" => toml::Value::Boolean(run.lock_step),
                         "bounds" => bounds_table(&run.bounds),
+                        "strategies" => serialized(&run.strategies),
                         _ => continue,
                     };
                     t.insert((*key).to_string(), v);
@@ -627,7 +657,7 @@ impl LaunchFile {
             &self.hosts,
             host,
             &self.network_run_key(),
-            tasklevel_task::NUM_SUBPROCESSES,
+            self.run.spec().stages.len(),
         );
         let table = toml::Table::try_from(&config).ok()?;
         Some(("tunnel".to_string(), table))

@@ -33,9 +33,15 @@ pub struct EpisodeRow {
     pub predicted_return: f64,
     /// The optimised plan's own predicted return there (differs when `replayed`).
     pub planned_return: f64,
+    /// The flow-control strategy that ran (`tip` or `shake`).
+    pub strategy: tasklevel_task::Strategy,
+    /// Per strategy, the first plan's predicted return on that strategy's branch (NaN
+    /// when it was not planned: exploratory, replayed, or not in the task).
+    pub branch_returns: [f64; tasklevel_msgs::NUM_STRATEGIES],
     /// Total planning time of the episode, ms.
     pub plan_time_ms: f64,
-    /// Model versions (samples included; 0: no model) the first plan used, stages 0–3.
+    /// Model versions (samples included; 0: no model) the first plan used, by
+    /// sub-process id.
     pub model_versions: Vec<u64>,
     /// Particle accounting held at every stage boundary.
     pub particles_conserved: bool,
@@ -55,8 +61,10 @@ pub struct EpisodeRow {
 /// dimensions, and the x0 dimension.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RowLayout {
-    /// (stage, action dimension) of each decision stage.
+    /// (sub-process id, action dimension) of each sub-process with an action.
     pub decision: Vec<(usize, usize)>,
+    /// Sub-processes of the task (4; 5 with shaking): the model versions listed.
+    pub models: usize,
     /// Dimension of x0.
     pub x0_dim: usize,
 }
@@ -94,8 +102,16 @@ impl EpisodeRow {
             replayed: s.replayed != 0,
             predicted_return: s.predicted_return,
             planned_return: s.planned_return,
+            strategy: tasklevel_task::Strategy::from_index(s.strategy as usize).unwrap_or_default(),
+            branch_returns: std::array::from_fn(|k| {
+                if s.branches_planned & (1 << k) != 0 {
+                    s.branch_returns[k]
+                } else {
+                    f64::NAN
+                }
+            }),
             plan_time_ms: s.plan_time_us as f64 / 1e3,
-            model_versions: s.model_versions[..4].to_vec(),
+            model_versions: s.model_versions[..layout.models.min(s.model_versions.len())].to_vec(),
             particles_conserved: s.particles_conserved == 1,
             sim_time_s: s.duration,
             wall_time_s: s.wall_time,
@@ -134,6 +150,9 @@ pub fn csv_header(action_names: &[String], x0_names: &[String]) -> String {
             "replayed",
             "predicted_return",
             "planned_return",
+            "strategy",
+            "predicted_return_tip",
+            "predicted_return_shake",
             "plan_time_ms",
             "model_versions",
             "particles_conserved",
@@ -163,6 +182,8 @@ pub fn csv_line(r: &EpisodeRow) -> String {
     f.push(u8::from(r.replayed).to_string());
     f.push(format!("{:?}", r.predicted_return));
     f.push(format!("{:?}", r.planned_return));
+    f.push(r.strategy.name().to_string());
+    f.extend(r.branch_returns.iter().map(|v| format!("{v:?}")));
     f.push(format!("{:.3}", r.plan_time_ms));
     f.push(
         r.model_versions
@@ -437,6 +458,8 @@ mod tests {
             replayed: false,
             predicted_return: -2.0,
             planned_return: -2.0,
+            strategy: tasklevel_task::Strategy::Tip,
+            branch_returns: [-2.0, f64::NAN],
             plan_time_ms: 12.0,
             model_versions: vec![3, 3, 3, 3],
             particles_conserved: true,

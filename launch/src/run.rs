@@ -29,7 +29,7 @@ pub(crate) fn run_with(cli: &RunArgs, chaos: Option<&mut chaos::KillPlan>) -> Re
 
     let bus = Bus::open(&prefix, "launcher")?;
     let mut episodes_sub = bus.replaying_subscriber::<EpisodeSummary>(EPISODES)?;
-    let (layout, mut csv) = setup::episodes_csv(&run_dir, run.feature_set)?;
+    let (layout, mut csv) = setup::episodes_csv(&run_dir, &run)?;
     let bar = setup::progress_bar(cli.quiet, run.episodes);
 
     let mut sup = Supervisor::new(&bin_dir, &run_dir, &prefix, bar.clone(), cli.quiet);

@@ -111,9 +111,10 @@ pub(super) fn bin_dir(cli: &RunArgs) -> Result<PathBuf> {
 /// and episodes.csv created in `run_dir` with a column per action and x0 component.
 pub(super) fn episodes_csv(
     run_dir: &Path,
-    feature_set: tasklevel_task::FeatureSet,
+    run: &crate::config::RunSettings,
 ) -> Result<(RowLayout, CsvWriter)> {
-    let spec = tasklevel_task::chain_spec(feature_set, &tasklevel_task::ActionBounds::default());
+    let feature_set = run.feature_set;
+    let spec = run.spec();
     let decision: Vec<(usize, usize)> = spec
         .decision_stages()
         .into_iter()
@@ -128,6 +129,7 @@ pub(super) fn episodes_csv(
     Ok((
         RowLayout {
             decision,
+            models: spec.stages.len(),
             x0_dim: x0_names.len(),
         },
         csv,

@@ -556,6 +556,7 @@ impl Session {
             particles_conserved: true,
             actions,
             aborted,
+            strategy: Strategy::Tip,
         })?;
         self.next_episode = ep.index + 1;
         Ok(ret)

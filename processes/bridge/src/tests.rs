@@ -41,6 +41,7 @@ impl EpisodePeer for RecordingPeer {
             } else {
                 vec![-0.03, 0.08]
             },
+            strategy: tasklevel_task::Strategy::Tip,
             predicted_return: -0.8,
             return_sd: 0.6,
             exploratory: false,

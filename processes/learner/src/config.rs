@@ -19,6 +19,8 @@ Config keys (TOML, all optional):
   feature_set = \"compact\"  state features: \"compact\" (10,11,13,7,2), \"compact_collision\"
                            (10,11,14,7,2) or \"redundant\" (20,21,24,7,2)
   model = \"nn\"             \"nn\" (stochastic neural network) or \"lwr\" (locally weighted regression)
+  strategies = [\"tip\"]     the task's flow-control strategies (\"tip\", \"shake\"): with shaking
+                           a fifth model (stage 4) learns it; both feed the one stage-3 model
   nn_preset = \"fast\"       NN settings: \"paper\" (3x200, AdaDelta), \"adam\" (3x200, Adam),
                            \"fast\" (2x32, Adam), \"online\" (3x200, Adam, <=400 updates per net)
   error_targets = \"in_sample\"  NN error net targets: \"in_sample\" (|F(x)-y| of the mean net
@@ -127,6 +129,10 @@ pub struct LearnerConfig {
     pub feature_set: FeatureSet,
     /// `"nn"` or `"lwr"` (default `"nn"`).
     pub model: ModelChoice,
+    /// The task's flow-control strategies (default `["tip"]`): with `"shake"` a fifth
+    /// model (sub-process 4) learns shaking; both strategies' samples train the one
+    /// flow-to-amounts model (3).
+    pub strategies: Vec<tasklevel_task::Strategy>,
     /// NN base settings: `"paper"`, `"adam"`, `"fast"` or `"online"` (default `"fast"`).
     pub nn_preset: NnPreset,
     /// What the NN's error net is trained on, whatever the preset: `"in_sample"` (the
@@ -219,6 +225,7 @@ impl Default for LearnerConfig {
             seed: 1,
             feature_set: FeatureSet::Compact,
             model: ModelChoice::Nn,
+            strategies: vec![tasklevel_task::Strategy::Tip],
             nn_preset: NnPreset::Fast,
             error_targets: DEFAULT_ERROR_TARGETS,
             propagation: PropagationMode::Diagonal,
@@ -270,8 +277,11 @@ impl ProcessConfig for LearnerConfig {
         {
             return bad(format!("error_neg_weight must be finite and > 0, got {w}"));
         }
+        if self.strategies.is_empty() {
+            return bad("strategies = [] (at least one of \"tip\", \"shake\")".into());
+        }
         if let Some(p) = &self.prior {
-            let n = tasklevel_task::NUM_SUBPROCESSES;
+            let n = self.spec().stages.len();
             if p.stages.is_empty() {
                 return bad("prior.stages is empty (list the stages that reuse the data)".into());
             }
@@ -299,6 +309,15 @@ impl ProcessConfig for LearnerConfig {
 }
 
 impl LearnerConfig {
+    /// The task the models are for: its sub-processes' dims (bounds do not matter here).
+    pub fn spec(&self) -> tasklevel_task::ChainSpec {
+        tasklevel_task::chain_spec_with(
+            self.feature_set,
+            &tasklevel_task::ActionBounds::default(),
+            &self.strategies,
+        )
+    }
+
     /// Seed of the model of `stage`: `seed·1000 + stage` (wrapping).
     pub fn model_seed(&self, stage: usize) -> u64 {
         self.seed.wrapping_mul(1000).wrapping_add(stage as u64)

@@ -20,7 +20,7 @@ use tasklevel_bus::{AckTracker, Arrival};
 use tasklevel_models::{AnyModel, ModelError, TrainReport};
 use tasklevel_msgs::{Ack, Transition};
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, ChainSpec, chain_spec};
+use tasklevel_task::ChainSpec;
 
 /// Errors of the learner core.
 #[derive(Debug, thiserror::Error)]
@@ -375,7 +375,7 @@ impl Learner {
     /// queued for training (see [`train_next`](Self::train_next)).
     pub fn open(run_dir: &Path, config: LearnerConfig) -> Result<(Self, Startup), LearnerError> {
         config.validate()?;
-        let spec = chain_spec(config.feature_set, &ActionBounds::default());
+        let spec = config.spec();
         let models_dir = run_dir.join("models");
         std::fs::create_dir_all(&models_dir).map_err(|e| LearnerError::Dir {
             path: models_dir.display().to_string(),
@@ -632,7 +632,8 @@ impl Learner {
             episode: stage.last_episode,
             sim_time: stage.last_time,
             train_time,
-            episode_done: own && n + 1 == self.spec.stages.len(),
+            // Every branch ends in flow to amounts.
+            episode_done: own && n == tasklevel_task::SubProcess::FlowToAmounts.index(),
         };
         let every = self.config.snapshot_every;
         if trained.episode_done && every > 0 && (last.episode + 1) % every == 0 {

@@ -17,7 +17,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tasklevel_models::{Coverage, GaussianBatch, ModelError, TrainReport};
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, chain_spec};
 
 /// Prequential errors are counted from this many samples before the predicted one on.
 pub const PREQUENTIAL_FROM: usize = 3;
@@ -352,7 +351,7 @@ pub fn replay(
     } = opts;
     let score_from = opts.score_from.max(PREQUENTIAL_FROM + 1);
     config.validate()?;
-    let spec = chain_spec(config.feature_set, &ActionBounds::default());
+    let spec = config.spec();
     let log_path = run_dir.join(LOG_FILE);
     let parsed = transitions_log::read(&log_path)?;
     if let Some(t) = &parsed.tail {
@@ -391,7 +390,8 @@ pub fn replay(
             stage: n,
             name: spec.stages[n].name.clone(),
             outputs: {
-                let names = config.feature_set.feature_names(n + 1).unwrap_or_default();
+                let output = tasklevel_task::SubProcess::ALL[n].position() + 1;
+                let names = config.feature_set.feature_names(output).unwrap_or_default();
                 spec.stages[n]
                     .learned
                     .iter()

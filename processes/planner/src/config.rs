@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use tasklevel_models::Precision;
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, FeatureSet};
+use tasklevel_task::{ActionBounds, FeatureSet, Strategy};
 
 /// The config keys with their defaults, for `planner --help`. A unit test checks that
 /// every key of [`PlannerConfig`] is listed here with its default exactly as
@@ -57,9 +57,10 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   bounds.grasp = [0.0, 1.0]  bounds [lo, hi] of the grasp height ratio, within [0, 1]
   bounds.pour_x = [-0.15, 0.15]  bounds of the pouring point x, m (must match the simulator's)
   bounds.pour_z = [0.0, 0.16]  bounds of the pouring point z, m (must match the simulator's)
-  bounds.shake_amplitude = [0.002, 0.012]  bounds of the shaking strategy's amplitude, m (the
-                           planner plans tipping only so far)
-  bounds.shake_frequency = [2.0, 8.0]  bounds of the shaking strategy's frequency, Hz";
+  bounds.shake_amplitude = [0.002, 0.012]  bounds of the shaking strategy's amplitude, m
+  bounds.shake_frequency = [2.0, 8.0]  bounds of the shaking strategy's frequency, Hz
+  strategies = [\"tip\"]     flow-control strategies the task may take (\"tip\", \"shake\"): every
+                           branch a request allows is planned, the best one answered";
 
 /// How exploratory actions are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -273,6 +274,9 @@ pub struct PlannerConfig {
     /// Exploratory and optimised actions both stay inside; they must match the
     /// simulator's.
     pub bounds: ActionBounds,
+    /// The flow-control strategies the task may take (`"tip"`, `"shake"`): the planner
+    /// plans every branch a request allows and answers with the best. Default ["tip"].
+    pub strategies: Vec<Strategy>,
 }
 
 impl Default for PlannerConfig {
@@ -304,6 +308,7 @@ impl Default for PlannerConfig {
             keep_best_within_sd: None,
             keep_best_context_tolerance: 0.05,
             bounds: ActionBounds::default(),
+            strategies: vec![Strategy::Tip],
         }
     }
 }
@@ -315,6 +320,9 @@ impl ProcessConfig for PlannerConfig {
     /// one search plan, at most 30 refinement levels, valid bounds and action noise. The
     /// error names the key.
     fn validate(&self) -> anyhow::Result<()> {
+        if self.strategies.is_empty() {
+            anyhow::bail!("planner config strategies = [] (at least one of \"tip\", \"shake\")");
+        }
         if self.search_budget == 0 {
             anyhow::bail!("planner config search_budget must be at least 1");
         }

@@ -31,8 +31,12 @@ pub struct PastEpisode {
     /// finite, or the journal is refused).
     #[serde(rename = "return")]
     pub episode_return: f64,
-    /// Actions by stage (`null` for a stage without action).
+    /// Actions by sub-process id (`null` for one without action or off its branch).
     pub actions: Vec<Option<Vec<f64>>>,
+    /// The flow-control strategy it ran (journals written before there were two hold
+    /// tipping episodes only).
+    #[serde(default)]
+    pub strategy: tasklevel_task::Strategy,
     /// The outcome, so the episode can be scored again under other reward weights.
     pub outcome: Outcome,
     /// Its first state x0 (the context it was run in), to compare contexts by.
@@ -138,6 +142,7 @@ mod tests {
             episode: 0,
             episode_return: -0.25,
             actions: vec![Some(vec![0.3]), Some(vec![-0.01, 0.08]), None, None],
+            strategy: tasklevel_task::Strategy::Tip,
             outcome: Outcome {
                 poured: 0.45,
                 spilled: 0.002,

@@ -1,6 +1,8 @@
-//! What the planner knows (the latest model of every stage, past episodes) and how it
-//! answers a plan request: exploratory random actions until every remaining stage is
-//! predictable, stochastic DDP over the chain of learned models after that.
+//! What the planner knows (the latest model of every sub-process, past episodes) and how
+//! it answers a plan request: exploratory random actions until every remaining stage of
+//! a branch is predictable, stochastic DDP over the chain of learned models after that.
+//! The task branches after the move, one branch per flow-control strategy: each branch
+//! the request allows is planned and the best answered.
 
 use crate::config::{Exploration, PlanMethod, PlannerConfig, Uncertainty};
 use crate::memory::{Outcome, PastEpisode};
@@ -12,7 +14,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use tasklevel_ddp::{
     Actions, Bounds, CarriedModel, Cem, Chain, CovPropagation, DdpConfig, DdpPlanner, EvalConfig,
-    Evaluator, GridSearch, QuadraticReward, RandomSearch, Refinement, Search,
+    Evaluator, GridSearch, Plan, QuadraticReward, RandomSearch, Refinement, Search,
 };
 use tasklevel_models::{AnyModel, StochasticModel};
 use tasklevel_msgs::{
@@ -21,10 +23,20 @@ use tasklevel_msgs::{
     PlanRequest, PlanResponse, PlannerStats,
 };
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ChainSpec, Reward, RewardWeights};
+use tasklevel_task::{ChainSpec, NUM_SUBPROCESSES, Reward, RewardWeights, Strategy, SubProcess};
 
 /// How many of the nearest past contexts the nearest-context baseline chooses from.
 pub const NEAREST_CONTEXTS: usize = 3;
+
+/// One branch of the task: a flow-control strategy and the ids of its sub-processes by
+/// position in the chain (position `p` takes `x_p` to `x_{p+1}`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Branch {
+    /// The strategy.
+    pub strategy: Strategy,
+    /// Sub-process id per position.
+    pub ids: [usize; NUM_SUBPROCESSES],
+}
 
 /// A stage's current model.
 #[derive(Clone)]
@@ -63,12 +75,31 @@ struct Past {
     ret: f64,
     /// To score it under other reward weights.
     outcome: Outcome,
+    /// Its actions by sub-process id.
     actions: Actions,
+    /// The flow-control strategy it ran.
+    strategy: Strategy,
     /// Its first state x0: the context it ran in.
     x0: Vec<f64>,
 }
 
 impl Past {
+    /// Its actions by position on `b`, when it ran `b`'s strategy and has an action for
+    /// every position from `n` on that takes one.
+    fn on_branch(&self, b: &Branch, n: usize, spec: &ChainSpec) -> Option<Actions> {
+        if self.strategy != b.strategy {
+            return None;
+        }
+        let by_position: Actions = b
+            .ids
+            .iter()
+            .map(|&id| self.actions.get(id).cloned().flatten())
+            .collect();
+        (n..NUM_SUBPROCESSES)
+            .all(|p| spec.stages[b.ids[p]].action_dim == 0 || by_position[p].is_some())
+            .then_some(by_position)
+    }
+
     /// How well it did its own task, with misses weighed as the request weighs them
     /// (a run that raises its spill weight ranks its past episodes by what it asks now).
     fn score(&self, weights: RewardWeights) -> f64 {
@@ -125,7 +156,8 @@ impl PlannerCore {
     /// validate.
     pub fn new(config: PlannerConfig) -> Result<Self> {
         config.validate()?;
-        let spec = tasklevel_task::chain_spec(config.feature_set, &config.bounds);
+        let spec =
+            tasklevel_task::chain_spec_with(config.feature_set, &config.bounds, &config.strategies);
         let n = spec.stages.len();
         Ok(Self {
             spec,
@@ -229,6 +261,7 @@ impl PlannerCore {
             actions: (0..self.spec.stages.len())
                 .map(|n| s.actions.get(n).map(|a| a.as_slice().to_vec()))
                 .collect(),
+            strategy: Strategy::from_index(s.strategy as usize).unwrap_or_default(),
             initial_state: s.initial_state.as_slice().to_vec(),
         };
         self.remember(&e);
@@ -250,6 +283,7 @@ impl PlannerCore {
                 ret: e.episode_return,
                 outcome: e.outcome,
                 actions,
+                strategy: e.strategy,
                 x0: e.initial_state.clone(),
             },
         );
@@ -275,8 +309,12 @@ impl PlannerCore {
             return true;
         }
         let n = req.header.stage as usize;
-        let models_ready = (n..self.spec.stages.len().min(MAX_STAGES))
-            .all(|k| self.version(k) >= req.samples_sent[k]);
+        let models_ready = self.branches(req).iter().all(|b| {
+            b.ids
+                .iter()
+                .skip(n)
+                .all(|&id| id >= MAX_STAGES || self.version(id) >= req.samples_sent[id])
+        });
         let e = req.header.episode;
         models_ready && (e == 0 || self.remembers(req.header.source, e - 1))
     }
@@ -286,13 +324,48 @@ impl PlannerCore {
         self.config.lock_step || req.flags & PLAN_FLAG_LOCK_STEP != 0
     }
 
+    /// The branches of the task `req` allows (its `strategies`; none set: tipping), in
+    /// strategy order.
+    pub fn branches(&self, req: &PlanRequest) -> Vec<Branch> {
+        let allowed = match req.strategies {
+            0 => 1 << Strategy::Tip.index(),
+            mask => mask,
+        };
+        self.spec
+            .strategies
+            .iter()
+            .filter(|s| allowed & (1 << s.index()) != 0)
+            .filter_map(|&strategy| {
+                let ids = self.spec.branch(strategy)?;
+                Some(Branch { strategy, ids })
+            })
+            .collect()
+    }
+
     fn check_request(&self, req: &PlanRequest) -> Result<()> {
         let n = req.header.stage as usize;
-        if req.num_stages as usize != self.spec.stages.len() {
+        if req.num_stages as usize != NUM_SUBPROCESSES || n >= NUM_SUBPROCESSES {
             bail!(
-                "request says {} stages, the task has {}",
+                "request says stage {n} of {} stages, the task's chain has {NUM_SUBPROCESSES}",
                 req.num_stages,
-                self.spec.stages.len()
+            );
+        }
+        if self.branches(req).is_empty() {
+            let names = |mask: u8| {
+                Strategy::ALL
+                    .iter()
+                    .filter(|s| mask & (1 << s.index()) != 0)
+                    .map(|s| s.name())
+                    .collect::<Vec<_>>()
+            };
+            bail!(
+                "the request allows the strategies {:?}, the planner's task has {:?}",
+                names(req.strategies),
+                self.spec
+                    .strategies
+                    .iter()
+                    .map(|s| s.name())
+                    .collect::<Vec<_>>()
             );
         }
         let want = self.spec.state_dims[n];
@@ -321,9 +394,19 @@ impl PlannerCore {
         Reward::from_params(req.reward_params.as_slice()).unwrap_or_default()
     }
 
-    /// Is every stage from `n` on predictable (enough samples, trained)?
+    /// Is every stage from `n` on of every branch of the task predictable (enough
+    /// samples, trained)?
     pub fn predictable_from(&self, n: usize) -> bool {
-        (n..self.spec.stages.len()).all(|k| {
+        self.spec.strategies.iter().all(|&strategy| {
+            self.spec
+                .branch(strategy)
+                .is_some_and(|ids| self.branch_predictable(&Branch { strategy, ids }, n))
+        })
+    }
+
+    /// Is every stage from `n` on of branch `b` predictable?
+    fn branch_predictable(&self, b: &Branch, n: usize) -> bool {
+        b.ids.iter().skip(n).all(|&k| {
             self.models[k]
                 .as_ref()
                 .is_some_and(|m| m.version >= self.config.min_samples && m.model.is_predictable())
@@ -340,17 +423,28 @@ impl PlannerCore {
             .map_err(|e| anyhow::anyhow!("bounds of stage {n}: {e}"))
     }
 
-    /// The chain of the models held, with the bounds, action noise and `reward` of the
-    /// planner's task (what every plan is judged on).
+    /// The chain of the models held on the task's first branch (tipping when it has it),
+    /// with the bounds, action noise and `reward` of the planner's task.
     pub fn chain(&self, reward: &Reward) -> Result<Chain> {
+        let strategy = self.spec.strategies[0];
+        let ids = self
+            .spec
+            .branch(strategy)
+            .context("the task has no branch of its first strategy")?;
+        self.chain_for(&Branch { strategy, ids }, reward)
+    }
+
+    /// The chain of the models held on branch `branch`, with the bounds, action noise and
+    /// `reward` of the planner's task (what every plan is judged on).
+    pub fn chain_for(&self, branch: &Branch, reward: &Reward) -> Result<Chain> {
         let mut b = Chain::builder(self.spec.state_dims.clone());
-        for n in 0..self.spec.stages.len() {
-            if let Some(m) = &self.models[n] {
+        for (n, &id) in branch.ids.iter().enumerate() {
+            if let Some(m) = &self.models[id] {
                 b = b.model(n, m.model.clone());
             }
-            if let Some(bounds) = self.bounds(n)? {
+            if let Some(bounds) = self.bounds(id)? {
                 b = b.action(n, bounds);
-                if let Some(&sub) = tasklevel_task::SubProcess::ALL.get(n) {
+                if let Some(&sub) = SubProcess::ALL.get(id) {
                     b = b.action_noise(n, self.config.action_noise.of(sub));
                 }
             }
@@ -360,54 +454,61 @@ impl PlannerCore {
             .map_err(|e| anyhow::anyhow!("building the chain: {e}"))
     }
 
-    /// The context distances of every past episode with actions for the stages from
-    /// `n` on, to the request's x0: `(largest component difference, Euclidean distance)`
-    /// in units of each component's spread over the past episodes' contexts.
-    fn context_neighbours(&self, req: &PlanRequest) -> Vec<(f64, f64, &Past)> {
+    /// The context distances of every past episode on one of `branches` with actions for
+    /// the stages from `n` on, to the request's x0: `(largest component difference,
+    /// Euclidean distance, the past episode, its actions by position, its branch)` in
+    /// units of each component's spread over the past episodes' contexts.
+    #[allow(clippy::type_complexity)]
+    fn context_neighbours(
+        &self,
+        req: &PlanRequest,
+        branches: &[Branch],
+    ) -> Vec<(f64, f64, &Past, Actions, Branch)> {
         let n = req.header.stage as usize;
         let x0 = req.initial_state.as_slice();
         let scales = context_scales(self.past.values().map(|p| p.x0.as_slice()), x0.len());
         self.past
             .values()
-            .filter(|p| {
-                (n..self.spec.stages.len()).all(|k| {
-                    self.spec.stages[k].action_dim == 0
-                        || p.actions.get(k).is_some_and(Option::is_some)
-                })
+            .filter_map(|p| {
+                branches
+                    .iter()
+                    .find_map(|b| Some((p, p.on_branch(b, n, &self.spec)?, *b)))
             })
-            .map(|p| {
+            .map(|(p, by_position, b)| {
                 let (mut largest, mut sq) = (0.0f64, 0.0);
                 for d in scaled_differences(x0, &p.x0, &scales) {
                     largest = largest.max(d);
                     sq += d * d;
                 }
-                (largest, sq.sqrt(), p)
+                (largest, sq.sqrt(), p, by_position, b)
             })
             .collect()
     }
 
-    /// The best past episode (highest score under the request's weights) among those
-    /// whose context matches the request's within `keep_best_context_tolerance`, with
-    /// the models' J, expected return and spread for its actions from `state` at stage
-    /// `n`; `None` without one.
+    /// The best past episode on branch `branch` (highest score under the request's
+    /// weights) among those whose context matches the request's within
+    /// `keep_best_context_tolerance`, with its actions by position and the models' J,
+    /// expected return and spread for them from `state` at stage `n`; `None` without one.
     #[allow(clippy::type_complexity)]
     fn incumbent(
         &self,
         chain: &Chain,
+        branch: &Branch,
         req: &PlanRequest,
         eval: EvalConfig,
     ) -> Result<Option<(Actions, f64, f64, f64)>> {
         let n = req.header.stage as usize;
         let weights = Self::reward(req).weights;
         let tolerance = self.config.keep_best_context_tolerance;
-        let Some((_, _, Past { actions, .. })) = self
-            .context_neighbours(req)
+        let Some((_, _, _, actions, _)) = self
+            .context_neighbours(req, std::slice::from_ref(branch))
             .into_iter()
-            .filter(|(largest, _, _)| *largest <= tolerance)
+            .filter(|(largest, ..)| *largest <= tolerance)
             .max_by(|a, b| a.2.score(weights).total_cmp(&b.2.score(weights)))
         else {
             return Ok(None);
         };
+        let actions = &actions;
         let ev = Evaluator::new(chain, n, req.state.as_slice(), eval)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let p = ev.pack(actions).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -425,28 +526,32 @@ impl PlannerCore {
         )))
     }
 
-    /// The nearest-context baseline: of the [`NEAREST_CONTEXTS`] past episodes whose
-    /// contexts are nearest the request's, the actions of the one that did best; no
-    /// model is asked. `None` without a past episode.
-    fn nearest_context(&self, req: &PlanRequest) -> Option<(&Past, f64)> {
+    /// The nearest-context baseline: of the [`NEAREST_CONTEXTS`] past episodes (on one
+    /// of `branches`) whose contexts are nearest the request's, the one that did best
+    /// with its score; no model is asked. `None` without a past episode.
+    fn nearest_context(&self, req: &PlanRequest, branches: &[Branch]) -> Option<(&Past, f64)> {
         let weights = Self::reward(req).weights;
-        let mut near = self.context_neighbours(req);
+        let mut near = self.context_neighbours(req, branches);
         near.sort_by(|a, b| a.1.total_cmp(&b.1));
         near.truncate(NEAREST_CONTEXTS);
         near.into_iter()
-            .map(|(_, _, p)| (p, p.score(weights)))
+            .map(|(_, _, p, ..)| (p, p.score(weights)))
             .max_by(|a, b| a.1.total_cmp(&b.1))
     }
 
-    /// The best past episodes' actions (by their score under `weights`), as starting
-    /// points: the optimiser judges them by the models from the current state, as every
-    /// other start.
-    fn warm_starts(&self, weights: RewardWeights) -> Vec<Actions> {
-        let mut v: Vec<(f64, &Past)> = self.past.values().map(|p| (p.score(weights), p)).collect();
+    /// The best past episodes' actions on branch `b` (by their score under `weights`;
+    /// by position, those with every action from stage `n` on), as starting points: the
+    /// optimiser judges them by the models from the current state, as every other start.
+    fn warm_starts(&self, weights: RewardWeights, b: &Branch, n: usize) -> Vec<Actions> {
+        let mut v: Vec<(f64, Actions)> = self
+            .past
+            .values()
+            .filter_map(|p| Some((p.score(weights), p.on_branch(b, n, &self.spec)?)))
+            .collect();
         v.sort_by(|a, b| b.0.total_cmp(&a.0));
         v.into_iter()
             .take(self.config.past_starts)
-            .map(|(_, p)| p.actions.clone())
+            .map(|(_, a)| a)
             .collect()
     }
 
@@ -470,25 +575,36 @@ impl PlannerCore {
             resp.flags |= PLAN_RESP_INVALID_REQUEST;
             return resp;
         }
-        let explore = req.flags & PLAN_FLAG_EXPLORE != 0
+        let branches = self.branches(req);
+        let explore_all = req.flags & PLAN_FLAG_EXPLORE != 0
             || self.no_success_yet(req.header.episode)
-            || if self.config.method == PlanMethod::Nearest {
-                (self.past.len() as u64) < self.config.min_samples
-            } else {
-                !self.predictable_from(n)
-            };
-        let result = if explore {
-            self.explore(req, &mut resp)
-        } else if self.config.method == PlanMethod::Nearest {
-            self.replay_nearest(req, &mut resp)
+            || self.config.method == PlanMethod::Nearest
+                && (self.past.len() as u64) < self.config.min_samples;
+        // A branch whose models cannot predict yet is explored before any is planned on:
+        // a strategy the planner never tried would otherwise never be tried.
+        let unexplored: Vec<Branch> = if self.config.method == PlanMethod::Nearest {
+            Vec::new()
         } else {
-            self.optimise(req, &mut resp)
+            branches
+                .iter()
+                .filter(|b| !self.branch_predictable(b, n))
+                .copied()
+                .collect()
+        };
+        let explored = if explore_all { &branches } else { &unexplored };
+        let result = if !explored.is_empty() {
+            self.explore(req, &pick(explored, req.seed), &mut resp)
+        } else if self.config.method == PlanMethod::Nearest {
+            self.replay_nearest(req, &branches, &mut resp)
+        } else {
+            self.optimise(req, &branches, &mut resp)
         };
         if let Err(e) = result {
             // Numerical failure of planning: fall back to exploration, say so.
             tracing::warn!(episode = req.header.episode, stage = n, error = %e, "planning failed; exploring");
             resp.flags &= !PLAN_RESP_EXPLORATORY;
-            if let Err(e) = self.explore(req, &mut resp) {
+            resp.branches_planned = 0;
+            if let Err(e) = self.explore(req, &pick(&branches, req.seed), &mut resp) {
                 tracing::warn!(error = %e, "exploration failed too");
                 resp.flags |= PLAN_RESP_INVALID_REQUEST;
             }
@@ -512,16 +628,26 @@ impl PlannerCore {
     /// Answers with the nearest-context baseline's actions (see
     /// [`nearest_context`](Self::nearest_context)); its "prediction" is the return that
     /// episode got.
-    fn replay_nearest(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
+    fn replay_nearest(
+        &self,
+        req: &PlanRequest,
+        branches: &[Branch],
+        resp: &mut PlanResponse,
+    ) -> Result<()> {
         let n = req.header.stage as usize;
-        let Some((past, score)) = self.nearest_context(req) else {
+        let Some((past, score)) = self.nearest_context(req, branches) else {
             bail!("no past episode to take the actions of");
         };
-        for k in n..self.spec.stages.len() {
+        let branch = branches
+            .iter()
+            .find(|b| b.strategy == past.strategy)
+            .context("the past episode's strategy is not allowed")?;
+        for &k in branch.ids.iter().skip(n) {
             if let Some(a) = past.actions.get(k).and_then(Option::as_ref) {
                 resp.actions[k] = ActionVec::from_slice(a.as_slice()).context("action too long")?;
             }
         }
+        resp.strategy = past.strategy.index() as u8;
         resp.flags |= PLAN_RESP_REPLAYED;
         resp.expected_return = score;
         resp.planned_return = score;
@@ -529,29 +655,33 @@ impl PlannerCore {
         Ok(())
     }
 
-    /// Uniform actions in bounds for the stages from `n` on, as absolute-stage slots.
-    fn uniform_actions(&self, n: usize, rng: &mut StdRng) -> Vec<Option<Vec<f64>>> {
-        (0..self.spec.stages.len())
-            .map(|k| {
-                let s = &self.spec.stages[k];
-                (k >= n && s.action_dim > 0).then(|| {
+    /// Uniform actions in bounds for the stages of branch `b` from `n` on, by
+    /// sub-process id.
+    fn uniform_actions(&self, b: &Branch, n: usize, rng: &mut StdRng) -> Vec<Option<Vec<f64>>> {
+        let mut actions = vec![None; self.spec.stages.len()];
+        for (p, &k) in b.ids.iter().enumerate() {
+            let s = &self.spec.stages[k];
+            if p >= n && s.action_dim > 0 {
+                actions[k] = Some(
                     s.action_lower
                         .iter()
                         .zip(&s.action_upper)
                         .map(|(&l, &h)| l + (h - l) * rng.random::<f64>())
-                        .collect()
-                })
-            })
-            .collect()
+                        .collect(),
+                );
+            }
+        }
+        actions
     }
 
-    /// Smallest bound-normalised distance of `cand` (stages from `n` on) to the
-    /// actions of any past episode; infinite without past episodes.
-    fn distance_to_past(&self, n: usize, cand: &[Option<Vec<f64>>]) -> f64 {
+    /// Smallest bound-normalised distance of `cand` (by sub-process id) to the actions
+    /// of any past episode of strategy `strategy`; infinite without one.
+    fn distance_to_past(&self, strategy: Strategy, cand: &[Option<Vec<f64>>]) -> f64 {
         let mut best = f64::INFINITY;
-        for Past { actions: past, .. } in self.past.values() {
+        for past in self.past.values().filter(|p| p.strategy == strategy) {
+            let past = &past.actions;
             let mut d2 = 0.0;
-            for (k, a) in cand.iter().enumerate().skip(n) {
+            for (k, a) in cand.iter().enumerate() {
                 let (Some(a), Some(Some(p))) = (a, past.get(k)) else {
                     continue;
                 };
@@ -566,16 +696,18 @@ impl PlannerCore {
         best
     }
 
-    fn explore(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
+    /// Exploratory actions on branch `b`: uniform in the bounds, or the most distant of
+    /// 256 uniform candidates from the past episodes of its strategy (space-filling).
+    fn explore(&self, req: &PlanRequest, b: &Branch, resp: &mut PlanResponse) -> Result<()> {
         const CANDIDATES: usize = 256;
         let n = req.header.stage as usize;
         let mut rng = StdRng::seed_from_u64(req.seed as u64 ^ 0x9e37_79b9_7f4a_7c15);
-        let mut actions = self.uniform_actions(n, &mut rng);
+        let mut actions = self.uniform_actions(b, n, &mut rng);
         if self.config.exploration == Exploration::SpaceFilling && !self.past.is_empty() {
-            let mut best = self.distance_to_past(n, &actions);
+            let mut best = self.distance_to_past(b.strategy, &actions);
             for _ in 1..CANDIDATES {
-                let cand = self.uniform_actions(n, &mut rng);
-                let d = self.distance_to_past(n, &cand);
+                let cand = self.uniform_actions(b, n, &mut rng);
+                let d = self.distance_to_past(b.strategy, &cand);
                 if d > best {
                     (best, actions) = (d, cand);
                 }
@@ -587,6 +719,7 @@ impl PlannerCore {
                 resp.exploratory_stages |= 1 << k;
             }
         }
+        resp.strategy = b.strategy.index() as u8;
         resp.flags |= PLAN_RESP_EXPLORATORY;
         resp.expected_return = 0.0;
         resp.planned_return = 0.0;
@@ -594,11 +727,9 @@ impl PlannerCore {
         Ok(())
     }
 
-    fn optimise(&self, req: &PlanRequest, resp: &mut PlanResponse) -> Result<()> {
-        let n = req.header.stage as usize;
-        let reward = Self::reward(req);
-        let chain = self.chain(&reward)?;
-        let config = DdpConfig {
+    /// The DDP configuration of a request (or of a baseline method's evaluation).
+    fn ddp_config(&self, req: &PlanRequest) -> DdpConfig {
+        DdpConfig {
             eval: EvalConfig {
                 kappa: self.config.kappa,
                 covariance: match self.config.uncertainty {
@@ -619,27 +750,36 @@ impl PlannerCore {
             max_iterations: self.config.max_iterations,
             seed: req.seed as u64,
             ..DdpConfig::default()
-        };
+        }
+    }
+
+    /// The configured method's best plan on branch `b` from the request's state.
+    fn plan_branch(&self, req: &PlanRequest, b: &Branch, chain: &Chain) -> Result<Plan> {
+        let n = req.header.stage as usize;
+        let config = self.ddp_config(req);
         let eval = config.eval;
-        let warm = self.warm_starts(reward.weights);
+        let warm = self.warm_starts(Self::reward(req).weights, b, n);
         let state = req.state.as_slice();
         let budget = self.config.search_budget;
-        let plan = match self.config.method {
-            PlanMethod::Ddp => DdpPlanner::new(config).plan(&chain, n, state, &warm),
+        match self.config.method {
+            PlanMethod::Ddp => DdpPlanner::new(config).plan(chain, n, state, &warm),
             PlanMethod::Grid => {
-                let params: usize = self.spec.stages[n..].iter().map(|s| s.action_dim).sum();
+                let params: usize = b.ids[n..]
+                    .iter()
+                    .map(|&k| self.spec.stages[k].action_dim)
+                    .sum();
                 let per_dim = (budget as f64)
                     .powf(1.0 / params.max(1) as f64)
                     .floor()
                     .max(1.0) as usize;
-                GridSearch::new(per_dim).plan(&chain, n, state, eval, &[])
+                GridSearch::new(per_dim).plan(chain, n, state, eval, &[])
             }
             PlanMethod::Random => RandomSearch {
                 samples: budget,
                 seed: req.seed as u64,
                 ..RandomSearch::default()
             }
-            .plan(&chain, n, state, eval, &warm),
+            .plan(chain, n, state, eval, &warm),
             PlanMethod::Cem => {
                 let cem = Cem::default();
                 Cem {
@@ -647,21 +787,49 @@ impl PlannerCore {
                     seed: req.seed as u64,
                     ..cem
                 }
-                .plan(&chain, n, state, eval, &warm)
+                .plan(chain, n, state, eval, &warm)
             }
             PlanMethod::Nearest => bail!("the nearest-context baseline has no models to optimise"),
         }
-        .map_err(|e| anyhow::anyhow!("{:?}: {e}", self.config.method))?;
+        .map_err(|e| anyhow::anyhow!("{:?} on the {} branch: {e}", self.config.method, b.strategy))
+    }
+
+    /// Plans every branch in `branches` and answers with the best (highest J), each
+    /// branch's predicted return in `branch_returns`.
+    fn optimise(
+        &self,
+        req: &PlanRequest,
+        branches: &[Branch],
+        resp: &mut PlanResponse,
+    ) -> Result<()> {
+        let n = req.header.stage as usize;
+        let reward = Self::reward(req);
+        let mut best: Option<(Branch, Chain, Plan)> = None;
+        let mut stats = PlannerStats::default();
+        for b in branches {
+            let chain = self.chain_for(b, &reward)?;
+            let plan = self.plan_branch(req, b, &chain)?;
+            resp.branch_returns[b.strategy.index()] = plan.expected_return;
+            resp.branches_planned |= 1 << b.strategy.index();
+            stats.starts += plan.stats.starts as u32;
+            stats.iterations += plan.stats.iterations as u32;
+            stats.evaluations += plan.stats.evaluations as u64;
+            stats.plan_time_us += plan.stats.wall_time.as_micros() as u64;
+            if best.as_ref().is_none_or(|(_, _, p)| plan.value > p.value) {
+                best = Some((*b, chain, plan));
+            }
+        }
+        let (branch, chain, plan) = best.context("no branch to plan")?;
         let mut answer: (Actions, f64, f64) = (
-            (0..self.spec.stages.len())
-                .map(|k| plan.action(k).cloned())
+            (0..NUM_SUBPROCESSES)
+                .map(|p| plan.action(p).cloned())
                 .collect(),
             plan.expected_return,
             plan.spread,
         );
         resp.planned_return = plan.expected_return;
         if let Some(z) = self.config.keep_best_within_sd.filter(|z| *z > 0.0)
-            && let Some(best) = self.incumbent(&chain, req, eval)?
+            && let Some(best) = self.incumbent(&chain, &branch, req, self.ddp_config(req).eval)?
             && plan.value - best.1 <= z * plan.spread
         {
             tracing::debug!(
@@ -675,21 +843,28 @@ impl PlannerCore {
             answer = (best.0, best.2, best.3);
             resp.flags |= PLAN_RESP_REPLAYED;
         }
-        for k in n..self.spec.stages.len() {
-            if let Some(a) = answer.0.get(k).and_then(Option::as_ref) {
+        for (p, &k) in branch.ids.iter().enumerate().skip(n) {
+            if let Some(a) = answer.0.get(p).and_then(Option::as_ref) {
                 resp.actions[k] = ActionVec::from_slice(a.as_slice()).context("action too long")?;
             }
         }
+        resp.strategy = branch.strategy.index() as u8;
         resp.expected_return = answer.1;
         resp.return_std = answer.2;
-        resp.stats = PlannerStats {
-            starts: plan.stats.starts as u32,
-            iterations: plan.stats.iterations as u32,
-            evaluations: plan.stats.evaluations as u64,
-            plan_time_us: plan.stats.wall_time.as_micros() as u64,
-            wait_time_us: 0,
-        };
+        resp.stats = stats;
         Ok(())
+    }
+}
+
+/// The branch of `branches` a request with `seed` explores: the only one, or one drawn
+/// from the seed (a draw of its own, so a one-branch task explores as it always did).
+fn pick(branches: &[Branch], seed: u32) -> Branch {
+    match branches {
+        [only] => *only,
+        all => {
+            let mut rng = StdRng::seed_from_u64(seed as u64 ^ 0x5eed_b7a0_c0ff_ee00);
+            all[rng.random_range(0..all.len())]
+        }
     }
 }
 
@@ -697,7 +872,7 @@ impl PlannerCore {
 mod tests {
     use super::*;
     use tasklevel_ddp::Reward;
-    use tasklevel_msgs::Header;
+    use tasklevel_msgs::{Header, STRATEGY_SHAKE, STRATEGY_TIP};
     use tasklevel_task::ActionBounds;
 
     #[test]
@@ -759,7 +934,14 @@ mod tests {
         let w = RewardWeights::default();
         assert!(!first.no_success_yet(1) && !restored.no_success_yet(1));
         assert!(fresh.no_success_yet(1));
-        assert_eq!(restored.warm_starts(w), first.warm_starts(w));
+        let tip = Branch {
+            strategy: Strategy::Tip,
+            ids: [0, 1, 2, 3],
+        };
+        assert_eq!(
+            restored.warm_starts(w, &tip, 0),
+            first.warm_starts(w, &tip, 0)
+        );
         Ok(())
     }
 
@@ -1102,7 +1284,11 @@ mod tests {
             core.accept_episode(&s);
         }
         let first_grasp = |w: RewardWeights| -> Option<f64> {
-            core.warm_starts(w)
+            let tip = Branch {
+                strategy: Strategy::Tip,
+                ids: [0, 1, 2, 3],
+            };
+            core.warm_starts(w, &tip, 0)
                 .first()
                 .and_then(|a| a[0].as_ref())
                 .map(|a| a[0])
@@ -1303,7 +1489,7 @@ mod tests {
                     .into_iter()
                     .map(|v| (!v.is_empty()).then_some(v))
                     .collect();
-                filling.distance_to_past(0, &cand)
+                filling.distance_to_past(Strategy::Tip, &cand)
             };
             near_f += dist(&f);
             near_u += dist(&u);
@@ -1363,6 +1549,157 @@ mod tests {
         };
         let resp = core.answer(&req, false);
         assert_ne!(resp.flags & PLAN_RESP_INVALID_REQUEST, 0);
+        Ok(())
+    }
+
+    /// A task with both strategies whose models are fitted to `maps` by sub-process id
+    /// (a missing map: no model of that sub-process yet).
+    fn branching_core(maps: [Option<StageMap>; 5]) -> Result<PlannerCore> {
+        let mut core = PlannerCore::new(PlannerConfig {
+            strategies: Strategy::ALL.to_vec(),
+            ..PlannerConfig::default()
+        })?;
+        let mut rng = StdRng::seed_from_u64(5);
+        for (n, map) in maps.iter().enumerate() {
+            let Some(map) = map else { continue };
+            let (din, dout) = core.spec.stages[n].model_dims();
+            let mut m =
+                tasklevel_models::Lwr::new(din, dout, tasklevel_models::LwrConfig::default())?;
+            for _ in 0..30 {
+                let x: Vec<f64> = (0..din).map(|_| rng.random_range(-0.2..1.0)).collect();
+                tasklevel_models::OnlineModel::update(&mut m, &x, &map(&x))?;
+            }
+            let header = ModelUpdate {
+                header: Header::new(0, 0, 0, n as u32, 0.0),
+                version: 30,
+                input_dim: din as u32,
+                output_dim: dout as u32,
+                ..Default::default()
+            };
+            assert!(core.accept_model(&header, &m.to_bytes()?)?);
+        }
+        Ok(core)
+    }
+
+    /// Both branches reach the target at lip x 0.1; tipping spills 0.5 − 0.3·grasp (at
+    /// least 0.2), shaking 0.3 − 25·amplitude (none at the largest amplitude, 12 mm).
+    const BRANCHING: [Option<StageMap>; 5] = [
+        Some(|x| vec![x[10]]),
+        Some(|x| vec![0.0, 0.0, x[11], x[12]]),
+        Some(|x| vec![0.8 + 2.0 * x[2], 0.5 - 0.3 * x[4], 0.0]),
+        Some(|x| vec![x[0], x[1]]),
+        Some(|x| vec![0.8 + 2.0 * x[2], 0.3 - 25.0 * x[13], 0.0]),
+    ];
+
+    fn allowing(mut req: PlanRequest, strategies: &[Strategy]) -> PlanRequest {
+        req.strategies = strategies.iter().fold(0, |m, s| m | 1 << s.index());
+        req
+    }
+
+    #[test]
+    fn the_planner_takes_the_better_branch_as_an_exhaustive_grid_over_both_does() -> Result<()> {
+        let core = branching_core(BRANCHING)?;
+        let req = allowing(request(0, 3)?, &Strategy::ALL);
+        let resp = core.answer(&req, false);
+        assert_eq!(
+            resp.flags & (PLAN_RESP_EXPLORATORY | PLAN_RESP_INVALID_REQUEST),
+            0
+        );
+        assert_eq!(resp.branches_planned, 0b11, "both branches planned");
+        // The oracle: a 9-point-per-dimension grid over each branch's actions.
+        let reward = tasklevel_task::Reward::default();
+        let eval = core.ddp_config(&req).eval;
+        let grid_best: Vec<f64> = core
+            .branches(&req)
+            .iter()
+            .map(|b| -> Result<f64> {
+                let chain = core.chain_for(b, &reward)?;
+                let plan = GridSearch::new(9)
+                    .plan(&chain, 0, req.state.as_slice(), eval, &[])
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                Ok(plan.expected_return)
+            })
+            .collect::<Result<_>>()?;
+        assert!(
+            grid_best[1] > grid_best[0] + 0.01,
+            "shaking is better: {grid_best:?}"
+        );
+        assert_eq!(resp.strategy, STRATEGY_SHAKE);
+        for (k, grid) in grid_best.iter().enumerate() {
+            assert!(
+                resp.branch_returns[k] >= grid - 0.01 * grid.abs().max(1e-3),
+                "branch {k}: planned {} against the grid's {grid}",
+                resp.branch_returns[k]
+            );
+        }
+        assert_eq!(resp.expected_return, resp.branch_returns[1]);
+        // Shaking's actions are the sub-process 4's, near the largest amplitude; no
+        // action in tipping's flow-control slot.
+        let shake = resp.actions[SubProcess::Shake.index()].as_slice();
+        assert_eq!(shake.len(), 2);
+        assert!(shake[0] > 0.011, "{shake:?}");
+        assert!(
+            resp.actions[SubProcess::FlowControl.index()]
+                .as_slice()
+                .is_empty()
+        );
+        // Re-planned after the move (stage 2, from x2): the flow control is chosen again.
+        let mut at_x2 = req;
+        at_x2.header.stage = 2;
+        at_x2.state = state(2, 0.0);
+        at_x2.state.data[2] = 0.1;
+        at_x2.state.data[4] = 1.0;
+        let resp2 = core.answer(&at_x2, false);
+        assert_eq!(
+            (resp2.strategy, resp2.branches_planned),
+            (STRATEGY_SHAKE, 0b11)
+        );
+        assert!(resp2.actions[SubProcess::Shake.index()].as_slice()[0] > 0.011);
+        Ok(())
+    }
+
+    #[test]
+    fn a_request_gets_only_the_strategies_it_allows_and_an_unknown_one_is_refused() -> Result<()> {
+        let core = branching_core(BRANCHING)?;
+        let tip_only = core.answer(&allowing(request(0, 3)?, &[Strategy::Tip]), false);
+        assert_eq!(
+            (tip_only.strategy, tip_only.branches_planned),
+            (STRATEGY_TIP, 0b01)
+        );
+        assert!(
+            tip_only.actions[SubProcess::Shake.index()]
+                .as_slice()
+                .is_empty()
+        );
+        // No bit set: tipping, as a requester from before there were two asks.
+        assert_eq!(core.answer(&request(0, 3)?, false).strategy, STRATEGY_TIP);
+        // A tipping-only planner refuses a request that can only shake.
+        let tipper = PlannerCore::new(PlannerConfig::default())?;
+        let resp = tipper.answer(&allowing(request(0, 3)?, &[Strategy::Shake]), false);
+        assert_ne!(resp.flags & PLAN_RESP_INVALID_REQUEST, 0);
+        Ok(())
+    }
+
+    #[test]
+    fn a_strategy_whose_model_cannot_predict_yet_is_explored_first() -> Result<()> {
+        let mut maps = BRANCHING;
+        maps[SubProcess::Shake.index()] = None;
+        let core = branching_core(maps)?;
+        for seed in 0..6 {
+            let req = allowing(request(0, seed)?, &Strategy::ALL);
+            let resp = core.answer(&req, false);
+            assert_ne!(resp.flags & PLAN_RESP_EXPLORATORY, 0);
+            assert_eq!(resp.strategy, STRATEGY_SHAKE, "seed {seed}");
+            assert_eq!(resp.exploratory_stages, 0b10011);
+            let b = &core.config.bounds;
+            assert!(
+                b.check(SubProcess::Shake, resp.actions[4].as_slice())
+                    .is_ok()
+            );
+        }
+        // Tipping alone is predictable: a tipping-only request is planned.
+        let tip = core.answer(&allowing(request(0, 1)?, &[Strategy::Tip]), false);
+        assert_eq!(tip.flags & PLAN_RESP_EXPLORATORY, 0);
         Ok(())
     }
 }

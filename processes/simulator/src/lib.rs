@@ -519,7 +519,6 @@ pub fn main(cli: Cli) -> anyhow::Result<()> {
                 cli.run.start_episode,
                 cli.run.common.run_dir.as_deref(),
             );
-            node::ensure_plannable(&cfg)?;
             match &cli.run.robot {
                 Some(addr) => robot::run_as_robot(&cfg, addr, opts.plan_timeout),
                 None => {

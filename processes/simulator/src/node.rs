@@ -12,43 +12,68 @@ use std::time::Duration;
 use tasklevel_bus::Bus;
 pub use tasklevel_episode::{BusEpisodeIo, BusOptions, request_seed, sender_journal_path};
 use tasklevel_episode::{EpisodePeer, EpisodeTask};
-use tasklevel_task::Reward;
+use tasklevel_task::{Reward, Strategy, SubProcess};
 
 /// The simulator's episode runner talking to the bus, with the task of the episode
-/// under way (its reward and x0, sent with every plan request).
+/// under way (its reward and x0, sent with every plan request) and the flow-control
+/// actions of the plan made after the move.
 #[derive(Debug)]
-pub struct SimulatorOnBus(pub BusEpisodeIo, pub EpisodeTask);
+pub struct SimulatorOnBus {
+    /// The bus side.
+    pub io: BusEpisodeIo,
+    task: EpisodeTask,
+    flow_actions: Vec<f64>,
+}
 
 impl SimulatorOnBus {
     /// A runner on `io`.
     pub fn new(io: BusEpisodeIo) -> Self {
-        Self(io, EpisodeTask::default())
+        Self {
+            io,
+            task: EpisodeTask::default(),
+            flow_actions: Vec::new(),
+        }
     }
 }
 
 impl EpisodeIo for SimulatorOnBus {
     fn begin(&mut self, _episode: u64, reward: &Reward) -> Result<(), BoxError> {
-        self.1 = EpisodeTask {
+        self.task = EpisodeTask {
             reward: *reward,
             initial_state: Vec::new(),
         };
+        self.flow_actions.clear();
         Ok(())
     }
 
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
+        if stage == SubProcess::Shake.index() {
+            // Planned with the strategy after the move.
+            return Ok(std::mem::take(&mut self.flow_actions));
+        }
         if stage == 0 {
             // The grasp starts from x0.
-            self.1.initial_state = state.to_vec();
+            self.task.initial_state = state.to_vec();
         }
-        Ok(self.0.plan(episode, stage, state, &self.1)?.action)
+        Ok(self.io.plan(episode, stage, state, &self.task)?.action)
+    }
+
+    fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
+        // With tipping alone there is nothing to choose (and no plan to wait for).
+        if self.io.options().strategies == [Strategy::Tip] {
+            return Ok(Strategy::Tip);
+        }
+        let plan = self.io.plan(episode, 2, x2, &self.task)?;
+        self.flow_actions = plan.action;
+        Ok(plan.strategy)
     }
 
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
-        Ok(self.0.transition(t)?)
+        Ok(self.io.transition(t)?)
     }
 
     fn episode_end(&mut self, s: &EpisodeSummary) -> Result<(), BoxError> {
-        Ok(self.0.episode_end(&s.record)?)
+        Ok(self.io.episode_end(&s.record)?)
     }
 }
 
@@ -69,29 +94,17 @@ pub fn bus_options(
         start_episode,
         seed: cfg.seed,
         journal: run_dir.map(|d| sender_journal_path(d, source)),
+        strategies: cfg.strategies.clone(),
     }
 }
 
 /// Runs the configured episodes on `bus`, starting at `opts.start_episode`, and returns
 /// once every transition of them is acknowledged (or after a minute of waiting).
 pub fn run(cfg: &SimConfig, bus: Bus, opts: BusOptions) -> Result<()> {
-    ensure_plannable(cfg)?;
     let start = opts.start_episode;
     let mut io = SimulatorOnBus::new(BusEpisodeIo::connect(bus, opts)?);
     run_episodes(cfg, start, &mut io)?;
-    io.0.flush(Duration::from_secs(60))?;
-    Ok(())
-}
-
-/// Refuses a strategy the planner cannot plan: it plans tipping only, so shaking runs in
-/// standalone mode and in sweeps.
-pub fn ensure_plannable(cfg: &SimConfig) -> Result<()> {
-    anyhow::ensure!(
-        cfg.strategies == [tasklevel_task::Strategy::Tip],
-        "strategies = {:?}: the planner plans tipping only; shaking runs in standalone mode \
-         and in sweeps",
-        cfg.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
-    );
+    io.io.flush(Duration::from_secs(60))?;
     Ok(())
 }
 

@@ -44,7 +44,8 @@ use tasklevel_process::journal::JsonJournal;
 pub struct Transition {
     /// Episode index.
     pub episode: u64,
-    /// Sub-process index n (0..4).
+    /// Sub-process id (0–3 the tipping branch in order, 4 shaking; see
+    /// `tasklevel_task::SubProcess`).
     pub stage: usize,
     /// x_n.
     pub x: Vec<f64>,
@@ -82,10 +83,15 @@ pub struct EpisodeRecord {
     pub wall_time: f64,
     /// Particle accounting held (a robot reports true: it has no particles to lose).
     pub particles_conserved: bool,
-    /// The executed actions per stage (empty for stages without one or not reached).
+    /// The executed actions per sub-process id (empty for sub-processes without one,
+    /// not reached, or off the episode's branch).
     pub actions: Vec<Vec<f64>>,
     /// The episode was broken off before its end.
     pub aborted: bool,
+    /// The flow-control strategy that ran (tipping in records from before there were
+    /// two).
+    #[serde(default)]
+    pub strategy: tasklevel_task::Strategy,
 }
 
 impl EpisodeRecord {
@@ -111,8 +117,11 @@ pub struct EpisodeTask {
 /// The planner's answer for one decision stage.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plan {
-    /// Action of the asked stage.
+    /// Action of the asked stage (at stage 2: of the chosen strategy's flow control,
+    /// empty for tipping).
     pub action: Vec<f64>,
+    /// The flow-control strategy of the plan.
+    pub strategy: tasklevel_task::Strategy,
     /// Predicted expected return (0 for an exploratory answer).
     pub predicted_return: f64,
     /// Predicted spread of the return.
@@ -126,8 +135,9 @@ pub struct Plan {
 /// What drives an episode needs from the rest of the system: [`BusEpisodeIo`] on the
 /// bus, a recording double in tests.
 pub trait EpisodePeer {
-    /// The plan for decision stage `stage` of `episode` from the observed state, for
-    /// the episode's task.
+    /// The plan for decision stage `stage` (0 grasp, 1 move, 2 the strategy and its
+    /// flow-control actions) of `episode` from the observed state, for the episode's
+    /// task.
     fn plan(
         &mut self,
         episode: u64,
@@ -162,6 +172,9 @@ pub struct BusOptions {
     /// Journal of the plans answered and summaries sent (see [`sender_journal_path`]);
     /// `None`: not kept, a re-run episode asks the planner again.
     pub journal: Option<PathBuf>,
+    /// The flow-control strategies the sender can carry out (the plan requests allow
+    /// those).
+    pub strategies: Vec<tasklevel_task::Strategy>,
 }
 
 /// File name of a sender's journal in the run directory (`{source}`: its id).
@@ -201,6 +214,12 @@ struct AnsweredPlan {
     planned_return: f64,
     plan_time_us: u64,
     model_versions: [u64; MAX_STAGES],
+    /// The plan's strategy (tipping in journals from before there were two).
+    #[serde(default)]
+    strategy: tasklevel_task::Strategy,
+    /// Per strategy, the plan's predicted return on its branch, when planned.
+    #[serde(default)]
+    branch_returns: [Option<f64>; msgs::NUM_STRATEGIES],
 }
 
 impl Default for BusOptions {
@@ -212,6 +231,7 @@ impl Default for BusOptions {
             start_episode: 0,
             seed: 1,
             journal: None,
+            strategies: vec![tasklevel_task::Strategy::Tip],
         }
     }
 }
@@ -282,6 +302,9 @@ struct EpisodePlans {
     planned_return: Option<f64>,
     plan_time_us: u64,
     model_versions: [u64; MAX_STAGES],
+    /// The first plan's predicted return per strategy's branch, when planned.
+    #[serde(default)]
+    branch_returns: [Option<f64>; msgs::NUM_STRATEGIES],
 }
 
 /// Plans, transitions and summaries over the bus.
@@ -436,6 +459,14 @@ impl BusEpisodeIo {
         for (slot, a) in actions.iter_mut().zip(&r.actions) {
             *slot = ActionVec::from_slice(a).context("action too long")?;
         }
+        let mut branch_returns = [0.0; msgs::NUM_STRATEGIES];
+        let mut branches_planned = 0;
+        for (s, r) in plans.branch_returns.iter().enumerate() {
+            if let Some(r) = r {
+                branch_returns[s] = *r;
+                branches_planned |= 1 << s;
+            }
+        }
         let msg = msgs::EpisodeSummary {
             header: Header::new(self.opts.source, 0, r.episode, 0, r.duration),
             episode_return: r.ret,
@@ -455,6 +486,9 @@ impl BusEpisodeIo {
             plan_time_us: plans.plan_time_us,
             model_versions: plans.model_versions,
             reward_params: FixedVec::from_slice(&r.reward().params()).context("reward params")?,
+            strategy: r.strategy.index() as u8,
+            branches_planned,
+            branch_returns,
             ..Default::default()
         };
         self.episodes.send(msg)?;
@@ -501,6 +535,11 @@ impl BusEpisodeIo {
             seed: request_seed(self.opts.seed, episode, stage),
             initial_state: StateVec::from_slice(initial_state)
                 .context("x0 longer than the message allows")?,
+            strategies: self
+                .opts
+                .strategies
+                .iter()
+                .fold(0, |m, s| m | 1 << s.index()),
             ..Default::default()
         };
         // While it waits, acks are taken and unacked transitions re-sent: a learner that
@@ -531,13 +570,33 @@ impl BusEpisodeIo {
                 "planner answered after its lock-step timeout"
             );
         }
+        let strategy = tasklevel_task::Strategy::from_index(resp.strategy as usize)
+            .filter(|s| self.opts.strategies.contains(s))
+            .with_context(|| {
+                format!(
+                    "the plan for episode {episode} stage {stage} pours by strategy {}, which \
+                     this sender does not have",
+                    resp.strategy
+                )
+            })?;
+        // The stage's sub-process on the plan's branch: at stage 2 its strategy's flow
+        // control (tipping takes no action).
+        let sub = strategy.chain().get(stage).copied().with_context(|| {
+            format!("a plan for episode {episode} stage {stage}: there is no such stage")
+        })?;
         let action = resp
             .actions
-            .get(stage)
+            .get(sub.index())
             .map(|a: &ActionVec| a.as_slice().to_vec())
             .unwrap_or_default();
-        if action.is_empty() {
+        if action.is_empty() && sub != tasklevel_task::SubProcess::FlowControl {
             bail!("the plan for episode {episode} has no action for stage {stage}");
+        }
+        let mut branch_returns = [None; msgs::NUM_STRATEGIES];
+        for (s, r) in branch_returns.iter_mut().enumerate() {
+            if resp.branches_planned & (1 << s) != 0 {
+                *r = Some(resp.branch_returns[s]);
+            }
         }
         Ok(AnsweredPlan {
             episode,
@@ -551,6 +610,8 @@ impl BusEpisodeIo {
             planned_return: resp.planned_return,
             plan_time_us: resp.stats.plan_time_us,
             model_versions: resp.model_versions,
+            strategy,
+            branch_returns,
         })
     }
 
@@ -578,7 +639,12 @@ impl EpisodePeer for BusEpisodeIo {
                 p
             }
         };
-        let exploratory = answer.exploratory_stages & (1 << stage);
+        let sub = answer
+            .strategy
+            .chain()
+            .get(stage)
+            .map_or(stage, |s| s.index());
+        let exploratory = answer.exploratory_stages & (1 << sub);
         self.plans.exploratory |= exploratory;
         self.plans.plan_time_us += answer.plan_time_us;
         if self.plans.predicted_return.is_none() {
@@ -586,9 +652,11 @@ impl EpisodePeer for BusEpisodeIo {
             self.plans.planned_return = Some(answer.planned_return);
             self.plans.replayed = answer.replayed;
             self.plans.model_versions = answer.model_versions;
+            self.plans.branch_returns = answer.branch_returns;
         }
         Ok(Plan {
             action: answer.action,
+            strategy: answer.strategy,
             predicted_return: answer.expected_return,
             return_sd: answer.return_sd,
             exploratory: exploratory != 0,

@@ -23,7 +23,7 @@ pub use services::*;
 pub use validate::{Message, ValidationError, crc32};
 
 /// Version of this contract. Bump it whenever a payload layout or meaning changes.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Capacity of a state vector (the redundant feature set needs 24).
 pub const MAX_STATE_DIM: usize = 32;

@@ -143,9 +143,12 @@ pub struct PlanRequest {
     pub num_stages: u32,
     /// Bit set of `PLAN_FLAG_*`.
     pub flags: u8,
+    /// The flow-control strategies the requester can carry out, bit `s` for strategy
+    /// `s` ([`STRATEGY_TIP`], [`STRATEGY_SHAKE`]); 0 = tipping only.
+    pub strategies: u8,
     /// Reserved, zero.
-    pub reserved: [u8; 3],
-    /// Per stage: how many transitions of that stage the requester has sent so far.
+    pub reserved: [u8; 2],
+    /// Per sub-process id: how many of its transitions the requester has sent so far.
     pub samples_sent: [u64; MAX_STAGES],
     /// Reward parameters (for pouring: target amount, target weight, spill weight), so a
     /// new target or weight needs no relearning.
@@ -188,6 +191,14 @@ pub const PLAN_RESP_INVALID_REQUEST: u8 = 4;
 /// optimised plan; `planned_return` is the plan's own prediction.
 pub const PLAN_RESP_REPLAYED: u8 = 8;
 
+/// Flow-control strategy number of tipping (a bit of [`PlanRequest::strategies`], the
+/// value of [`PlanResponse::strategy`]).
+pub const STRATEGY_TIP: u8 = 0;
+/// Flow-control strategy number of shaking.
+pub const STRATEGY_SHAKE: u8 = 1;
+/// Number of flow-control strategies.
+pub const NUM_STRATEGIES: usize = 2;
+
 /// The planned actions of stages `first_stage..num_stages`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -197,9 +208,10 @@ pub struct PlanResponse {
     pub header: Header,
     /// First stage planned for (the request's `header.stage`).
     pub first_stage: u32,
-    /// Number of stages of the chain.
+    /// Number of sub-processes of the task (the tipping branch's 4, 5 with shaking).
     pub num_stages: u32,
-    /// Actions per stage (empty vectors for stages without action or before `first_stage`).
+    /// Actions per sub-process id (empty vectors for sub-processes without action, before
+    /// `first_stage`, or off the chosen branch).
     pub actions: [ActionVec; MAX_STAGES],
     /// Predicted expected return `Σ_{k>first_stage} E[R_k]` (0 for an exploratory
     /// answer).
@@ -213,15 +225,23 @@ pub struct PlanResponse {
     pub planned_return: f64,
     /// Bit set of `PLAN_RESP_*`.
     pub flags: u8,
-    /// Bit n set: stage n's action was exploratory.
+    /// Bit n set: sub-process n's action was exploratory.
     pub exploratory_stages: u8,
+    /// The flow-control strategy of the plan ([`STRATEGY_TIP`], [`STRATEGY_SHAKE`]).
+    pub strategy: u8,
+    /// Bit `s` set: `branch_returns[s]` is the optimised plan's J on strategy `s`'s
+    /// branch (0 for an exploratory or replayed answer).
+    pub branches_planned: u8,
     /// Reserved, zero.
-    pub reserved: [u8; 6],
-    /// Model version (samples included) used per stage, 0 when none.
+    pub reserved: [u8; 4],
+    /// Model version (samples included) used per sub-process id, 0 when none.
     pub model_versions: [u64; MAX_STAGES],
     /// What the planner did (the optimisation's counts and time are 0 for an exploratory
     /// answer).
     pub stats: PlannerStats,
+    /// Per strategy, the best plan's predicted expected return on its branch (see
+    /// `branches_planned`).
+    pub branch_returns: [f64; NUM_STRATEGIES],
 }
 
 impl PlanResponse {
@@ -392,9 +412,13 @@ pub struct EpisodeSummary {
     /// 1 when the first plan replayed a past episode's actions instead of the optimised
     /// plan (`planned_return` is the plan's own prediction).
     pub replayed: u8,
+    /// The flow-control strategy that ran ([`STRATEGY_TIP`], [`STRATEGY_SHAKE`]).
+    pub strategy: u8,
+    /// Bit `s` set: `branch_returns[s]` holds the first plan's J on strategy `s`'s branch.
+    pub branches_planned: u8,
     /// Reserved, zero.
-    pub reserved: [u8; 4],
-    /// Actions executed per stage.
+    pub reserved: [u8; 2],
+    /// Actions executed per sub-process id.
     pub actions: [ActionVec; MAX_STAGES],
     /// Planner's predicted return at the first decision stage (of the actions sent).
     pub predicted_return: f64,
@@ -410,4 +434,7 @@ pub struct EpisodeSummary {
     /// The episode's first state x0 (its context: what the planner compares past
     /// episodes by).
     pub initial_state: StateVec,
+    /// Per strategy, the first plan's predicted return on its branch (see
+    /// `branches_planned`).
+    pub branch_returns: [f64; NUM_STRATEGIES],
 }

@@ -3,9 +3,9 @@
 
 use crate::{
     Ack, EpisodeSummary, FixedVec, Header, MAX_MODEL_BYTES, MAX_STAGES, MODEL_KIND_LWR,
-    MODEL_KIND_NN, ModelUpdate, PLAN_FLAG_EXPLORE, PLAN_FLAG_LOCK_STEP, PLAN_RESP_EXPLORATORY,
-    PLAN_RESP_INVALID_REQUEST, PLAN_RESP_REPLAYED, PLAN_RESP_TIMED_OUT, PROTOCOL_VERSION,
-    PlanRequest, PlanResponse, StageState, Transition,
+    MODEL_KIND_NN, ModelUpdate, NUM_STRATEGIES, PLAN_FLAG_EXPLORE, PLAN_FLAG_LOCK_STEP,
+    PLAN_RESP_EXPLORATORY, PLAN_RESP_INVALID_REQUEST, PLAN_RESP_REPLAYED, PLAN_RESP_TIMED_OUT,
+    PROTOCOL_VERSION, PlanRequest, PlanResponse, StageState, Transition,
 };
 
 /// Why a payload was rejected. Each variant names the offending field.
@@ -77,6 +77,17 @@ fn check_header(h: &Header) -> Result<(), ValidationError> {
         });
     }
     check_finite("header.sim_time", &[h.sim_time])
+}
+
+/// A strategy number and a bit set of strategies that name strategies there are.
+fn check_strategy(strategy: u8, branches: u8) -> Result<(), ValidationError> {
+    if strategy as usize >= NUM_STRATEGIES {
+        return Err(ValidationError::Invalid {
+            field: "strategy",
+            why: format!("{strategy} (at most {} strategies)", NUM_STRATEGIES),
+        });
+    }
+    check_flags("branches_planned", branches, (1 << NUM_STRATEGIES) - 1)
 }
 
 fn check_finite(field: &'static str, values: &[f64]) -> Result<(), ValidationError> {
@@ -178,6 +189,7 @@ impl Message for PlanRequest {
             });
         }
         check_flags("flags", self.flags, PLAN_FLAG_LOCK_STEP | PLAN_FLAG_EXPLORE)?;
+        check_flags("strategies", self.strategies, (1 << NUM_STRATEGIES) - 1)?;
         check_vec("initial_state", &self.initial_state)?;
         check_vec("reward_params", &self.reward_params)
     }
@@ -204,6 +216,8 @@ impl Message for PlanResponse {
         check_finite("expected_return", &[self.expected_return])?;
         check_finite("return_std", &[self.return_std])?;
         check_finite("planned_return", &[self.planned_return])?;
+        check_finite("branch_returns", &self.branch_returns)?;
+        check_strategy(self.strategy, self.branches_planned)?;
         check_flags(
             "flags",
             self.flags,
@@ -319,8 +333,11 @@ impl Message for EpisodeSummary {
                 self.wall_time,
                 self.predicted_return,
                 self.planned_return,
+                self.branch_returns[0],
+                self.branch_returns[1],
             ],
         )?;
+        check_strategy(self.strategy, self.branches_planned)?;
         for (field, flag) in [
             ("particles_conserved", self.particles_conserved),
             ("aborted", self.aborted),
@@ -345,6 +362,7 @@ impl Message for EpisodeSummary {
 mod tests {
     use super::*;
     use crate::{ActionVec, StateVec};
+    use crate::{STRATEGY_SHAKE, STRATEGY_TIP};
 
     fn transition() -> Transition {
         Transition {
@@ -425,6 +443,58 @@ mod tests {
             r.validate(),
             Err(ValidationError::Invalid { field: "flags", .. })
         ));
+        r.flags = 0;
+        r.strategies = 1 << STRATEGY_TIP | 1 << STRATEGY_SHAKE;
+        assert_eq!(r.validate(), Ok(()));
+        r.strategies = 1 << NUM_STRATEGIES;
+        assert!(matches!(
+            r.validate(),
+            Err(ValidationError::Invalid {
+                field: "strategies",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn plan_responses_and_summaries_name_a_strategy_there_is_with_finite_branch_returns() {
+        let req = PlanRequest {
+            num_stages: 4,
+            ..Default::default()
+        };
+        let mut r = PlanResponse::answering(&req, 5);
+        r.header.protocol = crate::PROTOCOL_VERSION;
+        r.strategy = STRATEGY_SHAKE;
+        r.branches_planned = 0b11;
+        r.branch_returns = [-0.2, -0.1];
+        assert_eq!(r.validate(), Ok(()));
+        r.strategy = 2;
+        assert!(matches!(
+            r.validate(),
+            Err(ValidationError::Invalid {
+                field: "strategy",
+                ..
+            })
+        ));
+        r.strategy = STRATEGY_TIP;
+        r.branch_returns[1] = f64::NAN;
+        assert!(matches!(
+            r.validate(),
+            Err(ValidationError::NotFinite {
+                field: "branch_returns",
+                index: 1,
+                ..
+            })
+        ));
+        let mut s = EpisodeSummary {
+            header: Header::new(0, 1, 0, 0, 0.0),
+            strategy: STRATEGY_SHAKE,
+            branches_planned: 0b10,
+            ..Default::default()
+        };
+        assert_eq!(s.validate(), Ok(()));
+        s.branches_planned = 0b100;
+        assert!(s.validate().is_err());
     }
 
     #[test]

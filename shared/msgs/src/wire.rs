@@ -99,6 +99,7 @@ mod tests {
             state,
             num_stages,
             flags,
+            strategies,
             reserved,
             samples_sent,
             reward_params,
@@ -123,9 +124,12 @@ mod tests {
             planned_return,
             flags,
             exploratory_stages,
+            strategy,
+            branches_planned,
             reserved,
             model_versions,
-            stats
+            stats,
+            branch_returns
         });
         assert_no_padding!(ModelUpdate {
             header,
@@ -162,6 +166,8 @@ mod tests {
             exploratory_stages,
             aborted,
             replayed,
+            strategy,
+            branches_planned,
             reserved,
             actions,
             predicted_return,
@@ -169,7 +175,8 @@ mod tests {
             plan_time_us,
             model_versions,
             reward_params,
-            initial_state
+            initial_state,
+            branch_returns
         });
     }
 

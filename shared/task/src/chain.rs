@@ -154,9 +154,9 @@ pub struct ChainSpec {
 }
 
 impl ChainSpec {
-    /// Ids of the tipping branch's sub-processes that take an action.
+    /// Ids of the sub-processes that take an action (0 and 1; 4 with shaking).
     pub fn decision_stages(&self) -> Vec<usize> {
-        (0..NUM_SUBPROCESSES)
+        (0..self.stages.len())
             .filter(|&i| self.stages[i].action_dim > 0)
             .collect()
     }
@@ -282,6 +282,7 @@ mod tests {
                 (&c.stages[2].carried, &c.stages[2].learned)
             );
             assert_eq!(both.branch(Strategy::Shake), Some([0, 1, 4, 3]));
+            assert_eq!(both.decision_stages(), vec![0, 1, 4]);
             assert_eq!(both.strategies, Strategy::ALL);
             let shake_only = chain_spec_with(set, &ActionBounds::default(), &[Strategy::Shake]);
             assert_eq!(shake_only.branch(Strategy::Tip), None);

@@ -34,6 +34,17 @@ impl Strategy {
         Self::ALL.into_iter().find(|s| s.name() == name)
     }
 
+    /// The strategy's number: its place in [`Strategy::ALL`] (the bus messages' and
+    /// bit sets' number of it).
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// The strategy of a number ([`Strategy::index`]).
+    pub fn from_index(index: usize) -> Option<Self> {
+        Self::ALL.get(index).copied()
+    }
+
     /// Names of the strategy's flow-control actions, in order.
     pub fn action_names(self) -> &'static [&'static str] {
         match self {
@@ -63,6 +74,10 @@ mod tests {
             );
         }
         assert_eq!(Strategy::from_name("pour"), None);
+        for (i, s) in Strategy::ALL.into_iter().enumerate() {
+            assert_eq!((s.index(), Strategy::from_index(i)), (i, Some(s)));
+        }
+        assert_eq!(Strategy::from_index(2), None);
         assert_eq!(Strategy::Tip.action_names().len(), 0);
         assert_eq!(Strategy::Shake.action_names().len(), 2);
     }

@@ -116,6 +116,7 @@ pub fn run_episode_io(
             particles_conserved: conserved,
             actions,
             aborted: false,
+            strategy: ep.strategy,
         },
         seed,
         states,
@@ -459,6 +460,8 @@ impl<'c> Runner<'c> {
         raws.push(self.obs);
         states.push(x3);
         if !a2.is_empty() {
+            // Actions are kept by sub-process id: shaking's is 4.
+            actions.resize(flow_sub.index(), Vec::new());
             actions.push(a2);
         }
 
