@@ -25,6 +25,7 @@ use tasklevel_simulator::{
     ActionSource, BoxError, EpisodeOptions, EpisodeSummary, SimConfig, Transition, TransitionSink,
     run_episode_with,
 };
+use tasklevel_task::{Strategy, SubProcess};
 
 /// Flags of `launcher compare-planners`.
 #[derive(Debug, Clone, clap::Args)]
@@ -88,7 +89,7 @@ pub struct RunFiles {
     /// learner.toml.
     pub learner: LearnerConfig,
     /// Per stage: the checkpoint file and its bytes.
-    pub models: Vec<(PathBuf, Vec<u8>)>,
+    pub models: Vec<(usize, PathBuf, Vec<u8>)>,
 }
 
 /// Reads the configs and the checkpoints of `run_dir`; a missing or unusable file is
@@ -134,8 +135,19 @@ pub fn load_run_with_models(run_dir: &Path, models_dir: &Path) -> Result<RunFile
             "the planner's action bounds differ from the simulator's; the simulator clamps"
         );
     }
-    let mut models = Vec::with_capacity(tasklevel_task::NUM_SUBPROCESSES);
-    for n in 0..tasklevel_task::NUM_SUBPROCESSES {
+    // The models of every branch of the run's task (a shaking-only run has no tipping
+    // model).
+    let spec = learner.spec();
+    let mut used: Vec<usize> = spec
+        .strategies
+        .iter()
+        .filter_map(|&s| spec.branch(s))
+        .flatten()
+        .collect();
+    used.sort_unstable();
+    used.dedup();
+    let mut models = Vec::with_capacity(used.len());
+    for n in used {
         let path = models_dir.join(format!("stage-{n}.model"));
         if !path.is_file() {
             bail!(
@@ -145,7 +157,7 @@ pub fn load_run_with_models(run_dir: &Path, models_dir: &Path) -> Result<RunFile
             );
         }
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        models.push((path, bytes));
+        models.push((n, path, bytes));
     }
     Ok(RunFiles {
         run_dir: run_dir.to_path_buf(),
@@ -160,9 +172,9 @@ impl RunFiles {
     /// Hands every checkpoint to `core`; one that does not fit its task, or holds no
     /// sample, is an error naming the file.
     pub fn give_models(&self, core: &mut PlannerCore) -> Result<()> {
-        for (n, (path, bytes)) in self.models.iter().enumerate() {
+        for (n, path, bytes) in &self.models {
             let taken = core
-                .accept_checkpoint(n, bytes)
+                .accept_checkpoint(*n, bytes)
                 .with_context(|| format!("{}", path.display()))?;
             if !taken {
                 bail!("{}: the checkpoint holds no sample", path.display());
@@ -287,6 +299,8 @@ pub(crate) struct PlannerSource<'a> {
     /// The episode's reward (from [`ActionSource::begin`]) and x0 (its first request's).
     pub(crate) task: EpisodeTask,
     pub(crate) decisions: Vec<Decision>,
+    /// The flow-control actions of the plan made after the move.
+    flow_actions: Vec<f64>,
 }
 
 impl<'a> PlannerSource<'a> {
@@ -297,6 +311,7 @@ impl<'a> PlannerSource<'a> {
             run_seed,
             task: EpisodeTask::default(),
             decisions: Vec::new(),
+            flow_actions: Vec::new(),
         }
     }
 
@@ -315,11 +330,19 @@ impl<'a> PlannerSource<'a> {
             seed: request_seed(self.run_seed, episode, stage),
             initial_state: StateVec::from_slice(&self.task.initial_state)
                 .context("x0 longer than a message allows")?,
+            strategies: self
+                .core
+                .spec
+                .strategies
+                .iter()
+                .fold(0, |m, s| m | 1 << s.index()),
             ..Default::default()
         })
     }
 
-    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>> {
+    /// The plan's strategy and action for decision stage `stage` (at stage 2: the
+    /// strategy's flow-control actions, none for tipping).
+    fn plan(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<(Strategy, Vec<f64>)> {
         if stage == 0 {
             // The grasp starts from x0.
             self.task.initial_state = state.to_vec();
@@ -331,12 +354,15 @@ impl<'a> PlannerSource<'a> {
         if resp.flags & PLAN_RESP_INVALID_REQUEST != 0 {
             bail!("the planner refused the request of episode {episode} stage {stage}");
         }
+        let strategy = Strategy::from_index(resp.strategy as usize)
+            .context("the plan names no strategy there is")?;
+        let sub = strategy.chain()[stage.min(2)];
         let action = resp
             .actions
-            .get(stage)
+            .get(sub.index())
             .map(|a| a.as_slice().to_vec())
             .unwrap_or_default();
-        if action.is_empty() {
+        if action.is_empty() && sub != SubProcess::FlowControl {
             bail!("the plan for episode {episode} has no action for stage {stage}");
         }
         let exploratory = resp.exploratory_stages != 0;
@@ -357,7 +383,7 @@ impl<'a> PlannerSource<'a> {
             plan_time,
             response: resp,
         });
-        Ok(action)
+        Ok((strategy, action))
     }
 }
 
@@ -371,7 +397,20 @@ impl ActionSource for PlannerSource<'_> {
     }
 
     fn actions(&mut self, episode: u64, stage: usize, state: &[f64]) -> Result<Vec<f64>, BoxError> {
-        self.plan(episode, stage, state).map_err(Into::into)
+        if stage == SubProcess::Shake.index() {
+            // Planned with the strategy after the move.
+            return Ok(std::mem::take(&mut self.flow_actions));
+        }
+        Ok(self.plan(episode, stage, state)?.1)
+    }
+
+    fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
+        if self.core.spec.strategies == [Strategy::Tip] {
+            return Ok(Strategy::Tip);
+        }
+        let (strategy, action) = self.plan(episode, 2, x2)?;
+        self.flow_actions = action;
+        Ok(strategy)
     }
 }
 

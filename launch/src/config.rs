@@ -725,6 +725,13 @@ mod tests {
             .1;
         assert_eq!(learner["model"].as_str(), Some("nn"));
         assert!(!learner.contains_key("bounds"));
+        // The task's strategies reach every process that needs them, and each reads them.
+        let both = LaunchFile::parse("[run]\nstrategies = [\"tip\", \"shake\"]\n", "t")?;
+        for (name, table) in both.process_tables() {
+            let strategies = table["strategies"].as_array().map(|a| a.len());
+            assert_eq!(strategies, Some(2), "{name}");
+            check_process_config(&name, &toml::to_string(&table)?, &name)?;
+        }
         let planner = &tables
             .iter()
             .find(|(n, _)| n == "planner")
@@ -810,6 +817,11 @@ mod tests {
             (
                 "[run]\nsimulators = 2\nlock_step = false\nprocesses = [\"learner\", \"planner\", \"bridge\"]\n",
                 "needs the simulator",
+            ),
+            ("[run]\nstrategies = []\n", "strategies is empty"),
+            (
+                "[run]\nstrategies = [\"tip\", \"shake\"]\nprocesses = [\"learner\", \"planner\", \"bridge\"]\n",
+                "tipping only",
             ),
         ] {
             let err = LaunchFile::parse(text, "f.toml").and_then(|f| f.validate());

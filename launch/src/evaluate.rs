@@ -180,20 +180,24 @@ impl Evaluation {
         let mut out = String::from(
             "context,seed,receiver_x,receiver_y,target,receiver_mouth,receiver_height,\
              source_size,grain_radius,grain_friction,grain_restitution,fill,grasp_ratio,\
-             pour_x,pour_z,predicted_return,return_sd,exploratory,replayed,return,poured,\
-             spilled,abs_error,stop_reason\n",
+             pour_x,pour_z,strategy,shake_amplitude,shake_frequency,predicted_return,return_sd,\
+             exploratory,replayed,return,poured,spilled,abs_error,stop_reason\n",
         );
         for r in &self.rows {
             let s = &r.summary;
             let raw = &s.raw[0];
             let context: Vec<String> = raw.context.values().iter().map(|v| v.to_string()).collect();
-            let actions: Vec<String> = s
-                .record
-                .actions
-                .iter()
-                .flatten()
-                .map(|v| v.to_string())
-                .collect();
+            // a0, a1, the strategy and shaking's actions (NaN when tipping).
+            let action = |id: usize, dim: usize| -> Vec<String> {
+                match s.record.actions.get(id) {
+                    Some(a) if a.len() == dim => a.iter().map(|v| v.to_string()).collect(),
+                    _ => vec![f64::NAN.to_string(); dim],
+                }
+            };
+            let mut actions = action(0, 1);
+            actions.extend(action(1, 2));
+            actions.push(s.strategy.name().to_string());
+            actions.extend(action(tasklevel_task::SubProcess::Shake.index(), 2));
             let first = r.decisions.first();
             let _ = writeln!(
                     out,

@@ -116,6 +116,65 @@ fn short_lock_step_run_completes_and_keeps_every_transition() -> Result<()> {
     Ok(())
 }
 
+/// Tipping and shaking on the bus: the planner explores the strategy it cannot predict
+/// yet, the simulator carries out what it is asked after the move, the learner keeps a
+/// model of each flow control and trains the one flow-to-amounts model on both.
+#[test]
+fn both_strategies_run_on_the_bus_and_share_one_amounts_model() -> Result<()> {
+    let h = Harness::new("strategies", Duration::from_secs(420))?;
+    let episodes = 10;
+    let file = launch_file_with(&h.dir, episodes, 3, "strategies = [\"tip\", \"shake\"]\n")?;
+    let run_dir = h.dir.join("run");
+    run_launcher(&h, &file, &run_dir)?;
+    let csv = read_csv(&run_dir.join("episodes.csv"))?;
+    assert_eq!(csv.rows.len() as u64, episodes);
+    let bounds = tasklevel_task::ActionBounds::default();
+    let (mut tips, mut shakes) = (0usize, 0usize);
+    for (e, row) in csv.rows.iter().enumerate() {
+        assert_eq!(row["particles_conserved"], "1", "episode {e}");
+        // Lock-step: the first plan used models of every sample sent before it, by
+        // sub-process id (tipping's flow control 2, shaking's 4, amounts 3 from both).
+        let want = format!("{e};{e};{tips};{e};{shakes}");
+        assert_eq!(row["model_versions"], want, "episode {e}");
+        let shake = [num(row, "shake_amplitude")?, num(row, "shake_frequency")?];
+        match row["strategy"].as_str() {
+            "tip" => {
+                tips += 1;
+                assert!(shake.iter().all(|v| v.is_nan()), "episode {e}: {shake:?}");
+            }
+            "shake" => {
+                shakes += 1;
+                for (v, [lo, hi]) in shake
+                    .iter()
+                    .zip([bounds.shake_amplitude, bounds.shake_frequency])
+                {
+                    assert!((lo..=hi).contains(v), "episode {e}: shake {shake:?}");
+                }
+            }
+            other => panic!("episode {e}: strategy {other:?}"),
+        }
+        if row["exploratory"] == "0" {
+            let both = [
+                num(row, "predicted_return_tip")?,
+                num(row, "predicted_return_shake")?,
+            ];
+            assert!(both.iter().all(|v| v.is_finite()), "episode {e}: {both:?}");
+        }
+    }
+    assert!(
+        tips > 0 && shakes > 0,
+        "{tips} tipping and {shakes} shaking episodes"
+    );
+    let counts = tasklevel_system_tests::replay_counts(&h, &run_dir, "replay")?;
+    assert_eq!(
+        counts,
+        vec![episodes, episodes, tips as u64, episodes, shakes as u64],
+        "samples per sub-process in the log"
+    );
+    assert!(run_dir.join("models").join("stage-4.model").is_file());
+    Ok(())
+}
+
 #[test]
 fn the_same_seed_gives_the_same_episodes() -> Result<()> {
     let h = Harness::new("det", Duration::from_secs(420))?;

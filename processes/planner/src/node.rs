@@ -135,6 +135,8 @@ pub fn run(
                 episode = req.header.episode,
                 stage = req.header.stage,
                 kind,
+                strategy = tasklevel_task::Strategy::from_index(resp.strategy as usize)
+                    .map_or("?", |s| s.name()),
                 expected_return = format!("{:.4}", resp.expected_return),
                 plan_ms = format!("{:.1}", resp.stats.plan_time_us as f64 / 1e3),
                 waited_ms = format!("{:.1}", waited.as_secs_f64() * 1e3),
