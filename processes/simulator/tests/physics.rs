@@ -108,7 +108,9 @@ fn deterministic_bit_for_bit() {
         run_episode(&cfg_shake, 43, &mut src, &mut CollectSink::default()).unwrap()
     };
     let (c, d) = (shake(), shake());
-    assert_eq!(c.record.actions.len(), 3);
+    // Actions by sub-process id: a0, a1, none for tipping's and the amounts', shaking's.
+    assert_eq!(c.record.actions.len(), 5);
+    assert_eq!(c.record.actions[4].len(), 2);
     assert!(c.deterministic_eq(&d), "{c:?}\n{d:?}");
     let bits = |s: &EpisodeSummary| -> Vec<u64> {
         s.states.iter().flatten().map(|v| v.to_bits()).collect()
@@ -352,8 +354,10 @@ fn shaking_conserves_particles_and_keeps_the_cup_above_the_table() {
         assert_eq!(sink.transitions[2].a, shake.to_vec(), "seed {seed}");
         // Shaking's transition is its own sub-process's (id 4), from x2 to x3.
         assert_eq!(sink.transitions[2].stage, 4);
-        assert_eq!(s.record.actions.len(), 3);
-        assert_eq!(s.record.actions[2], shake.to_vec());
+        // Actions by sub-process id: shaking's is 4.
+        assert_eq!(s.record.actions.len(), 5);
+        assert_eq!(s.record.actions[4], shake.to_vec());
+        assert!(s.record.actions[2].is_empty() && s.record.actions[3].is_empty());
         for n in 0..3 {
             assert_eq!(sink.transitions[n].y, sink.transitions[n + 1].x);
         }
