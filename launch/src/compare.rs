@@ -330,12 +330,7 @@ impl<'a> PlannerSource<'a> {
             seed: request_seed(self.run_seed, episode, stage),
             initial_state: StateVec::from_slice(&self.task.initial_state)
                 .context("x0 longer than a message allows")?,
-            strategies: self
-                .core
-                .spec
-                .strategies
-                .iter()
-                .fold(0, |m, s| m | 1 << s.index()),
+            strategies: Strategy::mask(&self.core.spec.strategies),
             ..Default::default()
         })
     }
@@ -354,17 +349,9 @@ impl<'a> PlannerSource<'a> {
         if resp.flags & PLAN_RESP_INVALID_REQUEST != 0 {
             bail!("the planner refused the request of episode {episode} stage {stage}");
         }
-        let strategy = Strategy::from_index(resp.strategy as usize)
-            .context("the plan names no strategy there is")?;
-        let sub = strategy.chain()[stage.min(2)];
-        let action = resp
-            .actions
-            .get(sub.index())
-            .map(|a| a.as_slice().to_vec())
-            .unwrap_or_default();
-        if action.is_empty() && sub != SubProcess::FlowControl {
-            bail!("the plan for episode {episode} has no action for stage {stage}");
-        }
+        let (strategy, action) =
+            tasklevel_episode::planned_action(&resp, stage, &self.core.spec.strategies)
+                .with_context(|| format!("the plan for episode {episode} stage {stage}"))?;
         let exploratory = resp.exploratory_stages != 0;
         if exploratory && self.core.config.method != PlanMethod::Nearest {
             tracing::warn!(

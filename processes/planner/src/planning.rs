@@ -1592,7 +1592,7 @@ mod tests {
     ];
 
     fn allowing(mut req: PlanRequest, strategies: &[Strategy]) -> PlanRequest {
-        req.strategies = strategies.iter().fold(0, |m, s| m | 1 << s.index());
+        req.strategies = Strategy::mask(strategies);
         req
     }
 

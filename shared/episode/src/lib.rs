@@ -236,6 +236,37 @@ impl Default for BusOptions {
     }
 }
 
+/// The strategy of plan `resp` (one of `allowed`) and its action for decision stage
+/// `stage`: at stage 2 the strategy's flow-control actions (none for tipping).
+pub fn planned_action(
+    resp: &msgs::PlanResponse,
+    stage: usize,
+    allowed: &[tasklevel_task::Strategy],
+) -> Result<(tasklevel_task::Strategy, Vec<f64>)> {
+    let strategy = tasklevel_task::Strategy::from_index(resp.strategy as usize)
+        .filter(|s| allowed.contains(s))
+        .with_context(|| {
+            format!(
+                "it pours by strategy {}, which is not allowed",
+                resp.strategy
+            )
+        })?;
+    let sub = strategy
+        .chain()
+        .get(stage)
+        .copied()
+        .with_context(|| format!("there is no stage {stage}"))?;
+    let action = resp
+        .actions
+        .get(sub.index())
+        .map(|a: &ActionVec| a.as_slice().to_vec())
+        .unwrap_or_default();
+    if action.is_empty() && sub != tasklevel_task::SubProcess::FlowControl {
+        bail!("it has no action for stage {stage}");
+    }
+    Ok((strategy, action))
+}
+
 /// Seed of a plan request: a mix of the run seed, the episode and the stage (so the
 /// planner's random starts and exploration are reproducible).
 pub fn request_seed(run_seed: u64, episode: u64, stage: usize) -> u32 {
@@ -535,11 +566,7 @@ impl BusEpisodeIo {
             seed: request_seed(self.opts.seed, episode, stage),
             initial_state: StateVec::from_slice(initial_state)
                 .context("x0 longer than the message allows")?,
-            strategies: self
-                .opts
-                .strategies
-                .iter()
-                .fold(0, |m, s| m | 1 << s.index()),
+            strategies: tasklevel_task::Strategy::mask(&self.opts.strategies),
             ..Default::default()
         };
         // While it waits, acks are taken and unacked transitions re-sent: a learner that
@@ -570,28 +597,8 @@ impl BusEpisodeIo {
                 "planner answered after its lock-step timeout"
             );
         }
-        let strategy = tasklevel_task::Strategy::from_index(resp.strategy as usize)
-            .filter(|s| self.opts.strategies.contains(s))
-            .with_context(|| {
-                format!(
-                    "the plan for episode {episode} stage {stage} pours by strategy {}, which \
-                     this sender does not have",
-                    resp.strategy
-                )
-            })?;
-        // The stage's sub-process on the plan's branch: at stage 2 its strategy's flow
-        // control (tipping takes no action).
-        let sub = strategy.chain().get(stage).copied().with_context(|| {
-            format!("a plan for episode {episode} stage {stage}: there is no such stage")
-        })?;
-        let action = resp
-            .actions
-            .get(sub.index())
-            .map(|a: &ActionVec| a.as_slice().to_vec())
-            .unwrap_or_default();
-        if action.is_empty() && sub != tasklevel_task::SubProcess::FlowControl {
-            bail!("the plan for episode {episode} has no action for stage {stage}");
-        }
+        let (strategy, action) = planned_action(&resp, stage, &self.opts.strategies)
+            .with_context(|| format!("the plan for episode {episode} stage {stage}"))?;
         let mut branch_returns = [None; msgs::NUM_STRATEGIES];
         for (s, r) in branch_returns.iter_mut().enumerate() {
             if resp.branches_planned & (1 << s) != 0 {

@@ -45,6 +45,12 @@ impl Strategy {
         Self::ALL.get(index).copied()
     }
 
+    /// `strategies` as a bit set, bit [`Strategy::index`] per strategy (the bus's
+    /// `PlanRequest::strategies`).
+    pub fn mask(strategies: &[Strategy]) -> u8 {
+        strategies.iter().fold(0, |m, s| m | 1 << s.index())
+    }
+
     /// Names of the strategy's flow-control actions, in order.
     pub fn action_names(self) -> &'static [&'static str] {
         match self {
@@ -78,6 +84,8 @@ mod tests {
             assert_eq!((s.index(), Strategy::from_index(i)), (i, Some(s)));
         }
         assert_eq!(Strategy::from_index(2), None);
+        assert_eq!(Strategy::mask(&Strategy::ALL), 0b11);
+        assert_eq!(Strategy::mask(&[Strategy::Shake]), 0b10);
         assert_eq!(Strategy::Tip.action_names().len(), 0);
         assert_eq!(Strategy::Shake.action_names().len(), 2);
     }
