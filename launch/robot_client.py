@@ -9,11 +9,13 @@ serves one robot over TCP, newline-delimited JSON. This file shows the robot sid
   of README.md, "Running on a robot"). Nothing in it knows about sockets, so it can sit
   inside a ROS node or any robot's control loop.
 * ``BridgeClient`` -- speaks the protocol: hello/welcome, one ``observe`` per boundary
-  (x0..x4), ``act`` replies at the two decision stages, ``episode_end``; an ``error``
-  reply raises ``BridgeError`` naming the field.
+  (x0..x4), ``act`` replies at the grasp and the move (and after the move, naming the
+  flow-control strategy, when the robot and the run both have more than tipping),
+  ``episode_end``; an ``error`` reply raises ``BridgeError`` naming the field.
 
 Run ``python3 launch/robot_client.py --demo --port PORT`` to drive the bridge with a toy
-robot (a few lines of made-up physics) for as many episodes as the bridge's run has.
+robot (a few lines of made-up physics) for as many episodes as the bridge's run has
+(``--strategies tip,shake`` for a toy robot that can shake too).
 """
 
 import argparse
@@ -23,7 +25,7 @@ import random
 import socket
 import sys
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 
 class BridgeError(RuntimeError):
@@ -39,7 +41,10 @@ class BridgeError(RuntimeError):
 class PouringRobot:
     """One method per stage of the pouring task; each returns the raw fields measured at
     the boundary it ends at (a dict; fields measured at an earlier boundary of the same
-    episode need not be repeated)."""
+    episode need not be repeated). ``strategies`` lists the flow-control strategies it
+    implements: ``"tip"`` (``flow_control``) and/or ``"shake"`` (``shake``)."""
+
+    strategies = ("tip",)
 
     def start(self, episode):
         """Ready for episode ``episode``; return the raw fields of x0: receiver_center
@@ -66,6 +71,13 @@ class PouringRobot:
         x3 (flow: left_source, center, spread)."""
         raise NotImplementedError
 
+    def shake(self, episode, amplitude, frequency, target):
+        """Tilt the cup to the fixed shaking angle and shake it along its axis, ``amplitude``
+        m about the pouring point at ``frequency`` Hz, until ``target`` is reached. Return
+        ``(executed_action, raw)``: the shake run (``[amplitude, frequency]``) and the raw
+        fields of x3. Only for robots whose ``strategies`` has ``"shake"``."""
+        raise NotImplementedError
+
     def settle(self, episode):
         """Let the material settle; return the raw fields of x4 (poured, spilled)."""
         raise NotImplementedError
@@ -79,7 +91,8 @@ class BridgeClient:
         self.sock = socket.create_connection((host, port), timeout=timeout)
         self.reader = self.sock.makefile("r", encoding="utf-8", newline="\n")
         self.welcome = self.send({"type": "hello", "protocol": PROTOCOL_VERSION,
-                                  "robot": name, "observations": "raw"})
+                                  "robot": name, "observations": "raw",
+                                  "strategies": list(robot.strategies)})
         if self.welcome.get("type") != "welcome":
             raise RuntimeError("unexpected answer to hello: %r" % self.welcome)
 
@@ -112,8 +125,12 @@ class BridgeClient:
         if stop_after_stage == 1:
             return None
         executed, raw = robot.move_to_pour(episode, *act["action"])
-        ack = self.observe(episode, 2, raw, executed)
-        self.observe(episode, 3, robot.flow_control(episode, ack["target"]))
+        reply = self.observe(episode, 2, raw, executed)
+        if reply["type"] == "act" and reply.get("strategy") == "shake":
+            executed, raw = robot.shake(episode, *reply["action"], reply["target"])
+            self.observe(episode, 3, raw, executed)
+        else:
+            self.observe(episode, 3, robot.flow_control(episode, reply["target"]))
         x4 = robot.settle(episode)
         self.observe(episode, 4, x4)
         return self.send({"type": "episode_end", "episode": episode,
@@ -128,9 +145,10 @@ class ToyRobot(PouringRobot):
     """A made-up robot for demos and tests: the receiver stands at a random place, the
     lip ends where it was sent, and the amount poured falls off away from a sweet spot."""
 
-    def __init__(self, seed):
+    def __init__(self, seed, strategies=("tip",)):
         self.rng = random.Random(seed)
         self.lip = [0.0, 0.0, 0.0]
+        self.strategies = tuple(strategies)
 
     CONTEXT = {"receiver_mouth": 0.045, "receiver_height": 0.07, "source_size": 0.03,
                "grain_radius": 0.004, "grain_friction": 0.4, "grain_restitution": 0.1,
@@ -154,6 +172,13 @@ class ToyRobot(PouringRobot):
         return {"flow": {"left_source": target, "center": [self.lip[0] + 0.01, 0.0],
                          "spread": 0.004 + 0.02 * self.lip[2]}}
 
+    def shake(self, episode, amplitude, frequency, target):
+        # The grains fall close under the lip; a weak shake leaves some in the cup.
+        self.target = target * min(1.0, amplitude * frequency / 0.03)
+        return [amplitude, frequency], {
+            "flow": {"left_source": self.target, "center": [self.lip[0] + 0.003, 0.0],
+                     "spread": 0.002 + 0.3 * amplitude}}
+
     def settle(self, episode):
         miss = abs(self.lip[0] + 0.02) + 0.1 * self.lip[2]
         poured = self.target * math.exp(-(miss / 0.04) ** 2)
@@ -166,13 +191,19 @@ def main():
     parser.add_argument("--port", type=int, required=True, help="the bridge's port")
     parser.add_argument("--demo", action="store_true", help="drive the toy robot")
     parser.add_argument("--seed", type=int, default=1, help="toy robot seed")
+    parser.add_argument("--strategies", default="tip",
+                        help="flow-control strategies of the toy robot: tip, shake or tip,shake")
     parser.add_argument("--break-episode", type=int, default=None,
                         help="drop the connection after x1 of this episode and reconnect "
                              "(shows how the bridge records an aborted episode)")
     args = parser.parse_args()
     if not args.demo:
         parser.error("only --demo is built in; subclass PouringRobot for a real robot")
-    robot = ToyRobot(args.seed)
+    strategies = [s for s in args.strategies.split(",") if s]
+    if not strategies or any(s not in ("tip", "shake") for s in strategies):
+        parser.error("--strategies: a comma-separated list of tip and shake, got %r"
+                     % args.strategies)
+    robot = ToyRobot(args.seed, strategies)
     client = BridgeClient(args.host, args.port, robot)
     episode, total = client.welcome["episode"], client.welcome["episodes"]
     while total == 0 or episode < total:

@@ -299,6 +299,8 @@ pub(crate) struct PlannerSource<'a> {
     /// The episode's reward (from [`ActionSource::begin`]) and x0 (its first request's).
     pub(crate) task: EpisodeTask,
     pub(crate) decisions: Vec<Decision>,
+    /// The strategies the plans may choose among (default: all of the core's task).
+    pub(crate) strategies: Vec<Strategy>,
     /// The flow-control actions of the plan made after the move.
     flow_actions: Vec<f64>,
 }
@@ -311,6 +313,7 @@ impl<'a> PlannerSource<'a> {
             run_seed,
             task: EpisodeTask::default(),
             decisions: Vec::new(),
+            strategies: core.spec.strategies.clone(),
             flow_actions: Vec::new(),
         }
     }
@@ -330,7 +333,7 @@ impl<'a> PlannerSource<'a> {
             seed: request_seed(self.run_seed, episode, stage),
             initial_state: StateVec::from_slice(&self.task.initial_state)
                 .context("x0 longer than a message allows")?,
-            strategies: Strategy::mask(&self.core.spec.strategies),
+            strategies: Strategy::mask(&self.task.strategies),
             ..Default::default()
         })
     }
@@ -350,7 +353,7 @@ impl<'a> PlannerSource<'a> {
             bail!("the planner refused the request of episode {episode} stage {stage}");
         }
         let (strategy, action) =
-            tasklevel_episode::planned_action(&resp, stage, &self.core.spec.strategies)
+            tasklevel_episode::planned_action(&resp, stage, &self.task.strategies)
                 .with_context(|| format!("the plan for episode {episode} stage {stage}"))?;
         let exploratory = resp.exploratory_stages != 0;
         if exploratory && self.core.config.method != PlanMethod::Nearest {
@@ -379,6 +382,7 @@ impl ActionSource for PlannerSource<'_> {
         self.task = EpisodeTask {
             reward: *reward,
             initial_state: Vec::new(),
+            strategies: self.strategies.clone(),
         };
         Ok(())
     }
@@ -392,7 +396,7 @@ impl ActionSource for PlannerSource<'_> {
     }
 
     fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
-        if self.core.spec.strategies == [Strategy::Tip] {
+        if self.strategies == [Strategy::Tip] {
             return Ok(Strategy::Tip);
         }
         let (strategy, action) = self.plan(episode, 2, x2)?;

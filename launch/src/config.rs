@@ -341,6 +341,7 @@ fn owned_keys(process: &str) -> &'static [&'static str] {
             "target",
             "reward",
             "bounds",
+            "strategies",
         ],
         "learner" => &["seed", "feature_set", "model", "strategies"],
         "planner" => &["seed", "feature_set", "lock_step", "bounds", "strategies"],
@@ -440,14 +441,6 @@ impl LaunchFile {
         }
         if run.strategies.is_empty() {
             bail!("{origin}: [run] strategies is empty (at least one of \"tip\", \"shake\")");
-        }
-        if run.strategies != [tasklevel_task::Strategy::Tip]
-            && run.processes.iter().any(|p| p == "bridge")
-        {
-            bail!(
-                "{origin}: [run] strategies = {:?}: a robot on the bridge pours by tipping only",
-                run.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
-            );
         }
         if !(1..=MAX_SIMULATORS).contains(&run.simulators) {
             bail!(
@@ -819,10 +812,6 @@ mod tests {
                 "needs the simulator",
             ),
             ("[run]\nstrategies = []\n", "strategies is empty"),
-            (
-                "[run]\nstrategies = [\"tip\", \"shake\"]\nprocesses = [\"learner\", \"planner\", \"bridge\"]\n",
-                "tipping only",
-            ),
         ] {
             let err = LaunchFile::parse(text, "f.toml").and_then(|f| f.validate());
             let err = format!("{:#}", err.expect_err(text));

@@ -19,6 +19,18 @@ const LEARNER_PLANNER: &str = "[learner]\nnn_preset = \"fast\"\nerror_targets = 
     refine_levels = 0\nmax_iterations = 40\nexploration = \"space_filling\"\n";
 
 fn launch_file(dir: &Path, name: &str, episodes: u64, seed: u64, source: &str) -> Result<PathBuf> {
+    launch_file_with(dir, name, episodes, seed, source, "")
+}
+
+/// [`launch_file`] with more `[run]` keys (`run_keys`, TOML lines).
+fn launch_file_with(
+    dir: &Path,
+    name: &str,
+    episodes: u64,
+    seed: u64,
+    source: &str,
+    run_keys: &str,
+) -> Result<PathBuf> {
     let path = dir.join(format!("{name}.toml"));
     let source_table = match source {
         "bridge" => "[bridge]\nlisten = \"127.0.0.1:0\"\nrobot_timeout_s = 60.0\n",
@@ -28,7 +40,7 @@ fn launch_file(dir: &Path, name: &str, episodes: u64, seed: u64, source: &str) -
         &path,
         format!(
             "[run]\nname = \"{name}\"\nruns_dir = \"{}\"\nseed = {seed}\nepisodes = {episodes}\n\
-             max_restarts = 0\nprocesses = [\"learner\", \"planner\", \"{source}\"]\n\n{source_table}\n{LEARNER_PLANNER}",
+             max_restarts = 0\nprocesses = [\"learner\", \"planner\", \"{source}\"]\n{run_keys}\n{source_table}\n{LEARNER_PLANNER}",
             dir.join("runs").display()
         ),
     )?;
@@ -118,9 +130,17 @@ fn a_run_through_the_bridge_equals_the_plain_simulator_run() -> Result<()> {
 #[test]
 fn the_python_client_runs_episodes_and_a_dropped_one_is_recorded_aborted() -> Result<()> {
     let h = Harness::new("bridge-py", Duration::from_secs(300))?;
-    let episodes = 4;
+    let episodes = 5;
     let run_dir = h.dir.join("run");
-    let file = launch_file(&h.dir, "py", episodes, 3, "bridge")?;
+    // A robot that tips and shakes, on a run with both: the planner picks after the move.
+    let file = launch_file_with(
+        &h.dir,
+        "py",
+        episodes,
+        3,
+        "bridge",
+        "strategies = [\"tip\", \"shake\"]\n",
+    )?;
     let (mut launcher, addr) = start_bridge_run(&h, &file, &run_dir)?;
     let port = addr.rsplit(':').next().context("bridge address")?;
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/robot_client.py");
@@ -134,6 +154,8 @@ fn the_python_client_runs_episodes_and_a_dropped_one_is_recorded_aborted() -> Re
             port,
             "--break-episode",
             "1",
+            "--strategies",
+            "tip,shake",
         ],
     )?;
     wait_success(&h, &mut client, "the Python client")?;
@@ -143,12 +165,28 @@ fn the_python_client_runs_episodes_and_a_dropped_one_is_recorded_aborted() -> Re
     let aborted: Vec<&str> = csv.rows.iter().map(|r| r["aborted"].as_str()).collect();
     assert_eq!(
         aborted,
-        vec!["0", "1", "0", "0"],
+        vec!["0", "1", "0", "0", "0"],
         "episode 1 was broken off after x1"
     );
-    // The broken episode's grasp is real data; its move never ended.
-    assert_eq!(replay_counts(&h, &run_dir, "replay")?, vec![4, 3, 3, 3]);
+    // Each whole episode poured by one strategy, its actions with it.
+    let whole: Vec<_> = csv.rows.iter().filter(|r| r["aborted"] == "0").collect();
+    let shaken = whole.iter().filter(|r| r["strategy"] == "shake").count() as u64;
+    for r in &whole {
+        let amplitude: f64 = r["shake_amplitude"].parse()?;
+        match r["strategy"].as_str() {
+            "shake" => assert!((0.002..=0.012).contains(&amplitude), "{r:?}"),
+            "tip" => assert!(amplitude.is_nan(), "{r:?}"),
+            other => bail!("strategy {other:?}"),
+        }
+    }
+    assert!(shaken > 0, "the untried strategy is explored first");
+    // The broken episode's grasp is real data; its move never ended. Tipping's flow
+    // model learned the tipped episodes, shaking's the shaken, amounts both.
+    assert_eq!(
+        replay_counts(&h, &run_dir, "replay")?,
+        vec![5, 4, 4 - shaken, 4, shaken]
+    );
     let out = client.output();
-    assert!(out.contains("episode 3: return"), "{out}");
+    assert!(out.contains("episode 4: return"), "{out}");
     Ok(())
 }

@@ -361,7 +361,7 @@ fn every_payload_validator_survives_damaged_payloads() {
 #[test]
 fn the_robot_line_parser_survives_damaged_lines() {
     let valid = [
-        r#"{"type":"hello","protocol":2,"robot":"lab arm","observations":"raw"}"#,
+        r#"{"type":"hello","protocol":3,"robot":"lab arm","observations":"raw","strategies":["tip","shake"]}"#,
         r#"{"type":"observe","episode":0,"stage":0,"time":0.0,"raw":{"receiver_center":[0.21,-0.02,0.07]}}"#,
         r#"{"type":"observe","episode":0,"stage":1,"time":2.1,"executed":[0.25],"raw":{"grasp_height":0.27}}"#,
         r#"{"type":"observe","episode":0,"stage":3,"time":7.5,"raw":{"flow":{"left_source":0.52,"center":[-0.012,0.001],"spread":0.006}}}"#,

@@ -1,13 +1,12 @@
 //! The bridge's configuration: a TOML file (`deny_unknown_fields`, every key with a
-//! default). The launcher fills `seed`, `episodes`, `feature_set`, `target`, `reward` and
-//! `bounds`
-//! from its `[run]` table; `bridge --print-config` shows every key.
+//! default). The launcher fills `seed`, `episodes`, `feature_set`, `target`, `reward`,
+//! `bounds` and `strategies` from its `[run]` table; `bridge --print-config` shows every key.
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::{ActionBounds, FeatureSet, RewardWeights};
+use tasklevel_task::{ActionBounds, FeatureSet, RewardWeights, Strategy};
 
 /// Every key of the bridge's config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -25,6 +24,9 @@ pub struct BridgeConfig {
     pub reward: RewardWeights,
     /// Action bounds the robot's executed actions are checked against.
     pub bounds: ActionBounds,
+    /// The run's flow-control strategies ("tip", "shake"); a robot pours by those of
+    /// them its `hello` lists. Default ["tip"].
+    pub strategies: Vec<Strategy>,
     /// Address to listen on for the robot (default loopback only; any other address is
     /// reachable from the network, and the bridge warns).
     pub listen: String,
@@ -46,6 +48,7 @@ impl Default for BridgeConfig {
             target: tasklevel_task::DEFAULT_TARGET,
             reward: RewardWeights::default(),
             bounds: ActionBounds::default(),
+            strategies: vec![Strategy::Tip],
             listen: "127.0.0.1:7600".into(),
             robot_timeout_s: 300.0,
             plan_timeout_s: 180.0,
@@ -66,6 +69,9 @@ impl ProcessConfig for BridgeConfig {
         }
         self.reward.validate().map_err(anyhow::Error::msg)?;
         self.bounds.validate()?;
+        if self.strategies.is_empty() {
+            bail!("strategies = [] (at least one of \"tip\", \"shake\")");
+        }
         self.listen_addr()?;
         for (name, v) in [
             ("robot_timeout_s", self.robot_timeout_s),

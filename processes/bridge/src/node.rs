@@ -29,8 +29,6 @@ pub fn run(
         start_episode,
         seed: config.seed,
         journal: run_dir.map(|d| tasklevel_episode::sender_journal_path(d, config.source)),
-        // A robot pours by tipping: the robot protocol has no shaking yet.
-        strategies: vec![tasklevel_task::Strategy::Tip],
     };
     let mut io = BusEpisodeIo::connect(bus, opts)?;
     let mut session = Session::new(
@@ -42,6 +40,7 @@ pub fn run(
                 weights: config.reward,
             },
             episodes: config.episodes,
+            strategies: config.strategies.clone(),
         },
         start_episode,
     );

@@ -28,6 +28,8 @@ pub struct RunSettings {
     pub reward: Reward,
     /// Episodes in all (0 = forever).
     pub episodes: u64,
+    /// The run's flow-control strategies; a robot pours by those its `hello` lists.
+    pub strategies: Vec<Strategy>,
 }
 
 /// An episode between its x0 and its end.
@@ -39,7 +41,10 @@ struct Episode {
     states: Vec<Vec<f64>>,
     /// The action sent for the last decision stage, until the robot reports what it ran.
     sent: Option<Vec<f64>>,
+    /// Executed actions by sub-process id.
     actions: Vec<Vec<f64>>,
+    /// The flow-control strategy (tipping until a stage-2 plan chose another).
+    strategy: Strategy,
     raw: RawObservation,
     provided: Vec<&'static str>,
     started: Instant,
@@ -62,6 +67,8 @@ pub struct Session {
     phase: Phase,
     next_episode: u64,
     robot: String,
+    /// The run's strategies the robot said it can carry out.
+    strategies: Vec<Strategy>,
 }
 
 /// What a handled line did besides its reply.
@@ -82,6 +89,7 @@ impl Session {
             phase: Phase::AwaitHello,
             next_episode,
             robot: String::new(),
+            strategies: vec![Strategy::Tip],
         }
     }
 
@@ -159,6 +167,7 @@ impl Session {
                     protocol,
                     robot,
                     observations,
+                    strategies,
                 },
                 Phase::AwaitHello,
             ) => {
@@ -169,11 +178,32 @@ impl Session {
                         format!("this bridge speaks protocol {PROTOCOL_VERSION}, not {protocol}"),
                     )));
                 }
-                tracing::info!(%robot, ?observations, "robot connected");
+                let shared: Vec<Strategy> = self
+                    .run
+                    .strategies
+                    .iter()
+                    .copied()
+                    .filter(|s| strategies.contains(s))
+                    .collect();
+                if shared.is_empty() {
+                    let names = |v: &[Strategy]| v.iter().map(|s| s.name()).collect::<Vec<_>>();
+                    return Ok(Err(Refusal::field(
+                        ErrorCode::Strategy,
+                        "strategies",
+                        format!(
+                            "the run pours by {:?}, this robot by {:?}: none in common",
+                            names(&self.run.strategies),
+                            names(&strategies)
+                        ),
+                    )));
+                }
+                tracing::info!(%robot, ?observations, strategies = ?shared, "robot connected");
                 self.robot = robot;
                 self.kind = observations;
+                self.strategies = shared;
                 self.phase = Phase::Between;
                 let dims = self.run.feature_set.dims();
+                let with_shake = self.strategies.contains(&Strategy::Shake);
                 Ok(Ok((
                     BridgeMessage::Welcome {
                         protocol: PROTOCOL_VERSION,
@@ -181,13 +211,14 @@ impl Session {
                         episodes: self.run.episodes,
                         feature_set: self.run.feature_set.name().to_string(),
                         state_dims: dims.to_vec(),
-                        action_dims: Strategy::Tip
-                            .chain()
+                        action_dims: SubProcess::ALL
                             .iter()
+                            .filter(|&&s| s != SubProcess::Shake || with_shake)
                             .map(|&s| self.run.bounds.of(s).0.len())
                             .collect(),
                         bounds: self.run.bounds.clone(),
                         target: self.run.reward.target,
+                        strategies: self.strategies.clone(),
                     },
                     Progress::None,
                 )))
@@ -270,7 +301,8 @@ impl Session {
             }
             None
         } else {
-            let sub = Strategy::Tip.chain()[stage - 1];
+            let strategy = self.episode().map_or(Strategy::Tip, |ep| ep.strategy);
+            let sub = strategy.chain()[stage - 1];
             let (lo, _) = self.run.bounds.of(sub);
             let sent = self.episode().and_then(|ep| ep.sent.clone());
             match (executed, lo.is_empty()) {
@@ -307,6 +339,7 @@ impl Session {
                 states: Vec::new(),
                 sent: None,
                 actions: Vec::new(),
+                strategy: Strategy::Tip,
                 raw: obs,
                 provided: Vec::new(),
                 started: Instant::now(),
@@ -320,9 +353,10 @@ impl Session {
         ep.provided = provided;
         ep.last_time = time.unwrap_or_else(|| ep.started.elapsed().as_secs_f64());
         if let Some(a) = action {
+            let sub = ep.strategy.chain()[stage - 1];
             let t = Transition {
                 episode,
-                stage: stage - 1,
+                stage: sub.index(),
                 x: ep.states[stage - 1].clone(),
                 a: a.clone(),
                 y: x.clone(),
@@ -330,27 +364,39 @@ impl Session {
             };
             peer.transition(&t)?;
             if !a.is_empty() {
+                // Kept by sub-process id: shaking's is 4.
+                ep.actions.resize(sub.index(), Vec::new());
                 ep.actions.push(a);
             }
         }
         ep.states.push(x.clone());
         ep.next_stage = stage + 1;
         ep.sent = None;
-        let decision = stage < tasklevel_task::NUM_SUBPROCESSES
-            && !self
-                .run
-                .bounds
-                .of(Strategy::Tip.chain()[stage])
-                .0
-                .is_empty();
+        // After the move the strategy is chosen, unless the robot only tips.
+        let flow = stage == SubProcess::FlowControl.position();
+        let decision = if flow {
+            self.strategies != [Strategy::Tip]
+        } else {
+            stage < tasklevel_task::NUM_SUBPROCESSES
+                && !self
+                    .run
+                    .bounds
+                    .of(Strategy::Tip.chain()[stage])
+                    .0
+                    .is_empty()
+        };
         let target = self.run.reward.target;
         if decision {
             let task = EpisodeTask {
                 reward: self.run.reward,
                 initial_state: ep.states[0].clone(),
+                strategies: self.strategies.clone(),
             };
             let plan = peer.plan(episode, stage, &x, &task)?;
             ep.sent = Some(plan.action.clone());
+            if flow {
+                ep.strategy = plan.strategy;
+            }
             return Ok(Ok((
                 BridgeMessage::Act {
                     episode,
@@ -360,6 +406,7 @@ impl Session {
                     return_sd: plan.return_sd,
                     exploratory: plan.exploratory,
                     target,
+                    strategy: flow.then_some(plan.strategy),
                 },
                 Progress::None,
             )));
@@ -556,7 +603,7 @@ impl Session {
             particles_conserved: true,
             actions,
             aborted,
-            strategy: Strategy::Tip,
+            strategy: ep.strategy,
         })?;
         self.next_episode = ep.index + 1;
         Ok(ret)

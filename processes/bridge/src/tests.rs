@@ -14,9 +14,13 @@ use std::net::{TcpListener, TcpStream};
 use std::time::Duration;
 use tasklevel_episode::robot::{RawFields, RobotMessage, to_line};
 use tasklevel_episode::{EpisodePeer, EpisodeRecord, EpisodeTask, Plan, Transition};
-use tasklevel_task::{ActionBounds, FeatureSet, FlowStats, RawObservation, features};
+use tasklevel_task::{ActionBounds, FeatureSet, FlowStats, RawObservation, Strategy, features};
 
-/// Records what the bridge sends; plans are fixed (a0 = 0.25, a1 = (−0.03, 0.08)).
+/// The shake the recording peer plans: amplitude (m), frequency (Hz).
+const SHAKE: [f64; 2] = [0.006, 5.0];
+
+/// Records what the bridge sends; plans are fixed (a0 = 0.25, a1 = (−0.03, 0.08); after
+/// the move shaking when the task allows it, amplitude 6 mm at 5 Hz).
 #[derive(Debug, Default)]
 pub(crate) struct RecordingPeer {
     pub transitions: Vec<Transition>,
@@ -35,13 +39,19 @@ impl EpisodePeer for RecordingPeer {
     ) -> Result<Plan> {
         self.plans.push((episode, stage, state.to_vec()));
         self.tasks.push(task.clone());
+        let shake = stage == 2 && task.strategies.contains(&Strategy::Shake);
         Ok(Plan {
-            action: if stage == 0 {
-                vec![0.25]
-            } else {
-                vec![-0.03, 0.08]
+            action: match stage {
+                0 => vec![0.25],
+                1 => vec![-0.03, 0.08],
+                _ if shake => SHAKE.to_vec(),
+                _ => Vec::new(),
             },
-            strategy: tasklevel_task::Strategy::Tip,
+            strategy: if shake {
+                Strategy::Shake
+            } else {
+                Strategy::Tip
+            },
             predicted_return: -0.8,
             return_sd: 0.6,
             exploratory: false,
@@ -66,6 +76,7 @@ pub(crate) fn settings(episodes: u64) -> RunSettings {
         bounds: ActionBounds::default(),
         reward: tasklevel_task::Reward::new(0.5),
         episodes,
+        strategies: vec![Strategy::Tip],
     }
 }
 
@@ -140,7 +151,7 @@ fn observe_line(episode: u64, stage: usize, executed: Option<Vec<f64>>) -> Strin
     })
 }
 
-const HELLO: &str = r#"{"type":"hello","protocol":2,"robot":"test arm","observations":"raw"}"#;
+const HELLO: &str = r#"{"type":"hello","protocol":3,"robot":"test arm","observations":"raw"}"#;
 
 fn reply(s: &mut Session, peer: &mut RecordingPeer, line: &str) -> Value {
     let (m, _) = s.handle_line(line, peer).unwrap();
@@ -201,6 +212,97 @@ fn an_episode_sends_four_transitions_of_the_task_s_features_and_one_record() {
 }
 
 #[test]
+fn a_robot_that_shakes_is_told_the_strategy_after_the_move_and_its_shake_is_learned_as_such() {
+    let run = RunSettings {
+        strategies: vec![Strategy::Tip, Strategy::Shake],
+        ..settings(10)
+    };
+    let both = HELLO.replace("}", r#","strategies":["tip","shake"]}"#);
+    let (mut s, mut peer) = (Session::new(run.clone(), 0), RecordingPeer::default());
+    let w = reply(&mut s, &mut peer, &both);
+    assert_eq!(w["strategies"], serde_json::json!(["tip", "shake"]));
+    assert_eq!(w["action_dims"], serde_json::json!([1, 2, 0, 0, 2]));
+    reply(&mut s, &mut peer, &observe_line(0, 0, None));
+    reply(&mut s, &mut peer, &observe_line(0, 1, Some(vec![0.25])));
+    let act = reply(
+        &mut s,
+        &mut peer,
+        &observe_line(0, 2, Some(vec![-0.03, 0.08])),
+    );
+    assert_eq!(
+        (act["type"].as_str(), act["stage"].as_u64()),
+        (Some("act"), Some(2))
+    );
+    assert_eq!(act["strategy"], "shake");
+    assert_eq!(act["action"], serde_json::json!(SHAKE));
+    assert_eq!(peer.tasks[2].strategies, [Strategy::Tip, Strategy::Shake]);
+    // A shake outside its bounds is refused and changes nothing.
+    let wild = reply(
+        &mut s,
+        &mut peer,
+        &observe_line(0, 3, Some(vec![0.05, 5.0])),
+    );
+    assert_eq!(
+        (wild["code"].as_str(), wild["field"].as_str()),
+        (Some("out_of_bounds"), Some("executed"))
+    );
+    assert_eq!(peer.transitions.len(), 2);
+    let ran = [0.0055, 5.0];
+    assert_eq!(
+        reply(&mut s, &mut peer, &observe_line(0, 3, Some(ran.to_vec())))["type"],
+        "ack"
+    );
+    assert_eq!(
+        reply(&mut s, &mut peer, &observe_line(0, 4, None))["type"],
+        "ack"
+    );
+    let end = r#"{"type":"episode_end","episode":0,"poured":0.49,"spilled":0.004}"#;
+    assert_eq!(reply(&mut s, &mut peer, end)["type"], "episode_done");
+    let stages: Vec<usize> = peer.transitions.iter().map(|t| t.stage).collect();
+    assert_eq!(
+        stages,
+        [0, 1, 4, 3],
+        "shaking's transition is sub-process 4's"
+    );
+    assert_eq!(
+        peer.transitions[2].a, ran,
+        "what the robot ran, not what was sent"
+    );
+    let r = &peer.records[0];
+    assert_eq!(r.strategy, Strategy::Shake);
+    assert_eq!(r.actions.len(), 5);
+    assert_eq!(r.actions[4], ran);
+    assert!(r.actions[2].is_empty() && r.actions[3].is_empty());
+
+    // A robot that only tips, on the same run: no choice after the move.
+    let (mut s, mut peer) = (Session::new(run, 0), RecordingPeer::default());
+    let w = reply(&mut s, &mut peer, HELLO);
+    assert_eq!(w["strategies"], serde_json::json!(["tip"]));
+    assert_eq!(w["action_dims"], serde_json::json!([1, 2, 0, 0]));
+    whole_episode(&mut s, &mut peer, 0);
+    assert_eq!(peer.plans.len(), 2);
+    assert_eq!(peer.records[0].strategy, Strategy::Tip);
+    assert!(peer.tasks.iter().all(|t| t.strategies == [Strategy::Tip]));
+
+    // A robot that only shakes, on a run that only tips: nothing in common.
+    let (mut s, mut peer) = (Session::new(settings(10), 0), RecordingPeer::default());
+    let r = reply(
+        &mut s,
+        &mut peer,
+        &HELLO.replace("}", r#","strategies":["shake"]}"#),
+    );
+    assert_eq!(
+        (r["code"].as_str(), r["field"].as_str()),
+        (Some("strategy"), Some("strategies"))
+    );
+    assert_eq!(
+        reply(&mut s, &mut peer, HELLO)["type"],
+        "welcome",
+        "hello can be sent again"
+    );
+}
+
+#[test]
 fn every_bad_input_gets_its_error_changes_nothing_and_the_session_goes_on() {
     let long = format!(r#"{{"type":"hello","robot":"{}"}}"#, "x".repeat(20_000));
     // (what, line, code, field); each sent after x0 and x1 of episode 0 were accepted.
@@ -257,7 +359,7 @@ fn every_bad_input_gets_its_error_changes_nothing_and_the_session_goes_on() {
     let r = reply(
         &mut s,
         &mut peer,
-        &HELLO.replace("\"protocol\":2", "\"protocol\":3"),
+        &HELLO.replace("\"protocol\":3", "\"protocol\":2"),
     );
     assert_eq!(
         (r["code"].as_str(), r["field"].as_str()),

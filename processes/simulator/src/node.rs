@@ -26,11 +26,14 @@ pub struct SimulatorOnBus {
 }
 
 impl SimulatorOnBus {
-    /// A runner on `io`.
-    pub fn new(io: BusEpisodeIo) -> Self {
+    /// A runner on `io` whose episodes may pour by `strategies`.
+    pub fn new(io: BusEpisodeIo, strategies: Vec<Strategy>) -> Self {
         Self {
             io,
-            task: EpisodeTask::default(),
+            task: EpisodeTask {
+                strategies,
+                ..EpisodeTask::default()
+            },
             flow_actions: Vec::new(),
         }
     }
@@ -38,10 +41,8 @@ impl SimulatorOnBus {
 
 impl EpisodeIo for SimulatorOnBus {
     fn begin(&mut self, _episode: u64, reward: &Reward) -> Result<(), BoxError> {
-        self.task = EpisodeTask {
-            reward: *reward,
-            initial_state: Vec::new(),
-        };
+        self.task.reward = *reward;
+        self.task.initial_state.clear();
         self.flow_actions.clear();
         Ok(())
     }
@@ -60,7 +61,7 @@ impl EpisodeIo for SimulatorOnBus {
 
     fn strategy(&mut self, episode: u64, x2: &[f64]) -> Result<Strategy, BoxError> {
         // With tipping alone there is nothing to choose (and no plan to wait for).
-        if self.io.options().strategies == [Strategy::Tip] {
+        if self.task.strategies == [Strategy::Tip] {
             return Ok(Strategy::Tip);
         }
         let plan = self.io.plan(episode, 2, x2, &self.task)?;
@@ -94,7 +95,6 @@ pub fn bus_options(
         start_episode,
         seed: cfg.seed,
         journal: run_dir.map(|d| sender_journal_path(d, source)),
-        strategies: cfg.strategies.clone(),
     }
 }
 
@@ -102,7 +102,7 @@ pub fn bus_options(
 /// once every transition of them is acknowledged (or after a minute of waiting).
 pub fn run(cfg: &SimConfig, bus: Bus, opts: BusOptions) -> Result<()> {
     let start = opts.start_episode;
-    let mut io = SimulatorOnBus::new(BusEpisodeIo::connect(bus, opts)?);
+    let mut io = SimulatorOnBus::new(BusEpisodeIo::connect(bus, opts)?, cfg.strategies.clone());
     run_episodes(cfg, start, &mut io)?;
     io.io.flush(Duration::from_secs(60))?;
     Ok(())

@@ -13,7 +13,7 @@ use std::time::Duration;
 use tasklevel_episode::robot::{
     BridgeMessage, ObservationKind, PROTOCOL_VERSION, RawFields, RobotMessage, to_line,
 };
-use tasklevel_task::RawObservation;
+use tasklevel_task::{RawObservation, Strategy, SubProcess};
 
 /// A connection to the bridge, as an [`EpisodeIo`].
 #[derive(Debug)]
@@ -24,6 +24,8 @@ pub struct RobotClient {
     pending: Option<(RawObservation, f64)>,
     /// The `act` received for the stage that starts at the boundary just reported.
     act: Option<Vec<f64>>,
+    /// The strategy of the episode's stage-2 `act` (tipping when the bridge sent none).
+    strategy: Strategy,
 }
 
 impl RobotClient {
@@ -39,22 +41,31 @@ impl RobotClient {
             writer: stream,
             pending: None,
             act: None,
+            strategy: Strategy::Tip,
         };
         let welcome = c.exchange(&RobotMessage::Hello {
             protocol: PROTOCOL_VERSION,
             robot: "tasklevel simulator".into(),
             observations: ObservationKind::Raw,
+            strategies: cfg.strategies.clone(),
         })?;
         let BridgeMessage::Welcome {
             episode,
             feature_set,
             target,
             bounds,
+            strategies,
             ..
         } = welcome
         else {
             bail!("the bridge answered hello with {welcome:?}");
         };
+        if strategies != cfg.strategies {
+            bail!(
+                "the bridge's run pours by {strategies:?}, this simulator by {:?}",
+                cfg.strategies
+            );
+        }
         if feature_set != cfg.feature_set.name() || target != cfg.target || bounds != cfg.bounds {
             bail!(
                 "the bridge's run (features {feature_set}, target {target}, bounds {bounds:?}) \
@@ -109,8 +120,15 @@ impl RobotClient {
     fn take_act(&mut self, reply: BridgeMessage, stage: usize) -> Result<()> {
         match reply {
             BridgeMessage::Act {
-                stage: s, action, ..
+                stage: s,
+                action,
+                strategy,
+                ..
             } if s == stage => {
+                if stage == SubProcess::FlowControl.position() {
+                    self.strategy =
+                        strategy.context("the bridge's act after the move names no strategy")?;
+                }
                 self.act = Some(action);
                 Ok(())
             }
@@ -139,6 +157,7 @@ impl EpisodeIo for RobotClient {
         _state: &[f64],
     ) -> Result<Vec<f64>, BoxError> {
         if stage == 0 {
+            self.strategy = Strategy::Tip;
             let reply = self.observe(episode, 0, &[])?;
             self.take_act(reply, 0)?;
         }
@@ -148,9 +167,17 @@ impl EpisodeIo for RobotClient {
             .ok_or_else(|| format!("the bridge sent no action for stage {stage}"))?)
     }
 
+    fn strategy(&mut self, _episode: u64, _x2: &[f64]) -> Result<Strategy, BoxError> {
+        Ok(self.strategy)
+    }
+
     fn transition(&mut self, t: &Transition) -> Result<(), BoxError> {
-        let reply = self.observe(t.episode, t.stage + 1, &t.a)?;
-        self.take_act(reply, t.stage + 1)?;
+        let sub = SubProcess::ALL
+            .get(t.stage)
+            .ok_or_else(|| format!("a transition of sub-process {}", t.stage))?;
+        let boundary = sub.position() + 1;
+        let reply = self.observe(t.episode, boundary, &t.a)?;
+        self.take_act(reply, boundary)?;
         Ok(())
     }
 

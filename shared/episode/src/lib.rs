@@ -105,13 +105,27 @@ impl EpisodeRecord {
 }
 
 /// What the planner is told of the episode beside the state it plans from: how the
-/// episode is scored and its first state (the context it runs in).
-#[derive(Debug, Clone, PartialEq, Default)]
+/// episode is scored, its first state (the context it runs in) and the flow-control
+/// strategies whoever runs it can carry out.
+#[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeTask {
     /// The episode's reward.
     pub reward: tasklevel_task::Reward,
     /// Its first state x0.
     pub initial_state: Vec<f64>,
+    /// The strategies the plans may choose among (the simulator's configured ones, or
+    /// those of the run a robot's `hello` listed).
+    pub strategies: Vec<tasklevel_task::Strategy>,
+}
+
+impl Default for EpisodeTask {
+    fn default() -> Self {
+        Self {
+            reward: tasklevel_task::Reward::default(),
+            initial_state: Vec::new(),
+            strategies: vec![tasklevel_task::Strategy::Tip],
+        }
+    }
 }
 
 /// The planner's answer for one decision stage.
@@ -172,9 +186,6 @@ pub struct BusOptions {
     /// Journal of the plans answered and summaries sent (see [`sender_journal_path`]);
     /// `None`: not kept, a re-run episode asks the planner again.
     pub journal: Option<PathBuf>,
-    /// The flow-control strategies the sender can carry out (the plan requests allow
-    /// those).
-    pub strategies: Vec<tasklevel_task::Strategy>,
 }
 
 /// File name of a sender's journal in the run directory (`{source}`: its id).
@@ -231,7 +242,6 @@ impl Default for BusOptions {
             start_episode: 0,
             seed: 1,
             journal: None,
-            strategies: vec![tasklevel_task::Strategy::Tip],
         }
     }
 }
@@ -566,7 +576,7 @@ impl BusEpisodeIo {
             seed: request_seed(self.opts.seed, episode, stage),
             initial_state: StateVec::from_slice(initial_state)
                 .context("x0 longer than the message allows")?,
-            strategies: tasklevel_task::Strategy::mask(&self.opts.strategies),
+            strategies: tasklevel_task::Strategy::mask(&task.strategies),
             ..Default::default()
         };
         // While it waits, acks are taken and unacked transitions re-sent: a learner that
@@ -597,7 +607,7 @@ impl BusEpisodeIo {
                 "planner answered after its lock-step timeout"
             );
         }
-        let (strategy, action) = planned_action(&resp, stage, &self.opts.strategies)
+        let (strategy, action) = planned_action(&resp, stage, &task.strategies)
             .with_context(|| format!("the plan for episode {episode} stage {stage}"))?;
         let mut branch_returns = [None; msgs::NUM_STRATEGIES];
         for (s, r) in branch_returns.iter_mut().enumerate() {

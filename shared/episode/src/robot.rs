@@ -6,10 +6,10 @@
 //! shows a whole exchange.
 
 use serde::{Deserialize, Serialize};
-use tasklevel_task::{ActionBounds, Context, FlowStats, RawObservation};
+use tasklevel_task::{ActionBounds, Context, FlowStats, RawObservation, Strategy};
 
 /// Version of the robot protocol (the `protocol` field of `hello` and `welcome`).
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Longest line accepted from a robot, bytes (newline excluded).
 pub const MAX_LINE_BYTES: usize = 16 * 1024;
@@ -36,6 +36,9 @@ pub enum RobotMessage {
         robot: String,
         /// What the `observe` messages carry.
         observations: ObservationKind,
+        /// The flow-control strategies the robot can carry out (default: tipping only).
+        #[serde(default = "tipping_only")]
+        strategies: Vec<Strategy>,
     },
     /// The state at boundary `stage` (x_stage) of `episode`.
     Observe {
@@ -70,6 +73,10 @@ pub enum RobotMessage {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         time: Option<f64>,
     },
+}
+
+fn tipping_only() -> Vec<Strategy> {
+    vec![Strategy::Tip]
 }
 
 /// Calls macro `$m` with the field names of [`RawFields`] (one list for every per-field
@@ -299,12 +306,17 @@ pub enum BridgeMessage {
         feature_set: String,
         /// Dimensions of x0..x4.
         state_dims: Vec<usize>,
-        /// Action dimension of each sub-process (0: none).
+        /// Action dimension of each sub-process by id (0: none): the tipping line's
+        /// four, and shaking's (id 4) when the run has it.
         action_dims: Vec<usize>,
         /// The action bounds.
         bounds: ActionBounds,
         /// Target poured fraction of the reward.
         target: f64,
+        /// The flow-control strategies of this connection: those of the run that the
+        /// robot's `hello` listed. With anything but tipping alone, the observation of
+        /// x2 is answered by an `act` naming the strategy to run.
+        strategies: Vec<Strategy>,
     },
     /// The action to run in stage `stage` (a decision stage), from the state just observed.
     Act {
@@ -322,6 +334,10 @@ pub enum BridgeMessage {
         exploratory: bool,
         /// The episode's target poured fraction: where the robot's flow controller stops.
         target: f64,
+        /// At stage 2 (x2 observed, the connection has more than tipping): the
+        /// flow-control strategy to run, `action` being its actions (none for tipping).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        strategy: Option<Strategy>,
     },
     /// The observation is stored; stage `stage` has no action.
     Ack {
@@ -383,6 +399,8 @@ pub enum ErrorCode {
     Busy,
     /// The robot was silent for longer than the bridge waits.
     Timeout,
+    /// `hello` lists no flow-control strategy of the run.
+    Strategy,
 }
 
 /// A refused line: the `error` reply to send.
