@@ -57,7 +57,13 @@ Config keys (TOML, all optional):
   prior = { log = \"runs/x/transitions.log\", stages = [2, 3] }
                            model reuse: the listed stages learn first from that earlier run's
                            transitions (a log file or a run directory), then from this run's;
-                           the other stages start empty (default: none)";
+                           the other stages start empty (default: none)
+  prior = { ..., shake_from_tip = true }
+                           shaking's flow-control model (stage 4) also learns first from that
+                           run's tipping flow-control transitions (stage 2), its actions set to
+                           the middle of their bounds: where the flow lands follows the lip's
+                           place the same way; its own samples teach how shaking differs
+                           (default false)";
 
 /// Default of `error_targets`: the paper's until a study over seeds picks another. On
 /// recorded runs the out-of-sample modes are far better calibrated, but with
@@ -204,8 +210,17 @@ pub struct PriorData {
     /// The earlier run's `transitions.log`, or its run directory. Read only, never
     /// changed.
     pub log: std::path::PathBuf,
-    /// Stages (sub-process indices 0–3) whose models start from those transitions.
+    /// Stages (sub-process ids) whose models start from those transitions.
     pub stages: Vec<usize>,
+    /// Shaking's flow-control model (id 4) also starts from the earlier run's tipping
+    /// flow-control transitions (id 2), with the shake's actions at the middle of their
+    /// bounds. Both strategies pour over the same lip, so where the flow crosses the
+    /// receiver's rim plane follows the lip's place relative to the receiver the same
+    /// way; the shake's own samples then teach how it differs (a tipped stream is thrown
+    /// beyond the lip, a shaken one falls close under it and spreads with the stroke).
+    /// Default false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub shake_from_tip: bool,
 }
 
 impl PriorData {
@@ -293,6 +308,12 @@ impl ProcessConfig for LearnerConfig {
             sorted.dedup();
             if sorted.len() != p.stages.len() {
                 return bad(format!("prior.stages lists a stage twice: {:?}", p.stages));
+            }
+            if p.shake_from_tip && !self.strategies.contains(&tasklevel_task::Strategy::Shake) {
+                return bad(
+                    "prior.shake_from_tip = true needs \"shake\" in strategies (the task has no shaking model)"
+                        .into(),
+                );
             }
             let file = p.log_file();
             if !file.is_file() {

@@ -20,7 +20,7 @@ use tasklevel_bus::{AckTracker, Arrival};
 use tasklevel_models::{AnyModel, ModelError, TrainReport};
 use tasklevel_msgs::{Ack, Transition};
 use tasklevel_process::ProcessConfig;
-use tasklevel_task::ChainSpec;
+use tasklevel_task::{ChainSpec, SubProcess};
 
 /// Errors of the learner core.
 #[derive(Debug, thiserror::Error)]
@@ -179,13 +179,35 @@ fn read_prior(config: &LearnerConfig, spec: &ChainSpec) -> Result<Vec<LogRecord>
             "prior data ends in a torn record; its complete records are used"
         );
     }
+    let tip = SubProcess::FlowControl.index();
+    let shake = SubProcess::Shake.index();
+    // The shake's actions given to tipping's transitions (`shake_from_tip`).
+    let mid_shake: Option<Vec<f64>> = (p.shake_from_tip).then(|| {
+        let s = &spec.stages[shake];
+        s.action_lower
+            .iter()
+            .zip(&s.action_upper)
+            .map(|(lo, hi)| 0.5 * (lo + hi))
+            .collect()
+    });
     let mut kept = Vec::new();
     for (index, r) in parsed.records.into_iter().enumerate() {
-        if !p.stages.contains(&(r.stage as usize)) {
-            continue;
+        let as_shake = match &mid_shake {
+            Some(action) if r.stage as usize == tip => Some(LogRecord {
+                stage: shake as u32,
+                action: action.clone(),
+                ..r.clone()
+            }),
+            _ => None,
+        };
+        if p.stages.contains(&(r.stage as usize)) {
+            check_record(spec, &r, &path, index)?;
+            kept.push(r);
         }
-        check_record(spec, &r, &path, index)?;
-        kept.push(r);
+        if let Some(s) = as_shake {
+            check_record(spec, &s, &path, index)?;
+            kept.push(s);
+        }
     }
     if kept.is_empty() {
         return Err(LearnerError::Prior {
@@ -319,22 +341,24 @@ fn open_stage(
 }
 
 /// What each model lacks (`have[n]`: samples in stage n's model), in training order: the
-/// prior samples first, then the log in order.
+/// prior samples first, then the log in order; with how many of them are prior ones.
 fn pending_queue(
     prior: &[LogRecord],
     records: &[LogRecord],
     have: &[usize],
-) -> VecDeque<LogRecord> {
+) -> (VecDeque<LogRecord>, usize) {
     let mut seen = vec![0usize; have.len()];
     let mut pending = VecDeque::new();
-    for r in prior.iter().chain(records) {
+    let mut prior_waiting = 0;
+    for (i, r) in prior.iter().chain(records).enumerate() {
         let n = r.stage as usize;
         if seen[n] >= have[n] {
             pending.push_back(r.clone());
+            prior_waiting += usize::from(i < prior.len());
         }
         seen[n] += 1;
     }
-    pending
+    (pending, prior_waiting)
 }
 
 /// How each stage was set up at start.
@@ -366,6 +390,8 @@ pub struct Learner {
     stored_stages: BTreeMap<(u32, u64, u32), u64>,
     stages: Vec<Stage>,
     pending: VecDeque<LogRecord>,
+    /// Of `pending`, the earlier run's samples (at its front).
+    prior_waiting: usize,
     counters: Counters,
 }
 
@@ -397,7 +423,7 @@ impl Learner {
             stages.push(stage);
             uses.push((logged, used));
         }
-        let pending = pending_queue(&prior, records, &have);
+        let (pending, prior_waiting) = pending_queue(&prior, records, &have);
         let episodes: BTreeSet<u64> = records.iter().map(|r| r.episode).collect();
         let stored_stages = records
             .iter()
@@ -421,6 +447,7 @@ impl Learner {
                 stored_stages,
                 stages,
                 pending,
+                prior_waiting,
                 counters: Counters::default(),
             },
             startup,
@@ -563,6 +590,21 @@ impl Learner {
             train_time: Duration::ZERO,
             episode_done: false,
         }))
+    }
+
+    /// Trains every waiting sample of the earlier run (`prior`), which wait before this
+    /// run's own; returns how many were trained. Call it before any
+    /// [`train_next`](Self::train_next).
+    pub fn train_prior(&mut self) -> Result<usize, LearnerError> {
+        let start = self.prior_waiting;
+        while self.prior_waiting > 0 && !self.pending.is_empty() {
+            let before = self.pending.len();
+            self.train_next()?;
+            let taken = before - self.pending.len();
+            self.prior_waiting = self.prior_waiting.saturating_sub(taken);
+        }
+        self.prior_waiting = 0;
+        Ok(start)
     }
 
     /// Trains on the oldest waiting sample (with `train_every_sample = false`: on every
@@ -1007,6 +1049,7 @@ mod tests {
             prior: Some(crate::config::PriorData {
                 log: donor.0.clone(),
                 stages: vec![2, 3],
+                shake_from_tip: false,
             }),
             ..tiny()
         };
@@ -1069,13 +1112,61 @@ mod tests {
     }
 
     #[test]
+    fn shaking_can_start_from_tippings_flow_samples_at_the_middle_of_its_bounds() {
+        let donor = Scratch::new("prior-tip-donor");
+        let (mut d, _) = Learner::open(&donor.0, tiny()).expect("open donor");
+        feed(&mut d, 0..24); // 6 tipping episodes
+        drop(d);
+        let prior = |shake_from_tip| crate::config::PriorData {
+            log: donor.0.clone(),
+            stages: vec![3],
+            shake_from_tip,
+        };
+        let both = LearnerConfig {
+            strategies: vec![
+                tasklevel_task::Strategy::Tip,
+                tasklevel_task::Strategy::Shake,
+            ],
+            prior: Some(prior(true)),
+            ..tiny()
+        };
+        let spec = both.spec();
+        let read = read_prior(&both, &spec).expect("prior");
+        let shake: Vec<&LogRecord> = read.iter().filter(|r| r.stage == 4).collect();
+        let tip: Vec<&LogRecord> = read.iter().filter(|r| r.stage == 2).collect();
+        assert_eq!((shake.len(), tip.len()), (6, 0), "stage 2 is not listed");
+        let s = &spec.stages[4];
+        for r in &shake {
+            assert_eq!(r.action.len(), 2);
+            for (i, a) in r.action.iter().enumerate() {
+                assert!((a - 0.5 * (s.action_lower[i] + s.action_upper[i])).abs() < 1e-12);
+            }
+        }
+        let run = Scratch::new("prior-tip-run");
+        let (_, st) = Learner::open(&run.0, both.clone()).expect("open");
+        assert_eq!(st.prior, vec![0, 0, 0, 6, 6]);
+        // Tipping only: there is no shaking model to start.
+        let err = LearnerConfig {
+            prior: Some(prior(true)),
+            ..tiny()
+        }
+        .validate()
+        .expect_err("tip only");
+        assert!(err.to_string().contains("needs \"shake\""), "{err}");
+    }
+
+    #[test]
     fn unusable_prior_data_is_refused_naming_the_problem() {
         let donor = Scratch::new("prior-bad");
         let (mut d, _) = Learner::open(&donor.0, tiny()).expect("open donor");
         feed(&mut d, 0..2); // stages 0 and 1 only
         drop(d);
         let with = |log: PathBuf, stages: Vec<usize>| LearnerConfig {
-            prior: Some(crate::config::PriorData { log, stages }),
+            prior: Some(crate::config::PriorData {
+                log,
+                stages,
+                shake_from_tip: false,
+            }),
             ..tiny()
         };
         let run = Scratch::new("prior-bad-run");

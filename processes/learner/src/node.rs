@@ -150,12 +150,22 @@ pub fn open(config: LearnerConfig, run_dir: &Path) -> Result<Learner> {
         }
     );
     tracing::info!(model = %described, feature_set = %learner.config().feature_set, "learner settings");
+    let mut learner = learner;
     if let Some(p) = &learner.config().prior {
         tracing::info!(
             file = %p.log_file().display(),
             samples = ?startup.prior,
             "stages {:?} learn first from an earlier run's transitions",
             p.stages
+        );
+        // Before the ports go up, so the models are published before the senders are
+        // told the learner is there: the first plan stands on them.
+        let start = Instant::now();
+        let trained = learner.train_prior()?;
+        tracing::info!(
+            trained,
+            seconds = format!("{:.1}", start.elapsed().as_secs_f64()),
+            "trained on the earlier run's transitions"
         );
     }
     Ok(learner)
@@ -173,12 +183,14 @@ pub fn serve(mut learner: Learner, bus: &Bus) -> Result<()> {
             .map(|n| bus.blob_publisher(&model_service(n), source))
             .collect::<Result<_, _>>()?,
     };
-    ports.acks.send(learner.ack())?;
+    // Models before the ack: a sender starts its episodes on the ack, and its first
+    // plan then finds the models (those of an earlier run's data too) in place.
     for n in 0..learner.spec().stages.len() {
         if let Some(t) = learner.current(n)? {
             publish(&mut ports, &t, source)?;
         }
     }
+    ports.acks.send(learner.ack())?;
     tracing::info!(
         prefix = bus.prefix(),
         "serving: ports up, current ack and models published"

@@ -191,8 +191,9 @@ pub struct PlannerConfig {
     /// Longest lock-step wait for models, milliseconds; then the planner answers with
     /// what it has and flags the answer as timed out. Default 120000.
     pub lock_step_timeout_ms: u64,
-    /// A stage is plannable once its model holds at least this many samples; until then
-    /// actions are random in bounds (exploratory). Default 3 (the paper).
+    /// A stage is plannable once its model holds at least this many samples (an earlier
+    /// run's, when the learner reuses them, included); until then actions are random in
+    /// bounds (exploratory). Default 3 (the paper).
     pub min_samples: u64,
     /// How exploratory actions are drawn: "uniform" (the paper) or "space_filling".
     /// Default "uniform".

@@ -41,8 +41,10 @@ pub struct Branch {
 /// A stage's current model.
 #[derive(Clone)]
 pub struct StageModel {
-    /// Samples it was trained on.
+    /// Samples of this run it was trained on.
     pub version: u64,
+    /// Samples it holds: `version` and those of an earlier run it learned first.
+    pub samples: u64,
     /// The decoded model, its dimensions checked against the stage's.
     pub model: Arc<dyn StochasticModel>,
 }
@@ -51,6 +53,7 @@ impl std::fmt::Debug for StageModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("StageModel")
             .field("version", &self.version)
+            .field("samples", &self.samples)
             .finish()
     }
 }
@@ -194,12 +197,18 @@ impl PlannerCore {
                 header.output_dim
             );
         }
-        if header.version <= self.version(n) {
+        // Version 0 is a model of an earlier run's samples only (model reuse): news
+        // when the stage has none.
+        if self.models[n]
+            .as_ref()
+            .is_some_and(|m| header.version <= m.version)
+        {
             return Ok(false);
         }
         let mut decoded = AnyModel::from_bytes(bytes)
             .with_context(|| format!("decoding stage {n} model version {}", header.version))?;
         decoded.set_prediction_precision(self.config.precision);
+        let samples = decoded.num_samples() as u64;
         let model: Arc<dyn StochasticModel> = match decoded {
             AnyModel::Nn(m) => Arc::new(*m),
             AnyModel::Lwr(m) => Arc::new(m),
@@ -224,6 +233,7 @@ impl PlannerCore {
         );
         self.models[n] = Some(StageModel {
             version: header.version,
+            samples,
             model,
         });
         Ok(true)
@@ -409,7 +419,9 @@ impl PlannerCore {
         b.ids.iter().skip(n).all(|&k| {
             self.models[k]
                 .as_ref()
-                .is_some_and(|m| m.version >= self.config.min_samples && m.model.is_predictable())
+                // Samples the model learned from, an earlier run's (model reuse) included:
+                // a reused model predicts from the first episode.
+                .is_some_and(|m| m.samples >= self.config.min_samples && m.model.is_predictable())
         })
     }
 
