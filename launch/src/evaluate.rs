@@ -16,6 +16,7 @@ use tasklevel_planner::config::{PlanMethod, PlannerConfig};
 use tasklevel_planner::memory::EpisodeMemory;
 use tasklevel_planner::planning::PlannerCore;
 use tasklevel_simulator::{EpisodeOptions, EpisodeSummary, SimConfig, run_episode_with};
+use tasklevel_task::Strategy;
 
 /// Default first seed of the held-out contexts: far from the seeds a run's episodes use
 /// (its seed + episode index).
@@ -47,9 +48,18 @@ pub struct EvaluateArgs {
     /// Contexts simulated at a time (the results do not depend on it).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Plan with only these of the run's flow-control strategies, comma-separated
+    /// (`tip`, `shake`; default: all of the run's), e.g. to hold the planner's choice
+    /// against always one strategy on the same models.
+    #[arg(long, value_delimiter = ',', value_parser = parse_strategy)]
+    pub strategies: Option<Vec<Strategy>>,
     /// No progress lines, only warnings and errors in the log.
     #[arg(short, long)]
     pub quiet: bool,
+}
+
+fn parse_strategy(s: &str) -> Result<Strategy, String> {
+    Strategy::from_name(s).ok_or_else(|| format!("{s:?} is no strategy (tip, shake)"))
 }
 
 /// One held-out context and what the run's planner made of it.
@@ -93,6 +103,8 @@ pub struct Evaluation {
     pub first_seed: u64,
     /// The snapshot evaluated (`None`: the final models).
     pub after_episodes: Option<u64>,
+    /// The strategies the plans chose among.
+    pub strategies: Vec<Strategy>,
     /// Every context, in order.
     pub rows: Vec<HeldOut>,
 }
@@ -232,11 +244,16 @@ impl Evaluation {
             None => "the final models".into(),
         };
         format!(
-            "{} ({}) on {} held-out contexts from seed {}, {models}:\n\
+            "{} ({}, {}) on {} held-out contexts from seed {}, {models}:\n\
              mean |poured - target| {:.4}, mean spill {:.4}, max |poured - target| {:.4}, \
              {} above 0.15, mean return {:.4}, corr(predicted J, return) {:.3}{}\n",
             self.run_dir.display(),
             self.method.name(),
+            self.strategies
+                .iter()
+                .map(|s| s.name())
+                .collect::<Vec<_>>()
+                .join(" or "),
             s.contexts,
             self.first_seed,
             s.mean_error,
@@ -302,12 +319,14 @@ pub fn context_config(sim: &SimConfig, first: u64, k: u64) -> (SimConfig, u64) {
     (run.for_episode(0), run.episode_seed(0))
 }
 
-/// Runs the evaluation of `run_dir` on `contexts` contexts from seed `first_seed`.
+/// Runs the evaluation of `run_dir` on `contexts` contexts from seed `first_seed`, the
+/// plans choosing among `strategies` (`None`: the run's).
 pub fn evaluate(
     run_dir: &Path,
     contexts: u64,
     first_seed: u64,
     after_episodes: Option<u64>,
+    strategies: Option<&[Strategy]>,
     threads: usize,
     progress: bool,
 ) -> Result<Evaluation> {
@@ -327,6 +346,23 @@ pub fn evaluate(
     }
     let files = load_run_with_models(run_dir, &models_dir)?;
     let core = held_out_core(&files, after_episodes, threads)?;
+    let strategies = match strategies {
+        None => core.spec.strategies.clone(),
+        Some([]) => bail!("--strategies is empty"),
+        Some(list) => {
+            if let Some(s) = list.iter().find(|s| !core.spec.strategies.contains(s)) {
+                bail!(
+                    "the run has no {s} strategy (it has {:?})",
+                    core.spec.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
+                );
+            }
+            // In the task's order, once each.
+            Strategy::ALL
+                .into_iter()
+                .filter(|s| list.contains(s))
+                .collect()
+        }
+    };
     let next = std::sync::atomic::AtomicU64::new(0);
     let done = std::sync::atomic::AtomicU64::new(0);
     let slots = std::sync::Mutex::new(Vec::<(u64, Result<HeldOut>)>::new());
@@ -338,7 +374,7 @@ pub fn evaluate(
                     if k >= contexts {
                         break;
                     }
-                    let row = held_out_episode(&files.sim, &core, first_seed, k);
+                    let row = held_out_episode(&files.sim, &core, &strategies, first_seed, k);
                     let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                     if progress && let Ok(r) = &row {
                         eprintln!(
@@ -368,14 +404,22 @@ pub fn evaluate(
         method: core.config.method,
         first_seed,
         after_episodes,
+        strategies,
         rows: rows.into_iter().map(|(_, r)| r).collect::<Result<_>>()?,
     })
 }
 
-/// Simulates held-out context `k` with `core` planning.
-fn held_out_episode(sim: &SimConfig, core: &PlannerCore, first: u64, k: u64) -> Result<HeldOut> {
+/// Simulates held-out context `k` with `core` planning among `strategies`.
+fn held_out_episode(
+    sim: &SimConfig,
+    core: &PlannerCore,
+    strategies: &[Strategy],
+    first: u64,
+    k: u64,
+) -> Result<HeldOut> {
     let (cfg, seed) = context_config(sim, first, k);
     let mut source = PlannerSource::new(core, seed);
+    source.strategies = strategies.to_vec();
     let summary = run_episode_with(
         &cfg,
         seed,
@@ -411,6 +455,7 @@ pub fn run_evaluate(args: &EvaluateArgs) -> Result<Evaluation> {
         args.contexts,
         args.seed,
         args.after_episodes,
+        args.strategies.as_deref(),
         args.threads,
         !args.quiet,
     )?;
