@@ -7,6 +7,7 @@
 //! Training is kept apart from storing so that acks never wait for training.
 
 use crate::config::LearnerConfig;
+use crate::coverage::Coverage;
 use crate::rejections::{Rejection, RejectionJournal};
 use crate::stage::{
     CheckpointUse, DimError, check_dims, checkpoint_path, judge_checkpoint, learn, model_dims,
@@ -113,6 +114,9 @@ pub struct Counters {
     pub train_failures: u64,
     /// Checkpoint files written.
     pub checkpoints: u64,
+    /// Stored samples of a reused stage that lie far outside the earlier run's data
+    /// ([`crate::coverage`]): its model predicted them by extrapolation.
+    pub outside_prior: u64,
 }
 
 /// A finished retrain, ready to be published.
@@ -392,6 +396,8 @@ pub struct Learner {
     pending: VecDeque<LogRecord>,
     /// Of `pending`, the earlier run's samples (at its front).
     prior_waiting: usize,
+    /// Per stage with prior data: where that data lies.
+    coverage: Vec<Option<Coverage>>,
     counters: Counters,
 }
 
@@ -424,6 +430,16 @@ impl Learner {
             uses.push((logged, used));
         }
         let (pending, prior_waiting) = pending_queue(&prior, records, &have);
+        let coverage = (0..spec.stages.len())
+            .map(|n| {
+                let inputs: Vec<Vec<f64>> = prior
+                    .iter()
+                    .filter(|r| r.stage as usize == n)
+                    .map(|r| [r.state.as_slice(), r.action.as_slice()].concat())
+                    .collect();
+                Coverage::of(&inputs)
+            })
+            .collect();
         let episodes: BTreeSet<u64> = records.iter().map(|r| r.episode).collect();
         let stored_stages = records
             .iter()
@@ -448,6 +464,7 @@ impl Learner {
                 stages,
                 pending,
                 prior_waiting,
+                coverage,
                 counters: Counters::default(),
             },
             startup,
@@ -506,6 +523,20 @@ impl Learner {
         self.counters.stored += 1;
         if matches!(arrival, Arrival::Gap { .. }) {
             self.counters.gaps += 1;
+        }
+        if let Some(c) = &self.coverage[h.stage as usize] {
+            let d = c.distance(&[rec.state.as_slice(), rec.action.as_slice()].concat());
+            if d > c.far() {
+                self.counters.outside_prior += 1;
+                tracing::warn!(
+                    stage = h.stage,
+                    episode = h.episode,
+                    distance = format!("{d:.2}"),
+                    far = format!("{:.2}", c.far()),
+                    "a reused model was asked far outside the earlier run's data (its \
+                     prediction there was an extrapolation); the sample is learned"
+                );
+            }
         }
         self.pending.push_back(rec);
         Ok(Ingest::Stored(arrival))
@@ -1153,6 +1184,39 @@ mod tests {
         .validate()
         .expect_err("tip only");
         assert!(err.to_string().contains("needs \"shake\""), "{err}");
+    }
+
+    #[test]
+    fn samples_far_outside_a_reused_stage_s_data_are_counted_and_still_learned() {
+        let donor = Scratch::new("prior-cover-donor");
+        let (mut d, _) = Learner::open(&donor.0, tiny()).expect("open donor");
+        feed(&mut d, 0..24); // 6 episodes
+        drop(d);
+        let run = Scratch::new("prior-cover-run");
+        let config = LearnerConfig {
+            prior: Some(crate::config::PriorData {
+                log: donor.0.clone(),
+                stages: vec![2],
+                shake_from_tip: false,
+            }),
+            ..tiny()
+        };
+        let (mut l, _) = Learner::open(&run.0, config).expect("open");
+        l.train_prior().expect("prior");
+        // The donor's own episodes again: inside its data, on every stage.
+        feed(&mut l, 0..8);
+        assert_eq!(l.counters().outside_prior, 0);
+        // Stage 2 of episode 2 with its state moved far off; stage 0's moved as far is
+        // no reused stage.
+        let spec = l.spec().clone();
+        for seq in [8, 10] {
+            let mut t = synthetic::transition(&spec, 1, seq);
+            let far: Vec<f64> = t.state.as_slice().iter().map(|v| v + 50.0).collect();
+            t.state = tasklevel_msgs::StateVec::from_slice(&far).expect("state");
+            assert!(matches!(l.ingest(&t).expect("ingest"), Ingest::Stored(_)));
+        }
+        assert_eq!(l.counters().outside_prior, 1);
+        assert_eq!(l.counters().stored, 10, "learned all the same");
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //! - [`transitions_log`]: the durable transition log (`transitions.log`).
 //! - [`stage`]: dims check, the model of a stage, checkpoints.
 //! - [`learner`]: the state without the bus (log, ack tracker, models, restart).
+//! - [`coverage`]: how far a sample lies from the data a reused model learned first.
 //! - [`node`]: the learner on the bus ([`run`]).
 //! - [`replay`]: offline relearning of a recorded run with other settings.
 //! - [`synthetic`]: deterministic transitions for tests and measurements.
@@ -15,6 +16,7 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod coverage;
 pub mod export;
 pub mod learner;
 pub mod node;
@@ -177,7 +179,14 @@ pub fn main(cli: Cli) -> Result<()> {
             Some(path) => {
                 std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))?
             }
-            None => print!("{csv}"),
+            None => {
+                use std::io::Write as _;
+                match std::io::stdout().lock().write_all(csv.as_bytes()) {
+                    // A reader that stopped early (`| head`) wanted no more.
+                    Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {}
+                    r => r.context("writing the CSV to stdout")?,
+                }
+            }
         }
         return Ok(());
     }

@@ -208,6 +208,7 @@ pub fn serve(mut learner: Learner, bus: &Bus) -> Result<()> {
         rejected_by_bus = ports.transitions.stats().rejected,
         retrains = c.retrains,
         train_failures = c.train_failures,
+        outside_prior = c.outside_prior,
         untrained = learner.pending(),
         "learner stopped"
     );
