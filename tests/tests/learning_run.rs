@@ -172,6 +172,39 @@ fn both_strategies_run_on_the_bus_and_share_one_amounts_model() -> Result<()> {
         "samples per sub-process in the log"
     );
     assert!(run_dir.join("models").join("stage-4.model").is_file());
+
+    // A robot that only shakes reuses that run's data: grasp, move and amounts, and
+    // shaking's flow model also from the tipped episodes. Every model is there before
+    // the first plan, so episode 0 is planned, and the run is the same run twice.
+    let reuse = h.dir.join("reuse.toml");
+    let text = std::fs::read_to_string(&file)?
+        .replace("explore_until_poured = 0.5\n", "")
+        .replace("name = \"short\"", "name = \"reuse\"")
+        .replace("episodes = 10", "episodes = 2")
+        .replace("strategies = [\"tip\", \"shake\"]", "strategies = [\"shake\"]")
+        .replace(
+            "[learner]\n",
+            &format!(
+                "[learner]\nprior = {{ log = \"{}\", stages = [0, 1, 3, 4], shake_from_tip = true }}\n",
+                run_dir.display()
+            ),
+        );
+    std::fs::write(&reuse, text)?;
+    let (a, b) = (h.dir.join("reuse-a"), h.dir.join("reuse-b"));
+    run_launcher(&h, &reuse, &a)?;
+    run_launcher(&h, &reuse, &b)?;
+    let (ca, cb) = (
+        read_csv(&a.join("episodes.csv"))?,
+        read_csv(&b.join("episodes.csv"))?,
+    );
+    assert_eq!(ca.rows.len(), 2);
+    assert_eq!(ca.rows[0]["exploratory"], "0", "{:?}", ca.rows[0]);
+    assert_eq!(ca.rows[0]["strategy"], "shake");
+    assert_eq!(
+        ca.rows[0]["model_versions"], "0;0;0;0;0",
+        "no sample of this run yet"
+    );
+    assert_same_episodes(&ca, &cb, "two runs reusing one run's data");
     Ok(())
 }
 

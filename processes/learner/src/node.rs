@@ -30,6 +30,10 @@ struct Ports {
 }
 
 fn publish(ports: &mut Ports, t: &Trained, source: u32) -> Result<()> {
+    send_model(&mut ports.models[t.stage], t, source)
+}
+
+fn send_model(port: &mut BlobPublisher, t: &Trained, source: u32) -> Result<()> {
     let header = ModelUpdate {
         header: Header::new(source, 0, t.episode, t.stage as u32, t.sim_time),
         version: t.version,
@@ -39,8 +43,7 @@ fn publish(ports: &mut Ports, t: &Trained, source: u32) -> Result<()> {
         checksum: 0,
         payload_len: 0,
     };
-    ports.models[t.stage]
-        .send(header, &t.bytes)
+    port.send(header, &t.bytes)
         .with_context(|| format!("publishing the stage {} model", t.stage))?;
     Ok(())
 }
@@ -175,22 +178,24 @@ pub fn open(config: LearnerConfig, run_dir: &Path) -> Result<Learner> {
 /// SIGTERM/SIGINT.
 pub fn serve(mut learner: Learner, bus: &Bus) -> Result<()> {
     let source = learner.config().source;
-    // Listener and ports first, then announce (the subscriber announces itself).
-    let mut ports = Ports {
-        transitions: bus.lossless_subscriber::<Transition>(TRANSITIONS)?,
-        acks: bus.latest_publisher::<Ack>(ACKS, source)?,
-        models: (0..learner.spec().stages.len())
-            .map(|n| bus.blob_publisher(&model_service(n), source))
-            .collect::<Result<_, _>>()?,
-    };
-    // Models before the ack: a sender starts its episodes on the ack, and its first
-    // plan then finds the models (those of an earlier run's data too) in place.
-    for n in 0..learner.spec().stages.len() {
+    // The models and the ack go out before the transition subscriber announces the
+    // learner: a sender starts its episodes once it sees that subscriber, and its first
+    // plan then finds every model in place (those of an earlier run's data too).
+    let mut acks = bus.latest_publisher::<Ack>(ACKS, source)?;
+    let mut models: Vec<BlobPublisher> = (0..learner.spec().stages.len())
+        .map(|n| bus.blob_publisher(&model_service(n), source))
+        .collect::<Result<_, _>>()?;
+    for (n, port) in models.iter_mut().enumerate() {
         if let Some(t) = learner.current(n)? {
-            publish(&mut ports, &t, source)?;
+            send_model(port, &t, source)?;
         }
     }
-    ports.acks.send(learner.ack())?;
+    acks.send(learner.ack())?;
+    let mut ports = Ports {
+        transitions: bus.lossless_subscriber::<Transition>(TRANSITIONS)?,
+        acks,
+        models,
+    };
     tracing::info!(
         prefix = bus.prefix(),
         "serving: ports up, current ack and models published"
