@@ -53,6 +53,11 @@ pub struct EvaluateArgs {
     /// against always one strategy on the same models.
     #[arg(long, value_delimiter = ',', value_parser = parse_strategy)]
     pub strategies: Option<Vec<Strategy>>,
+    /// Compare the strategies' branches corrected by how their models' predictions
+    /// missed on the run's planned episodes (the planner's `branch_calibration`), even
+    /// if the run did not.
+    #[arg(long)]
+    pub branch_calibration: bool,
     /// No progress lines, only warnings and errors in the log.
     #[arg(short, long)]
     pub quiet: bool,
@@ -274,9 +279,15 @@ impl Evaluation {
 /// The run's planner as evaluated: its settings with the exploration rule, the
 /// keep-best rule, past starts and lock-step off, holding the models; for the
 /// nearest-context baseline the past episodes before `after` (all without).
-fn held_out_core(files: &RunFiles, after: Option<u64>, threads: usize) -> Result<PlannerCore> {
+fn held_out_core(
+    files: &RunFiles,
+    after: Option<u64>,
+    branch_calibration: bool,
+    threads: usize,
+) -> Result<PlannerCore> {
     let base = &files.planner;
     let config = PlannerConfig {
+        branch_calibration: base.branch_calibration || branch_calibration,
         explore_until_poured: None,
         keep_best_within_sd: None,
         past_starts: 0,
@@ -286,17 +297,19 @@ fn held_out_core(files: &RunFiles, after: Option<u64>, threads: usize) -> Result
         ..base.clone()
     };
     let mut core = PlannerCore::new(config)?;
-    if core.config.method == PlanMethod::Nearest {
+    if core.config.method == PlanMethod::Nearest || core.config.branch_calibration {
         let past = EpisodeMemory::read(&files.run_dir).with_context(|| {
             format!(
-                "reading the past episodes of {} (the nearest-context baseline replays them)",
+                "reading the past episodes of {} (the nearest-context baseline replays \
+                 them, branch calibration compares their returns with their predictions)",
                 files.run_dir.display()
             )
         })?;
         for e in past.iter().filter(|e| after.is_none_or(|n| e.episode < n)) {
             core.remember(e);
         }
-    } else {
+    }
+    if core.config.method != PlanMethod::Nearest {
         files.give_models(&mut core)?;
         if !core.predictable_from(0) {
             tracing::warn!(
@@ -320,13 +333,16 @@ pub fn context_config(sim: &SimConfig, first: u64, k: u64) -> (SimConfig, u64) {
 }
 
 /// Runs the evaluation of `run_dir` on `contexts` contexts from seed `first_seed`, the
-/// plans choosing among `strategies` (`None`: the run's).
+/// plans choosing among `strategies` (`None`: the run's), their branches calibrated by
+/// the run's episodes with `branch_calibration` (or when the run's planner was).
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     run_dir: &Path,
     contexts: u64,
     first_seed: u64,
     after_episodes: Option<u64>,
     strategies: Option<&[Strategy]>,
+    branch_calibration: bool,
     threads: usize,
     progress: bool,
 ) -> Result<Evaluation> {
@@ -345,7 +361,7 @@ pub fn evaluate(
         );
     }
     let files = load_run_with_models(run_dir, &models_dir)?;
-    let core = held_out_core(&files, after_episodes, threads)?;
+    let core = held_out_core(&files, after_episodes, branch_calibration, threads)?;
     let strategies = match strategies {
         None => core.spec.strategies.clone(),
         Some([]) => bail!("--strategies is empty"),
@@ -353,7 +369,11 @@ pub fn evaluate(
             if let Some(s) = list.iter().find(|s| !core.spec.strategies.contains(s)) {
                 bail!(
                     "the run has no {s} strategy (it has {:?})",
-                    core.spec.strategies.iter().map(|s| s.name()).collect::<Vec<_>>()
+                    core.spec
+                        .strategies
+                        .iter()
+                        .map(|s| s.name())
+                        .collect::<Vec<_>>()
                 );
             }
             // In the task's order, once each.
@@ -456,6 +476,7 @@ pub fn run_evaluate(args: &EvaluateArgs) -> Result<Evaluation> {
         args.seed,
         args.after_episodes,
         args.strategies.as_deref(),
+        args.branch_calibration,
         args.threads,
         !args.quiet,
     )?;

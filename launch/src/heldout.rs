@@ -58,8 +58,17 @@ pub fn evaluate_run(
         // The final models are the snapshot after the last episode, kept or not.
         let snapshot = run_dir.join("models").join(snapshot_dir_name(n));
         let after = snapshot.is_dir().then_some(n);
-        let e: Evaluation = evaluate(run_dir, settings.contexts, settings.seed, after, None, 2, false)
-            .with_context(|| format!("held-out evaluation of the models after {n} episodes"))?;
+        let e: Evaluation = evaluate(
+            run_dir,
+            settings.contexts,
+            settings.seed,
+            after,
+            None,
+            false,
+            2,
+            false,
+        )
+        .with_context(|| format!("held-out evaluation of the models after {n} episodes"))?;
         let csv = e.csv();
         let mut lines_of = csv.lines();
         if rows.is_empty()

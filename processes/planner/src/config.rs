@@ -45,6 +45,9 @@ Config keys (TOML, all optional; `a.b = v` is key b of table [a]):
   moment_gradients = false  true: DDP's gradient follows the predicted covariances too (the
                            whole J's, for the NN); false: means only with covariances held,
                            then finite differences (learns better here; the LWR always plans so)
+  branch_calibration = false  with two strategies, compare the branches' J corrected by their
+                           models' mean miss (return - prediction) over their last 20 planned
+                           episodes (true; default false)
   keep_best_within_sd = 1.0  answer with the best past episode of a matching context unless
                            the plan's J beats its actions' by more than this many predicted
                            return standard deviations (default: absent, always the plan)
@@ -261,6 +264,10 @@ pub struct PlannerConfig {
     /// or 0: always the optimised plan (the paper, and the default).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub keep_best_within_sd: Option<f64>,
+    /// With more than one strategy, compare the branches' J corrected by how far their
+    /// models' predicted returns missed the returns of their last 20 planned episodes
+    /// (mean of return − prediction, once every branch has 5 of them). Default false.
+    pub branch_calibration: bool,
     /// With `keep_best_within_sd`: a past episode's context matches the request's when
     /// every component of their x0 differs by at most this fraction of the component's
     /// spread (max − min) over the past episodes; a component that never varied must be
@@ -307,6 +314,7 @@ impl Default for PlannerConfig {
             moment_gradients: false,
             action_noise: ActionNoise::default(),
             keep_best_within_sd: None,
+            branch_calibration: false,
             keep_best_context_tolerance: 0.05,
             bounds: ActionBounds::default(),
             strategies: vec![Strategy::Tip],

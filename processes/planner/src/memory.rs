@@ -41,6 +41,10 @@ pub struct PastEpisode {
     pub outcome: Outcome,
     /// Its first state x0 (the context it was run in), to compare contexts by.
     pub initial_state: Vec<f64>,
+    /// The return the models predicted for it on its branch at its first plan (absent
+    /// for an exploratory or aborted episode, and in journals of before).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predicted_return: Option<f64>,
 }
 
 fn first_source() -> u32 {
@@ -149,6 +153,7 @@ mod tests {
                 reward: Reward::new(0.5),
             },
             initial_state: vec![0.25, 0.01],
+            predicted_return: Some(-0.5),
         };
         let b = PastEpisode {
             source: 1,

@@ -84,6 +84,8 @@ struct Past {
     strategy: Strategy,
     /// Its first state x0: the context it ran in.
     x0: Vec<f64>,
+    /// The models' predicted return for it on its branch (planned episodes only).
+    predicted: Option<f64>,
 }
 
 impl Past {
@@ -273,6 +275,12 @@ impl PlannerCore {
                 .collect(),
             strategy: Strategy::from_index(s.strategy as usize).unwrap_or_default(),
             initial_state: s.initial_state.as_slice().to_vec(),
+            predicted_return: (s.exploratory_stages == 0
+                && s.aborted == 0
+                && s.branches_planned & (1 << s.strategy) != 0)
+                .then(|| s.branch_returns.get(s.strategy as usize).copied())
+                .flatten()
+                .filter(|r| r.is_finite()),
         };
         self.remember(&e);
         e
@@ -295,8 +303,29 @@ impl PlannerCore {
                 actions,
                 strategy: e.strategy,
                 x0: e.initial_state.clone(),
+                predicted: e.predicted_return,
             },
         );
+    }
+
+    /// How much better the returns of the last [`CALIBRATION_EPISODES`] planned episodes
+    /// of `strategy` were than the models predicted for them (mean of return − predicted;
+    /// positive: the branch's models are pessimistic). `None` with fewer than
+    /// [`MIN_CALIBRATION_EPISODES`] of them.
+    pub fn branch_bias(&self, strategy: Strategy) -> Option<f64> {
+        let mut mine: Vec<(&(u32, u64), f64)> = self
+            .past
+            .iter()
+            .filter(|(_, p)| p.strategy == strategy)
+            .filter_map(|(k, p)| p.predicted.map(|pred| (k, p.ret - pred)))
+            .collect();
+        if mine.len() < MIN_CALIBRATION_EPISODES {
+            return None;
+        }
+        // The newest by episode (senders interleave; their episode numbers are one run's).
+        mine.sort_by_key(|(k, _)| (k.1, k.0));
+        let recent = &mine[mine.len().saturating_sub(CALIBRATION_EPISODES)..];
+        Some(recent.iter().map(|(_, d)| d).sum::<f64>() / recent.len() as f64)
     }
 
     /// Whether the summary of `source`'s `episode` was taken in.
@@ -818,7 +847,19 @@ impl PlannerCore {
         let reward = Self::reward(req);
         let mut best: Option<(Branch, Chain, Plan)> = None;
         let mut stats = PlannerStats::default();
-        for b in branches {
+        // Branches are compared on their J corrected by how their models' predictions
+        // have missed (when every branch has a record of it): a branch whose models are
+        // more pessimistic than another's would otherwise lose where it pours better.
+        let biases: Option<Vec<f64>> = (self.config.branch_calibration && branches.len() > 1)
+            .then(|| {
+                branches
+                    .iter()
+                    .map(|b| self.branch_bias(b.strategy))
+                    .collect()
+            })
+            .flatten();
+        let mut best_value = f64::NEG_INFINITY;
+        for (i, b) in branches.iter().enumerate() {
             let chain = self.chain_for(b, &reward)?;
             let plan = self.plan_branch(req, b, &chain)?;
             resp.branch_returns[b.strategy.index()] = plan.expected_return;
@@ -827,9 +868,19 @@ impl PlannerCore {
             stats.iterations += plan.stats.iterations as u32;
             stats.evaluations += plan.stats.evaluations as u64;
             stats.plan_time_us += plan.stats.wall_time.as_micros() as u64;
-            if best.as_ref().is_none_or(|(_, _, p)| plan.value > p.value) {
+            let value = plan.value + biases.as_ref().map_or(0.0, |v| v[i]);
+            if best.is_none() || value > best_value {
+                best_value = value;
                 best = Some((*b, chain, plan));
             }
+        }
+        if let Some(v) = &biases {
+            tracing::debug!(
+                episode = req.header.episode,
+                stage = n,
+                biases = ?v,
+                "branches compared with their models' past misses"
+            );
         }
         let (branch, chain, plan) = best.context("no branch to plan")?;
         let mut answer: (Actions, f64, f64) = (
@@ -867,6 +918,12 @@ impl PlannerCore {
         Ok(())
     }
 }
+
+/// Planned episodes of a strategy whose prediction errors calibrate its branch, at most.
+pub const CALIBRATION_EPISODES: usize = 20;
+
+/// Planned episodes of a strategy needed before its branch is calibrated.
+pub const MIN_CALIBRATION_EPISODES: usize = 5;
 
 /// The branch of `branches` a request with `seed` explores: the only one, or one drawn
 /// from the seed (a draw of its own, so a one-branch task explores as it always did).
@@ -1667,6 +1724,57 @@ mod tests {
             (STRATEGY_SHAKE, 0b11)
         );
         assert!(resp2.actions[SubProcess::Shake.index()].as_slice()[0] > 0.011);
+        Ok(())
+    }
+
+    #[test]
+    fn calibrated_branches_are_compared_by_their_models_past_misses() -> Result<()> {
+        let mut core = branching_core(BRANCHING)?;
+        core.config.branch_calibration = true;
+        let req = allowing(request(0, 3)?, &Strategy::ALL);
+        let plain = core.answer(&req, false);
+        assert_eq!(plain.strategy, STRATEGY_SHAKE, "shaking's J is the better");
+        let gap = plain.branch_returns[1] - plain.branch_returns[0];
+        assert!(gap > 0.0);
+        // Tipping's models predicted `miss` less than its episodes returned, shaking's
+        // exactly what they returned: until each branch has 5 such episodes nothing
+        // changes, then tipping is taken for the J its record gives it.
+        let miss = gap + 1.0;
+        let past = |episode: u64, strategy: Strategy, predicted: f64| PastEpisode {
+            source: 1,
+            episode,
+            episode_return: -1.0,
+            actions: vec![None; 5],
+            strategy,
+            outcome: Outcome {
+                poured: 0.5,
+                spilled: 0.0,
+                reward: tasklevel_task::Reward::default(),
+            },
+            initial_state: vec![0.0; 10],
+            predicted_return: Some(predicted),
+        };
+        for e in 0..5 {
+            core.remember(&past(2 * e, Strategy::Tip, -1.0 - miss));
+            assert_eq!(core.answer(&req, false).strategy, STRATEGY_SHAKE, "episode {e}");
+            core.remember(&past(2 * e + 1, Strategy::Shake, -1.0));
+        }
+        assert!((core.branch_bias(Strategy::Tip).context("tip")? - miss).abs() < 1e-12);
+        assert_eq!(core.branch_bias(Strategy::Shake), Some(0.0));
+        let calibrated = core.answer(&req, false);
+        assert_eq!(calibrated.strategy, STRATEGY_TIP);
+        assert_eq!(
+            calibrated.branch_returns, plain.branch_returns,
+            "the branches' own predictions are as before"
+        );
+        // An episode without a prediction (exploratory) is no record.
+        core.remember(&PastEpisode {
+            predicted_return: None,
+            ..past(20, Strategy::Tip, 0.0)
+        });
+        assert!((core.branch_bias(Strategy::Tip).context("tip")? - miss).abs() < 1e-12);
+        core.config.branch_calibration = false;
+        assert_eq!(core.answer(&req, false).strategy, STRATEGY_SHAKE);
         Ok(())
     }
 
