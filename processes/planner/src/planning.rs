@@ -1756,7 +1756,11 @@ mod tests {
         };
         for e in 0..5 {
             core.remember(&past(2 * e, Strategy::Tip, -1.0 - miss));
-            assert_eq!(core.answer(&req, false).strategy, STRATEGY_SHAKE, "episode {e}");
+            assert_eq!(
+                core.answer(&req, false).strategy,
+                STRATEGY_SHAKE,
+                "episode {e}"
+            );
             core.remember(&past(2 * e + 1, Strategy::Shake, -1.0));
         }
         assert!((core.branch_bias(Strategy::Tip).context("tip")? - miss).abs() < 1e-12);
