@@ -190,38 +190,44 @@ fn both_strategies_run_on_the_bus_and_share_one_amounts_model() -> Result<()> {
             ),
         );
     std::fs::write(&reuse, text)?;
-    let (a, b) = (h.dir.join("reuse-a"), h.dir.join("reuse-b"));
-    run_launcher(&h, &reuse, &a)?;
-    run_launcher(&h, &reuse, &b)?;
-    let (ca, cb) = (
-        read_csv(&a.join("episodes.csv"))?,
-        read_csv(&b.join("episodes.csv"))?,
-    );
-    assert_eq!(ca.rows.len(), 2);
+    let ca = run_twice_the_same(&h, &reuse, "reuse", 2)?;
     assert_eq!(ca.rows[0]["exploratory"], "0", "{:?}", ca.rows[0]);
     assert_eq!(ca.rows[0]["strategy"], "shake");
     assert_eq!(
         ca.rows[0]["model_versions"], "0;0;0;0;0",
         "no sample of this run yet"
     );
-    assert_same_episodes(&ca, &cb, "two runs reusing one run's data");
     Ok(())
+}
+
+/// Runs launch file `file` twice (run dirs `<name>-a`, `<name>-b`), checks that both
+/// gave the same `episodes` episodes, and returns the first's episodes.csv.
+fn run_twice_the_same(
+    h: &Harness,
+    file: &Path,
+    name: &str,
+    episodes: usize,
+) -> Result<tasklevel_system_tests::Csv> {
+    let (a, b) = (
+        h.dir.join(format!("{name}-a")),
+        h.dir.join(format!("{name}-b")),
+    );
+    run_launcher(h, file, &a)?;
+    run_launcher(h, file, &b)?;
+    let (ca, cb) = (
+        read_csv(&a.join("episodes.csv"))?,
+        read_csv(&b.join("episodes.csv"))?,
+    );
+    assert_eq!(ca.rows.len(), episodes);
+    assert_same_episodes(&ca, &cb, &format!("two runs of {}", file.display()));
+    Ok(ca)
 }
 
 #[test]
 fn the_same_seed_gives_the_same_episodes() -> Result<()> {
     let h = Harness::new("det", Duration::from_secs(420))?;
     let file = launch_file(&h.dir, 5, 9)?;
-    let a = h.dir.join("a");
-    let b = h.dir.join("b");
-    run_launcher(&h, &file, &a)?;
-    run_launcher(&h, &file, &b)?;
-    let (ca, cb) = (
-        read_csv(&a.join("episodes.csv"))?,
-        read_csv(&b.join("episodes.csv"))?,
-    );
-    assert_eq!(ca.rows.len(), 5);
-    assert_same_episodes(&ca, &cb, "two runs of one seed");
+    run_twice_the_same(&h, &file, "det", 5)?;
     Ok(())
 }
 
