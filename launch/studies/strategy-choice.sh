@@ -8,9 +8,10 @@ cd "$(dirname "$0")/../.."
 out="${1:-runs/strategy-choice-$(date +%s)}"
 shift || true
 cargo build --release --workspace --bins
-bin="${CARGO_TARGET_DIR:-target}/release/launcher"
+bin="$(realpath "${CARGO_TARGET_DIR:-target}")/release/launcher"
+out="$(realpath -m "$out")"
 if [ ! -f "$out/summary.txt" ]; then
-  (cd launch && "../$bin" study studies/strategy-choice.toml --out "$(realpath -m "../$out")" -q "$@")
+  (cd launch && "$bin" study studies/strategy-choice.toml --out "$out" -q "$@")
 fi
 for run in "$out"/runs/*; do
   for way in tip,shake tip shake; do
