@@ -435,7 +435,7 @@ impl Learner {
                 let inputs: Vec<Vec<f64>> = prior
                     .iter()
                     .filter(|r| r.stage as usize == n)
-                    .map(|r| [r.state.as_slice(), r.action.as_slice()].concat())
+                    .map(LogRecord::input)
                     .collect();
                 Coverage::of(&inputs)
             })
@@ -525,7 +525,7 @@ impl Learner {
             self.counters.gaps += 1;
         }
         if let Some(c) = &self.coverage[h.stage as usize] {
-            let d = c.distance(&[rec.state.as_slice(), rec.action.as_slice()].concat());
+            let d = c.distance(&rec.input());
             if d > c.far() {
                 self.counters.outside_prior += 1;
                 tracing::warn!(
